@@ -1,0 +1,1 @@
+"""companion: onboard fault diagnosis of UAV motors and propellers."""

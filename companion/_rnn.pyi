@@ -1,0 +1,66 @@
+"""Type stubs of the compiled kernels (cext/module.c)."""
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+ARCH_RNN: int
+ARCH_LSTM: int
+ARCH_NN: int
+ACT_LINEAR: int
+ACT_SELU: int
+ISA_AUTO: int
+ISA_BASELINE: int
+ISA_AVX2: int
+ISA_AVX512: int
+
+def isa_available(isa: int, /) -> bool: ...
+def build_info() -> dict[str, Any]: ...
+
+class Stream:
+    n_motors: int
+    input_filter: int
+    max_gap_s: float
+    def push(
+        self,
+        motor: int,
+        t: float,
+        throttle: float,
+        rpm: float,
+        voltage: float,
+        current: float,
+        temperature: float,
+        /,
+    ) -> tuple[float, float, float, float]: ...
+    def reset(self, motor: int = -1, /) -> None: ...
+    def ready(self, motor: int, /) -> bool: ...
+
+class Kernel:
+    isa: str
+    macs_performed: int
+    macs_eq20: int
+    n_hist: int
+    def __init__(
+        self,
+        arch: int,
+        n_hist: int,
+        hidden: tuple[int, ...],
+        activation: int,
+        output_activation: int,
+        W_in: list[NDArray[np.float32]],
+        W_rec: list[NDArray[np.float32]],
+        b: list[NDArray[np.float32]],
+        out_W: NDArray[np.float32],
+        out_b: NDArray[np.float32],
+        x_mean: NDArray[np.float32],
+        x_std: NDArray[np.float32],
+        y_mean: NDArray[np.float32],
+        y_std: NDArray[np.float32],
+        isa: int = ...,
+    ) -> None: ...
+    def predict(
+        self, windows: Any, out: Any, standardized: bool = False, thesis: bool = False, /
+    ) -> None: ...
+    def time(self, windows: Any, out: Any, n_iter: int, thesis: bool = False, /) -> float: ...
+    def stream(self, n_motors: int, input_filter: int, max_gap_s: float, /) -> Stream: ...

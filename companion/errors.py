@@ -1,0 +1,14 @@
+"""One exception root for the whole package; each layer raises its own subclass."""
+
+
+class CompanionError(Exception):
+    """Root of every error companion raises on purpose."""
+
+
+class ModelError(CompanionError, ValueError):
+    """A model file or model arrays that cannot be used: missing, truncated, wrong version,
+    shapes that disagree, NaN weights. The message names the file and the problem."""
+
+
+class InputError(CompanionError, ValueError):
+    """Arrays handed to the predictor that have the wrong dtype, shape or layout."""

@@ -1,0 +1,152 @@
+"""The compiled predictor: a Model packed into companion._rnn.
+
+``Predictor.predict`` takes physical windows (batch, n_hist, 6) float32 and returns (batch, 4)
+float32 physical predictions of (rpm, voltage, current, temperature). ``Predictor.stream``
+keeps each motor's history in C: one ``push`` per ESC reading. Validation of arrays happens in
+C, where it costs nothing; errors are ValueError/TypeError subclasses that name the problem.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion import _rnn
+from companion.errors import InputError, ModelError
+from companion.model.format import Model, load_model
+
+Isa = Literal["auto", "baseline", "avx2", "avx512"]
+ISAS: dict[str, int] = {
+    "auto": _rnn.ISA_AUTO,
+    "baseline": _rnn.ISA_BASELINE,
+    "avx2": _rnn.ISA_AVX2,
+    "avx512": _rnn.ISA_AVX512,
+}
+_ARCH = {"rnn": _rnn.ARCH_RNN, "lstm": _rnn.ARCH_LSTM, "nn": _rnn.ARCH_NN}
+_ACT = {"selu": _rnn.ACT_SELU, "linear": _rnn.ACT_LINEAR}
+
+
+def isa_available(isa: str) -> bool:
+    """Whether this CPU and build can run the forward pass compiled for ``isa``."""
+    return isa in ISAS and _rnn.isa_available(ISAS[isa])
+
+
+class Predictor:
+    """A model compiled for this CPU.
+
+    Args:
+        model: the model to run.
+        isa: which compiled forward pass to use; "auto" picks the best this CPU has. The
+            environment variable COMPANION_ISA overrides "auto" (for benchmarks).
+
+    Raises:
+        ModelError: the model cannot be packed (the message says why).
+        RuntimeError: the requested instruction set is not available here.
+    """
+
+    def __init__(self, model: Model, *, isa: Isa = "auto") -> None:
+        chosen = os.environ.get("COMPANION_ISA", "auto") if isa == "auto" else isa
+        if chosen not in ISAS:
+            raise ValueError(f"isa must be one of {', '.join(ISAS)}, got {chosen!r}")
+        self.model = model
+        try:
+            self._kernel = _rnn.Kernel(
+                arch=_ARCH[model.arch],
+                n_hist=model.n_hist,
+                hidden=tuple(model.hidden),
+                activation=_ACT[model.activation],
+                output_activation=_ACT[model.output_activation],
+                W_in=[layer.W_in for layer in model.layers],
+                W_rec=[
+                    layer.W_rec if layer.W_rec is not None else np.zeros(0, np.float32)
+                    for layer in model.layers
+                ],
+                b=[layer.b for layer in model.layers],
+                out_W=model.out_W,
+                out_b=model.out_b,
+                x_mean=model.x_mean,
+                x_std=model.x_std,
+                y_mean=model.y_mean,
+                y_std=model.y_std,
+                isa=ISAS[chosen],
+            )
+        except ValueError as exc:
+            raise ModelError(f"cannot compile model: {exc}") from exc
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str], *, isa: Isa = "auto") -> Predictor:
+        """Load a ``companion-model/1`` file (see :func:`companion.model.load_model`)."""
+        return cls(load_model(Path(path)), isa=isa)
+
+    @property
+    def isa(self) -> str:
+        """The instruction set the forward pass runs on."""
+        return str(self._kernel.isa)
+
+    @property
+    def n_hist(self) -> int:
+        return self.model.n_hist
+
+    @property
+    def macs_performed(self) -> int:
+        """Multiply-adds of one prediction as computed (zero initial state skipped)."""
+        return int(self._kernel.macs_performed)
+
+    @property
+    def macs_eq20(self) -> int:
+        """The thesis' eq. 20 count for this shape (it counts an output layer at every step)."""
+        return int(self._kernel.macs_eq20)
+
+    def _out(self, windows: NDArray[np.float32]) -> NDArray[np.float32]:
+        try:
+            n = windows.shape[0]
+        except (AttributeError, IndexError):
+            raise InputError(
+                f"windows: expected a float32 array (batch, {self.n_hist}, 6), got "
+                f"{type(windows).__name__}"
+            ) from None
+        return np.empty((n, 4), np.float32)
+
+    def predict(
+        self, windows: NDArray[np.float32], *, standardized: bool = False
+    ) -> NDArray[np.float32]:
+        """Predict (batch, 4) from float32 C-contiguous windows (batch, n_hist, 6).
+
+        Physical units in and out unless ``standardized``. A window holding NaN or inf gives
+        NaN for that window only.
+
+        Raises:
+            ValueError: wrong dtype, shape or memory layout (the message says which).
+        """
+        out = self._out(windows)
+        self._kernel.predict(windows, out, standardized)
+        return out
+
+    def predict_thesis(self, windows: NDArray[np.float32]) -> NDArray[np.float32]:
+        """The same prediction by the thesis' Algorithm 2 (single-layer RNN only)."""
+        out = self._out(windows)
+        try:
+            self._kernel.predict(windows, out, False, True)
+        except ValueError as exc:
+            raise ModelError(f"thesis kernel: {exc}") from exc
+        return out
+
+    def time_kernel(self, windows: NDArray[np.float32], n_iter: int, *, thesis: bool = False) -> float:
+        """Seconds for ``n_iter`` predictions of the whole batch, timed inside C."""
+        out = self._out(windows)
+        return float(self._kernel.time(windows, out, n_iter, thesis))
+
+    def stream(self, n_motors: int, *, max_gap_s: float | None = None) -> _rnn.Stream:
+        """Per-motor streaming prediction with the model's input filter applied inside.
+
+        ``push(motor, t, throttle, rpm, voltage, current, temperature)`` returns the
+        prediction for that reading, or four NaN while the motor has too little history
+        (after start, a gap longer than ``max_gap_s`` (default 3 sample periods), a
+        non-increasing time, or a NaN/inf reading, which also restarts it).
+        """
+        gap = 3.0 * self.model.sample_period_s if max_gap_s is None else float(max_gap_s)
+        return self._kernel.stream(int(n_motors), int(self.model.input_filter), gap)

@@ -1,0 +1,44 @@
+"""Builds companion._rnn from cext/ with the system compiler (everything else is in pyproject.toml).
+
+Flags are portable by default: -O3, C99, FMA contraction allowed, no -march=native and no
+-ffast-math (it would remove the NaN checks). The x86-64 build carries AVX-512, AVX2 and baseline
+forward passes and picks one at run time. Environment:
+  COMPANION_NATIVE=1  tune for this CPU (-march=native, or -mcpu=native on aarch64): for the Pi.
+  COMPANION_WERROR=1  warnings are errors (CI).
+"""
+
+import os
+import platform
+import shlex
+
+from setuptools import Extension, setup
+
+native = os.environ.get("COMPANION_NATIVE", "") not in ("", "0")
+flags = ["-O3", "-std=c99", "-ffp-contract=fast", "-Wall", "-Wextra", "-Wno-psabi"]
+if native:
+    flags.append("-mcpu=native" if platform.machine() in ("aarch64", "arm64") else "-march=native")
+if os.environ.get("COMPANION_WERROR", "") not in ("", "0"):
+    flags.append("-Werror")
+# The module records how it was built (companion._rnn.build_info()).
+define = [("CMP_BUILD_FLAGS", '"' + shlex.join(flags).replace('"', "") + '"'),
+          ("CMP_NATIVE", "1" if native else "0")]
+
+setup(
+    ext_modules=[
+        Extension(
+            "companion._rnn",
+            sources=[
+                "cext/module.c",
+                "cext/cmp_model.c",
+                "cext/cmp_kernels.c",
+                "cext/cmp_thesis.c",
+                "cext/cmp_stream.c",
+            ],
+            depends=["cext/cmp_rnn.h", "cext/cmp_vmath.h", "cext/cmp_forward_tmpl.h", "cext/cmp_internal.h"],
+            include_dirs=["cext"],
+            extra_compile_args=flags,
+            define_macros=define,
+            libraries=["m"],
+        )
+    ]
+)

@@ -1,1 +1,57 @@
-def main() -> int: return 0
+"""The ``companion`` command line. Each subcommand lives beside the code it drives and is
+imported only when used, so ``companion --help`` stays fast on a Raspberry Pi."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from companion.errors import CompanionError
+
+# name -> (module with add_arguments(parser) and run(args) -> int, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "bench": (
+        "companion.bench.command",
+        "time the compiled predictor against the thesis kernel, NumPy, torch and ONNX Runtime",
+    ),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="companion",
+        description=(
+            "Onboard, real-time fault diagnosis of UAV motors and propellers: a compiled "
+            "recurrent network predicts each motor's ESC telemetry, and a fault is a "
+            "prediction the motor stops following."
+        ),
+        epilog="Run 'companion COMMAND --help' for the options of a command.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(COMMANDS[args.command][0])
+    try:
+        return int(module.run(args))
+    except CompanionError as exc:
+        print(f"companion {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"companion {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

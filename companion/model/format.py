@@ -297,6 +297,7 @@ def save_model(path: str | os.PathLike[str], model: Model) -> Path:
         arrays: dict[str, Any] = dict(checked.arrays())
         arrays["meta"] = np.array(json.dumps(checked.meta(), sort_keys=True))
         np.savez(tmp, **arrays)
+        os.chmod(tmp, 0o644)  # mkstemp makes it owner-only; a model is meant to be read
         os.replace(tmp, p)
     finally:
         if os.path.exists(tmp):

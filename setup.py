@@ -20,8 +20,10 @@ if native:
 if os.environ.get("COMPANION_WERROR", "") not in ("", "0"):
     flags.append("-Werror")
 # The module records how it was built (companion._rnn.build_info()).
-define = [("CMP_BUILD_FLAGS", '"' + shlex.join(flags).replace('"', "") + '"'),
-          ("CMP_NATIVE", "1" if native else "0")]
+define = [
+    ("CMP_BUILD_FLAGS", '"' + shlex.join(flags).replace('"', "") + '"'),
+    ("CMP_NATIVE", "1" if native else "0"),
+]
 
 setup(
     ext_modules=[
@@ -34,7 +36,12 @@ setup(
                 "cext/cmp_thesis.c",
                 "cext/cmp_stream.c",
             ],
-            depends=["cext/cmp_rnn.h", "cext/cmp_vmath.h", "cext/cmp_forward_tmpl.h", "cext/cmp_internal.h"],
+            depends=[
+                "cext/cmp_rnn.h",
+                "cext/cmp_vmath.h",
+                "cext/cmp_forward_tmpl.h",
+                "cext/cmp_internal.h",
+            ],
             include_dirs=["cext"],
             extra_compile_args=flags,
             define_macros=define,

@@ -187,7 +187,9 @@ def model_from_parts(
         try:
             lo, hi = (float(b) for b in bounds)
         except (TypeError, ValueError):
-            raise ModelError(f"{where}: envelope {key!r} must be [lo, hi], got {bounds!r}") from None
+            raise ModelError(
+                f"{where}: envelope {key!r} must be [lo, hi], got {bounds!r}"
+            ) from None
         if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
             raise ModelError(f"{where}: envelope {key!r} = [{lo}, {hi}] is not a finite range")
         envelope[str(key)] = (lo, hi)
@@ -227,8 +229,16 @@ def model_from_parts(
         for k, v in meta.items()
         if k
         not in {
-            "format", "arch", "n_hist", "hidden", "activation", "output_activation",
-            "input_filter", "inputs", "outputs", "envelope",
+            "format",
+            "arch",
+            "n_hist",
+            "hidden",
+            "activation",
+            "output_activation",
+            "input_filter",
+            "inputs",
+            "outputs",
+            "envelope",
         }
     }
     return Model(
@@ -264,8 +274,13 @@ def load_model(path: str | os.PathLike[str]) -> Model:
     if not p.is_file():
         raise ModelError(f"model path is not a file: {where}")
     try:
-        with np.load(p, allow_pickle=False) as npz:
-            arrays = {name: npz[name] for name in npz.files}
+        # our own handle: np.load(path) leaks its file when the zip turns out to be bad
+        with p.open("rb") as fh:
+            loaded = np.load(fh, allow_pickle=False)
+            if not isinstance(loaded, np.lib.npyio.NpzFile):
+                raise ModelError(f"{where}: holds a single array (.npy), not a companion model")
+            with loaded as npz:
+                arrays = {name: npz[name] for name in npz.files}
     except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
         raise ModelError(
             f"{where}: cannot read the model file (truncated, or not a companion .npz): {exc}"

@@ -135,7 +135,9 @@ class Predictor:
             raise ModelError(f"thesis kernel: {exc}") from exc
         return out
 
-    def time_kernel(self, windows: NDArray[np.float32], n_iter: int, *, thesis: bool = False) -> float:
+    def time_kernel(
+        self, windows: NDArray[np.float32], n_iter: int, *, thesis: bool = False
+    ) -> float:
         """Seconds for ``n_iter`` predictions of the whole batch, timed inside C."""
         out = self._out(windows)
         return float(self._kernel.time(windows, out, n_iter, thesis))

@@ -130,8 +130,7 @@ def build_windows(
     starts: list[int] = []
     ends: list[int] = []
     prev: int | None = None
-    for i in np.flatnonzero(valid):
-        i = int(i)
+    for i in (int(j) for j in np.flatnonzero(valid)):
         contiguous = prev is not None and prev == i - 1
         dt = t64[i] - t64[prev] if prev is not None else 0.0
         if not contiguous or not (0.0 < dt <= max_gap_s):
@@ -146,7 +145,7 @@ def build_windows(
     idxs: list[NDArray[np.int64]] = []
     for a, b in zip(starts, ends, strict=True):
         L = b - a
-        if L < n_hist + 2:
+        if n_hist + 2 > L:
             continue
         uf = _trailing_mean(u[a:b], input_filter).astype(np.float32)
         X = np.column_stack([np.diff(t64[a:b]), meas[a + 1 : b]])  # X of samples a+1..b-1

@@ -90,14 +90,17 @@ class PredictionNet(nn.Module):
                 W_in = getattr(self.lstm, f"weight_ih_l{i}").detach().numpy().copy()
                 W_rec = getattr(self.lstm, f"weight_hh_l{i}").detach().numpy().copy()
                 b = (
-                    getattr(self.lstm, f"bias_ih_l{i}") + getattr(self.lstm, f"bias_hh_l{i}")
-                ).detach().numpy()
+                    (getattr(self.lstm, f"bias_ih_l{i}") + getattr(self.lstm, f"bias_hh_l{i}"))
+                    .detach()
+                    .numpy()
+                )
                 out.append(Layer(W_in=W_in, W_rec=W_rec, b=b))
             return tuple(out)
         for i, (W, b) in enumerate(zip(self.W_in, self.b, strict=True)):
             W_rec = self.W_rec[i].detach().numpy().copy() if self.arch == "rnn" else None
-            out.append(Layer(W_in=W.detach().numpy().copy(), b=b.detach().numpy().copy(),
-                             W_rec=W_rec))
+            out.append(
+                Layer(W_in=W.detach().numpy().copy(), b=b.detach().numpy().copy(), W_rec=W_rec)
+            )
         return tuple(out)
 
 
@@ -107,10 +110,11 @@ class PhysicalPredictor(nn.Module):
     def __init__(self, model: Model) -> None:
         super().__init__()
         self.net = PredictionNet(model)
-        self.register_buffer("x_mean", torch.from_numpy(model.x_mean.copy()))
-        self.register_buffer("x_std", torch.from_numpy(model.x_std.copy()))
-        self.register_buffer("y_mean", torch.from_numpy(model.y_mean.copy()))
-        self.register_buffer("y_std", torch.from_numpy(model.y_std.copy()))
+        # plain tensors (not buffers): the module is for inference and comparison only
+        self.x_mean = torch.from_numpy(model.x_mean.copy())
+        self.x_std = torch.from_numpy(model.x_std.copy())
+        self.y_mean = torch.from_numpy(model.y_mean.copy())
+        self.y_std = torch.from_numpy(model.y_std.copy())
 
     def forward(self, windows: torch.Tensor) -> torch.Tensor:
         y: torch.Tensor = self.net((windows - self.x_mean) / self.x_std)

@@ -254,10 +254,19 @@ static PyObject *Kernel_predict(KernelObject *self, PyObject *const *args, Py_ss
     const unsigned flags = standardized ? CMP_STANDARDIZED : 0u;
     cmp_status st;
     if (batch >= GIL_RELEASE_BATCH) {
+        /* Without the GIL another thread may run this kernel at the same time: it gets
+         * scratch of its own (one allocation per large batch, not per prediction). */
+        float *work = aligned_new(cmp_work_floats(&self->model) * sizeof(float));
+        if (!work) {
+            PyBuffer_Release(&w);
+            PyBuffer_Release(&o);
+            return PyErr_NoMemory();
+        }
         Py_BEGIN_ALLOW_THREADS
-        st = thesis ? cmp_predict_thesis(&self->model, w.buf, batch, o.buf, self->work, flags)
-                    : cmp_predict(&self->model, w.buf, batch, o.buf, self->work, flags);
+        st = thesis ? cmp_predict_thesis(&self->model, w.buf, batch, o.buf, work, flags)
+                    : cmp_predict(&self->model, w.buf, batch, o.buf, work, flags);
         Py_END_ALLOW_THREADS
+        free(work);
     } else {
         st = thesis ? cmp_predict_thesis(&self->model, w.buf, batch, o.buf, self->work, flags)
                     : cmp_predict(&self->model, w.buf, batch, o.buf, self->work, flags);
@@ -291,15 +300,22 @@ static PyObject *Kernel_time(KernelObject *self, PyObject *const *args, Py_ssize
     Py_buffer w, o;
     if (get_batch(self, args[0], args[1], &w, &o) != 0) return NULL;
     const size_t batch = (size_t)w.shape[0];
+    float *work = aligned_new(cmp_work_floats(&self->model) * sizeof(float)); /* see predict */
+    if (!work) {
+        PyBuffer_Release(&w);
+        PyBuffer_Release(&o);
+        return PyErr_NoMemory();
+    }
     cmp_status st = CMP_OK;
     double t0, t1;
     Py_BEGIN_ALLOW_THREADS
     t0 = now_ns();
     for (long i = 0; i < n_iter && st == CMP_OK; i++)
-        st = thesis ? cmp_predict_thesis(&self->model, w.buf, batch, o.buf, self->work, 0)
-                    : cmp_predict(&self->model, w.buf, batch, o.buf, self->work, 0);
+        st = thesis ? cmp_predict_thesis(&self->model, w.buf, batch, o.buf, work, 0)
+                    : cmp_predict(&self->model, w.buf, batch, o.buf, work, 0);
     t1 = now_ns();
     Py_END_ALLOW_THREADS
+    free(work);
     PyBuffer_Release(&w);
     PyBuffer_Release(&o);
     if (st != CMP_OK) return status_error(st, thesis ? "thesis kernel" : "time");

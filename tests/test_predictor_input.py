@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -244,3 +245,14 @@ def test_inference_never_imports_torch() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_threads_share_one_predictor_safely() -> None:
+    """Large batches run without the GIL; each call must still get its own scratch."""
+    windows = [random_windows(MODEL, 512, seed=s) for s in range(4)]
+    expected = [PRED.predict(w) for w in windows]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        for _ in range(5):
+            results = list(pool.map(PRED.predict, windows))
+            for got, want in zip(results, expected, strict=True):
+                np.testing.assert_array_equal(got, want)

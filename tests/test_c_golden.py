@@ -8,7 +8,6 @@ fails when CI=true: the Pi build must never drop out of CI silently.
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import subprocess
@@ -16,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import require_tool
 
 from companion.model import random_model, random_windows
 
@@ -37,13 +37,9 @@ MIN_PASSED_PER_FILE = 14
 
 
 def require_tools(*tools: str) -> None:
-    missing = [t for t in tools if shutil.which(t) is None]
-    if not missing:
-        return
-    msg = "; ".join(f"{t} not found (install it with: {INSTALL[t]})" for t in missing)
-    if os.environ.get("CI") == "true":
-        pytest.fail(f"{msg}; CI must run this check, not skip it")
-    pytest.skip(msg)
+    """Skip (or fail, under CI=true) naming each missing tool and how to install it."""
+    for tool in tools:
+        require_tool(shutil.which(tool) is not None, tool, f"install it with: {INSTALL[tool]}")
 
 
 @pytest.fixture(scope="module")

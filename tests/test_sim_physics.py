@@ -1,0 +1,103 @@
+"""The simulator against what the thesis measured (2.4) and what physics demands."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.sim.conditions import BLADE_CUTS, CONDITIONS, PROPELLERS, effect
+from companion.sim.physics import MotorState, simulate
+from companion.sim.vehicle_params import X500
+
+G = 9.81
+
+
+def _steady(u: float, conditions: list[str], n: int = 600, **kw: object) -> MotorState:
+    throttle = np.full((n, 1, len(conditions)), u)
+    return simulate(X500.with_bench_supply(15.2), throttle, [conditions], **kw)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("u", [0.3, 0.5, 0.7])
+def test_more_damage_turns_faster_and_draws_less_power(u: float) -> None:
+    st = _steady(u, ["T", "D1", "D3", "D2", "D4"])
+    rpm = st.rpm[300:, 0].mean(axis=0)
+    power = (st.voltage * st.current)[300:, 0].mean(axis=0)
+    # D1 < D3 < D2 ~ D4 in blade removed: rpm rises and power falls with it
+    assert rpm[0] < rpm[1] < rpm[2] < rpm[3]
+    assert power[0] > power[1] > power[2] > power[3]
+    assert rpm[4] > rpm[2]
+    assert power[4] < power[2]
+    assert 0.10 < (power[0] - power[4]) / power[0] < 0.20  # D4: 5 mm off both, of 127 mm
+
+
+def test_d2_varies_most() -> None:
+    st = _steady(0.6, ["T", "D1", "D2", "D3", "D4"])
+    sd = (st.voltage * st.current)[300:, 0].std(axis=0)
+    assert sd[2] == sd.max()
+    assert sd[2] > 2.5 * max(sd[1], sd[3], sd[4])
+
+
+def test_x500_hovers_near_half_throttle() -> None:
+    us = np.linspace(0.3, 0.7, 41)  # 41 single-motor stands at a mid-discharge 15.2 V
+    throttle = np.broadcast_to(us[None, :, None], (400, len(us), 1))
+    st = simulate(X500.with_bench_supply(15.2), throttle, [["T"]] * len(us))
+    thrust = st.thrust[-1, :, 0]
+    hover = float(np.interp(X500.mass_kg * G / 4, thrust, us))
+    assert 0.42 < hover < 0.55
+
+
+def test_climb_and_descent_change_rpm_and_current_at_fixed_throttle() -> None:
+    n = 600
+    throttle = np.full((n, 3, 1), 0.5)
+    axial = np.broadcast_to(np.array([0.0, 4.0, -4.0])[None, :, None], (n, 3, 1))
+    st = simulate(X500.with_bench_supply(15.2), throttle, [["T"]] * 3, axial_speed=axial)
+    rpm, cur = st.rpm[-1, :, 0], st.current[-1, :, 0]
+    assert rpm[1] > rpm[0] > rpm[2]  # climbing unloads the propeller
+    assert cur[1] < cur[0] < cur[2]
+
+
+def test_battery_sags_under_load_and_discharges() -> None:
+    n = 3000
+    throttle = np.full((n, 1, 4), 0.7)
+    throttle[:50] = 0.0  # half a second at rest: the open-circuit voltage of a full pack
+    st = simulate(X500, throttle, [["T"] * 4])
+    v = st.voltage[:, 0, 0]
+    assert v[10] > 16.7
+    assert v[-1] < v[100]  # discharge over 30 s
+    assert v[100] < X500.battery.v_full - 0.1  # sag under ~45 A
+
+
+def test_motor_stop_and_prop_loss_at_onset() -> None:
+    n = 800
+    st = simulate(
+        X500.with_bench_supply(15.2),
+        np.full((n, 1, 3), 0.5),
+        [["T", "motor_stop", "prop_loss"]],
+        onset_s=np.array([[np.nan, 4.0, 4.0]]),
+    )
+    before, after = slice(300, 400), slice(700, 800)
+    assert not st.faulted[350, 0, 1]
+    assert st.faulted[750, 0, 1]
+    assert st.rpm[after, 0, 1].max() < 50 < st.rpm[before, 0, 1].min()
+    assert st.current[after, 0, 2].mean() < 0.7 * st.current[before, 0, 2].mean()
+    assert st.rpm[after, 0, 2].mean() > st.rpm[before, 0, 2].mean()
+
+
+def test_hot_esc_runs_hotter() -> None:
+    st = _steady(0.7, ["T", "hot_esc"], n=6000)
+    assert st.temperature[-1, 0, 1] > st.temperature[-1, 0, 0] + 2.0
+
+
+def test_damage_sizes_are_the_thesis_ones() -> None:
+    assert BLADE_CUTS["D2"].blade_a_mm == 10.0
+    assert BLADE_CUTS["D2"].blade_b_mm == 0.0
+    assert (BLADE_CUTS["D4"].blade_a_mm, BLADE_CUTS["D4"].blade_b_mm) == (5.0, 5.0)
+    assert X500.propeller.diameter_m == pytest.approx(0.254)
+
+
+def test_every_condition_has_an_effect_and_unknown_is_named() -> None:
+    for c in CONDITIONS:
+        effect(c, X500.propeller, X500.arm_blockage)
+    with pytest.raises(ValueError, match="unknown condition 'D9'"):
+        effect("D9", X500.propeller, X500.arm_blockage)
+    assert set(PROPELLERS) == {"T", "S1", "S2", "D1", "D2", "D3", "D4"}

@@ -1,0 +1,72 @@
+"""What the benchmark ran on: CPU, cores, the kernel's build, package versions.
+
+Versions come from the installed distributions' metadata, so reading them imports nothing
+(torch takes seconds to import and a benchmark header should not).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from companion import _rnn
+from companion.model.predictor import ISAS, isa_available
+
+PACKAGES = ("numpy", "torch", "onnxruntime", "onnx")
+# env variables that change how numpy's BLAS or the kernel dispatch behave; recorded as found
+ENV_VARS = ("COMPANION_ISA", "OPENBLAS_CORETYPE", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
+
+
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The CPU's name: ``model name`` on x86, ``Model`` or ``Hardware`` on a Raspberry Pi."""
+    try:
+        text = cpuinfo.read_text(errors="replace")
+    except OSError:
+        text = ""
+    fields: dict[str, str] = {}
+    for line in text.splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() not in fields:
+            fields[key.strip()] = value.strip()
+    for key in ("model name", "Model", "Hardware", "Processor"):
+        if fields.get(key):
+            return fields[key]
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def package_version(name: str) -> str | None:
+    """The installed version of distribution ``name``, or None when it is not installed."""
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def machine_info(isa_used: str) -> dict[str, Any]:
+    """The header of the report, as JSON-ready values."""
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = os.cpu_count() or 0
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = []
+    build = dict(_rnn.build_info())
+    return {
+        "cpu": cpu_model(),
+        "cores": os.cpu_count() or 0,
+        "cores_usable": usable,
+        "load_average": load,
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "isa_used": isa_used,
+        "isa_available": [name for name in ISAS if name != "auto" and isa_available(name)],
+        "build": {k: build[k] for k in sorted(build)},
+        "versions": {name: package_version(name) for name in PACKAGES},
+        "env": {name: os.environ[name] for name in ENV_VARS if name in os.environ},
+    }

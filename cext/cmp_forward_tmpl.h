@@ -62,7 +62,9 @@ CMP_INLINE CMP_V CMP_FN(exp)(CMP_V x) {
     p = p * r + 5.0000001201e-1f;
     p = p * (r * r) + r + 1.0f;
     const CMP_VI ni = (CMP_VI)t - (CMP_VI)magic; /* n in [-126, 128) after the clamp */
-    const CMP_V scale = (CMP_V)((ni + 127) << 23);
+    /* the mask keeps the shift defined for the garbage n of a NaN (p is NaN then anyway);
+     * for finite x it changes nothing: n + 127 is in [1, 255) */
+    const CMP_V scale = (CMP_V)(((ni + 127) & 0xff) << 23);
     return p * scale;
 }
 

@@ -172,7 +172,9 @@ cmp_status cmp_stream_init(cmp_stream *s, const cmp_model *m, int n_motors, int 
 cmp_status cmp_stream_push(cmp_stream *s, int motor, double t, float throttle, float rpm,
                            float voltage, float current, float temperature, float out[CMP_N_OUT]);
 cmp_status cmp_stream_reset(cmp_stream *s, int motor); /* motor < 0: all */
-int cmp_stream_ready(const cmp_stream *s, int motor);   /* 1 when the next push predicts */
+/* 1 when the next push predicts, unless that reading restarts the history
+ * (NaN/inf, a gap, a time that does not increase). */
+int cmp_stream_ready(const cmp_stream *s, int motor);
 
 #ifdef __cplusplus
 }

@@ -77,8 +77,7 @@ int cmp_stream_ready(const cmp_stream *s, int motor) {
     return s->motor[motor].have_prev && s->motor[motor].n_x >= s->m->spec.n_hist;
 }
 
-/* Push a raw value into a ring of F and return the mean of the newest
- * min(count, F) values (count includes this one). */
+/* Mean of the newest min(count, F) values of a ring whose next write position is pos. */
 static float ring_mean(const float *ring, int F, int pos, int count, int width, int channel) {
     double sum = 0.0;
     const int k = count < F ? count : F;

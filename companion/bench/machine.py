@@ -6,8 +6,10 @@ Versions come from the installed distributions' metadata, so reading them import
 
 from __future__ import annotations
 
+import hashlib
 import os
 import platform
+import subprocess
 import sys
 from importlib import metadata
 from pathlib import Path
@@ -46,6 +48,42 @@ def package_version(name: str) -> str | None:
         return None
 
 
+def kernel_module() -> dict[str, str]:
+    """Which compiled ``companion._rnn`` ran: its file and a short SHA-256 of it.
+
+    The kernels are rebuilt as they are worked on; the hash tells two runs' builds apart.
+    """
+    path = Path(str(_rnn.__file__))
+    try:
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    except OSError:
+        digest = "unreadable"
+    return {"path": str(path), "sha256": digest}
+
+
+def source_revision() -> str | None:
+    """The git commit of the source tree (with "+dirty" if it has changes), or None."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None  # not a checkout, or no git (an installed package on the Pi)
+    return head + ("+dirty" if dirty else "") if head else None
+
+
 def machine_info(isa_used: str) -> dict[str, Any]:
     """The header of the report, as JSON-ready values."""
     try:
@@ -67,6 +105,8 @@ def machine_info(isa_used: str) -> dict[str, Any]:
         "isa_used": isa_used,
         "isa_available": [name for name in ISAS if name != "auto" and isa_available(name)],
         "build": {k: build[k] for k in sorted(build)},
+        "kernel_module": kernel_module(),
+        "source_revision": source_revision(),
         "versions": {name: package_version(name) for name in PACKAGES},
         "env": {name: os.environ[name] for name in ENV_VARS if name in os.environ},
     }

@@ -379,6 +379,8 @@ def render_text(doc: dict[str, Any], rows: Sequence[Row], rss: RssResult | None)
         f"kernel    ISA {m['isa_used']} (available: {', '.join(m['isa_available'])}); "
         f"compiler {build.get('compiler')}, flags {build.get('flags')}, "
         f"native {'yes' if build.get('native') else 'no'}",
+        f"build     companion._rnn sha256 {m['kernel_module']['sha256']}, source "
+        f"{m['source_revision'] or 'unknown'}",
         f"versions  {versions}",
         f"env       {env}",
         f"threads   torch eager: torch.set_num_threads({s['torch_threads']}); ONNX Runtime: "

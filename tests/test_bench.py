@@ -164,7 +164,7 @@ def test_tiny_run_writes_json_and_prints_the_table(
     doc = json.loads(out.read_text())
     assert doc["format"] == "companion-bench/1"
     assert set(doc) >= {"command", "machine", "model", "settings", "rows", "rss", "targets"}
-    assert doc["command"] == f"companion bench --n 200 --slow-n 50 --json {out}"
+    assert doc["command"] == f"companion bench --n 200 --slow-n 50 --json {out} --quiet"
     assert doc["machine"]["cores"] >= 1
     assert doc["machine"]["isa_used"] in {"baseline", "avx2", "avx512"}
     assert set(doc["machine"]["build"]) >= {"compiler", "flags"}

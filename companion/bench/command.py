@@ -89,6 +89,8 @@ def command_line(args: argparse.Namespace) -> str:
         parts += ["--slow-n", str(args.slow_n)]
     if args.json is not None:
         parts += ["--json"] + ([] if args.json == "-" else [str(args.json)])
+    if args.quiet:
+        parts.append("--quiet")
     return shlex.join(parts)
 
 

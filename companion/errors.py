@@ -10,5 +10,9 @@ class ModelError(CompanionError, ValueError):
     shapes that disagree, NaN weights. The message names the file and the problem."""
 
 
+class ConfigError(CompanionError, ValueError):
+    """A setting that cannot be honoured: an unknown or unavailable instruction set, say."""
+
+
 class InputError(CompanionError, ValueError):
     """Arrays handed to the predictor that have the wrong dtype, shape or layout."""

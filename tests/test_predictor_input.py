@@ -14,7 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from companion.errors import InputError, ModelError
+import companion.model.predictor as predictor_module
+from companion.errors import ConfigError, InputError, ModelError
 from companion.model import Predictor, random_model, random_windows
 from companion.model import reference as ref
 from companion.model.format import Model
@@ -65,8 +66,12 @@ def test_nan_window_gives_nan_for_that_window_only() -> None:
 
 def test_thesis_kernel_refuses_other_architectures() -> None:
     pred = Predictor(random_model("lstm", (48,)))
-    with pytest.raises(ModelError, match="thesis kernel"):
+    assert not pred.supports_thesis
+    assert PRED.supports_thesis
+    with pytest.raises(ModelError, match=r"^the thesis kernel runs a single-layer RNN only"):
         pred.predict_thesis(random_windows(pred.model, 1))
+    with pytest.raises(ModelError, match="thesis kernel"):
+        pred.time_kernel(random_windows(pred.model, 1), 1, thesis=True)
 
 
 def test_nan_weights_cannot_reach_the_kernel() -> None:
@@ -81,9 +86,59 @@ def test_nan_weights_cannot_reach_the_kernel() -> None:
         Predictor(bad)
 
 
-def test_unknown_isa_is_refused() -> None:
-    with pytest.raises(ValueError, match="isa must be one of"):
+def test_unknown_isa_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(ConfigError, match="isa must be one of"):
         Predictor(MODEL, isa="sse9")  # type: ignore[arg-type]
+    monkeypatch.setenv("COMPANION_ISA", "avx1024")
+    with pytest.raises(ConfigError, match="COMPANION_ISA must be one of"):
+        Predictor(MODEL)
+
+
+def test_unavailable_isa_is_a_config_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    # pretend to be a CPU without AVX-512, so the check runs on every machine
+    real = predictor_module.isa_available
+    monkeypatch.setattr(
+        predictor_module, "isa_available", lambda isa: isa != "avx512" and real(isa)
+    )
+    with pytest.raises(ConfigError, match="isa=avx512 is not available on this CPU"):
+        Predictor(MODEL, isa="avx512")
+
+
+def test_the_kernel_refuses_an_isa_the_cpu_lacks() -> None:
+    """Below the Python check, the C dispatch refuses too (on CPUs that lack one)."""
+    from companion import _rnn  # noqa: PLC0415
+
+    for isa in (_rnn.ISA_AVX2, _rnn.ISA_AVX512):
+        if not _rnn.isa_available(isa):
+            with pytest.raises(RuntimeError, match="not available"):
+                _rnn.Kernel(
+                    0,
+                    5,
+                    (8,),
+                    1,
+                    0,
+                    [np.zeros((8, 6), np.float32)],
+                    [np.zeros((8, 8), np.float32)],
+                    [np.zeros(8, np.float32)],
+                    np.zeros((4, 8), np.float32),
+                    np.zeros(4, np.float32),
+                    np.zeros(6, np.float32),
+                    np.ones(6, np.float32),
+                    np.zeros(4, np.float32),
+                    np.ones(4, np.float32),
+                    isa,
+                )
+
+
+def test_out_array_is_filled_and_checked() -> None:
+    windows = random_windows(MODEL, 3, seed=2)
+    out = np.full((3, 4), np.nan, np.float32)
+    assert PRED.predict(windows, out=out) is out
+    np.testing.assert_array_equal(out, PRED.predict(windows))
+    with pytest.raises(ValueError, match="out: expected"):
+        PRED.predict(windows, out=np.zeros((2, 4), np.float32))
+    with pytest.raises(ValueError, match="out: expected"):
+        PRED.predict(windows, out=np.zeros((3, 4), np.float64))
 
 
 @settings(max_examples=300, deadline=None)

@@ -107,8 +107,8 @@ def _compiled_kernel(predictor: Predictor) -> Prepare:
 
 
 def _check_thesis(predictor: Predictor) -> None:
-    model = predictor.model
-    if model.arch != "rnn" or len(model.hidden) != 1:
+    if not predictor.supports_thesis:
+        model = predictor.model
         raise BackendUnavailableError(
             f"the thesis kernel runs a single-layer RNN only; this model is "
             f"{model.arch} {'x'.join(map(str, model.hidden))}"

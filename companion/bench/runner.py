@@ -19,7 +19,6 @@ from companion.bench.machine import machine_info
 from companion.bench.rss import measure_rss
 from companion.bench.suite import run_suite
 from companion.bench.timing import REPEATS
-from companion.errors import ModelError
 from companion.model.fixtures import fixture_path
 from companion.model.predictor import ISAS, Predictor, isa_available
 
@@ -69,13 +68,8 @@ def run_bench(args: argparse.Namespace) -> int:
             raise BenchError(f"--json {json_file}: directory {json_file.parent} does not exist")
     shipped = args.model is None
     path = fixture_path() if shipped else Path(args.model)
-    try:
-        predictor = Predictor.from_file(path, isa=args.isa)
-    except ModelError:
-        raise
-    except (ValueError, RuntimeError) as exc:
-        # e.g. COMPANION_ISA naming an instruction set that does not exist or is missing here
-        raise BenchError(f"cannot compile the predictor: {exc}") from exc
+    # a bad model file (ModelError) or COMPANION_ISA (ConfigError) is a CompanionError
+    predictor = Predictor.from_file(path, isa=args.isa)
     n = QUICK_N if args.quick else args.n or DEFAULT_N
     quiet = bool(args.quiet)
     model_info = _model_info(path, predictor, shipped)

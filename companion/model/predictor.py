@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion import _rnn
-from companion.errors import InputError, ModelError
+from companion.errors import ConfigError, InputError, ModelError
 from companion.model.format import Model, load_model
 
 Isa = Literal["auto", "baseline", "avx2", "avx512"]
@@ -45,13 +45,18 @@ class Predictor:
 
     Raises:
         ModelError: the model cannot be packed (the message says why).
-        RuntimeError: the requested instruction set is not available here.
+        ConfigError: the instruction set is unknown or not available on this CPU.
     """
 
     def __init__(self, model: Model, *, isa: Isa = "auto") -> None:
+        from_env = isa == "auto" and "COMPANION_ISA" in os.environ
         chosen = os.environ.get("COMPANION_ISA", "auto") if isa == "auto" else isa
+        where = "COMPANION_ISA" if from_env else "isa"
         if chosen not in ISAS:
-            raise ValueError(f"isa must be one of {', '.join(ISAS)}, got {chosen!r}")
+            raise ConfigError(f"{where} must be one of {', '.join(ISAS)}, got {chosen!r}")
+        if not isa_available(chosen):
+            have = ", ".join(name for name in ISAS if name != "auto" and isa_available(name))
+            raise ConfigError(f"{where}={chosen} is not available on this CPU (have: {have})")
         self.model = model
         try:
             self._kernel = _rnn.Kernel(
@@ -101,44 +106,71 @@ class Predictor:
         """The thesis' eq. 20 count for this shape (it counts an output layer at every step)."""
         return int(self._kernel.macs_eq20)
 
+    @property
+    def supports_thesis(self) -> bool:
+        """Whether the thesis' Algorithm 2 runs this model (a single-layer Elman RNN)."""
+        return self.model.arch == "rnn" and len(self.model.hidden) == 1
+
     def _out(self, windows: NDArray[np.float32]) -> NDArray[np.float32]:
         try:
-            n = windows.shape[0]
-        except (AttributeError, IndexError):
+            n = len(windows)
+        except TypeError:
             raise InputError(
                 f"windows: expected a float32 array (batch, {self.n_hist}, 6), got "
                 f"{type(windows).__name__}"
             ) from None
         return np.empty((n, 4), np.float32)
 
+    def _check_thesis(self) -> None:
+        if not self.supports_thesis:
+            hidden = "x".join(map(str, self.model.hidden))
+            raise ModelError(
+                f"the thesis kernel runs a single-layer RNN only; this model is "
+                f"{self.model.arch} {len(self.model.hidden)} layer(s) of {hidden}"
+            )
+
     def predict(
-        self, windows: NDArray[np.float32], *, standardized: bool = False
+        self,
+        windows: NDArray[np.float32],
+        *,
+        standardized: bool = False,
+        out: NDArray[np.float32] | None = None,
     ) -> NDArray[np.float32]:
         """Predict (batch, 4) from float32 C-contiguous windows (batch, n_hist, 6).
 
         Physical units in and out unless ``standardized``. A window holding NaN or inf gives
-        NaN for that window only.
+        NaN for that window only. ``out``, a float32 C-contiguous (batch, 4) array, is
+        filled and returned instead of a new array (it saves an allocation per call).
 
         Raises:
             ValueError: wrong dtype, shape or memory layout (the message says which).
         """
-        out = self._out(windows)
+        if out is None:
+            out = self._out(windows)
         self._kernel.predict(windows, out, standardized)
         return out
 
     def predict_thesis(self, windows: NDArray[np.float32]) -> NDArray[np.float32]:
-        """The same prediction by the thesis' Algorithm 2 (single-layer RNN only)."""
+        """The same prediction by the thesis' Algorithm 2 (single-layer RNN only).
+
+        Raises:
+            ModelError: the model is not a single-layer RNN.
+        """
+        self._check_thesis()
         out = self._out(windows)
-        try:
-            self._kernel.predict(windows, out, False, True)
-        except ValueError as exc:
-            raise ModelError(f"thesis kernel: {exc}") from exc
+        self._kernel.predict(windows, out, False, True)
         return out
 
     def time_kernel(
         self, windows: NDArray[np.float32], n_iter: int, *, thesis: bool = False
     ) -> float:
-        """Seconds for ``n_iter`` predictions of the whole batch, timed inside C."""
+        """Seconds for ``n_iter`` predictions of the whole batch, timed inside C.
+
+        Raises:
+            ModelError: ``thesis`` for a model the thesis kernel does not run.
+        """
+        if thesis:
+            self._check_thesis()
         out = self._out(windows)
         return float(self._kernel.time(windows, out, n_iter, thesis))
 

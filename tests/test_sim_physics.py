@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from companion.sim import physics
 from companion.sim.conditions import BLADE_CUTS, CONDITIONS, PROPELLERS, effect
 from companion.sim.physics import MotorState, simulate
 from companion.sim.vehicle_params import X500
@@ -101,3 +102,50 @@ def test_every_condition_has_an_effect_and_unknown_is_named() -> None:
     with pytest.raises(ValueError, match="unknown condition 'D9'"):
         effect("D9", X500.propeller, X500.arm_blockage)
     assert set(PROPELLERS) == {"T", "S1", "S2", "D1", "D2", "D3", "D4"}
+
+
+def test_averaged_ripple_matches_a_fine_integration(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The averaged ripple at 100 Hz steps against 40 kHz steps with the ripple torque in the
+    dynamics: the sampled mean and spread of rpm and current agree. The vibration term is the
+    same in both and would hide the ripple, so it is off here."""
+    monkeypatch.setattr(physics, "VIBRATION_COUPLING_PER_N", 0.0)
+    n = 400
+    throttle = np.full((n, 1, 2), 0.6)
+    params = X500.with_bench_supply(15.2)
+    fast = simulate(params, throttle, [["D2", "prop_loss"]], seed=4)
+    fine = simulate(
+        params, throttle, [["D2", "prop_loss"]], seed=4, substeps=400, ripple_in_dynamics=True
+    )
+    late = slice(200, None)
+    for a, b in ((fast.rpm, fine.rpm), (fast.current, fine.current)):
+        np.testing.assert_allclose(a[late].mean(axis=0), b[late].mean(axis=0), rtol=2e-3)
+        assert (a[late].std(axis=0) > 0).all()
+        np.testing.assert_allclose(a[late].std(axis=0), b[late].std(axis=0), rtol=0.02)
+
+
+def test_sensor_effects() -> None:
+    from companion.sim.sensors import KELVIN, sense  # noqa: PLC0415 (kept beside its tests)
+
+    st = _steady(0.5, ["T", "D2"], n=3000)
+    tel = sense(st, X500, seed=1)
+    # rpm is an integer (int18); V, A and kelvin are float16 values
+    assert np.array_equal(tel.rpm, np.rint(tel.rpm))
+    for x in (tel.voltage, tel.current, tel.temperature + KELVIN):
+        assert np.array_equal(x, x.astype(np.float16).astype(np.float64))
+    # times increase per ESC with jitter around 10 ms
+    dt = np.diff(tel.t, axis=0)
+    assert (dt > 0).all()
+    assert 0.0002 < dt.std() < 0.002
+    assert abs(dt.mean() - 0.01) < 1e-4
+    # some frames are lost, not many
+    assert 0 < (~tel.present).sum() < 0.01 * tel.present.size
+    assert (np.diff(tel.error_count, axis=0) >= 0).all()
+
+
+def test_sensors_are_deterministic_per_seed() -> None:
+    from companion.sim.sensors import sense  # noqa: PLC0415
+
+    st = _steady(0.5, ["T"], n=200)
+    a, b, c = sense(st, X500, seed=3), sense(st, X500, seed=3), sense(st, X500, seed=4)
+    np.testing.assert_array_equal(a.rpm, b.rpm)
+    assert not np.array_equal(a.rpm, c.rpm)

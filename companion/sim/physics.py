@@ -14,12 +14,20 @@ integrated semi-implicitly in w (stable at any step for this stiff, well-damped 
 The advance ratio J_adv = V_axial / (n D) makes climb, descent, forward flight and gusts change
 rpm and current at a fixed throttle.
 
-Once-per-revolution ripple (a blade-to-blade asymmetry passing the arm) is an averaged model:
-its mean effect on the rotor is second order and left out of the integration, and what the
-ESC samples is computed exactly at each sample instant from the integrated rotor phase:
-the winding current carries Q_r sin(phase) / Kt, the speed -Q_r cos(phase) / (J w). This is
-what lets 100 Hz steps reproduce the sampled statistics of a ripple at 50-170 Hz without
-integrating at tens of kHz (tests compare it with a fine integration).
+Once-per-revolution ripple (a blade-to-blade asymmetry passing the arm, torque Q_r sin(phase))
+is an averaged model: its mean effect on the rotor is second order and left out of the
+integration, and what the ESC samples is computed at each sample instant from the integrated
+rotor phase. At 50-170 Hz the ripple is far above the rotor's mechanical bandwidth (about
+3 Hz), so the speed ripple is dw = -Q_r cos(phase) / (J w), and with a voltage-driven winding
+the current follows the back-EMF: dI = -Ke dw / R. This lets 100 Hz steps reproduce the
+sampled statistics of the ripple without integrating at tens of kHz; a test compares it with
+a 40 kHz integration that carries the ripple torque (``ripple_in_dynamics=True``).
+
+A rotating imbalance m r (kg m) pulls on the bearings with m r w^2 (13 N for D2 at hover)
+and shakes the motor on its arm. The ESC sees the shaking as a once-per-revolution
+modulation of its back-EMF (rpm) and current measurements, ``VIBRATION_COUPLING_PER_N`` of
+the value per newton, at the rotor phase: this is what makes a one-sided damage (D2) vary
+far more than a balanced one (D4), as the thesis observed (2.4, 5.2).
 """
 
 from __future__ import annotations
@@ -34,6 +42,11 @@ from companion.sim.vehicle_params import VehicleParams
 
 F64 = NDArray[np.float64]
 TWO_PI = 2.0 * np.pi
+VIBRATION_COUPLING_PER_N = 0.001
+"""Relative once-per-revolution modulation of the measured rpm and current per newton of
+rotating imbalance force (1.3 % for D2 at hover). Assumed: chosen so that D2's sampled
+variance stands out from the healthy propellers' as in the thesis' Figures 8-11, and fixed
+here before any detector was trained."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,6 +90,7 @@ def simulate(
     substeps: int = 4,
     seed: int = 0,
     ambient_c: float | None = None,
+    ripple_in_dynamics: bool = False,
 ) -> MotorState:
     """Integrate the physics for V vehicles of M motors over N samples.
 
@@ -91,6 +105,8 @@ def simulate(
         substeps: integration steps per sample.
         seed: the random phase of every rotor.
         ambient_c: ambient temperature; default the air's.
+        ripple_in_dynamics: integrate the ripple torque instead of the averaged model (needs
+            hundreds of substeps per sample; for checking the averaged model).
 
     Returns:
         The noise-free state at every sample instant (sensor effects are added separately).
@@ -122,6 +138,7 @@ def simulate(
 
     w = np.zeros(V * M)
     phase = rng.uniform(0.0, TWO_PI, V * M)
+    phase_vib = rng.uniform(0.0, TWO_PI, V * M)  # where on the rotor the imbalance sits
     temp = np.full(V * M, t_amb)
     charge_ah = np.full(V, bat.capacity_ah)
     v_bus = np.full(V, bat.bench_supply_v or bat.v_full)
@@ -130,50 +147,69 @@ def simulate(
     out_t = np.arange(N) / rate_hz
     faulted = np.zeros((N, V * M), bool)
 
+    ocv_x, ocv_v = bat.ocv_curve()
+    loss_frac = (1.0 - esc.efficiency) / esc.efficiency
+    on = np.zeros(V * M, bool)
+    e: dict[str, F64] = base
     for k in range(N):
-        t_k = out_t[k]
-        on = t_k >= onset
-        faulted[k] = on
-        e = {name: np.where(on, fault[name], base[name]) for name in fault}
-        ke = m.ke_v_s / e["kv_factor"]
-        J = m.rotor_inertia_kg_m2 + p.inertia_kg_m2 * e["inertia_factor"]
-        q_fric = m.friction_torque_nm * e["friction_factor"]
-        b_visc = m.viscous_friction_nm_s * e["friction_factor"]
-        duty = u[k].ravel() * e["enabled"]
-        for _ in range(substeps):
-            n = np.maximum(w, 1.0) / TWO_PI
-            J_adv = np.clip(v_ax[k] / (n * D), -1.0, 1.0)
-            ct = p.ct_static * np.clip(1.0 - J_adv / p.j_zero_thrust, 0.0, 1.5) * e["thrust_factor"]
-            cq = p.cp_static * np.clip(1.0 - J_adv / p.j_zero_power, 0.0, 1.5) * e["torque_factor"]
-            kq = cq * k_torque / TWO_PI**2  # Q = kq w^2
-            # radial bearing load from the imbalance adds friction
-            q_bear = (
-                params.bearing_friction_coeff * params.bearing_radius_m * e["imbalance_kg_m"] * w**2
-            )
-            vm = duty * np.repeat(v_bus, M)
-            i_m = (vm - ke * w) / m.resistance_ohm
-            q_net = ke * i_m - q_fric * np.tanh(w / 5.0) - b_visc * w - kq * w * np.abs(w) - q_bear
-            dq_dw = -(ke * ke) / m.resistance_ohm - b_visc - 2.0 * kq * np.abs(w)
-            w = np.maximum(w + dt * q_net / J / (1.0 - dt * dq_dw / J), 0.0)
-            phase = (phase + w * dt) % TWO_PI
-            i_m = (vm - ke * w) / m.resistance_ohm
-            i_bus = duty * i_m / esc.efficiency
-            if bat.bench_supply_v is None:
-                total = i_bus.reshape(V, M).sum(axis=1)
-                charge_ah = np.maximum(charge_ah - total * dt / 3600.0, 0.0)
-                soc = charge_ah / bat.capacity_ah
-                ocv = np.array([bat.open_circuit_v(float(s)) for s in soc])
-                v_bus = np.maximum(ocv - bat.internal_resistance_ohm * total, 0.0)
-            p_loss = (1.0 - esc.efficiency) * np.abs(vm * i_m) / max(esc.efficiency, 1e-6)
+        now_on = out_t[k] >= onset
+        if k == 0 or (now_on != on).any():  # effects change only when an onset passes
+            on = now_on
+            e = {name: np.where(on, fault[name], base[name]) for name in fault}
+            ke = m.ke_v_s / e["kv_factor"]
+            J = m.rotor_inertia_kg_m2 + p.inertia_kg_m2 * e["inertia_factor"]
+            q_fric = m.friction_torque_nm * e["friction_factor"]
+            b_visc = m.viscous_friction_nm_s * e["friction_factor"]
+            q_bear_k = params.bearing_friction_coeff * params.bearing_radius_m * e["imbalance_kg_m"]
             r_th = esc.thermal_resistance_k_per_w * e["thermal_resistance_factor"]
+            ct_k = p.ct_static * e["thrust_factor"]
+            cq_k = p.cp_static * e["torque_factor"] * k_torque / TWO_PI**2
+            ke2_r = ke * ke / m.resistance_ohm
+            rip_k = e["ripple_torque_frac"]
+            vib_k = VIBRATION_COUPLING_PER_N * e["imbalance_kg_m"]
+        faulted[k] = on
+        duty = u[k].ravel() * e["enabled"]
+        vax = v_ax[k]
+        has_inflow = bool(vax.any())
+        for _ in range(substeps):
+            if has_inflow:
+                J_adv = np.clip(vax * TWO_PI / (np.maximum(w, 1.0) * D), -1.0, 1.0)
+                ct = ct_k * np.clip(1.0 - J_adv / p.j_zero_thrust, 0.0, 1.5)
+                kq = cq_k * np.clip(1.0 - J_adv / p.j_zero_power, 0.0, 1.5)  # Q = kq w^2
+            else:
+                ct, kq = ct_k, cq_k
+            vm = duty * (v_bus if M == 1 else np.repeat(v_bus, M))
+            i_m = (vm - ke * w) / m.resistance_ohm
+            # Coulomb friction (smoothed through zero), viscous, propeller, and the radial
+            # bearing load of an imbalance
+            w2 = w * w
+            q_net = ke * i_m - q_fric * np.tanh(w / 5.0) - b_visc * w - (kq + q_bear_k) * w2
+            if ripple_in_dynamics:
+                q_net = q_net - rip_k * kq * w2 * np.sin(phase)
+            dq_dw = -ke2_r - b_visc - 2.0 * (kq + q_bear_k) * w
+            w = np.maximum(w + dt * q_net / (J - dt * dq_dw), 0.0)
+            phase = phase + w * dt
+            i_m = (vm - ke * w) / m.resistance_ohm
+            if bat.bench_supply_v is None:
+                total = (duty * i_m).reshape(V, M).sum(axis=1) / esc.efficiency
+                charge_ah = np.maximum(charge_ah - total * dt / 3600.0, 0.0)
+                ocv = np.interp(charge_ah / bat.capacity_ah, ocv_x, ocv_v)
+                v_bus = np.maximum(ocv - bat.internal_resistance_ohm * total, 0.0)
+            p_loss = loss_frac * np.abs(vm * i_m)
             temp = temp + dt * (p_loss - (temp - t_amb) / r_th) / esc.thermal_capacity_j_per_k
+        phase %= TWO_PI
         # sampled values, with the once-per-revolution ripple at this instant's phase
-        q_mean = kq * w * w
-        q_rip = e["ripple_torque_frac"] * q_mean
-        i_m_s = i_m + q_rip * np.sin(phase) / ke
-        w_s = w - q_rip * np.cos(phase) / (J * np.maximum(w, 1.0))
+        if ripple_in_dynamics:
+            w_s, i_m_s = w, i_m
+        else:
+            dw = -rip_k * kq * w * w * np.cos(phase) / (J * np.maximum(w, 1.0))
+            w_s = w + dw
+            i_m_s = i_m - ke * dw / m.resistance_ohm
+        vib = 1.0 + vib_k * w * w * np.sin(phase + phase_vib)  # force m r w^2 in newtons
+        w_s = w_s * vib
+        i_m_s = i_m_s * vib
         out["rpm"][k] = w_s * 60.0 / TWO_PI
-        out["voltage"][k] = np.repeat(v_bus, M)
+        out["voltage"][k] = v_bus if M == 1 else np.repeat(v_bus, M)
         out["current"][k] = np.maximum(duty * i_m_s / esc.efficiency, 0.0)
         out["temperature"][k] = temp
         out["thrust"][k] = ct * k_thrust * (w / TWO_PI) ** 2

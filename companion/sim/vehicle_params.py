@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
 
 @dataclass(frozen=True, slots=True)
 class MotorParams:
@@ -117,17 +119,16 @@ class BatteryParams:
     bench_supply_v: float | None = None
     """Constant supply voltage for bench runs; None = the battery."""
 
-    def open_circuit_v(self, soc: float) -> float:
-        """Open-circuit voltage (V) at state of charge ``soc`` in [0, 1].
-
-        A linear middle with a knee at the empty end, the usual shape of a LiPo discharge.
-        """
-        soc = min(max(soc, 0.0), 1.0)
-        knee = 0.1
+    def ocv_curve(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(state of charge, open-circuit V) breakpoints: a linear middle with a knee at
+        the empty end (10 % charge, 12 % of the voltage span), the usual LiPo shape."""
         v_knee = self.v_empty + 0.12 * (self.v_full - self.v_empty)
-        if soc >= knee:
-            return v_knee + (soc - knee) / (1 - knee) * (self.v_full - v_knee)
-        return self.v_empty + soc / knee * (v_knee - self.v_empty)
+        return (0.0, 0.1, 1.0), (self.v_empty, v_knee, self.v_full)
+
+    def open_circuit_v(self, soc: float) -> float:
+        """Open-circuit voltage (V) at state of charge ``soc`` in [0, 1] (clipped)."""
+        xs, vs = self.ocv_curve()
+        return float(np.interp(soc, xs, vs))
 
 
 @dataclass(frozen=True, slots=True)

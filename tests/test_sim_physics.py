@@ -8,6 +8,7 @@ import pytest
 from companion.sim import physics
 from companion.sim.conditions import BLADE_CUTS, CONDITIONS, PROPELLERS, effect
 from companion.sim.physics import MotorState, simulate
+from companion.sim.sensors import KELVIN, sense
 from companion.sim.vehicle_params import X500
 
 G = 9.81
@@ -124,8 +125,6 @@ def test_averaged_ripple_matches_a_fine_integration(monkeypatch: pytest.MonkeyPa
 
 
 def test_sensor_effects() -> None:
-    from companion.sim.sensors import KELVIN, sense  # noqa: PLC0415 (kept beside its tests)
-
     st = _steady(0.5, ["T", "D2"], n=3000)
     tel = sense(st, X500, seed=1)
     # rpm is an integer (int18); V, A and kelvin are float16 values
@@ -143,8 +142,6 @@ def test_sensor_effects() -> None:
 
 
 def test_sensors_are_deterministic_per_seed() -> None:
-    from companion.sim.sensors import sense  # noqa: PLC0415
-
     st = _steady(0.5, ["T"], n=200)
     a, b, c = sense(st, X500, seed=3), sense(st, X500, seed=3), sense(st, X500, seed=4)
     np.testing.assert_array_equal(a.rpm, b.rpm)

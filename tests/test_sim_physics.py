@@ -32,11 +32,17 @@ def test_more_damage_turns_faster_and_draws_less_power(u: float) -> None:
     assert 0.10 < (power[0] - power[4]) / power[0] < 0.20  # D4: 5 mm off both, of 127 mm
 
 
-def test_d2_varies_most() -> None:
-    st = _steady(0.6, ["T", "D1", "D2", "D3", "D4"])
-    sd = (st.voltage * st.current)[300:, 0].std(axis=0)
-    assert sd[2] == sd.max()
-    assert sd[2] > 2.5 * max(sd[1], sd[3], sd[4])
+@pytest.mark.parametrize("u", [0.5, 0.6, 0.75])
+def test_d2_varies_most_as_reported(u: float) -> None:
+    """Thesis 2.4/5.2: D2 (one-sided) has a much larger variance in the reported telemetry,
+    clearly so "when the motor speed set-points are in the higher part of the spectrum"."""
+    st = _steady(u, ["T", "D1", "D2", "D3", "D4"], n=1500)
+    tel = sense(st, X500, seed=2)
+    var = (tel.voltage * tel.current)[300:, 0].var(axis=0)
+    assert var[2] == var.max()
+    assert var[2] > 2.0 * max(var[0], var[1], var[4])
+    rpm_var = tel.rpm[300:, 0].var(axis=0)
+    assert rpm_var[2] > 2.0 * max(rpm_var[0], rpm_var[1], rpm_var[4])
 
 
 def test_x500_hovers_near_half_throttle() -> None:
@@ -110,6 +116,7 @@ def test_averaged_ripple_matches_a_fine_integration(monkeypatch: pytest.MonkeyPa
     dynamics: the sampled mean and spread of rpm and current agree. The vibration term is the
     same in both and would hide the ripple, so it is off here."""
     monkeypatch.setattr(physics, "VIBRATION_COUPLING_PER_N", 0.0)
+    monkeypatch.setattr(physics, "VIBRATION_RPM_COUPLING_PER_N", 0.0)
     n = 400
     throttle = np.full((n, 1, 2), 0.6)
     params = X500.with_bench_supply(15.2)

@@ -25,9 +25,10 @@ a 40 kHz integration that carries the ripple torque (``ripple_in_dynamics=True``
 
 A rotating imbalance m r (kg m) pulls on the bearings with m r w^2 (13 N for D2 at hover)
 and shakes the motor on its arm. The ESC sees the shaking as a once-per-revolution
-modulation of its back-EMF (rpm) and current measurements, ``VIBRATION_COUPLING_PER_N`` of
-the value per newton, at the rotor phase: this is what makes a one-sided damage (D2) vary
-far more than a balanced one (D4), as the thesis observed (2.4, 5.2).
+modulation of its current and back-EMF (rpm) measurements, ``VIBRATION_COUPLING_PER_N`` and
+``VIBRATION_RPM_COUPLING_PER_N`` of the value per newton, at the rotor phase: this is what
+makes a one-sided damage (D2) vary far more than a balanced one (D4), as the thesis observed
+(2.4, 5.2).
 """
 
 from __future__ import annotations
@@ -42,11 +43,14 @@ from companion.sim.vehicle_params import VehicleParams
 
 F64 = NDArray[np.float64]
 TWO_PI = 2.0 * np.pi
-VIBRATION_COUPLING_PER_N = 0.001
-"""Relative once-per-revolution modulation of the measured rpm and current per newton of
-rotating imbalance force (1.3 % for D2 at hover). Assumed: chosen so that D2's sampled
-variance stands out from the healthy propellers' as in the thesis' Figures 8-11, and fixed
-here before any detector was trained."""
+VIBRATION_COUPLING_PER_N = 0.002
+"""Relative once-per-revolution modulation of the measured current per newton of rotating
+imbalance force (2.6 % for D2 at hover). Assumed: chosen so that D2's sampled power variance
+stands out at mid and high throttle as in the thesis (2.4, 5.2), and fixed here, with
+sensor noise included, before any detector was trained."""
+VIBRATION_RPM_COUPLING_PER_N = 0.0005
+"""The same for the rpm measurement (0.65 % for D2 at hover): the back-EMF zero crossings
+shift with the air gap; a rotor with its inertia cannot swing its real speed that much."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -167,6 +171,7 @@ def simulate(
             ke2_r = ke * ke / m.resistance_ohm
             rip_k = e["ripple_torque_frac"]
             vib_k = VIBRATION_COUPLING_PER_N * e["imbalance_kg_m"]
+            vib_rpm_k = VIBRATION_RPM_COUPLING_PER_N * e["imbalance_kg_m"]
         faulted[k] = on
         duty = u[k].ravel() * e["enabled"]
         vax = v_ax[k]
@@ -205,12 +210,14 @@ def simulate(
             dw = -rip_k * kq * w * w * np.cos(phase) / (J * np.maximum(w, 1.0))
             w_s = w + dw
             i_m_s = i_m - ke * dw / m.resistance_ohm
-        vib = 1.0 + vib_k * w * w * np.sin(phase + phase_vib)  # force m r w^2 in newtons
-        w_s = w_s * vib
-        i_m_s = i_m_s * vib
+        shake = w * w * np.sin(phase + phase_vib)  # imbalance force m r w^2 (N) per m r
+        w_s = w_s * (1.0 + vib_rpm_k * shake)
+        i_m_s = i_m_s * (1.0 + vib_k * shake)
         out["rpm"][k] = w_s * 60.0 / TWO_PI
         out["voltage"][k] = v_bus if M == 1 else np.repeat(v_bus, M)
-        out["current"][k] = np.maximum(duty * i_m_s / esc.efficiency, 0.0)
+        # bus current; negative while the rotor slows faster than the load alone would slow it
+        # (a synchronous-rectifying ESC regenerates into the battery)
+        out["current"][k] = duty * i_m_s / esc.efficiency
         out["temperature"][k] = temp
         out["thrust"][k] = ct * k_thrust * (w / TWO_PI) ** 2
 

@@ -74,7 +74,7 @@ def sense(state: MotorState, params: VehicleParams, *, seed: int = 0) -> EscTele
         return x + rng.normal(0.0, sd, shape)
 
     rpm = noisy(state.rpm, esc.rpm_noise)
-    current = np.maximum(noisy(state.current, esc.current_noise_a), 0.0)
+    current = noisy(state.current, esc.current_noise_a)  # signed: regeneration is negative
     voltage = noisy(state.voltage, esc.voltage_noise_v)
     temp_k = noisy(state.temperature + KELVIN, esc.temperature_noise_c)
 

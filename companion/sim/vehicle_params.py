@@ -81,8 +81,9 @@ class PropellerParams:
 class EscParams:
     """A duty-cycle ESC with current sensing and a first-order thermal model."""
 
-    efficiency: float = 0.95
-    """Electrical efficiency, bus power to phase power; typical of FOC ESCs; assumed."""
+    efficiency: float = 0.97
+    """Electrical efficiency, bus power to phase power, at the currents of an X500 (3-12 A);
+    typical of FOC ESCs of the class; assumed. It sets the ESC's heating (3 % of the power)."""
     thermal_resistance_k_per_w: float = 6.0
     """ESC board to air (K/W) with the arm's airflow; assumed."""
     thermal_capacity_j_per_k: float = 15.0

@@ -33,6 +33,7 @@ makes a one-sided damage (D2) vary far more than a balanced one (D4), as the the
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,6 +96,7 @@ def simulate(
     seed: int = 0,
     ambient_c: float | None = None,
     ripple_in_dynamics: bool = False,
+    progress: Callable[[int, int], None] | None = None,
 ) -> MotorState:
     """Integrate the physics for V vehicles of M motors over N samples.
 
@@ -111,6 +113,7 @@ def simulate(
         ambient_c: ambient temperature; default the air's.
         ripple_in_dynamics: integrate the ripple torque instead of the averaged model (needs
             hundreds of substeps per sample; for checking the averaged model).
+        progress: called as ``progress(done, total)`` samples every 1,000 samples and at the end.
 
     Returns:
         The noise-free state at every sample instant (sensor effects are added separately).
@@ -156,6 +159,8 @@ def simulate(
     on = np.zeros(V * M, bool)
     e: dict[str, F64] = base
     for k in range(N):
+        if progress is not None and k % 1000 == 0:
+            progress(k, N)
         now_on = out_t[k] >= onset
         if k == 0 or (now_on != on).any():  # effects change only when an onset passes
             on = now_on
@@ -221,6 +226,8 @@ def simulate(
         out["temperature"][k] = temp
         out["thrust"][k] = ct * k_thrust * (w / TWO_PI) ** 2
 
+    if progress is not None:
+        progress(N, N)
     shape = (N, V, M)
     return MotorState(
         t=np.broadcast_to(out_t[:, None, None], shape).copy(),

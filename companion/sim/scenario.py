@@ -14,7 +14,7 @@ and the same seed, so their differences are the condition's alone. What comes ou
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -59,6 +59,7 @@ def simulate_recordings(
     seed: int = 0,
     params: VehicleParams = X500,
     faulty_motor: int = 0,
+    progress: Callable[[int, int], None] | None = None,
 ) -> list[SimRecording]:
     """Simulate ``profile`` once per condition.
 
@@ -72,6 +73,7 @@ def simulate_recordings(
         seed: physics phases, sensor noise, jitter, frame loss.
         params: the vehicle.
         faulty_motor: ``vehicle`` only: the motor that gets the condition.
+        progress: passed to :func:`companion.sim.physics.simulate`.
 
     Raises:
         ValueError: an unknown condition, or a profile that does not fit the mode.
@@ -107,7 +109,14 @@ def simulate_recordings(
     else:
         raise ValueError(f"mode must be 'bench' or 'vehicle', got {mode!r}")
     state = simulate(
-        params, u, table, rate_hz=profile.rate_hz, onset_s=onset, axial_speed=axial, seed=seed
+        params,
+        u,
+        table,
+        rate_hz=profile.rate_hz,
+        onset_s=onset,
+        axial_speed=axial,
+        seed=seed,
+        progress=progress,
     )
     tel = sense(state, params, seed=seed + 1_000_003)
     t0 = float(profile.t[0])

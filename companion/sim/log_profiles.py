@@ -52,6 +52,10 @@ class ThrottleProfile:
         name: short identifier (``"ramp"``, ``"sample_px4_events"``, ...).
         source: where it came from, for humans (a generator and its parameters, a log file).
         metadata: anything else worth keeping (read-only).
+        inflow: (N, n_motors) axial inflow through each rotor, m/s, positive in climb (the
+            ``axial_speed`` of :func:`companion.sim.physics.simulate`), finite; None when the
+            profile does not know it (bench profiles, logs), which the physics takes as still
+            air.
 
     Raises:
         ProfileError: on construction, if any of the above does not hold.
@@ -63,6 +67,7 @@ class ThrottleProfile:
     name: str
     source: str = ""
     metadata: Mapping[str, Any] = field(default_factory=dict)
+    inflow: F64 | None = None
 
     def __post_init__(self) -> None:
         rate = float(self.rate_hz)
@@ -86,6 +91,17 @@ class ThrottleProfile:
         ideal = t[0] + np.arange(t.size) / rate
         if np.abs(t - ideal).max() > _GRID_TOLERANCE / rate:
             raise ProfileError(f"profile {self.name!r}: t is not a uniform {rate:g} Hz grid")
+        if self.inflow is not None:
+            inflow = np.array(self.inflow, dtype=np.float64)
+            if inflow.shape != u.shape:
+                raise ProfileError(
+                    f"profile {self.name!r}: inflow must have the throttle's shape {u.shape}, "
+                    f"got {inflow.shape}"
+                )
+            if not np.isfinite(inflow).all():
+                raise ProfileError(f"profile {self.name!r}: inflow must be finite")
+            inflow.flags.writeable = False
+            object.__setattr__(self, "inflow", inflow)
         t.flags.writeable = False
         u.flags.writeable = False
         object.__setattr__(self, "t", t)
@@ -143,6 +159,7 @@ class ThrottleProfile:
                 **self.metadata,
                 "window_s": (float(self.t[rows[0]]), float(self.t[rows[-1]])),
             },
+            inflow=None if self.inflow is None else self.inflow[rows],
         )
 
 
@@ -278,4 +295,5 @@ def _with_metadata(profile: ThrottleProfile, **extra: Any) -> ThrottleProfile:
         name=profile.name,
         source=profile.source,
         metadata={**profile.metadata, **extra},
+        inflow=profile.inflow,
     )

@@ -1,0 +1,131 @@
+"""The records every layer passes around (shared/DESIGN.md, "Units and records").
+
+SI units everywhere inside the package, converted at the edge by the adapter that reads them:
+
+- ``t``: seconds, float, monotonic (the source's clock, not wall time);
+- ``rpm``: revolutions per minute (mechanical, as the ESC reports it);
+- ``voltage``: volts; ``current``: amperes; ``temperature``: degrees Celsius (DroneCAN sends
+  kelvin: use :func:`celsius_from_kelvin` at the edge);
+- ``throttle``: the set-point in [0, 1] (adapters map and clip raw commands first).
+
+A reading that an ESC marks invalid, or one with a missing field, carries NaN in that field; the
+windowing restarts a motor's history on it (``companion.model.reference.build_windows``).
+The records do not validate their fields: they are built at 100 Hz per motor on the onboard
+computer, and the adapter that builds them is the one place that knows the raw encoding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: The measurements a model predicts, in the order of the model's outputs and targets.
+MEASURED_FIELDS: tuple[str, str, str, str] = ("rpm", "voltage", "current", "temperature")
+
+#: 0 degrees Celsius in kelvin.
+KELVIN_OFFSET = 273.15
+
+
+def celsius_from_kelvin(kelvin: float) -> float:
+    """Temperature in degrees Celsius from kelvin (DroneCAN's unit)."""
+    return kelvin - KELVIN_OFFSET
+
+
+@dataclass(frozen=True, slots=True)
+class EscReading:
+    """One ESC status report (DroneCAN ``uavcan.equipment.esc.Status`` or a log's ``esc_status``).
+
+    Attributes:
+        t: reception time in seconds.
+        esc_index: the ESC's index on the bus (0-based; motor ``i`` is ESC ``i`` unless the
+            configuration maps them otherwise).
+        rpm: shaft speed in rpm (negative when the ESC reports reverse rotation).
+        voltage: bus voltage at the ESC in volts.
+        current: current drawn by the ESC in amperes.
+        temperature: ESC temperature in degrees Celsius.
+        error_count: the ESC's cumulative error counter (wraps as the ESC's counter does).
+        power_rating_pct: the ESC's reported power rating, percent of its maximum (0-127).
+    """
+
+    t: float
+    esc_index: int
+    rpm: float
+    voltage: float
+    current: float
+    temperature: float
+    error_count: int
+    power_rating_pct: int
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """One throttle command to one motor.
+
+    Attributes:
+        t: time the command was sent (or logged) in seconds.
+        motor: motor index (0-based).
+        throttle: commanded throttle in [0, 1].
+    """
+
+    t: float
+    motor: int
+    throttle: float
+
+
+@dataclass(frozen=True, slots=True)
+class MotorSample:
+    """One ESC reading paired with the newest set-point at or before it: what the model sees.
+
+    ``dt`` is not stored: it is the difference of consecutive samples' ``t`` of one motor.
+
+    Attributes:
+        t: time of the ESC reading in seconds.
+        motor: motor index (0-based).
+        throttle: the set-point in force at ``t``, in [0, 1].
+        rpm: measured shaft speed in rpm.
+        voltage: measured voltage in volts.
+        current: measured current in amperes.
+        temperature: measured ESC temperature in degrees Celsius.
+    """
+
+    t: float
+    motor: int
+    throttle: float
+    rpm: float
+    voltage: float
+    current: float
+    temperature: float
+
+    @classmethod
+    def pair(cls, reading: EscReading, setpoint: Setpoint) -> MotorSample:
+        """The sample of ``reading`` under ``setpoint``.
+
+        Args:
+            reading: the ESC reading; its time and index become the sample's.
+            setpoint: the newest set-point of the same motor at or before ``reading.t``; the
+                caller picks it (the aligner keeps the newest per motor).
+
+        Raises:
+            ValueError: the set-point is for another motor or is newer than the reading.
+        """
+        if setpoint.motor != reading.esc_index:
+            raise ValueError(
+                f"set-point of motor {setpoint.motor} paired with ESC {reading.esc_index}"
+            )
+        if setpoint.t > reading.t:
+            raise ValueError(
+                f"set-point at {setpoint.t} s is newer than the reading at {reading.t} s"
+            )
+        return cls(
+            reading.t,
+            reading.esc_index,
+            setpoint.throttle,
+            reading.rpm,
+            reading.voltage,
+            reading.current,
+            reading.temperature,
+        )
+
+    @property
+    def measured(self) -> tuple[float, float, float, float]:
+        """(rpm, voltage, current, temperature), the order of :data:`MEASURED_FIELDS`."""
+        return (self.rpm, self.voltage, self.current, self.temperature)

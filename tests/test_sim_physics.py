@@ -143,6 +143,9 @@ def test_sensor_effects() -> None:
     assert (dt > 0).all()
     assert 0.0002 < dt.std() < 0.002
     assert abs(dt.mean() - 0.01) < 1e-4
+    # a stopped rotor reads exactly 0
+    still = _steady(0.0, ["T"], n=50)
+    assert (sense(still, X500, seed=1).rpm == 0).all()
     # some frames are lost, not many
     assert 0 < (~tel.present).sum() < 0.01 * tel.present.size
     assert (np.diff(tel.error_count, axis=0) >= 0).all()

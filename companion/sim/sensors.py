@@ -26,6 +26,8 @@ from companion.sim.vehicle_params import VehicleParams
 F64 = NDArray[np.float64]
 KELVIN = 273.15
 INT18_MAX = (1 << 17) - 1
+MIN_RPM = 60.0
+"""Below this mechanical speed a sensorless ESC sees no back-EMF and reports 0 rpm; assumed."""
 ERROR_RATE_PER_SAMPLE = 2e-5
 """Spontaneous ESC error-counter increments per status message (about one per 80 minutes
 at 100 Hz): a healthy ESC's counter rarely moves. Assumed."""
@@ -73,7 +75,9 @@ def sense(state: MotorState, params: VehicleParams, *, seed: int = 0) -> EscTele
     def noisy(x: F64, sd: float) -> F64:
         return x + rng.normal(0.0, sd, shape)
 
-    rpm = noisy(state.rpm, esc.rpm_noise)
+    # the ESC measures speed from commutation: below a few hundred electrical rpm (here
+    # MIN_RPM mechanical) it sees none and reports 0, noise-free
+    rpm = np.where(state.rpm < MIN_RPM, 0.0, noisy(state.rpm, esc.rpm_noise))
     current = noisy(state.current, esc.current_noise_a)  # signed: regeneration is negative
     voltage = noisy(state.voltage, esc.voltage_noise_v)
     temp_k = noisy(state.temperature + KELVIN, esc.temperature_noise_c)

@@ -312,6 +312,9 @@ def test_writer_refusals(tmp_path: Path) -> None:
         RecordingWriter(tmp_path / "a.csv", {"bad key": 1})
     with pytest.raises(RecordingError, match="line break"):
         RecordingWriter(tmp_path / "b.csv", {"k": "two\nlines"})
+    with pytest.raises(RecordingError, match="the writer's own"):
+        RecordingWriter(tmp_path / "b.csv", {"format": "mine"})
+    assert not (tmp_path / "b.csv").exists()
     with RecordingWriter(tmp_path / "c.csv") as w:
         base = columns(4)
         with pytest.raises(RecordingError, match="comma"):
@@ -328,6 +331,8 @@ def test_writer_refusals(tmp_path: Path) -> None:
             w.write_row(t=0.0, motor=1.5, throttle=0, rpm=0, voltage=0, current=0, temperature=0)
         with pytest.raises(RecordingError, match="too large"):
             w.write_arrays(**(base | {"t": 1e12}))
+        with pytest.raises(RecordingError, match="too large"):
+            w.write_row(t=0.0, motor=1, throttle=0, rpm=1e300, voltage=0, current=0, temperature=0)
     with pytest.raises(RecordingError, match="closed"):
         w.write_arrays(**base)
     assert len(read_recording(tmp_path / "c.csv")) == 0  # nothing half-written
@@ -386,3 +391,25 @@ def test_reader_numbers_equal_python_float(texts: list[str]) -> None:
     want = np.array([float(x) for x in texts])
     np.testing.assert_array_equal(rec["rpm"], want)
     assert list(np.signbit(rec["rpm"])) == list(np.signbit(want))
+
+
+field_bytes = st.lists(st.sampled_from(list(b"0123456789.-+eE \x00naifT\xff")), max_size=24)
+garbage_row = st.lists(field_bytes.map(bytes), min_size=9, max_size=9).map(b",".join)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.one_of(
+        st.binary(max_size=300),
+        st.lists(garbage_row, min_size=1, max_size=5).map(
+            lambda rows: (HEADER + "\n").encode() + b"\n".join(rows) + b"\n"
+        ),
+    )
+)
+def test_arbitrary_bytes_give_a_recording_or_a_recording_error(data: bytes) -> None:
+    try:
+        rec = parse_recording(data)
+    except RecordingError:
+        return
+    for name in ("t", "rpm", "temperature"):  # what parsed is what NumPy's parser reads
+        assert rec[name].dtype == np.float64

@@ -33,6 +33,7 @@ writer formats with ``%`` and may differ from the bulk path in the last digit at
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from collections.abc import Iterator, Mapping
@@ -402,11 +403,12 @@ def _parse_column(fields: _Fields) -> NDArray[Any]:
             i = _first_bad(text)
             raise fields.error(int(rows[i]), f"{_show(text[i])} is not a number") from None
     if fields.name in INT_COLUMNS:
-        bad = np.flatnonzero(~np.isfinite(numbers) | (numbers != np.rint(numbers)))
+        integral = np.isfinite(numbers) & (numbers == np.rint(numbers))
+        bad = np.flatnonzero(~integral | (np.abs(numbers) >= 2.0**53))
         if len(bad):
             i = int(bad[0])
             text = _strings(fields.chars(bad[:1], right=False))[0]
-            raise fields.error(i, f"{_show(text)} is not an integer")
+            raise fields.error(i, f"{_show(text)} is not an integer (below 2**53)")
         return numbers.astype(np.int64)
     return numbers
 
@@ -518,6 +520,10 @@ class RecordingWriter:
         ]
         self._row_format = ",".join(_percent_format(name) for name in self.columns) + "\n"
         self._checked_text: set[str] = {""}
+        # beyond these the fixed-point text would not fit the reader's field bound
+        self._limits = {
+            n: _FIXED_LIMIT / 10.0 ** DECIMALS[n] for n in self.columns if n in DECIMALS
+        }
         try:
             self._file: IO[bytes] = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115
         except FileExistsError:
@@ -555,7 +561,8 @@ class RecordingWriter:
 
         Raises:
             RecordingError: an unknown or missing column, a prediction column in a file without
-                them, a text value with a comma, quote or line break, or a closed writer.
+                them, a non-integer ``motor``/``error_count``, a float of 1e17 / 10**decimals
+                or more, a text value with a comma, quote or line break, or a closed writer.
         """
         row = self._complete(values)
         for name in TEXT_COLUMNS:
@@ -567,6 +574,9 @@ class RecordingWriter:
                 isinstance(value, float) and value.is_integer()
             ):
                 raise RecordingError(f"{self.path}: column {name!r}: {value!r} is not an integer")
+        for name, limit in self._limits.items():
+            if isinstance(row[name], float | int) and limit <= abs(row[name]) < math.inf:
+                raise RecordingError(f"{self.path}: column {name!r}: {row[name]!r} is too large")
         try:
             line = self._row_format % tuple(row[name] for name in self.columns)
         except (TypeError, ValueError) as exc:
@@ -611,7 +621,8 @@ class RecordingWriter:
 
         Raises:
             RecordingError: as :meth:`write_row`, or arrays of different lengths, a non-integer
-                ``motor``/``error_count``, or a float beyond 1e17 / 10**decimals.
+                ``motor``/``error_count``, or a float of 1e17 / 10**decimals or more (nothing
+                is written then).
         """
         full = self._complete(arrays)
         cols: dict[str, NDArray[Any]] = {}
@@ -640,24 +651,28 @@ class RecordingWriter:
         return {name: values.get(name, _DEFAULTS.get(name)) for name in self.columns}
 
     def _column(self, name: str, value: ArrayLike) -> NDArray[Any]:
-        if name in TEXT_COLUMNS:
-            text = np.asarray(value, dtype=np.str_)
-            for item in np.unique(text):
-                self._check_text(str(item))
-            return text.reshape(-1) if text.ndim else text
-        array = np.asarray(value)
+        array = np.asarray(value, dtype=np.str_ if name in TEXT_COLUMNS else None)
         if array.ndim > 1:
             raise RecordingError(f"{self.path}: column {name!r} is {array.ndim}-D, not 1-D")
+        if name in TEXT_COLUMNS:
+            same = array.ndim == 0 or len(array) == 0 or bool(np.all(array == array[0]))
+            for item in array.reshape(-1)[:1] if same else np.unique(array):
+                self._check_text(str(item))
+            return array
         if name in INT_COLUMNS and array.dtype.kind in "iub":
-            return array.astype(np.int64)
+            return np.asarray(array, np.int64)
         try:
-            as_float = array.astype(np.float64)
+            as_float = np.asarray(array, np.float64)
         except (TypeError, ValueError):
             raise RecordingError(f"{self.path}: column {name!r} is not numeric") from None
         if name in INT_COLUMNS:
             if not np.all(np.isfinite(as_float) & (as_float == np.rint(as_float))):
                 raise RecordingError(f"{self.path}: column {name!r} holds non-integers")
             return as_float.astype(np.int64)
+        finite = as_float[np.isfinite(as_float)]
+        if len(finite) and np.max(np.abs(finite)) >= self._limits[name]:
+            big = float(np.max(np.abs(finite)))
+            raise RecordingError(f"{self.path}: column {name!r}: {big:g} is too large to write")
         return as_float
 
     def _check_text(self, text: str) -> None:
@@ -680,6 +695,8 @@ class RecordingWriter:
 def _metadata_text(key: str, value: str | float) -> str:
     if not _KEY.match(key):
         raise RecordingError(f"metadata key {key!r}: use letters, digits and _ . - only")
+    if key == "format":
+        raise RecordingError("metadata key 'format' is the writer's own")
     if isinstance(value, bool) or not isinstance(value, str | int | float):
         raise RecordingError(f"metadata {key!r}: a str, int or float, not {type(value).__name__}")
     text = repr(value) if isinstance(value, float) else str(value)

@@ -23,7 +23,7 @@ from companion.io.recording import (
     parse_recording,
     read_recording,
 )
-from companion.telemetry import MotorSample
+from companion.telemetry import EscReading, MotorSample, Setpoint, celsius_from_kelvin
 
 NAN = float("nan")
 HEADER = ",".join(BASE_COLUMNS)
@@ -413,3 +413,19 @@ def test_arbitrary_bytes_give_a_recording_or_a_recording_error(data: bytes) -> N
         return
     for name in ("t", "rpm", "temperature"):  # what parsed is what NumPy's parser reads
         assert rec[name].dtype == np.float64
+
+
+def test_records_are_frozen_slotted_and_pair_readings_with_setpoints() -> None:
+    # the records of companion.telemetry, tested here where they are written
+    assert celsius_from_kelvin(303.15) == pytest.approx(30.0)
+    reading = EscReading(1.0, 2, 5000.0, 16.0, 4.0, 30.0, 0, 40)
+    sample = MotorSample.pair(reading, Setpoint(0.99, 2, 0.5))
+    assert sample == MotorSample(1.0, 2, 0.5, 5000.0, 16.0, 4.0, 30.0)
+    assert sample.measured == (5000.0, 16.0, 4.0, 30.0)
+    with pytest.raises(AttributeError):
+        sample.rpm = 1.0  # type: ignore[misc]
+    assert not hasattr(sample, "__dict__")
+    with pytest.raises(ValueError, match="motor 1"):
+        MotorSample.pair(reading, Setpoint(0.99, 1, 0.5))
+    with pytest.raises(ValueError, match="newer"):
+        MotorSample.pair(reading, Setpoint(1.5, 2, 0.5))

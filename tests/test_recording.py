@@ -319,6 +319,8 @@ def test_writer_refusals(tmp_path: Path) -> None:
         base = columns(4)
         with pytest.raises(RecordingError, match="comma"):
             w.write_arrays(**(base | {"label": "a,b"}))
+        with pytest.raises(RecordingError, match="not valid Unicode"):
+            w.write_arrays(**(base | {"label": "\ud800"}))
         with pytest.raises(RecordingError, match="predictions=True"):
             w.write_arrays(**base, rpm_hat=1.0)
         with pytest.raises(RecordingError, match="no value for column"):
@@ -342,7 +344,9 @@ def test_writer_refusals(tmp_path: Path) -> None:
 
 finite = st.floats(-1e6, 1e6, allow_nan=False)
 value = st.one_of(finite, st.sampled_from([NAN, np.inf, -np.inf, 0.0, -0.0]))
-label = st.text(st.characters(blacklist_characters=',"\r\n\x00'), max_size=6)
+label = st.text(
+    st.characters(blacklist_characters=',"\r\n\x00', blacklist_categories=["Cs"]), max_size=6
+)
 
 
 @settings(

@@ -683,6 +683,10 @@ class RecordingWriter:
                 f"{self.path}: text {text!r} has a comma, quote, line break or NUL, which the "
                 "format cannot hold"
             )
+        try:
+            text.encode("utf-8")
+        except UnicodeEncodeError:  # a lone surrogate, say
+            raise RecordingError(f"{self.path}: text {text!r} is not valid Unicode") from None
         self._checked_text.add(text)
 
     def _write(self, data: bytes) -> None:

@@ -16,6 +16,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "companion.bench.command",
         "time the compiled predictor against the thesis kernel, NumPy, torch and ONNX Runtime",
     ),
+    "dataset": (
+        "companion.dataset.command",
+        "make training data: simulated recordings (sim) and training windows (windows)",
+    ),
 }
 
 

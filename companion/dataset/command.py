@@ -24,7 +24,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "companion.dataset.command:WindowsCommand",
         "cut CSV recordings into the training windows file (.npz) the model is fitted on",
     ),
-    # "sim": ("companion.sim.command", "simulate flights into CSV recordings"),
+    "sim": (
+        "companion.sim.command",
+        "simulate recordings of chosen propellers, faults, profiles and seeds (CSV)",
+    ),
     # "bench": ("companion.sim.bench_command", "simulate bench-rig runs into CSV recordings"),
 }
 

@@ -156,3 +156,19 @@ def test_sensors_are_deterministic_per_seed() -> None:
     a, b, c = sense(st, X500, seed=3), sense(st, X500, seed=3), sense(st, X500, seed=4)
     np.testing.assert_array_equal(a.rpm, b.rpm)
     assert not np.array_equal(a.rpm, c.rpm)
+
+
+def test_stepping_the_bank_is_simulate() -> None:
+    """Live ESC nodes step a MotorBank; recorded runs call simulate: one physics."""
+    n = 300
+    rng = np.random.default_rng(0)
+    throttle = np.clip(0.5 + 0.1 * rng.standard_normal((n, 2, 1)), 0, 1)
+    onset = np.array([[np.nan], [1.0]])
+    whole = simulate(X500, throttle, [["T"], ["D2"]], onset_s=onset, seed=7)
+    bank = physics.MotorBank(X500, [["T"], ["D2"]], onset_s=onset, seed=7)
+    for k in range(n):
+        s = bank.step(throttle[k])
+        assert s.t == pytest.approx(k / 100)
+        np.testing.assert_array_equal(s.rpm, whole.rpm[k])
+        np.testing.assert_array_equal(s.current, whole.current[k])
+        np.testing.assert_array_equal(s.faulted, whole.faulted[k])

@@ -84,6 +84,179 @@ def _effect_arrays(effects: list[Effect]) -> dict[str, F64]:
     return out
 
 
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """The state at one sample instant, arrays of shape (V, M)."""
+
+    t: float
+    rpm: F64
+    voltage: F64
+    current: F64
+    temperature: F64
+    thrust: F64
+    faulted: NDArray[np.bool_]
+
+
+class MotorBank:
+    """V vehicles of M motors, stepped one sample period at a time.
+
+    The one implementation of the physics: :func:`simulate` steps it through a whole profile,
+    and simulated ESC nodes step it as commands arrive. Arguments as :func:`simulate`'s.
+    """
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        conditions: list[list[str]],
+        *,
+        rate_hz: float = 100.0,
+        onset_s: NDArray[np.floating] | None = None,
+        substeps: int = 4,
+        seed: int = 0,
+        ambient_c: float | None = None,
+        ripple_in_dynamics: bool = False,
+    ) -> None:
+        V = len(conditions)
+        M = len(conditions[0]) if V else 0
+        if V == 0 or M == 0 or any(len(c) != M for c in conditions):
+            raise ValueError("conditions must be V >= 1 lists of the same M >= 1 names")
+        if not rate_hz > 0 or substeps < 1:
+            raise ValueError(f"rate_hz must be > 0 and substeps >= 1, got {rate_hz}, {substeps}")
+        self.params, self.V, self.M = params, V, M
+        self.rate_hz, self.substeps = float(rate_hz), int(substeps)
+        self.ripple_in_dynamics = ripple_in_dynamics
+        p = params.propeller
+        flat = [c for row in conditions for c in row]
+        self._fault = _effect_arrays([effect(c, p, params.arm_blockage) for c in flat])
+        self._base = _effect_arrays([effect("T", p, params.arm_blockage) for _ in flat])
+        onset = (
+            np.full(V * M, -np.inf) if onset_s is None else np.asarray(onset_s, np.float64).ravel()
+        )
+        if onset.shape != (V * M,):
+            raise ValueError(f"onset_s must be ({V}, {M}) values, got {onset.size}")
+        self._onset = np.where(np.isnan(onset), -np.inf, onset)
+        self.t_amb = params.air.temperature_c if ambient_c is None else ambient_c
+        rng = np.random.default_rng(seed)
+        self.w = np.zeros(V * M)
+        self.phase = rng.uniform(0.0, TWO_PI, V * M)
+        self._phase_vib = rng.uniform(0.0, TWO_PI, V * M)  # where on the rotor the imbalance sits
+        self.temp = np.full(V * M, self.t_amb)
+        self.charge_ah = np.full(V, params.battery.capacity_ah)
+        self.v_bus = np.full(V, params.battery.bench_supply_v or params.battery.v_full)
+        self.i_m = np.zeros(V * M)
+        self.k = 0
+        self._on: NDArray[np.bool_] | None = None
+        self._apply_effects(np.zeros(V * M, bool))
+
+    @property
+    def t(self) -> float:
+        """Time (s) of the next sample."""
+        return self.k / self.rate_hz
+
+    def _apply_effects(self, on: NDArray[np.bool_]) -> None:
+        """Per-motor constants of the conditions in force (they change only at an onset)."""
+        m, p, esc = self.params.motor, self.params.propeller, self.params.esc
+        self._on = on
+        e = {name: np.where(on, self._fault[name], self._base[name]) for name in self._fault}
+        k_torque = self.params.air.density_kg_m3 * p.diameter_m**5 / TWO_PI
+        self.enabled = e["enabled"]
+        self.ke = m.ke_v_s / e["kv_factor"]
+        self.J = m.rotor_inertia_kg_m2 + p.inertia_kg_m2 * e["inertia_factor"]
+        self.q_fric = m.friction_torque_nm * e["friction_factor"]
+        self.b_visc = m.viscous_friction_nm_s * e["friction_factor"]
+        self.q_bear_k = (
+            self.params.bearing_friction_coeff * self.params.bearing_radius_m * e["imbalance_kg_m"]
+        )
+        self.r_th = esc.thermal_resistance_k_per_w * e["thermal_resistance_factor"]
+        self.ct_k = p.ct_static * e["thrust_factor"]
+        self.cq_k = p.cp_static * e["torque_factor"] * k_torque / TWO_PI**2
+        self.ke2_r = self.ke * self.ke / m.resistance_ohm
+        self.rip_k = e["ripple_torque_frac"]
+        self.vib_k = VIBRATION_COUPLING_PER_N * e["imbalance_kg_m"]
+        self.vib_rpm_k = VIBRATION_RPM_COUPLING_PER_N * e["imbalance_kg_m"]
+
+    def step(
+        self, throttle: NDArray[np.floating], axial_speed: NDArray[np.floating] | None = None
+    ) -> Sample:
+        """Hold ``throttle`` (V, M) in [0, 1] for one sample period and sample the state.
+
+        Args:
+            throttle: set-points, clipped to [0, 1].
+            axial_speed: (V, M) inflow through each rotor (m/s, positive in climb).
+        """
+        params, V, M = self.params, self.V, self.M
+        m, p, esc, bat = params.motor, params.propeller, params.esc, params.battery
+        t_k = self.k / self.rate_hz
+        on = t_k >= self._onset
+        if self._on is None or (on != self._on).any():
+            self._apply_effects(on)
+        u = np.clip(np.asarray(throttle, np.float64).reshape(V * M), 0.0, 1.0)
+        duty = u * self.enabled
+        vax = None if axial_speed is None else np.asarray(axial_speed, np.float64).reshape(V * M)
+        has_inflow = vax is not None and bool(vax.any())
+        D = p.diameter_m
+        k_thrust = params.air.density_kg_m3 * D**4
+        dt = 1.0 / (self.rate_hz * self.substeps)
+        ocv_x, ocv_v = bat.ocv_curve()
+        loss_frac = (1.0 - esc.efficiency) / esc.efficiency
+        ke, J, ke2_r = self.ke, self.J, self.ke2_r
+        q_fric, b_visc, q_bear_k, r_th = self.q_fric, self.b_visc, self.q_bear_k, self.r_th
+        w, phase, temp, v_bus = self.w, self.phase, self.temp, self.v_bus
+        charge_ah, i_m = self.charge_ah, self.i_m
+        ct, kq = self.ct_k, self.cq_k
+        for _ in range(self.substeps):
+            if has_inflow:
+                assert vax is not None
+                J_adv = np.clip(vax * TWO_PI / (np.maximum(w, 1.0) * D), -1.0, 1.0)
+                ct = self.ct_k * np.clip(1.0 - J_adv / p.j_zero_thrust, 0.0, 1.5)
+                kq = self.cq_k * np.clip(1.0 - J_adv / p.j_zero_power, 0.0, 1.5)  # Q = kq w^2
+            vm = duty * (v_bus if M == 1 else np.repeat(v_bus, M))
+            i_m = (vm - ke * w) / m.resistance_ohm
+            # Coulomb friction (smoothed through zero), viscous, propeller, and the radial
+            # bearing load of an imbalance
+            w2 = w * w
+            q_net = ke * i_m - q_fric * np.tanh(w / 5.0) - b_visc * w - (kq + q_bear_k) * w2
+            if self.ripple_in_dynamics:
+                q_net = q_net - self.rip_k * kq * w2 * np.sin(phase)
+            dq_dw = -ke2_r - b_visc - 2.0 * (kq + q_bear_k) * w
+            w = np.maximum(w + dt * q_net / (J - dt * dq_dw), 0.0)
+            phase = phase + w * dt
+            i_m = (vm - ke * w) / m.resistance_ohm
+            if bat.bench_supply_v is None:
+                total = (duty * i_m).reshape(V, M).sum(axis=1) / esc.efficiency
+                charge_ah = np.maximum(charge_ah - total * dt / 3600.0, 0.0)
+                ocv = np.interp(charge_ah / bat.capacity_ah, ocv_x, ocv_v)
+                v_bus = np.maximum(ocv - bat.internal_resistance_ohm * total, 0.0)
+            p_loss = loss_frac * np.abs(vm * i_m)
+            temp = temp + dt * (p_loss - (temp - self.t_amb) / r_th) / esc.thermal_capacity_j_per_k
+        phase %= TWO_PI
+        self.w, self.phase, self.temp, self.v_bus = w, phase, temp, v_bus
+        self.charge_ah, self.i_m = charge_ah, i_m
+        self.k += 1
+        # sampled values, with the once-per-revolution ripple at this instant's phase
+        if self.ripple_in_dynamics:
+            w_s, i_m_s = w, i_m
+        else:
+            dw = -self.rip_k * kq * w * w * np.cos(phase) / (J * np.maximum(w, 1.0))
+            w_s = w + dw
+            i_m_s = i_m - ke * dw / m.resistance_ohm
+        shake = w * w * np.sin(phase + self._phase_vib)  # imbalance force m r w^2 (N) per m r
+        w_s = w_s * (1.0 + self.vib_rpm_k * shake)
+        i_m_s = i_m_s * (1.0 + self.vib_k * shake)
+        shape = (V, M)
+        return Sample(
+            t=t_k,
+            rpm=(w_s * 60.0 / TWO_PI).reshape(shape),
+            voltage=(v_bus if M == 1 else np.repeat(v_bus, M)).reshape(shape),
+            # bus current; negative while the rotor slows faster than the load alone would
+            # slow it (a synchronous-rectifying ESC regenerates into the battery)
+            current=(duty * i_m_s / esc.efficiency).reshape(shape),
+            temperature=temp.reshape(shape),
+            thrust=(ct * k_thrust * (w / TWO_PI) ** 2).reshape(shape),
+            faulted=on.reshape(shape),
+        )
+
+
 def simulate(
     params: VehicleParams,
     throttle: NDArray[np.floating],
@@ -124,118 +297,39 @@ def simulate(
     N, V, M = u.shape
     if len(conditions) != V or any(len(c) != M for c in conditions):
         raise ValueError(f"conditions must be {V} lists of {M} names")
-    m, p, esc, bat, air = params.motor, params.propeller, params.esc, params.battery, params.air
-    flat = [c for row in conditions for c in row]
-    fault = _effect_arrays([effect(c, p, params.arm_blockage) for c in flat])
-    base = _effect_arrays([effect("T", p, params.arm_blockage) for _ in flat])
-    onset = np.full(V * M, -np.inf) if onset_s is None else np.asarray(onset_s, np.float64).ravel()
-    onset = np.where(np.isnan(onset), -np.inf, onset)
-    v_ax = (
-        np.zeros((N, V * M))
-        if axial_speed is None
-        else np.asarray(axial_speed, np.float64).reshape(N, V * M)
+    bank = MotorBank(
+        params,
+        conditions,
+        rate_hz=rate_hz,
+        onset_s=onset_s,
+        substeps=substeps,
+        seed=seed,
+        ambient_c=ambient_c,
+        ripple_in_dynamics=ripple_in_dynamics,
     )
-    rho = air.density_kg_m3
-    t_amb = air.temperature_c if ambient_c is None else ambient_c
-    D = p.diameter_m
-    k_thrust = rho * D**4
-    k_torque = rho * D**5 / TWO_PI
-    dt = 1.0 / (rate_hz * substeps)
-    rng = np.random.default_rng(seed)
-
-    w = np.zeros(V * M)
-    phase = rng.uniform(0.0, TWO_PI, V * M)
-    phase_vib = rng.uniform(0.0, TWO_PI, V * M)  # where on the rotor the imbalance sits
-    temp = np.full(V * M, t_amb)
-    charge_ah = np.full(V, bat.capacity_ah)
-    v_bus = np.full(V, bat.bench_supply_v or bat.v_full)
-
-    out = {k: np.empty((N, V * M)) for k in ("rpm", "voltage", "current", "temperature", "thrust")}
-    out_t = np.arange(N) / rate_hz
-    faulted = np.zeros((N, V * M), bool)
-
-    ocv_x, ocv_v = bat.ocv_curve()
-    loss_frac = (1.0 - esc.efficiency) / esc.efficiency
-    on = np.zeros(V * M, bool)
-    e: dict[str, F64] = base
+    v_ax = None if axial_speed is None else np.asarray(axial_speed, np.float64)
+    shape = (N, V, M)
+    out = {k: np.empty(shape) for k in ("rpm", "voltage", "current", "temperature", "thrust")}
+    faulted = np.zeros(shape, bool)
     for k in range(N):
         if progress is not None and k % 1000 == 0:
             progress(k, N)
-        now_on = out_t[k] >= onset
-        if k == 0 or (now_on != on).any():  # effects change only when an onset passes
-            on = now_on
-            e = {name: np.where(on, fault[name], base[name]) for name in fault}
-            ke = m.ke_v_s / e["kv_factor"]
-            J = m.rotor_inertia_kg_m2 + p.inertia_kg_m2 * e["inertia_factor"]
-            q_fric = m.friction_torque_nm * e["friction_factor"]
-            b_visc = m.viscous_friction_nm_s * e["friction_factor"]
-            q_bear_k = params.bearing_friction_coeff * params.bearing_radius_m * e["imbalance_kg_m"]
-            r_th = esc.thermal_resistance_k_per_w * e["thermal_resistance_factor"]
-            ct_k = p.ct_static * e["thrust_factor"]
-            cq_k = p.cp_static * e["torque_factor"] * k_torque / TWO_PI**2
-            ke2_r = ke * ke / m.resistance_ohm
-            rip_k = e["ripple_torque_frac"]
-            vib_k = VIBRATION_COUPLING_PER_N * e["imbalance_kg_m"]
-            vib_rpm_k = VIBRATION_RPM_COUPLING_PER_N * e["imbalance_kg_m"]
-        faulted[k] = on
-        duty = u[k].ravel() * e["enabled"]
-        vax = v_ax[k]
-        has_inflow = bool(vax.any())
-        for _ in range(substeps):
-            if has_inflow:
-                J_adv = np.clip(vax * TWO_PI / (np.maximum(w, 1.0) * D), -1.0, 1.0)
-                ct = ct_k * np.clip(1.0 - J_adv / p.j_zero_thrust, 0.0, 1.5)
-                kq = cq_k * np.clip(1.0 - J_adv / p.j_zero_power, 0.0, 1.5)  # Q = kq w^2
-            else:
-                ct, kq = ct_k, cq_k
-            vm = duty * (v_bus if M == 1 else np.repeat(v_bus, M))
-            i_m = (vm - ke * w) / m.resistance_ohm
-            # Coulomb friction (smoothed through zero), viscous, propeller, and the radial
-            # bearing load of an imbalance
-            w2 = w * w
-            q_net = ke * i_m - q_fric * np.tanh(w / 5.0) - b_visc * w - (kq + q_bear_k) * w2
-            if ripple_in_dynamics:
-                q_net = q_net - rip_k * kq * w2 * np.sin(phase)
-            dq_dw = -ke2_r - b_visc - 2.0 * (kq + q_bear_k) * w
-            w = np.maximum(w + dt * q_net / (J - dt * dq_dw), 0.0)
-            phase = phase + w * dt
-            i_m = (vm - ke * w) / m.resistance_ohm
-            if bat.bench_supply_v is None:
-                total = (duty * i_m).reshape(V, M).sum(axis=1) / esc.efficiency
-                charge_ah = np.maximum(charge_ah - total * dt / 3600.0, 0.0)
-                ocv = np.interp(charge_ah / bat.capacity_ah, ocv_x, ocv_v)
-                v_bus = np.maximum(ocv - bat.internal_resistance_ohm * total, 0.0)
-            p_loss = loss_frac * np.abs(vm * i_m)
-            temp = temp + dt * (p_loss - (temp - t_amb) / r_th) / esc.thermal_capacity_j_per_k
-        phase %= TWO_PI
-        # sampled values, with the once-per-revolution ripple at this instant's phase
-        if ripple_in_dynamics:
-            w_s, i_m_s = w, i_m
-        else:
-            dw = -rip_k * kq * w * w * np.cos(phase) / (J * np.maximum(w, 1.0))
-            w_s = w + dw
-            i_m_s = i_m - ke * dw / m.resistance_ohm
-        shake = w * w * np.sin(phase + phase_vib)  # imbalance force m r w^2 (N) per m r
-        w_s = w_s * (1.0 + vib_rpm_k * shake)
-        i_m_s = i_m_s * (1.0 + vib_k * shake)
-        out["rpm"][k] = w_s * 60.0 / TWO_PI
-        out["voltage"][k] = v_bus if M == 1 else np.repeat(v_bus, M)
-        # bus current; negative while the rotor slows faster than the load alone would slow it
-        # (a synchronous-rectifying ESC regenerates into the battery)
-        out["current"][k] = duty * i_m_s / esc.efficiency
-        out["temperature"][k] = temp
-        out["thrust"][k] = ct * k_thrust * (w / TWO_PI) ** 2
-
+        s = bank.step(u[k], None if v_ax is None else v_ax[k])
+        out["rpm"][k] = s.rpm
+        out["voltage"][k] = s.voltage
+        out["current"][k] = s.current
+        out["temperature"][k] = s.temperature
+        out["thrust"][k] = s.thrust
+        faulted[k] = s.faulted
     if progress is not None:
         progress(N, N)
-    shape = (N, V, M)
     return MotorState(
-        t=np.broadcast_to(out_t[:, None, None], shape).copy(),
+        t=np.broadcast_to((np.arange(N) / rate_hz)[:, None, None], shape).copy(),
         throttle=u,
-        rpm=out["rpm"].reshape(shape),
-        voltage=out["voltage"].reshape(shape),
-        current=out["current"].reshape(shape),
-        temperature=out["temperature"].reshape(shape),
-        thrust=out["thrust"].reshape(shape),
-        faulted=faulted.reshape(shape),
+        rpm=out["rpm"],
+        voltage=out["voltage"],
+        current=out["current"],
+        temperature=out["temperature"],
+        thrust=out["thrust"],
+        faulted=faulted,
     )

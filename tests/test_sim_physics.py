@@ -172,3 +172,17 @@ def test_stepping_the_bank_is_simulate() -> None:
         np.testing.assert_array_equal(s.rpm, whole.rpm[k])
         np.testing.assert_array_equal(s.current, whole.current[k])
         np.testing.assert_array_equal(s.faulted, whole.faulted[k])
+
+
+def test_sensor_bank_reads_like_sense() -> None:
+    from companion.sim.sensors import SensorBank  # noqa: PLC0415 (beside its test)
+
+    bank = physics.MotorBank(X500, [["T", "D2"]], seed=3)
+    sensors = SensorBank(X500, (1, 2), seed=3)
+    rows = [sensors.read(bank.step(np.full((1, 2), 0.6))) for _ in range(500)]
+    rpm = np.array([r[0] for r in rows])[250:, 0]
+    assert np.array_equal(rpm, np.rint(rpm))
+    volts = np.array([r[1] for r in rows])
+    assert np.array_equal(volts, volts.astype(np.float16).astype(np.float64))
+    assert rpm[:, 1].mean() > rpm[:, 0].mean()  # D2 turns faster
+    assert rpm[:, 1].std() > 2 * rpm[:, 0].std()

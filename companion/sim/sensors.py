@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.sim.physics import MotorState
-from companion.sim.vehicle_params import VehicleParams
+from companion.sim.physics import MotorState, Sample
+from companion.sim.vehicle_params import EscParams, VehicleParams
 
 F64 = NDArray[np.float64]
 KELVIN = 273.15
@@ -72,26 +72,61 @@ def sense(state: MotorState, params: VehicleParams, *, seed: int = 0) -> EscTele
     jitter = np.clip(jitter, -0.4 * period, 0.4 * period)
     t = state.t + phase + jitter
 
-    def noisy(x: F64, sd: float) -> F64:
-        return x + rng.normal(0.0, sd, shape)
-
-    # the ESC measures speed from commutation: below a few hundred electrical rpm (here
-    # MIN_RPM mechanical) it sees none and reports 0, noise-free
-    rpm = np.where(state.rpm < MIN_RPM, 0.0, noisy(state.rpm, esc.rpm_noise))
-    current = noisy(state.current, esc.current_noise_a)  # signed: regeneration is negative
-    voltage = noisy(state.voltage, esc.voltage_noise_v)
-    temp_k = noisy(state.temperature + KELVIN, esc.temperature_noise_c)
-
+    rpm, voltage, current, temp_c = _measure(
+        rng, esc, state.rpm, state.voltage, state.current, state.temperature
+    )
     present = rng.random(shape) >= esc.frame_loss
     errors = np.cumsum(rng.random(shape) < ERROR_RATE_PER_SAMPLE, axis=0).astype(np.int64)
     return EscTelemetry(
         t=t,
         throttle=state.throttle,
-        rpm=np.clip(np.rint(rpm), -INT18_MAX - 1, INT18_MAX),
-        voltage=float16(voltage),
-        current=float16(current),
-        temperature=float16(temp_k) - KELVIN,
+        rpm=rpm,
+        voltage=voltage,
+        current=current,
+        temperature=temp_c,
         error_count=errors,
         present=present,
         faulted=state.faulted,
     )
+
+
+def _measure(
+    rng: np.random.Generator, esc: EscParams, rpm: F64, voltage: F64, current: F64, temp_c: F64
+) -> tuple[F64, F64, F64, F64]:
+    """Noise and the message's quantization: rpm int18, the rest float16 (kelvin)."""
+
+    def noisy(x: F64, sd: float) -> F64:
+        return x + rng.normal(0.0, sd, x.shape)
+
+    # the ESC measures speed from commutation: below a few hundred electrical rpm (here
+    # MIN_RPM mechanical) it sees none and reports 0, noise-free
+    rpm_m = np.where(rpm < MIN_RPM, 0.0, noisy(rpm, esc.rpm_noise))
+    current_m = noisy(current, esc.current_noise_a)  # signed: regeneration is negative
+    voltage_m = noisy(voltage, esc.voltage_noise_v)
+    temp_k = noisy(temp_c + KELVIN, esc.temperature_noise_c)
+    return (
+        np.clip(np.rint(rpm_m), -INT18_MAX - 1, INT18_MAX),
+        float16(voltage_m),
+        float16(current_m),
+        float16(temp_k) - KELVIN,
+    )
+
+
+class SensorBank:
+    """The ESCs' measurements one sample at a time, for simulated ESC nodes on a bus
+    (:func:`sense` is the same over a whole run). Lost frames and timing are the bus's
+    business there, so this gives values and error counters only."""
+
+    def __init__(self, params: VehicleParams, shape: tuple[int, int], *, seed: int = 0) -> None:
+        self.esc = params.esc
+        self.rng = np.random.default_rng(seed)
+        self.error_count = np.zeros(shape, np.int64)
+
+    def read(self, sample: Sample) -> tuple[F64, F64, F64, F64, NDArray[np.int64]]:
+        """rpm (int18 values), voltage, current (float16 values), temperature (degC of a
+        float16 kelvin) and the error counters, each (V, M)."""
+        self.error_count += self.rng.random(self.error_count.shape) < ERROR_RATE_PER_SAMPLE
+        rpm, voltage, current, temp_c = _measure(
+            self.rng, self.esc, sample.rpm, sample.voltage, sample.current, sample.temperature
+        )
+        return rpm, voltage, current, temp_c, self.error_count.copy()

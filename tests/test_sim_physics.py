@@ -186,3 +186,17 @@ def test_sensor_bank_reads_like_sense() -> None:
     assert np.array_equal(volts, volts.astype(np.float16).astype(np.float64))
     assert rpm[:, 1].mean() > rpm[:, 0].mean()  # D2 turns faster
     assert rpm[:, 1].std() > 2 * rpm[:, 0].std()
+
+
+def test_closed_loop_esc_holds_speed_and_damage_shows_in_current() -> None:
+    from dataclasses import replace  # noqa: PLC0415
+
+    params = X500.with_bench_supply(16.0)
+    params = replace(params, esc=replace(params.esc, control="speed"))
+    st = simulate(params, np.full((400, 1, 2), 0.5), [["T", "D4"]])
+    target = 0.5 * params.esc.max_rpm
+    np.testing.assert_allclose(st.rpm[300:, 0].mean(axis=0), target, rtol=2e-3)
+    cur = st.current[300:, 0].mean(axis=0)
+    assert cur[1] < 0.9 * cur[0]  # same speed, less load: less current
+    with pytest.raises(ValueError, match="esc.control"):
+        physics.MotorBank(replace(X500, esc=replace(X500.esc, control="foc")), [["T"]])

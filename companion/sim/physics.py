@@ -144,6 +144,9 @@ class MotorBank:
         self.charge_ah = np.full(V, params.battery.capacity_ah)
         self.v_bus = np.full(V, params.battery.bench_supply_v or params.battery.v_full)
         self.i_m = np.zeros(V * M)
+        self._speed_integ = np.zeros(V * M)
+        if params.esc.control not in ("duty", "speed"):
+            raise ValueError(f"esc.control must be 'duty' or 'speed', got {params.esc.control!r}")
         self.k = 0
         self._on: NDArray[np.bool_] | None = None
         self._apply_effects(np.zeros(V * M, bool))
@@ -152,6 +155,20 @@ class MotorBank:
     def t(self) -> float:
         """Time (s) of the next sample."""
         return self.k / self.rate_hz
+
+    def _speed_loop(self, u: F64) -> F64:
+        """Closed-loop ESC: the PI duty that holds u * max_rpm, updated once per sample
+        (the ESC's loop runs faster; at 100 Hz against a 60 ms rotor it is well damped).
+        Anti-windup: the integrator stops where the duty saturates."""
+        esc = self.params.esc
+        target = u * esc.max_rpm * TWO_PI / 60.0
+        err = target - self.w
+        dt = 1.0 / self.rate_hz
+        integ = self._speed_integ + esc.speed_ki * err * dt
+        duty = esc.speed_kp * err + integ
+        saturated = (duty > 1.0) | (duty < 0.0)
+        self._speed_integ = np.where(saturated, self._speed_integ, integ)
+        return np.clip(duty, 0.0, 1.0)
 
     def _apply_effects(self, on: NDArray[np.bool_]) -> None:
         """Per-motor constants of the conditions in force (they change only at an onset)."""
@@ -191,7 +208,10 @@ class MotorBank:
         if self._on is None or (on != self._on).any():
             self._apply_effects(on)
         u = np.clip(np.asarray(throttle, np.float64).reshape(V * M), 0.0, 1.0)
-        duty = u * self.enabled
+        if esc.control == "speed":
+            duty = self._speed_loop(u) * self.enabled
+        else:
+            duty = u * self.enabled
         vax = None if axial_speed is None else np.asarray(axial_speed, np.float64).reshape(V * M)
         has_inflow = vax is not None and bool(vax.any())
         D = p.diameter_m

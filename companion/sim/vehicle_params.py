@@ -79,7 +79,21 @@ class PropellerParams:
 
 @dataclass(frozen=True, slots=True)
 class EscParams:
-    """A duty-cycle ESC with current sensing and a first-order thermal model."""
+    """An ESC with current sensing and a first-order thermal model, in one of two modes:
+    ``duty`` (the throttle is the PWM duty cycle, as PX4's default and the thesis' Myxa
+    ESCs) or ``speed`` (closed-loop: the throttle is a speed set-point, u * max_rpm, held by
+    a PI loop on the measured speed)."""
+
+    control: str = "duty"
+    """``duty`` or ``speed``."""
+    max_rpm: float = 12_000.0
+    """Speed-mode set-point at full throttle (rpm): KV 880 times about 13.6 V, reachable
+    unloaded on a 4S pack; assumed."""
+    speed_kp: float = 0.002
+    """Speed-mode proportional gain (duty per rad/s): a loop of about 20 Hz with the X500
+    rotor; assumed."""
+    speed_ki: float = 0.05
+    """Speed-mode integral gain (duty per rad); assumed."""
 
     efficiency: float = 0.97
     """Electrical efficiency, bus power to phase power, at the currents of an X500 (3-12 A);

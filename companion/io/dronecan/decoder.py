@@ -1,0 +1,334 @@
+"""Reassembly and checking of DroneCAN message transfers from raw CAN frames.
+
+:class:`Decoder` takes frames one at a time, as a CAN interface delivers them, and returns a
+:class:`Transfer` when one is complete and passes every check. It never raises: whatever
+arrives, a frame is either used or rejected and counted in :attr:`Decoder.rejections` by
+reason. A reason counts an event: a rejected frame, or an abandoned transfer (``timeout``,
+``incomplete``, ``oversize``).
+
+Frame checks, in order: ``error_frame``, ``remote_frame``, ``standard_id`` (DroneCAN uses only
+29-bit ids), ``fd_frame`` (classic CAN only), ``bad_dlc`` (no tail byte, more than 8 bytes, or a
+DLC that disagrees with the data), ``bad_id`` (not a 29-bit value), ``service_frame``,
+``anonymous`` (node 0), ``unknown_type`` (only the three types of
+:mod:`.messages` are kept: the state is then bounded by 127 nodes x 3 types).
+
+Transfer checks, per (source node, type id), following libuavcan's receiver:
+
+- a first frame (start bit) must have toggle 0 (``wrong_toggle``); one that repeats the
+  transfer id of the previous transfer within the timeout is a ``duplicate``, as is a repeat of
+  the first frame of the transfer in progress; any other first frame abandons a transfer in
+  progress (``incomplete``) and starts a new one;
+- a later frame needs a transfer in progress (``missing_start``) with the same transfer id
+  (``out_of_order``), the same id including priority (``id_mismatch``) and the expected,
+  alternating toggle (``wrong_toggle``). A rejected frame is dropped and the transfer goes on,
+  so a duplicated frame costs nothing and a lost one costs that transfer only;
+- every frame but the last must carry 8 bytes (``short_frame``); a transfer longer than
+  ``max_transfer_bytes`` is abandoned (``oversize``), as is one whose first frame is older than
+  ``transfer_timeout_s`` (``timeout``);
+- the transfer CRC of a multi-frame transfer (``bad_crc``), then the payload: its exact size,
+  zero padding, and a multi-frame transfer that would have fitted one frame (``bad_payload``).
+
+An ``esc.Status`` with an infinite or NaN voltage, current or temperature is returned with
+``valid=False`` and ``invalid_reason="nonfinite"`` (counted under that reason, not in
+:attr:`Decoder.accepted`): the ESC spoke, but the reading is not a measurement.
+
+What protects a single-frame RawCommand, which has no CRC: the CAN frame's own CRC-15 (checked
+by the controller: a frame that fails it never reaches software), the DLC matching the data, a
+tail byte with start and end set and toggle 0, a payload size that a sender can produce (2, 4,
+6 or 7 bytes for 1-4 commands: 8 * size // 14 commands with less than a byte of padding), zero
+padding bits, and the duplicate check. Every int14 bit pattern is a legal command, so a
+corrupted command that passes these is indistinguishable from a real one: the consumer must add
+plausibility checks (throttle within the vehicle's range, a bounded change per period compared
+with the previous commands, agreement with the flight controller's own actuator outputs).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final
+
+from companion.io.dronecan.crc import crc16, signature_crc
+from companion.io.dronecan.messages import (
+    ESC_STATUS_ID,
+    ESC_STATUS_SIGNATURE,
+    NODE_STATUS_ID,
+    NODE_STATUS_SIGNATURE,
+    RAW_COMMAND_ID,
+    RAW_COMMAND_SIGNATURE,
+    DroneCanError,
+    EscStatus,
+    Message,
+    is_finite_status,
+    parse_esc_status,
+    parse_node_status,
+    parse_raw_command,
+)
+
+
+@dataclass(frozen=True, slots=True)
+class Transfer:
+    """One complete message transfer.
+
+    Attributes:
+        t: the reception time of its first frame, in seconds (the caller's clock).
+        source_node: the sending node, 1-127.
+        type_id: the data type id (1034, 1030 or 341).
+        transfer_id: the 5-bit transfer id.
+        priority: the 5-bit priority (0 highest).
+        message: the decoded message; when ``valid`` is false, the fields as received (inf,
+            NaN), not to be used as measurements.
+        valid: false when the message arrived intact but does not hold usable values.
+        invalid_reason: why it is invalid (``"nonfinite"``), None when valid.
+    """
+
+    t: float
+    source_node: int
+    type_id: int
+    transfer_id: int
+    priority: int
+    message: Message
+    valid: bool = True
+    invalid_reason: str | None = None
+
+
+Parser = Callable[[bytearray], Message | str]
+
+#: The known message types: the CRC seed and the payload parser.
+_TYPES: Final[dict[int, tuple[int, Parser]]] = {
+    ESC_STATUS_ID: (signature_crc(ESC_STATUS_SIGNATURE), parse_esc_status),
+    RAW_COMMAND_ID: (signature_crc(RAW_COMMAND_SIGNATURE), parse_raw_command),
+    NODE_STATUS_ID: (signature_crc(NODE_STATUS_SIGNATURE), parse_node_status),
+}
+
+
+class _Receiver:
+    """The reassembly state of one (source node, type id)."""
+
+    __slots__ = ("active", "buf", "can_id", "last_t", "last_tid", "t_start", "tid", "toggle")
+
+    def __init__(self) -> None:
+        self.active = False
+        self.buf = bytearray()  # reused: CRC + payload bytes so far, tail bytes removed
+        self.can_id = 0
+        self.tid = -1
+        self.toggle = 0  # the toggle bit (0x20 or 0) the next frame must carry
+        self.t_start = 0.0
+        self.last_tid = -1  # transfer id of the last transfer returned
+        self.last_t = -math.inf
+
+
+class Decoder:
+    """Frames in, checked transfers out; see the module docstring for every check.
+
+    Attributes:
+        rejections: counts by reason (module docstring); ``internal_error`` would count a bug
+            (an exception inside the decoder, swallowed so the reader never dies) and stays 0.
+        accepted: valid transfers returned.
+        frames: frames fed.
+    """
+
+    def __init__(self, *, transfer_timeout_s: float = 0.1, max_transfer_bytes: int = 64) -> None:
+        """A decoder with no transfer in progress.
+
+        Args:
+            transfer_timeout_s: a transfer whose first frame is older than this when the next
+                frame of it arrives is abandoned; also the window of the duplicate check.
+            max_transfer_bytes: the largest payload accepted (the three known types need at
+                most 35).
+
+        Raises:
+            DroneCanError: a timeout that is not a positive finite number, a size below 1.
+        """
+        if not (math.isfinite(transfer_timeout_s) and transfer_timeout_s > 0):
+            raise DroneCanError(f"transfer_timeout_s must be > 0, not {transfer_timeout_s}")
+        if max_transfer_bytes < 1:
+            raise DroneCanError(f"max_transfer_bytes must be >= 1, not {max_transfer_bytes}")
+        self.transfer_timeout_s = float(transfer_timeout_s)
+        self.max_transfer_bytes = int(max_transfer_bytes)
+        self.rejections: collections.Counter[str] = collections.Counter()
+        self.accepted = 0
+        self.frames = 0
+        self._rx: dict[int, _Receiver] = {}
+        self._next_sweep = -math.inf
+
+    @property
+    def pending(self) -> int:
+        """Transfers in progress."""
+        return sum(rx.active for rx in self._rx.values())
+
+    def expire(self, now: float) -> None:
+        """Abandon every transfer whose first frame is older than the timeout at ``now``.
+
+        :meth:`feed` calls this once per timeout period, so a node that falls silent in the
+        middle of a transfer is counted as a ``timeout`` even if it never sends again.
+        """
+        timeout = self.transfer_timeout_s
+        for rx in self._rx.values():
+            if rx.active and now - rx.t_start > timeout:
+                rx.active = False
+                self.rejections["timeout"] += 1
+        self._next_sweep = now + timeout
+
+    def feed(
+        self,
+        can_id: int,
+        data: bytes,
+        *,
+        t: float,
+        extended: bool = True,
+        is_error_frame: bool = False,
+        is_remote: bool = False,
+        dlc: int | None = None,
+        is_fd: bool = False,
+    ) -> Transfer | None:
+        """Take one frame; the transfer it completes, if any. Never raises.
+
+        Args:
+            can_id: the CAN identifier.
+            data: the data bytes, the tail byte last.
+            t: reception time in seconds (monotonic).
+            extended: whether ``can_id`` is a 29-bit id.
+            is_error_frame: the interface reported an error frame.
+            is_remote: a remote-transmission-request frame.
+            dlc: the frame's DLC as the interface reported it (None: trust ``data``).
+            is_fd: a CAN FD frame (not supported: DroneCAN over classic CAN only).
+
+        Returns:
+            The completed transfer (check ``valid``), or None.
+        """
+        self.frames += 1
+        rejections = self.rejections
+        try:
+            n = len(data)
+            if is_error_frame:
+                reason = "error_frame"
+            elif is_remote:
+                reason = "remote_frame"
+            elif not extended:
+                reason = "standard_id"
+            elif is_fd:
+                reason = "fd_frame"
+            elif not 0 < n <= 8 or (dlc is not None and dlc != n):
+                reason = "bad_dlc"
+            elif not 0 <= can_id < 0x20000000:
+                reason = "bad_id"
+            elif can_id & 0x80:
+                reason = "service_frame"
+            elif not can_id & 0x7F:
+                reason = "anonymous"
+            else:
+                spec = _TYPES.get((can_id >> 8) & 0xFFFF)
+                if spec is None:
+                    reason = "unknown_type"
+                else:
+                    return self._transfer(can_id, data, n, t, spec)
+            rejections[reason] += 1
+        except Exception:  # the reader of a flight bus must not die on a frame
+            rejections["internal_error"] += 1
+        return None
+
+    def _transfer(  # noqa: PLR0911 (one return per outcome of the state machine reads best)
+        self, can_id: int, data: bytes, n: int, t: float, spec: tuple[int, Parser]
+    ) -> Transfer | None:
+        """The transfer checks of one frame of a known message type."""
+        rejections = self.rejections
+        timeout = self.transfer_timeout_s
+        if t >= self._next_sweep:
+            self.expire(t)
+        key = can_id & 0xFFFF7F  # type id and source node: priority is checked per frame
+        rx = self._rx.get(key)
+        if rx is None:
+            rx = self._rx[key] = _Receiver()
+        tail = data[n - 1]
+        tid = tail & 0x1F
+        if rx.active and t - rx.t_start > timeout:
+            rx.active = False
+            rejections["timeout"] += 1
+
+        if tail & 0x80:  # start of transfer
+            if rx.active:
+                if tid == rx.tid:
+                    rejections["duplicate"] += 1
+                    return None
+                rx.active = False
+                rejections["incomplete"] += 1
+            if tail & 0x20:
+                rejections["wrong_toggle"] += 1
+                return None
+            if tid == rx.last_tid and t - rx.last_t < timeout:
+                rejections["duplicate"] += 1
+                return None
+            if tail & 0x40:  # single frame: no CRC
+                return self._complete(rx, can_id, tid, t, bytearray(data[: n - 1]), spec)
+            if n != 8:
+                rejections["short_frame"] += 1
+                return None
+            buf = rx.buf
+            buf.clear()
+            buf += data
+            buf.pop()  # the tail byte
+            rx.active = True
+            rx.can_id = can_id
+            rx.tid = tid
+            rx.toggle = 0x20
+            rx.t_start = t
+            return None
+
+        if not rx.active:
+            reason = "missing_start"
+        elif tid != rx.tid:
+            reason = "out_of_order"
+        elif can_id != rx.can_id:
+            reason = "id_mismatch"
+        elif tail & 0x20 != rx.toggle:
+            reason = "wrong_toggle"
+        elif n != 8 and not tail & 0x40:
+            reason = "short_frame"
+        else:
+            buf = rx.buf
+            if len(buf) + n - 1 > self.max_transfer_bytes + 2:
+                rx.active = False
+                rejections["oversize"] += 1
+                return None
+            buf += data
+            buf.pop()
+            if not tail & 0x40:
+                rx.toggle ^= 0x20
+                return None
+            rx.active = False
+            payload = buf[2:]
+            if crc16(payload, spec[0]) != buf[0] | (buf[1] << 8):
+                rejections["bad_crc"] += 1
+                return None
+            if len(payload) <= 7:  # a sender puts a payload that fits one frame in one frame
+                rejections["bad_payload"] += 1
+                return None
+            return self._complete(rx, can_id, tid, rx.t_start, payload, spec)
+        rejections[reason] += 1
+        return None
+
+    def _complete(
+        self,
+        rx: _Receiver,
+        can_id: int,
+        tid: int,
+        t: float,
+        payload: bytearray,
+        spec: tuple[int, Parser],
+    ) -> Transfer | None:
+        """The transfer of a reassembled, CRC-checked payload, or None if it does not parse."""
+        message = spec[1](payload)
+        if isinstance(message, str):
+            self.rejections[message] += 1
+            return None
+        rx.last_tid = tid
+        rx.last_t = t
+        source, type_id = can_id & 0x7F, (can_id >> 8) & 0xFFFF
+        if type(message) is EscStatus and not is_finite_status(message):
+            self.rejections["nonfinite"] += 1
+            return Transfer(t, source, type_id, tid, can_id >> 24, message, False, "nonfinite")
+        self.accepted += 1
+        return Transfer(t, source, type_id, tid, can_id >> 24, message)

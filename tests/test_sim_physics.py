@@ -198,5 +198,5 @@ def test_closed_loop_esc_holds_speed_and_damage_shows_in_current() -> None:
     np.testing.assert_allclose(st.rpm[300:, 0].mean(axis=0), target, rtol=2e-3)
     cur = st.current[300:, 0].mean(axis=0)
     assert cur[1] < 0.9 * cur[0]  # same speed, less load: less current
-    with pytest.raises(ValueError, match="esc.control"):
+    with pytest.raises(ValueError, match=r"esc\.control"):
         physics.MotorBank(replace(X500, esc=replace(X500.esc, control="foc")), [["T"]])

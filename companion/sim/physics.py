@@ -208,10 +208,9 @@ class MotorBank:
         if self._on is None or (on != self._on).any():
             self._apply_effects(on)
         u = np.clip(np.asarray(throttle, np.float64).reshape(V * M), 0.0, 1.0)
-        if esc.control == "speed":
-            duty = self._speed_loop(u) * self.enabled
-        else:
-            duty = u * self.enabled
+        # the duty cycle: the throttle itself, or what the ESC's speed loop makes of it
+        setpoint = self._speed_loop(u) if esc.control == "speed" else u
+        duty = setpoint * self.enabled
         vax = None if axial_speed is None else np.asarray(axial_speed, np.float64).reshape(V * M)
         has_inflow = vax is not None and bool(vax.any())
         D = p.diameter_m

@@ -16,8 +16,12 @@ Transfer checks, per (source node, type id), following libuavcan's receiver:
 
 - a first frame (start bit) must have toggle 0 (``wrong_toggle``); one that repeats the
   transfer id of the previous transfer within the timeout is a ``duplicate``, as is a repeat of
-  the first frame of the transfer in progress; any other first frame abandons a transfer in
-  progress (``incomplete``) and starts a new one;
+  the first frame of the transfer in progress; one whose transfer id is behind the previous
+  transfer's or the current one's (16 to 31 steps forward, modulo 32) within the timeout is
+  ``stale`` (a delayed frame of an old transfer: an old set-point must not come back). Any
+  other first frame abandons a transfer in progress (``incomplete``) and starts a new one.
+  (At 100 Hz a sender needs 160 ms to move 16 ids on, longer than the timeout, so a sender
+  that lost transfers is never taken for a stale one; at 400 Hz only after 16 lost in a row);
 - a later frame needs a transfer in progress (``missing_start``) with the same transfer id
   (``out_of_order``), the same id including priority (``id_mismatch``) and the expected,
   alternating toggle (``wrong_toggle``). A rejected frame is dropped and the transfer goes on,
@@ -29,7 +33,7 @@ Transfer checks, per (source node, type id), following libuavcan's receiver:
   zero padding, and a multi-frame transfer that would have fitted one frame (``bad_payload``).
 
 An ``esc.Status`` with an infinite or NaN voltage, current or temperature is returned with
-``valid=False`` and ``invalid_reason="nonfinite"`` (counted under that reason, not in
+``valid=False`` and ``invalid_reason="nonfinite"`` (counted under ``nonfinite``, not in
 :attr:`Decoder.accepted`): the ESC spoke, but the reading is not a measurement.
 
 What protects a single-frame RawCommand, which has no CRC: the CAN frame's own CRC-15 (checked
@@ -249,32 +253,36 @@ class Decoder:
             rejections["timeout"] += 1
 
         if tail & 0x80:  # start of transfer
-            if rx.active:
-                if tid == rx.tid:
-                    rejections["duplicate"] += 1
-                    return None
-                rx.active = False
-                rejections["incomplete"] += 1
+            # Checked before a transfer in progress is abandoned: a stray first frame (a
+            # duplicate, or one delayed from an older transfer) must not cost the current one.
+            recent = t - rx.last_t < timeout
             if tail & 0x20:
-                rejections["wrong_toggle"] += 1
+                reason = "wrong_toggle"
+            elif n != 8 and not tail & 0x40:
+                reason = "short_frame"
+            elif (rx.active and tid == rx.tid) or (recent and tid == rx.last_tid):
+                reason = "duplicate"
+            elif (recent and (tid - rx.last_tid) & 0x1F >= 16) or (
+                rx.active and (tid - rx.tid) & 0x1F >= 16
+            ):
+                reason = "stale"  # behind the last transfer: transfer ids only go forward
+            else:
+                if rx.active:
+                    rx.active = False
+                    rejections["incomplete"] += 1
+                if tail & 0x40:  # single frame: no CRC
+                    return self._complete(rx, can_id, tid, t, bytearray(data[: n - 1]), spec)
+                buf = rx.buf
+                buf.clear()
+                buf += data
+                buf.pop()  # the tail byte
+                rx.active = True
+                rx.can_id = can_id
+                rx.tid = tid
+                rx.toggle = 0x20
+                rx.t_start = t
                 return None
-            if tid == rx.last_tid and t - rx.last_t < timeout:
-                rejections["duplicate"] += 1
-                return None
-            if tail & 0x40:  # single frame: no CRC
-                return self._complete(rx, can_id, tid, t, bytearray(data[: n - 1]), spec)
-            if n != 8:
-                rejections["short_frame"] += 1
-                return None
-            buf = rx.buf
-            buf.clear()
-            buf += data
-            buf.pop()  # the tail byte
-            rx.active = True
-            rx.can_id = can_id
-            rx.tid = tid
-            rx.toggle = 0x20
-            rx.t_start = t
+            rejections[reason] += 1
             return None
 
         if not rx.active:

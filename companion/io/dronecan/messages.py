@@ -194,7 +194,13 @@ def parse_esc_status(payload: bytes | bytearray) -> EscStatus | str:
     if rpm & 0x20000:  # int18: sign-extend from bit 17
         rpm -= 0x40000
     return EscStatus(
-        error_count, voltage, current, temperature, rpm, ((b12 & 0x3F) << 1) | (b13 >> 7), b13 >> 2
+        error_count,
+        voltage,
+        current,
+        temperature,
+        rpm,
+        ((b12 & 0x3F) << 1) | (b13 >> 7),
+        (b13 >> 2) & 0x1F,
     )
 
 

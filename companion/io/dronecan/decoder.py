@@ -98,7 +98,7 @@ class Transfer:
     invalid_reason: str | None = None
 
 
-Parser = Callable[[bytearray], Message | str]
+Parser = Callable[[bytes | bytearray], Message | str]
 
 #: The known message types: the CRC seed and the payload parser.
 _TYPES: Final[dict[int, tuple[int, Parser]]] = {
@@ -271,7 +271,7 @@ class Decoder:
                     rx.active = False
                     rejections["incomplete"] += 1
                 if tail & 0x40:  # single frame: no CRC
-                    return self._complete(rx, can_id, tid, t, bytearray(data[: n - 1]), spec)
+                    return self._complete(rx, can_id, tid, t, data[: n - 1], spec)
                 buf = rx.buf
                 buf.clear()
                 buf += data
@@ -324,7 +324,7 @@ class Decoder:
         can_id: int,
         tid: int,
         t: float,
-        payload: bytearray,
+        payload: bytes | bytearray,
         spec: tuple[int, Parser],
     ) -> Transfer | None:
         """The transfer of a reassembled, CRC-checked payload, or None if it does not parse."""

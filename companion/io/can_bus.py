@@ -1,0 +1,492 @@
+"""The live DroneCAN reader: a python-can bus, frames decoded into ESC readings and set-points.
+
+- :func:`parse_bus_spec` and :func:`open_bus`: a bus from a spec string, ``virtual:CHANNEL``
+  (in-process, for tests and the simulated bench), ``socketcan:can0`` or
+  ``slcan:/dev/ttyACM0[@BITRATE]`` (default 1 Mbit/s), with a :class:`CanBusError` that says how
+  to fix a missing interface (docs/bench.md).
+- :class:`TelemetryDecoder`: synchronous, no I/O. python-can messages in, through the DroneCAN
+  :class:`~companion.io.dronecan.Decoder`, :class:`~companion.telemetry.EscReading` (from
+  ``esc.Status``) and :class:`~companion.telemetry.Setpoint` (from ``esc.RawCommand``) out, with
+  the ESC index mapped to the motor and everything counted. The virtual-time bench rig feeds it
+  directly; :class:`EscBusReader` feeds it on the event loop.
+- :class:`EscBusReader`: python-can's ``Notifier`` with an ``AsyncBufferedReader`` on the
+  running loop, decoding every frame into two bounded ``asyncio.Queue``\\ s.
+
+Timestamps are the interface's receive times (``can.Message.timestamp``: kernel time on
+SocketCAN, the driver's ``time.time()`` on slcan and virtual buses, or the sender's stamp on a
+virtual bus opened with ``preserve_timestamps``, which is how virtual time travels).
+
+Queue policy: **drop oldest**. When a consumer falls behind and a queue is full, the oldest
+record is discarded to make room and counted (``dropped_readings``, ``dropped_setpoints``).
+The notifier is never blocked, and the consumer sees a gap (which the windowing treats as a
+restart of that motor's history) followed by fresh data, never a backlog of stale readings.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import importlib.util
+import os
+import re
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Final, Literal, TypeVar
+
+import can
+
+from companion.errors import CompanionError
+from companion.io.dronecan import (
+    ESC_STATUS_ID,
+    NODE_STATUS_ID,
+    RAW_COMMAND_ID,
+    Decoder,
+    esc_reading,
+    setpoints,
+)
+from companion.telemetry import EscReading, Setpoint
+
+Interface = Literal["virtual", "socketcan", "slcan"]
+INTERFACES: Final[tuple[Interface, ...]] = ("virtual", "socketcan", "slcan")
+DEFAULT_BITRATE: Final = 1_000_000
+"""DroneCAN's usual bit rate, and the Myxa ESC's default (bit/s)."""
+ARPHRD_CAN: Final = 280
+"""``/sys/class/net/*/type`` of a CAN interface (linux/if_arp.h)."""
+HOW_TO: Final = "see docs/bench.md"
+_BITRATE = re.compile(r"(\d+(?:\.\d+)?)([kKmM]?)\Z")
+
+T = TypeVar("T")
+
+
+class CanBusError(CompanionError):
+    """A CAN bus that cannot be opened or read: a malformed spec, a missing or down interface, a
+    missing driver. The message says what to do about it."""
+
+
+@dataclass(frozen=True, slots=True)
+class BusSpec:
+    """Where the DroneCAN bus is.
+
+    Attributes:
+        interface: ``virtual``, ``socketcan`` or ``slcan``.
+        channel: the virtual channel name, the network interface (``can0``) or the serial
+            device (``/dev/ttyACM0``).
+        bitrate: bit/s; slcan only (a SocketCAN interface gets its bit rate from ``ip link``,
+            a virtual bus has none).
+    """
+
+    interface: Interface
+    channel: str
+    bitrate: int | None = None
+
+    def __str__(self) -> str:
+        tail = f"@{self.bitrate}" if self.bitrate is not None else ""
+        return f"{self.interface}:{self.channel}{tail}"
+
+
+def parse_bus_spec(text: str) -> BusSpec:
+    """The :class:`BusSpec` of ``INTERFACE:CHANNEL[@BITRATE]``.
+
+    Examples: ``virtual:bench``, ``socketcan:can0``, ``slcan:/dev/ttyACM0`` (1 Mbit/s),
+    ``slcan:/dev/ttyACM0@500k``. Bit rates may be written ``1000000``, ``1000k`` or ``1M``.
+
+    Raises:
+        CanBusError: an unknown interface, no channel, or a bit rate where none applies.
+    """
+    interface, colon, rest = text.strip().partition(":")
+    if not colon or interface not in INTERFACES:
+        raise CanBusError(
+            f"CAN bus {text!r}: expected INTERFACE:CHANNEL with INTERFACE one of "
+            f"{', '.join(INTERFACES)} (e.g. socketcan:can0, slcan:/dev/ttyACM0@1M, virtual:bench)"
+        )
+    channel, at, rate_text = rest.rpartition("@") if "@" in rest else (rest, "", "")
+    if not channel:
+        raise CanBusError(f"CAN bus {text!r}: no channel after {interface}:")
+    if interface == "slcan":
+        bitrate = _bitrate(rate_text, text) if at else DEFAULT_BITRATE
+        return BusSpec("slcan", channel, bitrate)
+    if at:
+        why = (
+            "set it with 'ip link set CHANNEL up type can bitrate 1000000'"
+            if interface == "socketcan"
+            else "a virtual bus has none"
+        )
+        raise CanBusError(f"CAN bus {text!r}: no bit rate for {interface} ({why})")
+    return BusSpec(interface, channel)
+
+
+def _bitrate(rate_text: str, text: str) -> int:
+    match = _BITRATE.match(rate_text)
+    if not match:
+        raise CanBusError(f"CAN bus {text!r}: bit rate {rate_text!r} is not a number like 1M")
+    scale = {"": 1, "k": 1_000, "m": 1_000_000}[match.group(2).lower()]
+    value = round(float(match.group(1)) * scale)
+    if not 10_000 <= value <= 1_000_000:
+        raise CanBusError(f"CAN bus {text!r}: bit rate {value} outside 10 kbit/s to 1 Mbit/s")
+    return value
+
+
+def open_bus(
+    spec: str | BusSpec,
+    *,
+    can_filters: can.typechecking.CanFilters | None = None,
+    preserve_timestamps: bool = False,
+) -> can.BusABC:
+    """Open the bus of ``spec``.
+
+    Args:
+        spec: a :class:`BusSpec` or its text (:func:`parse_bus_spec`).
+        can_filters: python-can acceptance filters (done in the kernel on SocketCAN).
+        preserve_timestamps: virtual buses only: messages keep the sender's ``timestamp``
+            instead of being stamped with ``time.time()`` (virtual time).
+
+    Raises:
+        CanBusError: the spec is malformed, the interface is missing, down or not CAN, the
+            kernel has no SocketCAN, or the slcan driver (pyserial) or device is missing.
+    """
+    bus_spec = parse_bus_spec(spec) if isinstance(spec, str) else spec
+    try:
+        if bus_spec.interface == "virtual":
+            return can.Bus(
+                interface="virtual",
+                channel=bus_spec.channel,
+                can_filters=can_filters,
+                preserve_timestamps=preserve_timestamps,
+            )
+        if bus_spec.interface == "socketcan":
+            _check_socketcan(bus_spec.channel)
+            return can.Bus(interface="socketcan", channel=bus_spec.channel, can_filters=can_filters)
+        _check_slcan(bus_spec.channel)
+        return can.Bus(
+            interface="slcan",
+            channel=bus_spec.channel,
+            bitrate=bus_spec.bitrate,
+            can_filters=can_filters,
+        )
+    except CanBusError:
+        raise
+    except OSError as exc:
+        if exc.errno == errno.EAFNOSUPPORT:
+            raise CanBusError(
+                f"{bus_spec}: this kernel has no SocketCAN support (modprobe can can_raw; {HOW_TO})"
+            ) from exc
+        raise CanBusError(f"{bus_spec}: cannot open: {exc.strerror or exc} ({HOW_TO})") from exc
+    except (can.CanError, ValueError) as exc:
+        raise CanBusError(f"{bus_spec}: cannot open: {exc} ({HOW_TO})") from exc
+
+
+def _check_socketcan(channel: str) -> None:
+    """Fail early, and helpfully, on what python-can would report as a bare OSError."""
+    up = f"sudo ip link set {channel} up type can bitrate {DEFAULT_BITRATE}"
+    if not sys.platform.startswith("linux"):
+        raise CanBusError(f"socketcan:{channel}: SocketCAN exists on Linux only; use slcan")
+    net = Path("/sys/class/net") / channel
+    if not net.exists():
+        raise CanBusError(
+            f"socketcan:{channel}: no network interface {channel!r} on this machine. Plug in "
+            f"the CAN adapter and bring it up with '{up}'; for a serial (slcan) adapter use "
+            f"--can slcan:/dev/ttyACM0 or slcand ({HOW_TO})"
+        )
+    with contextlib.suppress(OSError, ValueError):  # unreadable: let python-can try
+        if int((net / "type").read_text()) != ARPHRD_CAN:
+            raise CanBusError(f"socketcan:{channel}: {channel!r} is not a CAN interface")
+        if not int((net / "flags").read_text(), 16) & 0x1:  # IFF_UP
+            raise CanBusError(f"socketcan:{channel}: the interface is down; run '{up}'")
+
+
+def _check_slcan(device: str) -> None:
+    if importlib.util.find_spec("serial") is None:
+        raise CanBusError(
+            f"slcan:{device}: python-can's slcan driver needs pyserial (pip install pyserial); "
+            f"or attach the adapter with slcand and use socketcan:slcan0 ({HOW_TO})"
+        )
+    if device.startswith("/") and not os.path.exists(device):
+        raise CanBusError(f"slcan:{device}: no such device; is the adapter plugged in?")
+
+
+# -- decoding -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ReaderStats:
+    """Counts since the reader started.
+
+    Attributes:
+        frames: CAN frames received.
+        accepted: valid DroneCAN transfers (any of the three known types).
+        readings: ``EscReading`` records produced (invalid, NaN ones included).
+        setpoints: ``Setpoint`` records produced (one per commanded motor).
+        node_status: ``NodeStatus`` transfers seen.
+        unmapped: ESC readings or commands of an ESC index the mapping does not name.
+        rejections: frames and transfers the DroneCAN decoder refused, by reason
+            (``error_frame``, ``bad_crc``, ``nonfinite``, ...; see ``companion.io.dronecan``).
+        dropped_readings: readings discarded because the queue was full (oldest first).
+        dropped_setpoints: the same for set-points.
+    """
+
+    frames: int
+    accepted: int
+    readings: int
+    setpoints: int
+    node_status: int
+    unmapped: int
+    rejections: Mapping[str, int] = field(default_factory=dict)
+    dropped_readings: int = 0
+    dropped_setpoints: int = 0
+
+
+class TelemetryDecoder:
+    """python-can messages to ESC readings and set-points (synchronous, no I/O, never raises).
+
+    Readings and set-points come out in motor numbers: ``esc_to_motor`` maps the ESC index
+    (what ``esc.Status`` reports, and the element of ``esc.RawCommand``) to the motor, and the
+    reading's ``esc_index`` field carries the motor after mapping, so that
+    :meth:`companion.telemetry.MotorSample.pair` matches it with that motor's set-point.
+
+    Args:
+        esc_to_motor: ESC index -> motor; None = identity. ESCs it does not name are counted in
+            ``unmapped`` and dropped.
+        n_motors: keep only the first ``n_motors`` RawCommand elements (None: all).
+        decoder: the DroneCAN decoder (a default one if None).
+    """
+
+    def __init__(
+        self,
+        *,
+        esc_to_motor: Mapping[int, int] | None = None,
+        n_motors: int | None = None,
+        decoder: Decoder | None = None,
+    ) -> None:
+        self.esc_to_motor = None if esc_to_motor is None else dict(esc_to_motor)
+        self.n_motors = n_motors
+        self.decoder = Decoder() if decoder is None else decoder
+        self.readings = 0
+        self.setpoints = 0
+        self.node_status = 0
+        self.unmapped = 0
+        self.nodes_seen: set[int] = set()
+        """Source node ids of every NodeStatus so far: the nodes alive on the bus."""
+
+    def feed(self, msg: can.Message) -> EscReading | list[Setpoint] | None:
+        """Decode one message.
+
+        Returns:
+            An :class:`EscReading` when it completes an ``esc.Status``, a list of set-points
+            when it completes an ``esc.RawCommand`` (possibly empty if no element is mapped),
+            None otherwise (a frame in the middle of a transfer, another type, a rejection).
+        """
+        try:
+            tr = self.decoder.feed(
+                msg.arbitration_id,
+                bytes(msg.data),
+                t=msg.timestamp,
+                extended=msg.is_extended_id,
+                is_error_frame=msg.is_error_frame,
+                is_remote=msg.is_remote_frame,
+                dlc=msg.dlc,
+                is_fd=msg.is_fd,
+            )
+        except Exception:  # a message without data from a broken driver: counted, not raised
+            self.decoder.rejections["bad_message"] += 1
+            return None
+        if tr is None:
+            return None
+        if tr.type_id == ESC_STATUS_ID:
+            reading = esc_reading(tr)
+            motor = self._motor(reading.esc_index)
+            if motor is None:
+                return None
+            self.readings += 1
+            if motor != reading.esc_index:
+                reading = _with_motor(reading, motor)
+            return reading
+        if tr.type_id == RAW_COMMAND_ID:
+            out = []
+            for sp in setpoints(tr, n_motors=self.n_motors):
+                motor = self._motor(sp.motor)
+                if motor is not None:
+                    out.append(sp if motor == sp.motor else Setpoint(sp.t, motor, sp.throttle))
+            self.setpoints += len(out)
+            return out
+        if tr.type_id == NODE_STATUS_ID:
+            self.node_status += 1
+            self.nodes_seen.add(tr.source_node)
+        return None
+
+    def _motor(self, esc_index: int) -> int | None:
+        if self.esc_to_motor is None:
+            return esc_index
+        motor = self.esc_to_motor.get(esc_index)
+        if motor is None:
+            self.unmapped += 1
+        return motor
+
+    def stats(self, dropped_readings: int = 0, dropped_setpoints: int = 0) -> ReaderStats:
+        """A snapshot of the counts (the drops are the queue owner's)."""
+        return ReaderStats(
+            frames=self.decoder.frames,
+            accepted=self.decoder.accepted,
+            readings=self.readings,
+            setpoints=self.setpoints,
+            node_status=self.node_status,
+            unmapped=self.unmapped,
+            rejections=dict(self.decoder.rejections),
+            dropped_readings=dropped_readings,
+            dropped_setpoints=dropped_setpoints,
+        )
+
+
+def _with_motor(r: EscReading, motor: int) -> EscReading:
+    return EscReading(
+        r.t, motor, r.rpm, r.voltage, r.current, r.temperature, r.error_count, r.power_rating_pct
+    )
+
+
+# -- the asyncio reader ---------------------------------------------------------------------
+
+
+class _Buffered(can.AsyncBufferedReader):
+    """python-can's buffer, plus the notifier thread's error, which would otherwise end the
+    thread silently and leave the reader waiting for ever."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.error: Exception | None = None
+
+    def on_error(self, exc: Exception) -> None:
+        # called on the loop (the notifier hands thread errors over with call_soon_threadsafe)
+        self.error = exc
+        self.buffer.put_nowait(_WAKE)
+
+
+_WAKE: Final = can.Message()
+"""Put in the buffer, by identity, to wake the reader when the bus failed."""
+
+
+class EscBusReader:
+    """Read ESC telemetry off a bus into bounded queues, until cancelled.
+
+    Use in the owner's task group::
+
+        reader = EscBusReader(bus, esc_to_motor={0: 0, 1: 1, 2: 2, 3: 3})
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(reader.run(), name="can-reader")
+            reading = await reader.readings.get()
+
+    Args:
+        bus: an open python-can bus (:func:`open_bus`).
+        esc_to_motor: ESC index -> motor, see :class:`TelemetryDecoder`.
+        n_motors: RawCommand elements kept, see :class:`TelemetryDecoder`.
+        queue_size: capacity of each queue (records); when full, the oldest is dropped.
+        shutdown_bus: shut the bus down when :meth:`run` ends (the reader owns it).
+        poll_s: the notifier thread's receive timeout (buses without a file descriptor): how
+            long stopping may wait for the thread.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        *,
+        esc_to_motor: Mapping[int, int] | None = None,
+        n_motors: int | None = None,
+        queue_size: int = 1024,
+        shutdown_bus: bool = False,
+        poll_s: float = 0.05,
+    ) -> None:
+        if queue_size < 1:
+            raise ValueError(f"queue_size must be >= 1, got {queue_size}")
+        self.bus = bus
+        self.decoder = TelemetryDecoder(esc_to_motor=esc_to_motor, n_motors=n_motors)
+        self.readings: asyncio.Queue[EscReading] = asyncio.Queue(queue_size)
+        self.setpoints: asyncio.Queue[Setpoint] = asyncio.Queue(queue_size)
+        self.dropped_readings = 0
+        self.dropped_setpoints = 0
+        self.shutdown_bus = shutdown_bus
+        self.poll_s = poll_s
+        self.running = asyncio.Event()
+        """Set once the notifier is listening (a test can then start sending)."""
+
+    @classmethod
+    def open(
+        cls,
+        spec: str | BusSpec,
+        *,
+        esc_to_motor: Mapping[int, int] | None = None,
+        n_motors: int | None = None,
+        queue_size: int = 1024,
+    ) -> EscBusReader:
+        """A reader that owns a bus opened from ``spec`` (shut down when :meth:`run` ends).
+
+        Raises:
+            CanBusError: as :func:`open_bus`.
+        """
+        bus = open_bus(spec)
+        return cls(
+            bus,
+            esc_to_motor=esc_to_motor,
+            n_motors=n_motors,
+            queue_size=queue_size,
+            shutdown_bus=True,
+        )
+
+    def stats(self) -> ReaderStats:
+        """Counts so far (safe to call at any time, from the loop's thread)."""
+        return self.decoder.stats(self.dropped_readings, self.dropped_setpoints)
+
+    async def run(self) -> None:
+        """Receive and decode until cancelled; then stop the notifier (and the bus if owned).
+
+        Raises:
+            CanBusError: the bus failed while reading (adapter unplugged, interface down).
+        """
+        loop = asyncio.get_running_loop()
+        buffered = _Buffered()
+        try:
+            notifier = can.Notifier(self.bus, [buffered], timeout=self.poll_s, loop=loop)
+        except BaseException:
+            self._close()
+            raise
+        buffer = buffered.buffer
+        try:
+            self.running.set()
+            while True:
+                msg = await buffer.get()
+                # then drain what else is there without suspending once per message
+                while True:
+                    if msg is _WAKE:
+                        raise CanBusError(f"CAN bus failed: {buffered.error}") from buffered.error
+                    self._handle(msg)
+                    if buffer.empty():
+                        break
+                    msg = buffer.get_nowait()
+        finally:
+            self.running.clear()
+            notifier.stop(timeout=self.poll_s * 4)
+            self._close()
+
+    def _close(self) -> None:
+        if self.shutdown_bus:
+            self.bus.shutdown()
+
+    def _handle(self, msg: can.Message) -> None:
+        out = self.decoder.feed(msg)
+        if out is None:
+            return
+        if isinstance(out, EscReading):
+            self.dropped_readings += _put_drop_oldest(self.readings, out)
+        else:
+            for sp in out:
+                self.dropped_setpoints += _put_drop_oldest(self.setpoints, sp)
+
+
+def _put_drop_oldest(queue: asyncio.Queue[T], item: T) -> int:
+    """Put ``item``, discarding the oldest entry if the queue is full; 1 if one was dropped."""
+    dropped = 0
+    if queue.full():
+        queue.get_nowait()
+        dropped = 1
+    queue.put_nowait(item)
+    return dropped

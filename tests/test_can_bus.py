@@ -1,0 +1,296 @@
+"""The live DroneCAN reader: bus specs, opening errors, and EscBusReader on a virtual bus.
+
+Every bus here is python-can's in-process ``virtual`` interface, on a channel name of its own
+per test. The reader runs a notifier thread, so tests wait for counts with a bounded poll
+(never a bare sleep and hope).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import math
+import threading
+from collections.abc import Callable, Coroutine, Iterator
+from typing import Any
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.io.can_bus import (
+    DEFAULT_BITRATE,
+    BusSpec,
+    CanBusError,
+    EscBusReader,
+    TelemetryDecoder,
+    open_bus,
+    parse_bus_spec,
+)
+from companion.io.dronecan import (
+    EscStatus,
+    NodeStatus,
+    RawCommand,
+    encode_esc_status,
+    encode_node_status,
+    encode_raw_command,
+    frame_to_message,
+)
+from companion.telemetry import EscReading, Setpoint
+
+_names = itertools.count()
+
+
+@pytest.fixture
+def channel() -> str:
+    return f"test-can-bus-{next(_names)}"
+
+
+@pytest.fixture
+def sender(channel: str) -> Iterator[can.BusABC]:
+    bus = open_bus(f"virtual:{channel}")
+    yield bus
+    bus.shutdown()
+
+
+def status(esc_index: int = 0, rpm: int = 5000, power: int = 49) -> EscStatus:
+    return EscStatus(7, 16.0, 3.5, 300.0, rpm, power, esc_index)
+
+
+def send_status(bus: can.BusABC, msg: EscStatus, node_id: int, tid: int) -> None:
+    for frame in encode_esc_status(msg, node_id=node_id, transfer_id=tid):
+        bus.send(frame_to_message(frame))
+
+
+def send_command(bus: can.BusABC, cmd: tuple[int, ...], tid: int, node_id: int = 10) -> None:
+    for frame in encode_raw_command(RawCommand(cmd), node_id=node_id, transfer_id=tid):
+        bus.send(frame_to_message(frame))
+
+
+def run_with_reader(
+    reader: EscBusReader, body: Callable[[EscBusReader], Coroutine[Any, Any, None]]
+) -> None:
+    """Run ``body`` while ``reader.run()`` runs in a task group; cancel the reader after."""
+
+    async def main() -> None:
+        async with asyncio.TaskGroup() as tg:
+            task = tg.create_task(reader.run(), name="reader")
+            await asyncio.wait_for(reader.running.wait(), 2.0)
+            try:
+                await body(reader)
+            finally:
+                task.cancel()
+
+    asyncio.run(main())
+
+
+async def until(condition: Callable[[], bool], timeout_s: float = 3.0) -> None:
+    """Poll ``condition`` (the notifier thread delivers asynchronously), bounded."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not condition():
+        if loop.time() > deadline:
+            raise AssertionError("condition not met in time")
+        await asyncio.sleep(0.002)
+
+
+# -- specs and opening -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("virtual:bench", BusSpec("virtual", "bench")),
+        ("socketcan:can0", BusSpec("socketcan", "can0")),
+        ("slcan:/dev/ttyACM0", BusSpec("slcan", "/dev/ttyACM0", DEFAULT_BITRATE)),
+        ("slcan:/dev/ttyACM0@500k", BusSpec("slcan", "/dev/ttyACM0", 500_000)),
+        ("slcan:/dev/ttyACM0@1M", BusSpec("slcan", "/dev/ttyACM0", 1_000_000)),
+        ("slcan:COM3@250000", BusSpec("slcan", "COM3", 250_000)),
+    ],
+)
+def test_bus_specs_parse(text: str, expected: BusSpec) -> None:
+    assert parse_bus_spec(text) == expected
+    assert parse_bus_spec(str(expected)) == expected
+
+
+@pytest.mark.parametrize(
+    ("text", "says"),
+    [
+        ("can0", "INTERFACE:CHANNEL"),
+        ("pcan:PCAN_USBBUS1", "INTERFACE:CHANNEL"),
+        ("socketcan:", "no channel"),
+        ("socketcan:can0@1M", "ip link"),
+        ("virtual:x@1M", "no bit rate"),
+        ("slcan:/dev/ttyACM0@fast", "not a number"),
+        ("slcan:/dev/ttyACM0@5M", "outside"),
+    ],
+)
+def test_bad_bus_specs_say_why(text: str, says: str) -> None:
+    with pytest.raises(CanBusError, match=says):
+        parse_bus_spec(text)
+
+
+def test_a_missing_socketcan_interface_says_how_to_bring_it_up() -> None:
+    with pytest.raises(CanBusError) as info:
+        open_bus("socketcan:nocan7")
+    text = str(info.value)
+    assert "ip link set nocan7 up type can bitrate 1000000" in text
+    assert "docs/bench.md" in text
+
+
+def test_a_missing_slcan_adapter_is_a_clear_error() -> None:
+    with pytest.raises(CanBusError, match=r"pyserial|no such device"):
+        open_bus("slcan:/dev/no-such-adapter")
+
+
+# -- the reader ------------------------------------------------------------------------------
+
+
+def test_reader_gives_readings_and_setpoints_in_motor_numbers(
+    channel: str, sender: can.BusABC
+) -> None:
+    # ESC index 2 is motor 0, 0 is motor 1; ESC 1 is not configured
+    reader = EscBusReader(
+        open_bus(f"virtual:{channel}"), esc_to_motor={2: 0, 0: 1}, shutdown_bus=True
+    )
+
+    async def body(r: EscBusReader) -> None:
+        send_status(sender, status(esc_index=2, rpm=4321), node_id=22, tid=0)
+        send_status(sender, status(esc_index=1), node_id=21, tid=0)
+        send_command(sender, (8191, 4096, 0), tid=0)
+        for frame in encode_node_status(NodeStatus(3, 0, 0), node_id=22, transfer_id=0):
+            sender.send(frame_to_message(frame))
+        await until(lambda: r.stats().node_status == 1)
+        reading = r.readings.get_nowait()
+        assert isinstance(reading, EscReading)
+        assert (reading.esc_index, reading.rpm, reading.voltage) == (0, 4321.0, 16.0)
+        assert math.isclose(reading.temperature, 300.0 - 273.15)
+        assert reading.error_count == 7
+        assert reading.power_rating_pct == 49
+        assert reading.t > 0  # the bus's receive timestamp
+        assert r.readings.empty()  # ESC 1 is not mapped
+        sps = [r.setpoints.get_nowait() for _ in range(2)]
+        assert r.setpoints.empty()
+        assert [(s.motor, s.throttle) for s in sps] == [(1, 1.0), (0, 0.0)]
+        assert all(isinstance(s, Setpoint) and s.t > 0 for s in sps)
+        stats = r.stats()
+        assert (stats.readings, stats.setpoints, stats.unmapped) == (1, 2, 2)
+        assert stats.accepted == 4
+        assert stats.frames == 3 + 3 + 1 + 1
+        assert r.decoder.nodes_seen == {22}
+
+    run_with_reader(reader, body)
+
+
+def test_a_full_queue_drops_the_oldest_and_counts(channel: str, sender: can.BusABC) -> None:
+    reader = EscBusReader(open_bus(f"virtual:{channel}"), queue_size=3, shutdown_bus=True)
+
+    async def body(r: EscBusReader) -> None:
+        for k in range(10):
+            send_status(sender, status(rpm=1000 + k), node_id=20, tid=k)
+            send_command(sender, (k,), tid=k)
+        await until(lambda: r.stats().readings == 10 and r.stats().setpoints == 10)
+        stats = r.stats()
+        assert (stats.dropped_readings, stats.dropped_setpoints) == (7, 7)
+        kept = [r.readings.get_nowait().rpm for _ in range(3)]
+        assert kept == [1007.0, 1008.0, 1009.0]  # the newest survive
+
+    run_with_reader(reader, body)
+
+
+def test_garbage_and_error_frames_are_counted_not_raised(channel: str, sender: can.BusABC) -> None:
+    reader = EscBusReader(open_bus(f"virtual:{channel}"), shutdown_bus=True)
+
+    async def body(r: EscBusReader) -> None:
+        sender.send(can.Message(is_error_frame=True, arbitration_id=0x20000080))
+        sender.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01\xc0"))
+        sender.send(can.Message(arbitration_id=0x1040A14, data=b""))  # no tail byte
+        frames = encode_esc_status(status(), node_id=20, transfer_id=5)
+        bad = bytes([frames[1].data[0] ^ 0xFF]) + frames[1].data[1:]  # corrupt the middle
+        for data in (frames[0].data, bad, frames[2].data):
+            sender.send(can.Message(arbitration_id=frames[0].can_id, data=data))
+        send_status(sender, status(rpm=77), node_id=20, tid=6)  # and a good one after
+        await until(lambda: r.stats().readings == 1)
+        rejections = r.stats().rejections
+        assert rejections["error_frame"] == 1
+        assert rejections["standard_id"] == 1
+        assert rejections["bad_dlc"] == 1
+        assert rejections["bad_crc"] == 1
+        assert r.readings.get_nowait().rpm == 77.0
+
+    run_with_reader(reader, body)
+
+
+def test_cancellation_stops_the_notifier_and_shuts_the_bus(channel: str) -> None:
+    bus = open_bus(f"virtual:{channel}")
+    reader = EscBusReader(bus, shutdown_bus=True)
+    before = set(threading.enumerate())
+
+    async def main() -> None:
+        task = asyncio.create_task(reader.run())
+        await asyncio.wait_for(reader.running.wait(), 2.0)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    asyncio.run(main())
+    assert not reader.running.is_set()
+    with pytest.raises(can.CanOperationError):
+        bus.send(can.Message(arbitration_id=1))  # shut down
+    assert set(threading.enumerate()) <= before  # the notifier thread has ended
+
+
+class _FailingBus(can.BusABC):
+    """A bus whose controller fails on the first receive (an unplugged adapter)."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="failing")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("bus off")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        raise can.CanOperationError("adapter unplugged")
+
+
+# python-can's notifier thread hands the error to the loop (on_error) and then re-raises it in
+# the thread ("raise anyway"), which pytest reports as an unhandled thread exception
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_a_failing_bus_ends_the_reader_with_a_can_bus_error() -> None:
+    reader = EscBusReader(_FailingBus(), shutdown_bus=True)
+
+    async def main() -> None:
+        await asyncio.wait_for(reader.run(), 3.0)
+
+    with pytest.raises(CanBusError, match="adapter unplugged"):
+        asyncio.run(main())
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(0, 0x3FFFFFFF),
+            st.binary(max_size=9),
+            st.booleans(),
+            st.booleans(),
+        ),
+        max_size=40,
+    )
+)
+def test_arbitrary_frames_never_crash_the_decoder(
+    frames: list[tuple[int, bytes, bool, bool]],
+) -> None:
+    decoder = TelemetryDecoder(esc_to_motor={0: 0, 3: 1})
+    for t, (can_id, data, extended, error) in enumerate(frames):
+        msg = can.Message(
+            timestamp=t * 0.001,
+            arbitration_id=can_id & (0x1FFFFFFF if extended else 0x7FF),
+            is_extended_id=extended,
+            is_error_frame=error,
+            data=data[:8],
+        )
+        out = decoder.feed(msg)
+        assert out is None or isinstance(out, EscReading | list)
+    assert decoder.stats().frames == len(frames)

@@ -85,6 +85,21 @@ def build_stream(seconds: float, escs: int, seed: int = 0) -> list[tuple[int, by
     return frames
 
 
+def build_garbage(n: int, seed: int = 1) -> list[tuple[int, bytes, float]]:
+    """``n`` random frames of the three known types from the same nodes: the rejection path
+    (a babbling node must not be able to starve the decoder)."""
+    rng = random.Random(seed)
+    types = (1030, 1034, 341)
+    return [
+        (
+            (rng.randrange(32) << 24) | (rng.choice(types) << 8) | rng.choice((1, *range(10, 18))),
+            rng.randbytes(rng.randint(1, 8)),
+            1e-4 * i,
+        )
+        for i in range(n)
+    ]
+
+
 def _time_feed(frames: Sequence[tuple[int, bytes, float]]) -> tuple[float, Decoder]:
     decoder = Decoder()
     feed = decoder.feed
@@ -152,6 +167,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"can.Msg   {len(frames) / msg_mean:,.0f} frames/s mean through feed_message "
             f"(python-can {can.__version__})"
         )
+    garbage = build_garbage(len(frames))
+    garbage_times = []
+    for _ in range(args.repeat):
+        elapsed, garbage_decoder = _time_feed(garbage)
+        garbage_times.append(elapsed)
+    garbage_mean = sum(garbage_times) / len(garbage_times)
+    print(
+        f"garbage   {len(garbage) / garbage_mean:,.0f} frames/s mean on {len(garbage):,} random "
+        f"frames of the known types ({garbage_decoder.accepted} accepted, "
+        f"{sum(garbage_decoder.rejections.values()):,} rejections)"
+    )
     ok = rate_mean >= REQUIRED_FRAMES_PER_S and not decoder.rejections
     print(
         f"verdict   {'ok' if ok else 'TOO SLOW or rejections'}: required "

@@ -183,8 +183,9 @@ def flipped(frames: Sequence[Frame], bits: Sequence[int]) -> list[Frame]:
 
 
 def test_no_one_or_two_bit_error_passes_as_a_reading() -> None:
-    """CRC-16-CCITT has Hamming distance 4 at this length: every 1-, 2- and 3-bit error in the
-    data of the three frames (tail bytes included) is rejected; none comes out as a reading."""
+    """CRC-16-CCITT has Hamming distance 4 at this length, and the tail bytes are checked on
+    their own: every 1- and 2-bit error in the data of the three frames (tail bytes included)
+    and 5,000 random 3-bit errors are all rejected; none comes out as a reading."""
     rng = random.Random(2)
     msg = EscStatus(12, 15.25, 3.5, 305.0, 7000, 60, 3)
     frames = encode_esc_status(msg, node_id=12, transfer_id=9)

@@ -17,11 +17,11 @@ Transfer checks, per (source node, type id), following libuavcan's receiver:
 - a first frame (start bit) must have toggle 0 (``wrong_toggle``); one that repeats the
   transfer id of the previous transfer within the timeout is a ``duplicate``, as is a repeat of
   the first frame of the transfer in progress; one whose transfer id is behind the previous
-  transfer's or the current one's (16 to 31 steps forward, modulo 32) within the timeout is
-  ``stale`` (a delayed frame of an old transfer: an old set-point must not come back). Any
-  other first frame abandons a transfer in progress (``incomplete``) and starts a new one.
-  (At 100 Hz a sender needs 160 ms to move 16 ids on, longer than the timeout, so a sender
-  that lost transfers is never taken for a stale one; at 400 Hz only after 16 lost in a row);
+  transfer's (16 to 31 steps forward, modulo 32) within the timeout is ``stale`` (a delayed
+  frame of an old transfer: an old set-point must not come back). Any other first frame
+  abandons a transfer in progress (``incomplete``) and starts a new one. At 100 Hz a sender
+  needs 160 ms to move 16 ids on, longer than the timeout, so a sender that lost transfers is
+  never taken for a stale one (at 400 Hz only after 16 lost in a row);
 - a later frame needs a transfer in progress (``missing_start``) with the same transfer id
   (``out_of_order``), the same id including priority (``id_mismatch``) and the expected,
   alternating toggle (``wrong_toggle``). A rejected frame is dropped and the transfer goes on,
@@ -262,10 +262,11 @@ class Decoder:
                 reason = "short_frame"
             elif (rx.active and tid == rx.tid) or (recent and tid == rx.last_tid):
                 reason = "duplicate"
-            elif (recent and (tid - rx.last_tid) & 0x1F >= 16) or (
-                rx.active and (tid - rx.tid) & 0x1F >= 16
-            ):
-                reason = "stale"  # behind the last transfer: transfer ids only go forward
+            elif recent and (tid - rx.last_tid) & 0x1F >= 16:
+                # Behind the last transfer: transfer ids only go forward. Not compared with the
+                # transfer in progress: that one has passed no CRC yet, and a corrupted first
+                # frame must not lock the node's real transfers out until it times out.
+                reason = "stale"
             else:
                 if rx.active:
                     rx.active = False

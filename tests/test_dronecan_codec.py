@@ -12,7 +12,7 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import can
-import dronecan  # type: ignore[import-untyped]  # the reference codec ships no type hints
+import dronecan  # the reference codec (no type hints: see the mypy override in pyproject)
 import pytest
 from dronecan import transport
 

@@ -28,7 +28,11 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "companion.sim.command",
         "simulate recordings of chosen propellers, faults, profiles and seeds (CSV)",
     ),
-    # "bench": ("companion.sim.bench_command", "simulate bench-rig runs into CSV recordings"),
+    "bench": (
+        "companion.sim.bench_command",
+        "drive ESCs over DroneCAN from a profile and record their telemetry (CSV); "
+        "simulated ESC nodes in virtual time by default, or real ones on socketcan/slcan",
+    ),
 }
 
 

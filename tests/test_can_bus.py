@@ -28,6 +28,7 @@ from companion.io.can_bus import (
     open_bus,
     parse_bus_spec,
 )
+from companion.io.can_speed import build_messages, measure
 from companion.io.dronecan import (
     EscStatus,
     NodeStatus,
@@ -265,6 +266,14 @@ def test_a_failing_bus_ends_the_reader_with_a_can_bus_error() -> None:
 
     with pytest.raises(CanBusError, match="adapter unplugged"):
         asyncio.run(main())
+
+
+def test_the_speed_benchmark_decodes_every_frame() -> None:
+    result = asyncio.run(measure(build_messages(3000), timeout_s=20.0))
+    assert result.stats.frames == 3000
+    assert not result.stats.rejections
+    assert result.stats.readings > 900
+    assert result.frames_per_s > 0
 
 
 @settings(max_examples=300, deadline=None)

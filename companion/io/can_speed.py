@@ -134,7 +134,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     last = results[-1].stats
     print("companion.io.can_speed: python-can virtual bus -> Notifier -> AsyncBufferedReader ->")
     print("                        DroneCAN decoder -> EscReading/Setpoint queues (drop oldest)")
-    print(f"machine   {cpu_name()}, {os.cpu_count()} cores, {platform.platform()}")
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    print(f"machine   {cpu_name()}, {os.cpu_count()} cores, load average {load}")
+    print(f"          {platform.platform()}")
     print(f"versions  Python {platform.python_version()}, python-can {can.__version__}")
     print(f"command   {' '.join(['python -m companion.io.can_speed', *sys.argv[1:]])}")
     print(

@@ -285,3 +285,17 @@ def test_rig_and_simulator_agree_statistically(tmp_path: Path) -> None:
     t_sd = steady_stats(rig.motor(0).columns)["current"][1]
     d2_sd = steady_stats(sim[1].motor(0))["current"][1]
     assert not math.isclose(t_sd, d2_sd, rel_tol=0.10)
+
+
+def test_a_condition_that_appears_mid_run_is_labelled_from_its_onset(tmp_path: Path) -> None:
+    args = ["dataset", "bench", "--profile", "constant:0.5", "--duration", "2", "--nodes", "20"]
+    args += ["--conditions", "D2", "--onset", "1", "-o", str(tmp_path), "--quiet"]
+    assert main(args) == 0
+    (path,) = tmp_path.iterdir()
+    rec = read_recording(path)
+    assert rec.metadata["fault_onset_s"] == 1.0
+    labels, t = rec["label"], rec["t"]
+    assert set(labels[t < 0.99]) == {"T"}
+    assert set(labels[t > 1.01]) == {"D2"}
+    # the damaged propeller shakes the current measurement once it is on
+    assert rec["current"][t > 1.5].std() > 2 * rec["current"][(t > 0.5) & (t < 0.99)].std()

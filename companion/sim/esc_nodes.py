@@ -302,6 +302,8 @@ class SimEscNode:
         self.decoder = Decoder()
         self._tid: dict[str, int] = {"status": 0, "node_status": 0}
         self.boot_t = math.nan
+        self._phase = float(self._rng.uniform(0.0, 1.0 / self.rate_hz))  # within the period
+        self._k = 0  # status messages due so far
         self.command: int | None = None
         """The command element in force (None before the first one)."""
         self.command_t = -math.inf
@@ -324,9 +326,6 @@ class SimEscNode:
         self.boot_t = clock.now()
         self._running = True
         clock.attach(self.bus, self.on_message)
-        period = 1.0 / self.rate_hz
-        self._phase = float(self._rng.uniform(0.0, period))
-        self._k = 0
         self._node_status()
         clock.call_at(self._status_time(0), self._status)
 

@@ -18,7 +18,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "dataset": (
         "companion.dataset.command",
-        "make training data: simulated recordings (sim) and training windows (windows)",
+        "make training data: simulated recordings (sim), bench-rig recordings over DroneCAN "
+        "(bench) and training windows (windows)",
+    ),
+    "train": (
+        "companion.train.command",
+        "fit a prediction model on a windows file (torch), or search architectures (search)",
     ),
 }
 

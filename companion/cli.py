@@ -21,6 +21,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "make training data: simulated recordings (sim), bench-rig recordings over DroneCAN "
         "(bench) and training windows (windows)",
     ),
+    "train": (
+        "companion.train.command",
+        "fit a prediction model on a windows file (torch), or search architectures (search)",
+    ),
 }
 
 

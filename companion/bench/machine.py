@@ -16,28 +16,12 @@ from pathlib import Path
 from typing import Any
 
 from companion import _rnn
+from companion.hostinfo import cpu_model
 from companion.model.predictor import ISAS, isa_available
 
 PACKAGES = ("numpy", "torch", "onnxruntime", "onnx")
 # env variables that change how numpy's BLAS or the kernel dispatch behave; recorded as found
 ENV_VARS = ("COMPANION_ISA", "OPENBLAS_CORETYPE", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
-
-
-def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
-    """The CPU's name: ``model name`` on x86, ``Model`` or ``Hardware`` on a Raspberry Pi."""
-    try:
-        text = cpuinfo.read_text(errors="replace")
-    except OSError:
-        text = ""
-    fields: dict[str, str] = {}
-    for line in text.splitlines():
-        key, sep, value = line.partition(":")
-        if sep and key.strip() not in fields:
-            fields[key.strip()] = value.strip()
-    for key in ("model name", "Model", "Hardware", "Processor"):
-        if fields.get(key):
-            return fields[key]
-    return platform.processor() or platform.machine() or "unknown"
 
 
 def package_version(name: str) -> str | None:

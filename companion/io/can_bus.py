@@ -45,6 +45,7 @@ from companion.io.dronecan import (
     RAW_COMMAND_ID,
     Decoder,
     esc_reading,
+    feed_message,
     setpoints,
 )
 from companion.telemetry import EscReading, Setpoint
@@ -278,20 +279,7 @@ class TelemetryDecoder:
             when it completes an ``esc.RawCommand`` (possibly empty if no element is mapped),
             None otherwise (a frame in the middle of a transfer, another type, a rejection).
         """
-        try:
-            tr = self.decoder.feed(
-                msg.arbitration_id,
-                bytes(msg.data),
-                t=msg.timestamp,
-                extended=msg.is_extended_id,
-                is_error_frame=msg.is_error_frame,
-                is_remote=msg.is_remote_frame,
-                dlc=msg.dlc,
-                is_fd=msg.is_fd,
-            )
-        except Exception:  # a message without data from a broken driver: counted, not raised
-            self.decoder.rejections["bad_message"] += 1
-            return None
+        tr = feed_message(self.decoder, msg)  # never raises: a broken message is counted
         if tr is None:
             return None
         if tr.type_id == ESC_STATUS_ID:

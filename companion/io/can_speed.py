@@ -25,10 +25,10 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import can
 
+from companion.hostinfo import cpu_model
 from companion.io.can_bus import EscBusReader, ReaderStats, open_bus
 from companion.io.dronecan import Frame, frame_to_message
 from companion.io.dronecan_speed import BUS_FRAMES_PER_S, build_stream
@@ -107,17 +107,6 @@ async def measure(messages: Sequence[can.Message], *, timeout_s: float = 60.0) -
     return SpeedResult(n, elapsed, sent[0] if sent else float("nan"), reader.stats())
 
 
-def cpu_name() -> str:
-    """The processor's model name (``/proc/cpuinfo`` on Linux)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("model name", "Model")):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark and print the result; exit status 1 below the required rate."""
     parser = argparse.ArgumentParser(prog="python -m companion.io.can_speed")
@@ -135,7 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("companion.io.can_speed: python-can virtual bus -> Notifier -> AsyncBufferedReader ->")
     print("                        DroneCAN decoder -> EscReading/Setpoint queues (drop oldest)")
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    print(f"machine   {cpu_name()}, {os.cpu_count()} cores, load average {load}")
+    print(f"machine   {cpu_model()}, {os.cpu_count()} cores, load average {load}")
     print(f"          {platform.platform()}")
     print(f"versions  Python {platform.python_version()}, python-can {can.__version__}")
     print(f"command   {' '.join(['python -m companion.io.can_speed', *sys.argv[1:]])}")

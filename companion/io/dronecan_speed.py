@@ -16,9 +16,9 @@ import random
 import sys
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import TYPE_CHECKING
 
+from companion.hostinfo import cpu_model
 from companion.io.dronecan import (
     Decoder,
     EscStatus,
@@ -117,16 +117,6 @@ def _time_messages(messages: Sequence[can.Message]) -> float:
     return time.perf_counter() - start
 
 
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("model name", "Model")):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark and print the table; exit status 1 below the required rate."""
     parser = argparse.ArgumentParser(prog="python -m companion.io.dronecan_speed")
@@ -145,7 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     best, mean = min(times), sum(times) / len(times)
     transfers = decoder.accepted
     print("companion.io.dronecan decoder speed (Decoder.feed on pre-built frames)")
-    print(f"machine   {_cpu_name()}, {platform.platform()}, Python {platform.python_version()}")
+    print(f"machine   {cpu_model()}, {platform.platform()}, Python {platform.python_version()}")
     print(f"command   {' '.join(['python -m companion.io.dronecan_speed', *sys.argv[1:]])}")
     print(
         f"stream    {len(frames):,} frames, {transfers:,} transfers: {args.escs} ESCs esc.Status "

@@ -329,3 +329,14 @@ def test_parity_failure_is_loud(data: TrainingData, tmp_path: Path, monkeypatch:
         export.export(tmp_path / "m.npz", result, data, {"trained": True})
     assert not (tmp_path / "m.npz").exists()
     assert (tmp_path / "m.unverified.npz").exists()
+
+
+def test_without_torch_the_command_says_how_to_get_it(
+    windows_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:  # fmt: skip
+    from companion.train import command  # noqa: PLC0415
+
+    monkeypatch.setattr(command.importlib.util, "find_spec", lambda name: None)
+    err = _fails(["train", str(windows_file), "-o", str(tmp_path / "m.npz")], capsys)
+    assert "companion[train]" in err

@@ -191,7 +191,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="MIN",
         help="stop before an epoch would pass MIN minutes (of this invocation)",
     )
-    fit.add_argument("--threads", type=POSITIVE_INT, default=2, help="torch threads (default 2)")
+    fit.add_argument(
+        "--threads",
+        type=POSITIVE_INT,
+        default=1,
+        help="torch threads (default 1: a batch of 128 through 72 cells is too small to share; "
+        "a second thread only waits, and on a busy machine it is many times slower)",
+    )
     fit.add_argument(
         "--checkpoint-every",
         type=POSITIVE_INT,

@@ -46,7 +46,7 @@ class TrainConfig:
         seed: initial weights, the split, the subsample and every epoch's shuffle.
         max_windows: subsample the windows (train and validation alike) to about this many.
         time_limit_min: stop after the epoch that would pass this many minutes of this run.
-        threads: torch intra-op threads.
+        threads: torch intra-op threads (1: see ``companion train --help``).
         checkpoint_every: write the checkpoint every this many epochs.
     """
 
@@ -64,7 +64,7 @@ class TrainConfig:
     seed: int = 0
     max_windows: int | None = None
     time_limit_min: float | None = None
-    threads: int = 2
+    threads: int = 1
     checkpoint_every: int = 1
 
     def __post_init__(self) -> None:

@@ -335,8 +335,6 @@ def test_without_torch_the_command_says_how_to_get_it(
     windows_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:  # fmt: skip
-    from companion.train import command  # noqa: PLC0415
-
-    monkeypatch.setattr(command.importlib.util, "find_spec", lambda name: None)
+    monkeypatch.setattr("importlib.util.find_spec", lambda name: None)
     err = _fails(["train", str(windows_file), "-o", str(tmp_path / "m.npz")], capsys)
     assert "companion[train]" in err

@@ -1,0 +1,2 @@
+"""Evaluation of the model and the detector: the thesis' accuracy study and the detection
+benchmark (``companion evaluate``)."""

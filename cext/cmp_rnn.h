@@ -40,6 +40,7 @@ typedef enum {
     CMP_E_BUFFER,      /* a caller buffer is too small or misaligned */
     CMP_E_MOTOR,       /* motor index out of range */
     CMP_E_ISA,         /* the requested instruction set is not available here */
+    CMP_E_OPTION,      /* a stream option out of range (closed_loop mask, anchor_throttle) */
     CMP_STATUS_COUNT
 } cmp_status;
 
@@ -142,7 +143,23 @@ uint64_t cmp_macs_eq20(const cmp_model *m);
  * (eq. 19, the mean of the last input_filter samples since the last restart)
  * to every model input. A NaN/inf reading, a non-increasing time or a gap
  * longer than max_gap_s restarts that motor's history.
+ *
+ * Closed loop (free run, "parallel model"): closed_loop is a bitmask over the
+ * outputs (CMP_CL_RPM .. CMP_CL_TEMPERATURE). For a channel in the mask, when
+ * this push predicted (the motor was ready and that output is finite) and the
+ * filtered throttle at t is >= anchor_throttle, X[t] enters the history with
+ * the prediction in place of the measurement (into the raw ring when
+ * input_filter > 0, like a measurement). Otherwise, and always for dt, the
+ * measurement enters: below the anchor throttle, at start and after every
+ * restart the free run is re-anchored to the measurements. Mask 0 (the
+ * default after cmp_stream_init) is the one-step predictor.
  */
+#define CMP_CL_RPM 1u
+#define CMP_CL_VOLTAGE 2u
+#define CMP_CL_CURRENT 4u
+#define CMP_CL_TEMPERATURE 8u
+#define CMP_CL_ALL 15u
+#define CMP_ANCHOR_THROTTLE_DEFAULT 0.1f
 typedef struct {
     double t_prev;
     int have_prev;
@@ -163,6 +180,8 @@ typedef struct {
     float *raw_x;   /* n_motors x F x 5 ring of raw X */
     float *window;  /* n_hist x 6 */
     float *work;
+    unsigned closed_loop;  /* CMP_CL_* bits, 0 = one-step */
+    float anchor_throttle; /* free run only at filtered throttle >= this */
 } cmp_stream;
 
 size_t cmp_stream_bytes(const cmp_model *m, int n_motors, int input_filter);
@@ -172,6 +191,17 @@ cmp_status cmp_stream_init(cmp_stream *s, const cmp_model *m, int n_motors, int 
 cmp_status cmp_stream_push(cmp_stream *s, int motor, double t, float throttle, float rpm,
                            float voltage, float current, float temperature, float out[CMP_N_OUT]);
 cmp_status cmp_stream_reset(cmp_stream *s, int motor); /* motor < 0: all */
+/* Set the free-run options (see above); CMP_E_OPTION for a mask outside 0..15 or a
+ * non-finite anchor, and then nothing changes. Histories are kept: call
+ * cmp_stream_reset(s, -1) to start every motor afresh. */
+cmp_status cmp_stream_set_closed_loop(cmp_stream *s, unsigned closed_loop, float anchor_throttle);
+/*
+ * n pushes in order, any interleaving of motors: motor (n), t (n), values (n x 5:
+ * throttle, rpm, voltage, current, temperature), out (n x 4). Bit-identical to n calls of
+ * cmp_stream_push. Every motor index is checked first: CMP_E_MOTOR pushes nothing.
+ */
+cmp_status cmp_stream_push_many(cmp_stream *s, size_t n, const int32_t *motor, const double *t,
+                                const float *values, float *out);
 /* 1 when the next push predicts, unless that reading restarts the history
  * (NaN/inf, a gap, a time that does not increase). */
 int cmp_stream_ready(const cmp_stream *s, int motor);

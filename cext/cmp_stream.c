@@ -8,6 +8,11 @@
  * makes a recording of N samples give N - n_hist - 1 windows.
  * companion/model/reference.py:build_windows is the same logic over a whole
  * recording; the tests hold the two together.
+ *
+ * Closed loop (free run): for the channels in s->closed_loop, X[t] enters the
+ * history with the prediction made at this push instead of the measurement,
+ * while the filtered throttle is >= s->anchor_throttle;
+ * reference.py:free_run is the same logic in float64, one sample at a time.
  */
 #include <math.h>
 #include <string.h>
@@ -54,6 +59,8 @@ cmp_status cmp_stream_init(cmp_stream *s, const cmp_model *m, int n_motors, int 
     s->window = p;
     p += cmp_round_block(T * CMP_N_IN);
     s->motor = (cmp_motor_state *)(void *)p;
+    s->closed_loop = 0;
+    s->anchor_throttle = CMP_ANCHOR_THROTTLE_DEFAULT;
     return CMP_OK;
 }
 
@@ -69,6 +76,14 @@ cmp_status cmp_stream_reset(cmp_stream *s, int motor) {
     } else {
         reset_motor(s, motor);
     }
+    return CMP_OK;
+}
+
+cmp_status cmp_stream_set_closed_loop(cmp_stream *s, unsigned closed_loop, float anchor_throttle) {
+    if (!s) return CMP_E_NULL;
+    if (closed_loop > CMP_CL_ALL || !isfinite(anchor_throttle)) return CMP_E_OPTION;
+    s->closed_loop = closed_loop;
+    s->anchor_throttle = anchor_throttle;
     return CMP_OK;
 }
 
@@ -117,7 +132,8 @@ cmp_status cmp_stream_push(cmp_stream *s, int motor, double t, float throttle, f
     const float uf = F > 1 ? ring_mean(ru, F, st->raw_pos_u, n_u, 1, 0) : throttle;
 
     /* predict Y[t] from X[t-T..t-1] and u[t-T+1..t] */
-    if (st->have_prev && st->n_x >= T) {
+    const int predicted = st->have_prev && st->n_x >= T;
+    if (predicted) {
         float *w = s->window;
         for (int k = 0; k < T; k++) {
             w[k * CMP_N_IN] = k + 1 < T ? uh[k + 1] : uf;
@@ -128,7 +144,12 @@ cmp_status cmp_stream_push(cmp_stream *s, int motor, double t, float throttle, f
 
     /* X[t] into the history */
     if (st->have_prev) {
-        const float x[CMP_N_X] = {(float)dt, rpm, voltage, current, temperature};
+        float x[CMP_N_X] = {(float)dt, rpm, voltage, current, temperature};
+        /* free run: the model's own prediction in place of the measurement */
+        if (s->closed_loop && predicted && uf >= s->anchor_throttle) {
+            for (int c = 0; c < CMP_N_OUT; c++)
+                if ((s->closed_loop >> c & 1u) && isfinite(out[c])) x[c + 1] = out[c];
+        }
         memcpy(rx + (size_t)st->raw_pos_x * CMP_N_X, x, sizeof x);
         st->raw_pos_x = (st->raw_pos_x + 1) % F;
         const int n_x = st->n_x + 1;
@@ -143,5 +164,21 @@ cmp_status cmp_stream_push(cmp_stream *s, int motor, double t, float throttle, f
     st->n_u = n_u < (1 << 30) ? n_u : (1 << 30);
     st->t_prev = t;
     st->have_prev = 1;
+    return CMP_OK;
+}
+
+cmp_status cmp_stream_push_many(cmp_stream *s, size_t n, const int32_t *motor, const double *t,
+                                const float *values, float *out) {
+    if (!s) return CMP_E_NULL;
+    if (n == 0) return CMP_OK;
+    if (!motor || !t || !values || !out) return CMP_E_NULL;
+    for (size_t i = 0; i < n; i++)
+        if (motor[i] < 0 || motor[i] >= s->n_motors) return CMP_E_MOTOR;
+    for (size_t i = 0; i < n; i++) {
+        const float *v = values + i * 5;
+        /* cannot fail: pointers and motors were checked above */
+        (void)cmp_stream_push(s, motor[i], t[i], v[0], v[1], v[2], v[3], v[4],
+                              out + i * CMP_N_OUT);
+    }
     return CMP_OK;
 }

@@ -6,12 +6,20 @@
  *     float32, C-contiguous, checked here with errors that name the problem;
  *     the GIL is released for large batches.
  *   time(windows, out, n_iter, thesis=False): the kernel alone, timed in C.
- *   stream(n_motors, input_filter, max_gap_s) -> Stream.
+ *   stream(n_motors, input_filter, max_gap_s, closed_loop=0, anchor_throttle=0.1)
+ *     -> Stream; closed_loop is the free-run bitmask (bit 0 rpm, 1 voltage,
+ *     2 current, 3 temperature; see cmp_rnn.h).
  * Stream.push(motor, t, throttle, rpm, voltage, current, temperature) -> 4 floats.
+ * Stream.push_many(motor, t, values, out): n pushes in order, int32 (n,), float64
+ *   (n,), float32 (n, 5) and a writable float32 (n, 4), all C-contiguous; every
+ *   motor index is checked before anything is pushed; the GIL is released around
+ *   the loop. A Stream is not thread-safe: while push_many runs without the GIL,
+ *   any other call on the same Stream raises RuntimeError instead of racing.
  * Everything Python-facing that is not hot lives in companion/model/predictor.py.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
@@ -323,13 +331,18 @@ static PyObject *Kernel_time(KernelObject *self, PyObject *const *args, Py_ssize
 }
 
 static PyObject *Stream_create(KernelObject *kernel, int n_motors, int input_filter,
-                               double max_gap_s);
+                               double max_gap_s, long closed_loop, double anchor_throttle);
 
-static PyObject *Kernel_stream(KernelObject *self, PyObject *args) {
+static PyObject *Kernel_stream(KernelObject *self, PyObject *args, PyObject *kwds) {
+    static char *kwlist[] = {"n_motors", "input_filter", "max_gap_s", "closed_loop",
+                             "anchor_throttle", NULL};
     int n_motors, input_filter;
-    double max_gap_s;
-    if (!PyArg_ParseTuple(args, "iid", &n_motors, &input_filter, &max_gap_s)) return NULL;
-    return Stream_create(self, n_motors, input_filter, max_gap_s);
+    double max_gap_s, anchor_throttle = (double)CMP_ANCHOR_THROTTLE_DEFAULT;
+    long closed_loop = 0;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iid|ld", kwlist, &n_motors, &input_filter,
+                                     &max_gap_s, &closed_loop, &anchor_throttle))
+        return NULL;
+    return Stream_create(self, n_motors, input_filter, max_gap_s, closed_loop, anchor_throttle);
 }
 
 static PyObject *Kernel_get_isa(KernelObject *self, void *closure) {
@@ -354,8 +367,8 @@ static PyMethodDef Kernel_methods[] = {
      "predict(windows, out, standardized=False, thesis=False): fill out (batch, 4)."},
     {"time", (PyCFunction)(void (*)(void))Kernel_time, METH_FASTCALL,
      "time(windows, out, n_iter, thesis=False) -> seconds for n_iter batch calls, timed in C."},
-    {"stream", (PyCFunction)Kernel_stream, METH_VARARGS,
-     "stream(n_motors, input_filter, max_gap_s) -> Stream."},
+    {"stream", (PyCFunction)(void (*)(void))Kernel_stream, METH_VARARGS | METH_KEYWORDS,
+     "stream(n_motors, input_filter, max_gap_s, closed_loop=0, anchor_throttle=0.1) -> Stream."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -385,12 +398,13 @@ typedef struct {
     KernelObject *kernel;
     cmp_stream stream;
     void *mem;
+    int busy; /* push_many is running without the GIL; read and written under the GIL */
 } StreamObject;
 
 static PyTypeObject StreamType;
 
 static PyObject *Stream_create(KernelObject *kernel, int n_motors, int input_filter,
-                               double max_gap_s) {
+                               double max_gap_s, long closed_loop, double anchor_throttle) {
     if (n_motors < 1 || n_motors > 1024) {
         PyErr_Format(PyExc_ValueError, "n_motors must be 1..1024, got %d", n_motors);
         return NULL;
@@ -403,8 +417,21 @@ static PyObject *Stream_create(KernelObject *kernel, int n_motors, int input_fil
         PyErr_SetString(PyExc_ValueError, "max_gap_s must be > 0");
         return NULL;
     }
+    if (closed_loop < 0 || closed_loop > (long)CMP_CL_ALL) {
+        PyErr_Format(PyExc_ValueError,
+                     "closed_loop must be a bitmask 0..%u (1 rpm, 2 voltage, 4 current, "
+                     "8 temperature), got %ld",
+                     CMP_CL_ALL, closed_loop);
+        return NULL;
+    }
+    if (!isfinite(anchor_throttle) || !isfinite((float)anchor_throttle)) {
+        PyErr_Format(PyExc_ValueError, "anchor_throttle must be a finite float32, got %s",
+                     isnan(anchor_throttle) ? "nan" : "an infinite value");
+        return NULL;
+    }
     StreamObject *self = PyObject_New(StreamObject, &StreamType);
     if (!self) return NULL;
+    self->busy = 0;
     const size_t bytes = cmp_stream_bytes(&kernel->model, n_motors, input_filter);
     self->mem = aligned_new(bytes);
     if (!self->mem) {
@@ -416,6 +443,9 @@ static PyObject *Stream_create(KernelObject *kernel, int n_motors, int input_fil
     self->kernel = kernel;
     cmp_status st = cmp_stream_init(&self->stream, &kernel->model, n_motors, input_filter,
                                     max_gap_s, self->mem, bytes);
+    if (st == CMP_OK)
+        st = cmp_stream_set_closed_loop(&self->stream, (unsigned)closed_loop,
+                                        (float)anchor_throttle);
     if (st != CMP_OK) {
         Py_DECREF(self);
         return status_error(st, "stream");
@@ -429,7 +459,15 @@ static void Stream_dealloc(StreamObject *self) {
     PyObject_Free(self);
 }
 
+/* 0 when the stream is free; otherwise RuntimeError and -1. */
+static int check_free(StreamObject *self) {
+    if (!self->busy) return 0;
+    PyErr_SetString(PyExc_RuntimeError, "stream in use by another thread");
+    return -1;
+}
+
 static PyObject *Stream_push(StreamObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (check_free(self) != 0) return NULL;
     if (nargs != 7) {
         PyErr_SetString(PyExc_TypeError,
                         "push(motor, t, throttle, rpm, voltage, current, temperature)");
@@ -447,6 +485,7 @@ static PyObject *Stream_push(StreamObject *self, PyObject *const *args, Py_ssize
         v[i] = PyFloat_AsDouble(args[i + 1]);
         if (v[i] == -1.0 && PyErr_Occurred()) return NULL;
     }
+    if (check_free(self) != 0) return NULL; /* a __float__ above may have let a thread in */
     float out[CMP_N_OUT];
     cmp_status st = cmp_stream_push(&self->stream, (int)motor, v[0], (float)v[1], (float)v[2],
                                     (float)v[3], (float)v[4], (float)v[5], out);
@@ -466,6 +505,7 @@ static PyObject *Stream_push(StreamObject *self, PyObject *const *args, Py_ssize
 
 static PyObject *Stream_reset(StreamObject *self, PyObject *const *args, Py_ssize_t nargs) {
     long motor = -1;
+    if (check_free(self) != 0) return NULL;
     if (nargs > 1) {
         PyErr_SetString(PyExc_TypeError, "reset(motor=-1)");
         return NULL;
@@ -479,6 +519,7 @@ static PyObject *Stream_reset(StreamObject *self, PyObject *const *args, Py_ssiz
                      self->stream.n_motors - 1);
         return NULL;
     }
+    if (check_free(self) != 0) return NULL;
     cmp_stream_reset(&self->stream, (int)motor);
     Py_RETURN_NONE;
 }
@@ -491,7 +532,108 @@ static PyObject *Stream_ready(StreamObject *self, PyObject *arg) {
                      self->stream.n_motors - 1);
         return NULL;
     }
+    if (check_free(self) != 0) return NULL;
     return PyBool_FromLong(cmp_stream_ready(&self->stream, (int)motor));
+}
+
+/* Borrow a C-contiguous 1- or 2-D buffer of one item type, naming the problem in errors:
+ * TypeError when obj exports no buffer, ValueError for the dtype, shape or layout.
+ * n < 0 takes any length. */
+static int get_array(PyObject *obj, const char *name, char code, Py_ssize_t itemsize,
+                     const char *dtype, int ndim, Py_ssize_t n, Py_ssize_t width, int writable,
+                     Py_buffer *view) {
+    const int flags = writable ? PyBUF_RECORDS : PyBUF_RECORDS_RO;
+    if (PyObject_GetBuffer(obj, view, flags) != 0) {
+        if (writable && PyObject_CheckBuffer(obj)) {
+            PyErr_Clear();
+            PyErr_Format(PyExc_ValueError, "%s: array is read-only", name);
+            return -1;
+        }
+        PyErr_Clear();
+        PyErr_Format(PyExc_TypeError, "%s: expected a numpy %s array, got %.100s", name, dtype,
+                     Py_TYPE(obj)->tp_name);
+        return -1;
+    }
+    const char *f = view->format ? view->format : "B";
+    if (*f == '<' || *f == '=' || *f == '@') f++;
+    int ok_format = view->itemsize == itemsize && f[0] == code && f[1] == 0;
+    if (!ok_format && code == 'i' && view->itemsize == 4 && (f[0] == 'l') && f[1] == 0)
+        ok_format = 1; /* int32 may be exported as 'l' where long is 32 bits */
+    if (!ok_format) {
+        PyErr_Format(PyExc_ValueError, "%s: expected %s, got format '%s' (itemsize %zd)", name,
+                     dtype, view->format ? view->format : "B", view->itemsize);
+        goto fail;
+    }
+    if (view->ndim != ndim || (n >= 0 && view->shape[0] != n) ||
+        (ndim == 2 && view->shape[1] != width)) {
+        char want[48], got[48];
+        if (ndim == 1)
+            snprintf(want, sizeof want, "(%zd,)", n);
+        else
+            snprintf(want, sizeof want, "(%zd, %zd)", n, width);
+        if (view->ndim == 1)
+            snprintf(got, sizeof got, "(%zd,)", view->shape[0]);
+        else if (view->ndim == 2)
+            snprintf(got, sizeof got, "(%zd, %zd)", view->shape[0], view->shape[1]);
+        else
+            snprintf(got, sizeof got, "%d dimensions", view->ndim);
+        PyErr_Format(PyExc_ValueError, "%s: expected shape %s%s, got %s", name, want,
+                     ndim == 1 && n >= 0 ? " like motor" : "", got);
+        goto fail;
+    }
+    if (!PyBuffer_IsContiguous(view, 'C')) {
+        PyErr_Format(PyExc_ValueError,
+                     "%s: array is not C-contiguous (numpy.ascontiguousarray fixes it)", name);
+        goto fail;
+    }
+    return 0;
+fail:
+    PyBuffer_Release(view);
+    return -1;
+}
+
+static PyObject *Stream_push_many(StreamObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "push_many(motor, t, values, out)");
+        return NULL;
+    }
+    if (check_free(self) != 0) return NULL;
+    Py_buffer bm, bt, bv, bo;
+    if (get_array(args[0], "motor", 'i', 4, "int32", 1, -1, 0, 0, &bm) != 0) return NULL;
+    const Py_ssize_t n = bm.shape[0];
+    if (get_array(args[1], "t", 'd', 8, "float64", 1, n, 0, 0, &bt) != 0) goto fail_m;
+    if (get_array(args[2], "values", 'f', 4, "float32", 2, n, 5, 0, &bv) != 0) goto fail_t;
+    if (get_array(args[3], "out", 'f', 4, "float32", 2, n, CMP_N_OUT, 1, &bo) != 0) goto fail_v;
+    const int32_t *motor = bm.buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (motor[i] < 0 || motor[i] >= self->stream.n_motors) {
+            PyErr_Format(PyExc_IndexError, "motor[%zd] = %d out of range 0..%d; nothing pushed",
+                         i, (int)motor[i], self->stream.n_motors - 1);
+            goto fail_o;
+        }
+    }
+    if (check_free(self) != 0) goto fail_o; /* getting a buffer may have run Python code */
+    cmp_status st;
+    self->busy = 1;
+    Py_BEGIN_ALLOW_THREADS
+    st = cmp_stream_push_many(&self->stream, (size_t)n, motor, bt.buf, bv.buf, bo.buf);
+    Py_END_ALLOW_THREADS
+    self->busy = 0;
+    PyBuffer_Release(&bo);
+    PyBuffer_Release(&bv);
+    PyBuffer_Release(&bt);
+    PyBuffer_Release(&bm);
+    if (st != CMP_OK) return status_error(st, "push_many");
+    Py_RETURN_NONE;
+fail_o:
+    PyBuffer_Release(&bo);
+fail_v:
+    PyBuffer_Release(&bv);
+fail_t:
+    PyBuffer_Release(&bt);
+fail_m:
+    PyBuffer_Release(&bm);
+    return NULL;
 }
 
 static PyObject *Stream_get_n_motors(StreamObject *self, void *closure) {
@@ -506,11 +648,28 @@ static PyObject *Stream_get_max_gap(StreamObject *self, void *closure) {
     (void)closure;
     return PyFloat_FromDouble(self->stream.max_gap_s);
 }
+static PyObject *Stream_get_closed_loop(StreamObject *self, void *closure) {
+    (void)closure;
+    return PyLong_FromUnsignedLong(self->stream.closed_loop);
+}
+static PyObject *Stream_get_anchor_throttle(StreamObject *self, void *closure) {
+    (void)closure;
+    return PyFloat_FromDouble(self->stream.anchor_throttle);
+}
+static PyObject *Stream_get_busy(StreamObject *self, void *closure) {
+    (void)closure;
+    return PyBool_FromLong(self->busy);
+}
 
 static PyMethodDef Stream_methods[] = {
     {"push", (PyCFunction)(void (*)(void))Stream_push, METH_FASTCALL,
      "push(motor, t, throttle, rpm, voltage, current, temperature) -> (rpm, V, A, degC) "
      "predicted for this reading, NaN while there is no prediction (warming up, restarted)."},
+    {"push_many", (PyCFunction)(void (*)(void))Stream_push_many, METH_FASTCALL,
+     "push_many(motor, t, values, out): n pushes in order; motor int32 (n,), t float64 (n,), "
+     "values float32 (n, 5) throttle, rpm, voltage, current, temperature; out float32 (n, 4) "
+     "is filled. All C-contiguous. Motor indices are checked before anything is pushed. "
+     "Runs without the GIL; other calls on this Stream meanwhile raise RuntimeError."},
     {"reset", (PyCFunction)(void (*)(void))Stream_reset, METH_FASTCALL,
      "reset(motor=-1): forget one motor's history, or all."},
     {"ready", (PyCFunction)Stream_ready, METH_O, "ready(motor): will the next push predict?"},
@@ -521,6 +680,12 @@ static PyGetSetDef Stream_getset[] = {
     {"n_motors", (getter)Stream_get_n_motors, NULL, "number of motors", NULL},
     {"input_filter", (getter)Stream_get_input_filter, NULL, "moving-average length", NULL},
     {"max_gap_s", (getter)Stream_get_max_gap, NULL, "a longer gap restarts a motor", NULL},
+    {"closed_loop", (getter)Stream_get_closed_loop, NULL,
+     "free-run bitmask: 1 rpm, 2 voltage, 4 current, 8 temperature (0 = one-step)", NULL},
+    {"anchor_throttle", (getter)Stream_get_anchor_throttle, NULL,
+     "below this filtered throttle the history holds measurements", NULL},
+    {"busy", (getter)Stream_get_busy, NULL,
+     "True while push_many runs (without the GIL) in some thread", NULL},
     {NULL, NULL, NULL, NULL, NULL},
 };
 

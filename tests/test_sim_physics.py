@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -73,6 +75,31 @@ def test_battery_sags_under_load_and_discharges() -> None:
     assert v[10] > 16.7
     assert v[-1] < v[100]  # discharge over 30 s
     assert v[100] < X500.battery.v_full - 0.1  # sag under ~45 A
+
+
+def test_initial_soc_starts_the_battery_part_discharged() -> None:
+    """``BatteryParams.initial_soc``: a pack at 30 % starts at its open-circuit voltage there
+    and sags from it, well below a full one; the default (1.0) is a full pack."""
+    n = 300
+    throttle = np.full((n, 1, 4), 0.5)
+    throttle[:50] = 0.0
+    low = replace(X500, battery=replace(X500.battery, initial_soc=0.3))
+    full = simulate(X500, throttle, [["T"] * 4]).voltage[:, 0, 0]
+    part = simulate(low, throttle, [["T"] * 4]).voltage[:, 0, 0]
+    assert X500.battery.initial_soc == 1.0
+    assert part[10] == pytest.approx(low.battery.open_circuit_v(0.3), abs=0.01)
+    assert part[10] < full[10] - 1.0  # 14.9 against 16.8 V at rest
+    assert (part[60:] < full[60:] - 1.0).all()  # and under load
+    # a bench supply ignores the battery's charge
+    bench = simulate(low.with_bench_supply(15.2), throttle[:, :, :1], [["T"]]).voltage
+    assert bench[10, 0, 0] == pytest.approx(15.2, abs=0.05)
+
+
+@pytest.mark.parametrize("soc", [0.0, -0.1, 1.5, float("nan")])
+def test_initial_soc_out_of_range_is_a_clear_error(soc: float) -> None:
+    bad = replace(X500, battery=replace(X500.battery, initial_soc=soc))
+    with pytest.raises(ValueError, match=r"initial_soc must be in \(0, 1\]"):
+        simulate(bad, np.zeros((2, 1, 4)), [["T"] * 4])
 
 
 def test_motor_stop_and_prop_loss_at_onset() -> None:

@@ -141,8 +141,11 @@ class MotorBank:
         self.phase = rng.uniform(0.0, TWO_PI, V * M)
         self._phase_vib = rng.uniform(0.0, TWO_PI, V * M)  # where on the rotor the imbalance sits
         self.temp = np.full(V * M, self.t_amb)
-        self.charge_ah = np.full(V, params.battery.capacity_ah)
-        self.v_bus = np.full(V, params.battery.bench_supply_v or params.battery.v_full)
+        bat = params.battery
+        if not 0.0 < bat.initial_soc <= 1.0:
+            raise ValueError(f"battery.initial_soc must be in (0, 1], got {bat.initial_soc!r}")
+        self.charge_ah = np.full(V, bat.initial_soc * bat.capacity_ah)
+        self.v_bus = np.full(V, bat.bench_supply_v or bat.open_circuit_v(bat.initial_soc))
         self.i_m = np.zeros(V * M)
         self._speed_integ = np.zeros(V * M)
         if params.esc.control not in ("duty", "speed"):

@@ -133,6 +133,10 @@ class BatteryParams:
     """Pack internal resistance (ohm), a healthy 4S 5000 mAh 30C pack; assumed."""
     bench_supply_v: float | None = None
     """Constant supply voltage for bench runs; None = the battery."""
+    initial_soc: float = 1.0
+    """State of charge at t = 0 (fraction of ``capacity_ah``, in (0, 1]): 1.0 = full
+    (16.8 V open-circuit), 0.1 = the knee near empty (14.3 V); ignored on a bench supply.
+    Lets a short simulated flight start anywhere in the discharge."""
 
     def ocv_curve(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """(state of charge, open-circuit V) breakpoints: a linear middle with a knee at

@@ -11,7 +11,7 @@ import pytest
 from companion.cli import main
 from companion.dataset.windows import load_windows
 from companion.io.recording import read_recording
-from companion.sim.command import parse_conditions
+from companion.sim.command import PRESETS, parse_conditions, plan, recording_name
 
 
 def test_bench_recordings_and_windows(tmp_path: Path) -> None:
@@ -123,6 +123,9 @@ def test_plots_are_written(tmp_path: Path) -> None:
         (["--profile", "constant:0.5", "--mode", "vehicle"], "needs a 4-motor profile"),
         (["--seeds", "a,b"], "comma-separated integers"),
         (["--profile", "ulog:/nonexistent.ulg"], "nonexistent.ulg"),
+        (["--profile", "flight", "--initial-soc", "0"], "--initial-soc: must be in (0, 1]"),
+        (["--profile", "flight", "--initial-soc", "1.2"], "--initial-soc: must be in (0, 1]"),
+        (["--profile", "constant:0.5", "--initial-soc", "0.5"], "bench supply"),
     ],
 )
 def test_bad_arguments_are_one_line_errors(
@@ -157,6 +160,38 @@ def test_existing_recordings_are_not_overwritten_silently(
     assert main([*argv, "--overwrite"]) == 0
 
 
+def test_initial_soc_starts_a_flight_part_discharged(tmp_path: Path) -> None:
+    argv = ["dataset", "sim", "--profile", "flight", "--duration", "3", "--conditions", "T"]
+    assert main([*argv, "-o", str(tmp_path), "--quiet"]) == 0
+    assert main([*argv, "--initial-soc", "0.5", "-o", str(tmp_path), "--quiet"]) == 0
+    full = read_recording(tmp_path / "flight_random_m0_T_s0.csv")
+    half = read_recording(tmp_path / "flight_random_m0_T_soc50_s0.csv")
+    assert half["voltage"].max() < full["voltage"].min()  # 15.5 V at most, 15.9 V at least
+    assert half["voltage"].mean() < full["voltage"].mean() - 1.0
+
+
+def test_training_preset_covers_the_discharge() -> None:
+    """The default model's data: the bench and full-battery flights as before, and flights
+    from 75, 50 and 25 % charge with seeds of their own, each named by its charge."""
+    import argparse  # noqa: PLC0415
+
+    entries = PRESETS["training"]
+    assert entries[:2] == (
+        ("training", "healthy", (0, 1, 2), 1.0),
+        ("flight", "healthy", (0, 1, 2, 3), 1.0),
+    )
+    assert sorted({e[3] for e in entries}) == [0.25, 0.5, 0.75, 1.0]
+    flight_seeds = [s for e in entries if e[0] == "flight" for s in e[2]]
+    assert len(flight_seeds) == len(set(flight_seeds))
+    args = argparse.Namespace(preset="training", mode=None, duration=120.0, initial_soc=1.0)
+    names = [recording_name(job, c, 0) for job in plan(args) for c in job.conditions]
+    assert len(names) == len(set(names)) == 30
+    assert "flight_random_m0_S1_soc75_s10.csv" in names
+    assert "flight_random_m0_T_soc25_s12.csv" in names
+    assert sum("_soc" in n for n in names) == 9
+    assert "flight_random_m0_T_s0.csv" in names  # the full-battery names are unchanged
+
+
 def test_condition_groups() -> None:
     assert parse_conditions("healthy") == ("T", "S1", "S2")
     assert parse_conditions("D2,damaged") == ("D2", "D1", "D3", "D4")
@@ -167,5 +202,12 @@ def test_sim_help_teaches(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         main(["dataset", "sim", "--help"])
     text = capsys.readouterr().out
-    for word in ("thesis-sweep", "accuracy:NAME", "ulog:PATH", "--onset", "faults ="):
+    for word in (
+        "thesis-sweep",
+        "accuracy:NAME",
+        "ulog:PATH",
+        "--onset",
+        "faults =",
+        "--initial-soc",
+    ):
         assert word in text

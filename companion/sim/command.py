@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 import textwrap
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,17 +27,24 @@ CONDITION_GROUPS = {
 }
 CONDITION_GROUPS["all"] = CONDITION_GROUPS["propellers"] + CONDITION_GROUPS["faults"]
 
-# preset -> list of (profile, conditions, seeds): one documented command per data set
-PRESETS: dict[str, tuple[tuple[str, str, tuple[int, ...]], ...]] = {
+# preset -> list of (profile, conditions, seeds, initial state of charge): one documented
+# command per data set
+PRESETS: dict[str, tuple[tuple[str, str, tuple[int, ...], float], ...]] = {
     # the thesis' 2.4 experiment: one input pattern, every propeller (Figures 7-11)
-    "thesis-sweep": (("training", "propellers", (0,)),),
+    "thesis-sweep": (("training", "propellers", (0,), 1.0),),
     # the thesis' 4.3 accuracy sets, every propeller
-    "accuracy": (("accuracy", "propellers", (0,)),),
+    "accuracy": (("accuracy", "propellers", (0,), 1.0),),
     # the data the default model is trained on: healthy propellers only, on the bench
-    # (the 136,000-sample profile, three seeds) and in flight (flight-controller-like)
+    # (the 136,000-sample profile, three seeds) and in flight (flight-controller-like) on a
+    # full battery and, with seeds of their own, on a battery at 75, 50 and 25 % charge: a
+    # 120 s flight sags about 0.9 V, so together they cover the usable discharge under
+    # load, about 14.0-16.8 V
     "training": (
-        ("training", "healthy", (0, 1, 2)),
-        ("flight", "healthy", (0, 1, 2, 3)),
+        ("training", "healthy", (0, 1, 2), 1.0),
+        ("flight", "healthy", (0, 1, 2, 3), 1.0),
+        ("flight", "healthy", (10,), 0.75),
+        ("flight", "healthy", (11,), 0.5),
+        ("flight", "healthy", (12,), 0.25),
     ),
 }
 
@@ -62,12 +69,14 @@ conditions (--conditions, comma-separated names or groups):
   faults = prop_loss,motor_stop,bearing_wear,magnet_weakening,hot_esc    all = both
 
 Bench profiles drive one motor on the test stand (a 16 V supply); flight profiles drive
-all four motors of an X500 on its battery, with the condition on --faulty-motor.
+all four motors of an X500 on its battery, with the condition on --faulty-motor, starting at
+--initial-soc (a recording's name says a charge below full: ..._soc50_s0.csv).
 
 examples:
   companion dataset sim --preset thesis-sweep --plot          # Figures 7-11 of the thesis
   companion dataset sim --preset training --windows data/training_windows.npz
   companion dataset sim --profile flight --conditions D2,prop_loss --onset 20 --seeds 0,1
+  companion dataset sim --profile flight --conditions healthy --initial-soc 0.3
 """
 
 
@@ -105,6 +114,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--duration", type=float, default=120.0, metavar="S", help="random/flight/constant (120)"
     )
     parser.add_argument(
+        "--initial-soc",
+        type=float,
+        default=1.0,
+        metavar="SOC",
+        help="vehicle runs: battery state of charge at the start, in (0, 1] (default 1.0, full)",
+    )
+    parser.add_argument(
         "-o", "--out", type=Path, default=Path("recordings/sim"), help="output folder"
     )
     parser.add_argument("--plot", action="store_true", help="PNGs of rpm and power (OUT/plots)")
@@ -121,6 +137,7 @@ class Job:
     mode: Mode
     conditions: tuple[str, ...]
     seed: int
+    initial_soc: float = 1.0
 
 
 def parse_conditions(text: str) -> tuple[str, ...]:
@@ -194,13 +211,16 @@ def resolve_profiles(  # noqa: PLR0911 (one return per kind of profile reads bes
 
 def plan(args: argparse.Namespace) -> list[Job]:
     """The simulation jobs the arguments ask for."""
-    entries: tuple[tuple[str, str, tuple[int, ...]], ...]
+    entries: tuple[tuple[str, str, tuple[int, ...], float], ...]
     if args.preset:
         entries = PRESETS[args.preset]
     else:
-        entries = ((args.profile, args.conditions, parse_seeds(args.seeds)),)
+        soc = args.initial_soc
+        if not 0.0 < soc <= 1.0:
+            raise SimCommandError(f"--initial-soc: must be in (0, 1], got {soc:g}")
+        entries = ((args.profile, args.conditions, parse_seeds(args.seeds), soc),)
     jobs: list[Job] = []
-    for profile_name, cond_text, seeds in entries:
+    for profile_name, cond_text, seeds, initial_soc in entries:
         conditions = parse_conditions(cond_text)
         for seed in seeds:
             for prof, natural in resolve_profiles(profile_name, seed, args.duration):
@@ -210,19 +230,26 @@ def plan(args: argparse.Namespace) -> list[Job]:
                         f"--mode vehicle needs a 4-motor profile; {prof.name!r} has "
                         f"{prof.n_motors} (use a flight or ulog profile)"
                     )
-                jobs.append(Job(prof, mode, conditions, seed))
+                if mode == "bench" and initial_soc != 1.0:
+                    raise SimCommandError(
+                        f"--initial-soc {initial_soc:g}: the test stand runs on a bench supply; "
+                        "a battery's charge needs a vehicle run (--profile flight, --mode vehicle)"
+                    )
+                jobs.append(Job(prof, mode, conditions, seed, initial_soc))
     return jobs
 
 
 def recording_name(job: Job, condition: str, faulty_motor: int) -> str:
     where = "bench" if job.mode == "bench" else f"m{faulty_motor}"
-    return f"{job.profile.name}_{where}_{condition}_s{job.seed}.csv"
+    soc = "" if job.initial_soc == 1.0 else f"_soc{100.0 * job.initial_soc:g}"
+    return f"{job.profile.name}_{where}_{condition}{soc}_s{job.seed}.csv"
 
 
 def run(args: argparse.Namespace) -> int:
     from companion.io.recording import RecordingError, RecordingWriter  # noqa: PLC0415
     from companion.progress import Progress  # noqa: PLC0415
     from companion.sim.scenario import simulate_recordings  # noqa: PLC0415
+    from companion.sim.vehicle_params import X500  # noqa: PLC0415
 
     jobs = plan(args)
     out: Path = args.out
@@ -255,6 +282,7 @@ def run(args: argparse.Namespace) -> int:
                 onset_s=args.onset,
                 seed=job.seed,
                 faulty_motor=args.faulty_motor,
+                params=replace(X500, battery=replace(X500.battery, initial_soc=job.initial_soc)),
                 progress=tick,
             )
             for cond, rec in zip(job.conditions, recs, strict=True):

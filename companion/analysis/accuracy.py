@@ -276,7 +276,7 @@ class AccuracyReport:
         lines: list[str] = []
         m = self.model
         lines.append(
-            f"Model `{m.get('path')}` (sha256 `{str(m.get('sha256'))[:16]}...`, "
+            f"Model `{_display_path(m.get('path'))}` (sha256 `{m.get('sha256')}`, "
             f"{m.get('arch')} {'x'.join(str(h) for h in m.get('hidden', []))}, input filter "
             f"{m.get('input_filter')}, trained: {m.get('trained')}). Bench seeds "
             f"{_list(self.seeds)}; flight seeds {_list(self.flight_seeds)} of "
@@ -352,6 +352,17 @@ class AccuracyReport:
                     f"{p} is above T in max, mean and std of every signal (as in the thesis)."
                 )
         return " ".join(parts)
+
+
+def _display_path(path: str | None) -> str:
+    """``path`` relative to the working directory when it lies beneath it."""
+    if path is None:
+        return "(no file)"
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)
 
 
 def _ratio(a: float, b: float) -> float:

@@ -22,6 +22,9 @@ class Stream:
     n_motors: int
     input_filter: int
     max_gap_s: float
+    closed_loop: int
+    anchor_throttle: float
+    busy: bool
     def push(
         self,
         motor: int,
@@ -33,6 +36,14 @@ class Stream:
         temperature: float,
         /,
     ) -> tuple[float, float, float, float]: ...
+    def push_many(
+        self,
+        motor: Any,
+        t: Any,
+        values: Any,
+        out: Any,
+        /,
+    ) -> None: ...
     def reset(self, motor: int = -1, /) -> None: ...
     def ready(self, motor: int, /) -> bool: ...
 
@@ -63,4 +74,11 @@ class Kernel:
         self, windows: Any, out: Any, standardized: bool = False, thesis: bool = False, /
     ) -> None: ...
     def time(self, windows: Any, out: Any, n_iter: int, thesis: bool = False, /) -> float: ...
-    def stream(self, n_motors: int, input_filter: int, max_gap_s: float, /) -> Stream: ...
+    def stream(
+        self,
+        n_motors: int,
+        input_filter: int,
+        max_gap_s: float,
+        closed_loop: int = 0,
+        anchor_throttle: float = 0.1,
+    ) -> Stream: ...

@@ -2,13 +2,15 @@
 
 ``Predictor.predict`` takes physical windows (batch, n_hist, 6) float32 and returns (batch, 4)
 float32 physical predictions of (rpm, voltage, current, temperature). ``Predictor.stream``
-keeps each motor's history in C: one ``push`` per ESC reading. Validation of arrays happens in
+keeps each motor's history in C: one ``push`` per ESC reading (``push_many`` for bulk
+evaluation), one-step or free-run (``closed_loop``). Validation of arrays happens in
 C, where it costs nothing; errors are ValueError/TypeError subclasses that name the problem.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
 
@@ -28,6 +30,54 @@ ISAS: dict[str, int] = {
 }
 _ARCH = {"rnn": _rnn.ARCH_RNN, "lstm": _rnn.ARCH_LSTM, "nn": _rnn.ARCH_NN}
 _ACT = {"selu": _rnn.ACT_SELU, "linear": _rnn.ACT_LINEAR}
+OUTPUTS = ("rpm", "voltage", "current", "temperature")
+"""The outputs in the order of the predictions and of the closed-loop bits (bit i = OUTPUTS[i])."""
+
+
+def closed_loop_mask(closed_loop: Iterable[str]) -> int:
+    """The C bitmask of the named outputs (bit 0 rpm, 1 voltage, 2 current, 3 temperature).
+
+    Raises:
+        ConfigError: a name that is not one of :data:`OUTPUTS` (or a bare string, which
+            would be read letter by letter).
+    """
+    if isinstance(closed_loop, str):
+        raise ConfigError(
+            f"closed_loop must be a collection of names, e.g. ({closed_loop!r},), not a string"
+        )
+    mask = 0
+    for name in closed_loop:
+        if name not in OUTPUTS:
+            raise ConfigError(f"closed_loop: unknown output {name!r}; known: {', '.join(OUTPUTS)}")
+        mask |= 1 << OUTPUTS.index(name)
+    return mask
+
+
+def push_many(
+    stream: _rnn.Stream,
+    motor: NDArray[np.integer],
+    t: NDArray[np.floating],
+    values: NDArray[np.floating],
+) -> NDArray[np.float32]:
+    """``stream.push`` for every row, in order: (N, 4) float32 predictions, NaN where none.
+
+    ``values`` is (N, 5): throttle, rpm, voltage, current, temperature. The arrays are
+    converted to the raw method's types (int32, float64, float32, C-contiguous) first; call
+    ``stream.push_many(motor, t, values, out)`` directly to skip the copies.
+
+    Raises:
+        ValueError: shapes that do not agree; IndexError: a motor out of range (nothing is
+            pushed); RuntimeError: another thread is using the stream.
+    """
+    m = np.asarray(motor)
+    if m.size and (m.min() < np.iinfo(np.int32).min or m.max() > np.iinfo(np.int32).max):
+        raise IndexError(f"motor out of range 0..{stream.n_motors - 1}")
+    m32 = np.ascontiguousarray(m, np.int32)
+    out = np.empty((len(m32), 4), np.float32)
+    stream.push_many(
+        m32, np.ascontiguousarray(t, np.float64), np.ascontiguousarray(values, np.float32), out
+    )
+    return out
 
 
 def isa_available(isa: str) -> bool:
@@ -174,13 +224,42 @@ class Predictor:
         out = self._out(windows)
         return float(self._kernel.time(windows, out, n_iter, thesis))
 
-    def stream(self, n_motors: int, *, max_gap_s: float | None = None) -> _rnn.Stream:
+    def stream(
+        self,
+        n_motors: int,
+        *,
+        max_gap_s: float | None = None,
+        closed_loop: Iterable[str] = (),
+        anchor_throttle: float = 0.1,
+    ) -> _rnn.Stream:
         """Per-motor streaming prediction with the model's input filter applied inside.
 
         ``push(motor, t, throttle, rpm, voltage, current, temperature)`` returns the
         prediction for that reading, or four NaN while the motor has too little history
         (after start, a gap longer than ``max_gap_s`` (default 3 sample periods), a
         non-increasing time, or a NaN/inf reading, which also restarts it).
+        ``push_many(motor, t, values, out)`` (or :func:`push_many`) is the same for many
+        readings at once, any interleaving of motors.
+
+        One-step ("series-parallel", the default): after each push the measured reading
+        enters the history, so every prediction is one step ahead of measurements.
+
+        Free run ("parallel model", simulation mode): for the outputs named in
+        ``closed_loop`` (from :data:`OUTPUTS`; typically ``("rpm", "current")``, with voltage
+        and temperature left measured as exogenous inputs) the history receives the model's
+        own prediction instead of the measurement, so a steady offset (a damaged propeller
+        drawing less power at the same throttle) is not absorbed by feeding the measurement
+        back. It is anchored: while the filtered throttle is below ``anchor_throttle``, at
+        start and after every restart (no prediction yet) the measurement enters instead, so
+        the free run restarts from measured values. dt is always measured.
+
+        Raises:
+            ConfigError: an unknown output name in ``closed_loop`` or a non-finite
+                ``anchor_throttle``.
         """
         gap = 3.0 * self.model.sample_period_s if max_gap_s is None else float(max_gap_s)
-        return self._kernel.stream(int(n_motors), int(self.model.input_filter), gap)
+        mask = closed_loop_mask(closed_loop)
+        anchor = float(anchor_throttle)
+        if not np.isfinite(np.float32(anchor)):
+            raise ConfigError(f"anchor_throttle must be finite, got {anchor_throttle!r}")
+        return self._kernel.stream(int(n_motors), int(self.model.input_filter), gap, mask, anchor)

@@ -3,9 +3,12 @@
 Slow and obvious on purpose. ``build_windows`` is the streaming predictor's logic over a whole
 recording (restarts, the first sample without dt, the input moving average), so a batch of
 windows built here and the same samples pushed one by one give the same predictions.
+``free_run`` is the streaming predictor's closed-loop mode, one sample at a time.
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -168,3 +171,93 @@ def build_windows(
         np.concatenate(tars),
         np.concatenate(idxs),
     )
+
+
+OUTPUT_NAMES = ("rpm", "voltage", "current", "temperature")
+
+
+def free_run(
+    model: Model,
+    t: NDArray[np.floating],
+    throttle: NDArray[np.floating],
+    measured: NDArray[np.floating],
+    *,
+    closed_loop: Iterable[str],
+    anchor_throttle: float = 0.1,
+    max_gap_s: float | None = None,
+    input_filter: int | None = None,
+) -> F64:
+    """One motor's recording through the streaming predictor, one sample at a time (float64).
+
+    The semantics of ``Predictor.stream(..., closed_loop=..., anchor_throttle=...)``: at each
+    sample the window of the history predicts Y[t]; then X[t] = (dt, rpm, voltage, current,
+    temperature) enters the history, with the prediction in place of the measurement for
+    each output named in ``closed_loop`` when there was a prediction (finite) and the
+    filtered throttle at t is >= ``anchor_throttle``. dt is always measured. With an input
+    filter the substituted value enters the moving average like a measurement. A NaN/inf
+    sample, a non-increasing time or a gap longer than ``max_gap_s`` restarts the history.
+    An empty ``closed_loop`` is the one-step predictor.
+
+    Args:
+        model: the model.
+        t: sample times in seconds (N,).
+        throttle: set-points (N,).
+        measured: (N, 4) rpm, voltage, current, temperature.
+        closed_loop: names from ("rpm", "voltage", "current", "temperature").
+        anchor_throttle: below it the measurement always enters.
+        max_gap_s: default 3 sample periods of the model.
+        input_filter: moving-average length; default the model's.
+
+    Returns:
+        (N, 4) predictions in physical units, NaN where there is none.
+    """
+    names = [closed_loop] if isinstance(closed_loop, str) else list(closed_loop)
+    unknown = [n for n in names if n not in OUTPUT_NAMES]
+    if unknown:
+        raise ValueError(f"free_run: unknown outputs {unknown}; known: {OUTPUT_NAMES}")
+    fed_back = [OUTPUT_NAMES.index(n) for n in names]
+    gap = 3.0 * model.sample_period_s if max_gap_s is None else float(max_gap_s)
+    F = max(1, model.input_filter if input_filter is None else int(input_filter))
+    T = model.n_hist
+    t64 = np.asarray(t, np.float64)
+    u = np.asarray(throttle, np.float64)
+    meas = np.asarray(measured, np.float64)
+    if t64.ndim != 1 or u.shape != t64.shape or meas.shape != (len(t64), 4):
+        raise ValueError(
+            f"free_run: t (N,), throttle (N,) and measured (N, 4) must agree, got "
+            f"{t64.shape}, {u.shape}, {meas.shape}"
+        )
+    out = np.full((len(t64), 4), np.nan)
+    # the state since the last restart: raw inputs (for the filter) and filtered histories
+    raw_u: list[float] = []
+    raw_x: list[F64] = []
+    u_hist: list[float] = []
+    x_hist: list[F64] = []
+    t_prev: float | None = None
+    for i in range(len(t64)):
+        if not (np.isfinite(t64[i]) and np.isfinite(u[i]) and np.all(np.isfinite(meas[i]))):
+            raw_u, raw_x, u_hist, x_hist, t_prev = [], [], [], [], None
+            continue
+        dt = 0.0
+        if t_prev is not None:
+            dt = t64[i] - t_prev
+            if not (0.0 < dt <= gap):
+                raw_u, raw_x, u_hist, x_hist, t_prev = [], [], [], [], None
+        raw_u.append(float(u[i]))
+        uf = float(np.mean(raw_u[-F:]))
+        predicted = t_prev is not None and len(x_hist) >= T
+        if predicted:
+            us = (u_hist[-(T - 1) :] if T > 1 else []) + [uf]
+            window = np.column_stack([np.array(us), np.array(x_hist[-T:])])
+            out[i] = predict(model, window[None])[0]
+        if t_prev is not None:
+            x = np.concatenate([[dt], meas[i]])
+            if predicted and uf >= anchor_throttle:
+                for c in fed_back:
+                    if np.isfinite(out[i, c]):
+                        x[c + 1] = out[i, c]
+            raw_x.append(x)
+            x_hist.append(np.mean(np.array(raw_x[-F:]), axis=0))
+        u_hist.append(uf)
+        t_prev = float(t64[i])
+    return out

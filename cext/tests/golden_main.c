@@ -418,6 +418,76 @@ static void check_errors(const char *name, const golden *g) {
     }
 }
 
+/* Push the whole case through a fresh stream with the given free-run options: one push at a
+ * time, or all at once with cmp_stream_push_many. 0 on success. */
+static int push_case(const cmp_model *m, const stream_case *c, void *mem, size_t bytes,
+                     unsigned closed_loop, float anchor, int many, float *out) {
+    cmp_stream s;
+    if (cmp_stream_init(&s, m, c->n_motors, c->input_filter, c->max_gap_s, mem, bytes) != CMP_OK ||
+        cmp_stream_set_closed_loop(&s, closed_loop, anchor) != CMP_OK)
+        return -1;
+    if (!many) {
+        for (size_t k = 0; k < c->n; k++) {
+            const sample *x = &c->s[k];
+            if (cmp_stream_push(&s, x->motor, x->t, x->throttle, x->rpm, x->voltage, x->current,
+                                x->temperature, out + k * CMP_N_OUT) != CMP_OK)
+                return -1;
+        }
+        return 0;
+    }
+    int32_t *motor = aligned_alloc64((c->n + 1) * sizeof *motor);
+    double *t = aligned_alloc64((c->n + 1) * sizeof *t);
+    float *v = aligned_alloc64((c->n + 1) * 5 * sizeof *v);
+    int rc = motor && t && v ? 0 : -1;
+    for (size_t k = 0; rc == 0 && k < c->n; k++) {
+        const sample *x = &c->s[k];
+        motor[k] = x->motor;
+        t[k] = x->t;
+        const float row[5] = {x->throttle, x->rpm, x->voltage, x->current, x->temperature};
+        memcpy(v + k * 5, row, sizeof row);
+    }
+    if (rc == 0 && cmp_stream_push_many(&s, c->n, motor, t, v, out) != CMP_OK) rc = -1;
+    free(motor);
+    free(t);
+    free(v);
+    return rc;
+}
+
+/* The free-run options on a golden case: push_many is the push sequence bit for bit (one-step
+ * and closed loop), an anchor never reached is the one-step stream, bad options are refused. */
+static void run_closed_loop(const char *name, const cmp_model *m, const stream_case *c,
+                            const float *one_step, void *mem, size_t bytes) {
+    const size_t nf = c->n * CMP_N_OUT;
+    float *a = aligned_alloc64((nf + 1) * sizeof *a), *b = aligned_alloc64((nf + 1) * sizeof *b);
+    int ok = a && b;
+    ok = ok && push_case(m, c, mem, bytes, 0, 0.1f, 1, a) == 0 &&
+         memcmp(a, one_step, nf * sizeof *a) == 0;
+    ok = ok && push_case(m, c, mem, bytes, CMP_CL_ALL, 2.0f, 1, a) == 0 &&
+         memcmp(a, one_step, nf * sizeof *a) == 0;
+    size_t differ = 0;
+    ok = ok && push_case(m, c, mem, bytes, CMP_CL_RPM | CMP_CL_CURRENT, 0.1f, 0, a) == 0 &&
+         push_case(m, c, mem, bytes, CMP_CL_RPM | CMP_CL_CURRENT, 0.1f, 1, b) == 0 &&
+         memcmp(a, b, nf * sizeof *a) == 0;
+    for (size_t k = 0; ok && k < nf; k++) {
+        ok = isnan(a[k]) == isnan(one_step[k]); /* feedback never changes when it predicts */
+        differ += a[k] != one_step[k] && !isnan(a[k]);
+    }
+    cmp_stream s;
+    cmp_status e1 = CMP_E_NULL, e2 = CMP_E_NULL;
+    if (cmp_stream_init(&s, m, c->n_motors, c->input_filter, c->max_gap_s, mem, bytes) == CMP_OK) {
+        e1 = cmp_stream_set_closed_loop(&s, 16u, 0.1f);
+        e2 = cmp_stream_set_closed_loop(&s, 1u, NAN);
+        ok = ok && s.closed_loop == 0 && s.anchor_throttle == CMP_ANCHOR_THROTTLE_DEFAULT;
+    }
+    ok = ok && e1 == CMP_E_OPTION && e2 == CMP_E_OPTION;
+    check(ok,
+          "%s stream filter=%d %s closed loop: push_many == push, anchor 2 == one-step, "
+          "%zu of %zu outputs fed back differ, mask 16 / NaN anchor -> %d / %d",
+          name, c->input_filter, cmp_isa_name(m->isa), differ, nf, (int)e1, (int)e2);
+    free(a);
+    free(b);
+}
+
 static void run_stream(const char *name, const cmp_model *m, const stream_case *c) {
     const size_t bytes = cmp_stream_bytes(m, c->n_motors, c->input_filter);
     void *mem = bytes ? aligned_alloc64(bytes) : NULL;
@@ -461,6 +531,7 @@ static void run_stream(const char *name, const cmp_model *m, const stream_case *
         check(rs == CMP_OK && !any_ready && bad == CMP_E_MOTOR,
               "%s stream filter=%d %s: reset(-1) leaves no motor ready, motor %d -> %s", name,
               c->input_filter, cmp_isa_name(m->isa), c->n_motors, cmp_status_str(bad));
+        run_closed_loop(name, m, c, got, mem, bytes);
     }
     free(got);
     free(mem);

@@ -18,6 +18,7 @@ const char *cmp_status_str(cmp_status s) {
         [CMP_E_BUFFER] = "a buffer is too small or not 64-byte aligned",
         [CMP_E_MOTOR] = "motor index out of range",
         [CMP_E_ISA] = "that instruction set is not available on this CPU or build",
+        [CMP_E_OPTION] = "a stream option is out of range (closed_loop mask 0..15, finite anchor_throttle)",
     };
     return (unsigned)s < CMP_STATUS_COUNT && text[s] ? text[s] : "unknown status";
 }

@@ -1,0 +1,318 @@
+"""Thresholds with a known false-alarm rate, set from healthy data (the calibration file).
+
+Method (docs/evaluation.md has the derivation and its check on independent data):
+
+1. Run the detector without thresholds over healthy recordings (:mod:`companion.detect.batch`).
+   A signed channel's bias is the median of its smoothed error over all active samples (the
+   model's own offset on this airframe); its statistic is ``|smoothed - bias|``.
+2. A channel confirms a fault when its statistic stays above the threshold for
+   ``confirm_samples`` samples, i.e. when the minimum over the last ``confirm_samples``
+   samples exceeds it. That rolling minimum is the *confirmation statistic*.
+3. Per motor, the active time is cut into blocks of ``block_s`` (10 s); each block's maximum
+   confirmation statistic is one observation. Block maxima follow a generalized extreme-value
+   law; its parameters are estimated by probability-weighted moments (Hosking, Wallis and
+   Wood 1985), with the shape clamped to the Gumbel case when the fit says the tail is
+   bounded: the fit may make the tail heavier, never lighter than exponential.
+4. The target (default one confirmed false fault per 1,000 flight hours per vehicle) is shared
+   equally among the vehicle's motors and the channels (a union bound), giving a per-block
+   exceedance probability ``p = rate * block_h / (motors * channels)``; the threshold is the
+   fitted law's ``1 - p`` quantile.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.detect.batch import MotorArrays, MotorStats
+from companion.detect.config import DetectorConfig
+from companion.errors import CompanionError
+from companion.model.format import Model
+
+CALIBRATION_FORMAT: Final = "companion-calibration/1"
+MIN_BLOCKS: Final = 100
+"""Fewer healthy blocks than this (1,000 s of active motor time at 10 s) cannot be fitted."""
+F64 = NDArray[np.float64]
+
+
+class CalibrationError(CompanionError, ValueError):
+    """A calibration file or calibration data that cannot be used; the message says why."""
+
+
+def model_fingerprint(model: Model) -> str:
+    """sha256 of the model's weights, standardization and shape: what thresholds belong to."""
+    h = hashlib.sha256()
+    h.update(json.dumps([model.arch, model.n_hist, list(model.hidden)]).encode())
+    for key, arr in sorted(model.arrays().items()):
+        h.update(key.encode())
+        h.update(np.ascontiguousarray(arr, np.float32).tobytes())
+    return h.hexdigest()
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelCalibration:
+    """One channel's bias, threshold and the fit behind it."""
+
+    name: str
+    bias: float
+    threshold: float
+    gev_shape: float
+    gev_scale: float
+    gev_location: float
+    n_blocks: int
+    observed_max: float
+    p_block: float
+
+
+@dataclass(frozen=True, slots=True)
+class Calibration:
+    """Thresholds of a detector config for one model on one airframe."""
+
+    model_sha256: str
+    config: DetectorConfig
+    channels: tuple[ChannelCalibration, ...]
+    data: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def bias(self) -> list[float]:
+        return [c.bias for c in self.channels]
+
+    @property
+    def thresholds(self) -> list[float]:
+        return [c.threshold for c in self.channels]
+
+    def check_model(self, model: Model, where: str = "calibration") -> None:
+        """Raises CalibrationError unless these thresholds were made for ``model``."""
+        have = model_fingerprint(model)
+        if have != self.model_sha256:
+            raise CalibrationError(
+                f"{where} was made for model {self.model_sha256[:12]}..., not this one "
+                f"({have[:12]}...): recalibrate with 'companion train adapt'"
+            )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format": CALIBRATION_FORMAT,
+            "model_sha256": self.model_sha256,
+            "config": self.config.to_json(),
+            "channels": [
+                {k: getattr(c, k) for k in ChannelCalibration.__slots__} for c in self.channels
+            ],
+            "data": dict(self.data),
+        }
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any], where: str = "calibration") -> Calibration:
+        if not isinstance(d, Mapping) or d.get("format") != CALIBRATION_FORMAT:
+            got = d.get("format") if isinstance(d, Mapping) else type(d).__name__
+            raise CalibrationError(f"{where}: not a {CALIBRATION_FORMAT} file (format {got!r})")
+        try:
+            config = DetectorConfig.from_json(d["config"])
+            channels = tuple(ChannelCalibration(**c) for c in d["channels"])
+            cal = cls(str(d["model_sha256"]), config, channels, dict(d.get("data", {})))
+        except (KeyError, TypeError, CompanionError) as exc:
+            raise CalibrationError(f"{where}: malformed: {exc}") from exc
+        names = [c.name for c in config.channels]
+        if [c.name for c in channels] != names:
+            raise CalibrationError(
+                f"{where}: thresholds for {[c.name for c in channels]}, config watches {names}"
+            )
+        for c in channels:
+            if not (math.isfinite(c.threshold) and c.threshold > 0 and math.isfinite(c.bias)):
+                raise CalibrationError(f"{where}: channel {c.name} has threshold {c.threshold}")
+        return cal
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write atomically (a crash leaves the old file or the new one, never half)."""
+        p = Path(path)
+        tmp = p.with_name(p.name + ".tmp")
+        tmp.write_text(json.dumps(self.to_json(), indent=2, allow_nan=False) + "\n")
+        os.replace(tmp, p)
+        return p
+
+
+def load_calibration(path: str | os.PathLike[str]) -> Calibration:
+    """Read a calibration file. Raises CalibrationError naming the file and the problem."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise CalibrationError(f"{p}: no such calibration file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CalibrationError(f"{p}: cannot read: {exc}") from exc
+    return Calibration.from_json(d, str(p))
+
+
+def calibration_path_for(model_path: str | os.PathLike[str]) -> Path:
+    """Where a model's own calibration lives: beside it, ``NAME.calibration.json``."""
+    p = Path(model_path)
+    return p.with_name(p.stem + ".calibration.json")
+
+
+# -- fitting ------------------------------------------------------------------------------------
+
+
+def rolling_min(x: F64, n: int) -> F64:
+    """Minimum over the last ``n`` samples (NaN where any of them is NaN or fewer exist)."""
+    out = np.full(len(x), np.nan)
+    if len(x) < n:
+        return out
+    if n == 1:
+        return x.copy()
+    view = np.lib.stride_tricks.sliding_window_view(x, n)
+    out[n - 1 :] = view.min(axis=1)  # NaN propagates: a window with a gap is not a run
+    return out
+
+
+def block_maxima(t: F64, c: F64, block_s: float) -> F64:
+    """Maximum of ``c`` per ``block_s`` block of time, for blocks at least half defined."""
+    ok = np.isfinite(c)
+    if not ok.any():
+        return np.zeros(0)
+    block = np.floor((t - t[0]) / block_s).astype(np.int64)
+    n_blocks = int(block[-1]) + 1
+    defined = np.bincount(block[ok], minlength=n_blocks)
+    total = np.bincount(block, minlength=n_blocks)
+    maxima = np.full(n_blocks, -np.inf)
+    np.maximum.at(maxima, block[ok], c[ok])
+    keep = (defined >= 0.5 * total) & (defined > 0)
+    return maxima[keep]
+
+
+def fit_gev(maxima: F64) -> tuple[float, float, float]:
+    """(shape k, scale alpha, location xi) by probability-weighted moments, Hosking's sign of k
+    (k < 0: heavy tail). k > 0 (a bounded tail) is replaced by the Gumbel fit (k = 0)."""
+    x = np.sort(np.asarray(maxima, np.float64))
+    n = len(x)
+    i = np.arange(n)
+    b0 = float(x.mean())
+    b1 = float(np.sum(i / (n - 1) * x) / n)
+    b2 = float(np.sum(i * (i - 1) / ((n - 1) * (n - 2)) * x) / n)
+    denom = 3 * b2 - b0
+    c = (2 * b1 - b0) / denom - math.log(2) / math.log(3) if denom != 0 else 0.0
+    k = 7.8590 * c + 2.9554 * c * c
+    if k < 0 and k > -0.5:
+        g = math.gamma(1 + k)
+        alpha = (2 * b1 - b0) * k / (g * (1 - 2.0**-k))
+        xi = b0 + alpha * (g - 1) / k
+        return k, alpha, xi
+    if k <= -0.5:  # beyond the PWM estimator's range: cap at the heaviest tail it supports
+        k = -0.5
+        g = math.gamma(1 + k)
+        alpha = (2 * b1 - b0) * k / (g * (1 - 2.0**-k))
+        return k, alpha, b0 + alpha * (g - 1) / k
+    alpha = (2 * b1 - b0) / math.log(2)  # Gumbel
+    return 0.0, alpha, b0 - 0.5772156649015329 * alpha
+
+
+def gev_quantile(k: float, alpha: float, xi: float, p_exceed: float) -> float:
+    """Value exceeded with probability ``p_exceed`` per block."""
+    y = -math.log1p(-p_exceed)  # -ln F
+    if k == 0.0:
+        return float(xi - alpha * math.log(y))
+    return float(xi + alpha * (1 - y**k) / k)
+
+
+def rolling_max(x: F64, n: int) -> F64:
+    """Maximum over the last ``n`` samples (NaN where any is NaN or fewer exist)."""
+    return -rolling_min(-x, n)
+
+
+class CalibrationData:
+    """Healthy statistics gathered motor by motor, then fitted (:meth:`fit`).
+
+    Holds per channel the block maxima of the confirmation statistic on each side (small) and
+    a thinned sample of the smoothed error (for the bias), never the whole series: calibration
+    data can be hundreds of motor-hours.
+    """
+
+    THIN = 20
+    """Every THIN-th defined smoothed value is kept for the median."""
+
+    def __init__(self, cfg: DetectorConfig) -> None:
+        self.cfg = cfg
+        C = len(cfg.channels)
+        self._hi: list[list[F64]] = [[] for _ in range(C)]  # block max of rollmin(raw)
+        self._lo: list[list[F64]] = [[] for _ in range(C)]  # block max of -rollmax(raw)
+        self._sample: list[list[F64]] = [[] for _ in range(C)]
+        self.active_s = 0.0
+        self.motors = 0
+
+    def add(self, m: MotorArrays, s: MotorStats) -> None:
+        """One healthy motor's statistics (:func:`companion.detect.batch.motor_stats`)."""
+        cfg = self.cfg
+        self.motors += 1
+        self.active_s += float(np.sum(s.active)) * _period(m)
+        for c, ch in enumerate(cfg.channels):
+            raw = s.raw[c]
+            self._hi[c].append(
+                block_maxima(m.t, rolling_min(raw, cfg.confirm_samples), cfg.block_s)
+            )
+            if ch.signed:
+                low = -rolling_max(raw, cfg.confirm_samples)
+                self._lo[c].append(block_maxima(m.t, low, cfg.block_s))
+            defined = raw[np.isfinite(raw)]
+            self._sample[c].append(defined[:: self.THIN])
+
+    def fit(self, model: Model, description: Mapping[str, Any] | None = None) -> Calibration:
+        """Bias, block-maximum fit and threshold per channel (see the module docstring).
+
+        Raises:
+            CalibrationError: fewer than :data:`MIN_BLOCKS` blocks of active healthy data.
+        """
+        cfg = self.cfg
+        sides = sum(2 if ch.signed else 1 for ch in cfg.channels)
+        p_block = cfg.target_false_faults_per_hour * (cfg.block_s / 3600.0) / (cfg.n_motors * sides)
+        out: list[ChannelCalibration] = []
+        for c, ch in enumerate(cfg.channels):
+            pooled = np.concatenate(self._sample[c]) if self._sample[c] else np.zeros(0)
+            bias = float(np.median(pooled)) if ch.signed and pooled.size else 0.0
+            hi = np.concatenate(self._hi[c]) - bias if self._hi[c] else np.zeros(0)
+            # per block, the larger side: |raw - bias| confirmed on either side
+            maxima = np.maximum(hi, np.concatenate(self._lo[c]) + bias) if ch.signed else hi
+            if len(maxima) < MIN_BLOCKS:
+                raise CalibrationError(
+                    f"channel {ch.name}: {len(maxima)} blocks of {cfg.block_s:g} s of active "
+                    f"healthy data ({self.active_s / 60:.1f} motor-minutes in all); need at least "
+                    f"{MIN_BLOCKS} ({MIN_BLOCKS * cfg.block_s / 60:.0f} motor-minutes above idle, "
+                    f"in the envelope)"
+                )
+            # a block maximum per side and block: the rate is shared by sides, so each side's
+            # block probability is p_block; the larger of two sides exceeds with about 2 p
+            p_channel = p_block * (2 if ch.signed else 1)
+            k, alpha, xi = fit_gev(maxima)
+            tau = gev_quantile(k, alpha, xi, p_channel)
+            out.append(
+                ChannelCalibration(
+                    ch.name,
+                    bias,
+                    float(tau),
+                    k,
+                    alpha,
+                    xi,
+                    len(maxima),
+                    float(maxima.max()),
+                    p_channel,
+                )
+            )
+        data = {
+            "motor_hours_active": self.active_s / 3600.0,
+            "motors": self.motors,
+            "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            **(dict(description) if description else {}),
+        }
+        return Calibration(model_fingerprint(model), cfg, tuple(out), data)
+
+
+def _period(m: MotorArrays) -> float:
+    return float(np.median(np.diff(m.t))) if len(m) > 1 else 0.0

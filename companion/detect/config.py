@@ -1,0 +1,177 @@
+"""The detector's parameters: which residuals it watches and how it decides.
+
+Every parameter has its unit, range and default here, once. A calibration file
+(:mod:`companion.detect.calibration`) stores the config it was made with, because thresholds
+mean nothing without the smoothing and confirmation they were set for.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any, Final, Literal
+
+from companion.errors import ConfigError
+
+Source = Literal["one_step", "free_run"]
+Signal = Literal["rpm", "power", "temperature"]
+SIGNAL_INDEX: Final[Mapping[str, int]] = {"rpm": 0, "power": 1, "temperature": 2}
+
+STATES: Final = (
+    "starting",
+    "ok",
+    "warning",
+    "fault",
+    "telemetry_lost",
+    "sensor_invalid",
+    "out_of_envelope",
+)
+"""Per-motor states. ``starting``: below idle, spool-up grace, or too little history;
+``warning``: a statistic above its threshold, not yet confirmed; ``fault``: confirmed
+(latched); ``telemetry_lost``: no reading for longer than the timeout; ``sensor_invalid``: NaN,
+out of physical range or a jumping error counter; ``out_of_envelope``: outside the range the
+model was trained on (the detector abstains, never alarms)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Channel:
+    """One watched statistic: a residual, its prediction mode and its smoothing.
+
+    Attributes:
+        source: ``one_step`` (the history holds measurements: DESIGN.md's residual, sensitive
+            to dynamic misbehaviour such as vibration) or ``free_run`` (the history holds the
+            model's own rpm and current: a steady offset, such as a shorter blade drawing less
+            power at the same throttle, is not absorbed by feeding the measurement back).
+        signal: ``rpm``, ``power`` or ``temperature``.
+        n_filt: moving-average length in samples (1..1000).
+        signed: smooth the signed error and compare ``|mean - bias|`` with the threshold
+            (True), or smooth the magnitude ``E`` as the thesis does (False).
+        common_mode: subtract the median of the other motors' smoothed errors (at least two
+            of them must have one) before the bias. A climb, a descent or a gust changes every
+            rotor's load alike, and a free-running model cannot see the inflow that causes it;
+            a damaged propeller or a failing motor changes one. Ignored on a vehicle of fewer
+            than three motors (a test stand), where nothing is common.
+    """
+
+    source: Source
+    signal: Signal
+    n_filt: int = 10
+    signed: bool = False
+    common_mode: bool = False
+
+    @property
+    def name(self) -> str:
+        return f"{self.source}.{self.signal}"
+
+    def check(self) -> None:
+        if self.source not in ("one_step", "free_run"):
+            raise ConfigError(f"channel source must be one_step or free_run, got {self.source!r}")
+        if self.signal not in SIGNAL_INDEX:
+            raise ConfigError(f"channel signal must be rpm, power or temperature: {self.signal!r}")
+        if self.common_mode and not self.signed:
+            raise ConfigError(f"channel {self.name}: common_mode needs a signed channel")
+        if not 1 <= self.n_filt <= 1000:
+            raise ConfigError(f"channel {self.name}: n_filt must be 1..1000, got {self.n_filt}")
+
+
+DEFAULT_CHANNELS: Final = (
+    Channel("free_run", "power", n_filt=20, signed=True, common_mode=True),
+    Channel("free_run", "rpm", n_filt=20, signed=True, common_mode=True),
+    Channel("one_step", "power", n_filt=10, signed=False),
+)
+"""Our detector: the free-running model's power and rpm (steady offsets: blade damage, a lost
+propeller, a stopped motor, weakened magnets) and DESIGN.md's smoothed one-step E_P (dynamic
+misbehaviour)."""
+
+
+@dataclass(frozen=True, slots=True)
+class DetectorConfig:
+    """How the per-motor state machine decides. Times in seconds, rates per hour.
+
+    Attributes:
+        channels: the statistics watched; a fault is any one confirmed.
+        confirm_samples: a fault is confirmed after this many consecutive samples above a
+            threshold (1..1000; default 10 = 0.1 s at 100 Hz).
+        spool_up_s: grace after a motor (re)starts predicting, rises above idle or comes back
+            into the envelope (0..10 s; default 0.5 s).
+        idle_throttle: below it the residuals are undefined (DESIGN.md: 0.1).
+        rpm_floor, power_floor_w: the smallest denominators of the watched statistics (rpm,
+            W; defaults 1,000 rpm and 20 W, about a fifth of an X500 motor's hover power).
+            DESIGN.md's floors (300 rpm, 2 W) keep the thesis' per-sample errors finite; a
+            statistic that must stay below a threshold for hours needs more: near idle a
+            motor draws a few watts, and the same watt of sensor noise that is 1 % at hover
+            would be 50 % there. The per-sample errors reported alongside keep DESIGN's floors.
+        telemetry_timeout_s: no reading for longer than this is ``telemetry_lost`` (0.1 s).
+        envelope_margin: fraction of each envelope range allowed beyond it (0..0.5).
+        error_jump: this many error-counter increments within ``error_window_s`` make the
+            readings ``sensor_invalid`` (>= 1; default 5 in 1 s).
+        error_window_s: see ``error_jump``.
+        rpm_range, voltage_range, current_range, temperature_range: physically possible
+            readings (rpm, V, A, degC); outside them a reading is ``sensor_invalid``.
+        target_false_faults_per_hour: what calibration sets thresholds for, per vehicle
+            (default 1e-3: one confirmed false fault per 1,000 flight hours).
+        n_motors: motors per vehicle, to share the target rate among them.
+        block_s: calibration block length (s) for the extreme-value fit.
+    """
+
+    channels: tuple[Channel, ...] = DEFAULT_CHANNELS
+    confirm_samples: int = 10
+    spool_up_s: float = 0.5
+    idle_throttle: float = 0.1
+    rpm_floor: float = 1000.0
+    power_floor_w: float = 20.0
+    telemetry_timeout_s: float = 0.1
+    envelope_margin: float = 0.02
+    error_jump: int = 5
+    error_window_s: float = 1.0
+    rpm_range: tuple[float, float] = (0.0, 60_000.0)
+    voltage_range: tuple[float, float] = (1.0, 60.0)
+    current_range: tuple[float, float] = (-200.0, 400.0)
+    temperature_range: tuple[float, float] = (-40.0, 150.0)
+    target_false_faults_per_hour: float = 1e-3
+    n_motors: int = 4
+    block_s: float = 10.0
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.channels:
+            raise ConfigError("the detector needs at least one channel")
+        for c in self.channels:
+            c.check()
+        names = [c.name for c in self.channels]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"duplicate channels: {names}")
+        checks = [
+            (1 <= self.confirm_samples <= 1000, "confirm_samples must be 1..1000"),
+            (0.0 <= self.spool_up_s <= 10.0, "spool_up_s must be 0..10 s"),
+            (0.0 <= self.idle_throttle < 1.0, "idle_throttle must be in [0, 1)"),
+            (self.rpm_floor > 0.0, "rpm_floor must be > 0"),
+            (self.power_floor_w > 0.0, "power_floor_w must be > 0"),
+            (self.telemetry_timeout_s > 0.0, "telemetry_timeout_s must be > 0"),
+            (0.0 <= self.envelope_margin <= 0.5, "envelope_margin must be 0..0.5"),
+            (self.error_jump >= 1, "error_jump must be >= 1"),
+            (self.error_window_s > 0.0, "error_window_s must be > 0"),
+            (0.0 < self.target_false_faults_per_hour < 1.0, "target rate must be in (0, 1)/h"),
+            (1 <= self.n_motors <= 16, "n_motors must be 1..16"),
+            (self.block_s > 0.0, "block_s must be > 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(f"detector config: {message}")
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["channels"] = [asdict(c) for c in self.channels]
+        return d
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> DetectorConfig:
+        try:
+            kw = dict(d)
+            kw["channels"] = tuple(Channel(**c) for c in kw.get("channels", ()))
+            for key in ("rpm_range", "voltage_range", "current_range", "temperature_range"):
+                if key in kw:
+                    kw[key] = tuple(float(v) for v in kw[key])
+            return cls(**kw)
+        except TypeError as exc:
+            raise ConfigError(f"detector config: {exc}") from exc

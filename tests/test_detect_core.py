@@ -1,0 +1,252 @@
+"""The detection core: residuals, the batch detector, the calibration maths and the pipeline,
+which must decide exactly what the batch detector decides."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.analysis.scenarios import MotorRun, Scenario, simulate_batch
+from companion.detect.batch import (
+    STATE_CODE,
+    MotorArrays,
+    decide,
+    motor_stats,
+    predictions,
+    remove_common_mode,
+    run_lengths,
+)
+from companion.detect.calibration import (
+    Calibration,
+    CalibrationData,
+    CalibrationError,
+    ChannelCalibration,
+    fit_gev,
+    gev_quantile,
+    load_calibration,
+    model_fingerprint,
+)
+from companion.detect.config import STATES, DetectorConfig
+from companion.detect.residuals import errors, signed_errors
+from companion.errors import ConfigError, InputError
+from companion.model.default import default_model_path
+from companion.model.predictor import Predictor
+from companion.pipeline import Event, Pipeline
+from companion.telemetry import EscReading, MotorSample, Setpoint
+
+
+@pytest.fixture(scope="module")
+def predictor() -> Predictor:
+    return Predictor.from_file(default_model_path())
+
+
+def _calibration(
+    predictor: Predictor, taus: tuple[float, ...], bias: tuple[float, ...] = ()
+) -> Calibration:
+    cfg = DetectorConfig()
+    bias = bias or (0.0,) * len(cfg.channels)
+    chans = tuple(
+        ChannelCalibration(c.name, b, tau, 0.0, 1.0, 0.0, 100, tau, 1e-7)
+        for c, b, tau in zip(cfg.channels, bias, taus, strict=True)
+    )
+    return Calibration(model_fingerprint(predictor.model), cfg, chans)
+
+
+@pytest.fixture(scope="module")
+def runs() -> list[MotorRun]:
+    scenarios = [
+        Scenario("flight", "healthy", 3, 40.0),
+        Scenario("flight", "D2", 4, 40.0, onset_s=20.0, faulty_motor=1),
+        Scenario("flight", "prop_loss", 5, 40.0, onset_s=25.0, faulty_motor=2),
+        Scenario("flight", "motor_stop", 6, 40.0, onset_s=22.0, faulty_motor=3),
+    ]
+    return simulate_batch(scenarios, seed=11)
+
+
+def _corrupt(a: MotorArrays, seed: int) -> MotorArrays:
+    """NaN readings, an impossible voltage, an error-counter burst, a 0.3 s gap and a stretch
+    of voltage below the envelope: every reason the detector must not decide."""
+    rng = np.random.default_rng(seed)
+    meas = a.measured.copy()
+    ec = (a.error_count if a.error_count is not None else np.zeros(len(a), np.int64)).copy()
+    meas[rng.integers(500, len(a) - 500, 3), rng.integers(0, 4, 3)] = np.nan
+    meas[1200, 1] = 0.0
+    ec[1500:] += 6
+    meas[1000:1100, 1] = 12.0  # a sagging pack, below the envelope
+    keep = np.ones(len(a), bool)
+    keep[1800:1830] = False
+    return MotorArrays(a.t[keep], a.throttle[keep], meas[keep], ec[keep])
+
+
+def _pipeline_states(
+    pipeline: Pipeline, arrays: list[MotorArrays]
+) -> tuple[list[list[int]], list[list[tuple[float, ...]]]]:
+    """Push every motor's samples in time order, as the app would, and keep each motor's
+    states and statistics."""
+    order = sorted((float(a.t[i]), m, i) for m, a in enumerate(arrays) for i in range(len(a)))
+    codes: list[list[int]] = [[] for _ in arrays]
+    stats: list[list[tuple[float, ...]]] = [[] for _ in arrays]
+    for t, m, i in order:
+        a = arrays[m]
+        s = MotorSample(t, m, float(a.throttle[i]), *map(float, a.measured[i]))
+        ec = None if a.error_count is None else int(a.error_count[i])
+        out = pipeline.push(s, error_count=ec)
+        codes[m].append(STATE_CODE[out.state])
+        stats[m].append(out.stats)
+    return codes, stats
+
+
+def test_residuals_known_values() -> None:
+    e = errors([[1000, 16, 5, 30]], [[1100, 16, 4, 31]], [0.5])[0]
+    assert e[0] == pytest.approx(0.1)
+    assert e[1] == pytest.approx(0.2)
+    assert e[2] == pytest.approx(1 / 303.15)
+    # a braking motor: the predicted power is negative; its magnitude is the denominator
+    s = signed_errors([[3000, 16, -2.5, 30]], [[3000, 16, -2.0, 30]], [0.3])[0]
+    assert s[1] == pytest.approx(8.0 / 40.0)
+    # floors: 100 rpm predicted counts as 300, 0.5 W as 2 W
+    s = signed_errors([[100, 1, 0.5, 30]], [[160, 1, 1.5, 30]], [0.3])[0]
+    assert s[0] == pytest.approx(0.2)
+    assert s[1] == pytest.approx(0.5)
+    # below idle: undefined
+    assert np.isnan(errors([[1000, 16, 5, 30]], [[0, 16, 0, 30]], [0.05])).all()
+    with pytest.raises(ValueError, match="must agree"):
+        errors(np.zeros((2, 4)), np.zeros((3, 4)), np.zeros(2))
+
+
+def test_run_lengths() -> None:
+    x = np.array([0, 1, 1, 0, 1, 1, 1], bool)
+    assert run_lengths(x).tolist() == [0, 1, 2, 0, 1, 2, 3]
+
+
+def test_pipeline_decides_exactly_what_batch_decides(
+    predictor: Predictor, runs: list[MotorRun]
+) -> None:
+    cal = _calibration(predictor, (0.15, 0.03, 0.15), (0.002, -0.001, 0.0))
+    cfg = cal.config
+    by_vehicle: dict[str, list[MotorRun]] = {}
+    for r in runs:
+        by_vehicle.setdefault(r.scenario.name, []).append(r)
+    seen_states: set[int] = set()
+    faults = 0
+    for k, (name, motors) in enumerate(by_vehicle.items()):
+        arrays = [_corrupt(r.arrays, k * 10 + r.motor) for r in motors]
+        preds = predictions(predictor, arrays, cfg)
+        pipeline = Pipeline(predictor, cal)
+        per_motor = [
+            motor_stats(a, p1, pf, predictor.model.envelope, cfg)
+            for a, (p1, pf) in zip(arrays, preds, strict=True)
+        ]
+        per_motor = remove_common_mode([a.t for a in arrays], per_motor, cfg.channels)
+        codes, stats = _pipeline_states(pipeline, arrays)
+        for r, st, c_m, s_m in zip(motors, per_motor, codes, stats, strict=True):
+            d = decide(st, cfg.channels, cal.bias, cal.thresholds, cfg.confirm_samples)
+            first_diff = next(
+                (i for i, (x, y) in enumerate(zip(c_m, d.state, strict=True)) if x != y), None
+            )
+            assert first_diff is None, (
+                f"{name} motor {r.motor}: sample {first_diff} pipeline "
+                f"{STATES[c_m[first_diff]]}, batch {STATES[d.state[first_diff]]}"
+            )
+            got = np.array(s_m).T
+            np.testing.assert_allclose(got, d.stats, rtol=1e-9, atol=1e-12, equal_nan=True)
+            seen_states |= set(c_m)
+            faults += d.fault
+    # the scenarios exercise every state a sample can have, and both verdicts
+    for state in ("starting", "ok", "warning", "fault", "sensor_invalid", "out_of_envelope"):
+        assert STATE_CODE[state] in seen_states, state
+    assert 0 < faults < len(runs)
+
+
+def test_telemetry_loss_setpoints_and_bad_input(predictor: Predictor) -> None:
+    cal = _calibration(predictor, (0.5, 0.5, 0.5))
+    p = Pipeline(predictor, cal)
+    # an ESC reading before any set-point cannot be assessed
+    out = p.push(EscReading(0.0, 0, 5000.0, 16.2, 4.0, 25.0, 0, 50))
+    assert out.state == "sensor_invalid"
+    assert math.isnan(out.throttle)
+    p.push_setpoint(Setpoint(0.005, 0, 0.45))
+    out = p.push(EscReading(0.01, 0, 5000.0, 16.2, 4.0, 25.0, 0, 50))
+    assert out.throttle == 0.45
+    assert out.state == "starting"
+    # motors 1-3 never report: each is lost once the timeout has passed, with one event
+    events: list[Event] = []
+    for k in range(2, 21):
+        events += p.push(EscReading(k * 0.01, 0, 5000.0, 16.2, 4.0, 25.0, 0, 50)).events
+    assert sorted(e.motor for e in events) == [1, 2, 3]
+    assert {e.kind for e in events} == {"telemetry_lost"}
+    assert all(e.t == pytest.approx(0.11) for e in events)
+    assert p.tick(0.3) == ()  # reported once, not on every tick
+    assert p.states()[1:] == ["telemetry_lost"] * 3
+    # motor 0 falls silent too: the app's tick notices it without a reading of its own
+    (lost,) = p.tick(0.35)
+    assert (lost.motor, lost.kind) == (0, "telemetry_lost")
+    with pytest.raises(InputError, match="motor 7"):
+        p.push(MotorSample(0.3, 7, 0.5, 5000.0, 16.0, 4.0, 25.0))
+    assert p.rejected == 1
+
+
+def test_out_of_envelope_abstains_even_when_the_errors_are_huge(predictor: Predictor) -> None:
+    cal = _calibration(predictor, (1e-6, 1e-6, 1e-6))  # anything at all would be a fault
+    p = Pipeline(predictor, cal)
+    lo, _ = predictor.model.envelope["voltage"]
+    states = set()
+    for i in range(300):
+        out = p.push(MotorSample(i * 0.01, 0, 0.5, 6000.0, lo - 1.5, 1.0, 25.0))
+        states.add(out.state)
+    assert states == {"out_of_envelope"}
+
+
+def test_calibration_mismatch_and_file_errors(predictor: Predictor, tmp_path: Path) -> None:
+    cal = _calibration(predictor, (0.1, 0.02, 0.1))
+    path = cal.save(tmp_path / "m.calibration.json")
+    again = load_calibration(path)
+    assert again.thresholds == cal.thresholds
+    assert again.config == cal.config
+    other = replace(cal, model_sha256="0" * 64)
+    with pytest.raises(CalibrationError, match="recalibrate"):
+        Pipeline(predictor, other)
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(CalibrationError, match="cannot read"):
+        load_calibration(tmp_path / "bad.json")
+    (tmp_path / "fmt.json").write_text(json.dumps({"format": "other"}))
+    with pytest.raises(CalibrationError, match="not a companion-calibration/1"):
+        load_calibration(tmp_path / "fmt.json")
+    d = cal.to_json()
+    d["channels"][0]["threshold"] = -1.0
+    (tmp_path / "neg.json").write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match="threshold"):
+        load_calibration(tmp_path / "neg.json")
+    with pytest.raises(CalibrationError, match="no such"):
+        load_calibration(tmp_path / "missing.json")
+    with pytest.raises(ConfigError, match="confirm_samples"):
+        DetectorConfig(confirm_samples=0)
+
+
+def test_gev_fit_recovers_a_known_tail() -> None:
+    rng = np.random.default_rng(0)
+    # Gumbel(loc 1, scale 0.2): its 1e-4 exceedance quantile is known in closed form
+    x = 1.0 - 0.2 * np.log(-np.log(rng.random(20_000)))
+    k, alpha, xi = fit_gev(x)
+    truth = 1.0 - 0.2 * math.log(-math.log1p(-1e-4))
+    assert gev_quantile(k, alpha, xi, 1e-4) == pytest.approx(truth, rel=0.05)
+    # a heavy (Frechet-like) tail is kept heavy: the quantile is above the Gumbel one
+    heavy = rng.pareto(4.0, 20_000) + 1.0
+    k, alpha, xi = fit_gev(heavy)
+    assert k < 0
+    assert gev_quantile(k, alpha, xi, 1e-4) > np.quantile(heavy, 1 - 1e-4) * 0.5
+
+
+def test_calibration_needs_enough_data(predictor: Predictor, runs: list[MotorRun]) -> None:
+    cfg = DetectorConfig()
+    data = CalibrationData(cfg)
+    r = runs[0]
+    ((p1, pf),) = predictions(predictor, [r.arrays], cfg)
+    data.add(r.arrays, motor_stats(r.arrays, p1, pf, predictor.model.envelope, cfg))
+    with pytest.raises(CalibrationError, match="need at least 100"):
+        data.fit(predictor.model)

@@ -155,6 +155,7 @@ def fit(
     quiet: bool = False,
     label: str = "train",
     clock: Callable[[], float] = time.monotonic,
+    initial: Model | None = None,
 ) -> FitResult:
     """Train one network on ``data``.
 
@@ -166,6 +167,8 @@ def fit(
         quiet: no progress bar.
         label: shown before the progress bar.
         clock: monotonic seconds (the time limit; injected by tests).
+        initial: start from this model's weights (fine-tuning: ``data`` must be standardized
+            with its statistics) instead of :func:`initial_model`.
 
     Returns:
         The best network and the run's history.
@@ -177,7 +180,7 @@ def fit(
     """
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
-    initial = initial_model(config, data)
+    initial = initial_model(config, data) if initial is None else initial
     net = PredictionNet(initial)
     run = _Run(net, _adam(net, config.lr))
     key = config.result_key()

@@ -49,10 +49,11 @@ shifts all motors by +0.18 to +0.27 in power (X500: -0.04 to +0.02), inside the 
 detector thresholds (common mode removed within each recording of three motors or more; so
 the recording needs :data:`~companion.detect.calibration.MIN_BLOCKS` blocks: 1,000 s of
 active motor time, e.g. 4 motors x 4.5 min of flight inside the envelope; the shipped model's
-narrow voltage envelope leaves about half of a simulated flight active). Each adapted threshold is ``max(fit on the recording, base
-threshold)``: a few minutes of data cannot justify a tighter threshold than the hours behind
-the base did (its tail estimate is far less certain), while a looser one is what the new
-airframe's data says. The biases are the recording's: that is the point of adapting.
+narrow voltage envelope leaves about half of a simulated flight active). Each adapted
+threshold is ``max(fit on the recording, base threshold)``: a few minutes of data cannot
+justify a tighter threshold than the hours behind the base did (its tail estimate is far
+less certain), while a looser one is what the new airframe's data says. The biases are the
+recording's: that is the point of adapting.
 """
 
 from __future__ import annotations

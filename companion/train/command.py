@@ -30,7 +30,9 @@ standardization and the envelope fitted on the training split only. The file is 
 the compiled predictor checked against torch on the validation windows (max abs error 1e-5).
 
   companion train WINDOWS.npz -o MODEL.npz [options]       train one model
-  companion train search WINDOWS.npz -o DIR [options]      the architecture search (3.4)"""
+  companion train search WINDOWS.npz -o DIR [options]      the architecture search (3.4)
+  companion train adapt RECORDING ... -o OUT [options]      bring a model to a new airframe
+                                                           (see companion train adapt --help)"""
 
 EPILOG = """\
 files beside MODEL.npz:
@@ -101,7 +103,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``companion train`` and ``companion train search``."""
     parser.usage = (
         "companion train WINDOWS.npz -o MODEL.npz [options]\n"
-        "       companion train search WINDOWS.npz -o DIR [options]"
+        "       companion train search WINDOWS.npz -o DIR [options]\n"
+        "       companion train adapt RECORDING [RECORDING ...] -o OUT [options]"
     )
     parser.description = DESCRIPTION
     parser.epilog = EPILOG

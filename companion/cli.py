@@ -7,6 +7,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 
 from companion.errors import CompanionError
 
@@ -28,6 +29,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# (command, subcommand) -> (module, one-line help): subcommands with their own parser, routed
+# before the main parse (their parent's parser takes positionals, e.g. ``companion train``)
+NESTED: dict[tuple[str, str], tuple[str, str]] = {
+    ("train", "adapt"): (
+        "companion.train.adapt_command",
+        "recalibrate (or fine-tune) a model for a new airframe from a healthy recording",
+    ),
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="companion",
@@ -45,21 +56,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _run(name: str, module: ModuleType, args: argparse.Namespace) -> int:
+    try:
+        return int(module.run(args))
+    except CompanionError as exc:
+        print(f"companion {name}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"companion {name}: interrupted", file=sys.stderr)
+        return 130
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    nested = NESTED.get((argv[0], argv[1])) if len(argv) >= 2 else None
+    if nested is not None:
+        name = f"{argv[0]} {argv[1]}"
+        module = importlib.import_module(nested[0])
+        sub = argparse.ArgumentParser(prog=f"companion {name}", description=nested[1])
+        module.add_arguments(sub)
+        return _run(name, module, sub.parse_args(argv[2:]))
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
-    module = importlib.import_module(COMMANDS[args.command][0])
-    try:
-        return int(module.run(args))
-    except CompanionError as exc:
-        print(f"companion {args.command}: error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"companion {args.command}: interrupted", file=sys.stderr)
-        return 130
+    return _run(args.command, importlib.import_module(COMMANDS[args.command][0]), args)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "make training data: simulated recordings (sim), bench-rig recordings over DroneCAN "
         "(bench) and training windows (windows)",
     ),
+    "evaluate": (
+        "companion.analysis.command",
+        "the thesis' accuracy study (accuracy) and the detection benchmark against the "
+        "baselines (detection), with tables, plots and --json",
+    ),
     "train": (
         "companion.train.command",
         "fit a prediction model on a windows file (torch), or search architectures (search)",
@@ -35,6 +40,10 @@ NESTED: dict[tuple[str, str], tuple[str, str]] = {
     ("train", "adapt"): (
         "companion.train.adapt_command",
         "recalibrate (or fine-tune) a model for a new airframe from a healthy recording",
+    ),
+    ("train", "calibrate"): (
+        "companion.analysis.calibrate_command",
+        "set the detector's thresholds for a model from simulated healthy X500 flights",
     ),
 }
 

@@ -264,6 +264,17 @@ class CalibrationData:
             defined = raw[np.isfinite(raw)]
             self._sample[c].append(defined[:: self.THIN])
 
+    def merge(self, other: CalibrationData) -> None:
+        """Add another part's statistics (the same config) to these."""
+        if other.cfg != self.cfg:
+            raise CalibrationError("cannot merge calibration data of different detector configs")
+        for c in range(len(self.cfg.channels)):
+            self._hi[c] += other._hi[c]
+            self._lo[c] += other._lo[c]
+            self._sample[c] += other._sample[c]
+        self.active_s += other.active_s
+        self.motors += other.motors
+
     def fit(self, model: Model, description: Mapping[str, Any] | None = None) -> Calibration:
         """Bias, block-maximum fit and threshold per channel (see the module docstring).
 

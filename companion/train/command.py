@@ -32,7 +32,9 @@ the compiled predictor checked against torch on the validation windows (max abs 
   companion train WINDOWS.npz -o MODEL.npz [options]       train one model
   companion train search WINDOWS.npz -o DIR [options]      the architecture search (3.4)
   companion train adapt RECORDING ... -o OUT [options]      bring a model to a new airframe
-                                                           (see companion train adapt --help)"""
+                                                           (see companion train adapt --help)
+  companion train calibrate [--model M] [options]          the detector's thresholds from
+                                                           simulated healthy flights"""
 
 EPILOG = """\
 files beside MODEL.npz:
@@ -104,7 +106,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.usage = (
         "companion train WINDOWS.npz -o MODEL.npz [options]\n"
         "       companion train search WINDOWS.npz -o DIR [options]\n"
-        "       companion train adapt RECORDING [RECORDING ...] -o OUT [options]"
+        "       companion train adapt RECORDING [RECORDING ...] -o OUT [options]\n"
+        "       companion train calibrate [--model MODEL.npz] [options]"
     )
     parser.description = DESCRIPTION
     parser.epilog = EPILOG

@@ -1,0 +1,204 @@
+"""``companion evaluate detection``: the detection benchmark, every detector in one run.
+
+``companion --help`` imports this module for its options, so it imports nothing heavy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from companion.errors import CompanionError
+
+DESCRIPTION = """\
+The detection benchmark over simulated scenarios: every condition of the simulator (D1-D4,
+prop_loss, motor_stop, bearing_wear, magnet_weakening, hot_esc), present from the start or
+appearing mid-run, on the test stand (the thesis' constant/ramp/step mix), with random and
+with flight-controller-like set-points, many seeds; and healthy runs for false faults.
+
+Detectors, all judged on the same runs: ours (free-running and one-step model errors,
+smoothed, common mode removed, confirmed; the shipped thresholds); the thesis' plain threshold
+on unsmoothed E_P; a static model (rpm and power as f(throttle, voltage)) with our detector;
+PX4's motor-failure check with its defaults and tuned to the airframe. Every threshold but the
+shipped one is set here, on healthy runs of other seeds, at the same target rate.
+
+Per class: detection rate, delay from onset (median, p95); false faults per hour on healthy
+runs with the 95 % upper bound. The default plan is the committed docs/evaluation.md; --quick
+is a few minutes' look."""
+
+EPILOG = """\
+examples:
+  companion evaluate detection --quick
+  companion evaluate detection --json eval.json --markdown eval.md --plots docs/img
+  companion evaluate detection --healthy-hours 200 --workers 4"""
+
+
+class DetectionCommandError(CompanionError):
+    """Arguments the benchmark cannot run with (the message says why)."""
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = DESCRIPTION
+    parser.epilog = EPILOG
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("--model", type=Path, help="the model (default: the shipped one)")
+    parser.add_argument(
+        "--calibration",
+        type=Path,
+        help="our thresholds (default: the model's own NAME.calibration.json; without one they "
+        "are calibrated here like the baselines')",
+    )
+    plan = parser.add_argument_group("plan (defaults: the committed evaluation)")
+    plan.add_argument(
+        "--healthy-hours",
+        type=_positive,
+        default=100.0,
+        help="healthy vehicle hours for false faults (default 100)",
+    )
+    plan.add_argument(
+        "--bench-hours", type=_positive, default=10.0, help="healthy test-stand hours (default 10)"
+    )
+    plan.add_argument(
+        "--fault-seeds",
+        type=int,
+        default=20,
+        help="runs per condition, kind and onset (default 20)",
+    )
+    plan.add_argument(
+        "--calibration-hours",
+        type=_positive,
+        default=20.0,
+        help="healthy hours the baselines' thresholds are set on (default 20)",
+    )
+    plan.add_argument(
+        "--quick",
+        action="store_true",
+        help="a small plan (2 healthy hours, 2 seeds, 3 calibration hours)",
+    )
+    out = parser.add_argument_group("output")
+    out.add_argument("--json", type=Path, metavar="OUT", help="everything, as JSON")
+    out.add_argument("--markdown", type=Path, metavar="OUT", help="the tables, as Markdown")
+    out.add_argument(
+        "--plots",
+        type=Path,
+        metavar="DIR",
+        help="write eval_detection_examples.png there (default: no plots)",
+    )
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: CPUs, <=4)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.analysis import detection as det  # noqa: PLC0415 (keep --help light)
+    from companion.analysis.detection_report import markdown, plot_examples  # noqa: PLC0415
+    from companion.bench.machine import source_revision  # noqa: PLC0415
+    from companion.detect.calibration import (  # noqa: PLC0415
+        CalibrationError,
+        calibration_path_for,
+        load_calibration,
+        model_fingerprint,
+    )
+    from companion.hostinfo import cpu_model  # noqa: PLC0415
+    from companion.model.default import default_model_path  # noqa: PLC0415
+    from companion.model.predictor import Predictor  # noqa: PLC0415
+    from companion.progress import Progress  # noqa: PLC0415
+
+    model_path = Path(args.model or default_model_path())
+    if not model_path.is_file():
+        raise DetectionCommandError(f"{model_path}: no such model file")
+    predictor = Predictor.from_file(model_path)
+    cal_path = args.calibration or calibration_path_for(model_path)
+    shipped = None
+    source = "calibrated in this run (no calibration file)"
+    if cal_path.is_file():
+        shipped = load_calibration(cal_path)
+        try:
+            shipped.check_model(predictor.model, str(cal_path))
+        except CalibrationError as exc:
+            raise DetectionCommandError(str(exc)) from exc
+        source = f"`{cal_path.name}` (shipped)"
+    elif args.calibration:
+        raise DetectionCommandError(f"{cal_path}: no such calibration file")
+    if args.quick:
+        plan = det.Plan(
+            healthy_hours=2.0,
+            bench_hours=0.5,
+            fault_seeds=2,
+            calibration_hours=3.0,
+            fit_hours=1.0,
+            max_vehicles=16,
+        )
+    else:
+        plan = det.Plan(
+            healthy_hours=args.healthy_hours,
+            bench_hours=args.bench_hours,
+            fault_seeds=args.fault_seeds,
+            calibration_hours=args.calibration_hours,
+        )
+    if plan.fault_seeds < 1:
+        raise DetectionCommandError("--fault-seeds must be at least 1")
+    workers = args.workers or det.default_workers()
+    t0 = time.perf_counter()
+    bars: dict[str, Progress] = {}
+
+    def progress(phase: str, done: int, total: int) -> None:
+        bar = bars.get(phase)
+        if bar is None:
+            bar = bars[phase] = Progress(total, phase, quiet=args.quiet).__enter__()
+        bar.update(done - bar.done)
+        if done >= total:
+            bar.__exit__(None, None, None)
+
+    fitted = det.fit_and_calibrate(
+        model_path, plan, shipped=shipped, workers=workers, progress=progress
+    )
+    verdicts = det.evaluate(model_path, plan, fitted, workers=workers, progress=progress)
+    scored = det.score(verdicts)
+    wall = time.perf_counter() - t0
+    report: dict[str, Any] = {
+        "command": "companion evaluate detection" + (" --quick" if args.quick else ""),
+        "model": str(model_path),
+        "model_sha256": model_fingerprint(predictor.model),
+        "calibration_source": source,
+        "plan": dataclasses.asdict(plan),
+        "workers": workers,
+        "machine": f"{cpu_model()}, {os.cpu_count()} cores, revision {source_revision()}",
+        "wall_s": wall,
+        "c2t_tuned": fitted.c2t,
+        "calibrations": {
+            setup: {name: cal.to_json() for name, cal in cals.items()}
+            for setup, cals in fitted.calibrations.items()
+        },
+        "ours_recalibrated_here": {s: c.to_json() for s, c in fitted.ours_recalibrated.items()},
+        "scored": scored,
+    }
+    text = markdown(report)
+    print(text)
+    if args.markdown:
+        args.markdown.write_text(text)
+    if args.plots:
+        examples = det.examples(model_path, fitted)
+        print(f"wrote {plot_examples(examples, args.plots / 'eval_detection_examples.png')}")
+    if args.json:
+        report["verdicts"] = det.verdicts_json(verdicts)
+        args.json.write_text(json.dumps(report, indent=1, default=_nan_none))
+    return 0
+
+
+def _nan_none(x: Any) -> Any:
+    return None

@@ -1,0 +1,172 @@
+"""Tables and plots of the detection benchmark (``companion evaluate detection``)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from companion.analysis.detection import DETECTORS, LABELS
+
+TARGETS = {
+    "D2": 1.0, "D3": 1.0, "prop_loss": 1.0, "motor_stop": 1.0, "D1": 0.95, "D4": 0.95,
+}  # fmt: skip
+"""The issue's detection targets per class (others: reported, no target)."""
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.0f} %"
+
+
+def _s(x: float | None) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.2f}"
+
+
+def _rate(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3g}"
+
+
+def false_fault_table(scored: Mapping[str, Any], setup: str) -> str:
+    ff = scored["false_faults"].get(setup)
+    if not ff or not ff["runs"]:
+        return ""
+    where = "vehicle" if setup == "vehicle" else "test-stand"
+    lines = [
+        f"{ff['hours']:.1f} {where} hours ({ff['runs']} runs, {ff['motor_hours']:.0f} motor-hours, "
+        f"{ff['active_motor_hours']:.0f} of them where our detector was deciding):",
+        "",
+        "| detector | confirmed false faults | per hour | 95 % upper bound per hour |",
+        "| --- | ---: | ---: | ---: |",
+    ]
+    for det in DETECTORS:
+        r = ff["detectors"][det]
+        lines.append(
+            f"| {LABELS[det]} | {r['false_faults']} | {_rate(r['per_hour'])} | "
+            f"{_rate(r['upper95_per_hour'])} |"
+        )
+    return "\n".join(lines)
+
+
+def detection_table(scored: Mapping[str, Any]) -> str:
+    head = "| condition | target | " + " | ".join(DETECTORS) + " |"
+    lines = [
+        "Detection rate over all runs (from the start and mid-run), then the median / p95 delay "
+        "from a mid-run onset in seconds:",
+        "",
+        head,
+        "| --- | ---: | " + " | ".join("---:" for _ in DETECTORS) + " |",
+    ]
+    for cond, rows in scored["detection"].items():
+        target = TARGETS.get(cond)
+        cells = []
+        for det in DETECTORS:
+            r = rows[det]
+            cells.append(
+                f"{_pct(r['rate'])} ({r['detected']}/{r['runs']}); "
+                f"{_s(r['delay_median_s'])} / {_s(r['delay_p95_s'])}"
+            )
+        lines.append(f"| {cond} | {_pct(target) if target else '-'} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def kind_table(scored: Mapping[str, Any], det: str = "companion") -> str:
+    lines = [
+        f"Detected / runs by profile kind ({det}):",
+        "",
+        "| condition | bench | random | flight | before onset | healthy motors flagged |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for cond, rows in scored["detection"].items():
+        r = rows[det]
+        k = r["by_kind"]
+        lines.append(
+            f"| {cond} | {k['bench'][0]}/{k['bench'][1]} | {k['random'][0]}/{k['random'][1]} | "
+            f"{k['flight'][0]}/{k['flight'][1]} | {r['before_onset']} | "
+            f"{r['healthy_motors_flagged']} |"
+        )
+    return "\n".join(lines)
+
+
+def calibration_table(calibrations: Mapping[str, Mapping[str, Any]]) -> str:
+    lines = [
+        "| setup | detector | channel | bias | threshold | GEV shape | blocks | observed max |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for setup, cals in calibrations.items():
+        for det, cal in cals.items():
+            for c in cal["channels"]:
+                lines.append(
+                    f"| {setup} | {det} | {c['name']} | {c['bias']:+.4f} | {c['threshold']:.4f} | "
+                    f"{c['gev_shape']:+.2f} | {c['n_blocks']} | {c['observed_max']:.4f} |"
+                )
+    return "\n".join(lines)
+
+
+def markdown(report: Mapping[str, Any]) -> str:
+    scored = report["scored"]
+    parts = [
+        f"Model `{report['model']}` (sha256 `{report['model_sha256'][:16]}...`); "
+        f"calibration: {report['calibration_source']}. Run: {report['wall_s']:.0f} s on "
+        f"{report['workers']} processes, {report['machine']}.",
+        "",
+        "### False faults on healthy runs",
+        "",
+        false_fault_table(scored, "vehicle"),
+        "",
+        false_fault_table(scored, "bench"),
+        "",
+        "### Detection",
+        "",
+        detection_table(scored),
+        "",
+        kind_table(scored),
+        "",
+        "### Thresholds used",
+        "",
+        calibration_table(report["calibrations"]),
+        "",
+        f"PX4 tuned: FD_ACT_MOT_C2T = {report['c2t_tuned']:.2f} A per unit thrust (defaults 2.0).",
+    ]
+    return "\n".join(parts) + "\n"
+
+
+def plot_examples(examples: Sequence[Mapping[str, Any]], path: Path) -> Path:
+    """Our detector's statistics over time against their thresholds, one panel per example
+    (the thesis' Figures 25-26 for the detector: what it watches, and where it decides)."""
+    import matplotlib  # noqa: PLC0415 (the plot extra)
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    channels = examples[0]["channels"]
+    fig, axes = plt.subplots(
+        len(channels),
+        len(examples),
+        figsize=(4.2 * len(examples), 2.4 * len(channels)),
+        squeeze=False,
+        sharex="col",
+    )
+    for col, ex in enumerate(examples):
+        for row, ch in enumerate(channels):
+            ax = axes[row][col]
+            ax.plot(ex["t"], ex["stats"][row], lw=0.7, color="tab:blue")
+            ax.axhline(ex["thresholds"][row], color="tab:red", ls="--", lw=1, label="threshold")
+            if ex.get("onset_t") is not None:
+                ax.axvline(ex["onset_t"], color="k", ls=":", lw=1, label="onset")
+            if ex.get("fault_t") is not None:
+                ax.axvline(ex["fault_t"], color="tab:red", lw=1.5, label="confirmed fault")
+            ax.set_yscale("log")
+            ax.set_ylim(1e-4, max(1.0, 2 * ex["thresholds"][row]))
+            if row == 0:
+                ax.set_title(ex["title"], fontsize=9)
+            if col == 0:
+                ax.set_ylabel(ch, fontsize=8)
+            if row == len(channels) - 1:
+                ax.set_xlabel("t (s)")
+    axes[0][0].legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

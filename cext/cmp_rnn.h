@@ -182,6 +182,7 @@ typedef struct {
     float *work;
     unsigned closed_loop;  /* CMP_CL_* bits, 0 = one-step */
     float anchor_throttle; /* free run only at filtered throttle >= this */
+    int anchor_period;     /* re-anchor every this many samples, 0 = never */
 } cmp_stream;
 
 size_t cmp_stream_bytes(const cmp_model *m, int n_motors, int input_filter);
@@ -195,6 +196,13 @@ cmp_status cmp_stream_reset(cmp_stream *s, int motor); /* motor < 0: all */
  * non-finite anchor, and then nothing changes. Histories are kept: call
  * cmp_stream_reset(s, -1) to start every motor afresh. */
 cmp_status cmp_stream_set_closed_loop(cmp_stream *s, unsigned closed_loop, float anchor_throttle);
+
+/* Bound the free run's horizon: of every anchor_period measurements since a motor's
+ * (re)start, the first n_hist enter the history as measured, so each free run starts
+ * again from a window of measurements and no error can build up for longer than
+ * anchor_period samples. 0 (the default) never re-anchors; otherwise it must exceed
+ * n_hist (CMP_E_OPTION). */
+cmp_status cmp_stream_set_anchor_period(cmp_stream *s, int anchor_period);
 /*
  * n pushes in order, any interleaving of motors: motor (n), t (n), values (n x 5:
  * throttle, rpm, voltage, current, temperature), out (n x 4). Bit-identical to n calls of

@@ -61,6 +61,7 @@ cmp_status cmp_stream_init(cmp_stream *s, const cmp_model *m, int n_motors, int 
     s->motor = (cmp_motor_state *)(void *)p;
     s->closed_loop = 0;
     s->anchor_throttle = CMP_ANCHOR_THROTTLE_DEFAULT;
+    s->anchor_period = 0;
     return CMP_OK;
 }
 
@@ -76,6 +77,14 @@ cmp_status cmp_stream_reset(cmp_stream *s, int motor) {
     } else {
         reset_motor(s, motor);
     }
+    return CMP_OK;
+}
+
+cmp_status cmp_stream_set_anchor_period(cmp_stream *s, int anchor_period) {
+    if (!s) return CMP_E_NULL;
+    if (anchor_period < 0 || (anchor_period > 0 && anchor_period <= s->m->spec.n_hist))
+        return CMP_E_OPTION;
+    s->anchor_period = anchor_period;
     return CMP_OK;
 }
 
@@ -146,7 +155,8 @@ cmp_status cmp_stream_push(cmp_stream *s, int motor, double t, float throttle, f
     if (st->have_prev) {
         float x[CMP_N_X] = {(float)dt, rpm, voltage, current, temperature};
         /* free run: the model's own prediction in place of the measurement */
-        if (s->closed_loop && predicted && uf >= s->anchor_throttle) {
+        const int anchored = s->anchor_period > 0 && st->n_x % s->anchor_period < T;
+        if (s->closed_loop && predicted && uf >= s->anchor_throttle && !anchored) {
             for (int c = 0; c < CMP_N_OUT; c++)
                 if ((s->closed_loop >> c & 1u) && isfinite(out[c])) x[c + 1] = out[c];
         }

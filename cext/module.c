@@ -6,7 +6,8 @@
  *     float32, C-contiguous, checked here with errors that name the problem;
  *     the GIL is released for large batches.
  *   time(windows, out, n_iter, thesis=False): the kernel alone, timed in C.
- *   stream(n_motors, input_filter, max_gap_s, closed_loop=0, anchor_throttle=0.1)
+ *   stream(n_motors, input_filter, max_gap_s, closed_loop=0, anchor_throttle=0.1,
+ *          anchor_period=0)
  *     -> Stream; closed_loop is the free-run bitmask (bit 0 rpm, 1 voltage,
  *     2 current, 3 temperature; see cmp_rnn.h).
  * Stream.push(motor, t, throttle, rpm, voltage, current, temperature) -> 4 floats.
@@ -331,18 +332,21 @@ static PyObject *Kernel_time(KernelObject *self, PyObject *const *args, Py_ssize
 }
 
 static PyObject *Stream_create(KernelObject *kernel, int n_motors, int input_filter,
-                               double max_gap_s, long closed_loop, double anchor_throttle);
+                               double max_gap_s, long closed_loop, double anchor_throttle,
+                               int anchor_period);
 
 static PyObject *Kernel_stream(KernelObject *self, PyObject *args, PyObject *kwds) {
     static char *kwlist[] = {"n_motors", "input_filter", "max_gap_s", "closed_loop",
-                             "anchor_throttle", NULL};
-    int n_motors, input_filter;
+                             "anchor_throttle", "anchor_period", NULL};
+    int n_motors, input_filter, anchor_period = 0;
     double max_gap_s, anchor_throttle = (double)CMP_ANCHOR_THROTTLE_DEFAULT;
     long closed_loop = 0;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iid|ld", kwlist, &n_motors, &input_filter,
-                                     &max_gap_s, &closed_loop, &anchor_throttle))
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iid|ldi", kwlist, &n_motors, &input_filter,
+                                     &max_gap_s, &closed_loop, &anchor_throttle,
+                                     &anchor_period))
         return NULL;
-    return Stream_create(self, n_motors, input_filter, max_gap_s, closed_loop, anchor_throttle);
+    return Stream_create(self, n_motors, input_filter, max_gap_s, closed_loop, anchor_throttle,
+                         anchor_period);
 }
 
 static PyObject *Kernel_get_isa(KernelObject *self, void *closure) {
@@ -368,7 +372,8 @@ static PyMethodDef Kernel_methods[] = {
     {"time", (PyCFunction)(void (*)(void))Kernel_time, METH_FASTCALL,
      "time(windows, out, n_iter, thesis=False) -> seconds for n_iter batch calls, timed in C."},
     {"stream", (PyCFunction)(void (*)(void))Kernel_stream, METH_VARARGS | METH_KEYWORDS,
-     "stream(n_motors, input_filter, max_gap_s, closed_loop=0, anchor_throttle=0.1) -> Stream."},
+     "stream(n_motors, input_filter, max_gap_s, closed_loop=0, anchor_throttle=0.1, "
+     "anchor_period=0) -> Stream."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -404,7 +409,8 @@ typedef struct {
 static PyTypeObject StreamType;
 
 static PyObject *Stream_create(KernelObject *kernel, int n_motors, int input_filter,
-                               double max_gap_s, long closed_loop, double anchor_throttle) {
+                               double max_gap_s, long closed_loop, double anchor_throttle,
+                               int anchor_period) {
     if (n_motors < 1 || n_motors > 1024) {
         PyErr_Format(PyExc_ValueError, "n_motors must be 1..1024, got %d", n_motors);
         return NULL;
@@ -429,6 +435,11 @@ static PyObject *Stream_create(KernelObject *kernel, int n_motors, int input_fil
                      isnan(anchor_throttle) ? "nan" : "an infinite value");
         return NULL;
     }
+    if (anchor_period < 0 || (anchor_period > 0 && anchor_period <= kernel->model.spec.n_hist)) {
+        PyErr_Format(PyExc_ValueError, "anchor_period must be 0 (never) or more than n_hist "
+                     "(%d), got %d", kernel->model.spec.n_hist, anchor_period);
+        return NULL;
+    }
     StreamObject *self = PyObject_New(StreamObject, &StreamType);
     if (!self) return NULL;
     self->busy = 0;
@@ -446,6 +457,7 @@ static PyObject *Stream_create(KernelObject *kernel, int n_motors, int input_fil
     if (st == CMP_OK)
         st = cmp_stream_set_closed_loop(&self->stream, (unsigned)closed_loop,
                                         (float)anchor_throttle);
+    if (st == CMP_OK) st = cmp_stream_set_anchor_period(&self->stream, anchor_period);
     if (st != CMP_OK) {
         Py_DECREF(self);
         return status_error(st, "stream");
@@ -652,6 +664,10 @@ static PyObject *Stream_get_closed_loop(StreamObject *self, void *closure) {
     (void)closure;
     return PyLong_FromUnsignedLong(self->stream.closed_loop);
 }
+static PyObject *Stream_get_anchor_period(StreamObject *self, void *closure) {
+    (void)closure;
+    return PyLong_FromLong(self->stream.anchor_period);
+}
 static PyObject *Stream_get_anchor_throttle(StreamObject *self, void *closure) {
     (void)closure;
     return PyFloat_FromDouble(self->stream.anchor_throttle);
@@ -682,6 +698,8 @@ static PyGetSetDef Stream_getset[] = {
     {"max_gap_s", (getter)Stream_get_max_gap, NULL, "a longer gap restarts a motor", NULL},
     {"closed_loop", (getter)Stream_get_closed_loop, NULL,
      "free-run bitmask: 1 rpm, 2 voltage, 4 current, 8 temperature (0 = one-step)", NULL},
+    {"anchor_period", (getter)Stream_get_anchor_period, NULL,
+     "re-anchor the free run every this many samples (0 = never)", NULL},
     {"anchor_throttle", (getter)Stream_get_anchor_throttle, NULL,
      "below this filtered throttle the history holds measurements", NULL},
     {"busy", (getter)Stream_get_busy, NULL,

@@ -24,6 +24,7 @@ class Stream:
     max_gap_s: float
     closed_loop: int
     anchor_throttle: float
+    anchor_period: int
     busy: bool
     def push(
         self,
@@ -81,4 +82,5 @@ class Kernel:
         max_gap_s: float,
         closed_loop: int = 0,
         anchor_throttle: float = 0.1,
+        anchor_period: int = 0,
     ) -> Stream: ...

@@ -139,7 +139,10 @@ class Pipeline:
         cfg = self.config
         self._one_step = predictor.stream(self.n_motors, anchor_throttle=cfg.idle_throttle)
         self._free_run = predictor.stream(
-            self.n_motors, closed_loop=FREE_RUN_OUTPUTS, anchor_throttle=cfg.idle_throttle
+            self.n_motors,
+            closed_loop=FREE_RUN_OUTPUTS,
+            anchor_throttle=cfg.idle_throttle,
+            anchor_period=cfg.free_run_horizon,
         )
         self._bias = calibration.bias
         self._tau = calibration.thresholds

@@ -34,7 +34,7 @@ OTHER = replace(
     propeller=replace(X500.propeller, ct_static=0.118, cp_static=0.050),
 )
 """A different airframe: other motors (kv 920 rpm/V) and propellers (ct 0.118, cp 0.050)."""
-FLIGHT_S = 240.0
+FLIGHT_S = 270.0
 
 
 def _motors(runs: list[MotorRun], name: str) -> list[AdaptMotor]:
@@ -139,7 +139,7 @@ def test_damaged_motor_refused(
         adapt(pred, motors, base)
     message = str(info.value)
     assert f"{case}.csv motor {motor}:" in message
-    assert "free_run.power" in message
+    assert "free_run." in message
     assert "limit" in message
     assert not any(f"motor {m}:" in message for m in range(4) if m != motor)
     # forced (with a second flight, for enough data): adapted, the problems recorded
@@ -151,8 +151,10 @@ def test_damaged_motor_refused(
 def test_single_motor_warns(
     pred: Predictor, sim: dict[str, list[MotorRun]], base: Calibration
 ) -> None:
-    check = healthy_check(pred, _motors(sim["healthy"][:1], "bench.csv"), base)
-    assert check.ok
+    # one motor of the airframe the base was made on (one motor of another airframe cannot
+    # be told from a faulty one: nothing to compare it with)
+    check = healthy_check(pred, _motors(sim["base"][:1], "bench.csv"), base)
+    assert check.ok, check.problems
     assert any("single motor" in w for w in check.warnings)
 
 

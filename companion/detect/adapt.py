@@ -126,7 +126,10 @@ class AdaptLimits:
     """
 
     deviation: Mapping[str, float] = field(
-        default_factory=lambda: {"power": 0.07, "rpm": 0.010, "temperature": 0.02}
+        # measured with an unbounded free run (healthy up to 0.047 / 0.006, the mildest D3
+        # 0.076 / 0.010), then scaled by 0.57, the ratio of the D2-D4 offsets with the
+        # default 0.3 s free-run horizon to those without (docs/evaluation.md)
+        default_factory=lambda: {"power": 0.040, "rpm": 0.005, "temperature": 0.02}
     )
     vibration_ratio: float = 1.4
     sanity: Mapping[str, float] = field(
@@ -371,15 +374,28 @@ def healthy_check(
             else 0.0
             for c, ch in enumerate(cfg.channels)
         ]
-        for i in checked:
-            dec = decide(detected[i], cfg.channels, bias, base.thresholds, cfg.confirm_samples)
+        decisions = {
+            i: decide(detected[i], cfg.channels, bias, base.thresholds, cfg.confirm_samples)
+            for i in checked
+        }
+        per_channel: dict[str, int] = {}
+        for dec in decisions.values():
             if dec.fault:
-                faults[i] = dec.fault_channel
-                t = float(motors[i].arrays.t[dec.fault_index])
-                problems_of[i].append(
-                    f"{motors[i].label}: confirms a fault on {dec.fault_channel} at t = {t:.2f} s "
-                    "against the base thresholds, with the common shift removed"
-                )
+                per_channel[dec.fault_channel] = per_channel.get(dec.fault_channel, 0) + 1
+        for i, dec in decisions.items():
+            if not dec.fault:
+                continue
+            faults[i] = dec.fault_channel
+            t = float(motors[i].arrays.t[dec.fault_index])
+            what = (
+                f"{motors[i].label}: confirms a fault on {dec.fault_channel} at t = {t:.2f} s "
+                "against the base thresholds, with the common shift removed"
+            )
+            if len(checked) > 2 and 2 * per_channel[dec.fault_channel] > len(checked):
+                # most motors at once: the airframe differs (what adapting is for), not a motor
+                warnings.append(f"{what}; so do most motors: taken as the airframe's, adapted")
+            else:
+                problems_of[i].append(what)
     checks = tuple(
         MotorCheck(
             m.recording,

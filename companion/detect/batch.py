@@ -104,6 +104,21 @@ def envelope_mask(m: MotorArrays, envelope: Mapping[str, tuple[float, float]], m
     return ok
 
 
+def steady_mask(throttle: F64, cfg: DetectorConfig) -> B:
+    """Samples whose last ``steady_samples`` set-points (itself included; fewer at the start)
+    span at most ``steady_band``; all True without a gate."""
+    n = len(throttle)
+    if cfg.steady_band <= 0.0 or n == 0:
+        return np.ones(n, bool)
+    k = cfg.steady_samples
+    pad = np.concatenate([np.full(k - 1, np.nan), throttle])
+    view = np.lib.stride_tricks.sliding_window_view(pad, k)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        span = np.nanmax(view, axis=1) - np.nanmin(view, axis=1)
+    return np.asarray(span <= cfg.steady_band)
+
+
 def _stream_values(m: MotorArrays, keep: B) -> NDArray[np.float32]:
     v = np.column_stack([m.throttle, m.measured]).astype(np.float32)
     v[~keep] = np.nan  # what the pipeline pushes for a reading it cannot use: a restart
@@ -137,7 +152,12 @@ def predictions(
         values = np.ascontiguousarray(
             np.concatenate([_stream_values(m, k) for m, k in zip(motors, keep, strict=True)])
         )
-        stream = predictor.stream(lanes, closed_loop=closed, anchor_throttle=cfg.idle_throttle)
+        stream = predictor.stream(
+            lanes,
+            closed_loop=closed,
+            anchor_throttle=cfg.idle_throttle,
+            anchor_period=cfg.free_run_horizon if closed else 0,
+        )
         y = np.empty((len(t), 4), np.float32)
         stream.push_many(lane, t, values, y)
         out.append(y)
@@ -205,7 +225,7 @@ def motor_stats(
     defined &= np.all(np.isfinite(e1), axis=1) & np.all(np.isfinite(ef[:, :2]), axis=1)
     start = _runs_start(defined)
     since = np.where(defined, m.t - m.t[np.maximum(start, 0)], -1.0)
-    active = defined & (since >= cfg.spool_up_s)
+    active = defined & (since >= cfg.spool_up_s) & steady_mask(m.throttle, cfg)
     raw = np.full((len(cfg.channels), len(m)), np.nan)
     for c, ch in enumerate(cfg.channels):
         e = (ef if ch.source == "free_run" else e1)[:, SIGNAL_INDEX[ch.signal]]

@@ -75,13 +75,14 @@ class Channel:
 
 
 DEFAULT_CHANNELS: Final = (
-    Channel("free_run", "power", n_filt=20, signed=True, common_mode=True),
-    Channel("free_run", "rpm", n_filt=20, signed=True, common_mode=True),
-    Channel("one_step", "power", n_filt=10, signed=False),
+    Channel("free_run", "power", n_filt=50, signed=True, common_mode=True),
+    Channel("free_run", "rpm", n_filt=50, signed=True, common_mode=True),
+    Channel("one_step", "power", n_filt=50, signed=False),
 )
-"""Our detector: the free-running model's power and rpm (steady offsets: blade damage, a lost
-propeller, a stopped motor, weakened magnets) and DESIGN.md's smoothed one-step E_P (dynamic
-misbehaviour)."""
+"""Our detector: the free-running model's power and rpm against the other motors' (steady
+offsets: a stopped motor, weakened magnets, worn bearings, blade damage) and DESIGN.md's
+one-step E_P (dynamic misbehaviour: the vibration of a lost or broken propeller), each
+smoothed over 0.5 s (50 samples)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,15 +93,27 @@ class DetectorConfig:
         channels: the statistics watched; a fault is any one confirmed.
         confirm_samples: a fault is confirmed after this many consecutive samples above a
             threshold (1..1000; default 10 = 0.1 s at 100 Hz).
+        free_run_horizon: the free run restarts from measurements every this many samples
+            (0 = never; else more than the model's n_hist; default 30 = 0.3 s). A model run
+            on its own outputs can wander into a state it never saw in training (in the
+            simulator: the inflow of a climb, which it cannot see, drove the free-running rpm
+            10 % off within 0.4 s, on some motors and not others) and stay there; restarting
+            bounds how long any such error lasts. 0.3 s is several motor time constants, so a
+            steady offset still shows (about 60 % of it, measured: docs/evaluation.md).
+        steady_band, steady_samples: decide only while the set-point stayed within a band of
+            ``steady_band`` (throttle, 0 = no gate) over the last ``steady_samples`` samples:
+            a fast throttle swing drives the motor through braking and spool-up, where a
+            model's errors are largest; smoothing windows restart after one.
         spool_up_s: grace after a motor (re)starts predicting, rises above idle or comes back
             into the envelope (0..10 s; default 0.5 s).
         idle_throttle: below it the residuals are undefined (DESIGN.md: 0.1).
         rpm_floor, power_floor_w: the smallest denominators of the watched statistics (rpm,
-            W; defaults 1,000 rpm and 20 W, about a fifth of an X500 motor's hover power).
+            W; defaults 1,000 rpm and 50 W, about half an X500 motor's hover power).
             DESIGN.md's floors (300 rpm, 2 W) keep the thesis' per-sample errors finite; a
             statistic that must stay below a threshold for hours needs more: near idle a
             motor draws a few watts, and the same watt of sensor noise that is 1 % at hover
-            would be 50 % there. The per-sample errors reported alongside keep DESIGN's floors.
+            would be 50 % there, and a braking motor's power passes through zero. The
+            per-sample errors reported alongside keep DESIGN's floors.
         telemetry_timeout_s: no reading for longer than this is ``telemetry_lost`` (0.1 s).
         envelope_margin: fraction of each envelope range allowed beyond it (0..0.5).
         error_jump: this many error-counter increments within ``error_window_s`` make the
@@ -116,10 +129,13 @@ class DetectorConfig:
 
     channels: tuple[Channel, ...] = DEFAULT_CHANNELS
     confirm_samples: int = 10
+    free_run_horizon: int = 30
+    steady_band: float = 0.0
+    steady_samples: int = 30
     spool_up_s: float = 0.5
     idle_throttle: float = 0.1
     rpm_floor: float = 1000.0
-    power_floor_w: float = 20.0
+    power_floor_w: float = 50.0
     telemetry_timeout_s: float = 0.1
     envelope_margin: float = 0.02
     error_jump: int = 5
@@ -143,6 +159,9 @@ class DetectorConfig:
             raise ConfigError(f"duplicate channels: {names}")
         checks = [
             (1 <= self.confirm_samples <= 1000, "confirm_samples must be 1..1000"),
+            (0 <= self.free_run_horizon <= 100_000, "free_run_horizon must be 0..100000"),
+            (0.0 <= self.steady_band <= 1.0, "steady_band must be 0..1"),
+            (1 <= self.steady_samples <= 1000, "steady_samples must be 1..1000"),
             (0.0 <= self.spool_up_s <= 10.0, "spool_up_s must be 0..10 s"),
             (0.0 <= self.idle_throttle < 1.0, "idle_throttle must be in [0, 1)"),
             (self.rpm_floor > 0.0, "rpm_floor must be > 0"),

@@ -231,6 +231,7 @@ class Predictor:
         max_gap_s: float | None = None,
         closed_loop: Iterable[str] = (),
         anchor_throttle: float = 0.1,
+        anchor_period: int = 0,
     ) -> _rnn.Stream:
         """Per-motor streaming prediction with the model's input filter applied inside.
 
@@ -252,14 +253,25 @@ class Predictor:
         back. It is anchored: while the filtered throttle is below ``anchor_throttle``, at
         start and after every restart (no prediction yet) the measurement enters instead, so
         the free run restarts from measured values. dt is always measured.
+        ``anchor_period`` > n_hist bounds the free run's horizon: of every ``anchor_period``
+        readings since a motor's (re)start, the first n_hist enter as measured, so a free
+        run that has wandered off cannot stay off for longer than that (0: never).
 
         Raises:
-            ConfigError: an unknown output name in ``closed_loop`` or a non-finite
-                ``anchor_throttle``.
+            ConfigError: an unknown output name in ``closed_loop``, a non-finite
+                ``anchor_throttle`` or an ``anchor_period`` in 1..n_hist.
         """
         gap = 3.0 * self.model.sample_period_s if max_gap_s is None else float(max_gap_s)
         mask = closed_loop_mask(closed_loop)
         anchor = float(anchor_throttle)
         if not np.isfinite(np.float32(anchor)):
             raise ConfigError(f"anchor_throttle must be finite, got {anchor_throttle!r}")
-        return self._kernel.stream(int(n_motors), int(self.model.input_filter), gap, mask, anchor)
+        period = int(anchor_period)
+        if period < 0 or 0 < period <= self.model.n_hist:
+            raise ConfigError(
+                f"anchor_period must be 0 (never) or more than n_hist ({self.model.n_hist}), "
+                f"got {anchor_period!r}"
+            )
+        return self._kernel.stream(
+            int(n_motors), int(self.model.input_filter), gap, mask, anchor, period
+        )

@@ -325,7 +325,7 @@ class Pipeline:
                     m.counts[c] = 0
                     stats.append(NAN)
                     continue
-                raw -= median(others)
+                raw -= median([*others, raw])  # batch.remove_common_mode says why
             dev = raw - self._bias[c] if signed else raw
             s = abs(dev)
             stats.append(s)

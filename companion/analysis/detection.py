@@ -122,7 +122,7 @@ def _batch_stats(
     pred = _predictor()
     runs = simulate_batch(scenarios, params, seed=scenarios[0].seed)
     arrays = [r.arrays for r in runs]
-    base = configs["companion"]
+    base = next(iter(configs.values()))  # the streams' settings: every config shares them
     preds = predictions(pred, arrays, base)
     env = pred.model.envelope
     out: dict[str, list[MotorStats]] = {}
@@ -231,7 +231,7 @@ def _evaluate_batch(
                 r.onset_t,
                 float(a.t[0]),
                 float(a.t[-1] - a.t[0]),
-                float(np.sum(b.stats["companion"][i].active)) * period,
+                float(np.sum(next(iter(b.stats.values()))[i].active)) * period,
                 fault_t,
                 channel,
             )
@@ -463,6 +463,78 @@ def examples(
     return out
 
 
+# -- adaptation to another airframe -----------------------------------------------------------
+
+OTHER_AIRFRAME = replace(
+    X500,
+    motor=replace(X500.motor, kv_rpm_per_v=920.0, resistance_ohm=0.095),
+    propeller=replace(X500.propeller, ct_static=0.118, cp_static=0.050),
+)
+"""Another airframe for the adaptation study: 920 KV motors and propellers of 7 % more thrust
+and 11 % more power coefficient (a different 10-inch make) on the X500 frame."""
+
+
+@dataclass(frozen=True, slots=True)
+class AdaptationPlan:
+    adapt_flights: int = 2
+    adapt_duration_s: float = 300.0
+    healthy_hours: float = 10.0
+    fault_seeds: int = 5
+    conditions: tuple[str, ...] = ("D2", "D4", "prop_loss", "motor_stop", "magnet_weakening")
+
+
+def _adapt_suite(plan: AdaptationPlan) -> list[Scenario]:
+    return [
+        Scenario("flight", "healthy", 5_000_000 + i, plan.adapt_duration_s, None, 1.0)
+        for i in range(plan.adapt_flights)
+    ]
+
+
+def _other_eval_suite(plan: AdaptationPlan) -> list[Scenario]:
+    healthy = [
+        s for s in healthy_suite(plan.healthy_hours * 1.5, seed0=6_000_000) if s.kind != "bench"
+    ][: round(plan.healthy_hours * 3600 / 300.0)]
+    faults = [
+        s
+        for s in fault_suite(plan.conditions, plan.fault_seeds, seed0=7_000_000)
+        if s.kind != "bench" and s.onset_s is not None
+    ]
+    return healthy + faults
+
+
+def adaptation_study(
+    model_path: Path,
+    shipped: Calibration,
+    plan: AdaptationPlan,
+    *,
+    params: VehicleParams = OTHER_AIRFRAME,
+    workers: int = 2,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The shipped thresholds against ones adapted (``companion train adapt``'s
+    :func:`companion.detect.adapt.adapt`) from a few minutes of healthy flight, both on
+    another airframe's healthy and faulty runs."""
+    from companion.detect.adapt import AdaptMotor, adapt  # noqa: PLC0415
+
+    _init_worker(str(model_path))
+    pred = _predictor()
+    runs = simulate_batch(_adapt_suite(plan), params, seed=5_000_000)
+    motors = [AdaptMotor(r.scenario.name, r.motor, r.arrays) for r in runs]
+    result = adapt(pred, motors, shipped, base_file="shipped")
+    cals = {"unadapted": shipped, "adapted": result.calibration}
+    jobs = [(b, params, cals, None, {}) for b in batches(_other_eval_suite(plan), 32)]
+    prog = (lambda d, n: progress("adaptation", d, n)) if progress else None
+    parts = _map(_evaluate_batch, jobs, workers, str(model_path), prog)
+    verdicts = [v for part in parts for v in part]
+    return {
+        "airframe": "X500 frame, 920 KV motors (0.095 ohm), propellers C_T 0.118, C_P 0.050",
+        "adapt_motor_minutes": result.motor_minutes,
+        "adapt_warnings": list(result.warnings),
+        "calibrations": {k: c.to_json() for k, c in cals.items()},
+        "scored": score(verdicts, ("unadapted", "adapted")),
+    }
+
+
 # -- scoring --------------------------------------------------------------------------------------
 
 
@@ -506,7 +578,9 @@ def _early(v: Verdict, det: str) -> bool:
     return t is not None and v.onset_t is not None and t < v.onset_t
 
 
-def _false_faults(verdicts: Sequence[Verdict], setup: str) -> dict[str, Any]:
+def _false_faults(
+    verdicts: Sequence[Verdict], setup: str, detectors: Sequence[str] = DETECTORS
+) -> dict[str, Any]:
     healthy = [
         v
         for v in verdicts
@@ -515,7 +589,7 @@ def _false_faults(verdicts: Sequence[Verdict], setup: str) -> dict[str, Any]:
     runs = {v.scenario: v.duration_s for v in healthy}
     hours = sum(runs.values()) / 3600.0
     rows = {}
-    for det in DETECTORS:
+    for det in detectors:
         k = sum(1 for v in healthy if v.fault_t.get(det) is not None)
         rows[det] = {
             "false_faults": k,
@@ -560,13 +634,13 @@ def _detection_row(verdicts: Sequence[Verdict], cond: str, det: str) -> dict[str
     }
 
 
-def score(verdicts: Sequence[Verdict]) -> dict[str, Any]:
+def score(verdicts: Sequence[Verdict], detectors: Sequence[str] = DETECTORS) -> dict[str, Any]:
     """False faults per hour on healthy runs, detection rate and delays per class."""
     conditions = sorted({v.condition for v in verdicts} - {"healthy"})
     return {
-        "false_faults": {s: _false_faults(verdicts, s) for s in ("vehicle", "bench")},
+        "false_faults": {s: _false_faults(verdicts, s, detectors) for s in ("vehicle", "bench")},
         "detection": {
-            c: {det: _detection_row(verdicts, c, det) for det in DETECTORS} for c in conditions
+            c: {det: _detection_row(verdicts, c, det) for det in detectors} for c in conditions
         },
     }
 

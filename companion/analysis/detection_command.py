@@ -99,6 +99,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="write eval_detection_examples.png there (default: no plots)",
     )
+    plan.add_argument(
+        "--no-adaptation",
+        action="store_true",
+        help="skip the adaptation study (another airframe, unadapted vs adapted)",
+    )
     parser.add_argument("--workers", type=int, default=None, help="processes (default: CPUs, <=4)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -169,6 +174,16 @@ def run(args: argparse.Namespace) -> int:
     )
     verdicts = det.evaluate(model_path, plan, fitted, workers=workers, progress=progress)
     scored = det.score(verdicts)
+    adaptation = None
+    if shipped is not None and not args.no_adaptation:
+        aplan = (
+            det.AdaptationPlan(healthy_hours=1.0, fault_seeds=1)
+            if args.quick
+            else (det.AdaptationPlan())
+        )
+        adaptation = det.adaptation_study(
+            model_path, shipped, aplan, workers=workers, progress=progress
+        )
     wall = time.perf_counter() - t0
     report: dict[str, Any] = {
         "command": "companion evaluate detection" + (" --quick" if args.quick else ""),
@@ -186,6 +201,7 @@ def run(args: argparse.Namespace) -> int:
         },
         "ours_recalibrated_here": {s: c.to_json() for s, c in fitted.ours_recalibrated.items()},
         "scored": scored,
+        "adaptation": adaptation,
     }
     text = markdown(report)
     print(text)

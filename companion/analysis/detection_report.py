@@ -103,6 +103,29 @@ def calibration_table(calibrations: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def adaptation_table(study: Mapping[str, Any]) -> str:
+    sc = study["scored"]
+    ff = sc["false_faults"]["vehicle"]
+    lines = [
+        f"Airframe: {study['airframe']}. Adapted from {study['adapt_motor_minutes']:.0f} active "
+        f"motor-minutes of healthy flight; evaluated on {ff['hours']:.1f} healthy hours and "
+        f"{sum(r['unadapted']['runs'] for r in sc['detection'].values())} faulty runs of it.",
+        "",
+        "| thresholds | false faults (healthy) | per hour | 95 % upper bound | "
+        + " | ".join(sc["detection"])
+        + " |",
+        "| --- | ---: | ---: | ---: | " + " | ".join("---:" for _ in sc["detection"]) + " |",
+    ]
+    for det in ("unadapted", "adapted"):
+        r = ff["detectors"][det]
+        cells = [_pct(sc["detection"][c][det]["rate"]) for c in sc["detection"]]
+        lines.append(
+            f"| {det} | {r['false_faults']} | {_rate(r['per_hour'])} | "
+            f"{_rate(r['upper95_per_hour'])} | " + " | ".join(cells) + " |"
+        )
+    return "\n".join(lines)
+
+
 def markdown(report: Mapping[str, Any]) -> str:
     scored = report["scored"]
     parts = [
@@ -128,6 +151,13 @@ def markdown(report: Mapping[str, Any]) -> str:
         "",
         f"PX4 tuned: FD_ACT_MOT_C2T = {report['c2t_tuned']:.2f} A per unit thrust (defaults 2.0).",
     ]
+    if report.get("adaptation"):
+        parts += [
+            "",
+            "### Adaptation to another airframe",
+            "",
+            adaptation_table(report["adaptation"]),
+        ]
     return "\n".join(parts) + "\n"
 
 

@@ -241,8 +241,8 @@ def remove_common_mode(
     times: Sequence[F64], stats: Sequence[MotorStats], channels: Sequence[Channel]
 ) -> list[MotorStats]:
     """The vehicle's motors with each common-mode channel's smoothed error replaced by its
-    difference from the median of the other motors' newest values (at or before each
-    sample; NaN where fewer than :data:`MIN_OTHERS` others have one). Fewer than three
+    difference from the median of its own and the other motors' newest values (at or before
+    each sample; NaN where fewer than :data:`MIN_OTHERS` others have one). Fewer than three
     motors: unchanged."""
     if len(stats) < 1 + MIN_OTHERS or not any(ch.common_mode for ch in channels):
         return list(stats)
@@ -258,8 +258,11 @@ def remove_common_mode(
                     continue
                 k = np.searchsorted(tj, t, side="right") - 1
                 others.append(np.where(k >= 0, sj.raw[c][np.maximum(k, 0)], np.nan))
-            o = np.stack(others)
-            enough = np.sum(np.isfinite(o), axis=0) >= MIN_OTHERS
+            # the motor itself is one of the values: with two others, the median of three
+            # stays a healthy motor's value when one of the others has failed (a median of
+            # two would be their mean, half the failure)
+            o = np.stack([*others, s.raw[c]])
+            enough = np.sum(np.isfinite(o[:-1]), axis=0) >= MIN_OTHERS
             with np.errstate(invalid="ignore"), warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
                 med = np.nanmedian(o, axis=0)

@@ -1,0 +1,151 @@
+"""The detection benchmark's parts: the Poisson bound, PX4's check, the static model, scoring,
+the report, and the command end to end on a tiny plan."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from companion.analysis.baselines import Px4Check, StaticModel, tuned_c2t
+from companion.analysis.detection import Verdict, poisson_upper, score
+from companion.cli import main
+from companion.detect.batch import MotorArrays
+
+
+def test_poisson_upper_bound_known_values() -> None:
+    # the exact one-sided 95 % bounds: -ln(0.05) = 2.9957 for no event, 4.7439 for one
+    assert poisson_upper(0, 100.0) == pytest.approx(2.9957 / 100.0, rel=1e-4)
+    assert poisson_upper(1, 10.0) == pytest.approx(0.47439, rel=1e-4)
+    assert poisson_upper(5, 1.0) > poisson_upper(4, 1.0)
+    assert math.isinf(poisson_upper(0, 0.0))
+
+
+def _arrays(
+    t: NDArray[np.float64], u: NDArray[np.float64], current: NDArray[np.float64]
+) -> MotorArrays:
+    meas = np.column_stack(
+        [np.full_like(t, 5000.0), np.full_like(t, 16.0), current, np.full_like(t, 30.0)]
+    )
+    return MotorArrays(t, u, meas)
+
+
+def test_px4_check_needs_100_ms_of_under_current() -> None:
+    t = np.asarray(np.arange(300) * 0.01, np.float64)
+    u = np.full(300, 0.5)
+    current = np.full(300, 6.0)
+    current[100:109] = 0.2  # 80 ms: not enough
+    current[200:250] = 0.2  # from t = 2.00 s: declared at 2.10 s
+    check = Px4Check()
+    k = check.fault_index(_arrays(t, u, current))
+    assert t[k] == pytest.approx(2.10)
+    # below FD_ACT_MOT_THR the check does not run at all
+    assert check.fault_index(_arrays(t, np.full(300, 0.15), current)) == -1
+    # a tuned slope flags a motor drawing less than half of what it should
+    assert tuned_c2t(np.array([10.0, 12.0, 14.0])) == pytest.approx(6.0)
+    assert Px4Check(c2t=6.0).fault_index(_arrays(t, u, np.full(300, 2.9))) >= 0
+
+
+def test_static_model_recovers_a_polynomial() -> None:
+    rng = np.random.default_rng(0)
+    u = rng.uniform(0.2, 0.8, 5000)
+    v = rng.uniform(14.0, 16.8, 5000)
+    rpm = 1000 + 9000 * u + 100 * (v - 15.5)
+    power = 300 * u**3 + 5 * u * (v - 15.5)
+    meas = np.column_stack([rpm, v, power / v, np.full_like(u, 30.0)])
+    m = MotorArrays(
+        np.asarray(np.arange(5000) * 0.01, np.float64),
+        np.asarray(u, np.float64),
+        meas.astype(np.float64),
+    )
+    model = StaticModel.empty()
+    model.add(m, np.ones(5000, bool))
+    model.solve()
+    y = model.predict(m)
+    np.testing.assert_allclose(y[:, 0], rpm, rtol=1e-4)
+    np.testing.assert_allclose(y[:, 2] * v, power, rtol=1e-3, atol=1e-2)
+
+
+def _verdict(
+    cond: str, faulty: bool, fault_t: float | None, onset: float | None, **kw: object
+) -> Verdict:
+    base = {
+        "scenario": kw.get("scenario", f"{cond}-{fault_t}-{onset}"),
+        "kind": kw.get("kind", "flight"),
+        "condition": cond,
+        "mid_run": onset is not None and onset > 0,
+        "motor": 0,
+        "faulty": faulty,
+        "label": cond,
+        "onset_t": onset,
+        "t0": 0.0,
+        "duration_s": 3600.0,
+        "active_s": 3000.0,
+        "fault_t": dict.fromkeys(("companion", "thesis", "static", "px4", "px4_tuned"), fault_t),
+        "channel": dict.fromkeys(("companion", "thesis", "static", "px4", "px4_tuned"), "x"),
+    }
+    return Verdict(**base)  # type: ignore[arg-type]
+
+
+def test_score_counts_detections_delays_and_false_faults() -> None:
+    verdicts = [
+        _verdict("healthy", False, None, None, scenario="h1"),
+        _verdict("healthy", False, 12.0, None, scenario="h2"),
+        _verdict("D2", True, 30.2, 30.0),
+        _verdict("D2", True, 30.6, 30.0),
+        _verdict("D2", True, None, 30.0),
+        _verdict("D2", True, 10.0, 30.0),  # before the onset: a false fault, not a detection
+    ]
+    s = score(verdicts)
+    ff = s["false_faults"]["vehicle"]
+    assert ff["hours"] == pytest.approx(2.0)
+    assert ff["detectors"]["companion"]["false_faults"] == 1
+    assert ff["detectors"]["companion"]["upper95_per_hour"] == pytest.approx(4.7439 / 2, rel=1e-3)
+    row = s["detection"]["D2"]["companion"]
+    assert (row["detected"], row["runs"], row["before_onset"]) == (2, 4, 1)
+    assert row["delay_median_s"] == pytest.approx(0.4)
+
+
+def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
+    out = tmp_path / "eval.json"
+    md = tmp_path / "eval.md"
+    code = main(
+        [
+            "evaluate",
+            "detection",
+            "--healthy-hours",
+            "0.2",
+            "--bench-hours",
+            "0.1",
+            "--fault-seeds",
+            "1",
+            "--calibration-hours",
+            "1.5",
+            "--no-adaptation",
+            "--quiet",
+            "--workers",
+            "1",
+            "--json",
+            str(out),
+            "--markdown",
+            str(md),
+        ]
+    )
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert set(report["scored"]["detection"]) >= {"D2", "prop_loss", "motor_stop"}
+    assert report["calibration_source"].endswith("(shipped)")
+    assert "| motor_stop |" in md.read_text()
+    # a motor that stops in flight is found by ours, from the shipped thresholds
+    assert report["scored"]["detection"]["motor_stop"]["companion"]["detected"] >= 4
+
+
+def test_command_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["evaluate", "detection", "--model", str(tmp_path / "none.npz")]) == 1
+    err = capsys.readouterr().err
+    assert "no such model file" in err
+    assert err.count("\n") == 1

@@ -108,6 +108,8 @@ class _Motor:
     last_t: float = NAN
     setpoint_t: float = NAN
     throttle: float = NAN
+    prev_setpoint_t: float = NAN
+    prev_throttle: float = NAN
     errors_seen: deque[tuple[float, int]] = field(default_factory=deque)
     defined_since: float = NAN
     counts: list[int] = field(default_factory=list)
@@ -200,6 +202,7 @@ class Pipeline:
             raise InputError(f"set-point for motor {sp.motor}; motors are 0..{self.n_motors - 1}")
         m = self._motors[sp.motor]
         if not sp.t < m.setpoint_t:  # the newest one wins; an older one arriving late does not
+            m.prev_setpoint_t, m.prev_throttle = m.setpoint_t, m.throttle
             m.setpoint_t, m.throttle = sp.t, sp.throttle
         return self.tick(sp.t)
 
@@ -237,7 +240,13 @@ class Pipeline:
         m = self._motors[motor]
         t = float(sample.t)
         if isinstance(sample, EscReading):
-            throttle = m.throttle if m.setpoint_t <= t else NAN
+            # the newest set-point at or before the reading (one may have overtaken it)
+            if m.setpoint_t <= t:
+                throttle = m.throttle
+            elif m.prev_setpoint_t <= t:
+                throttle = m.prev_throttle
+            else:
+                throttle = NAN
         meas: Quad = (sample.rpm, sample.voltage, sample.current, sample.temperature)
         events = list(self.tick(t))
         m.last_t = t

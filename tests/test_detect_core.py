@@ -171,6 +171,7 @@ def test_telemetry_loss_setpoints_and_bad_input(predictor: Predictor) -> None:
     assert out.state == "sensor_invalid"
     assert math.isnan(out.throttle)
     p.push_setpoint(Setpoint(0.005, 0, 0.45))
+    p.push_setpoint(Setpoint(0.012, 0, 0.47))  # newer than the next reading: not its own
     out = p.push(EscReading(0.01, 0, 5000.0, 16.2, 4.0, 25.0, 0, 50))
     assert out.throttle == 0.45
     assert out.state == "starting"

@@ -522,7 +522,9 @@ def adaptation_study(
     motors = [AdaptMotor(r.scenario.name, r.motor, r.arrays) for r in runs]
     result = adapt(pred, motors, shipped, base_file="shipped")
     cals = {"unadapted": shipped, "adapted": result.calibration}
-    jobs: list[tuple[Any, ...]] = [(b, params, cals, None, {}) for b in batches(_other_eval_suite(plan), 32)]
+    jobs: list[tuple[Any, ...]] = [
+        (b, params, cals, None, {}) for b in batches(_other_eval_suite(plan), 32)
+    ]
     prog = (lambda d, n: progress("adaptation", d, n)) if progress else None
     parts = _map(_evaluate_batch, jobs, workers, str(model_path), prog)
     verdicts = [v for part in parts for v in part]

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
 from companion.analysis.baselines import (
     Px4Check,
@@ -191,6 +192,25 @@ class Verdict:
     active_s: float
     fault_t: Mapping[str, float | None]
     channel: Mapping[str, str]
+    levels: Mapping[str, tuple[float | None, float | None]] = field(default_factory=dict)
+    """Our first detector's channels: (largest statistic before the onset, or over the whole
+    run when healthy; median statistic from 1 s after the onset), None where undefined."""
+
+
+def _levels(
+    t: NDArray[np.float64], stats: NDArray[np.float64], names: Sequence[str], onset: float | None
+) -> dict[str, tuple[float | None, float | None]]:
+    out: dict[str, tuple[float | None, float | None]] = {}
+    before = np.ones(len(t), bool) if onset is None else t < onset
+    after = np.zeros(len(t), bool) if onset is None else t >= onset + 1.0
+    for c, name in enumerate(names):
+        x = stats[c]
+        pre, post = x[before & np.isfinite(x)], x[after & np.isfinite(x)]
+        out[name] = (
+            float(pre.max()) if pre.size else None,
+            float(np.median(post)) if post.size else None,
+        )
+    return out
 
 
 def _evaluate_batch(
@@ -207,13 +227,17 @@ def _evaluate_batch(
         a = r.arrays
         fault_t: dict[str, float | None] = {}
         channel: dict[str, str] = {}
-        for name, per in b.stats.items():
+        levels: dict[str, tuple[float | None, float | None]] = {}
+        for k, (name, per) in enumerate(b.stats.items()):
             cal = calibrations[name]
             d = decide(
                 per[i], cal.config.channels, cal.bias, cal.thresholds, cal.config.confirm_samples
             )
             fault_t[name] = float(a.t[d.fault_index]) if d.fault else None
             channel[name] = d.fault_channel
+            if k == 0:
+                onset = r.onset_t if r.faulty else None
+                levels = _levels(a.t, d.stats, [c.name for c in cal.config.channels], onset)
         for name, check in px4.items():
             k = check.fault_index(a)
             fault_t[name] = float(a.t[k]) if k >= 0 else None
@@ -234,6 +258,7 @@ def _evaluate_batch(
                 float(np.sum(next(iter(b.stats.values()))[i].active)) * period,
                 fault_t,
                 channel,
+                levels,
             )
         )
     return out
@@ -636,10 +661,44 @@ def _detection_row(verdicts: Sequence[Verdict], cond: str, det: str) -> dict[str
     }
 
 
+def separability(verdicts: Sequence[Verdict]) -> dict[str, Any]:
+    """Per profile kind and channel of our detector: the healthy runs' largest statistics
+    (median and largest over runs) against each condition's median statistic after onset
+    (median over its faulty runs): how far apart the classes are before any threshold."""
+    out: dict[str, Any] = {}
+    for kind in ("bench", "random", "flight"):
+        mine = [v for v in verdicts if v.kind == kind and v.levels]
+        if not mine:
+            continue
+        names = list(mine[0].levels)
+        healthy = [v for v in mine if v.condition == "healthy"]
+        rows: dict[str, Any] = {}
+        for name in names:
+            hmax = [m for v in healthy if (m := v.levels[name][0]) is not None]
+            row: dict[str, Any] = {
+                "healthy_max_median": _percentile(hmax, 50),
+                "healthy_max_max": max(hmax) if hmax else None,
+            }
+            for cond in sorted({v.condition for v in mine} - {"healthy"}):
+                post = [
+                    p
+                    for v in mine
+                    if v.condition == cond
+                    and v.faulty
+                    and v.mid_run
+                    and (p := v.levels[name][1]) is not None
+                ]
+                row[cond] = _percentile(post, 50)
+            rows[name] = row
+        out[kind] = rows
+    return out
+
+
 def score(verdicts: Sequence[Verdict], detectors: Sequence[str] = DETECTORS) -> dict[str, Any]:
     """False faults per hour on healthy runs, detection rate and delays per class."""
     conditions = sorted({v.condition for v in verdicts} - {"healthy"})
     return {
+        "separability": separability(verdicts),
         "false_faults": {s: _false_faults(verdicts, s, detectors) for s in ("vehicle", "bench")},
         "detection": {
             c: {det: _detection_row(verdicts, c, det) for det in detectors} for c in conditions

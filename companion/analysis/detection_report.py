@@ -88,6 +88,42 @@ def kind_table(scored: Mapping[str, Any], det: str = "companion") -> str:
     return "\n".join(lines)
 
 
+def separability_table(
+    scored: Mapping[str, Any], thresholds: Mapping[str, Mapping[str, float]]
+) -> str:
+    sep = scored.get("separability") or {}
+    if not sep:
+        return ""
+    conds = [
+        c for c in next(iter(next(iter(sep.values())).values())) if not c.startswith("healthy")
+    ]
+    lines = [
+        "Our detector's statistics before any threshold: per kind and channel, the largest value "
+        "a healthy run reached (median over runs / largest of all), against the median "
+        "statistic of each condition from 1 s after a mid-run onset (median over runs):",
+        "",
+        "| kind | channel | threshold | healthy max (median / largest) | "
+        + " | ".join(conds)
+        + " |",
+        "| --- | --- | ---: | ---: | " + " | ".join("---:" for _ in conds) + " |",
+    ]
+    for kind, rows in sep.items():
+        for name, row in rows.items():
+            cells = [_s3(row.get(c)) for c in conds]
+            setup = "bench" if kind == "bench" else "vehicle"
+            lines.append(
+                f"| {kind} | {name} | {_s3(thresholds.get(setup, {}).get(name))} | "
+                f"{_s3(row['healthy_max_median'])} / {_s3(row['healthy_max_max'])} | "
+                + " | ".join(cells)
+                + " |"
+            )
+    return "\n".join(lines)
+
+
+def _s3(x: float | None) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"
+
+
 def calibration_table(calibrations: Mapping[str, Mapping[str, Any]]) -> str:
     lines = [
         "| setup | detector | channel | bias | threshold | GEV shape | blocks | observed max |",
@@ -144,6 +180,16 @@ def markdown(report: Mapping[str, Any]) -> str:
         detection_table(scored),
         "",
         kind_table(scored),
+        "",
+        "### Why: the statistics before the threshold",
+        "",
+        separability_table(
+            scored,
+            {
+                setup: {c["name"]: c["threshold"] for c in cals["companion"]["channels"]}
+                for setup, cals in report["calibrations"].items()
+            },
+        ),
         "",
         "### Thresholds used",
         "",

@@ -128,7 +128,7 @@ def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
             "--no-adaptation",
             "--quiet",
             "--workers",
-            "1",
+            "2",
             "--json",
             str(out),
             "--markdown",

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+from companion.analysis.command import positive_number
 from companion.errors import CompanionError
 
 DESCRIPTION = """\
@@ -33,16 +34,6 @@ class CalibrateCommandError(CompanionError):
     """Arguments that cannot be calibrated with (the message says why)."""
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = DESCRIPTION
     parser.epilog = EPILOG
@@ -53,13 +44,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--hours",
-        type=_positive,
+        type=positive_number,
         default=20.0,
         help="simulated healthy vehicle hours (default 20; at least ~0.3 are needed)",
     )
     parser.add_argument(
         "--target-rate",
-        type=_positive,
+        type=positive_number,
         default=1e-3,
         help="confirmed false faults per flight hour per vehicle (default 0.001)",
     )

@@ -25,6 +25,17 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def positive_number(text: str) -> float:
+    """argparse type: a finite number > 0 (the evaluation and calibration commands' hours)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
 def _load(module: str) -> Any:
     return importlib.import_module(module)
 

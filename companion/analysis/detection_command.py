@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from companion.analysis.command import positive_number
 from companion.errors import CompanionError
 
 DESCRIPTION = """\
@@ -42,16 +43,6 @@ class DetectionCommandError(CompanionError):
     """Arguments the benchmark cannot run with (the message says why)."""
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = DESCRIPTION
     parser.epilog = EPILOG
@@ -66,12 +57,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     plan = parser.add_argument_group("plan (defaults: the committed evaluation)")
     plan.add_argument(
         "--healthy-hours",
-        type=_positive,
+        type=positive_number,
         default=100.0,
         help="healthy vehicle hours for false faults (default 100)",
     )
     plan.add_argument(
-        "--bench-hours", type=_positive, default=10.0, help="healthy test-stand hours (default 10)"
+        "--bench-hours",
+        type=positive_number,
+        default=10.0,
+        help="healthy test-stand hours (default 10)",
     )
     plan.add_argument(
         "--fault-seeds",
@@ -81,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     plan.add_argument(
         "--calibration-hours",
-        type=_positive,
+        type=positive_number,
         default=20.0,
         help="healthy hours the baselines' thresholds are set on (default 20)",
     )

@@ -362,10 +362,10 @@ class Pipeline:
             state = "sensor_invalid"
         elif not env:
             state = "out_of_envelope"
+        elif over_any:  # even while a longer window is still filling (batch.decide)
+            state = "warning"
         elif not (active and full):
             state = "starting"
-        elif over_any:
-            state = "warning"
         else:
             state = "ok"
         if state != m.state and state in ALARM_STATES:

@@ -152,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     if plan.fault_seeds < 1:
         raise DetectionCommandError("--fault-seeds must be at least 1")
     workers = args.workers or det.default_workers()
+    machine = f"{cpu_model()}, {os.cpu_count()} cores, revision {source_revision()}"
     t0 = time.perf_counter()
     bars: dict[str, Progress] = {}
 
@@ -186,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
         "calibration_source": source,
         "plan": dataclasses.asdict(plan),
         "workers": workers,
-        "machine": f"{cpu_model()}, {os.cpu_count()} cores, revision {source_revision()}",
+        "machine": machine,
         "wall_s": wall,
         "c2t_tuned": fitted.c2t,
         "calibrations": {

@@ -13,9 +13,10 @@ Per sample, in order of precedence (the state the pipeline reports):
    margin). Measured rpm and temperature are not checked against the envelope: they are the
    model's outputs, and leaving their training range is evidence of a fault, not a reason to
    abstain;
-4. ``starting``: below idle throttle, too little history, the spool-up grace after a motor
-   (re)enters the defined region, or a smoothing window not yet full;
-5. ``warning`` when a statistic is above its threshold, else ``ok``.
+4. ``warning`` when a statistic is above its threshold (even while another channel's longer
+   window is still filling);
+5. ``starting``: below idle throttle, too little history, the spool-up grace after a motor
+   (re)enters the defined region, or a smoothing window not yet full; else ``ok``.
 A channel's fault is confirmed when its statistic stays above its threshold for
 ``confirm_samples`` consecutive samples.
 """
@@ -341,7 +342,8 @@ def decide(
     state = np.full(n, STATE_CODE["ok"], np.int8)
     state[over_any] = STATE_CODE["warning"]
     full = np.all(np.isfinite(stats), axis=0) if len(channels) else np.ones(n, bool)
-    state[~(s.active & full)] = STATE_CODE["starting"]
+    # a channel over its threshold is a warning even while a longer window is still filling
+    state[~(s.active & full) & ~over_any] = STATE_CODE["starting"]
     state[~s.in_envelope] = STATE_CODE["out_of_envelope"]
     state[~s.valid] = STATE_CODE["sensor_invalid"]
     if fault_index >= 0:

@@ -61,7 +61,8 @@ class Channel:
 
     @property
     def name(self) -> str:
-        return f"{self.source}.{self.signal}"
+        """``source.signal.n_filt``, e.g. ``one_step.power.150``."""
+        return f"{self.source}.{self.signal}.{self.n_filt}"
 
     def check(self) -> None:
         if self.source not in ("one_step", "free_run"):
@@ -78,11 +79,14 @@ DEFAULT_CHANNELS: Final = (
     Channel("free_run", "power", n_filt=50, signed=True, common_mode=True),
     Channel("free_run", "rpm", n_filt=50, signed=True, common_mode=True),
     Channel("one_step", "power", n_filt=50, signed=False),
+    Channel("one_step", "power", n_filt=150, signed=False),
 )
 """Our detector: the free-running model's power and rpm against the other motors' (steady
-offsets: a stopped motor, weakened magnets, worn bearings, blade damage) and DESIGN.md's
-one-step E_P (dynamic misbehaviour: the vibration of a lost or broken propeller), each
-smoothed over 0.5 s (50 samples)."""
+offsets: a stopped motor, weakened magnets, worn bearings, blade damage), smoothed over 0.5 s,
+and DESIGN.md's one-step E_P (dynamic misbehaviour: the vibration of a lost or broken
+propeller) smoothed over 0.5 s and over 1.5 s: the short window is fast, the long one's
+lower threshold catches what stays just below the short one's (measured on prop loss in
+flight: 38 of 40 in 1.1 s at p95 with the short alone, 40 of 40 in 2.0 s with the long)."""
 
 
 @dataclass(frozen=True, slots=True)

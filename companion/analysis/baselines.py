@@ -15,7 +15,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,15 +34,11 @@ STATIC_CHANNELS = (
 
 def thesis_config(base: DetectorConfig) -> DetectorConfig:
     """The thesis' plain threshold on unsmoothed E_P: no smoothing, no confirmation."""
-    from dataclasses import replace  # noqa: PLC0415 (keep the module's namespace small)
-
     return replace(base, channels=THESIS_CHANNELS, confirm_samples=1)
 
 
 def static_config(base: DetectorConfig) -> DetectorConfig:
     """Our detector's smoothing and confirmation on the static model's errors."""
-    from dataclasses import replace  # noqa: PLC0415
-
     return replace(base, channels=STATIC_CHANNELS)
 
 

@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import math
 import os
-import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
@@ -242,7 +241,6 @@ def _evaluate_batch(
             k = check.fault_index(a)
             fault_t[name] = float(a.t[k]) if k >= 0 else None
             channel[name] = "under-current" if k >= 0 else ""
-        period = float(np.median(np.diff(a.t))) if len(a) > 1 else 0.01
         out.append(
             Verdict(
                 r.scenario.name,
@@ -255,7 +253,7 @@ def _evaluate_batch(
                 r.onset_t,
                 float(a.t[0]),
                 float(a.t[-1] - a.t[0]),
-                float(np.sum(next(iter(b.stats.values()))[i].active)) * period,
+                float(np.sum(next(iter(b.stats.values()))[i].active)) * a.period_s,
                 fault_t,
                 channel,
                 levels,
@@ -329,17 +327,11 @@ def _map(
         workers, mp_context=ctx, initializer=_init_worker, initargs=(model_path,)
     ) as pool:
         futures = {pool.submit(fn, *job): k for k, job in enumerate(jobs)}
-        for done, fut in enumerate(_as_completed(futures), start=1):
+        for done, fut in enumerate(as_completed(list(futures)), start=1):
             results[futures[fut]] = fut.result()
             if progress:
                 progress(done, len(jobs))
     return results
-
-
-def _as_completed(futures: Iterable[Any]) -> Iterable[Any]:
-    from concurrent.futures import as_completed  # noqa: PLC0415
-
-    return as_completed(list(futures))
 
 
 @dataclass(slots=True)
@@ -712,8 +704,3 @@ def verdicts_json(verdicts: Sequence[Verdict]) -> list[dict[str, Any]]:
 
 def default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
-
-
-def timed(fn: Callable[[], Any]) -> tuple[Any, float]:
-    t0 = time.perf_counter()
-    return fn(), time.perf_counter() - t0

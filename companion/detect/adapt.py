@@ -260,10 +260,6 @@ def _by_recording(motors: Sequence[AdaptMotor]) -> dict[str, list[int]]:
     return out
 
 
-def _period(m: MotorArrays) -> float:
-    return float(np.median(np.diff(m.t))) if len(m) > 1 else 0.0
-
-
 def _fmt(x: float) -> str:
     return f"{x:+.4f}"
 
@@ -297,7 +293,7 @@ def healthy_check(
     levels: list[dict[str, float]] = []
     active: list[float] = []
     for m, s in zip(motors, stats, strict=True):
-        active.append(float(np.sum(s.active)) * _period(m.arrays))
+        active.append(float(np.sum(s.active)) * m.arrays.period_s)
         lv: dict[str, float] = {}
         for c, ch in enumerate(cfg.channels):
             x = s.raw[c][np.isfinite(s.raw[c])]

@@ -74,6 +74,11 @@ class MotorArrays:
     def __len__(self) -> int:
         return len(self.t)
 
+    @property
+    def period_s(self) -> float:
+        """The median sample period (s); 0.01 s with fewer than two samples."""
+        return float(np.median(np.diff(self.t))) if len(self.t) > 1 else 0.01
+
 
 def valid_mask(m: MotorArrays, cfg: DetectorConfig) -> B:
     """Readings that are finite, physically possible and not under a jumping error counter."""
@@ -103,21 +108,6 @@ def envelope_mask(m: MotorArrays, envelope: Mapping[str, tuple[float, float]], m
             with np.errstate(invalid="ignore"):
                 ok &= (values >= lo - pad) & (values <= hi + pad)
     return ok
-
-
-def steady_mask(throttle: F64, cfg: DetectorConfig) -> B:
-    """Samples whose last ``steady_samples`` set-points (itself included; fewer at the start)
-    span at most ``steady_band``; all True without a gate."""
-    n = len(throttle)
-    if cfg.steady_band <= 0.0 or n == 0:
-        return np.ones(n, bool)
-    k = cfg.steady_samples
-    pad = np.concatenate([np.full(k - 1, np.nan), throttle])
-    view = np.lib.stride_tricks.sliding_window_view(pad, k)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        span = np.nanmax(view, axis=1) - np.nanmin(view, axis=1)
-    return np.asarray(span <= cfg.steady_band)
 
 
 def _stream_values(m: MotorArrays, keep: B) -> NDArray[np.float32]:
@@ -226,7 +216,7 @@ def motor_stats(
     defined &= np.all(np.isfinite(e1), axis=1) & np.all(np.isfinite(ef[:, :2]), axis=1)
     start = _runs_start(defined)
     since = np.where(defined, m.t - m.t[np.maximum(start, 0)], -1.0)
-    active = defined & (since >= cfg.spool_up_s) & steady_mask(m.throttle, cfg)
+    active = defined & (since >= cfg.spool_up_s)
     raw = np.full((len(cfg.channels), len(m)), np.nan)
     for c, ch in enumerate(cfg.channels):
         e = (ef if ch.source == "free_run" else e1)[:, SIGNAL_INDEX[ch.signal]]

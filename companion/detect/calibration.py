@@ -252,7 +252,7 @@ class CalibrationData:
         """One healthy motor's statistics (:func:`companion.detect.batch.motor_stats`)."""
         cfg = self.cfg
         self.motors += 1
-        self.active_s += float(np.sum(s.active)) * _period(m)
+        self.active_s += float(np.sum(s.active)) * m.period_s
         for c, ch in enumerate(cfg.channels):
             raw = s.raw[c]
             self._hi[c].append(
@@ -323,7 +323,3 @@ class CalibrationData:
             **(dict(description) if description else {}),
         }
         return Calibration(model_fingerprint(model), cfg, tuple(out), data)
-
-
-def _period(m: MotorArrays) -> float:
-    return float(np.median(np.diff(m.t))) if len(m) > 1 else 0.0

@@ -104,10 +104,6 @@ class DetectorConfig:
             10 % off within 0.4 s, on some motors and not others) and stay there; restarting
             bounds how long any such error lasts. 0.3 s is several motor time constants, so a
             steady offset still shows (about 60 % of it, measured: docs/evaluation.md).
-        steady_band, steady_samples: decide only while the set-point stayed within a band of
-            ``steady_band`` (throttle, 0 = no gate) over the last ``steady_samples`` samples:
-            a fast throttle swing drives the motor through braking and spool-up, where a
-            model's errors are largest; smoothing windows restart after one.
         spool_up_s: grace after a motor (re)starts predicting, rises above idle or comes back
             into the envelope (0..10 s; default 0.5 s).
         idle_throttle: below it the residuals are undefined (DESIGN.md: 0.1).
@@ -134,8 +130,6 @@ class DetectorConfig:
     channels: tuple[Channel, ...] = DEFAULT_CHANNELS
     confirm_samples: int = 10
     free_run_horizon: int = 30
-    steady_band: float = 0.0
-    steady_samples: int = 30
     spool_up_s: float = 0.5
     idle_throttle: float = 0.1
     rpm_floor: float = 1000.0
@@ -164,8 +158,6 @@ class DetectorConfig:
         checks = [
             (1 <= self.confirm_samples <= 1000, "confirm_samples must be 1..1000"),
             (0 <= self.free_run_horizon <= 100_000, "free_run_horizon must be 0..100000"),
-            (0.0 <= self.steady_band <= 1.0, "steady_band must be 0..1"),
-            (1 <= self.steady_samples <= 1000, "steady_samples must be 1..1000"),
             (0.0 <= self.spool_up_s <= 10.0, "spool_up_s must be 0..10 s"),
             (0.0 <= self.idle_throttle < 1.0, "idle_throttle must be in [0, 1)"),
             (self.rpm_floor > 0.0, "rpm_floor must be > 0"),

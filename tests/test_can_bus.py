@@ -19,6 +19,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from companion.benchmarks.can_speed import build_messages, measure
 from companion.io.can_bus import (
     DEFAULT_BITRATE,
     BusSpec,
@@ -28,7 +29,6 @@ from companion.io.can_bus import (
     open_bus,
     parse_bus_spec,
 )
-from companion.io.can_speed import build_messages, measure
 from companion.io.dronecan import (
     EscStatus,
     NodeStatus,

@@ -1,4 +1,6 @@
-"""Simulator speed, as the simulator issue states its targets: ``python -m companion.sim.speed``.
+"""Simulator speed, as the simulator issue states its targets.
+
+``python -m companion.benchmarks.sim_speed``.
 
 1. The 136,000-sample training profile for all 7 propellers on the test stand (target
    <= 30 s): physics and sensor effects, as ``companion dataset sim`` runs them, without the

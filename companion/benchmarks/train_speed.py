@@ -1,7 +1,7 @@
 """Time Adam steps of the training loop, per architecture and thread count.
 
-``python -m companion.train.speed [--steps N] [--threads 1,2] [--shapes rnn:1x72,...]`` prints
-milliseconds per step (forward, loss, backward, Adam) at batch 128 on random standardized
+``python -m companion.benchmarks.train_speed [--steps N] [--threads 1,2] [--shapes rnn:1x72,...]``
+prints milliseconds per step (forward, loss, backward, Adam) at batch 128 on random standardized
 windows, the same work as one step of ``companion train``. Used for docs/performance.md.
 """
 
@@ -49,7 +49,9 @@ def ms_per_step(arch: Arch, hidden: tuple[int, ...], threads: int, steps: int, b
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m companion.train.speed", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m companion.benchmarks.train_speed", description=__doc__
+    )
     parser.add_argument("--steps", type=int, default=300, help="steps per timing (300)")
     parser.add_argument("--batch", type=int, default=128, help="batch size (128)")
     parser.add_argument("--threads", default="1,2", help="thread counts to try (1,2)")

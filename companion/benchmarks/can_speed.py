@@ -1,11 +1,11 @@
-"""Speed of the live reader through python-can: ``python -m companion.io.can_speed``.
+"""Speed of the live reader through python-can: ``python -m companion.benchmarks.can_speed``.
 
 The whole receive path of :class:`~companion.io.can_bus.EscBusReader`: a sender thread puts
 pre-built frames on a python-can ``virtual`` bus as fast as it can; the reader's ``Notifier``
 thread receives them and hands them to the event loop (``AsyncBufferedReader``), where the
 DroneCAN decoder turns them into readings and set-points in bounded queues, which a consumer
 task empties. Timed: from the first frame sent to the last frame decoded. The stream is
-``companion.io.dronecan_speed``'s (8 ESCs' esc.Status, RawCommand, NodeStatus), cut to
+``companion.benchmarks.dronecan_speed``'s (8 ESCs' esc.Status, RawCommand, NodeStatus), cut to
 ``--frames``. Requirement: at least 10,000 frames/s (a saturated 1 Mbit/s bus carries about
 8,000). Bounded: it stops after ``--frames`` frames, or fails after ``--timeout`` seconds.
 
@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import can
 
+from companion.benchmarks.dronecan_speed import BUS_FRAMES_PER_S, build_stream
 from companion.hostinfo import cpu_model
 from companion.io.can_bus import EscBusReader, ReaderStats, open_bus
 from companion.io.dronecan import Frame, frame_to_message
-from companion.io.dronecan_speed import BUS_FRAMES_PER_S, build_stream
 
 REQUIRED_FRAMES_PER_S = 10_000
 FRAMES_PER_S_OF_STREAM = 2_509
@@ -109,7 +109,7 @@ async def measure(messages: Sequence[can.Message], *, timeout_s: float = 60.0) -
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark and print the result; exit status 1 below the required rate."""
-    parser = argparse.ArgumentParser(prog="python -m companion.io.can_speed")
+    parser = argparse.ArgumentParser(prog="python -m companion.benchmarks.can_speed")
     parser.add_argument("--frames", type=int, default=100_000, help="frames to send (100,000)")
     parser.add_argument("--repeat", type=int, default=3, help="timed runs (3)")
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds per run at most")
@@ -121,13 +121,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     rates = [r.frames_per_s for r in results]
     mean = sum(rates) / len(rates)
     last = results[-1].stats
-    print("companion.io.can_speed: python-can virtual bus -> Notifier -> AsyncBufferedReader ->")
-    print("                        DroneCAN decoder -> EscReading/Setpoint queues (drop oldest)")
+    print("companion.benchmarks.can_speed: python-can virtual bus -> Notifier ->")
+    print("    AsyncBufferedReader -> DroneCAN decoder -> EscReading/Setpoint queues (drop oldest)")
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"machine   {cpu_model()}, {os.cpu_count()} cores, load average {load}")
     print(f"          {platform.platform()}")
     print(f"versions  Python {platform.python_version()}, python-can {can.__version__}")
-    print(f"command   {' '.join(['python -m companion.io.can_speed', *sys.argv[1:]])}")
+    print(f"command   {' '.join(['python -m companion.benchmarks.can_speed', *sys.argv[1:]])}")
     print(
         f"stream    {args.frames:,} frames: 8 ESCs esc.Status, RawCommand, NodeStatus "
         f"({last.readings:,} readings, {last.setpoints:,} set-points per run)"

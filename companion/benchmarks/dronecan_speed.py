@@ -1,4 +1,6 @@
-"""Speed of the DroneCAN decoder on pre-built frames: ``python -m companion.io.dronecan_speed``.
+"""Speed of the DroneCAN decoder on pre-built frames.
+
+``python -m companion.benchmarks.dronecan_speed``.
 
 The stream is what the companion sees on a quadcopter's bus, and more: ``--escs`` ESC nodes
 sending ``esc.Status`` (3 frames) at 100 Hz, the flight controller's ``esc.RawCommand`` for
@@ -119,7 +121,7 @@ def _time_messages(messages: Sequence[can.Message]) -> float:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark and print the table; exit status 1 below the required rate."""
-    parser = argparse.ArgumentParser(prog="python -m companion.io.dronecan_speed")
+    parser = argparse.ArgumentParser(prog="python -m companion.benchmarks.dronecan_speed")
     parser.add_argument("--seconds", type=float, default=30.0, help="seconds of bus traffic")
     parser.add_argument("--escs", type=int, default=8, help="ESC nodes on the bus")
     parser.add_argument("--repeat", type=int, default=5, help="timed repetitions")
@@ -136,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     transfers = decoder.accepted
     print("companion.io.dronecan decoder speed (Decoder.feed on pre-built frames)")
     print(f"machine   {cpu_model()}, {platform.platform()}, Python {platform.python_version()}")
-    print(f"command   {' '.join(['python -m companion.io.dronecan_speed', *sys.argv[1:]])}")
+    print(f"command   {' '.join(['python -m companion.benchmarks.dronecan_speed', *sys.argv[1:]])}")
     print(
         f"stream    {len(frames):,} frames, {transfers:,} transfers: {args.escs} ESCs esc.Status "
         f"100 Hz, RawCommand 100 Hz, NodeStatus 1 Hz ({args.seconds:g} s of bus)"

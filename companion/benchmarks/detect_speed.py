@@ -1,4 +1,4 @@
-"""How fast the detection core runs: ``python -m companion.analysis.speed``.
+"""How fast the detection core runs: ``python -m companion.benchmarks.detect_speed``.
 
 - ``Pipeline.push``: one ESC reading through alignment, both compiled streams, residuals,
   smoothing, common-mode removal, thresholds and the state machine, per call (what the

@@ -1,0 +1,1 @@
+"""Vehicle parameter files (``*.toml``), shipped inside the package as ``companion._params``."""

@@ -27,6 +27,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "the thesis' accuracy study (accuracy) and the detection benchmark against the "
         "baselines (detection), with tables, plots and --json",
     ),
+    "safety": (
+        "companion.analysis.safety_command",
+        "how high must I fly and how fast must I detect: impact energy, parachute, time budget",
+    ),
     "train": (
         "companion.train.command",
         "fit a prediction model on a windows file (torch), or search architectures (search)",

@@ -7,7 +7,8 @@
  *   CMP_VL          lanes per vector (16, 8 or 4; it divides CMP_BLOCK)
  *   CMP_NB          output vectors per register tile (fits the register file)
  *   CMP_FN(name)    name with this instantiation's suffix
- *   CMP_TARGET      the target attribute of this instruction set (or nothing)
+ *   CMP_TARGET      the target attribute of this instruction set (or nothing); the inline
+ *                   helpers carry it too under Clang (CMP_TMPL_INLINE, cmp_vmath.h)
  *
  * Packed layout (cmp_model_init): for every layer the transposed input and recurrent
  * matrices have one row per input, each row gates * n_pad floats wide (n_pad a multiple of
@@ -21,20 +22,19 @@
  * are independent and the out-of-order core overlaps them with the recurrent chain.
  */
 
-CMP_INLINE CMP_V CMP_FN(splat)(float x) {
-    /* lane 0 then a zero shuffle: one broadcast instruction (an initializer list of
-     * CMP_VL copies is built through the stack by GCC 12) */
+CMP_TMPL_INLINE CMP_V CMP_FN(splat)(float x) {
+    /* lane 0 then a broadcast of it: one instruction (an initializer list of CMP_VL
+     * copies is built through the stack by GCC 12) */
     CMP_V r = {0};
-    const CMP_VI zero = {0};
     r[0] = x;
-    return __builtin_shuffle(r, zero);
+    return CMP_BROADCAST0(r, CMP_VI, CMP_VL);
 }
 
-CMP_INLINE CMP_V CMP_FN(load)(const float *p) { return *(const CMP_V *)p; }
-CMP_INLINE void CMP_FN(store)(float *p, CMP_V v) { *(CMP_V *)p = v; }
+CMP_TMPL_INLINE CMP_V CMP_FN(load)(const float *p) { return *(const CMP_V *)p; }
+CMP_TMPL_INLINE void CMP_FN(store)(float *p, CMP_V v) { *(CMP_V *)p = v; }
 
 /* mask ? a : b, lane by lane (mask lanes are all ones or all zeros) */
-CMP_INLINE CMP_V CMP_FN(select)(CMP_VI mask, CMP_V a, CMP_V b) {
+CMP_TMPL_INLINE CMP_V CMP_FN(select)(CMP_VI mask, CMP_V a, CMP_V b) {
     return (CMP_V)(((CMP_VI)a & mask) | ((CMP_VI)b & ~mask));
 }
 
@@ -44,7 +44,7 @@ CMP_INLINE CMP_V CMP_FN(select)(CMP_VI mask, CMP_V a, CMP_V b) {
  * false for NaN, and 2^n comes from the bits of a rounded float rather than from a
  * float-to-int conversion: NaN in gives NaN out, with no undefined behaviour.
  */
-CMP_INLINE CMP_V CMP_FN(exp)(CMP_V x) {
+CMP_TMPL_INLINE CMP_V CMP_FN(exp)(CMP_V x) {
     const CMP_V hi = CMP_FN(splat)(88.3762626647949f), lo = CMP_FN(splat)(-87.3365478515625f);
     x = CMP_FN(select)(x > hi, hi, x);
     x = CMP_FN(select)(x < lo, lo, x);
@@ -69,23 +69,23 @@ CMP_INLINE CMP_V CMP_FN(exp)(CMP_V x) {
 }
 
 /* SELU (thesis eq. 1). exp sees only x <= 0; x > 0 is false for NaN and exp(NaN) is NaN. */
-CMP_INLINE CMP_V CMP_FN(selu)(CMP_V x) {
+CMP_TMPL_INLINE CMP_V CMP_FN(selu)(CMP_V x) {
     const CMP_V zero = CMP_FN(splat)(0.0f);
     const CMP_V e = CMP_FN(exp)(CMP_FN(select)(x < zero, x, zero)) - 1.0f;
     return CMP_FN(select)(x > zero, x * CMP_SELU_LAMBDA, e * (CMP_SELU_LAMBDA * CMP_SELU_ALPHA));
 }
 
-CMP_INLINE CMP_V CMP_FN(sigmoid)(CMP_V x) {
+CMP_TMPL_INLINE CMP_V CMP_FN(sigmoid)(CMP_V x) {
     return CMP_FN(splat)(1.0f) / (CMP_FN(exp)(-x) + 1.0f);
 }
 
 /* tanh(x) = 2 sigmoid(2x) - 1: absolute error about 1e-7, which is what the cell needs
  * (its values are bounded by 1) */
-CMP_INLINE CMP_V CMP_FN(tanh)(CMP_V x) {
+CMP_TMPL_INLINE CMP_V CMP_FN(tanh)(CMP_V x) {
     return CMP_FN(splat)(2.0f) / (CMP_FN(exp)(x * -2.0f) + 1.0f) - 1.0f;
 }
 
-CMP_INLINE float CMP_FN(hsum)(CMP_V v) {
+CMP_TMPL_INLINE float CMP_FN(hsum)(CMP_V v) {
     float lane[CMP_VL];
     memcpy(lane, &v, sizeof lane);
     float s = 0.0f;
@@ -94,10 +94,10 @@ CMP_INLINE float CMP_FN(hsum)(CMP_V v) {
 }
 
 /* One register tile: nb (a constant after inlining) output vectors from column jb on. */
-CMP_INLINE void CMP_FN(tile)(float *restrict out, const float *restrict bias,
-                             const float *restrict Wi, const float *restrict in, int K_in,
-                             const float *restrict Wr, const float *restrict hprev, int K_rec,
-                             size_t width, int jb, const int nb) {
+CMP_TMPL_INLINE void CMP_FN(tile)(float *restrict out, const float *restrict bias,
+                                  const float *restrict Wi, const float *restrict in, int K_in,
+                                  const float *restrict Wr, const float *restrict hprev, int K_rec,
+                                  size_t width, int jb, const int nb) {
     CMP_V even[CMP_NB], odd[CMP_NB];
 #pragma GCC unroll 16
     for (int b = 0; b < nb; b++) {
@@ -154,13 +154,14 @@ static CMP_TARGET void CMP_FN(dense)(float *restrict out, const float *restrict 
     }
 }
 
-CMP_INLINE void CMP_FN(activate)(float *p, int width, cmp_act act) {
+CMP_TMPL_INLINE void CMP_FN(activate)(float *p, int width, cmp_act act) {
     if (act != CMP_ACT_SELU) return;
     for (int j = 0; j < width; j += CMP_VL) CMP_FN(store)(p + j, CMP_FN(selu)(CMP_FN(load)(p + j)));
 }
 
 /* y = out_act(Wo h + bo): four dot products over the padded width */
-CMP_INLINE void CMP_FN(output)(const cmp_model *m, const float *restrict h, int n_pad, float *y) {
+CMP_TMPL_INLINE void CMP_FN(output)(const cmp_model *m, const float *restrict h, int n_pad,
+                                    float *y) {
     for (int o = 0; o < CMP_N_OUT; o++) {
         const float *w = m->Wo + (size_t)o * n_pad;
         CMP_V acc = CMP_FN(splat)(0.0f);

@@ -1,43 +1,50 @@
 #!/usr/bin/env bash
 # Holds the C kernels (cext/, without the Python module) to the golden vectors of the NumPy
-# reference, in the two builds that matter:
+# reference, in the builds that matter:
 #   native   gcc with ASan + UBSan, no recovery, leaks are errors (memory bugs hide in -O3)
+#   clang    the same with clang: the kernels' vector code must build warning-free (-Werror)
+#            and give the same answers with either compiler
 #   aarch64  aarch64-linux-gnu-gcc -static, run under qemu-aarch64: the Raspberry Pi build,
 #            so that an x86-only kernel can never ship
 #
-# Usage: scripts/c_tests.sh [--native] [--aarch64] [--build-dir DIR] [GOLDEN_DIR]
-#   No mode flag runs both. Without GOLDEN_DIR the files are generated into the build dir
+# Usage: scripts/c_tests.sh [--native] [--clang] [--aarch64] [--build-dir DIR] [GOLDEN_DIR]
+#   No mode flag runs all three. Without GOLDEN_DIR the files are generated into the build dir
 #   by tests/golden/make_golden.py. Build outputs go to DIR (default build/c_tests, gitignored).
-# Environment: CC (gcc), CROSS_CC (aarch64-linux-gnu-gcc), QEMU (qemu-aarch64),
+# Environment: CC (gcc), CLANG (clang), CROSS_CC (aarch64-linux-gnu-gcc), QEMU (qemu-aarch64),
 #   QEMU_CPU (cortex-a72, the Pi 4's core), PYTHON (python3).
 # Exit status: 0 all passed, 1 a check or build failed, 2 usage, 127 a tool is missing.
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 CC=${CC:-gcc}
+CLANG=${CLANG:-clang}
 CROSS_CC=${CROSS_CC:-aarch64-linux-gnu-gcc}
 QEMU=${QEMU:-qemu-aarch64}
 QEMU_CPU=${QEMU_CPU:-cortex-a72}
 PYTHON=${PYTHON:-python3}
 
 run_native=0
+run_clang=0
 run_aarch64=0
 build_dir="$ROOT/build/c_tests"
 golden_dir=""
 while [ $# -gt 0 ]; do
     case "$1" in
         --native) run_native=1 ;;
+        --clang) run_clang=1 ;;
         --aarch64) run_aarch64=1 ;;
         --build-dir) [ $# -ge 2 ] || { echo "--build-dir needs a directory" >&2; exit 2; }
                      build_dir=$2; shift ;;
-        -h|--help) sed -n '2,14p' "${BASH_SOURCE[0]}"; exit 0 ;;
+        -h|--help) sed -n '2,15p' "${BASH_SOURCE[0]}"; exit 0 ;;
         -*) echo "unknown option: $1" >&2; exit 2 ;;
         *) [ -z "$golden_dir" ] || { echo "one GOLDEN_DIR only" >&2; exit 2; }
            golden_dir=$1 ;;
     esac
     shift
 done
-if [ $run_native = 0 ] && [ $run_aarch64 = 0 ]; then run_native=1; run_aarch64=1; fi
+if [ $run_native = 0 ] && [ $run_clang = 0 ] && [ $run_aarch64 = 0 ]; then
+    run_native=1; run_clang=1; run_aarch64=1
+fi
 
 need() { # tool, how to install it
     if ! command -v "$1" >/dev/null 2>&1; then
@@ -82,20 +89,32 @@ run_checks() {
     fi
 }
 
-status=0
-if [ $run_native = 1 ]; then
-    need "$CC" "apt-get install gcc"
-    exe="$build_dir/golden_native_asan"
-    cmd=("$CC" "${FLAGS[@]}" -g -fno-omit-frame-pointer
-         -fsanitize=address,undefined -fno-sanitize-recover=all "${SRC[@]}" -lm -o "$exe")
-    echo "== building (native, ASan + UBSan): ${cmd[*]}"
-    t0=$SECONDS
-    "${cmd[@]}"
+# Build with a host compiler under ASan + UBSan and run: label, compiler.
+run_sanitized() {
+    local label=$1 compiler=$2
+    local exe="$build_dir/golden_$label"
+    local cmd=("$compiler" "${FLAGS[@]}" -g -fno-omit-frame-pointer
+               -fsanitize=address,undefined -fno-sanitize-recover=all "${SRC[@]}" -lm -o "$exe")
+    echo "== building ($label, ASan + UBSan): ${cmd[*]}"
+    local t0=$SECONDS
+    "${cmd[@]}" || { echo "c_tests: $label build FAILED" >&2; return 1; }
     echo "== built in $((SECONDS - t0)) s"
     # detect_leaks: every buffer the program allocates must be freed
     ASAN_OPTIONS=detect_leaks=1:halt_on_error=1:abort_on_error=0 \
     UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
-        run_checks native_asan "$exe" || status=1
+        run_checks "$label" "$exe"
+}
+
+status=0
+if [ $run_native = 1 ]; then
+    need "$CC" "apt-get install gcc"
+    run_sanitized native_asan "$CC" || status=1
+fi
+
+if [ $run_clang = 1 ]; then
+    need "$CLANG" "apt-get install clang"
+    "$CLANG" --version | head -n 1
+    run_sanitized clang_asan "$CLANG" || status=1
 fi
 
 if [ $run_aarch64 = 1 ]; then

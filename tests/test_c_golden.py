@@ -1,8 +1,8 @@
-"""The C kernels against the NumPy reference, outside Python: natively under ASan + UBSan, and
-cross-compiled for the Raspberry Pi (aarch64) and run under qemu. Both go through
-scripts/c_tests.sh on golden files written here by tests/golden/make_golden.py.
+"""The C kernels against the NumPy reference, outside Python: natively under ASan + UBSan (built
+with gcc, and again with clang), and cross-compiled for the Raspberry Pi (aarch64) and run under
+qemu. All go through scripts/c_tests.sh on golden files written here by tests/golden/make_golden.py.
 
-A missing cross compiler or qemu skips (with how to install it) on a developer's machine, but
+A missing clang, cross compiler or qemu skips (with how to install it) on a developer's machine, but
 fails when CI=true: the Pi build must never drop out of CI silently.
 """
 
@@ -29,6 +29,7 @@ SUMMARY = re.compile(r"^(\d+) passed, (\d+) failed$", re.MULTILINE)
 INSTALL = {
     "bash": "apt-get install bash",
     "gcc": "apt-get install gcc",
+    "clang": "apt-get install clang",
     "aarch64-linux-gnu-gcc": "apt-get install gcc-aarch64-linux-gnu libc6-dev-arm64-cross",
     "qemu-aarch64": "apt-get install qemu-user",
 }
@@ -97,6 +98,15 @@ def test_golden_file_framing(tmp_path: Path) -> None:
 def test_native_asan_ubsan(golden_files: list[Path], tmp_path: Path) -> None:
     require_tools("bash", "gcc")
     run_c_tests("--native", golden_files, tmp_path)
+
+
+@pytest.mark.slow
+def test_clang_asan_ubsan(golden_files: list[Path], tmp_path: Path) -> None:
+    require_tools("bash", "clang")
+    out = run_c_tests("--clang", golden_files, tmp_path)
+    assert "clang version" in out
+    # the x86-64 build carries every forward pass; this CPU's best ones must have been checked
+    assert re.search(r"^isa: baseline 1, avx2 [01], avx512 [01]$", out, re.MULTILINE), out[-2000:]
 
 
 @pytest.mark.slow

@@ -364,28 +364,31 @@ def write_plots(
     # Figures 23-24: over time, from the fault (t0 = 0, v0 = 0 as in the thesis).
     t_end = max(4.0, response_s + af.deploy_time_s + 2.0)
     fig, axes = plt.subplots(2, 2, figsize=(11, 6.5), sharex=True)
-    cases: list[tuple[str, float | None]] = [("free fall (Figure 23)", None)]
+    commands = sorted({sf.THESIS_RESPONSE_S, response_s})
+    panels: list[tuple[str, list[float | None]]] = [("free fall (Figure 23)", [None])]
     if af.has_parachute:
-        cases.append((f"parachute commanded at {response_s:.2f} s (Figure 24)", response_s))
-    for col, (title, t_cmd) in enumerate(cases):
-        tr = sf.simulate(af, t_end, 0.002, t_cmd)
+        panels.append(("with the parachute (Figure 24)", list(commands)))
+    for col, (title, t_cmds) in enumerate(panels):
         ax_v, ax_e = axes[0][col], axes[1][col]
-        ax_v.plot(tr.t, tr.v, color="tab:blue")
+        for t_cmd, style in zip(t_cmds, ("-", "--"), strict=False):
+            tr = sf.simulate(af, t_end, 0.002, t_cmd)
+            label = "free fall" if t_cmd is None else f"command at {t_cmd:.2f} s"
+            ax_v.plot(tr.t, tr.v, color="tab:blue", ls=style, label=label)
+            ax_e.plot(tr.t, tr.energy, color="tab:purple", ls=style, label=label)
+            if t_cmd is not None:
+                t_open = t_cmd + af.deploy_time_s
+                for ax in (ax_v, ax_e):
+                    ax.axvspan(t_open - af.unfold_time_s, t_open, color="tab:green", alpha=0.2)
         ax_v.set_ylabel("falling velocity (m/s)")
         ax_v.set_title(title)
         ax_v.grid(alpha=0.3)
-        ax_e.plot(tr.t, tr.energy, color="tab:purple", label="impact energy")
+        ax_v.legend(loc="lower right", fontsize=8)
         _limits(ax_e, energy_j)
         ax_e.set_ylabel("impact energy (J)")
-        ax_e.set_xlabel("time since the fault (s)")
+        ax_e.set_xlabel("time since the fault (s); green: canopy unfolding")
         ax_e.grid(alpha=0.3)
         ax_e.legend(loc="upper left", fontsize=8)
-        if t_cmd is not None:
-            t_open = t_cmd + af.deploy_time_s
-            for ax in (ax_v, ax_e):
-                ax.axvspan(t_open - af.unfold_time_s, t_open, color="tab:green", alpha=0.2)
-            ax_v.text(t_open, ax_v.get_ylim()[1] * 0.9, " canopy opens", fontsize=8)
-    if len(cases) == 1:
+    if len(panels) == 1:
         axes[0][1].axis("off")
         axes[1][1].axis("off")
     fig.suptitle(f"Falling {af.mass_kg:g} kg aircraft (thesis eqs. 22-26)")
@@ -402,7 +405,7 @@ def write_plots(
             e = [sf.parachute_impact_energy(af, float(h), t_cmd) for h in hs]
             ax.plot(hs, e, ls=style, label=f"parachute, command at {t_cmd:.2f} s")
     _limits(ax, energy_j)
-    ax.axvline(height, color="gray", lw=1)
+    ax.axvline(height, color="gray", lw=1, label=f"--height {height:g} m")
     ax.set_yscale("log")
     ax.set_ylim(1.0, None)
     ax.set_xlabel("flight height (m)")
@@ -431,7 +434,7 @@ def write_plots(
                 c["response_s"], ls="--", lw=1, color=next(colors),
                 label=f"detector, {fault}: {c['response_s']:.2f} s",
             )  # fmt: skip
-        ax.axvline(height, color="gray", lw=1)
+        ax.axvline(height, color="gray", lw=1, label=f"--height {height:g} m")
         ax.set_xlabel("flight height (m)")
         ax.set_ylabel("response budget (s)")
         ax.set_ylim(0, None)
@@ -669,9 +672,13 @@ def format_report(r: dict[str, Any]) -> str:
         lines.append(
             f"  without a parachute only {_m(ff['max_termination_height_m'])} or lower is safe"
         )
-    lines.append(
-        f"  at {h:g} m, command the parachute within {_s(at['response_budget_s'])} of the fault"
-    )
+    budget = at["response_budget_s"]
+    if budget is None:
+        lines.append(f"  at {h:g} m no response time is fast enough for the parachute")
+    elif math.isinf(budget):
+        lines.append(f"  at {h:g} m even a free fall stays under {lim:g} J: any response will do")
+    else:
+        lines.append(f"  at {h:g} m, command the parachute within {budget:.2f} s of the fault")
     return "\n".join(lines)
 
 

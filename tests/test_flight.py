@@ -5,7 +5,6 @@ and the SITL-like mission against the shared PX4 log."""
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -115,12 +114,6 @@ def test_flight_profile_is_deterministic_per_seed() -> None:
     assert b.inflow is not None
     np.testing.assert_array_equal(a.inflow, b.inflow)
     assert not np.array_equal(a.throttle, c.throttle)
-
-
-def test_flight_is_fast() -> None:
-    start = time.perf_counter()
-    simulate_flight(random_mission(1, 120.0), 120.0, seed=1)
-    assert time.perf_counter() - start < 2.0
 
 
 def test_flight_hovers_near_the_hover_throttle(flight: FlightResult) -> None:

@@ -34,43 +34,52 @@ What is left out (so what the profiles cannot show): translational lift and vort
 (the rotors see only axial inflow, as the physics does, so forward flight costs more throttle
 than on a real X500: about 10 % over hover at 8 m/s), ground effect, battery sag during the
 flight (the map is at one bus voltage), and PX4's exact control allocation, estimator and
-filters.
+filters. The set-points are open loop with respect to a damaged motor: the closed-loop
+vehicle, which flies on the motor physics itself, is :mod:`companion.sim.closed_loop`.
+
+The parts live in their own modules, re-exported here: the missions
+(:mod:`companion.sim.mission`), the wind (:mod:`companion.sim.wind`), the airframe and rotor
+map (:mod:`companion.sim.vehicle`), the controller's gains (:mod:`companion.sim.control`)
+and the comparison with a real log (:mod:`companion.sim.flight_log`).
 """
 
 from __future__ import annotations
 
 import bisect
-import functools
 import math
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.sim.log_profiles import (
-    ProfileError,
-    ThrottleProfile,
-    profile_from_ulog,
-    trim_idle,
-    uniform_grid,
-    zoh,
+from companion.sim.control import ControllerGains
+from companion.sim.flight_log import (
+    BANDS_BELOW_5HZ,
+    LOG_RATE_HZ,
+    SITL_TOLERANCES,
+    LogComparison,
+    compare_with_log,
+    decimate,
+    flight_segment_length,
 )
-from companion.sim.physics import simulate
-from companion.sim.profile_stats import (
-    DEFAULT_TOLERANCES,
-    RELATIVE,
-    ThrottleStats,
-    compare_stats,
-    throttle_statistics,
+from companion.sim.log_profiles import ProfileError, ThrottleProfile
+from companion.sim.mission import (
+    LEG_KINDS,
+    PHASES,
+    Leg,
+    LegKind,
+    Mission,
+    Noise,
+    Phase,
+    Weather,
+    random_mission,
+    sitl_like_mission,
 )
-from companion.sim.vehicle_params import X500, VehicleParams
+from companion.sim.vehicle import Airframe, G, ThrustMap, thrust_map
+from companion.sim.wind import dryden_wind, gust_series, lowpass_noise, wind_series
 
 F64 = NDArray[np.float64]
-G = 9.80665  # standard gravity, m/s^2
-FT = 0.3048  # metres per foot (MIL-F-8785C states its turbulence scales in feet)
 
 # PX4 quad-X, actuator_motors order: position (x forward, y right, in units of the arm's
 # x/y offset) and spin (+1 CCW seen from above: its reaction torque yaws the body clockwise,
@@ -78,540 +87,6 @@ FT = 0.3048  # metres per foot (MIL-F-8785C states its turbulence scales in feet
 MOTOR_X = (1.0, -1.0, 1.0, -1.0)
 MOTOR_Y = (1.0, -1.0, -1.0, 1.0)
 MOTOR_SPIN = (1.0, 1.0, -1.0, -1.0)
-
-LegKind = Literal["hover", "climb", "descend", "forward", "turn"]
-Phase = Literal["ground", "takeoff", "mission", "land", "landed", "disarmed"]
-PHASES: tuple[Phase, ...] = ("ground", "takeoff", "mission", "land", "landed", "disarmed")
-LEG_KINDS: tuple[LegKind, ...] = ("hover", "climb", "descend", "forward", "turn")
-
-
-# -- rotor thrust map --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class ThrustMap:
-    """Steady-state thrust of one rotor as a function of throttle and axial inflow.
-
-    Attributes:
-        throttle: (n_u,) grid of throttle, uniform from 0 to 1.
-        inflow_m_s: (n_v,) grid of axial inflow, m/s, positive in climb, uniform.
-        thrust_n: (n_u, n_v) thrust, N, from :func:`companion.sim.physics.simulate`.
-        bus_voltage_v: the supply voltage the map holds at, V.
-        time_constant_s: the rotor's first-order time constant at hover, s.
-        yaw_moment_m: reaction torque per newton of thrust, N m/N = m.
-    """
-
-    throttle: F64
-    inflow_m_s: F64
-    thrust_n: F64
-    bus_voltage_v: float
-    time_constant_s: float
-    yaw_moment_m: float
-
-    def thrust(self, u: NDArray[np.floating], inflow_m_s: NDArray[np.floating] | float) -> F64:
-        """Thrust (N) by bilinear interpolation; arguments outside the grid are clamped."""
-        uu = np.asarray(u, dtype=np.float64)
-        vv = np.broadcast_to(np.asarray(inflow_m_s, dtype=np.float64), uu.shape)
-        return _bilinear(self.throttle, self.inflow_m_s, self.thrust_n, uu, vv)
-
-    def throttle_for(self, thrust_n: float, inflow_m_s: float = 0.0) -> float:
-        """The throttle that gives ``thrust_n`` (N) at ``inflow_m_s`` (m/s) in steady state."""
-        column = self.thrust(self.throttle, inflow_m_s)
-        return float(np.interp(thrust_n, column, self.throttle))
-
-    def slope(self, u: float, inflow_m_s: float = 0.0) -> float:
-        """d thrust / d throttle (N per unit throttle) at ``u``, by central difference."""
-        h = 0.02
-        hi, lo = self.thrust(np.array(u + h), inflow_m_s), self.thrust(np.array(u - h), inflow_m_s)
-        return float(hi - lo) / (2 * h)
-
-
-def _bilinear(xs: F64, ys: F64, table: F64, x: F64, y: F64) -> F64:
-    x = np.clip(x, xs[0], xs[-1])
-    y = np.clip(y, ys[0], ys[-1])
-    i = np.clip(np.searchsorted(xs, x, side="right") - 1, 0, xs.size - 2)
-    j = np.clip(np.searchsorted(ys, y, side="right") - 1, 0, ys.size - 2)
-    fx = (x - xs[i]) / (xs[i + 1] - xs[i])
-    fy = (y - ys[j]) / (ys[j + 1] - ys[j])
-    out: F64 = (
-        table[i, j] * (1 - fx) * (1 - fy)
-        + table[i + 1, j] * fx * (1 - fy)
-        + table[i, j + 1] * (1 - fx) * fy
-        + table[i + 1, j + 1] * fx * fy
-    )
-    return out
-
-
-@functools.lru_cache(maxsize=8)
-def thrust_map(params: VehicleParams = X500, bus_voltage_v: float = 15.2) -> ThrustMap:
-    """The rotor's static thrust map, from the physics, computed once per (params, voltage).
-
-    Every (throttle, inflow) pair of the grid is one motor of a single
-    :func:`companion.sim.physics.simulate` run on a bench supply of ``bus_voltage_v``, held
-    for 1.5 s (more than 15 rotor time constants) and read at the end. The grid: throttle 0 to
-    1 in steps of 0.05 (thrust is smooth in throttle: linear interpolation errs by < 0.3 % of
-    hover thrust), inflow -6 to +8 m/s in 1 m/s steps (the missions' climb, descent and gust
-    range; beyond it the map is clamped).
-
-    Args:
-        params: the vehicle (its motor, propeller, ESC); the default is the X500.
-        bus_voltage_v: V; 15.2 V is a 4S pack at 3.8 V per cell, mid-discharge, where the
-            physics' X500 hovers at throttle 0.46.
-
-    Returns:
-        The map, with the rotor time constant at hover (J / (dQ/dw) linearized from the same
-        physics: ``Ke^2 / R`` from the motor, ``b`` viscous friction, ``2 k_Q w`` from the
-        propeller) and the yaw moment per newton of thrust (``C_P / (2 pi) D / C_T``).
-    """
-    u_grid = np.linspace(0.0, 1.0, 21)
-    v_grid = np.arange(-6.0, 8.0 + 0.5, 1.0)
-    uu, vv = np.meshgrid(u_grid, v_grid, indexing="ij")
-    n_steps = int(1.5 * 100)
-    bench = params.with_bench_supply(bus_voltage_v)
-    m = uu.size
-    state = simulate(
-        bench,
-        np.broadcast_to(uu.reshape(1, 1, m), (n_steps, 1, m)),
-        [["T"] * m],
-        axial_speed=np.broadcast_to(vv.reshape(1, 1, m), (n_steps, 1, m)),
-    )
-    table = state.thrust[-1, 0].reshape(uu.shape).astype(np.float64)
-    motor, prop, air = params.motor, params.propeller, params.air
-    hover_thrust = params.mass_kg * G / params.n_motors
-    w_hover = (
-        2
-        * math.pi
-        * math.sqrt(hover_thrust / (prop.ct_static * air.density_kg_m3 * prop.diameter_m**4))
-    )
-    kq = prop.cp_static * air.density_kg_m3 * prop.diameter_m**5 / (2 * math.pi) ** 3
-    inertia = motor.rotor_inertia_kg_m2 + prop.inertia_kg_m2
-    damping = (
-        motor.ke_v_s**2 / motor.resistance_ohm + motor.viscous_friction_nm_s + 2 * kq * w_hover
-    )
-    return ThrustMap(
-        throttle=u_grid,
-        inflow_m_s=v_grid,
-        thrust_n=table,
-        bus_voltage_v=bus_voltage_v,
-        time_constant_s=inertia / damping,
-        yaw_moment_m=prop.cp_static / (2 * math.pi) * prop.diameter_m / prop.ct_static,
-    )
-
-
-# -- airframe, controller, disturbances, mission -----------------------------------------------
-
-
-@dataclass(frozen=True)
-class Airframe:
-    """The X500's rigid body, for the flight model (the rotors come from :func:`thrust_map`)."""
-
-    vehicle: VehicleParams = X500
-    """Mass (1.9 kg, thesis eq. 22), motor and propeller for the thrust map."""
-    bus_voltage_v: float = 15.2
-    """Battery voltage of the thrust map (V): 4S at 3.8 V per cell, mid-discharge."""
-    inertia_kg_m2: tuple[float, float, float] = (0.0217, 0.0217, 0.040)
-    """Roll, pitch, yaw inertia (kg m^2). PX4's Gazebo x500 model (ixx = iyy = 0.0217,
-    izz = 0.040); assumed for the real X500 v1 (same size and mass)."""
-    arm_xy_m: float = 0.177
-    """x and y offset of each rotor from the centre (m): the X500's 500 mm wheelbase is the
-    diagonal, so 0.25 m / sqrt(2)."""
-    linear_drag_n_s_m: float = 0.3
-    """Rotor (induced) drag, linear in airspeed (N per m/s); typical of a 2 kg quadcopter with
-    10 in rotors (0.2-0.4); assumed."""
-    drag_area_m2: float = 0.06
-    """C_D A of the body for quadratic drag (m^2): frame, battery, landing gear; assumed."""
-    flapping_moment_nm_s_m: float = 0.015
-    """Rotor flapping moment per m/s of horizontal airspeed (N m s/m): nose-up in forward
-    flight, a few per cent of differential thrust at 5 m/s; assumed."""
-    cg_offset_max_m: float = 0.005
-    """Largest centre-of-gravity offset from the rotor centre in x and y (m), drawn per flight:
-    a battery placed a few mm off; assumed."""
-    yaw_trim_max_nm: float = 0.01
-    """Largest constant yaw torque (N m), drawn per flight: motor and arm-twist mismatch;
-    assumed."""
-    cg_offset_m: tuple[float, float] | None = None
-    """A fixed centre-of-gravity offset (x forward, y right, m) instead of the drawn one, for
-    experiments; None draws it (when the mission asks for trims)."""
-
-
-@dataclass(frozen=True)
-class ControllerGains:
-    """A PX4-shaped multicopter controller; values are PX4 v1.14 defaults unless noted."""
-
-    z_p: float = 1.0
-    """Altitude P (1/s): MPC_Z_P."""
-    z_vel_p: float = 4.0
-    """Vertical velocity P (m/s^2 per m/s): MPC_Z_VEL_P_ACC."""
-    z_vel_i: float = 2.0
-    """Vertical velocity I (m/s^3 per m/s): MPC_Z_VEL_I_ACC."""
-    xy_p: float = 0.95
-    """Horizontal position P (1/s): MPC_XY_P."""
-    xy_vel_p: float = 1.8
-    """Horizontal velocity P: MPC_XY_VEL_P_ACC."""
-    xy_vel_i: float = 0.4
-    """Horizontal velocity I: MPC_XY_VEL_I_ACC."""
-    xy_vel_d: float = 0.2
-    """Horizontal velocity D: MPC_XY_VEL_D_ACC."""
-    tilt_max_rad: float = math.radians(45.0)
-    """Largest tilt: MPC_TILTMAX_AIR."""
-    att_p: float = 6.5
-    """Roll and pitch angle P (1/s): MC_ROLL_P, MC_PITCH_P."""
-    yaw_p: float = 2.8
-    """Yaw angle P (1/s): MC_YAW_P."""
-    rate_max_rad_s: float = math.radians(220.0)
-    """Roll and pitch rate limit: MC_ROLLRATE_MAX."""
-    yaw_rate_max_rad_s: float = math.radians(200.0)
-    """Yaw rate limit: MC_YAWRATE_MAX."""
-    rate_p: float = 18.0
-    """Roll and pitch rate P, as angular acceleration per rate error (1/s). PX4 states it in
-    normalized torque; this is the physical loop crossover, below the rotor's 1/tau (about
-    17 rad/s) and about 3x the angle loop, as a tuned X500 has it; assumed."""
-    rate_i: float = 24.0
-    """Roll and pitch rate I (1/s^2): PX4's I/P ratio (MC_ROLLRATE_I / _P = 0.2 / 0.15)."""
-    rate_d: float = 0.36
-    """Roll and pitch rate D (dimensionless): PX4's D/P ratio (0.003 / 0.15 = 0.02 s)."""
-    yaw_rate_p: float = 6.0
-    """Yaw rate P (1/s); assumed (PX4's yaw is slower than roll and pitch)."""
-    yaw_rate_i: float = 3.0
-    """Yaw rate I (1/s^2): PX4's ratio MC_YAWRATE_I / _P = 0.1 / 0.2."""
-    yaw_share_max: float = 0.08
-    """Largest yaw differential throttle per motor: PX4 gives yaw the lowest priority and
-    limits it before it can take thrust from roll and pitch; assumed."""
-    thr_min: float = 0.12
-    """Least collective throttle in the air and after touchdown: MPC_THR_MIN."""
-    thr_max: float = 1.0
-    """Most collective throttle: MPC_THR_MAX."""
-    acc_hor_m_s2: float = 3.0
-    """Horizontal trajectory acceleration: MPC_ACC_HOR."""
-    acc_up_m_s2: float = 4.0
-    """Upward trajectory acceleration: MPC_ACC_UP_MAX."""
-    acc_down_m_s2: float = 3.0
-    """Downward trajectory acceleration: MPC_ACC_DOWN_MAX."""
-    jerk_m_s3: float = 4.0
-    """Trajectory jerk limit (m/s^3): MPC_JERK_AUTO."""
-    yaw_acc_rad_s2: float = math.radians(60.0)
-    """Yaw-rate set-point slew (rad/s^2); assumed (PX4 auto yaw is smooth)."""
-    gyro_cutoff_hz: float = 30.0
-    """Gyro low-pass (Hz): IMU_GYRO_CUTOFF (30-40 Hz across PX4 versions)."""
-
-
-@dataclass(frozen=True)
-class Weather:
-    """Wind, turbulence and gusts of one flight.
-
-    Attributes:
-        wind_m_s: mean wind speed at flight altitude (m/s).
-        wind_from_rad: direction the mean wind blows towards (rad, 0 = north).
-        w20_m_s: wind at 20 ft, which sets the Dryden turbulence intensity (m/s);
-            MIL-F-8785C: sigma_w = 0.1 W20 (light 7.7, moderate 15 m/s). 0 = no turbulence.
-        reference_altitude_m: altitude for the Dryden scale lengths (m).
-        gusts: discrete 1-cosine gusts, each (start s, duration s, north, east, up m/s peak).
-    """
-
-    wind_m_s: float = 0.0
-    wind_from_rad: float = 0.0
-    w20_m_s: float = 0.0
-    reference_altitude_m: float = 10.0
-    gusts: tuple[tuple[float, float, float, float, float], ...] = ()
-
-
-@dataclass(frozen=True)
-class Noise:
-    """Sensor noise seen by the controller.
-
-    Attributes:
-        gyro_rad_s: white gyro noise before the gyro low-pass (rad/s rms, at the loop rate).
-            Real X500s: 0.02-0.05 with vibration; PX4 SITL's gyro model about 0.003.
-        velocity_m_s: estimated-velocity error (m/s rms), low-passed at 2 Hz like an EKF.
-    """
-
-    gyro_rad_s: float = 0.03
-    velocity_m_s: float = 0.03
-
-
-@dataclass(frozen=True)
-class Leg:
-    """One manoeuvre of a mission, flown after the previous one for ``duration_s``.
-
-    Attributes:
-        kind: what it is, for labels and tests.
-        duration_s: s.
-        altitude_m: target altitude above the take-off point (m).
-        vertical_speed_m_s: the largest vertical speed towards ``altitude_m`` (m/s, > 0).
-        forward_speed_m_s: horizontal speed along the heading (m/s; 0 holds position).
-        yaw_rate_rad_s: heading change rate (rad/s, positive clockwise from above).
-    """
-
-    kind: LegKind
-    duration_s: float
-    altitude_m: float
-    vertical_speed_m_s: float = 1.0
-    forward_speed_m_s: float = 0.0
-    yaw_rate_rad_s: float = 0.0
-
-
-@dataclass(frozen=True)
-class Mission:
-    """A flight: on the ground, take-off, legs, landing, disarm.
-
-    Attributes:
-        name: short identifier.
-        ground_s: disarmed on the ground before the take-off ramp (s).
-        takeoff_altitude_m: take-off target altitude (m): MIS_TAKEOFF_ALT (2.5 m default).
-        takeoff_speed_m_s: MPC_TKO_SPEED (1.5 m/s default).
-        takeoff_ramp_s: MPC_TKO_RAMP_T (3 s default): the take-off's vertical velocity
-            set-point starts at the landed one (``-land_speed_m_s``, as PX4 logs it) and rises
-            at ``takeoff_speed_m_s / takeoff_ramp_s`` (0.5 m/s^2, the slope the shared SITL
-            log's ``trajectory_setpoint`` shows).
-        spoolup_per_s: the collective's largest rise per second on the ground before lift-off
-            (1/s): PX4 ramps thrust from zero at take-off; 0.25/s is the rise of the shared
-            SITL log's throttle from idle.
-        takeoff_acceptance_m: the take-off ends this close below its altitude (m).
-        takeoff_hold_s: time from the take-off's end to the first leg (s).
-        legs: the manoeuvres.
-        land_speed_m_s: MPC_LAND_SPEED (0.7 m/s default).
-        maybe_landed_s: from touchdown to the land detector's "maybe landed", when PX4 drops
-            the collective to its minimum (s): LNDMC_TRIG_TIME (1 s default).
-        disarm_delay_s: from "maybe landed" to the motors stopping (s): COM_DISARM_LAND
-            (2 s default).
-        weather: wind, turbulence and gusts.
-        noise: sensor noise.
-        trims: draw a centre-of-gravity offset and a yaw trim for the flight.
-    """
-
-    name: str
-    ground_s: float = 1.0
-    takeoff_altitude_m: float = 2.5
-    takeoff_speed_m_s: float = 1.5
-    takeoff_ramp_s: float = 3.0
-    spoolup_per_s: float = 0.25
-    takeoff_acceptance_m: float = 0.1
-    takeoff_hold_s: float = 1.0
-    legs: tuple[Leg, ...] = ()
-    land_speed_m_s: float = 0.7
-    maybe_landed_s: float = 1.0
-    disarm_delay_s: float = 2.0
-    weather: Weather = field(default_factory=Weather)
-    noise: Noise = field(default_factory=Noise)
-    trims: bool = True
-
-    def describe(self) -> dict[str, Any]:
-        """A plain-data description, for profile metadata."""
-        out = asdict(self)
-        out["legs"] = [asdict(leg) for leg in self.legs]
-        return out
-
-
-def sitl_like_mission() -> Mission:
-    """The shared PX4 SITL log's flight (``sample_px4_events.ulg``): take off, climb to about
-    2 m, land at once, disarm.
-
-    Each value is read from the log where it shows: the climb peaks 2.16 m above the take-off
-    point (``vehicle_global_position``); the land command follows the climb's end at once
-    (``vehicle_command`` 176 at 22.1 s, 2.12 m); the descent is at 0.7 m/s
-    (``trajectory_setpoint``: MPC_LAND_SPEED); the throttle drops to its minimum (0.12,
-    MPC_THR_MIN) 1.5 s after touchdown and the motors stop 0.7 s later (``actuator_motors``).
-    Take-off speed and ramp are PX4's defaults (the log's set-point slope, 0.5 m/s^2, is
-    their ratio). SITL (Gazebo without a wind world) has no wind or turbulence, a small gyro
-    noise and no centre-of-gravity offset.
-    """
-    return Mission(
-        name="sitl_like",
-        ground_s=2.0,
-        takeoff_altitude_m=2.2,
-        takeoff_speed_m_s=1.5,
-        takeoff_ramp_s=3.0,
-        spoolup_per_s=0.25,
-        takeoff_acceptance_m=0.1,
-        takeoff_hold_s=0.0,
-        legs=(),
-        land_speed_m_s=0.7,
-        maybe_landed_s=1.5,
-        disarm_delay_s=0.7,
-        weather=Weather(),
-        noise=Noise(gyro_rad_s=0.003, velocity_m_s=0.01),
-        trims=False,
-    )
-
-
-def random_mission(seed: int = 0, duration_s: float = 120.0) -> Mission:
-    """A seeded, dynamic mission that fills ``duration_s``: take-off to 3-8 m, then legs drawn
-    at random, then landing.
-
-    Leg kinds and their ranges (documented choices, inside PX4's default limits): hover 3-10 s;
-    climb by 2-10 m at 1-3 m/s (MPC_Z_VEL_MAX_UP 3 m/s), half of them while moving forward at
-    2-5 m/s; descent by 2-10 m at 0.5-1.5 m/s (MPC_Z_VEL_MAX_DN 1.5 m/s); forward flight at
-    2-8 m/s (MPC_XY_CRUISE 5 m/s, MPC_XY_VEL_MAX 12 m/s) for 5-15 s; turns at 2-5 m/s with a
-    yaw rate of 15-45 deg/s for 4-10 s. Altitude stays within 3-30 m. Weather: a wind at 20 ft
-    (W20) of 1-6 m/s (calm to a moderate breeze, the conditions small multicopters fly in),
-    which is also the mean wind, from a random direction; one 1-cosine gust per 20 s on
-    average, 1-3 m/s horizontally and up to 1 m/s vertically, lasting 1-4 s.
-
-    Args:
-        seed: the random generator's seed.
-        duration_s: the whole flight, from the ground to disarmed (s).
-    """
-    rng = np.random.default_rng(seed)
-    takeoff_alt = float(rng.uniform(3.0, 8.0))
-    ground_s = 1.0
-    land_speed = 0.7
-    takeoff_budget = 3.0 + takeoff_alt / 1.5 + 2.0
-    legs: list[Leg] = []
-    altitude = takeoff_alt
-    t = ground_s + takeoff_budget
-    # The landing starts where the legs end; keep time for the descent from the highest
-    # altitude a leg may leave, the touchdown and the disarm.
-    while True:
-        kind: LegKind = LEG_KINDS[int(rng.choice(5, p=[0.2, 0.15, 0.15, 0.3, 0.2]))]
-        forward, yaw_rate, vspeed = 0.0, 0.0, 1.0
-        if kind == "hover":
-            duration = float(rng.uniform(3.0, 10.0))
-        elif kind == "climb":
-            if altitude > 28.0:
-                continue
-            target = min(altitude + float(rng.uniform(2.0, 10.0)), 30.0)
-            vspeed = float(rng.uniform(1.0, 3.0))
-            forward = float(rng.uniform(2.0, 5.0)) if rng.random() < 0.5 else 0.0
-            duration = (target - altitude) / vspeed + 3.0
-            altitude = target
-        elif kind == "descend":
-            if altitude < 5.0:
-                continue
-            target = max(altitude - float(rng.uniform(2.0, 10.0)), 3.0)
-            vspeed = float(rng.uniform(0.5, 1.5))
-            duration = (altitude - target) / vspeed + 3.0
-            altitude = target
-        elif kind == "forward":
-            forward = float(rng.uniform(2.0, 8.0))
-            duration = float(rng.uniform(5.0, 15.0))
-        else:
-            forward = float(rng.uniform(2.0, 5.0))
-            yaw_rate = math.radians(float(rng.uniform(15.0, 45.0))) * float(rng.choice([-1, 1]))
-            duration = float(rng.uniform(4.0, 10.0))
-        land_time = altitude / land_speed + 5.0
-        if t + duration + land_time > duration_s:
-            break
-        legs.append(Leg(kind, duration, altitude, vspeed, forward, yaw_rate))
-        t += duration
-    w20 = float(rng.uniform(1.0, 6.0))
-    n_gusts = int(rng.poisson(duration_s / 20.0))
-    gusts = []
-    for _ in range(n_gusts):
-        direction = float(rng.uniform(0.0, 2 * math.pi))
-        amplitude = float(rng.uniform(1.0, 3.0))
-        gusts.append(
-            (
-                float(rng.uniform(0.0, duration_s)),
-                float(rng.uniform(1.0, 4.0)),
-                amplitude * math.cos(direction),
-                amplitude * math.sin(direction),
-                float(rng.uniform(-1.0, 1.0)),
-            )
-        )
-    return Mission(
-        name="random",
-        ground_s=ground_s,
-        takeoff_altitude_m=takeoff_alt,
-        takeoff_hold_s=1.0,
-        legs=tuple(legs),
-        land_speed_m_s=land_speed,
-        weather=Weather(
-            wind_m_s=w20,
-            wind_from_rad=float(rng.uniform(0.0, 2 * math.pi)),
-            w20_m_s=w20,
-            reference_altitude_m=10.0,
-            gusts=tuple(gusts),
-        ),
-        noise=Noise(),
-        trims=True,
-    )
-
-
-# -- disturbances ------------------------------------------------------------------------------
-
-
-def dryden_wind(
-    rng: np.random.Generator, n: int, rate_hz: float, weather: Weather, span_m: float
-) -> dict[str, F64]:
-    """Dryden turbulence (MIL-F-8785C, low altitude) as time series, by spectral shaping.
-
-    White noise is shaped in the frequency domain by the square root of each Dryden spectrum
-    and scaled to the component's variance, so the series has the Dryden spectrum exactly in
-    expectation and costs one FFT per component. Frozen turbulence (Taylor) turns spatial
-    into temporal frequencies at the speed ``max(wind, 2 m/s)``: in hover the airspeed is the
-    wind's, and the 2 m/s floor keeps the time scale ``L / V`` finite in calm air.
-
-    Args:
-        rng: the generator.
-        n: samples.
-        rate_hz: Hz.
-        weather: intensity (W20) and reference altitude.
-        span_m: the rotor span that sets the gradient filters' break (m).
-
-    Returns:
-        ``u, v, w`` (m/s: along, across the mean wind, up) and ``p, q`` (rad/s: the vertical
-        gust's gradients across and along the frame, MIL-F-8785C's p_g and q_g), each (n,).
-    """
-    zeros = {k: np.zeros(n) for k in ("u", "v", "w", "p", "q")}
-    if weather.w20_m_s <= 0 or n < 2:
-        return zeros
-    h_ft = max(weather.reference_altitude_m / FT, 10.0)
-    speed = max(weather.wind_m_s, 2.0)
-    sigma_w = 0.1 * weather.w20_m_s
-    sigma_uv = sigma_w / (0.177 + 0.000823 * h_ft) ** 0.4
-    l_w = h_ft * FT
-    l_uv = h_ft / (0.177 + 0.000823 * h_ft) ** 1.2 * FT
-    omega: F64 = 2 * np.pi * np.fft.rfftfreq(n, d=1.0 / rate_hz).astype(np.float64)
-
-    def shaped(shape: F64, sigma: float) -> tuple[F64, NDArray[np.complex128]]:
-        spectrum = np.fft.rfft(rng.standard_normal(n))
-        # Each rfft bin but DC and Nyquist stands for two bins of the full FFT.
-        weights = np.full(shape.size, 2.0)
-        weights[0] = 1.0
-        if n % 2 == 0:
-            weights[-1] = 1.0
-        gain = np.sqrt(shape)
-        scale = sigma / math.sqrt(float(np.sum(weights * shape)) / n)
-        filtered = spectrum * gain * scale
-        return np.fft.irfft(filtered, n), filtered
-
-    x_uv = l_uv * omega / speed
-    x_w = l_w * omega / speed
-    u, _ = shaped(1.0 / (1.0 + x_uv**2), sigma_uv)
-    v, _ = shaped((1.0 + 3.0 * x_uv**2) / (1.0 + x_uv**2) ** 2, sigma_uv)
-    w, w_spec = shaped((1.0 + 3.0 * x_w**2) / (1.0 + x_w**2) ** 2, sigma_w)
-    # p_g: its own spectrum, sigma^2 0.8 (pi L / 4 b)^(1/3) / (V L) / (1 + (4 b w / pi V)^2).
-    sigma_p = sigma_w * math.sqrt(0.8 / (speed * l_w)) * (math.pi * l_w / (4 * span_m)) ** (1 / 6)
-    p, _ = shaped(1.0 / (1.0 + (4 * span_m * omega / (math.pi * speed)) ** 2), sigma_p)
-    # q_g = (s / V) / (1 + 4 b s / (pi V)) w_g: the along-wind gradient of the same gust field.
-    jw = 1j * omega
-    q = np.fft.irfft(w_spec * (jw / speed) / (1.0 + 4 * span_m * jw / (math.pi * speed)), n)
-    return {"u": u, "v": v, "w": w, "p": p, "q": q}
-
-
-def gust_series(t: F64, gusts: tuple[tuple[float, float, float, float, float], ...]) -> F64:
-    """Discrete 1-cosine gusts, (n, 3) north, east, up (m/s), summed."""
-    out = np.zeros((t.size, 3))
-    for start, duration, north, east, up in gusts:
-        inside = (t >= start) & (t < start + duration)
-        shape = 0.5 * (1.0 - np.cos(2 * np.pi * (t[inside] - start) / duration))
-        out[inside] += shape[:, None] * np.array([north, east, up])[None, :]
-    return out
-
-
-def _lowpass(
-    rng: np.random.Generator, n: int, rate_hz: float, sigma: float, cutoff_hz: float
-) -> F64:
-    """White noise of rms ``sigma`` through a first-order low-pass at ``cutoff_hz``, by FFT."""
-    if sigma <= 0 or n < 2:
-        return np.zeros(n)
-    f = np.fft.rfftfreq(n, d=1.0 / rate_hz)
-    gain = 1.0 / np.sqrt(1.0 + (f / cutoff_hz) ** 2)
-    out: F64 = np.fft.irfft(np.fft.rfft(rng.standard_normal(n)) * gain, n) * sigma
-    return out
-
-
-# -- the simulation ----------------------------------------------------------------------------
 
 
 @dataclass(frozen=True, eq=False)
@@ -735,7 +210,6 @@ def simulate_flight(
     n_out = round(duration_s * rate_hz)
     n = n_out * substeps
     dt = 1.0 / (rate_hz * substeps)
-    t_int: F64 = np.arange(n, dtype=np.float64) * dt
 
     mass = af.vehicle.mass_kg
     weight = mass * G
@@ -751,18 +225,14 @@ def simulate_flight(
 
     # Exogenous signals, vectorized: wind (mean + Dryden + gusts, NED) and its gradients,
     # sensor noise, trims.
-    weather = mission.weather
-    turb = dryden_wind(rng, n, rate_hz * substeps, weather, span_m=2 * math.hypot(lx, ly))
-    c, s = math.cos(weather.wind_from_rad), math.sin(weather.wind_from_rad)
-    gust = gust_series(t_int, weather.gusts)
-    wind_n = weather.wind_m_s * c + turb["u"] * c - turb["v"] * s + gust[:, 0]
-    wind_e = weather.wind_m_s * s + turb["u"] * s + turb["v"] * c + gust[:, 1]
-    wind_d = -(turb["w"] + gust[:, 2])
-    grad_p, grad_q = turb["p"], turb["q"]
+    wind_n, wind_e, wind_d, grad_p, grad_q = wind_series(
+        rng, n, rate_hz * substeps, mission.weather, span_m=2 * math.hypot(lx, ly)
+    )
     noise = mission.noise
     gyro_noise = rng.standard_normal((n, 3)) * noise.gyro_rad_s
     vel_noise = np.stack(
-        [_lowpass(rng, n, rate_hz * substeps, noise.velocity_m_s, 2.0) for _ in range(3)], axis=1
+        [lowpass_noise(rng, n, rate_hz * substeps, noise.velocity_m_s, 2.0) for _ in range(3)],
+        axis=1,
     )
     if mission.trims:
         cg_x, cg_y = rng.uniform(-af.cg_offset_max_m, af.cg_offset_max_m, 2).tolist()
@@ -1221,226 +691,24 @@ def flight_profile(
     return result.profile(seed=seed)
 
 
-# -- comparison with a real log ----------------------------------------------------------------
-
-LOG_RATE_HZ = 10.0
-"""The shared PX4 logs' actuator_motors rate (Hz): what |du| can be compared at."""
-BANDS_BELOW_5HZ: tuple[tuple[float, float], ...] = ((0.0, 0.5), (0.5, 2.0), (2.0, 5.0))
-"""The bands compared: a 10 Hz log's zero-order hold has no real content at or above 5 Hz
-(its Nyquist frequency); its 100 Hz spectrum there is the hold's staircase."""
-
-SITL_TOLERANCES: Mapping[str, float] = {
-    "mean": 0.05,
-    "std": 0.04,
-    "quantiles": 0.08,
-    "fraction_mid": 0.10,
-    "band_fractions": 0.10,
-    "f50_rel": math.inf,
-    "f90_rel": 0.5,
-    "mean_abs_step_rel": 0.5,
-    "mean_correlation": 0.05,
-}
-"""Tolerances of :func:`compare_with_log`, fixed before the model was run against the log.
-
-- ``mean`` 0.05, ``std`` 0.04, ``quantiles`` 0.08 (throttle), ``fraction_mid`` 0.10:
-  :data:`~companion.sim.profile_stats.DEFAULT_TOLERANCES`. The physical scale is the hover
-  throttle's spread: it goes as about 1/V over a 4S pack (16.8 to 14.8 V: +-6 %, +-0.03) and
-  differs between airframes and props (PX4's SITL x500 hovers near 0.49, the physics' X500
-  at 0.46), so two honest simulations of one mission can differ by ~0.05 in level and a
-  little more in a quantile.
-- ``band_fractions`` 0.10 (share of variance), bands below 5 Hz only (see
-  :data:`BANDS_BELOW_5HZ`): a tenth of the variance moving between bands is a visible
-  change of character (e.g. manoeuvres against hover), smaller shifts are within what two
-  flights of one mission differ by.
-- ``f50_rel`` not compared: in a 12 s flight half the variance lies in the first bin or two
-  of any Welch spectrum (0.17-0.2 Hz bins with :func:`flight_segment_length`, 0.1 Hz with
-  1024 samples), so one bin either way is a 50-100 % relative change that says nothing (the
-  0-0.5 Hz band covers it). ``f90_rel`` 0.5 (a factor of 2): a gentle flight keeps 90 % of
-  its variance below 1 Hz, a dynamic one reaches several Hz.
-- ``mean_abs_step_rel`` 0.5 (a factor of 2), at the log's 10 Hz (both decimated by zero-order
-  hold): at 100 Hz the log's |du| is the hold's staircase (nine zero steps and one jump per
-  0.1 s). A factor of 2 separates a gentle flight from a manoeuvring one; a 12 s flight's
-  |du| is dominated by a few ramps (spool-up, landing), so it cannot be asked for more.
-- ``mean_correlation`` 0.05, tighter than the default 0.15: with the log's collective spread
-  (std 0.12), a cross-motor correlation of 0.95 is a differential (attitude) throttle of
-  about 0.03 rms, the difference between calm air (SITL: 0.999) and a gusty day.
-"""
-
-
-def flight_segment_length(n_samples: int) -> int:
-    """Welch segment length for a short flight record: half of it, so that three
-    half-overlapping segments tile the whole record.
-
-    The statistics' default (1024 samples) is made for long logs. On a 12 s flight it is one
-    segment: a single periodogram (each bin as uncertain as its value) that covers the first
-    10.24 s only, so a flight 2 s longer or shorter puts its landing inside or outside the
-    spectrum. Three averaged segments over every sample, with 0.17-0.2 Hz bins (three in the
-    0-0.5 Hz band), are the least averaging that keeps the lowest band resolved.
-    """
-    return max(n_samples // 2, 8)
-
-
-@dataclass(frozen=True, eq=False)
-class LogComparison:
-    """The outcome of :func:`compare_with_log`.
-
-    Attributes:
-        synthetic, log: statistics of the in-flight parts at the profiles' rate (100 Hz).
-        synthetic_log_rate, log_log_rate: the same decimated to :data:`LOG_RATE_HZ`.
-        differences: :func:`~companion.sim.profile_stats.compare_stats` lines, empty = pass.
-        rows: (statistic, synthetic, log, tolerance, kind "abs"/"rel"/"skip", passed).
-        tolerances: the tolerances used.
-    """
-
-    synthetic: ThrottleStats
-    log: ThrottleStats
-    synthetic_log_rate: ThrottleStats
-    log_log_rate: ThrottleStats
-    differences: list[str]
-    rows: list[tuple[str, float, float, float, str, bool]]
-    tolerances: Mapping[str, float]
-
-    @property
-    def passed(self) -> bool:
-        return not self.differences
-
-    def table(self) -> str:
-        """A Markdown table of every statistic compared."""
-        lines = [
-            "| statistic | synthetic | log | tolerance | pass |",
-            "| --- | ---: | ---: | ---: | :---: |",
-        ]
-        for key, a, b, tol, kind, ok in self.rows:
-            tol_s = (
-                "not compared"
-                if kind == "skip"
-                else (f"{tol:g} rel" if kind == "rel" else f"{tol:g}")
-            )
-            mark = "-" if kind == "skip" else ("yes" if ok else "**no**")
-            lines.append(f"| {key} | {a:.4g} | {b:.4g} | {tol_s} | {mark} |")
-        return "\n".join(lines)
-
-
-def decimate(profile: ThrottleProfile, rate_hz: float = LOG_RATE_HZ) -> ThrottleProfile:
-    """``profile`` at ``rate_hz`` by zero-order hold (each new sample is the newest old one at
-    or before it), as PX4's logger samples a topic."""
-    grid = uniform_grid(float(profile.t[0]), float(profile.t[-1]), rate_hz)
-    return ThrottleProfile(
-        t=grid,
-        throttle=zoh(profile.t, profile.throttle, grid),
-        rate_hz=rate_hz,
-        name=profile.name,
-        source=f"{profile.source}, zero-order hold at {rate_hz:g} Hz",
-        metadata=dict(profile.metadata),
-    )
-
-
-def compare_with_log(
-    profile: ThrottleProfile,
-    log_path: str | Path,
-    *,
-    tolerances: Mapping[str, float] | None = None,
-    idle_threshold: float = 0.05,
-) -> LogComparison:
-    """Compare a synthetic profile's flight with a real log's, on what the log can tell.
-
-    Both are cut to their flight by :func:`~companion.sim.log_profiles.trim_idle` (first to
-    last sample with a motor above ``idle_threshold``). At the profiles' 100 Hz: mean, std,
-    quantiles, time in [0.2, 0.8], the spectrum's bands below 5 Hz and f90, and the mean
-    cross-motor correlation. At :data:`LOG_RATE_HZ`, after a zero-order-hold decimation of
-    both: the mean ``|du|`` per sample. Welch segments: :func:`flight_segment_length` of each
-    record. Tolerances: :data:`SITL_TOLERANCES`, or those given.
-
-    Args:
-        profile: the synthetic profile (same number of motors as the log).
-        log_path: a PX4 ULog.
-        tolerances: over :data:`SITL_TOLERANCES` (keys of ``DEFAULT_TOLERANCES``).
-        idle_threshold: throttle below which a motor idles (on the ground).
-
-    Raises:
-        LogError: the log cannot be read; ProfileError: nothing above the threshold.
-        ValueError: the motor counts differ, or an unknown tolerance key.
-    """
-    tol = {**SITL_TOLERANCES, **dict(tolerances or {})}
-    log_profile = profile_from_ulog(log_path)
-    if log_profile.n_motors != profile.n_motors:
-        raise ValueError(
-            f"the log has {log_profile.n_motors} motors, the profile {profile.n_motors}"
-        )
-    syn = trim_idle(profile, idle_threshold)
-    real = trim_idle(log_profile, idle_threshold)
-    s_syn, s_log, d_syn, d_log = (
-        throttle_statistics(
-            p, segment_length=flight_segment_length(p.n_samples), bands=BANDS_BELOW_5HZ
-        )
-        for p in (syn, real, decimate(syn), decimate(real))
-    )
-    at_rate = {**tol, "mean_abs_step_rel": math.inf}
-    only_step = dict.fromkeys(DEFAULT_TOLERANCES, math.inf) | {
-        "mean_abs_step_rel": tol["mean_abs_step_rel"]
-    }
-    differences = compare_stats(s_syn, s_log, at_rate) + compare_stats(d_syn, d_log, only_step)
-
-    rows: list[tuple[str, float, float, float, str, bool]] = []
-
-    def row(key: str, group: str, a: float, b: float) -> None:
-        t_ = tol[group]
-        if t_ == math.inf:
-            rows.append((key, a, b, t_, "skip", True))
-            return
-        diff = abs(a - b)
-        kind = "abs"
-        if group in RELATIVE:
-            scale = max(abs(a), abs(b))
-            diff = diff / scale if scale > 0 else 0.0
-            kind = "rel"
-        rows.append((key, a, b, t_, kind, bool(diff <= t_)))
-
-    row("mean", "mean", s_syn.mean, s_log.mean)
-    row("std", "std", s_syn.std, s_log.std)
-    for qq in sorted(s_log.quantiles):
-        row(f"q{qq:g}", "quantiles", s_syn.quantiles[qq], s_log.quantiles[qq])
-    row("fraction_mid", "fraction_mid", s_syn.fraction_mid, s_log.fraction_mid)
-    for band in BANDS_BELOW_5HZ:
-        row(
-            f"band {band[0]:g}-{band[1]:g} Hz",
-            "band_fractions",
-            s_syn.band_fractions[band],
-            s_log.band_fractions[band],
-        )
-    row("f50_hz", "f50_rel", s_syn.f50_hz, s_log.f50_hz)
-    row("f90_hz", "f90_rel", s_syn.f90_hz, s_log.f90_hz)
-    row(
-        f"mean |du| at {LOG_RATE_HZ:g} Hz",
-        "mean_abs_step_rel",
-        d_syn.mean_abs_step,
-        d_log.mean_abs_step,
-    )
-    row("mean_correlation", "mean_correlation", s_syn.mean_correlation, s_log.mean_correlation)
-    return LogComparison(
-        synthetic=s_syn,
-        log=s_log,
-        synthetic_log_rate=d_syn,
-        log_log_rate=d_log,
-        differences=differences,
-        rows=rows,
-        tolerances=tol,
-    )
-
-
 __all__ = [
     "BANDS_BELOW_5HZ",
     "LEG_KINDS",
     "LOG_RATE_HZ",
+    "MOTOR_SPIN",
+    "MOTOR_X",
+    "MOTOR_Y",
     "PHASES",
     "SITL_TOLERANCES",
     "Airframe",
     "ControllerGains",
     "FlightResult",
     "Leg",
+    "LegKind",
     "LogComparison",
     "Mission",
     "Noise",
+    "Phase",
     "ThrustMap",
     "Weather",
     "compare_with_log",

@@ -95,6 +95,10 @@ class Sample:
     temperature: F64
     thrust: F64
     faulted: NDArray[np.bool_]
+    torque: F64 | None = None
+    """The rotor's reaction torque on the airframe (N m, about the rotor axis, against the
+    rotor's spin): what the stator gives the rotor, the winding's ``Ke I`` less the bearings'
+    friction (which the stator takes back), so ``J dw/dt + Q_prop``; None from older callers."""
 
 
 class MotorBank:
@@ -171,7 +175,7 @@ class MotorBank:
         duty = esc.speed_kp * err + integ
         saturated = (duty > 1.0) | (duty < 0.0)
         self._speed_integ = np.where(saturated, self._speed_integ, integ)
-        return np.clip(duty, 0.0, 1.0)
+        return np.minimum(np.maximum(duty, 0.0), 1.0)
 
     def _apply_effects(self, on: NDArray[np.bool_]) -> None:
         """Per-motor constants of the conditions in force (they change only at an onset)."""
@@ -210,7 +214,7 @@ class MotorBank:
         on = t_k >= self._onset
         if self._on is None or (on != self._on).any():
             self._apply_effects(on)
-        u = np.clip(np.asarray(throttle, np.float64).reshape(V * M), 0.0, 1.0)
+        u = np.minimum(np.maximum(np.asarray(throttle, np.float64).reshape(V * M), 0.0), 1.0)
         # the duty cycle: the throttle itself, or what the ESC's speed loop makes of it
         setpoint = self._speed_loop(u) if esc.control == "speed" else u
         duty = setpoint * self.enabled
@@ -226,24 +230,29 @@ class MotorBank:
         w, phase, temp, v_bus = self.w, self.phase, self.temp, self.v_bus
         charge_ah, i_m = self.charge_ah, self.i_m
         ct, kq = self.ct_k, self.cq_k
+        q_body = np.zeros(V * M)
         for _ in range(self.substeps):
             if has_inflow:
                 assert vax is not None
-                J_adv = np.clip(vax * TWO_PI / (np.maximum(w, 1.0) * D), -1.0, 1.0)
-                ct = self.ct_k * np.clip(1.0 - J_adv / p.j_zero_thrust, 0.0, 1.5)
-                kq = self.cq_k * np.clip(1.0 - J_adv / p.j_zero_power, 0.0, 1.5)  # Q = kq w^2
+                J_adv = np.minimum(np.maximum(vax * TWO_PI / (np.maximum(w, 1.0) * D), -1.0), 1.0)
+                ct = self.ct_k * np.minimum(np.maximum(1.0 - J_adv / p.j_zero_thrust, 0.0), 1.5)
+                kq = self.cq_k * np.minimum(
+                    np.maximum(1.0 - J_adv / p.j_zero_power, 0.0), 1.5
+                )  # Q = kq w^2
             vm = duty * (v_bus if M == 1 else np.repeat(v_bus, M))
             i_m = (vm - ke * w) / m.resistance_ohm
             # Coulomb friction (smoothed through zero), viscous, propeller, and the radial
             # bearing load of an imbalance
             w2 = w * w
-            q_net = ke * i_m - q_fric * np.tanh(w / 5.0) - b_visc * w - (kq + q_bear_k) * w2
+            q_fr = q_fric * np.tanh(w / 5.0) + b_visc * w + q_bear_k * w2
+            q_net = ke * i_m - q_fr - kq * w2
             if self.ripple_in_dynamics:
                 q_net = q_net - self.rip_k * kq * w2 * np.sin(phase)
             dq_dw = -ke2_r - b_visc - 2.0 * (kq + q_bear_k) * w
             w = np.maximum(w + dt * q_net / (J - dt * dq_dw), 0.0)
             phase = phase + w * dt
             i_m = (vm - ke * w) / m.resistance_ohm
+            q_body = ke * i_m - q_fr
             if bat.bench_supply_v is None:
                 total = (duty * i_m).reshape(V, M).sum(axis=1) / esc.efficiency
                 charge_ah = np.maximum(charge_ah - total * dt / 3600.0, 0.0)
@@ -276,6 +285,7 @@ class MotorBank:
             temperature=temp.reshape(shape),
             thrust=(ct * k_thrust * (w / TWO_PI) ** 2).reshape(shape),
             faulted=on.reshape(shape),
+            torque=q_body.reshape(shape),
         )
 
 
@@ -313,7 +323,7 @@ def simulate(
     Returns:
         The noise-free state at every sample instant (sensor effects are added separately).
     """
-    u = np.clip(np.asarray(throttle, np.float64), 0.0, 1.0)
+    u = np.minimum(np.maximum(np.asarray(throttle, np.float64), 0.0), 1.0)
     if u.ndim != 3:
         raise ValueError(f"throttle must be (samples, vehicles, motors), got shape {u.shape}")
     N, V, M = u.shape

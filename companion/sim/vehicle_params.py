@@ -180,6 +180,19 @@ class VehicleParams:
     """Friction torque per newton of radial bearing load per metre of bearing radius
     (ball bearings: 0.002-0.005); assumed."""
     bearing_radius_m: float = 0.004
+    rotor_positions_m: tuple[tuple[float, float], ...] = (
+        (0.177, 0.177),
+        (-0.177, -0.177),
+        (0.177, -0.177),
+        (-0.177, 0.177),
+    )
+    """Each rotor's position (x forward, y right, m from the centre of the rotors), in the
+    motor order of PX4's ``actuator_motors``: the quad-X of CA_ROTOR0..3_PX/PY, front right,
+    rear left, front left, rear right. The X500's 500 mm wheelbase is the diagonal, so each
+    offset is 0.25 m / sqrt(2)."""
+    rotor_spin: tuple[float, ...] = (1.0, 1.0, -1.0, -1.0)
+    """Each rotor's spin, +1 counter-clockwise seen from above (its reaction torque yaws the
+    body clockwise, positive yaw in FRD), in the same order: PX4 quad-X (CA_ROTORn_KM > 0)."""
 
     def with_bench_supply(self, volts: float = 16.0) -> VehicleParams:
         """The same parts on a bench supply (the thesis' test stand)."""

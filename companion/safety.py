@@ -26,6 +26,7 @@ The models, from the thesis (docs/safety.md has the derivations and the checks):
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import tomllib
@@ -62,9 +63,10 @@ three of its numbers at once (2.1 s, 13.5 m, and 0.6 s at 20 m: docs/safety.md).
 _CEIL_TOLERANCE: Final = 1e-9
 """Eq. 21's ceiling of a ratio that is an integer in exact arithmetic (e.g. 10 * 0.5) must not
 round up because the float came out 5.000000000000001."""
-_UNFOLD_STEPS: Final = 400
+_UNFOLD_STEPS: Final = 100
 """RK4 steps across the unfolding (the only phase without a closed form): at 0.1 s that is
-0.25 ms per step, far below anything the model's own accuracy could notice."""
+1 ms per step, agreeing with a 0.5 ms integration of the whole fall to 1e-3 m/s and m (the
+tests check it), far below anything the model's own accuracy could notice."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -313,7 +315,9 @@ class _Deployment:
     vt_open: float  # m/s, terminal velocity under the open canopy
 
 
+@functools.lru_cache(maxsize=256)
 def _deployment(af: AirframeSafety, response_s: float) -> _Deployment:
+    # cached: a plot or a budget search asks for the same deployment many times
     _check_nonneg("response_s", response_s)
     if not af.has_parachute:
         raise InputError("the airframe has no parachute (canopy_area_m2 = 0)")

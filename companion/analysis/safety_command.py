@@ -418,7 +418,7 @@ def write_plots(
 
     # The response budget against flight height.
     if af.has_parachute:
-        hb = np.linspace(0.0, max(60.0, 2 * height), 121)
+        hb = np.linspace(0.0, max(60.0, 2 * height), 61)
         budget = [sf.response_budget(af, float(h), energy_j) for h in hb]
         y = [np.nan if b is None or math.isinf(b) else b for b in budget]
         fig, ax = plt.subplots(figsize=(8, 5))

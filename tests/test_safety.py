@@ -399,3 +399,19 @@ def test_cli_plots_without_matplotlib(
 
 def test_errors_are_companion_errors() -> None:
     assert issubclass(sc.PlotError, CompanionError)
+
+
+def test_safety_is_a_low_floor_module() -> None:
+    # the response stage and the mock vehicle import it: it must not pull in the detector,
+    # the model or matplotlib
+    import subprocess  # noqa: PLC0415
+
+    code = (
+        "import sys, companion.safety; "
+        "bad = [m for m in sys.modules if m.startswith(('companion.', 'matplotlib')) "
+        "and m not in ('companion.safety', 'companion.errors')]; print(bad)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip() == "[]"

@@ -4,8 +4,9 @@ The falling-object and parachute models are :mod:`companion.safety`; this module
 shipped detector's response time (eqs. 21 and 18 from its calibration and the benchmark's
 fault statistics), the terminal report, ``--json`` and the plots.
 
-``companion --help`` imports this module for its options, so it imports nothing heavy at the
-top: the calibration loader and matplotlib are imported when the command runs.
+``companion --help`` imports this module for its options, so it imports only
+:mod:`companion.safety` (NumPy) at the top: the calibration loader, the model and matplotlib
+are imported when the command runs.
 """
 
 from __future__ import annotations

@@ -5,6 +5,8 @@ Flags are portable by default: -O3, C99, FMA contraction allowed, no -march=nati
 forward passes and picks one at run time. Environment:
   COMPANION_NATIVE=1  tune for this CPU (-march=native, or -mcpu=native on aarch64): for the Pi.
   COMPANION_WERROR=1  warnings are errors (CI).
+  COMPANION_SANITIZE=1  ASan + UBSan (no recovery), for scripts/sanitize_binding.sh only: the
+                        module then needs libasan preloaded into the interpreter.
 """
 
 import os
@@ -19,6 +21,12 @@ if native:
     flags.append("-mcpu=native" if platform.machine() in ("aarch64", "arm64") else "-march=native")
 if os.environ.get("COMPANION_WERROR", "") not in ("", "0"):
     flags.append("-Werror")
+sanitize = os.environ.get("COMPANION_SANITIZE", "") not in ("", "0")
+link_flags = []
+if sanitize:
+    san = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
+    flags += ["-g", *san]
+    link_flags += san
 # The module records how it was built (companion._rnn.build_info()).
 define = [
     ("CMP_BUILD_FLAGS", '"' + shlex.join(flags).replace('"', "") + '"'),
@@ -44,6 +52,7 @@ setup(
             ],
             include_dirs=["cext"],
             extra_compile_args=flags,
+            extra_link_args=link_flags,
             define_macros=define,
             libraries=["m"],
         )

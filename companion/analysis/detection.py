@@ -33,6 +33,7 @@ from companion.analysis.baselines import (
     tuned_c2t,
 )
 from companion.analysis.scenarios import (
+    Loop,
     MotorRun,
     Scenario,
     batches,
@@ -277,33 +278,51 @@ class Plan:
     healthy_duration_s: float = 300.0
     fault_duration_s: float = 60.0
     max_vehicles: int = 32
+    loop: Loop = "closed"
+    """How the flights are flown (``open``: set-points for ideal rotors; ``closed``: the
+    controller answers the damaged motor); the other kinds have no controller."""
 
     def calibration_suite(self) -> list[Scenario]:
         return healthy_suite(
-            self.calibration_hours, seed0=1_000_000, duration_s=self.healthy_duration_s
+            self.calibration_hours,
+            seed0=1_000_000,
+            duration_s=self.healthy_duration_s,
+            loop=self.loop,
         )
 
     def fit_suite(self) -> list[Scenario]:
-        return healthy_suite(self.fit_hours, seed0=2_000_000, duration_s=self.healthy_duration_s)
+        return healthy_suite(
+            self.fit_hours, seed0=2_000_000, duration_s=self.healthy_duration_s, loop=self.loop
+        )
 
     def healthy_eval_suite(self) -> list[Scenario]:
         vehicle = [
             s
             for s in healthy_suite(
-                self.healthy_hours * 1.5, seed0=0, duration_s=self.healthy_duration_s
+                self.healthy_hours * 1.5,
+                seed0=0,
+                duration_s=self.healthy_duration_s,
+                loop=self.loop,
             )
             if s.kind != "bench"
         ]
         n_vehicle = round(self.healthy_hours * 3600 / self.healthy_duration_s)
         bench = healthy_suite(
-            self.bench_hours * 3, seed0=3_000_000, duration_s=self.healthy_duration_s
+            self.bench_hours * 3,
+            seed0=3_000_000,
+            duration_s=self.healthy_duration_s,
+            loop=self.loop,
         )
         n_bench = round(self.bench_hours * 3600 / self.healthy_duration_s)
         return vehicle[:n_vehicle] + [s for s in bench if s.kind == "bench"][:n_bench]
 
     def fault_eval_suite(self) -> list[Scenario]:
         return fault_suite(
-            FAULT_CONDITIONS, self.fault_seeds, seed0=4_000_000, duration_s=self.fault_duration_s
+            FAULT_CONDITIONS,
+            self.fault_seeds,
+            seed0=4_000_000,
+            duration_s=self.fault_duration_s,
+            loop=self.loop,
         )
 
 

@@ -11,10 +11,13 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from companion.analysis.command import positive_number
 from companion.errors import CompanionError
+
+if TYPE_CHECKING:
+    from companion.analysis.scenarios import Loop
 
 DESCRIPTION = """\
 The detection benchmark over simulated scenarios: every condition of the simulator (D1-D4,
@@ -36,7 +39,8 @@ EPILOG = """\
 examples:
   companion evaluate detection --quick
   companion evaluate detection --json eval.json --markdown eval.md --plots docs/img
-  companion evaluate detection --healthy-hours 200 --workers 4"""
+  companion evaluate detection --healthy-hours 200 --workers 4
+  companion evaluate detection --loop both --markdown eval.md   # open and closed, side by side"""
 
 
 class DetectionCommandError(CompanionError):
@@ -92,6 +96,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         metavar="DIR",
         help="write eval_detection_examples.png there (default: no plots)",
+    )
+    plan.add_argument(
+        "--loop",
+        choices=("open", "closed", "both"),
+        default="closed",
+        help="how the flight scenarios are flown: closed (the simulated flight controller "
+        "answers the damaged motor; default), open (set-points for ideal rotors, as before), "
+        "or both, each with its own fit and calibration, reported side by side",
     )
     plan.add_argument(
         "--no-adaptation",
@@ -151,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
         )
     if plan.fault_seeds < 1:
         raise DetectionCommandError("--fault-seeds must be at least 1")
+    loops: tuple[Loop, ...] = ("open", "closed") if args.loop == "both" else (args.loop,)
     workers = args.workers or det.default_workers()
     machine = f"{cpu_model()}, {os.cpu_count()} cores, revision {source_revision()}"
     t0 = time.perf_counter()
@@ -164,11 +177,15 @@ def run(args: argparse.Namespace) -> int:
         if done >= total:
             bar.__exit__(None, None, None)
 
-    fitted = det.fit_and_calibrate(
-        model_path, plan, shipped=shipped, workers=workers, progress=progress
-    )
-    verdicts = det.evaluate(model_path, plan, fitted, workers=workers, progress=progress)
-    scored = det.score(verdicts)
+    by_loop: dict[str, dict[str, Any]] = {}
+    for loop in loops:
+        plan = dataclasses.replace(plan, loop=loop)
+        fitted = det.fit_and_calibrate(
+            model_path, plan, shipped=shipped, workers=workers, progress=progress
+        )
+        verdicts = det.evaluate(model_path, plan, fitted, workers=workers, progress=progress)
+        scored = det.score(verdicts)
+        by_loop[loop] = {"fitted": fitted, "verdicts": verdicts, "scored": scored}
     adaptation = None
     if shipped is not None and not args.no_adaptation:
         aplan = (
@@ -181,7 +198,10 @@ def run(args: argparse.Namespace) -> int:
         )
     wall = time.perf_counter() - t0
     report: dict[str, Any] = {
-        "command": "companion evaluate detection" + (" --quick" if args.quick else ""),
+        "command": "companion evaluate detection"
+        + (" --quick" if args.quick else "")
+        + f" --loop {args.loop}",
+        "loop": plan.loop,
         "model": str(model_path),
         "model_sha256": model_fingerprint(predictor.model),
         "calibration_source": source,
@@ -199,6 +219,21 @@ def run(args: argparse.Namespace) -> int:
         "adaptation": adaptation,
     }
     text = markdown(report)
+    if len(by_loop) > 1:
+        # each loop's whole report (its own fit and calibration), then the comparison
+        parts = []
+        for name, got in by_loop.items():
+            fit = got["fitted"]
+            cals = {
+                setup: {name: cal.to_json() for name, cal in c.items()}
+                for setup, c in fit.calibrations.items()
+            }
+            one = dict(report, loop=name, scored=got["scored"], c2t_tuned=fit.c2t)
+            one["calibrations"] = cals
+            parts.append(f"# Flights flown {name} loop\n\n{markdown(one)}")
+        parts.append(loop_comparison({k: v["scored"] for k, v in by_loop.items()}))
+        text = "\n\n".join(parts)
+        report["scored_by_loop"] = {k: v["scored"] for k, v in by_loop.items()}
     print(text)
     if args.markdown:
         args.markdown.write_text(text)
@@ -209,6 +244,34 @@ def run(args: argparse.Namespace) -> int:
         report["verdicts"] = det.verdicts_json(verdicts)
         args.json.write_text(json.dumps(report, indent=1, default=_nan_none))
     return 0
+
+
+def loop_comparison(scored: dict[str, dict[str, Any]], detector: str = "companion") -> str:
+    """A Markdown table: per condition, ``detector``'s detection rate and median delay with
+    the flights flown open and closed loop, and the false faults per hour."""
+    loops = list(scored)
+    head = " | ".join(f"{lp} rate | {lp} delay (s)" for lp in loops)
+    lines = [
+        f"## Open against closed loop ({detector})",
+        "",
+        f"| condition | {head} |",
+        "| --- |" + " ---: |" * (2 * len(loops)),
+    ]
+    conditions = sorted({c for s in scored.values() for c in s["detection"]})
+    for cond in conditions:
+        cells = []
+        for lp in loops:
+            row = scored[lp]["detection"].get(cond, {}).get(detector, {})
+            rate, delay = row.get("rate"), row.get("delay_median_s")
+            cells.append("-" if rate is None else f"{rate:.2f}")
+            cells.append("-" if delay is None else f"{delay:.2f}")
+        lines.append(f"| {cond} | " + " | ".join(cells) + " |")
+    ff = [
+        f"{lp}: {scored[lp]['false_faults']['vehicle']['detectors'][detector]['per_hour']}"
+        for lp in loops
+    ]
+    lines += ["", "False faults per vehicle hour: " + ", ".join(ff) + "."]
+    return "\n".join(lines)
 
 
 def _nan_none(x: Any) -> Any:

@@ -6,6 +6,12 @@ mix on the test stand; ``random``: band-limited random set-points on the vehicle
 appearing at an onset), a seed and the battery's initial charge. Healthy runs put a healthy
 propeller (T, S1 or S2, drawn per motor) on every motor.
 
+A ``flight`` is flown closed loop by default (:mod:`companion.sim.closed_loop`: the flight
+controller answers the damaged motor, the set-points change at the fault) or, with
+``loop="open"``, as before: set-points computed for ideal rotors and played into the damaged
+ones. Both fly the same mission, wind and noise for a seed, so the two can be compared run
+for run.
+
 Many scenarios of one kind and length run as one vectorized simulation with a different
 profile per vehicle (:func:`companion.sim.physics.simulate` takes (N, V, M) set-points), so
 a hundred flight hours take minutes.
@@ -20,9 +26,11 @@ from typing import Literal
 import numpy as np
 
 from companion.detect.batch import MotorArrays
+from companion.sim.closed_loop import ClosedLoop
 from companion.sim.conditions import HEALTHY
 from companion.sim.flight import flight_profile
 from companion.sim.log_profiles import ThrottleProfile
+from companion.sim.mission import random_mission
 from companion.sim.physics import simulate
 from companion.sim.profiles import random_profile, training_profile
 from companion.sim.scenario import BENCH_SUPPLY_V
@@ -31,6 +39,10 @@ from companion.sim.vehicle_params import X500, VehicleParams
 
 Kind = Literal["bench", "random", "flight"]
 KINDS: tuple[Kind, ...] = ("bench", "random", "flight")
+Loop = Literal["open", "closed"]
+LOOPS: tuple[Loop, ...] = ("open", "closed")
+FLIGHT_SEED0 = 70_000
+"""A flight scenario's mission, wind and noise seed is this plus its seed (both loops)."""
 RATE_HZ = 100.0
 
 
@@ -46,6 +58,8 @@ class Scenario:
         onset_s: when the condition appears, s from the start; None = from the start.
         initial_soc: the battery's charge at the start (vehicle kinds).
         faulty_motor: the motor that gets the condition (0 on the bench).
+        loop: ``flight`` only: ``closed`` (the controller flies the damaged motors) or
+            ``open`` (set-points for ideal rotors); the other kinds have no controller.
     """
 
     kind: Kind
@@ -55,6 +69,7 @@ class Scenario:
     onset_s: float | None = None
     initial_soc: float = 1.0
     faulty_motor: int = 0
+    loop: Loop = "closed"
 
     @property
     def healthy(self) -> bool:
@@ -67,7 +82,13 @@ class Scenario:
     @property
     def name(self) -> str:
         onset = "start" if self.onset_s is None else f"t{self.onset_s:g}"
-        return f"{self.kind}_{self.condition}_{onset}_soc{self.initial_soc:g}_s{self.seed}"
+        kind = f"{self.kind}-{self.loop}" if self.kind == "flight" else self.kind
+        return f"{kind}_{self.condition}_{onset}_soc{self.initial_soc:g}_s{self.seed}"
+
+    @property
+    def closed_loop(self) -> bool:
+        """Flown by the closed-loop vehicle."""
+        return self.kind == "flight" and self.loop == "closed"
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,7 +119,7 @@ def _profile(sc: Scenario) -> ThrottleProfile:
         return random_profile(
             60_000 + sc.seed, sc.duration_s, lo=0.15, hi=0.8, mean=0.47, std=0.1, n_motors=4
         )
-    return flight_profile(seed=70_000 + sc.seed, duration_s=sc.duration_s)
+    return flight_profile(seed=FLIGHT_SEED0 + sc.seed, duration_s=sc.duration_s)
 
 
 def _labels(sc: Scenario) -> list[str]:
@@ -112,25 +133,27 @@ def _labels(sc: Scenario) -> list[str]:
 def simulate_batch(
     scenarios: Sequence[Scenario], params: VehicleParams = X500, *, seed: int = 0
 ) -> list[MotorRun]:
-    """Simulate scenarios of one kind, duration and initial charge together.
+    """Simulate scenarios of one kind, duration, initial charge and loop together.
 
     Raises:
-        ValueError: scenarios that do not share kind, duration and initial charge.
+        ValueError: scenarios that do not share kind, duration, initial charge and loop.
     """
     if not scenarios:
         return []
     first = scenarios[0]
-    if any(
-        (s.kind, s.duration_s, s.initial_soc) != (first.kind, first.duration_s, first.initial_soc)
-        for s in scenarios
-    ):
-        raise ValueError("simulate_batch: scenarios must share kind, duration and initial charge")
-    profiles = [_profile(s) for s in scenarios]
-    N = min(p.n_samples for p in profiles)
+    if any(_group(s) != _group(first) for s in scenarios):
+        raise ValueError(
+            "simulate_batch: scenarios must share kind, duration, initial charge and loop"
+        )
     M = first.n_motors
-    u = np.stack([p.throttle[:N, :M] for p in profiles], axis=1)
-    inflow = None
-    if first.kind == "flight":
+    N = round(first.duration_s * RATE_HZ)
+    if first.closed_loop:
+        u = inflow = None
+    else:
+        profiles = [_profile(s) for s in scenarios]
+        N = min(p.n_samples for p in profiles)
+        u = np.stack([p.throttle[:N, :M] for p in profiles], axis=1)
+    if first.kind == "flight" and not first.closed_loop:
         inflow = np.stack(
             [p.inflow[:N, :M] if p.inflow is not None else np.zeros((N, M)) for p in profiles],
             axis=1,
@@ -144,9 +167,25 @@ def simulate_batch(
     for v, s in enumerate(scenarios):
         if not s.healthy and s.onset_s is not None:
             onset[v, s.faulty_motor] = s.onset_s
-    state = simulate(
-        params, u, table, rate_hz=RATE_HZ, onset_s=onset, axial_speed=inflow, seed=seed
-    )
+    if first.closed_loop:
+        # the same mission, wind and noise as the open loop's profile of the seed
+        seeds = [FLIGHT_SEED0 + s.seed for s in scenarios]
+        loop = ClosedLoop(
+            [random_mission(k, s.duration_s) for k, s in zip(seeds, scenarios, strict=True)],
+            table,
+            duration_s=first.duration_s,
+            params=params,
+            rate_hz=RATE_HZ,
+            onset_s=onset,
+            seeds=seeds,
+            motor_seed=seed,
+        )
+        state = loop.run(N).motors
+    else:
+        assert u is not None
+        state = simulate(
+            params, u, table, rate_hz=RATE_HZ, onset_s=onset, axial_speed=inflow, seed=seed
+        )
     tel = sense(state, params, seed=seed + 1_000_003)
     runs: list[MotorRun] = []
     for v, s in enumerate(scenarios):
@@ -173,11 +212,16 @@ def simulate_batch(
     return runs
 
 
+def _group(s: Scenario) -> tuple[str, float, float, bool]:
+    return (s.kind, s.duration_s, s.initial_soc, s.closed_loop)
+
+
 def batches(scenarios: Sequence[Scenario], max_vehicles: int = 64) -> Iterator[list[Scenario]]:
-    """Scenarios grouped by (kind, duration, initial charge), at most ``max_vehicles`` each."""
-    groups: dict[tuple[str, float, float], list[Scenario]] = {}
+    """Scenarios grouped by (kind, duration, initial charge, loop), at most ``max_vehicles``
+    each."""
+    groups: dict[tuple[str, float, float, bool], list[Scenario]] = {}
     for s in scenarios:
-        groups.setdefault((s.kind, s.duration_s, s.initial_soc), []).append(s)
+        groups.setdefault(_group(s), []).append(s)
     for group in groups.values():
         for i in range(0, len(group), max_vehicles):
             yield group[i : i + max_vehicles]
@@ -187,24 +231,32 @@ SOCS = (1.0, 0.7, 0.45, 0.25)
 """Initial charges of vehicle runs: full to a quarter (14.0-16.8 V under load)."""
 
 
-def healthy_suite(hours: float, *, seed0: int, duration_s: float = 300.0) -> list[Scenario]:
-    """Healthy runs totalling ``hours`` of vehicle (or stand) time, the kinds in turn."""
+def healthy_suite(
+    hours: float, *, seed0: int, duration_s: float = 300.0, loop: Loop = "closed"
+) -> list[Scenario]:
+    """Healthy runs totalling ``hours`` of vehicle (or stand) time, the kinds in turn;
+    flights in ``loop``."""
     n = max(1, round(hours * 3600.0 / duration_s))
     out = []
     for i in range(n):
         kind = KINDS[i % len(KINDS)]
         soc = 1.0 if kind == "bench" else SOCS[(i // len(KINDS)) % len(SOCS)]
-        out.append(Scenario(kind, "healthy", seed0 + i, duration_s, None, soc))
+        out.append(Scenario(kind, "healthy", seed0 + i, duration_s, None, soc, loop=loop))
     return out
 
 
 def fault_suite(
-    conditions: Sequence[str], seeds_per_cell: int, *, seed0: int, duration_s: float = 60.0
+    conditions: Sequence[str],
+    seeds_per_cell: int,
+    *,
+    seed0: int,
+    duration_s: float = 60.0,
+    loop: Loop = "closed",
 ) -> list[Scenario]:
     """Every condition x kind x (from the start, mid-run) with ``seeds_per_cell`` seeds each.
 
     Mid-run onsets are drawn uniformly in [40 %, 70 %] of the run, the faulty motor and the
-    initial charge per seed.
+    initial charge per seed (the same draws for either ``loop``, which only the flights use).
     """
     out = []
     rng = np.random.default_rng(seed0)
@@ -216,6 +268,6 @@ def fault_suite(
                     onset = float(rng.uniform(0.4, 0.7) * duration_s) if mid else None
                     soc = 1.0 if kind == "bench" else float(rng.choice(SOCS))
                     motor = 0 if kind == "bench" else int(rng.integers(4))
-                    out.append(Scenario(kind, cond, seed, duration_s, onset, soc, motor))
+                    out.append(Scenario(kind, cond, seed, duration_s, onset, soc, motor, loop))
                     seed += 1
     return out

@@ -152,6 +152,12 @@ class ClosedLoop:
         # the air, with a quarter of the airframe's linear (rotor) drag coefficient.
         self.yaw_damping = self.af.linear_drag_n_s_m / M * float(np.sum(self.rx**2 + self.ry**2))
         self.traj = Trajectory(self.missions, self.k, dt)
+        # constant factors of the rigid body: flapping (roll from side airspeed, pitch from
+        # forward), quadratic drag, Euler's gyroscopic terms (Izz - Iyy, Ixx - Izz, Iyy - Ixx)
+        self.flap_sign = np.array([-1.0, 1.0])
+        self.quad_drag = 0.5 * params.air.density_kg_m3 * self.af.drag_area_m2
+        i = self.inertia
+        self.gyro_k = np.array([i[2] - i[1], i[0] - i[2], i[1] - i[0]])
         seeds = list(range(V)) if seeds is None else list(seeds)
         winds, vel_noise, trims = [], [], []
         for mission, s in zip(self.missions, seeds, strict=True):
@@ -173,6 +179,8 @@ class ClosedLoop:
         self.wind = np.ascontiguousarray(np.stack(winds, axis=2).transpose(1, 0, 2))
         self.vel_noise = np.ascontiguousarray(np.stack(vel_noise, axis=2).transpose(1, 0, 2))
         self.cg_x, self.cg_y, self.yaw_trim = (np.array(c) for c in zip(*trims, strict=True))
+        # the CG offset's lever arm: roll torque + cg_y * thrust, pitch torque - cg_x * thrust
+        self.cg_lever = np.stack([self.cg_y, -self.cg_x], axis=1)
         self.gyro_sigma = np.array([m.noise.gyro_rad_s for m in self.missions])[:, None]
         self.rng = np.random.default_rng([*seeds, 7_000_001])
         self.gyro_alpha = 1.0 - math.exp(-dt * 2 * math.pi * self.k.gyro_cutoff_hz)
@@ -343,61 +351,69 @@ class ClosedLoop:
     def _rigid_body(self, thrust: F64, q_rot: F64, rot: F64, air_w: F64, air_b: F64) -> None:
         af, dt, mass = self.af, self.dt, self.params.mass_kg
         total = thrust.sum(axis=1)
-        tau = np.empty((self.V, 3))
-        tau[:, 0] = -(thrust * self.ry).sum(axis=1) - af.flapping_moment_nm_s_m * air_b[:, 1]
-        tau[:, 0] += self.cg_y * total
-        tau[:, 1] = (thrust * self.rx).sum(axis=1) + af.flapping_moment_nm_s_m * air_b[:, 0]
-        tau[:, 1] -= self.cg_x * total
-        tau[:, 2] = (q_rot * self.spin).sum(axis=1) + self.yaw_trim
-        tau[:, 2] -= self.yaw_damping * self.rates[:, 2]
+        # torques: rotors' thrust and reaction, flapping from airspeed, the CG's lever arm,
+        # the yaw trim and the rotors' in-plane drag against a yaw rotation
+        tau = np.stack([thrust @ -self.ry, thrust @ self.rx, q_rot @ self.spin], axis=1)
+        tau[:, :2] += af.flapping_moment_nm_s_m * air_b[:, 1::-1] * self.flap_sign
+        tau[:, :2] += self.cg_lever * total[:, None]
+        tau[:, 2] += self.yaw_trim - self.yaw_damping * self.rates[:, 2]
         speed = np.sqrt((air_w * air_w).sum(axis=1))
-        drag_k = (
-            af.linear_drag_n_s_m + 0.5 * self.params.air.density_kg_m3 * af.drag_area_m2 * speed
-        )
+        drag_k = af.linear_drag_n_s_m + self.quad_drag * speed
         f_thrust = -total[:, None] * rot[:, :, 2]
         f_drag = -drag_k[:, None] * air_w
         force = f_thrust + f_drag
         force[:, 2] += mass * G
         ground = self.on_ground
-        lift_off = ground & (force[:, 2] < 0.0)
-        flying = ~ground | lift_off
-        v_old = self.vel.copy()
-        self.vel = np.where(flying[:, None], self.vel + force / mass * dt, 0.0)
-        v_mid = 0.5 * (v_old + self.vel)
-        self.work[:, 0] += np.where(flying, (f_thrust * v_mid).sum(axis=1) * dt, 0.0)
-        self.work[:, 1] += np.where(flying, (f_drag * v_mid).sum(axis=1) * dt, 0.0)
-        self.work[:, 3] += np.where(flying, -mass * G * v_mid[:, 2] * dt, 0.0)
-        self.pos = self.pos + self.vel * dt
+        any_ground = bool(ground.any())
+        v_old = self.vel
+        self.vel = v_old + force * (dt / mass)
         i = self.inertia
         pqr = self.rates
-        p, q, r = pqr[:, 0], pqr[:, 1], pqr[:, 2]
-        dp = (tau[:, 0] - (i[2] - i[1]) * q * r) / i[0]
-        dq = (tau[:, 1] - (i[0] - i[2]) * p * r) / i[1]
-        dr = (tau[:, 2] - (i[1] - i[0]) * p * q) / i[2]
-        pqr = np.where(flying[:, None], pqr + np.stack([dp, dq, dr], axis=1) * dt, 0.0)
+        gyro = np.stack([pqr[:, 1] * pqr[:, 2], pqr[:, 0] * pqr[:, 2], pqr[:, 0] * pqr[:, 1]], 1)
+        pqr = pqr + (tau - self.gyro_k * gyro) * (dt / i)
+        if any_ground:
+            lift_off = ground & (force[:, 2] < 0.0)
+            flying = ~ground | lift_off
+            self.vel[~flying] = 0.0
+            pqr[~flying] = 0.0
+            fly_f = flying.astype(np.float64)
+        v_mid = 0.5 * (v_old + self.vel)
+        w_t = (f_thrust * v_mid).sum(axis=1) * dt
+        w_d = (f_drag * v_mid).sum(axis=1) * dt
+        w_g = -mass * G * v_mid[:, 2] * dt
+        if any_ground:
+            w_t, w_d, w_g = w_t * fly_f, w_d * fly_f, w_g * fly_f
+        self.work[:, 0] += w_t
+        self.work[:, 1] += w_d
+        self.work[:, 3] += w_g
+        self.pos = self.pos + self.vel * dt
         p, q, r = pqr[:, 0], pqr[:, 1], pqr[:, 2]
         roll, pitch = self.att[:, 0], self.att[:, 1]
         cr, sr = np.cos(roll), np.sin(roll)
         cp = np.cos(pitch)
         cp = np.where(np.abs(cp) < 1e-3, np.copysign(1e-3, cp), cp)  # keep off the singularity
-        datt = np.stack(
-            [p + (q * sr + r * cr) * np.tan(pitch), q * cr - r * sr, (q * sr + r * cr) / cp], 1
-        )
-        self.att = np.where(flying[:, None], self.att + datt * dt, self.att)
-        self.att[:, :2] = np.where(flying[:, None], wrap_pi(self.att[:, :2]), 0.0)
+        qs_rc = q * sr + r * cr
+        datt = np.stack([p + qs_rc * np.tan(pitch), q * cr - r * sr, qs_rc / cp], 1)
+        att = self.att + datt * dt
+        att[:, :2] = wrap_pi(att[:, :2])
+        if any_ground:
+            att[~flying] = self.att[~flying]
+            att[~flying, :2] = 0.0
+        self.att = att
         self.rates = pqr
-        touch = flying & (self.pos[:, 2] >= 0.0)
-        tilt = np.arccos(
-            np.minimum(np.maximum(np.cos(self.att[:, 0]) * np.cos(self.att[:, 1]), -1.0), 1.0)
-        )
-        crash = touch & ((self.vel[:, 2] > CRASH_SPEED_M_S) | (tilt > CRASH_TILT_RAD))
-        crash &= np.isnan(self.crashed_at)
-        self.crashed_at = np.where(crash, self.t, self.crashed_at)
-        self.pos[:, 2] = np.where(touch, 0.0, self.pos[:, 2])
-        self.vel = np.where(touch[:, None], 0.0, self.vel)
-        self.rates = np.where(touch[:, None], 0.0, self.rates)
-        self.att[:, :2] = np.where(touch[:, None], 0.0, self.att[:, :2])
-        self.on_ground = (ground & ~lift_off) | touch
+        touch = self.pos[:, 2] >= 0.0
+        if any_ground:
+            touch &= flying
+        if touch.any():
+            tilt = np.arccos(np.minimum(np.cos(att[:, 0]) * np.cos(att[:, 1]), 1.0))
+            crash = touch & ((self.vel[:, 2] > CRASH_SPEED_M_S) | (tilt > CRASH_TILT_RAD))
+            crash &= np.isnan(self.crashed_at)
+            self.crashed_at[crash] = self.t
+            self.pos[touch, 2] = 0.0
+            self.vel[touch] = 0.0
+            self.rates[touch] = 0.0
+            self.att[touch, :2] = 0.0
+        self.on_ground = (ground & ~lift_off) | touch if any_ground else touch
         ke = 0.5 * mass * (self.vel * self.vel).sum(axis=1)
         self.work[:, 2] = ke
         disarm = self.traj.after_contact(self.t, self.on_ground, ~np.isnan(self.crashed_at))

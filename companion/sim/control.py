@@ -14,6 +14,7 @@ Throttle is linear in thrust (``THR_MDL_FAC = 0``).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -102,6 +103,16 @@ class Mixer:
     yaw: F64
     thrust: F64
 
+    @functools.cached_property
+    def inverses(self) -> tuple[F64, F64, F64, F64]:
+        """:func:`_inverse` of roll, pitch, yaw and the (downward) thrust column."""
+        return (
+            _inverse(self.roll),
+            _inverse(self.pitch),
+            _inverse(self.yaw),
+            _inverse(-self.thrust),
+        )
+
     @classmethod
     def for_vehicle(
         cls, params: VehicleParams, thrust_per_throttle_n: float, yaw_moment_m: float
@@ -148,6 +159,7 @@ def desaturate(
     hi: float = 1.0,
     *,
     increase_only: bool = False,
+    inverse: F64 | None = None,
 ) -> F64:
     """PX4's desaturateActuators along ``demand * col``: move ``sp`` (V, M) to fit [lo, hi].
 
@@ -156,9 +168,10 @@ def desaturate(
     gain, so that an output that cannot fit is shared between both limits. The direction is a
     constant mixer column ``col`` (M,) scaled per vehicle by ``demand`` (V,) (None: 1); a
     vehicle with no demand on the axis does not move. ``increase_only`` never moves against
-    the demand (PX4 uses it to lower the collective, never raise it).
+    the demand (PX4 uses it to lower the collective, never raise it). ``inverse``: the
+    column's :func:`_inverse`, if the caller keeps it.
     """
-    inv = _inverse(col)
+    inv = _inverse(col) if inverse is None else inverse
     for scale in (1.0, 0.5):
         k = (np.minimum(np.maximum(sp, lo), hi) - sp) * inv
         gain = scale * (np.minimum(k.min(axis=1), 0.0) + np.maximum(k.max(axis=1), 0.0))
@@ -184,13 +197,14 @@ def allocate(mixer: Mixer, torque: F64, thrust: F64) -> F64:
     Returns:
         (V, M) throttles in [0, 1].
     """
-    down = -mixer.thrust  # PX4's THRUST_Z column (z is down)
+    down, inv = -mixer.thrust, mixer.inverses  # PX4's THRUST_Z column (z is down)
     sp = thrust[:, None] * mixer.thrust + torque[:, :1] * mixer.roll + torque[:, 1:2] * mixer.pitch
-    sp = desaturate(sp, down, increase_only=True)
-    sp = desaturate(sp, mixer.roll, torque[:, 0])
-    sp = desaturate(sp, mixer.pitch, torque[:, 1])
-    sp = desaturate(sp + torque[:, 2:3] * mixer.yaw, mixer.yaw, torque[:, 2], 0.0, 1.0 + YAW_MARGIN)
-    sp = desaturate(sp, down, increase_only=True)
+    sp = desaturate(sp, down, increase_only=True, inverse=inv[3])
+    sp = desaturate(sp, mixer.roll, torque[:, 0], inverse=inv[0])
+    sp = desaturate(sp, mixer.pitch, torque[:, 1], inverse=inv[1])
+    sp = sp + torque[:, 2:3] * mixer.yaw
+    sp = desaturate(sp, mixer.yaw, torque[:, 2], 0.0, 1.0 + YAW_MARGIN, inverse=inv[2])
+    sp = desaturate(sp, down, increase_only=True, inverse=inv[3])
     out: F64 = np.minimum(np.maximum(sp, 0.0), 1.0)
     return out
 

@@ -3,8 +3,10 @@ saying why, where it is absent."""
 
 from __future__ import annotations
 
+import importlib
 import os
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -21,6 +23,22 @@ def require_tool(available: bool, what: str, install: str) -> None:
     if IN_CI:
         pytest.fail(f"CI must run this test: {message}")
     pytest.skip(message)
+
+
+def require(module: str, reason: str) -> ModuleType:
+    """Import an optional dependency (an extra) for a test, and return it.
+
+    On a developer's machine a missing module skips with ``reason``; under CI=true it fails,
+    as a missing tool does: CI installs every extra, so a skip there would hide a broken
+    install or a test that never runs.
+    """
+    if IN_CI:
+        try:
+            return importlib.import_module(module)
+        except ImportError as exc:
+            pytest.fail(f"CI must run this test: {module} does not import ({exc}); {reason}")
+    found: ModuleType = pytest.importorskip(module, reason=reason)
+    return found
 
 
 @pytest.fixture

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require
 
 from companion.analysis.scenarios import MotorRun, Scenario, simulate_batch
 from companion.cli import main
@@ -229,8 +229,8 @@ def test_command_missing_recording(
     assert err.startswith("companion train adapt: error:")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="needs torch (train extra)")
 def test_fine_tune(files: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    require("torch", "fine-tuning needs torch (the train extra)")
     out = files["dir"] / "tuned.npz"
     recs = [str(files["dir"] / "other1.csv"), str(files["dir"] / "other2.csv")]
     argv = ["train", "adapt", *recs, "--calibration", str(files["base"])]

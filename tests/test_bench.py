@@ -13,6 +13,7 @@ from typing import Any, cast
 
 import numpy as np
 import pytest
+from conftest import require
 
 from companion.bench.backends import BACKENDS, Backend
 from companion.bench.report import targets
@@ -38,7 +39,7 @@ MODELS = [
 
 @pytest.mark.parametrize(("arch", "hidden", "out_act"), MODELS)
 def test_onnx_graph_matches_reference(arch: str, hidden: tuple[int, ...], out_act: str) -> None:
-    ort = pytest.importorskip("onnxruntime")
+    ort = require("onnxruntime", "onnxruntime is in the bench extra")
     from companion.bench.onnx_graph import build_onnx_model  # noqa: PLC0415 (needs onnx)
 
     model = random_model(
@@ -56,7 +57,7 @@ def test_onnx_graph_matches_reference(arch: str, hidden: tuple[int, ...], out_ac
 
 
 def test_onnx_graph_of_the_shipped_fixture_matches_reference() -> None:
-    ort = pytest.importorskip("onnxruntime")
+    ort = require("onnxruntime", "onnxruntime is in the bench extra")
     from companion.bench.onnx_graph import build_onnx_model  # noqa: PLC0415 (needs onnx)
 
     model = Predictor.from_file(fixture_path()).model
@@ -69,7 +70,7 @@ def test_onnx_graph_of_the_shipped_fixture_matches_reference() -> None:
 
 
 def test_onnx_graph_refuses_an_unknown_architecture() -> None:
-    pytest.importorskip("onnx")
+    require("onnx", "onnx is in the bench extra")
     from companion.bench.onnx_graph import OnnxGraphError, build_onnx_model  # noqa: PLC0415
 
     model = dataclasses.replace(random_model("rnn", (4,)), arch=cast(Any, "gru"))

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require
 
 from companion.cli import main
 from companion.dataset.windows import load_windows
@@ -89,7 +90,7 @@ def test_vehicle_fault_appears_at_onset(tmp_path: Path) -> None:
 
 
 def test_plots_are_written(tmp_path: Path) -> None:
-    pytest.importorskip("matplotlib", reason="plots are the plot extra")
+    require("matplotlib", "plots are the plot extra")
     out = tmp_path / "rec"
     code = main(
         [

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import require
 
 from companion.analysis import accuracy_command
 from companion.analysis.accuracy import (
@@ -196,8 +197,7 @@ def test_command_line_reproduces_the_run() -> None:
 
 
 def test_plots_are_written(report: AccuracyReport, tmp_path: Path) -> None:
-    if importlib.util.find_spec("matplotlib") is None:
-        pytest.skip("matplotlib is not installed (the plot extra)")
+    require("matplotlib", "plots are the plot extra")
     pngs = plot_errors(report, tmp_path / "img")
     assert [p.name for p in pngs] == ["eval_accuracy_bench.png", "eval_accuracy_flight.png"]
     for p in pngs:

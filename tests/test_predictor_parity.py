@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import require
 
 from companion.model import Predictor, random_model, random_windows
 from companion.model import reference as ref
@@ -50,7 +51,7 @@ def test_batch_matches_numpy(model: Model, isa: str) -> None:
 
 
 def test_batch_matches_torch(model: Model) -> None:
-    torch = pytest.importorskip("torch", reason="torch is in the train extra")
+    torch = require("torch", "torch is in the train extra")
     from companion.train.torch_nets import PredictionNet  # noqa: PLC0415 (train extra)
 
     xs = random_windows(model, 128, seed=13, units="standardized")
@@ -63,7 +64,7 @@ def test_batch_matches_torch(model: Model) -> None:
 
 
 def test_torch_lstm_is_torch_nn_lstm() -> None:
-    pytest.importorskip("torch", reason="torch is in the train extra")
+    require("torch", "torch is in the train extra")
     from companion.train.torch_nets import PredictionNet  # noqa: PLC0415 (train extra)
 
     net = PredictionNet(random_model("lstm", (72, 72)))

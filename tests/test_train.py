@@ -11,13 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require
 
 from companion import cli
 from companion.dataset.windows import WindowSet, save_windows, windows_from_recordings
 from companion.io.recording import RecordingWriter
 from companion.model import Predictor, load_model
 
-torch = pytest.importorskip("torch", reason="torch is in the train extra")
+torch = require("torch", "torch is in the train extra")
 
 # after the skip: these import torch
 from companion.train.checkpoint import checkpoint_path  # noqa: E402
@@ -102,7 +103,7 @@ def test_train_command_end_to_end(
     assert 0.2 <= lo < hi <= 0.8
     assert checkpoint_path(out).exists()
     assert not (tmp_path / "m.unverified.npz").exists()
-    pytest.importorskip("matplotlib")
+    require("matplotlib", "the loss plot is the plot extra")
     assert (tmp_path / "m.loss.png").stat().st_size > 1000
 
 

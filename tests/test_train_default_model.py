@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require
 
 from companion.errors import ModelError
 from companion.model import Predictor, load_model
@@ -65,7 +66,7 @@ def test_predicts_a_new_healthy_recording(model: Model) -> None:
 
 
 def test_compiled_matches_torch(model: Model) -> None:
-    torch = pytest.importorskip("torch", reason="torch is in the train extra")
+    torch = require("torch", "torch is in the train extra")
     from companion.model import random_windows  # noqa: PLC0415
     from companion.train.torch_nets import PredictionNet  # noqa: PLC0415
 

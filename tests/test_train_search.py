@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import require
 
 from companion.model.format import Arch
 from companion.train.config import TrainError
@@ -145,7 +146,7 @@ def test_table_has_table_2_layout() -> None:
 
 
 def test_tiny_real_search(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    torch = pytest.importorskip("torch", reason="torch is in the train extra")
+    torch = require("torch", "torch is in the train extra")
     from companion import cli  # noqa: PLC0415
 
     threads = torch.get_num_threads()

@@ -30,6 +30,7 @@ from companion.io.can_bus import (
     parse_bus_spec,
 )
 from companion.io.dronecan import (
+    RAW_COMMAND_ID,
     EscStatus,
     NodeStatus,
     RawCommand,
@@ -38,6 +39,7 @@ from companion.io.dronecan import (
     encode_raw_command,
     frame_to_message,
 )
+from companion.io.dronecan import decoder as decoder_module
 from companion.telemetry import EscReading, Setpoint
 
 _names = itertools.count()
@@ -266,6 +268,38 @@ def test_a_failing_bus_ends_the_reader_with_a_can_bus_error() -> None:
 
     with pytest.raises(CanBusError, match="adapter unplugged"):
         asyncio.run(main())
+
+
+def test_a_decoder_bug_is_a_health_alarm_not_an_exception(monkeypatch: pytest.MonkeyPatch) -> None:
+    decoder = TelemetryDecoder()
+    frames = encode_raw_command(RawCommand((100, 200)), node_id=10, transfer_id=0)
+    good = decoder.feed(frame_to_message(frames[0]))
+    assert isinstance(good, list)
+    assert [sp.motor for sp in good] == [0, 1]
+    healthy = decoder.stats()
+    assert (healthy.internal_errors, healthy.last_internal_error) == (0, "")
+    assert healthy.health_alarms() == {}
+
+    def broken_parser(payload: bytes) -> object:
+        raise RuntimeError("parser bug")
+
+    signature = decoder_module._TYPES[RAW_COMMAND_ID][0]
+    monkeypatch.setitem(decoder_module._TYPES, RAW_COMMAND_ID, (signature, broken_parser))
+    for tid in range(1, 4):  # no exception escapes; readings still come through
+        frames = encode_raw_command(RawCommand((100, 200)), node_id=10, transfer_id=tid)
+        assert decoder.feed(frame_to_message(frames[0])) is None
+    for frame in encode_esc_status(status(rpm=900), node_id=20, transfer_id=1):
+        out = decoder.feed(frame_to_message(frame))
+    assert isinstance(out, EscReading)
+    assert out.rpm == 900.0
+    stats = decoder.stats()
+    assert stats.internal_errors == 3
+    assert stats.rejections["internal_error"] == 3
+    assert stats.last_internal_error == "feed: RuntimeError: parser bug"
+    alarms = stats.health_alarms()
+    assert list(alarms) == ["internal_error"]
+    assert alarms["internal_error"].startswith("3 CAN frame(s) dropped by an internal error")
+    assert alarms["internal_error"].endswith("last: feed: RuntimeError: parser bug")
 
 
 def test_the_speed_benchmark_decodes_every_frame() -> None:

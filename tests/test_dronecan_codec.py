@@ -5,10 +5,12 @@ never its node or drivers), every rejection reason, the record adapters and pyth
 
 from __future__ import annotations
 
+import logging
 import math
 import random
 import struct
 from collections.abc import Iterable, Sequence
+from types import SimpleNamespace
 from typing import Any
 
 import can
@@ -47,6 +49,7 @@ from companion.io.dronecan import (
     signature_crc,
     transfer_frames,
 )
+from companion.io.dronecan import decoder as decoder_module
 from companion.io.dronecan.messages import raw_command_count
 from companion.telemetry import celsius_from_kelvin
 
@@ -621,6 +624,42 @@ def test_feed_message_passes_flags_on() -> None:
     broken.data = None  # type: ignore[assignment]
     assert feed_message(decoder, broken) is None
     assert decoder.rejections["internal_error"] == 1
+    assert decoder.internal_errors == 1
+    assert decoder.last_internal_error.startswith("feed_message: TypeError: ")
+
+
+def test_internal_errors_are_counted_kept_and_logged_rate_limited(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    def broken(*args: object) -> None:
+        raise RuntimeError("boom")
+
+    clock = [100.0]
+    monkeypatch.setattr(decoder_module, "time", SimpleNamespace(monotonic=lambda: clock[0]))
+    decoder = Decoder()
+    assert (decoder.internal_errors, decoder.last_internal_error) == (0, "")
+    monkeypatch.setattr(decoder, "_transfer", broken)
+    caplog.set_level(logging.ERROR, logger="companion.io.dronecan")
+    for _ in range(6):  # no exception escapes
+        assert decoder.feed(CMD_FRAMES[0].can_id, CMD_FRAMES[0].data, t=0.0) is None
+    assert decoder.internal_errors == 6
+    assert decoder.last_internal_error == "feed: RuntimeError: boom"
+    # the first of a kind is logged with its traceback, the next five are held back
+    assert len(caplog.records) == 1
+    assert caplog.records[0].exc_info is not None
+    assert "feed: RuntimeError: boom" in caplog.records[0].getMessage()
+    # another kind is logged at once
+    bad_msg = can.Message(arbitration_id=CMD_FRAMES[0].can_id, data=CMD_FRAMES[0].data)
+    bad_msg.data = None  # type: ignore[assignment]
+    assert feed_message(decoder, bad_msg) is None
+    assert len(caplog.records) == 2
+    assert decoder.last_internal_error.startswith("feed_message: TypeError")
+    # a minute later the first kind is logged again, with what was held back
+    clock[0] += decoder_module.INTERNAL_ERROR_LOG_INTERVAL_S
+    decoder.feed(CMD_FRAMES[0].can_id, CMD_FRAMES[0].data, t=0.0)
+    assert len(caplog.records) == 3
+    assert "(6 more since the last report)" in caplog.records[2].getMessage()
+    assert decoder.internal_errors == 8
 
 
 def test_virtual_bus_round_trip() -> None:

@@ -226,6 +226,9 @@ class ReaderStats:
             (``error_frame``, ``bad_crc``, ``nonfinite``, ...; see ``companion.io.dronecan``).
         dropped_readings: readings discarded because the queue was full (oldest first).
         dropped_setpoints: the same for set-points.
+        internal_errors: exceptions the decoder swallowed (``rejections["internal_error"]``):
+            bugs, 0 normally; :meth:`health_alarms` reports them.
+        last_internal_error: the latest of those, ``where: Type: message`` ("" if none).
     """
 
     frames: int
@@ -237,6 +240,18 @@ class ReaderStats:
     rejections: Mapping[str, int] = field(default_factory=dict)
     dropped_readings: int = 0
     dropped_setpoints: int = 0
+    internal_errors: int = 0
+    last_internal_error: str = ""
+
+    def health_alarms(self) -> dict[str, str]:
+        """What a service publishes as the reader's health: alarm kind -> text; {} if healthy."""
+        if not self.internal_errors:
+            return {}
+        return {
+            "internal_error": f"{self.internal_errors} CAN frame(s) dropped by an internal error "
+            f"of the DroneCAN decoder (a bug; the reader goes on); last: "
+            f"{self.last_internal_error}"
+        }
 
 
 class TelemetryDecoder:
@@ -324,6 +339,8 @@ class TelemetryDecoder:
             rejections=dict(self.decoder.rejections),
             dropped_readings=dropped_readings,
             dropped_setpoints=dropped_setpoints,
+            internal_errors=self.decoder.internal_errors,
+            last_internal_error=self.decoder.last_internal_error,
         )
 
 

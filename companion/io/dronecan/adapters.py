@@ -105,6 +105,6 @@ def feed_message(decoder: Decoder, msg: can.Message) -> Transfer | None:
             dlc=msg.dlc,
             is_fd=msg.is_fd,
         )
-    except Exception:  # e.g. data=None from a broken driver: counted, not raised
-        decoder.rejections["internal_error"] += 1
+    except Exception as exc:  # e.g. data=None from a broken driver: counted, not raised
+        decoder.note_internal_error("feed_message", exc)
         return None

@@ -32,6 +32,13 @@ Transfer checks, per (source node, type id), following libuavcan's receiver:
 - the transfer CRC of a multi-frame transfer (``bad_crc``), then the payload: its exact size,
   zero padding, and a multi-frame transfer that would have fitted one frame (``bad_payload``).
 
+An exception inside the decoder (or in :func:`~companion.io.dronecan.adapters.feed_message`) is
+a bug, never the bus's fault: it is swallowed so that the reader of a flight bus never dies,
+counted under ``internal_error``, kept as :attr:`Decoder.last_internal_error` and logged on the
+``companion.io.dronecan`` logger, once per kind (where, and the exception's type) with its
+traceback, then at most once per :data:`INTERNAL_ERROR_LOG_INTERVAL_S` with the count since. A
+reader publishes it as a health alarm (:meth:`companion.io.can_bus.ReaderStats.health_alarms`).
+
 An ``esc.Status`` with an infinite or NaN voltage, current or temperature is returned with
 ``valid=False`` and ``invalid_reason="nonfinite"`` (counted under ``nonfinite``, not in
 :attr:`Decoder.accepted`): the ESC spoke, but the reading is not a measurement.
@@ -49,7 +56,9 @@ with the previous commands, agreement with the flight controller's own actuator 
 from __future__ import annotations
 
 import collections
+import logging
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final
@@ -70,6 +79,11 @@ from companion.io.dronecan.messages import (
     parse_node_status,
     parse_raw_command,
 )
+
+_log = logging.getLogger("companion.io.dronecan")
+
+INTERNAL_ERROR_LOG_INTERVAL_S: Final = 60.0
+"""After the first report of a kind of internal error, at most one log line per this long."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -128,8 +142,9 @@ class Decoder:
     """Frames in, checked transfers out; see the module docstring for every check.
 
     Attributes:
-        rejections: counts by reason (module docstring); ``internal_error`` would count a bug
-            (an exception inside the decoder, swallowed so the reader never dies) and stays 0.
+        rejections: counts by reason (module docstring); ``internal_error`` counts a bug
+            (an exception inside the decoder, swallowed so the reader never dies): it stays 0.
+        last_internal_error: the latest of those, as ``where: Type: message`` ("" if none).
         accepted: valid transfers returned.
         frames: frames fed.
     """
@@ -155,8 +170,46 @@ class Decoder:
         self.rejections: collections.Counter[str] = collections.Counter()
         self.accepted = 0
         self.frames = 0
+        self.last_internal_error = ""
+        self._log_next: dict[str, float] = {}
+        self._log_held: collections.Counter[str] = collections.Counter()
         self._rx: dict[int, _Receiver] = {}
         self._next_sweep = -math.inf
+
+    @property
+    def internal_errors(self) -> int:
+        """Exceptions swallowed so far (``rejections["internal_error"]``): bugs, 0 normally."""
+        return self.rejections["internal_error"]
+
+    def note_internal_error(self, where: str, exc: Exception) -> None:
+        """Count a swallowed exception, keep its text, and log it (rate-limited, never raises).
+
+        Args:
+            where: the code that caught it (``feed``, ``feed_message``).
+            exc: the exception.
+        """
+        self.rejections["internal_error"] += 1
+        kind = f"{where}: {type(exc).__name__}"
+        self.last_internal_error = f"{kind}: {exc}"
+        now = time.monotonic()
+        due = self._log_next.get(kind)
+        if due is None:
+            _log.error(
+                "DroneCAN decoder internal error (a bug; the frame is dropped, the reader goes "
+                "on): %s",
+                self.last_internal_error,
+                exc_info=exc,
+            )
+        elif now >= due:
+            _log.error(
+                "DroneCAN decoder internal error again: %s (%d more since the last report)",
+                self.last_internal_error,
+                self._log_held.pop(kind, 0) + 1,
+            )
+        else:
+            self._log_held[kind] += 1
+            return
+        self._log_next[kind] = now + INTERNAL_ERROR_LOG_INTERVAL_S
 
     @property
     def pending(self) -> int:
@@ -230,8 +283,8 @@ class Decoder:
                 else:
                     return self._transfer(can_id, data, n, t, spec)
             rejections[reason] += 1
-        except Exception:  # the reader of a flight bus must not die on a frame
-            rejections["internal_error"] += 1
+        except Exception as exc:  # the reader of a flight bus must not die on a frame
+            self.note_internal_error("feed", exc)
         return None
 
     def _transfer(  # noqa: PLR0911 (one return per outcome of the state machine reads best)

@@ -33,21 +33,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "train": (
         "companion.train.command",
-        "fit a prediction model on a windows file (torch), or search architectures (search)",
-    ),
-}
-
-
-# (command, subcommand) -> (module, one-line help): subcommands with their own parser, routed
-# before the main parse (their parent's parser takes positionals, e.g. ``companion train``)
-NESTED: dict[tuple[str, str], tuple[str, str]] = {
-    ("train", "adapt"): (
-        "companion.train.adapt_command",
-        "recalibrate (or fine-tune) a model for a new airframe from a healthy recording",
-    ),
-    ("train", "calibrate"): (
-        "companion.analysis.calibrate_command",
-        "set the detector's thresholds for a model from simulated healthy X500 flights",
+        "fit a prediction model on a windows file (fit), search architectures (search), "
+        "adapt a model to an airframe (adapt), set the detector's thresholds (calibrate)",
     ),
 }
 
@@ -81,20 +68,15 @@ def _run(name: str, module: ModuleType, args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    nested = NESTED.get((argv[0], argv[1])) if len(argv) >= 2 else None
-    if nested is not None:
-        name = f"{argv[0]} {argv[1]}"
-        module = importlib.import_module(nested[0])
-        sub = argparse.ArgumentParser(prog=f"companion {name}", description=nested[1])
-        module.add_arguments(sub)
-        return _run(name, module, sub.parse_args(argv[2:]))
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     if args.command is None:
         parser.print_help()
         return 2
-    return _run(args.command, importlib.import_module(COMMANDS[args.command][0]), args)
+    # a command with subcommands (companion train fit) names the one that runs in command_name;
+    # its own run() dispatches to it
+    name = getattr(args, "command_name", args.command)
+    return _run(name, importlib.import_module(COMMANDS[args.command][0]), args)
 
 
 if __name__ == "__main__":

@@ -80,7 +80,7 @@ def test_train_command_end_to_end(
     windows_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "m.npz"
-    argv = ["train", str(windows_file), "-o", str(out), "--hidden", "8", "--epochs", "2",
+    argv = ["train", "fit", str(windows_file), "-o", str(out), "--hidden", "8", "--epochs", "2",
             "--threads", "1", "--quiet", "--val-recordings", "rec_S2.csv"]  # fmt: skip
     assert cli.main(argv) == 0
     printed = capsys.readouterr().out
@@ -228,7 +228,7 @@ def test_input_filter_rebuilds_the_windows(windows_file: Path, tmp_path: Path) -
     assert ws.meta["input_filter"] == 3
     assert ws.recordings == ("rec_T.csv", "rec_S1.csv", "rec_S2.csv")
     out = tmp_path / "f.npz"
-    argv = ["train", str(windows_file), "-o", str(out), "--hidden", "8", "--epochs", "1",
+    argv = ["train", "fit", str(windows_file), "-o", str(out), "--hidden", "8", "--epochs", "1",
             "--threads", "1", "--quiet", "--input-filter", "3"]  # fmt: skip
     assert cli.main(argv) == 0
     assert load_model(out).input_filter == 3
@@ -251,7 +251,9 @@ def _fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
 
 
 def test_missing_windows_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    err = _fails(["train", str(tmp_path / "none.npz"), "-o", str(tmp_path / "m.npz")], capsys)
+    err = _fails(
+        ["train", "fit", str(tmp_path / "none.npz"), "-o", str(tmp_path / "m.npz")], capsys
+    )
     assert "no such windows file" in err
     assert "companion dataset" in err
 
@@ -259,7 +261,7 @@ def test_missing_windows_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 def test_wrong_shapes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "bad.npz"
     np.savez(bad, windows=np.zeros((4, 5, 3), np.float32))
-    assert "keys" in _fails(["train", str(bad), "-o", str(tmp_path / "m.npz")], capsys)
+    assert "keys" in _fails(["train", "fit", str(bad), "-o", str(tmp_path / "m.npz")], capsys)
     n = 10
     odd = WindowSet(np.zeros((n, 5, 4), np.float32), np.zeros((n, 4), np.float32),
                     np.zeros(n, np.int64), np.full(n, "T"), np.zeros(n), ("a",))  # fmt: skip
@@ -284,13 +286,15 @@ def test_one_recording_cannot_be_split(tmp_path: Path, windows_file: Path) -> No
         (["--hidden", "17x8"], "1..16 layers"),
         (["--epochs", "0"], "positive integer"),
         (["--val-fraction", "1.5"], "fraction"),
+        (["--tolerance", "0.1"], "unrecognized arguments: --tolerance"),  # search's, not fit's
+        (["extra.npz"], "unrecognized arguments: extra.npz"),
     ],
 )
 def test_bad_options_are_argparse_errors(
     argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     with pytest.raises(SystemExit) as exc:
-        cli.main(["train", "w.npz", "-o", "m.npz", *argv])
+        cli.main(["train", "fit", "w.npz", "-o", "m.npz", *argv])
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
 
@@ -299,16 +303,52 @@ def test_bad_options_are_argparse_errors(
     ("argv", "message"),
     [
         (["--arch", "lstm", "--hidden", "8,4"], "same width"),
-        (["--tolerance", "0.1"], "only for 'companion train search'"),
-        (["extra.npz"], "expected one windows file"),
     ],
 )
 def test_bad_combinations_are_clean_errors(
     argv: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
     windows_file: Path,
 ) -> None:  # fmt: skip
-    err = _fails(["train", str(windows_file), *argv, "-o", str(tmp_path / "m.npz")], capsys)
+    err = _fails(["train", "fit", str(windows_file), *argv, "-o", str(tmp_path / "m.npz")], capsys)
     assert message in err
+
+
+def test_train_without_a_subcommand_says_what_there_is(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["train"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: companion train")
+    assert "companion train fit, search, adapt or calibrate" in err
+
+
+def test_the_old_form_is_an_argparse_error_naming_the_subcommands(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["train", "w.npz", "-o", "m.npz"])
+    assert exc.value.code == 2
+    assert "choose from 'fit', 'search', 'adapt', 'calibrate'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["search", "adapt", "calibrate", "fit"])
+def test_a_windows_file_named_like_a_subcommand_is_a_windows_file(
+    name: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    err = _fails(["train", "fit", name, "-o", "m.npz"], capsys)
+    assert "no such windows file" in err
+    assert name in err
+    assert err.startswith("companion train fit: error:")
+
+
+def test_train_help_lists_every_subcommand(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["train", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for line in ("companion train fit WINDOWS.npz -o MODEL.npz",
+                 "companion train search WINDOWS.npz -o DIR",
+                 "companion train adapt RECORDING", "companion train calibrate"):  # fmt: skip
+        assert line in out
 
 
 def test_checkpoint_of_other_data_is_refused(data: TrainingData, tmp_path: Path) -> None:
@@ -337,5 +377,5 @@ def test_without_torch_the_command_says_how_to_get_it(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:  # fmt: skip
     monkeypatch.setattr("importlib.util.find_spec", lambda name: None)
-    err = _fails(["train", str(windows_file), "-o", str(tmp_path / "m.npz")], capsys)
+    err = _fails(["train", "fit", str(windows_file), "-o", str(tmp_path / "m.npz")], capsys)
     assert "companion[train]" in err

@@ -1,4 +1,4 @@
-"""What ``companion train`` and ``companion train search`` do once their options are parsed
+"""What ``companion train fit`` and ``companion train search`` do once their options are parsed
 (imported only then: it brings torch)."""
 
 from __future__ import annotations
@@ -30,7 +30,16 @@ from companion.train.search import (
 STATE_NAME = "search.json"
 TABLE_NAME = "table2.md"
 # options left out of the printed command (they do not change the result)
-_NOT_IN_COMMAND = {"what", "output", "resume", "quiet", "threads", "train_parser"}
+_NOT_IN_COMMAND = {
+    "windows",
+    "output",
+    "resume",
+    "quiet",
+    "threads",
+    "train_parser",
+    "train_command",
+    "command_name",
+}
 
 
 def _load(windows: Path, config: TrainConfig) -> TrainingData:
@@ -39,7 +48,7 @@ def _load(windows: Path, config: TrainConfig) -> TrainingData:
 
 
 def run_train(args: argparse.Namespace, windows: Path, config: TrainConfig) -> int:
-    """``companion train WINDOWS.npz -o MODEL.npz``."""
+    """``companion train fit WINDOWS.npz -o MODEL.npz``."""
     output = Path(args.output)
     if output.suffix != ".npz":
         raise TrainError(f"-o {output}: model files end in .npz")

@@ -1,15 +1,18 @@
-"""``companion train``: fit a prediction model on a windows file (and ``companion train
-search``: the thesis' architecture search).
+"""``companion train``: its subcommands ``fit`` (one prediction model on a windows file),
+``search`` (the thesis' architecture search), ``adapt`` and ``calibrate``.
 
 ``companion --help`` imports this module for its options, so it imports nothing heavy: torch,
-NumPy and the training code come in when the command runs.
+NumPy and the training code come in when a subcommand runs. ``adapt`` and ``calibrate`` live
+beside the code they drive (their modules are light at parse time as well).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import importlib.util
 import math
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -19,7 +22,25 @@ from companion.errors import CompanionError
 if TYPE_CHECKING:
     from companion.train.config import TrainConfig
 
-DESCRIPTION = """\
+OVERVIEW = """\
+Train the prediction model, and bring it and the detector's thresholds to an airframe.
+
+  companion train fit WINDOWS.npz -o MODEL.npz [options]   fit one model (torch)
+  companion train search WINDOWS.npz -o DIR [options]      the architecture search (3.4)
+  companion train adapt RECORDING ... -o OUT [options]     bring a model to a new airframe
+  companion train calibrate [--model M] [options]          the detector's thresholds from
+                                                           simulated healthy flights
+
+Run 'companion train SUBCOMMAND --help' for the options of each."""
+
+OVERVIEW_EPILOG = """\
+examples:
+  companion dataset sim --preset training --windows data/training_windows.npz
+  companion train fit data/training_windows.npz -o models/rnn-1x72.npz --arch rnn --hidden 72
+  companion train search data/training_windows.npz -o search/ --epochs 15
+  companion train calibrate --model models/rnn-1x72.npz"""
+
+FIT_DESCRIPTION = """\
 Fit a prediction model on a training windows file (companion dataset windows / sim --windows)
 and write it as a companion-model/1 file that the onboard predictor runs.
 
@@ -27,33 +48,42 @@ The thesis' training (3.2, 4.2): the weighted Euclidean loss of eq. 13 on standa
 with w = (0.3, 0.3, 0.3, 0.1), Adam, lr(epoch) = lr * exp(-lr_decay * epoch) (eq. 14), batch
 128, at most 3000 epochs; early stopping on a validation split made by whole recordings; the
 standardization and the envelope fitted on the training split only. The file is reloaded and
-the compiled predictor checked against torch on the validation windows (max abs error 1e-5).
+the compiled predictor checked against torch on the validation windows (max abs error 1e-5)."""
 
-  companion train WINDOWS.npz -o MODEL.npz [options]       train one model
-  companion train search WINDOWS.npz -o DIR [options]      the architecture search (3.4)
-  companion train adapt RECORDING ... -o OUT [options]      bring a model to a new airframe
-                                                           (see companion train adapt --help)
-  companion train calibrate [--model M] [options]          the detector's thresholds from
-                                                           simulated healthy flights"""
-
-EPILOG = """\
+FIT_EPILOG = """\
 files beside MODEL.npz:
   MODEL.ckpt       checkpoint, written every --checkpoint-every epochs and on ^C or a crash;
                    --resume continues from it (with more --epochs, say)
   MODEL.loss.png   training and validation loss per epoch (needs matplotlib)
 
-search (companion train search WINDOWS.npz -o DIR): from --start (6x128) take away layers
-(--layer-step at a time) while the loss is similar or better (within --tolerance of the best
-kept), then cells (--cell-step or --widths), then add layers; every candidate gets the same
-budget (the training options). DIR gets search.json (every result: --resume continues an
-interrupted search), table2.md (Table 2's layout) and each candidate's model.
+example:
+  companion train fit data/training_windows.npz -o models/rnn-1x72.npz --arch rnn --hidden 72"""
 
-examples:
-  companion dataset sim --preset training --windows data/training_windows.npz
-  companion train data/training_windows.npz -o models/rnn-1x72.npz --arch rnn --hidden 72
+SEARCH_DESCRIPTION = """\
+The thesis' architecture search (3.4) on a training windows file: from --start (6x128) take
+away layers (--layer-step at a time) while the loss is similar or better (within --tolerance
+of the best kept), then cells (--cell-step or --widths), then add layers; every candidate gets
+the same budget (the training options) and is trained as 'companion train fit' would."""
+
+SEARCH_EPILOG = """\
+DIR gets search.json (every result: --resume continues an interrupted search), table2.md
+(Table 2's layout) and each candidate's model.
+
+example:
   companion train search data/training_windows.npz -o search/ --epochs 15 --max-windows 150000"""
 
-SEARCH_ONLY = ("archs", "start", "layer_step", "cell_step", "widths", "tolerance")
+# subcommands that live beside the code they drive: name -> (module with add_arguments(parser)
+# and run(args) -> int, one-line help)
+ELSEWHERE: dict[str, tuple[str, str]] = {
+    "adapt": (
+        "companion.train.adapt_command",
+        "recalibrate (or fine-tune) a model for a new airframe from a healthy recording",
+    ),
+    "calibrate": (
+        "companion.analysis.calibrate_command",
+        "set the detector's thresholds for a model from simulated healthy X500 flights",
+    ),
+}
 
 
 class TrainCommandError(CompanionError):
@@ -102,29 +132,50 @@ def _widths(text: str) -> tuple[int, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``companion train`` and ``companion train search``."""
-    parser.usage = (
-        "companion train WINDOWS.npz -o MODEL.npz [options]\n"
-        "       companion train search WINDOWS.npz -o DIR [options]\n"
-        "       companion train adapt RECORDING [RECORDING ...] -o OUT [options]\n"
-        "       companion train calibrate [--model MODEL.npz] [options]"
-    )
-    parser.description = DESCRIPTION
-    parser.epilog = EPILOG
+    """``companion train`` and its subcommands, each with its own options."""
+    parser.description = OVERVIEW
+    parser.epilog = OVERVIEW_EPILOG
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument(
-        "what", nargs="+", metavar="WINDOWS.npz", help="the windows file (or: search WINDOWS.npz)"
+    parser.set_defaults(train_parser=parser, train_command=None)
+    sub = parser.add_subparsers(dest="train_command", metavar="SUBCOMMAND", title="subcommands")
+    raw = argparse.RawDescriptionHelpFormatter
+    fit = sub.add_parser(
+        "fit",
+        help="fit one prediction model on a windows file (torch)",
+        description=FIT_DESCRIPTION,
+        epilog=FIT_EPILOG,
+        formatter_class=raw,
     )
-    parser.add_argument(
-        "-o",
-        "--output",
-        required=True,
-        type=Path,
-        metavar="PATH",
-        help="the model to write (.npz); for search, the output folder",
+    _add_inputs(fit, "the model to write (.npz)")
+    _add_model(fit)
+    _add_training(fit)
+    fit.set_defaults(train_parser=fit, command_name="train fit")
+    search = sub.add_parser(
+        "search",
+        help="the thesis' architecture search: candidates, their losses and Table 2",
+        description=SEARCH_DESCRIPTION,
+        epilog=SEARCH_EPILOG,
+        formatter_class=raw,
     )
+    _add_inputs(search, "the output folder")
+    _add_training(search)
+    _add_search(search)
+    search.set_defaults(train_parser=search, command_name="train search", arch=None, hidden=None)
+    for name, (module, help_text) in ELSEWHERE.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        importlib.import_module(module).add_arguments(p)
+        p.set_defaults(command_name=f"train {name}")
+
+
+def _add_inputs(parser: argparse.ArgumentParser, output_help: str) -> None:
+    parser.add_argument("windows", type=Path, metavar="WINDOWS.npz", help="the windows file")
+    parser.add_argument(
+        "-o", "--output", required=True, type=Path, metavar="PATH", help=output_help
+    )
+
+
+def _add_model(parser: argparse.ArgumentParser) -> None:
     model = parser.add_argument_group("model")
-    # defaults None: a search refuses them, so it must see whether they were given
     model.add_argument(
         "--arch", choices=("rnn", "lstm", "nn"), default=None, help="architecture (default rnn)"
     )
@@ -135,6 +186,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SPEC",
         help="hidden layers: 72, 2x72 or 72,72 (default 72)",
     )
+
+
+def _add_training(parser: argparse.ArgumentParser) -> None:
     fit = parser.add_argument_group("training (the budget of every candidate in a search)")
     fit.add_argument("--epochs", type=POSITIVE_INT, default=3000, help="at most (default 3000)")
     fit.add_argument(
@@ -217,7 +271,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="continue from the checkpoint (search: from search.json)",
     )
     fit.add_argument("--quiet", action="store_true", help="no progress bar")
-    search = parser.add_argument_group("search only")
+
+
+def _add_search(parser: argparse.ArgumentParser) -> None:
+    search = parser.add_argument_group("search")
     search.add_argument(
         "--archs",
         default=None,
@@ -260,7 +317,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="R",
         help="'similar': at most R worse than the best kept, relatively (default 0.02)",
     )
-    parser.set_defaults(train_parser=parser)
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -293,37 +349,34 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Train (or search) and print what was written.
+    """Run the subcommand asked for.
 
     Returns:
-        0 once the model (or the search's table) is written.
+        0 once the model (or the search's table, the adapted model, the calibration) is
+        written; 2 (with the usage) when no subcommand is given.
 
     Raises:
-        TrainCommandError: wrong positional arguments, search options without ``search``, or
-            torch missing.
+        TrainCommandError: torch missing.
         TrainError: see :mod:`companion.train.data`, :mod:`companion.train.fit` and
-            :mod:`companion.train.export`.
+            :mod:`companion.train.export`; the errors of ``adapt`` and ``calibrate``.
     """
-    what = list(args.what)
-    searching = what[0] == "search"
-    if searching:
-        what = what[1:]
-    if len(what) != 1:
-        raise TrainCommandError(
-            "expected one windows file: companion train WINDOWS.npz -o MODEL.npz, or "
-            f"companion train search WINDOWS.npz -o DIR (got {' '.join(args.what)})"
+    what = args.train_command
+    if what is None:
+        parser: argparse.ArgumentParser = args.train_parser
+        parser.print_usage(sys.stderr)
+        print(
+            "companion train: error: say what to do: companion train fit, search, adapt or "
+            "calibrate (companion train --help describes each)",
+            file=sys.stderr,
         )
-    wrong = ("arch", "hidden") if searching else SEARCH_ONLY
-    given = [f"--{n.replace('_', '-')}" for n in wrong if getattr(args, n) is not None]
-    if given:
-        where = "'companion train', not search" if searching else "'companion train search'"
-        raise TrainCommandError(f"{', '.join(given)}: only for {where}")
+        return 2
+    if what in ELSEWHERE:
+        return int(importlib.import_module(ELSEWHERE[what][0]).run(args))
     if importlib.util.find_spec("torch") is None:
         raise TrainCommandError("training needs torch: pip install 'companion[train]'")
     from companion.train.cli_run import run_search, run_train  # noqa: PLC0415 (torch)
 
-    windows = Path(what[0])
     config = config_from_args(args)
-    if searching:
-        return run_search(args, windows, config)
-    return run_train(args, windows, config)
+    if what == "search":
+        return run_search(args, args.windows, config)
+    return run_train(args, args.windows, config)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any, cast
@@ -302,3 +303,16 @@ def test_progress_fits_the_terminal_width() -> None:
     for line in out.getvalue().replace("\n", "").split("\r"):
         assert len(line) <= 59
     assert "10/10" in out.getvalue()
+
+
+def test_the_parser_and_the_body_do_not_import_each_other() -> None:
+    """command (the parser, light) and runner (the body) share companion.bench.options only."""
+    code = (
+        "import sys, companion.bench.command\n"
+        "light = 'numpy' not in sys.modules and 'companion.bench.runner' not in sys.modules\n"
+        "del sys.modules['companion.bench.command']\n"
+        "import companion.bench.runner\n"
+        "print(light, 'companion.bench.command' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "False"]

@@ -8,18 +8,8 @@ and ONNX Runtime only by their backends, when those run).
 from __future__ import annotations
 
 import argparse
-import shlex
 
-from companion.errors import CompanionError
-
-DEFAULT_N = 100_000
-QUICK_N = 10_000
-DEFAULT_SLOW_N = 20_000
-ISA_CHOICES = ("auto", "baseline", "avx2", "avx512")
-
-
-class BenchError(CompanionError):
-    """A benchmark that cannot start: an unusable option value."""
+from companion.bench.options import DEFAULT_N, DEFAULT_SLOW_N, ISA_CHOICES, QUICK_N
 
 
 def _positive(text: str) -> int:
@@ -72,26 +62,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(and print the table)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
-
-
-def command_line(args: argparse.Namespace) -> str:
-    """The ``companion bench`` command that repeats this run."""
-    parts = ["companion", "bench"]
-    if args.model:
-        parts += ["--model", str(args.model)]
-    if args.isa != "auto":
-        parts += ["--isa", args.isa]
-    if args.quick:
-        parts.append("--quick")
-    elif args.n is not None:
-        parts += ["--n", str(args.n)]
-    if args.slow_n != DEFAULT_SLOW_N:
-        parts += ["--slow-n", str(args.slow_n)]
-    if args.json is not None:
-        parts += ["--json"] + ([] if args.json == "-" else [str(args.json)])
-    if args.quiet:
-        parts.append("--quiet")
-    return shlex.join(parts)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,6 +1,7 @@
 """The body of ``companion bench``: load, run every backend, measure RSS, report.
 
-Kept apart from :mod:`companion.bench.command` so that ``companion --help`` does not import
+Kept apart from :mod:`companion.bench.command` (the shared names are in
+:mod:`companion.bench.options`) so that ``companion --help`` does not import
 numpy and the kernels just to list the options.
 """
 
@@ -14,8 +15,8 @@ from typing import Any
 
 from companion.bench import report
 from companion.bench.backends import ORT_THREADS, TORCH_THREADS
-from companion.bench.command import DEFAULT_N, QUICK_N, BenchError, command_line
 from companion.bench.machine import machine_info
+from companion.bench.options import DEFAULT_N, QUICK_N, BenchError, command_line
 from companion.bench.rss import measure_rss
 from companion.bench.suite import run_suite
 from companion.bench.timing import REPEATS

@@ -139,7 +139,7 @@ def test_a_missing_socketcan_interface_says_how_to_bring_it_up() -> None:
         open_bus("socketcan:nocan7")
     text = str(info.value)
     assert "ip link set nocan7 up type can bitrate 1000000" in text
-    assert "docs/bench.md" in text
+    assert "docs/rig.md" in text
 
 
 def test_a_missing_slcan_adapter_is_a_clear_error() -> None:

@@ -147,9 +147,8 @@ def simulate_batch(
         )
     M = first.n_motors
     N = round(first.duration_s * RATE_HZ)
-    if first.closed_loop:
-        u = inflow = None
-    else:
+    u = inflow = None
+    if not first.closed_loop:
         profiles = [_profile(s) for s in scenarios]
         N = min(p.n_samples for p in profiles)
         u = np.stack([p.throttle[:N, :M] for p in profiles], axis=1)

@@ -1,13 +1,13 @@
 """The live DroneCAN reader: a python-can bus, frames decoded into ESC readings and set-points.
 
 - :func:`parse_bus_spec` and :func:`open_bus`: a bus from a spec string, ``virtual:CHANNEL``
-  (in-process, for tests and the simulated bench), ``socketcan:can0`` or
+  (in-process, for tests and the simulated rig), ``socketcan:can0`` or
   ``slcan:/dev/ttyACM0[@BITRATE]`` (default 1 Mbit/s), with a :class:`CanBusError` that says how
-  to fix a missing interface (docs/bench.md).
+  to fix a missing interface (docs/rig.md).
 - :class:`TelemetryDecoder`: synchronous, no I/O. python-can messages in, through the DroneCAN
   :class:`~companion.io.dronecan.Decoder`, :class:`~companion.telemetry.EscReading` (from
   ``esc.Status``) and :class:`~companion.telemetry.Setpoint` (from ``esc.RawCommand``) out, with
-  the ESC index mapped to the motor and everything counted. The virtual-time bench rig feeds it
+  the ESC index mapped to the motor and everything counted. The virtual-time DroneCAN rig feeds it
   directly; :class:`EscBusReader` feeds it on the event loop.
 - :class:`EscBusReader`: python-can's ``Notifier`` with an ``AsyncBufferedReader`` on the
   running loop, decoding every frame into two bounded ``asyncio.Queue``\\ s.
@@ -56,7 +56,7 @@ DEFAULT_BITRATE: Final = 1_000_000
 """DroneCAN's usual bit rate, and the Myxa ESC's default (bit/s)."""
 ARPHRD_CAN: Final = 280
 """``/sys/class/net/*/type`` of a CAN interface (linux/if_arp.h)."""
-HOW_TO: Final = "see docs/bench.md"
+HOW_TO: Final = "see docs/rig.md"
 _BITRATE = re.compile(r"(\d+(?:\.\d+)?)([kKmM]?)\Z")
 
 T = TypeVar("T")

@@ -133,7 +133,7 @@ class ClosedLoop:
         self.af = replace(airframe or Airframe(), vehicle=params)
         self.rate_hz = float(rate_hz)
         self.dt = dt = 1.0 / rate_hz
-        self.n_max = round(duration_s * rate_hz) + 1
+        self.n_max = round(duration_s * rate_hz)
         self.bank = MotorBank(
             params, conditions, rate_hz=rate_hz, onset_s=onset_s, substeps=substeps, seed=motor_seed
         )
@@ -159,10 +159,13 @@ class ClosedLoop:
         i = self.inertia
         self.gyro_k = np.array([i[2] - i[1], i[0] - i[2], i[1] - i[0]])
         seeds = list(range(V)) if seeds is None else list(seeds)
-        winds, vel_noise, trims = [], [], []
+        # Drawn in the open loop's order (simulate_flight): a seed's healthy flight meets the
+        # same wind, sensor noise and trims in both loops.
+        winds, gyro_noise, vel_noise, trims = [], [], [], []
         for mission, s in zip(self.missions, seeds, strict=True):
             rng = np.random.default_rng(s)
             winds.append(np.stack(wind_series(rng, self.n_max, rate_hz, mission.weather, span)))
+            gyro_noise.append(rng.standard_normal((self.n_max, 3)) * mission.noise.gyro_rad_s)
             sig = mission.noise.velocity_m_s
             vel_noise.append(
                 np.stack([lowpass_noise(rng, self.n_max, rate_hz, sig, 2.0) for _ in range(3)])
@@ -181,8 +184,7 @@ class ClosedLoop:
         self.cg_x, self.cg_y, self.yaw_trim = (np.array(c) for c in zip(*trims, strict=True))
         # the CG offset's lever arm: roll torque + cg_y * thrust, pitch torque - cg_x * thrust
         self.cg_lever = np.stack([self.cg_y, -self.cg_x], axis=1)
-        self.gyro_sigma = np.array([m.noise.gyro_rad_s for m in self.missions])[:, None]
-        self.rng = np.random.default_rng([*seeds, 7_000_001])
+        self.gyro_noise = np.ascontiguousarray(np.stack(gyro_noise, axis=1))  # (n, V, 3)
         self.gyro_alpha = 1.0 - math.exp(-dt * 2 * math.pi * self.k.gyro_cutoff_hz)
         z3 = np.zeros((V, 3))
         self.pos, self.vel, self.att, self.rates = z3.copy(), z3.copy(), z3.copy(), z3.copy()
@@ -268,7 +270,7 @@ class ClosedLoop:
         """Attitude P -> rate PID -> torque demands (V, 3), N m."""
         k, tr, dt = self.k, self.traj, self.dt
         armed = (tr.phase >= TAKEOFF) & (tr.phase <= LANDED)
-        gyro = self.rates + self.rng.standard_normal((self.V, 3)) * self.gyro_sigma
+        gyro = self.rates + self.gyro_noise[self.step_i]
         self.gyro_f += self.gyro_alpha * (gyro - self.gyro_f)
         sp = np.empty((self.V, 3))
         sp[:, 0] = np.minimum(
@@ -429,7 +431,7 @@ class ClosedLoop:
         progress: Callable[[int, int], None] | None = None,
     ) -> ClosedLoopResult:
         """Fly ``n_steps`` periods (default: to ``duration_s``) and record them."""
-        n = self.n_max - 1 if n_steps is None else n_steps
+        n = self.n_max if n_steps is None else n_steps
         V, M = self.V, self.M
         clock = clock or VirtualClock()
         rec = {k: np.empty((n, V, M)) for k in ("u", "rpm", "v", "i", "temp", "thrust", "q", "ax")}

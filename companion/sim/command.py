@@ -17,6 +17,7 @@ from companion.errors import CompanionError
 
 if TYPE_CHECKING:
     from companion.sim.log_profiles import ThrottleProfile
+    from companion.sim.mission import Mission
     from companion.sim.scenario import Mode
 
 CONDITION_GROUPS = {
@@ -47,6 +48,12 @@ PRESETS: dict[str, tuple[tuple[str, str, tuple[int, ...], float], ...]] = {
         ("flight", "healthy", (12,), 0.25),
     ),
 }
+PRESET_LOOP = {"training": "open"}
+"""How a preset's flights are flown when not closed loop: the default model's training
+flights are the open-loop profiles it was trained on (healthy propellers only, so the two
+loops differ only by the controller's answer to the battery's sag and the wind)."""
+FLIGHT_PROFILES = ("flight", "sitl_like")
+"""Profiles with a mission, which ``--loop closed`` flies on the motors' physics."""
 
 DESCRIPTION = """\
 Simulate recordings: the X500's motor, propeller, ESC and battery physics (docs/simulator.md)
@@ -71,6 +78,11 @@ conditions (--conditions, comma-separated names or groups):
 Bench profiles drive one motor on the test stand (a 16 V supply); flight profiles drive
 all four motors of an X500 on its battery, with the condition on --faulty-motor, starting at
 --initial-soc (a recording's name says a charge below full: ..._soc50_s0.csv).
+
+Flight and sitl_like missions are flown closed loop by default (--loop closed): the simulated
+flight controller flies the damaged motor, so the set-points change at the fault (the
+recording's metadata says "loop", and "crashed_at_s" if the vehicle came down). --loop open
+plays the set-points made for ideal rotors, as the training preset does.
 
 examples:
   companion dataset sim --preset thesis-sweep --plot          # Figures 7-11 of the thesis
@@ -111,6 +123,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--faulty-motor", type=int, default=0, help="vehicle runs (default 0)")
     parser.add_argument(
+        "--loop",
+        choices=("open", "closed"),
+        default="closed",
+        help="flight/sitl_like vehicle runs: closed (the flight controller answers the damage; "
+        "default) or open (set-points for ideal rotors)",
+    )
+    parser.add_argument(
         "--duration", type=float, default=120.0, metavar="S", help="random/flight/constant (120)"
     )
     parser.add_argument(
@@ -138,6 +157,9 @@ class Job:
     conditions: tuple[str, ...]
     seed: int
     initial_soc: float = 1.0
+    loop: str = "open"
+    """``closed``: the profile's mission flown on the motors' physics (vehicle runs)."""
+    mission: Mission | None = None
 
 
 def parse_conditions(text: str) -> tuple[str, ...]:
@@ -220,6 +242,7 @@ def plan(args: argparse.Namespace) -> list[Job]:
             raise SimCommandError(f"--initial-soc: must be in (0, 1], got {soc:g}")
         entries = ((args.profile, args.conditions, parse_seeds(args.seeds), soc),)
     jobs: list[Job] = []
+    preset_loop = PRESET_LOOP.get(args.preset, args.loop) if args.preset else args.loop
     for profile_name, cond_text, seeds, initial_soc in entries:
         conditions = parse_conditions(cond_text)
         for seed in seeds:
@@ -235,8 +258,22 @@ def plan(args: argparse.Namespace) -> list[Job]:
                         f"--initial-soc {initial_soc:g}: the test stand runs on a bench supply; "
                         "a battery's charge needs a vehicle run (--profile flight, --mode vehicle)"
                     )
-                jobs.append(Job(prof, mode, conditions, seed, initial_soc))
+                loop, mission = "open", None
+                if (
+                    profile_name in FLIGHT_PROFILES
+                    and mode == "vehicle"
+                    and preset_loop == "closed"
+                ):
+                    loop, mission = "closed", flown_mission(profile_name, seed, args.duration)
+                jobs.append(Job(prof, mode, conditions, seed, initial_soc, loop, mission))
     return jobs
+
+
+def flown_mission(profile_name: str, seed: int, duration_s: float) -> Mission:
+    """The mission behind a flight profile (the one :func:`resolve_profiles` flew open loop)."""
+    from companion.sim.mission import random_mission, sitl_like_mission  # noqa: PLC0415
+
+    return sitl_like_mission() if profile_name == "sitl_like" else random_mission(seed, duration_s)
 
 
 def recording_name(job: Job, condition: str, faulty_motor: int) -> str:
@@ -248,7 +285,10 @@ def recording_name(job: Job, condition: str, faulty_motor: int) -> str:
 def run(args: argparse.Namespace) -> int:
     from companion.io.recording import RecordingError, RecordingWriter  # noqa: PLC0415
     from companion.progress import Progress  # noqa: PLC0415
-    from companion.sim.scenario import simulate_recordings  # noqa: PLC0415
+    from companion.sim.scenario import (  # noqa: PLC0415
+        simulate_closed_loop_recordings,
+        simulate_recordings,
+    )
     from companion.sim.vehicle_params import X500  # noqa: PLC0415
 
     jobs = plan(args)
@@ -275,16 +315,29 @@ def run(args: argparse.Namespace) -> int:
                 bar.update(k - done[0])
                 done[0] = k
 
-            recs = simulate_recordings(
-                job.profile,
-                job.conditions,
-                mode=job.mode,
-                onset_s=args.onset,
-                seed=job.seed,
-                faulty_motor=args.faulty_motor,
-                params=replace(X500, battery=replace(X500.battery, initial_soc=job.initial_soc)),
-                progress=tick,
-            )
+            params = replace(X500, battery=replace(X500.battery, initial_soc=job.initial_soc))
+            if job.mission is not None:
+                recs = simulate_closed_loop_recordings(
+                    job.mission,
+                    job.conditions,
+                    duration_s=job.profile.n_samples / job.profile.rate_hz,
+                    onset_s=args.onset,
+                    seed=job.seed,
+                    faulty_motor=args.faulty_motor,
+                    params=params,
+                    progress=tick,
+                )
+            else:
+                recs = simulate_recordings(
+                    job.profile,
+                    job.conditions,
+                    mode=job.mode,
+                    onset_s=args.onset,
+                    seed=job.seed,
+                    faulty_motor=args.faulty_motor,
+                    params=params,
+                    progress=tick,
+                )
             for cond, rec in zip(job.conditions, recs, strict=True):
                 path = out / recording_name(job, cond, args.faulty_motor)
                 try:

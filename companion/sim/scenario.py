@@ -23,8 +23,9 @@ from numpy.typing import NDArray
 
 from companion.sim.conditions import CONDITIONS
 from companion.sim.log_profiles import ProfileError, ThrottleProfile
+from companion.sim.mission import Mission
 from companion.sim.physics import simulate
-from companion.sim.sensors import sense
+from companion.sim.sensors import EscTelemetry, sense
 from companion.sim.vehicle_params import X500, VehicleParams
 
 Mode = Literal["bench", "vehicle"]
@@ -119,7 +120,113 @@ def simulate_recordings(
         progress=progress,
     )
     tel = sense(state, params, seed=seed + 1_000_003)
-    t0 = float(profile.t[0])
+    base: dict[str, Any] = {
+        "source": "simulator",
+        "vehicle": "X500 test stand" if mode == "bench" else "X500",
+        "mode": mode,
+        "profile": profile.name,
+        "seed": seed,
+        "rate_hz": profile.rate_hz,
+        "supply": f"bench {BENCH_SUPPLY_V} V" if mode == "bench" else "4S battery",
+    }
+    if mode == "vehicle":
+        # played set-points: the flight controller (if any) never saw the damage
+        base["loop"] = "open"
+    return _recordings(
+        tel,
+        table,
+        conditions,
+        base,
+        t0=float(profile.t[0]),
+        onset_s=onset_s,
+        faulty_motor=faulty_motor if mode == "vehicle" else None,
+    )
+
+
+def simulate_closed_loop_recordings(
+    mission: Mission,
+    conditions: Sequence[str],
+    *,
+    duration_s: float,
+    onset_s: float | None = None,
+    seed: int = 0,
+    params: VehicleParams = X500,
+    faulty_motor: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[SimRecording]:
+    """Fly ``mission`` closed loop once per condition (:mod:`companion.sim.closed_loop`).
+
+    Every vehicle flies the same mission, wind and noise (``seed``); the condition is on
+    ``faulty_motor``, the others keep "T". The flight controller answers the damage, so the
+    set-points differ between conditions from the onset on. Arguments as
+    :func:`simulate_recordings`'.
+
+    Raises:
+        ValueError: an unknown condition or motor.
+    """
+    from companion.sim.closed_loop import ClosedLoop  # noqa: PLC0415 (a heavy import)
+
+    unknown = [c for c in conditions if c not in CONDITIONS]
+    if unknown or not conditions:
+        raise ValueError(f"unknown conditions {unknown}; known: {', '.join(CONDITIONS)}")
+    V, M = len(conditions), params.n_motors
+    if not 0 <= faulty_motor < M:
+        raise ValueError(f"faulty_motor must be 0..{M - 1}, got {faulty_motor}")
+    table = [["T"] * M for _ in conditions]
+    onset = np.full((V, M), np.nan)
+    for v, c in enumerate(conditions):
+        table[v][faulty_motor] = c
+        onset[v, faulty_motor] = np.nan if onset_s is None else onset_s
+    loop = ClosedLoop(
+        [mission] * V,
+        table,
+        duration_s=duration_s,
+        params=params,
+        onset_s=onset,
+        seeds=[seed] * V,
+        motor_seed=seed,
+    )
+    result = loop.run(round(duration_s * loop.rate_hz), progress=progress)
+    tel = sense(result.motors, params, seed=seed + 1_000_003)
+    base: dict[str, Any] = {
+        "source": "simulator",
+        "vehicle": "X500",
+        "mode": "vehicle",
+        "profile": f"flight_{mission.name}",
+        "seed": seed,
+        "rate_hz": loop.rate_hz,
+        "supply": "4S battery",
+        "loop": "closed",
+    }
+    # a vehicle that could not fly its damage (a quadrotor's lost rotor) says when it fell
+    extra = [
+        {} if np.isnan(c) else {"crashed_at_s": float(c)} for c in result.crashed_at_s.tolist()
+    ]
+    return _recordings(
+        tel,
+        table,
+        conditions,
+        base,
+        t0=0.0,
+        onset_s=onset_s,
+        faulty_motor=faulty_motor,
+        extra=extra,
+    )
+
+
+def _recordings(
+    tel: EscTelemetry,
+    table: list[list[str]],
+    conditions: Sequence[str],
+    base: Mapping[str, Any],
+    *,
+    t0: float,
+    onset_s: float | None,
+    faulty_motor: int | None,
+    extra: Sequence[Mapping[str, Any]] | None = None,
+) -> list[SimRecording]:
+    """One :class:`SimRecording` per vehicle of ``tel``, rows time-ordered."""
+    M = tel.rpm.shape[2]
     out: list[SimRecording] = []
     for v, cond in enumerate(conditions):
         cols: dict[str, list[NDArray[Any]]] = {k: [] for k in _COLUMNS}
@@ -138,21 +245,15 @@ def simulate_recordings(
             cols["label"].append(label.astype("<U16"))
         merged = {k: np.concatenate(vs) for k, vs in cols.items()}
         order = np.lexsort((merged["motor"], merged["t"]))
-        metadata: dict[str, Any] = {
-            "source": "simulator",
-            "vehicle": "X500 test stand" if mode == "bench" else "X500",
-            "mode": mode,
-            "propeller": cond if mode == "bench" else f"motor {faulty_motor}: {cond}",
-            "condition": cond,
-            "profile": profile.name,
-            "seed": seed,
-            "rate_hz": profile.rate_hz,
-            "supply": f"bench {BENCH_SUPPLY_V} V" if mode == "bench" else "4S battery",
-        }
+        metadata: dict[str, Any] = dict(base)
+        metadata["propeller"] = cond if faulty_motor is None else f"motor {faulty_motor}: {cond}"
+        metadata["condition"] = cond
         if onset_s is not None:
             metadata["fault_onset_s"] = t0 + onset_s
-        if mode == "vehicle":
+        if faulty_motor is not None:
             metadata["faulty_motor"] = faulty_motor
+        if extra is not None:
+            metadata.update(extra[v])
         out.append(SimRecording({k: v[order] for k, v in merged.items()}, metadata))
     return out
 

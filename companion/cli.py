@@ -19,8 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "dataset": (
         "companion.dataset.command",
-        "make training data: simulated recordings (sim), bench-rig recordings over DroneCAN "
-        "(bench) and training windows (windows)",
+        "make training data: simulated recordings (sim), recordings of the DroneCAN rig "
+        "(rig) and training windows (windows)",
     ),
     "evaluate": (
         "companion.analysis.command",

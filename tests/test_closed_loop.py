@@ -70,7 +70,8 @@ def test_allocation_keeps_outputs_in_range_and_roll_pitch_before_yaw() -> None:
     torque = rng.normal(0.0, [0.6, 0.6, 0.4], (500, 3))
     thrust = rng.uniform(0.0, 60.0, 500)
     u = allocate(mixer, torque, thrust)
-    assert u.min() >= 0.0 and u.max() <= 1.0
+    assert u.min() >= 0.0
+    assert u.max() <= 1.0
     got = u @ b.T  # roll, pitch, yaw, thrust delivered
     # where roll and pitch fit at the collective, they are delivered exactly even when the
     # yaw demand is cut (yaw has the lowest priority)
@@ -111,7 +112,8 @@ def test_hover_throttle_is_the_physics_one(faults: ClosedLoopResult) -> None:
     expect = thrust_map(X500, round(float(v), 2)).throttle_for(X500.mass_kg * G / 4)
     assert u == pytest.approx(expect, abs=0.01)
     assert 0.40 < u < 0.50
-    np.testing.assert_allclose(faults.motors.thrust[w, 0].sum(axis=1).mean(), X500.mass_kg * G, rtol=0.005)
+    total = faults.motors.thrust[w, 0].sum(axis=1).mean()
+    assert total == pytest.approx(X500.mass_kg * G, rel=0.005)
 
 
 def test_attitude_step_follows_the_px4_angle_gain() -> None:
@@ -212,7 +214,7 @@ def test_scaled_clock_paces_simulated_time() -> None:
     now[0] += 3.0  # the loop fell behind
     clock.wait_until(2.0)
     assert clock.late_steps == 1
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="speed"):
         ScaledClock(0.0)
 
 
@@ -229,5 +231,5 @@ def test_the_loop_asks_its_clock_for_every_step() -> None:
 
 
 def test_mismatched_conditions_are_refused() -> None:
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="one per rotor"):
         ClosedLoop([hover_mission()], [["T"] * 3], duration_s=1.0)

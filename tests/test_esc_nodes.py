@@ -257,3 +257,74 @@ def test_node_configs_are_checked() -> None:
             lambda: open_bus("virtual:never-opened"),
             VirtualClock(),
         )
+
+
+def test_nodes_share_the_vehicles_motors_and_battery(channel: str) -> None:
+    """Four nodes on one VehicleMotors: one battery, so the nodes report one sagging voltage,
+    and a command to one motor loads the bus voltage all of them see."""
+    from companion.sim.vehicle_motors import VehicleMotors  # noqa: PLC0415
+
+    clock = VirtualClock()
+    monitor = Monitor(channel, clock)
+    lossless = dataclasses.replace(
+        bench_params(), battery=dataclasses.replace(bench_params().battery, bench_supply_v=None)
+    )
+    lossless = dataclasses.replace(lossless, esc=dataclasses.replace(lossless.esc, frame_loss=0.0))
+    motors = VehicleMotors(lossless, seed=0)
+    configs = [EscNodeConfig(20 + i, esc_index=i, command_index=i) for i in range(4)]
+    nodes = start_nodes(
+        configs,
+        lambda: open_bus(
+            f"virtual:{channel}", can_filters=raw_command_filter(), preserve_timestamps=True
+        ),
+        clock,
+        params=lossless,
+        motors=motors,
+    )
+    drive(clock, monitor, (0, 0, 0, 0), 0.0, 1.0)
+    drive(clock, monitor, (6000, 0, 0, 0), 1.0, 3.0)
+    clock.run_until(3.0)
+    idle = [
+        np.mean([m.voltage for m in _by_time(monitor.statuses(20 + i), 0.5, 1.0)]) for i in range(4)
+    ]
+    loaded = [
+        np.mean([m.voltage for m in _by_time(monitor.statuses(20 + i), 2.5, 3.0)]) for i in range(4)
+    ]
+    assert max(idle) - min(idle) < 0.05  # one battery
+    assert max(loaded) - min(loaded) < 0.05
+    assert np.mean(loaded) < np.mean(idle) - 0.2  # motor 0's current sags it for all
+    rpm = [np.mean([m.rpm for m in _by_time(monitor.statuses(20 + i), 2.5, 3.0)]) for i in range(4)]
+    assert rpm[0] > 5000
+    assert max(rpm[1:]) < 100
+    shutdown(monitor, nodes)
+
+
+def test_nodes_report_a_mock_vehicle_flying_closed_loop(channel: str) -> None:
+    """ClosedLoopMotors: the simulated flight controller flies; the nodes report its motors
+    (power rating = the throttle it commands) at their clock's pace."""
+    from companion.sim.closed_loop import ClosedLoop  # noqa: PLC0415
+    from companion.sim.mission import Leg, Mission  # noqa: PLC0415
+    from companion.sim.vehicle_motors import ClosedLoopMotors  # noqa: PLC0415
+
+    mission = Mission(name="hover", takeoff_altitude_m=5.0, legs=(Leg("hover", 30.0, 5.0),))
+    loop = ClosedLoop([mission], [["T"] * 4], duration_s=20.0)
+    clock = VirtualClock()
+    monitor = Monitor(channel, clock)
+    configs = [EscNodeConfig(20 + i, esc_index=i, command_index=i) for i in range(4)]
+    nodes = start_nodes(
+        configs,
+        lambda: open_bus(
+            f"virtual:{channel}", can_filters=raw_command_filter(), preserve_timestamps=True
+        ),
+        clock,
+        params=loop.params,
+        motors=ClosedLoopMotors(loop),
+    )
+    clock.run_until(12.0)
+    assert loop.traj.phase[0] == 2  # in its mission: took off on the nodes' clock
+    assert abs(-loop.pos[0, 2] - 5.0) < 0.3
+    pct = [m.power_rating_pct for m in _by_time(monitor.statuses(20), 10.0, 12.0)]
+    assert 35 <= np.mean(pct) <= 55  # hover throttle
+    rpm = [m.rpm for m in _by_time(monitor.statuses(21), 10.0, 12.0)]
+    assert 4000 < np.mean(rpm) < 7000
+    shutdown(monitor, nodes)

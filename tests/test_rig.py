@@ -1,4 +1,4 @@
-"""The bench rig: end to end through ``companion dataset bench``, the pairing of commands and
+"""The DroneCAN rig: end to end through ``companion dataset rig``, the pairing of commands and
 readings, Ctrl-C and cancellation, real time, and agreement with ``companion dataset sim``.
 
 Virtual-time runs never sleep; the real-time ones are a fraction of a second each.
@@ -28,9 +28,9 @@ from companion.io.dronecan import (
     frame_to_message,
 )
 from companion.io.recording import read_recording
-from companion.sim import bench_rig, profiles
-from companion.sim.bench_rig import RigConfig, RigError, run_bench, run_bench_async
+from companion.sim import profiles, rig
 from companion.sim.esc_nodes import EscNodeConfig, VirtualClock
+from companion.sim.rig import RigConfig, RigError, run_rig, run_rig_async
 from companion.sim.scenario import simulate_recordings
 
 _names = itertools.count()
@@ -38,7 +38,7 @@ FIELDS = ("rpm", "voltage", "current", "temperature")
 
 
 def channel() -> str:
-    return f"test-bench-rig-{next(_names)}"
+    return f"test-rig-{next(_names)}"
 
 
 def body(path: Path) -> list[str]:
@@ -46,15 +46,15 @@ def body(path: Path) -> list[str]:
     return [line for line in path.read_text().splitlines() if not line.startswith("#")]
 
 
-def test_dataset_bench_end_to_end_in_virtual_time(tmp_path: Path) -> None:
-    args = ["dataset", "bench", "--profile", "constant:0.5", "--duration", "3"]
+def test_dataset_rig_end_to_end_in_virtual_time(tmp_path: Path) -> None:
+    args = ["dataset", "rig", "--profile", "constant:0.5", "--duration", "3"]
     args += ["--nodes", "20,21", "--conditions", "T,D2", "--seed", "1", "--quiet"]
     assert main([*args, "-o", str(tmp_path / "a")]) == 0
     (path,) = (tmp_path / "a").iterdir()
     assert path.name == "constant_0.5_rig_T-D2_s1.csv"
     rec = read_recording(path)
     meta = rec.metadata
-    assert meta["source"] == "bench rig"
+    assert meta["source"] == "DroneCAN rig"
     assert str(meta["can"]).startswith("virtual:")
     assert (meta["node_ids"], meta["profile"], meta["seed"], meta["clock"]) == (
         "20,21",
@@ -85,7 +85,7 @@ def test_the_throttle_column_is_the_newest_command_at_or_before_the_reading(
 ) -> None:
     profile = profiles.random_profile(4, 3.0)  # a new set-point at every sample
     config = RigConfig(nodes=(EscNodeConfig(20), EscNodeConfig(21, 1)), seed=2)
-    result = run_bench(profile, config, tmp_path / "r.csv")
+    result = run_rig(profile, config, tmp_path / "r.csv")
     rec = read_recording(tmp_path / "r.csv")
     assert result.rows == len(rec)
     sent = np.round(np.round(profile.throttle[:, 0] * CMD_MAX) / CMD_MAX, 6)
@@ -116,7 +116,7 @@ def test_ctrl_c_stops_the_motors_and_keeps_the_recording(tmp_path: Path) -> None
             raise KeyboardInterrupt
 
     config = RigConfig(nodes=(EscNodeConfig(20),), can=f"virtual:{name}")
-    result = run_bench(profile, config, tmp_path / "r.csv", progress=interrupt)
+    result = run_rig(profile, config, tmp_path / "r.csv", progress=interrupt)
     commands = _raw_commands(monitor)
     monitor.shutdown()
     assert result.interrupted
@@ -138,8 +138,8 @@ def test_ctrl_c_in_the_command_returns_130_and_keeps_the_rows(
             if t_end > 1.5:
                 raise KeyboardInterrupt
 
-    monkeypatch.setattr(bench_rig, "VirtualClock", Interrupted)
-    args = ["dataset", "bench", "--profile", "constant:0.3", "--duration", "4", "--nodes", "20"]
+    monkeypatch.setattr(rig, "VirtualClock", Interrupted)
+    args = ["dataset", "rig", "--profile", "constant:0.3", "--duration", "4", "--nodes", "20"]
     assert main([*args, "-o", str(tmp_path), "--quiet"]) == 130
     assert "zero commands sent" in capsys.readouterr().err
     (path,) = tmp_path.iterdir()
@@ -153,8 +153,8 @@ def test_cancelling_a_real_time_run_keeps_a_readable_recording(tmp_path: Path) -
     config = RigConfig(nodes=(EscNodeConfig(20),), clock="wall")
     path = tmp_path / "r.csv"
 
-    async def run() -> bench_rig.RigResult:
-        task = asyncio.create_task(run_bench_async(profile, config, path))
+    async def run() -> rig.RigResult:
+        task = asyncio.create_task(run_rig_async(profile, config, path))
         loop = asyncio.get_running_loop()
         deadline = loop.time() + 3.0
         # cancel once some rows are on disk (bounded: the run itself lasts 5 s)
@@ -174,7 +174,7 @@ def test_cancelling_a_real_time_run_keeps_a_readable_recording(tmp_path: Path) -
 
 
 def test_a_short_real_time_run(tmp_path: Path) -> None:
-    args = ["dataset", "bench", "--profile", "constant:0.4", "--duration", "0.5", "--nodes", "20"]
+    args = ["dataset", "rig", "--profile", "constant:0.4", "--duration", "0.5", "--nodes", "20"]
     assert main([*args, "--clock", "wall", "-o", str(tmp_path), "--quiet"]) == 0
     (path,) = tmp_path.iterdir()
     rec = read_recording(path)
@@ -193,7 +193,7 @@ def test_another_commander_on_the_bus_aborts_the_run(tmp_path: Path) -> None:
 
     async def run() -> None:
         flight_controller = open_bus(f"virtual:{name}")
-        rig = asyncio.create_task(run_bench_async(profile, config, tmp_path / "r.csv"))
+        rig = asyncio.create_task(run_rig_async(profile, config, tmp_path / "r.csv"))
         try:
             for tid in range(100):  # bounded: the rig aborts within a few of these
                 if rig.done():
@@ -211,7 +211,7 @@ def test_another_commander_on_the_bus_aborts_the_run(tmp_path: Path) -> None:
 
 
 def test_hardware_needs_yes_and_a_bus(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    args = ["dataset", "bench", "--can", "socketcan:nocan7", "--nodes", "20", "-o", str(tmp_path)]
+    args = ["dataset", "rig", "--can", "socketcan:nocan7", "--nodes", "20", "-o", str(tmp_path)]
     assert main(args) == 1
     err = capsys.readouterr().err
     assert "REAL motors" in err
@@ -236,7 +236,7 @@ def test_hardware_needs_yes_and_a_bus(capsys: pytest.CaptureFixture[str], tmp_pa
 def test_bad_arguments_say_why(
     extra: list[str], says: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main(["dataset", "bench", "-o", str(tmp_path), *extra]) == 1
+    assert main(["dataset", "rig", "-o", str(tmp_path), *extra]) == 1
     assert says in capsys.readouterr().err
 
 
@@ -266,7 +266,7 @@ def test_rig_and_simulator_agree_statistically(tmp_path: Path) -> None:
     conditions = ["T", "D2"]
     sim = simulate_recordings(profile, conditions, mode="bench", seed=0)
     nodes = tuple(EscNodeConfig(20 + i, esc_index=i, condition=c) for i, c in enumerate(conditions))
-    run_bench(profile, RigConfig(nodes=nodes, seed=0), tmp_path / "rig.csv")
+    run_rig(profile, RigConfig(nodes=nodes, seed=0), tmp_path / "rig.csv")
     rig = read_recording(tmp_path / "rig.csv")
     table = {}
     for i in range(len(conditions)):
@@ -288,7 +288,7 @@ def test_rig_and_simulator_agree_statistically(tmp_path: Path) -> None:
 
 
 def test_a_condition_that_appears_mid_run_is_labelled_from_its_onset(tmp_path: Path) -> None:
-    args = ["dataset", "bench", "--profile", "constant:0.5", "--duration", "2", "--nodes", "20"]
+    args = ["dataset", "rig", "--profile", "constant:0.5", "--duration", "2", "--nodes", "20"]
     args += ["--conditions", "D2", "--onset", "1", "-o", str(tmp_path), "--quiet"]
     assert main(args) == 0
     (path,) = tmp_path.iterdir()

@@ -1,5 +1,5 @@
 """``companion dataset``: make training data. Sub-subcommands: ``windows`` (CSV recordings to a
-training windows file), and later ``sim`` (simulated recordings) and ``bench``.
+training windows file), ``sim`` (simulated recordings) and ``rig`` (the DroneCAN rig).
 
 ``companion --help`` imports this module for its options, so it imports nothing heavy: NumPy
 and the windowing come in when a sub-subcommand runs.
@@ -28,8 +28,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "companion.sim.command",
         "simulate recordings of chosen propellers, faults, profiles and seeds (CSV)",
     ),
-    "bench": (
-        "companion.sim.bench_command",
+    "rig": (
+        "companion.sim.rig_command",
         "drive ESCs over DroneCAN from a profile and record their telemetry (CSV); "
         "simulated ESC nodes in virtual time by default, or real ones on socketcan/slcan",
     ),

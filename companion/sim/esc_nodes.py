@@ -59,6 +59,7 @@ from companion.io.dronecan import (
 from companion.sim.physics import MotorBank
 from companion.sim.scenario import BENCH_SUPPLY_V
 from companion.sim.sensors import KELVIN, SensorBank
+from companion.sim.vehicle_motors import MotorSource
 from companion.sim.vehicle_params import X500, VehicleParams
 
 DEFAULT_NODE_IDS: Final = (20, 21, 22, 23)
@@ -269,6 +270,9 @@ class SimEscNode:
         keepalive_s: silence after which the motor stops.
         warn_temperature_c: above this the node reports health WARNING.
         priority: of the ``esc.Status`` transfers (0 highest).
+        motors: the vehicle's motors, shared with its other nodes
+            (:mod:`companion.sim.vehicle_motors`); None steps a motor of the node's own on
+            ``params`` (the stand).
     """
 
     def __init__(
@@ -283,8 +287,10 @@ class SimEscNode:
         keepalive_s: float = 0.5,
         warn_temperature_c: float = 85.0,
         priority: int = 16,
+        motors: MotorSource | None = None,
     ) -> None:
         self.config = config
+        self.shared = motors
         self.bus = bus
         self.clock = clock
         self.params = bench_params() if params is None else params
@@ -367,7 +373,12 @@ class SimEscNode:
             return
         now = self.clock.now()
         self.throttle = self._throttle_now(now)
-        sample = self.motor.step(np.array([[self.throttle]]))
+        if self.shared is None:
+            sample = self.motor.step(np.array([[self.throttle]]))
+        else:
+            sample, self.throttle = self.shared.sample(
+                self.config.esc_index, self.throttle, self._k
+            )
         rpm, voltage, current, temp_c, errors = self.sensors.read(sample)
         self.temperature_c = float(sample.temperature[0, 0])
         if self._rng.random() >= self.params.esc.frame_loss:
@@ -429,6 +440,7 @@ def start_nodes(
     params: VehicleParams | None = None,
     seed: int = 0,
     keepalive_s: float = 0.5,
+    motors: MotorSource | None = None,
 ) -> list[SimEscNode]:
     """Make and start one node per configuration, each on a bus of its own.
 
@@ -440,6 +452,8 @@ def start_nodes(
         seed: node ``i`` gets ``seed + i`` (node 0 then draws what ``dataset sim`` draws for
             the same seed).
         keepalive_s: as :class:`SimEscNode`.
+        motors: one vehicle's motors for all the nodes (each reports motor ``esc_index``);
+            None: a stand each.
 
     Raises:
         ValueError: two nodes with one id.
@@ -448,7 +462,15 @@ def start_nodes(
     if len(set(ids)) != len(ids):
         raise ValueError(f"node ids must differ, got {ids}")
     nodes = [
-        SimEscNode(c, bus_factory(), clock, params=params, seed=seed + i, keepalive_s=keepalive_s)
+        SimEscNode(
+            c,
+            bus_factory(),
+            clock,
+            params=params,
+            seed=seed + i,
+            keepalive_s=keepalive_s,
+            motors=motors,
+        )
         for i, c in enumerate(configs)
     ]
     for node in nodes:

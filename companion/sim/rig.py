@@ -1,4 +1,4 @@
-"""The bench rig: drive ESCs with RawCommand from a throttle profile, record their esc.Status.
+"""The DroneCAN rig: drive ESCs with RawCommand from a throttle profile, record their esc.Status.
 
 One run plays one :class:`~companion.sim.log_profiles.ThrottleProfile` at its rate (100 Hz):
 at sample ``k`` the rig sends one ``esc.RawCommand`` with ``cmd = round(throttle * 8191)`` for
@@ -76,7 +76,7 @@ _channels = itertools.count()
 
 
 class RigError(CompanionError):
-    """A bench run that cannot start or go on: nodes silent, another commander on the bus."""
+    """A rig run that cannot start or go on: nodes silent, another commander on the bus."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -250,7 +250,7 @@ def recording_metadata(
     """The ``# key: value`` lines of a rig recording."""
     conditions = [n.condition for n in config.nodes]
     meta: dict[str, str | float] = {
-        "source": "bench rig",
+        "source": "DroneCAN rig",
         "vehicle": (
             "test stand (hardware)" if config.hardware else "X500 test stand, simulated ESC nodes"
         ),
@@ -276,7 +276,7 @@ def recording_metadata(
     return meta
 
 
-def run_bench(
+def run_rig(
     profile: ThrottleProfile,
     config: RigConfig,
     path: str | os.PathLike[str],
@@ -306,12 +306,12 @@ def run_bench(
         return _run_virtual(profile, config, Path(path), overwrite, progress)
     # Ctrl-C makes asyncio.run cancel the run, which then ends early and says so
     return asyncio.run(
-        run_bench_async(profile, config, path, overwrite=overwrite, progress=progress)
+        run_rig_async(profile, config, path, overwrite=overwrite, progress=progress)
     )
 
 
 def _private_channel() -> str:
-    return f"companion-bench-{os.getpid()}-{next(_channels)}"
+    return f"companion-rig-{os.getpid()}-{next(_channels)}"
 
 
 def _labels(config: RigConfig, nodes: Sequence[SimEscNode]) -> dict[int, tuple[str, float]]:
@@ -339,7 +339,7 @@ def _silent_error(missing: list[int], config: RigConfig) -> RigError:
     return RigError(
         f"no NodeStatus from node(s) {', '.join(map(str, missing))} within "
         f"{config.wait_for_nodes_s} s: check the ESCs' power, the CAN wiring and termination, "
-        "the bit rate, and their node ids (docs/bench.md)"
+        "the bit rate, and their node ids (docs/rig.md)"
     )
 
 
@@ -427,7 +427,7 @@ def _esc_to_motor(config: RigConfig) -> dict[int, int]:
     return {n.esc_index: config.motor(n.esc_index) for n in config.nodes}
 
 
-async def run_bench_async(
+async def run_rig_async(
     profile: ThrottleProfile,
     config: RigConfig,
     path: str | os.PathLike[str],
@@ -435,7 +435,7 @@ async def run_bench_async(
     overwrite: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> RigResult:
-    """:func:`run_bench` in real time (``config.clock`` is taken as ``wall``), on the running
+    """:func:`run_rig` in real time (``config.clock`` is taken as ``wall``), on the running
     loop.
 
     Cancelling it (what ``asyncio.run`` does on Ctrl-C) ends the run early: zero commands are
@@ -444,7 +444,7 @@ async def run_bench_async(
     top-level coroutine of a run, or a task whose owner awaits its result.
 
     Raises:
-        RigError, CanBusError, RecordingError: as :func:`run_bench`.
+        RigError, CanBusError, RecordingError: as :func:`run_rig`.
     """
     path = Path(path)
     spec = config.bus_spec or BusSpec("virtual", _private_channel())

@@ -1,7 +1,7 @@
-"""``companion dataset bench``: record ESC telemetry from the bench rig (CSV recordings).
+"""``companion dataset rig``: record ESC telemetry from the DroneCAN rig (CSV recordings).
 
 Imported by ``companion --help`` for its options: python-can, NumPy and the simulator come
-in at run time (:mod:`companion.sim.bench_rig`).
+in at run time (:mod:`companion.sim.rig`).
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, TypeVar
 from companion.errors import CompanionError
 
 if TYPE_CHECKING:
-    from companion.sim.bench_rig import RigConfig, RigResult
     from companion.sim.log_profiles import ThrottleProfile
+    from companion.sim.rig import RigConfig, RigResult
 
 DEFAULT_NODES = "20,21,22,23"
 T = TypeVar("T")
@@ -39,7 +39,7 @@ every time.
 With --can socketcan:IFACE or --can slcan:DEVICE the rig drives real ESCs in real time. It
 waits for every node's NodeStatus first, refuses to run while another node (a flight
 controller) sends RawCommand, and on Ctrl-C or any error sends zero commands so the motors
-stop; what was recorded is kept. Set-up, wiring and safety: docs/bench.md."""
+stop; what was recorded is kept. Set-up, wiring and safety: docs/rig.md."""
 
 EPILOG = """\
 ESCs (--nodes, --esc-index, --motors):
@@ -58,11 +58,11 @@ profiles (--profile, --slice): as 'companion dataset sim' (training, accuracy, a
   random, flight, sitl_like, constant:U, ulog:PATH); --slice 60:120 plays seconds 60 to 120.
 
 examples:
-  companion dataset bench --profile training --slice 60:120 --nodes 20 --seed 0
-  companion dataset bench --profile accuracy --conditions T,S1,D2,D4
-  companion dataset bench --profile constant:0.5 --duration 10 --clock wall
+  companion dataset rig --profile training --slice 60:120 --nodes 20 --seed 0
+  companion dataset rig --profile accuracy --conditions T,S1,D2,D4
+  companion dataset rig --profile constant:0.5 --duration 10 --clock wall
   sudo ip link set can0 up type can bitrate 1000000
-  companion dataset bench --can socketcan:can0 --nodes 20 --profile constant:0.3 \\
+  companion dataset rig --can socketcan:can0 --nodes 20 --profile constant:0.3 \\
       --duration 10 --conditions T --yes
 """
 
@@ -77,7 +77,7 @@ Re-run with --yes once the stand is safe."""
 _LABEL = re.compile(r"[A-Za-z0-9_.\-]+\Z")
 
 
-class BenchCommandError(CompanionError):
+class RigCommandError(CompanionError):
     """Arguments the rig cannot run (the message says which and why)."""
 
 
@@ -125,7 +125,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--yes", action="store_true", help="hardware: confirm the stand is safe (see below)"
     )
     parser.add_argument(
-        "-o", "--out", type=Path, default=Path("recordings/bench"), help="output folder"
+        "-o", "--out", type=Path, default=Path("recordings/rig"), help="output folder"
     )
     parser.add_argument("--overwrite", action="store_true", help="replace existing recordings")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -135,9 +135,9 @@ def _ints(text: str, what: str) -> list[int]:
     try:
         values = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise BenchCommandError(f"--{what}: expected integers like 1,2,3, got {text!r}") from None
+        raise RigCommandError(f"--{what}: expected integers like 1,2,3, got {text!r}") from None
     if not values:
-        raise BenchCommandError(f"--{what}: none given")
+        raise RigCommandError(f"--{what}: none given")
     return values
 
 
@@ -146,7 +146,7 @@ def _per_node(values: list[T], n: int, what: str) -> list[T]:
     if len(values) == 1:
         return values * n
     if len(values) != n:
-        raise BenchCommandError(f"--{what}: one value, or one per node ({n}), not {len(values)}")
+        raise RigCommandError(f"--{what}: one value, or one per node ({n}), not {len(values)}")
     return values
 
 
@@ -157,9 +157,9 @@ def _slice(text: str | None) -> tuple[float, float] | None:
     try:
         start, end = float(a), float(b)
     except ValueError:
-        raise BenchCommandError(f"--slice: expected A:B in seconds, got {text!r}") from None
+        raise RigCommandError(f"--slice: expected A:B in seconds, got {text!r}") from None
     if not colon or not 0 <= start < end:
-        raise BenchCommandError(f"--slice: expected 0 <= A < B, got {text!r}")
+        raise RigCommandError(f"--slice: expected 0 <= A < B, got {text!r}")
     return start, end
 
 
@@ -167,23 +167,23 @@ def build_config(args: argparse.Namespace) -> RigConfig:
     """The rig set-up the arguments describe.
 
     Raises:
-        BenchCommandError: inconsistent lists, an unknown condition, a virtual clock on
+        RigCommandError: inconsistent lists, an unknown condition, a virtual clock on
             hardware, hardware without ``--yes``.
     """
     from companion.io.can_bus import parse_bus_spec  # noqa: PLC0415 (keep --help light)
-    from companion.sim.bench_rig import RigConfig  # noqa: PLC0415
     from companion.sim.conditions import CONDITIONS  # noqa: PLC0415
     from companion.sim.esc_nodes import EscNodeConfig  # noqa: PLC0415
+    from companion.sim.rig import RigConfig  # noqa: PLC0415
 
     hardware = args.can is not None and parse_bus_spec(args.can).interface != "virtual"
     if hardware and args.clock == "virtual":
-        raise BenchCommandError(
+        raise RigCommandError(
             f"--can {args.can}: real ESCs run in real time, not --clock virtual"
         )
     if hardware and args.onset is not None:
-        raise BenchCommandError("--onset: only simulated ESCs can grow a fault on cue")
+        raise RigCommandError("--onset: only simulated ESCs can grow a fault on cue")
     if hardware and not args.yes:
-        raise BenchCommandError(SAFETY.format(can=args.can))
+        raise RigCommandError(SAFETY.format(can=args.can))
     nodes = _ints(args.nodes, "nodes")
     n = len(nodes)
     indices = (
@@ -196,16 +196,16 @@ def build_config(args: argparse.Namespace) -> RigConfig:
     conditions = _per_node(labels, n, "conditions")
     for c in conditions:
         if hardware and c and not _LABEL.match(c):
-            raise BenchCommandError(f"--conditions: {c!r} is not a label (letters, digits, _.-)")
+            raise RigCommandError(f"--conditions: {c!r} is not a label (letters, digits, _.-)")
         if not hardware and c not in CONDITIONS:
             known = ", ".join(CONDITIONS)
-            raise BenchCommandError(f"--conditions: unknown {c!r}; known: {known}")
+            raise RigCommandError(f"--conditions: unknown {c!r}; known: {known}")
     esc_to_motor = None
     if args.motors:
         motors = _per_node(_ints(args.motors, "motors"), n, "motors")
         esc_to_motor = dict(zip(indices, motors, strict=True))
         if len(set(esc_to_motor.values())) != n:
-            raise BenchCommandError(f"--motors: two ESCs on one motor: {args.motors}")
+            raise RigCommandError(f"--motors: two ESCs on one motor: {args.motors}")
     try:
         configs = tuple(
             EscNodeConfig(node, esc_index=index, condition=cond, onset_s=args.onset)
@@ -219,7 +219,7 @@ def build_config(args: argparse.Namespace) -> RigConfig:
             seed=args.seed,
         )
     except ValueError as exc:
-        raise BenchCommandError(str(exc)) from exc
+        raise RigCommandError(str(exc)) from exc
 
 
 def _profiles(args: argparse.Namespace) -> list[tuple[ThrottleProfile, str]]:
@@ -248,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
     """Play the profiles on the rig, one recording each; 130 if Ctrl-C stopped it."""
     from companion.io.can_bus import open_bus  # noqa: PLC0415
     from companion.progress import Progress  # noqa: PLC0415
-    from companion.sim.bench_rig import run_bench  # noqa: PLC0415
+    from companion.sim.rig import run_rig  # noqa: PLC0415
 
     config = build_config(args)
     jobs = _profiles(args)
@@ -256,19 +256,19 @@ def run(args: argparse.Namespace) -> int:
     paths = [out / recording_name(stem, config) for _, stem in jobs]
     existing = [p for p in paths if p.exists()]
     if existing and not args.overwrite:
-        raise BenchCommandError(f"{existing[0]} exists; pass --overwrite to replace it")
+        raise RigCommandError(f"{existing[0]} exists; pass --overwrite to replace it")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise BenchCommandError(f"cannot create {out}: {exc}") from exc
+        raise RigCommandError(f"cannot create {out}: {exc}") from exc
     if config.hardware:
         open_bus(args.can).shutdown()  # fail now, with the fix in the message, not mid-bar
-        print(f"companion dataset bench: driving real ESCs on {args.can} (--yes)", file=sys.stderr)
+        print(f"companion dataset rig: driving real ESCs on {args.can} (--yes)", file=sys.stderr)
     total = sum(p.n_samples for p, _ in jobs)
     results: list[RigResult] = []
-    with Progress(total, f"bench rig ({config.clock} time)", quiet=args.quiet) as bar:
+    with Progress(total, f"rig ({config.clock} time)", quiet=args.quiet) as bar:
         for (profile, _), path in zip(jobs, paths, strict=True):
-            results.append(run_bench(profile, config, path, overwrite=True, progress=bar.update))
+            results.append(run_rig(profile, config, path, overwrite=True, progress=bar.update))
             if results[-1].interrupted:
                 break
     for result in results:
@@ -276,7 +276,7 @@ def run(args: argparse.Namespace) -> int:
     last = results[-1]
     if last.interrupted:
         print(
-            "companion dataset bench: interrupted: zero commands sent (motors stopped); "
+            "companion dataset rig: interrupted: zero commands sent (motors stopped); "
             f"kept {last.rows:,} rows in {last.path}",
             file=sys.stderr,
         )

@@ -4,7 +4,26 @@ Per motor: alignment of ESC readings with the newest set-point, the compiled one
 free-running streams, residuals, smoothing, thresholds and the state machine. No I/O and no
 clock: time comes with the samples, so the live app, ``replay`` and the tests that feed the
 same samples get the same decisions. :mod:`companion.detect.batch` is the same detector over
-whole arrays; the tests hold the two together, decision for decision.
+whole arrays (its docstring has the rules); the tests hold the two together, decision for
+decision.
+
+Live streams fail in ways clean recordings do not, and none of them may become a fault or a
+silent detector:
+- a reading paired with a set-point older than ``setpoint_timeout_s`` (or none) is
+  ``command_lost``, never assessed;
+- a spinning motor that has not decided for ``not_monitoring_s`` is ``not_monitoring`` with
+  the reason, and each motor's reading rate is checked against the model's after its first
+  :data:`RATE_CHECK_READINGS` readings (``rate_too_low``, ``rate_mismatch`` events);
+- an input more than ``clock_step_s`` behind the newest time seen is a clock step: the
+  pipeline re-anchors its time base so the stream goes on, and reports ``time_step``. (A
+  forward step cannot be told from silence: it is reported as the telemetry loss it looks
+  like, and the live readers restamp on a monotonic clock so that it does not happen.)
+- another motor's smoothed value older than the telemetry timeout never votes in the common
+  mode; with too few fresh motors the channel abstains (counted);
+- leaving the envelope holds a motor's windows and counts instead of clearing them, and one
+  motor out of the envelope while the others are inside is an ``envelope_asymmetry`` event;
+- confirmations on ceil(n/2) + 1 motors within ``common_cause_window_s`` are one
+  ``common_cause`` event: the response stage judges it with the vehicle state.
 """
 
 from __future__ import annotations
@@ -16,9 +35,9 @@ from dataclasses import dataclass, field
 from math import isnan
 from statistics import median
 
-from companion.detect.batch import FREE_RUN_OUTPUTS, MIN_OTHERS
+from companion.detect.batch import FREE_RUN_OUTPUTS, MIN_OTHERS, common_cause
 from companion.detect.calibration import Calibration, calibration_path_for, load_calibration
-from companion.detect.config import SIGNAL_INDEX, DetectorConfig
+from companion.detect.config import DECIDING_STATES, SIGNAL_INDEX, DetectorConfig
 from companion.detect.residuals import POWER_FLOOR_W, RPM_FLOOR
 from companion.errors import InputError
 from companion.model.default import default_model_path
@@ -26,20 +45,41 @@ from companion.model.predictor import Predictor
 from companion.telemetry import KELVIN_OFFSET, EscReading, MotorSample, Setpoint
 
 NAN = float("nan")
+INF = float("inf")
 Quad = tuple[float, float, float, float]
 _NAN4: Quad = (NAN, NAN, NAN, NAN)
-ALARM_STATES = ("warning", "fault", "telemetry_lost", "sensor_invalid", "out_of_envelope")
+ALARM_STATES = (
+    "warning",
+    "fault",
+    "telemetry_lost",
+    "sensor_invalid",
+    "out_of_envelope",
+    "command_lost",
+    "not_monitoring",
+)
 """Entering one of these states is an :class:`Event`; ``ok`` and ``starting`` are silent."""
+VEHICLE_EVENTS = ("common_cause", "time_step")
+"""Events about the vehicle or the stream as a whole (``motor`` -1)."""
+HEALTH_EVENTS = ("rate_too_low", "rate_mismatch", "envelope_asymmetry")
+"""Per-motor events that are not states."""
+RATE_CHECK_READINGS = 50
+"""A motor's reading period is checked once this many intervals have been seen."""
 
 
 @dataclass(frozen=True, slots=True)
 class Event:
-    """A motor entering an alarm state (DESIGN.md replay report ``events``).
+    """A motor entering an alarm state, or a health or vehicle event (DESIGN.md replay report
+    ``events``).
 
     Attributes:
-        t: s. motor: index. kind: the state entered. signal: the channel that crossed its
-        threshold (warning, fault), else "". value, threshold: the statistic and its limit
-        (NaN where there is none).
+        t: s (the input's own time). motor: index, -1 for a vehicle event
+            (:data:`VEHICLE_EVENTS`). kind: the state entered, or the event's name.
+        signal: the channel that crossed its threshold (warning, fault), else "".
+        value, threshold: the statistic and its limit (NaN where there is none); for
+            telemetry_lost the silence and the timeout, for rate events the measured reading
+            period and the limit it broke, for time_step the step (s) and ``clock_step_s``.
+        reason: for ``not_monitoring``, why (:data:`companion.detect.config.REASONS`).
+        motors, signals: for ``common_cause``, the motors that confirmed and their channels.
     """
 
     t: float
@@ -48,6 +88,39 @@ class Event:
     signal: str = ""
     value: float = NAN
     threshold: float = NAN
+    reason: str = ""
+    motors: tuple[int, ...] = ()
+    signals: tuple[str, ...] = ()
+
+    def describe(self) -> str:  # noqa: PLR0911 (one sentence per kind)
+        """One line for a person (log, STATUSTEXT, the terminal)."""
+        who = "vehicle" if self.motor < 0 else f"motor {self.motor}"
+        if self.kind == "common_cause":
+            return (
+                f"common cause: motors {', '.join(map(str, self.motors))} confirmed within "
+                f"the window ({', '.join(self.signals)}): a supply, bus or telemetry failure"
+            )
+        if self.kind == "time_step":
+            return f"clock step of {self.value:+.3f} s: time base re-anchored"
+        if self.kind in ("warning", "fault"):
+            return f"{who}: {self.kind} on {self.signal} ({self.value:.3g} > {self.threshold:.3g})"
+        if self.kind == "not_monitoring":
+            return f"{who}: not monitoring ({self.reason.replace('_', ' ')})"
+        if self.kind == "telemetry_lost":
+            return f"{who}: telemetry lost (silent {self.value:.2f} s)"
+        if self.kind == "rate_too_low":
+            return (
+                f"{who}: readings every {self.value * 1e3:.1f} ms, beyond the model's gap "
+                f"limit of {self.threshold * 1e3:.1f} ms: this motor cannot be monitored"
+            )
+        if self.kind == "rate_mismatch":
+            return (
+                f"{who}: readings every {self.value * 1e3:.1f} ms, the model was trained at "
+                f"{self.threshold * 1e3:.1f} ms"
+            )
+        if self.kind == "envelope_asymmetry":
+            return f"{who}: out of the model's envelope while the other motors are inside"
+        return f"{who}: {self.kind.replace('_', ' ')}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,14 +128,17 @@ class Assessment:
     """What the core concluded from one ESC reading.
 
     Attributes:
-        t: s. motor: index. state: one of :data:`companion.detect.config.STATES`.
+        t: s (the reading's own time). motor: index. state: one of
+            :data:`companion.detect.config.STATES`.
         throttle: the set-point paired with the reading (NaN if none yet).
         measured: rpm, V, A, degC as read. predicted: the one-step prediction (NaN while
             there is too little history). free_run: the free-running prediction.
         errors: E_rpm, E_P, E_T of the one-step prediction (DESIGN.md; NaN below idle).
         stats: per channel, the statistic compared with its threshold (NaN while undefined).
-        events: alarm states entered at this push (this motor's, and any other motor whose
-            telemetry timed out by this sample's time).
+        events: alarm states entered at this push (this motor's, any other motor whose
+            telemetry timed out by this sample's time, and vehicle events).
+        reason: why the motor is ``not_monitoring`` ("" in every other state).
+        setpoint_age: s, how old the paired set-point was (inf without one).
     """
 
     t: float
@@ -75,6 +151,8 @@ class Assessment:
     errors: tuple[float, float, float]
     stats: tuple[float, ...]
     events: tuple[Event, ...] = ()
+    reason: str = ""
+    setpoint_age: float = 0.0
 
 
 def _signed(
@@ -105,6 +183,8 @@ def _abs3(e: tuple[float, float, float]) -> tuple[float, float, float]:
 class _Motor:
     rings: list[deque[float]]
     latest: list[float]
+    latest_t: list[float]
+    counts: list[int]
     last_t: float = NAN
     setpoint_t: float = NAN
     throttle: float = NAN
@@ -112,9 +192,17 @@ class _Motor:
     prev_throttle: float = NAN
     errors_seen: deque[tuple[float, int]] = field(default_factory=deque)
     defined_since: float = NAN
-    counts: list[int] = field(default_factory=list)
+    frozen: bool = False
+    undecided_since: float = NAN
+    in_envelope: bool = True
+    asymmetry_reported: bool = False
+    intervals: list[float] = field(default_factory=list)
+    rate_checked: bool = False
     faulted: bool = False
+    fault_t: float | None = None
+    fault_signal: str = ""
     state: str = "starting"
+    reason: str = ""
 
 
 class Pipeline:
@@ -139,9 +227,14 @@ class Pipeline:
         self.n_motors = int(n_motors or self.config.n_motors)
         self.envelope = dict(predictor.model.envelope)
         cfg = self.config
-        self._one_step = predictor.stream(self.n_motors, anchor_throttle=cfg.idle_throttle)
+        self.sample_period_s = float(predictor.model.sample_period_s)
+        self.max_gap_s = 3.0 * self.sample_period_s  # the streams' default gap limit
+        self._one_step = predictor.stream(
+            self.n_motors, max_gap_s=self.max_gap_s, anchor_throttle=cfg.idle_throttle
+        )
         self._free_run = predictor.stream(
             self.n_motors,
+            max_gap_s=self.max_gap_s,
             closed_loop=FREE_RUN_OUTPUTS,
             anchor_throttle=cfg.idle_throttle,
             anchor_period=cfg.free_run_horizon,
@@ -167,8 +260,18 @@ class Pipeline:
                 self._env.append((col, lo - pad, hi + pad))
         self._motors = [self._new_motor() for _ in range(self.n_motors)]
         self._t_first = NAN
+        self._t_newest = NAN
+        self._offset = 0.0  # internal time = input time + offset (re-anchored on a clock step)
+        self._common_cause_reported = False
         self.rejected = 0
         """Readings refused before any processing (unknown motor index)."""
+        self.counters: dict[str, int] = {
+            "common_mode_abstained": 0,
+            "time_steps": 0,
+            "late_setpoints": 0,
+        }
+        """Abstentions of a common-mode channel (too few fresh motors, per motor-sample),
+        clock steps re-anchored, set-points older than the newest one (ignored)."""
 
     @classmethod
     def from_files(
@@ -185,30 +288,72 @@ class Pipeline:
         return cls(Predictor.from_file(model_path), load_calibration(cal), **kw)
 
     def _new_motor(self) -> _Motor:
+        n = len(self.config.channels)
         return _Motor(
             rings=[deque(maxlen=c.n_filt) for c in self.config.channels],
-            latest=[NAN] * len(self.config.channels),
-            counts=[0] * len(self.config.channels),
+            latest=[NAN] * n,
+            latest_t=[NAN] * n,
+            counts=[0] * n,
         )
 
     def states(self) -> list[str]:
         """The current state of every motor."""
         return [m.state for m in self._motors]
 
+    def reasons(self) -> list[str]:
+        """Why each motor is ``not_monitoring`` ("" where it is not)."""
+        return [m.reason for m in self._motors]
+
+    def reading_periods(self) -> list[float]:
+        """Each motor's median reading period so far (s; NaN before two readings)."""
+        return [median(m.intervals) if m.intervals else NAN for m in self._motors]
+
+    # -- time ------------------------------------------------------------------------------
+
+    def _clock(self, t: float, events: list[Event]) -> float:
+        """The internal time of an input stamped ``t``; re-anchors on a backward step."""
+        ti = t + self._offset
+        newest = self._t_newest
+        if not math.isfinite(ti):
+            return ti
+        if not isnan(newest) and ti < newest - self.config.clock_step_s:
+            # the source's clock stepped back: continue the internal time one sample period
+            # after the newest input, so every motor's history, set-point ages and timeouts
+            # go on as if nothing happened (the alternative is a detector that rejects every
+            # new set-point as older than the last one, i.e. blindness)
+            self._offset += newest - ti + self.sample_period_s
+            events.append(Event(t, -1, "time_step", "", ti - newest, self.config.clock_step_s))
+            self.counters["time_steps"] += 1
+            ti = t + self._offset
+        if not ti <= newest:
+            self._t_newest = ti
+        return ti
+
     def push_setpoint(self, sp: Setpoint) -> tuple[Event, ...]:
         """A throttle command; ESC readings after it are paired with it."""
         if not 0 <= sp.motor < self.n_motors:
             self.rejected += 1
             raise InputError(f"set-point for motor {sp.motor}; motors are 0..{self.n_motors - 1}")
+        events: list[Event] = []
+        t = self._clock(float(sp.t), events)
         m = self._motors[sp.motor]
-        if not sp.t < m.setpoint_t:  # the newest one wins; an older one arriving late does not
+        if not t < m.setpoint_t:  # the newest one wins; an older one arriving late does not
             m.prev_setpoint_t, m.prev_throttle = m.setpoint_t, m.throttle
-            m.setpoint_t, m.throttle = sp.t, sp.throttle
-        return self.tick(sp.t)
+            m.setpoint_t, m.throttle = t, sp.throttle
+        else:
+            self.counters["late_setpoints"] += 1
+        events += self._timeouts(t, float(sp.t))
+        return tuple(events)
 
     def tick(self, t: float) -> tuple[Event, ...]:
         """Telemetry timeouts at time ``t`` (s): the app calls this with the newest time it
         has seen from any source, so a silent ESC is noticed without a reading of its own."""
+        events: list[Event] = []
+        ti = self._clock(float(t), events)
+        events += self._timeouts(ti, float(t))
+        return tuple(events)
+
+    def _timeouts(self, t: float, t_in: float) -> list[Event]:
         if self._t_first != self._t_first:
             self._t_first = t
         out = []
@@ -216,9 +361,11 @@ class Pipeline:
         for i, m in enumerate(self._motors):
             last = m.last_t if m.last_t == m.last_t else self._t_first
             if t - last > limit and m.state != "telemetry_lost" and not m.faulted:
-                m.state = "telemetry_lost"
-                out.append(Event(t, i, "telemetry_lost", "", t - last, limit))
-        return tuple(out)
+                m.state, m.reason = "telemetry_lost", ""
+                out.append(Event(t_in, i, "telemetry_lost", "", t - last, limit))
+        return out
+
+    # -- readings --------------------------------------------------------------------------
 
     def push(
         self, sample: EscReading | MotorSample, *, error_count: int | None = None
@@ -238,19 +385,36 @@ class Pipeline:
             self.rejected += 1
             raise InputError(f"reading for motor {motor}; motors are 0..{self.n_motors - 1}")
         m = self._motors[motor]
-        t = float(sample.t)
+        t_in = float(sample.t)
+        events: list[Event] = []
+        t = self._clock(t_in, events)
         if isinstance(sample, EscReading):
             # the newest set-point at or before the reading (one may have overtaken it)
             if m.setpoint_t <= t:
-                throttle = m.throttle
+                throttle, age = m.throttle, t - m.setpoint_t
             elif m.prev_setpoint_t <= t:
-                throttle = m.prev_throttle
+                throttle, age = m.prev_throttle, t - m.prev_setpoint_t
             else:
-                throttle = NAN
+                throttle, age = NAN, INF
+        else:
+            age = float(sample.setpoint_age)
         meas: Quad = (sample.rpm, sample.voltage, sample.current, sample.temperature)
-        events = list(self.tick(t))
+        events += self._timeouts(t, t_in)
+        gap = t - m.last_t > self.max_gap_s  # False for the first reading (NaN)
+        if t - m.last_t > 0 and not m.rate_checked:
+            m.intervals.append(t - m.last_t)
+            if len(m.intervals) >= RATE_CHECK_READINGS:
+                self._check_rate(motor, m, t_in, events)
         m.last_t = t
-        return self._assess(motor, m, t, throttle, meas, error_count, events)
+        return self._assess(motor, m, t, t_in, throttle, age, meas, error_count, gap, events)
+
+    def _check_rate(self, i: int, m: _Motor, t_in: float, events: list[Event]) -> None:
+        m.rate_checked = True
+        period = median(m.intervals)
+        if period > self.max_gap_s:
+            events.append(Event(t_in, i, "rate_too_low", "", period, self.max_gap_s))
+        elif not 0.5 * self.sample_period_s <= period <= 1.5 * self.sample_period_s:
+            events.append(Event(t_in, i, "rate_mismatch", "", period, self.sample_period_s))
 
     def _valid(self, m: _Motor, t: float, u: float, x: Quad, error_count: int | None) -> bool:
         cfg = self.config
@@ -275,44 +439,61 @@ class Pipeline:
         i: int,
         m: _Motor,
         t: float,
+        t_in: float,
         u: float,
+        age: float,
         x: Quad,
         error_count: int | None,
+        gap: bool,
         events: list[Event],
     ) -> Assessment:
         cfg = self.config
         valid = self._valid(m, t, u, x, error_count)
+        lost = isnan(u) or not age <= cfg.setpoint_timeout_s
         env = all(lo <= (u if col < 0 else x[col]) <= hi for col, lo, hi in self._env)
+        m.in_envelope = env
         gone = (NAN, NAN, NAN, NAN, NAN)
+        feed = valid and not lost
         # batch.predictions says why the free run also restarts outside the envelope
-        p1: Quad = self._one_step.push(i, t, *((u, *x) if valid else gone))
-        pf: Quad = self._free_run.push(i, t, *((u, *x) if valid and env else gone))
+        p1: Quad = self._one_step.push(i, t, *((u, *x) if feed else gone))
+        pf: Quad = self._free_run.push(i, t, *((u, *x) if feed and env else gone))
         idle, floors = cfg.idle_throttle, (cfg.rpm_floor, cfg.power_floor_w)
         e1 = _signed(p1, x, u, idle, *floors)
         ef = _signed(pf, x, u, idle, *floors)
         ready = p1[0] == p1[0] and p1[1] == p1[1] and p1[2] == p1[2] and p1[3] == p1[3]
-        defined = (
-            valid
-            and env
-            and ready
-            and u >= cfg.idle_throttle
-            and e1[0] == e1[0]
-            and e1[1] == e1[1]
-            and e1[2] == e1[2]
-            and ef[0] == ef[0]
-            and ef[1] == ef[1]
-        )
-        if not defined:
+        usable = feed and ready and u >= idle and e1[0] == e1[0] and e1[1] == e1[1]
+        usable = usable and e1[2] == e1[2]
+        # clear, hold or active (batch's module docstring)
+        active = False
+        if not usable:
+            hold = False
+            m.frozen = False
             m.defined_since = NAN
-        elif m.defined_since != m.defined_since:
-            m.defined_since = t
-        active = defined and t - m.defined_since >= cfg.spool_up_s
+        elif not env:
+            hold = True
+            m.frozen = True
+            m.defined_since = NAN
+        else:
+            if ef[0] == ef[0] and ef[1] == ef[1]:
+                if m.defined_since != m.defined_since:
+                    m.defined_since = t
+                active = t - m.defined_since >= cfg.spool_up_s
+            else:
+                m.defined_since = NAN
+            hold = not active and m.frozen
+            if active:
+                m.frozen = False
         stats: list[float] = []
         over_any = False
+        abstained = False
         crossed: tuple[str, float, float] | None = None
         confirmed: tuple[str, float, float] | None = None
         for c, (free, sig, n, signed, common) in enumerate(self._chan):
+            if hold:
+                stats.append(NAN)
+                continue
             ring = m.rings[c]
+            m.latest_t[c] = t
             if not active:
                 ring.clear()
                 m.counts[c] = 0
@@ -328,11 +509,17 @@ class Pipeline:
                 continue
             raw = m.latest[c] = sum(ring) / n
             if common:
-                others = [o.latest[c] for o in self._motors if o is not m]
-                others = [v for v in others if not isnan(v)]
+                limit = cfg.telemetry_timeout_s
+                others = [
+                    o.latest[c]
+                    for o in self._motors
+                    if o is not m and t - o.latest_t[c] <= limit and not isnan(o.latest[c])
+                ]
                 if len(others) < MIN_OTHERS:
                     m.counts[c] = 0
                     stats.append(NAN)
+                    abstained = True
+                    self.counters["common_mode_abstained"] += 1
                     continue
                 raw -= median([*others, raw])  # batch.remove_common_mode says why
             dev = raw - self._bias[c] if signed else raw
@@ -354,10 +541,11 @@ class Pipeline:
             if abs(m.counts[c]) >= cfg.confirm_samples and confirmed is None:
                 confirmed = (name, s, tau)
         if confirmed is not None and not m.faulted:
-            m.faulted = True
+            m.faulted, m.fault_t, m.fault_signal = True, t, confirmed[0]
+            self._common_cause(t, t_in, events)
         full = not any(isnan(s) for s in stats)
-        if m.faulted:
-            state = "fault"
+        if lost:
+            state = "command_lost"
         elif not valid:
             state = "sensor_invalid"
         elif not env:
@@ -368,15 +556,38 @@ class Pipeline:
             state = "starting"
         else:
             state = "ok"
-        if state != m.state and state in ALARM_STATES:
+        if state == "out_of_envelope" and not m.faulted:
+            self._envelope_asymmetry(i, m, t, t_in, u, events)
+        else:
+            m.asymmetry_reported = False
+        # never silently off (batch.decide)
+        spinning = (x[0] >= cfg.rpm_floor) if lost else (u >= idle)
+        reason = ""
+        if spinning and state not in DECIDING_STATES:
+            if m.undecided_since != m.undecided_since:
+                m.undecided_since = t
+            if t - m.undecided_since >= cfg.not_monitoring_s:
+                reason = {
+                    "command_lost": "no_setpoints",
+                    "sensor_invalid": "invalid_readings",
+                    "out_of_envelope": "out_of_envelope",
+                }.get(state, "rate_too_low" if gap else "too_few_motors" if abstained else "")
+                reason = reason or "starting"
+                state = "not_monitoring"
+        else:
+            m.undecided_since = NAN
+        if m.faulted:
+            state, reason = "fault", ""
+        changed = state != m.state or (state == "not_monitoring" and reason != m.reason)
+        if changed and state in ALARM_STATES:
             detail = confirmed if state == "fault" else crossed if state == "warning" else None
             if detail is not None:
-                events.append(Event(t, i, state, *detail))
+                events.append(Event(t_in, i, state, *detail))
             else:
-                events.append(Event(t, i, state))
-        m.state = state
+                events.append(Event(t_in, i, state, reason=reason))
+        m.state, m.reason = state, reason
         return Assessment(
-            t,
+            t_in,
             i,
             state,
             u,
@@ -386,4 +597,30 @@ class Pipeline:
             _abs3(_signed(p1, x, u, idle)),
             tuple(stats),
             tuple(events),
+            reason,
+            age,
         )
+
+    def _envelope_asymmetry(
+        self, i: int, m: _Motor, t: float, t_in: float, u: float, events: list[Event]
+    ) -> None:
+        """One motor out of the envelope while every other fresh motor is inside: a weak rotor
+        commanded towards saturation looks like this (an event, not a fault)."""
+        if m.asymmetry_reported:
+            return
+        limit = self.config.telemetry_timeout_s
+        fresh = [o for o in self._motors if o is not m and t - o.last_t <= limit]
+        if fresh and all(o.in_envelope for o in fresh):
+            m.asymmetry_reported = True
+            hi = self.envelope.get("throttle", (NAN, NAN))[1]
+            events.append(Event(t_in, i, "envelope_asymmetry", "", u, hi))
+
+    def _common_cause(self, t: float, t_in: float, events: list[Event]) -> None:
+        if self._common_cause_reported:
+            return
+        found = common_cause([m.fault_t for m in self._motors], self.config.common_cause_window_s)
+        if found is not None:
+            self._common_cause_reported = True
+            motors = found[1]
+            signals = tuple(self._motors[k].fault_signal for k in motors)
+            events.append(Event(t_in, -1, "common_cause", motors=motors, signals=signals))

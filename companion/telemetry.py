@@ -2,7 +2,9 @@
 
 SI units everywhere inside the package, converted at the edge by the adapter that reads them:
 
-- ``t``: seconds, float, monotonic (the source's clock, not wall time);
+- ``t``: seconds, float, monotonic: live readers restamp every frame on arrival with a
+  monotonic clock (a Raspberry Pi has no RTC, and NTP steps wall time), and keep the source's
+  own stamp in ``source_t`` for the record;
 - ``rpm``: revolutions per minute (mechanical, as the ESC reports it);
 - ``voltage``: volts; ``current``: amperes; ``temperature``: degrees Celsius (DroneCAN sends
   kelvin: use :func:`celsius_from_kelvin` at the edge);
@@ -35,7 +37,7 @@ class EscReading:
     """One ESC status report (DroneCAN ``uavcan.equipment.esc.Status`` or a log's ``esc_status``).
 
     Attributes:
-        t: reception time in seconds.
+        t: reception time in seconds, on the reader's monotonic clock.
         esc_index: the ESC's index on the bus (0-based; motor ``i`` is ESC ``i`` unless the
             configuration maps them otherwise).
         rpm: shaft speed in rpm (negative when the ESC reports reverse rotation).
@@ -44,6 +46,8 @@ class EscReading:
         temperature: ESC temperature in degrees Celsius.
         error_count: the ESC's cumulative error counter (wraps as the ESC's counter does).
         power_rating_pct: the ESC's reported power rating, percent of its maximum (0-127).
+        source_t: the source's own stamp (the CAN interface's receive time, a log's
+            timestamp), kept for the record; NaN where it is the same as ``t``.
     """
 
     t: float
@@ -54,6 +58,7 @@ class EscReading:
     temperature: float
     error_count: int
     power_rating_pct: int
+    source_t: float = float("nan")
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,14 +66,16 @@ class Setpoint:
     """One throttle command to one motor.
 
     Attributes:
-        t: time the command was sent (or logged) in seconds.
+        t: time the command was sent (or logged) in seconds, on the reader's monotonic clock.
         motor: motor index (0-based).
         throttle: commanded throttle in [0, 1].
+        source_t: the source's own stamp, kept for the record (NaN: the same as ``t``).
     """
 
     t: float
     motor: int
     throttle: float
+    source_t: float = float("nan")
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,6 +92,9 @@ class MotorSample:
         voltage: measured voltage in volts.
         current: measured current in amperes.
         temperature: measured ESC temperature in degrees Celsius.
+        setpoint_age: how old the set-point was at ``t`` (s; 0 in the simulator, where command
+            and reading are simultaneous). The detector never assesses a reading whose
+            set-point is older than its set-point timeout (``command_lost``).
     """
 
     t: float
@@ -94,6 +104,7 @@ class MotorSample:
     voltage: float
     current: float
     temperature: float
+    setpoint_age: float = 0.0
 
     @classmethod
     def pair(cls, reading: EscReading, setpoint: Setpoint) -> MotorSample:
@@ -123,6 +134,7 @@ class MotorSample:
             reading.voltage,
             reading.current,
             reading.temperature,
+            reading.t - setpoint.t,
         )
 
     @property

@@ -168,7 +168,8 @@ def test_telemetry_loss_setpoints_and_bad_input(predictor: Predictor) -> None:
     p = Pipeline(predictor, cal)
     # an ESC reading before any set-point cannot be assessed
     out = p.push(EscReading(0.0, 0, 5000.0, 16.2, 4.0, 25.0, 0, 50))
-    assert out.state == "sensor_invalid"
+    assert out.state == "command_lost"
+    assert out.setpoint_age == math.inf
     assert math.isnan(out.throttle)
     p.push_setpoint(Setpoint(0.005, 0, 0.45))
     p.push_setpoint(Setpoint(0.012, 0, 0.47))  # newer than the next reading: not its own
@@ -178,10 +179,11 @@ def test_telemetry_loss_setpoints_and_bad_input(predictor: Predictor) -> None:
     # motors 1-3 never report: each is lost once the timeout has passed, with one event
     events: list[Event] = []
     for k in range(2, 21):
+        events += p.push_setpoint(Setpoint(k * 0.01 - 0.002, 0, 0.45))
         events += p.push(EscReading(k * 0.01, 0, 5000.0, 16.2, 4.0, 25.0, 0, 50)).events
     assert sorted(e.motor for e in events) == [1, 2, 3]
     assert {e.kind for e in events} == {"telemetry_lost"}
-    assert all(e.t == pytest.approx(0.11) for e in events)
+    assert all(e.t == pytest.approx(0.108) for e in events)  # noticed at a set-point
     assert p.tick(0.3) == ()  # reported once, not on every tick
     assert p.states()[1:] == ["telemetry_lost"] * 3
     # motor 0 falls silent too: the app's tick notices it without a reading of its own

@@ -17,6 +17,7 @@ from companion.io.recording import (
     BASE_COLUMNS,
     DECIMALS,
     PREDICTION_COLUMNS,
+    STREAM_COLUMNS,
     Recording,
     RecordingError,
     RecordingWriter,
@@ -94,10 +95,10 @@ def test_exact_text_of_the_first_lines(tmp_path: Path) -> None:
         "# propeller: T",
         "# fault_onset_s: 12.5",
         "# n: 4",
-        HEADER,
-        "0.010000,0,0.412000,6012.3,16.0012,4.2100,31.25,0,T",
-        "0.020000,0,0.500000,nan,inf,-inf,31.00,0,S1",
-        "0.020000,1,0.500000,-12.3,15.9000,0.0000,31.00,3,S1",
+        HEADER + ",setpoint_age",
+        "0.010000,0,0.412000,6012.3,16.0012,4.2100,31.25,0,T,0.000000",
+        "0.020000,0,0.500000,nan,inf,-inf,31.00,0,S1,0.000000",
+        "0.020000,1,0.500000,-12.3,15.9000,0.0000,31.00,3,S1,0.000000",
     ]
 
 
@@ -142,7 +143,7 @@ def test_round_trip_with_metadata_nan_and_predictions(tmp_path: Path) -> None:
         )
         assert w.rows_written == n + 1
     rec = read_recording(path)
-    assert list(rec.columns) == list(BASE_COLUMNS + PREDICTION_COLUMNS)
+    assert list(rec.columns) == list(BASE_COLUMNS + STREAM_COLUMNS + PREDICTION_COLUMNS)
     assert rec.has_predictions
     assert rec.skipped == 0
     assert len(rec) == n + 1
@@ -424,7 +425,7 @@ def test_records_are_frozen_slotted_and_pair_readings_with_setpoints() -> None:
     assert celsius_from_kelvin(303.15) == pytest.approx(30.0)
     reading = EscReading(1.0, 2, 5000.0, 16.0, 4.0, 30.0, 0, 40)
     sample = MotorSample.pair(reading, Setpoint(0.99, 2, 0.5))
-    assert sample == MotorSample(1.0, 2, 0.5, 5000.0, 16.0, 4.0, 30.0)
+    assert sample == MotorSample(1.0, 2, 0.5, 5000.0, 16.0, 4.0, 30.0, 1.0 - 0.99)
     assert sample.measured == (5000.0, 16.0, 4.0, 30.0)
     with pytest.raises(AttributeError):
         sample.rpm = 1.0  # type: ignore[misc]

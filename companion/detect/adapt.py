@@ -246,7 +246,10 @@ def _stats(predictor: Any, motors: Sequence[AdaptMotor], base: Calibration) -> l
     out = list(stats)
     for idx in _by_recording(motors).values():
         removed = remove_common_mode(
-            [motors[i].arrays.t for i in idx], [stats[i] for i in idx], cfg.channels
+            [motors[i].arrays.t for i in idx],
+            [stats[i] for i in idx],
+            cfg.channels,
+            cfg.telemetry_timeout_s,
         )
         for i, s in zip(idx, removed, strict=True):
             out[i] = s
@@ -371,7 +374,14 @@ def healthy_check(
             for c, ch in enumerate(cfg.channels)
         ]
         decisions = {
-            i: decide(detected[i], cfg.channels, bias, base.thresholds, cfg.confirm_samples)
+            i: decide(
+                detected[i],
+                cfg.channels,
+                bias,
+                base.thresholds,
+                cfg.confirm_samples,
+                not_monitoring_s=cfg.not_monitoring_s,
+            )
             for i in checked
         }
         per_channel: dict[str, int] = {}

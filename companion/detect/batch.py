@@ -7,18 +7,36 @@ hours affordable. Predictions come from the same compiled streams the pipeline r
 
 Per sample, in order of precedence (the state the pipeline reports):
 1. ``fault`` once confirmed (latched);
-2. ``sensor_invalid``: a NaN or physically impossible reading, or a jumping error counter
+2. ``not_monitoring``: a spinning motor (throttle at or above idle; without a fresh set-point,
+   rpm at least ``rpm_floor``) that has not been in a deciding state (ok, warning, fault) for
+   ``not_monitoring_s``, with the reason (:data:`companion.detect.config.REASONS`): never
+   silently off;
+3. ``command_lost``: the set-point paired with the reading is older than
+   ``setpoint_timeout_s`` or missing: the reading is never assessed against a stale command
    (the streams get NaN for it, which restarts their history);
-3. ``out_of_envelope``: throttle or voltage outside the model's training envelope (plus a
+4. ``sensor_invalid``: a NaN or physically impossible reading, or a jumping error counter
+   (the streams get NaN for it too);
+5. ``out_of_envelope``: throttle or voltage outside the model's training envelope (plus a
    margin). Measured rpm and temperature are not checked against the envelope: they are the
    model's outputs, and leaving their training range is evidence of a fault, not a reason to
    abstain;
-4. ``warning`` when a statistic is above its threshold (even while another channel's longer
+6. ``warning`` when a statistic is above its threshold (even while another channel's longer
    window is still filling);
-5. ``starting``: below idle throttle, too little history, the spool-up grace after a motor
+7. ``starting``: below idle throttle, too little history, the spool-up grace after a motor
    (re)enters the defined region, or a smoothing window not yet full; else ``ok``.
 A channel's fault is confirmed when its statistic stays above its threshold for
 ``confirm_samples`` consecutive samples.
+
+What each sample does to a motor's smoothing windows and confirmation counts:
+- *clear* (an invalid reading, a lost command, below idle, the one-step stream restarting):
+  the windows empty and the counts reset, as after a restart;
+- *hold* (out of the envelope, and the grace and free-run restart after coming back into
+  it): nothing changes. A failing motor's command rises towards saturation, which is where
+  the shipped envelope ends; clearing there would make the detector forget what it had seen
+  at exactly the wrong moment;
+- *active*: the sample enters the windows and the counts go on.
+Common-mode removal only takes other motors' values assigned within the telemetry timeout: a
+motor that fell silent, or is held, stops voting.
 """
 
 from __future__ import annotations
@@ -26,18 +44,29 @@ from __future__ import annotations
 import itertools
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.config import SIGNAL_INDEX, STATES, Channel, DetectorConfig
+from companion.detect.config import (
+    DECIDING_STATES,
+    REASONS,
+    SIGNAL_INDEX,
+    STATES,
+    Channel,
+    DetectorConfig,
+)
 from companion.detect.residuals import signed_errors
 
 F64 = NDArray[np.float64]
 B = NDArray[np.bool_]
 STATE_CODE: Mapping[str, int] = {name: i for i, name in enumerate(STATES)}
+REASON_CODE: Mapping[str, int] = {name: i for i, name in enumerate(REASONS)}
+DEFAULT_MAX_GAP_S = 0.03
+"""The compiled streams' gap limit for a 100 Hz model (3 sample periods): a reading further
+from the previous one restarts the motor's history."""
 FREE_RUN_OUTPUTS = ("rpm", "current")
 """Outputs the free-running stream feeds back; voltage and temperature stay measured."""
 
@@ -47,28 +76,33 @@ class MotorArrays:
     """One motor's samples, time-ordered.
 
     Attributes:
-        t: s (N,). throttle: [0, 1] (N,). measured: (N, 4) rpm, V, A, degC.
+        t: s (N,), monotonic. throttle: [0, 1] (N,). measured: (N, 4) rpm, V, A, degC.
         error_count: (N,) the ESC's counter, or None where the source has none.
+        setpoint_age: (N,) s, how old the set-point paired with each reading was (None: every
+            one fresh, as in the simulator, where command and reading are simultaneous).
     """
 
     t: F64
     throttle: F64
     measured: F64
     error_count: NDArray[np.int64] | None = None
+    setpoint_age: F64 | None = None
 
     @classmethod
     def from_columns(cls, cols: Mapping[str, NDArray[Any]]) -> MotorArrays:
         """From recording columns: t, throttle, rpm, voltage, current, temperature and optionally
-        error_count."""
+        error_count and setpoint_age."""
         meas = np.column_stack(
             [np.asarray(cols[k], np.float64) for k in ("rpm", "voltage", "current", "temperature")]
         )
         ec = cols.get("error_count")
+        age = cols.get("setpoint_age")
         return cls(
             np.asarray(cols["t"], np.float64),
             np.asarray(cols["throttle"], np.float64),
             meas,
             None if ec is None else np.asarray(ec, np.int64),
+            None if age is None else np.asarray(age, np.float64),
         )
 
     def __len__(self) -> int:
@@ -96,6 +130,24 @@ def valid_mask(m: MotorArrays, cfg: DetectorConfig) -> B:
         start = np.minimum(start, np.arange(len(m)))
         ok &= (ec - ec[start]) < cfg.error_jump
     return np.asarray(ok, bool)
+
+
+def command_lost_mask(m: MotorArrays, cfg: DetectorConfig) -> B:
+    """Readings without a set-point, or paired with one older than ``setpoint_timeout_s``."""
+    lost = ~np.isfinite(m.throttle)
+    if m.setpoint_age is not None:
+        with np.errstate(invalid="ignore"):
+            lost |= ~(m.setpoint_age <= cfg.setpoint_timeout_s)
+    return np.asarray(lost, bool)
+
+
+def spinning_mask(m: MotorArrays, cfg: DetectorConfig, command_lost: B) -> B:
+    """Motors that should be watched: throttle at or above idle, or, without a fresh
+    set-point to tell, measured rpm at least ``rpm_floor``."""
+    with np.errstate(invalid="ignore"):
+        by_throttle = m.throttle >= cfg.idle_throttle
+        by_rpm = m.measured[:, 0] >= cfg.rpm_floor
+    return np.asarray(np.where(command_lost, by_rpm, by_throttle), bool)
 
 
 def envelope_mask(m: MotorArrays, envelope: Mapping[str, tuple[float, float]], margin: float) -> B:
@@ -134,7 +186,8 @@ def predictions(
     n = np.array([len(m) for m in motors])
     lane = np.repeat(np.arange(lanes, dtype=np.int32), n)
     t = np.ascontiguousarray(np.concatenate([m.t for m in motors]))
-    valid = [valid_mask(m, cfg) for m in motors]
+    # neither stream ever sees a reading paired with a stale command: it restarts instead
+    valid = [valid_mask(m, cfg) & ~command_lost_mask(m, cfg) for m in motors]
     # the one-step stream restarts on an invalid reading; the free run also outside the
     # envelope, where the model's own predictions are extrapolations that must not carry on
     env = [valid[i] & envelope_mask(m, envelope, cfg.envelope_margin) for i, m in enumerate(motors)]
@@ -162,9 +215,18 @@ class MotorStats:
 
     Attributes:
         valid, in_envelope, active: (N,) masks (``active``: defined and past the grace).
-        raw: (C, N) smoothed signed or absolute errors per channel (NaN where undefined).
+        raw: (C, N) smoothed signed or absolute errors per channel (NaN where undefined, and
+            on held samples).
         errors: (N, 3) the one-step per-sample E_rpm, E_P, E_T with DESIGN.md's floors (the
             tables' errors).
+        command_lost: (N,) no fresh set-point (:func:`command_lost_mask`).
+        touched: (N,) samples that change the windows and counts (active or clearing); the
+            others hold them (module docstring).
+        spinning: (N,) :func:`spinning_mask`.
+        gap: (N,) the reading came more than the streams' gap limit after the previous one.
+        abstained: (N,) a common-mode channel had too few fresh other motors (set by
+            :func:`remove_common_mode`).
+        t: (N,) the sample times (for :func:`decide`'s not-monitoring timer).
     """
 
     valid: B
@@ -172,6 +234,12 @@ class MotorStats:
     active: B
     raw: F64
     errors: F64
+    command_lost: B
+    touched: B
+    spinning: B
+    gap: B
+    abstained: B
+    t: F64
 
 
 def _runs_start(mask: B) -> NDArray[np.int64]:
@@ -196,32 +264,75 @@ def _moving_mean(x: F64, mask: B, n: int) -> F64:
     return out
 
 
+def _last_set(setter: NDArray[np.int8]) -> B:
+    """For each index, the value (1 or 0) of the last non-negative ``setter`` strictly before
+    it (0 before any): a sequential flag, vectorised."""
+    idx = np.arange(len(setter))
+    where = np.maximum.accumulate(np.where(setter >= 0, idx, -1)) if len(setter) else idx
+    prev = np.r_[-1, where[:-1]] if len(setter) else where
+    return np.where(prev >= 0, setter[np.maximum(prev, 0)] == 1, False)
+
+
 def motor_stats(
     m: MotorArrays,
     one_step: NDArray[np.floating],
     free_run: NDArray[np.floating],
     envelope: Mapping[str, tuple[float, float]],
     cfg: DetectorConfig,
+    *,
+    max_gap_s: float = DEFAULT_MAX_GAP_S,
 ) -> MotorStats:
-    """Masks and smoothed channel errors of one motor (see the module docstring)."""
+    """Masks and smoothed channel errors of one motor (see the module docstring).
+
+    Args:
+        max_gap_s: the streams' gap limit (:meth:`companion.model.predictor.Predictor.stream`),
+            to name ``rate_too_low`` as the reason a motor is not monitored.
+    """
     valid = valid_mask(m, cfg)
     env = envelope_mask(m, envelope, cfg.envelope_margin)
+    lost = command_lost_mask(m, cfg)
     floors = {"rpm_floor": cfg.rpm_floor, "power_floor_w": cfg.power_floor_w}
     idle = cfg.idle_throttle
     e1 = signed_errors(one_step, m.measured, m.throttle, idle_throttle=idle, **floors)
     ef = signed_errors(free_run, m.measured, m.throttle, idle_throttle=idle, **floors)
     table = np.abs(signed_errors(one_step, m.measured, m.throttle, idle_throttle=idle))
     ready = np.all(np.isfinite(np.asarray(one_step)), axis=1)
-    defined = valid & env & ready & (m.throttle >= cfg.idle_throttle)
-    defined &= np.all(np.isfinite(e1), axis=1) & np.all(np.isfinite(ef[:, :2]), axis=1)
+    with np.errstate(invalid="ignore"):
+        usable = valid & ~lost & ready & (m.throttle >= cfg.idle_throttle)
+    usable &= np.all(np.isfinite(e1), axis=1)
+    clear = ~usable
+    out_env = usable & ~env
+    free_ok = np.all(np.isfinite(ef[:, :2]), axis=1)
+    defined = usable & env & free_ok
     start = _runs_start(defined)
     since = np.where(defined, m.t - m.t[np.maximum(start, 0)], -1.0)
     active = defined & (since >= cfg.spool_up_s)
+    # waiting (the free run restarting, the grace) holds after an excursion, else clears
+    waiting = usable & env & ~active
+    setter = np.full(len(m), -1, np.int8)
+    setter[out_env] = 1
+    setter[clear | active] = 0
+    frozen = _last_set(setter)
+    touched = active | clear | (waiting & ~frozen)
     raw = np.full((len(cfg.channels), len(m)), np.nan)
+    idx = np.flatnonzero(touched)
     for c, ch in enumerate(cfg.channels):
-        e = (ef if ch.source == "free_run" else e1)[:, SIGNAL_INDEX[ch.signal]]
-        raw[c] = _moving_mean(e if ch.signed else np.abs(e), active, ch.n_filt)
-    return MotorStats(valid, env, active, raw, table)
+        e = (ef if ch.source == "free_run" else e1)[idx, SIGNAL_INDEX[ch.signal]]
+        raw[c, idx] = _moving_mean(e if ch.signed else np.abs(e), active[idx], ch.n_filt)
+    gap = np.r_[False, np.diff(m.t) > max_gap_s] if len(m) else np.zeros(0, bool)
+    return MotorStats(
+        valid,
+        env,
+        active,
+        raw,
+        table,
+        lost,
+        touched,
+        spinning_mask(m, cfg, lost),
+        gap,
+        np.zeros(len(m), bool),
+        m.t,
+    )
 
 
 MIN_OTHERS = 2
@@ -229,26 +340,36 @@ MIN_OTHERS = 2
 
 
 def remove_common_mode(
-    times: Sequence[F64], stats: Sequence[MotorStats], channels: Sequence[Channel]
+    times: Sequence[F64],
+    stats: Sequence[MotorStats],
+    channels: Sequence[Channel],
+    timeout_s: float = 0.1,
 ) -> list[MotorStats]:
     """The vehicle's motors with each common-mode channel's smoothed error replaced by its
-    difference from the median of its own and the other motors' newest values (at or before
-    each sample; NaN where fewer than :data:`MIN_OTHERS` others have one). Fewer than three
-    motors: unchanged."""
+    difference from the median of its own and the other motors' newest values: each other
+    motor's value last assigned at or before the sample, and no older than ``timeout_s`` (the
+    telemetry timeout: a silent or held motor does not vote). NaN, and counted in
+    ``abstained``, where fewer than :data:`MIN_OTHERS` others have such a value. Fewer than
+    three motors: unchanged."""
     if len(stats) < 1 + MIN_OTHERS or not any(ch.common_mode for ch in channels):
         return list(stats)
+    # each motor's assignments (touched samples) and their times
+    assigned = [(t[s.touched], s.raw[:, s.touched]) for t, s in zip(times, stats, strict=True)]
     out = []
     for i, (t, s) in enumerate(zip(times, stats, strict=True)):
         raw = s.raw.copy()
+        abstained = s.abstained.copy()
         for c, ch in enumerate(channels):
             if not ch.common_mode:
                 continue
             others = []
-            for j, (tj, sj) in enumerate(zip(times, stats, strict=True)):
+            for j, (tj, rj) in enumerate(assigned):
                 if j == i:
                     continue
                 k = np.searchsorted(tj, t, side="right") - 1
-                others.append(np.where(k >= 0, sj.raw[c][np.maximum(k, 0)], np.nan))
+                kk = np.maximum(k, 0)
+                fresh = (k >= 0) & (t - tj[kk] <= timeout_s) if len(tj) else np.zeros(len(t), bool)
+                others.append(np.where(fresh, rj[c][kk] if len(tj) else np.nan, np.nan))
             # the motor itself is one of the values: with two others, the median of three
             # stays a healthy motor's value when one of the others has failed (a median of
             # two would be their mean, half the failure)
@@ -258,7 +379,8 @@ def remove_common_mode(
                 warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns
                 med = np.nanmedian(o, axis=0)
             raw[c] = np.where(enough, s.raw[c] - med, np.nan)
-        out.append(MotorStats(s.valid, s.in_envelope, s.active, raw, s.errors))
+            abstained |= np.isfinite(s.raw[c]) & ~enough
+        out.append(replace(s, raw=raw, abstained=abstained))
     return out
 
 
@@ -287,16 +409,27 @@ class Decision:
         fault_index: the sample where the fault was confirmed, or -1.
         fault_channel: the channel that confirmed it, or "".
         stats: (C, N) the statistics compared with the thresholds.
+        reason: (N,) why the motor is ``not_monitoring`` (indices into
+            :data:`companion.detect.config.REASONS`; 0 = "" elsewhere).
     """
 
     state: NDArray[np.int8]
     fault_index: int
     fault_channel: str
     stats: F64
+    reason: NDArray[np.int8]
 
     @property
     def fault(self) -> bool:
         return self.fault_index >= 0
+
+    def monitored(self, spinning: B) -> float:
+        """The fraction of spinning samples in a deciding state (NaN if none spun)."""
+        n = int(np.sum(spinning))
+        if not n:
+            return float("nan")
+        deciding = np.isin(self.state, [STATE_CODE[x] for x in DECIDING_STATES])
+        return float(np.sum(deciding & spinning)) / n
 
 
 def decide(
@@ -305,18 +438,22 @@ def decide(
     bias: Sequence[float],
     thresholds: Sequence[float],
     confirm_samples: int,
+    *,
+    not_monitoring_s: float = DetectorConfig().not_monitoring_s,
 ) -> Decision:
     """Thresholds, confirmation and the per-sample states of one motor.
 
     A signed channel confirms on either side separately: ``raw - bias`` above the threshold
     for ``confirm_samples`` samples, or below minus the threshold for as long (a smoothed
     error does not jump from one side to the other between two samples; counting the sides
-    apart makes the calibration's block statistics exact).
+    apart makes the calibration's block statistics exact). Only touched samples count: a held
+    sample neither adds to a run nor breaks it.
     """
     stats = channel_stats(s.raw, channels, bias)
     n = stats.shape[1]
     over_any = np.zeros(n, bool)
     fault_index, fault_channel = -1, ""
+    idx = np.flatnonzero(s.touched)
     with np.errstate(invalid="ignore"):
         for c, (ch, tau) in enumerate(zip(channels, thresholds, strict=True)):
             sides = (
@@ -326,7 +463,7 @@ def decide(
             )
             for over in sides:
                 over_any |= over
-                hits = np.flatnonzero(run_lengths(over) >= confirm_samples)
+                hits = idx[np.flatnonzero(run_lengths(over[idx]) >= confirm_samples)]
                 if hits.size and (fault_index < 0 or hits[0] < fault_index):
                     fault_index, fault_channel = int(hits[0]), ch.name
     state = np.full(n, STATE_CODE["ok"], np.int8)
@@ -336,6 +473,49 @@ def decide(
     state[~(s.active & full) & ~over_any] = STATE_CODE["starting"]
     state[~s.in_envelope] = STATE_CODE["out_of_envelope"]
     state[~s.valid] = STATE_CODE["sensor_invalid"]
+    state[s.command_lost] = STATE_CODE["command_lost"]
+    reason = np.zeros(n, np.int8)
+    # never silently off: a spinning motor undecided for too long is an alarm with a reason
+    deciding = np.isin(state, [STATE_CODE[x] for x in DECIDING_STATES])
+    undecided = s.spinning & ~deciding
+    start = _runs_start(undecided)
+    since = np.where(undecided, s.t - s.t[np.maximum(start, 0)], -1.0)
+    off = undecided & (since >= not_monitoring_s)
+    if off.any():
+        why = np.full(n, REASON_CODE["starting"], np.int8)
+        why[s.abstained] = REASON_CODE["too_few_motors"]
+        why[s.gap] = REASON_CODE["rate_too_low"]
+        why[state == STATE_CODE["out_of_envelope"]] = REASON_CODE["out_of_envelope"]
+        why[state == STATE_CODE["sensor_invalid"]] = REASON_CODE["invalid_readings"]
+        why[state == STATE_CODE["command_lost"]] = REASON_CODE["no_setpoints"]
+        reason[off] = why[off]
+        state[off] = STATE_CODE["not_monitoring"]
     if fault_index >= 0:
         state[fault_index:] = STATE_CODE["fault"]
-    return Decision(state, fault_index, fault_channel, stats)
+        reason[fault_index:] = 0
+    return Decision(state, fault_index, fault_channel, stats, reason)
+
+
+def common_cause_quorum(n_motors: int) -> int:
+    """Motors that must confirm within the window to be one common cause: ceil(n/2) + 1
+    (3 of 4, 4 of 6, 5 of 8); above ``n_motors`` (never) for one motor."""
+    return -(-n_motors // 2) + 1
+
+
+def common_cause(
+    fault_t: Sequence[float | None], window_s: float
+) -> tuple[float, tuple[int, ...]] | None:
+    """The first time at which :func:`common_cause_quorum` of the vehicle's motors have
+    confirmed faults within ``window_s`` of each other, and those motors; None if never.
+
+    Args:
+        fault_t: per motor, the time its fault was confirmed (None: never).
+    """
+    need = common_cause_quorum(len(fault_t))
+    confirmed = sorted((t, i) for i, t in enumerate(fault_t) if t is not None)
+    for k in range(need - 1, len(confirmed)):
+        t = confirmed[k][0]
+        group = [i for ti, i in confirmed[: k + 1] if t - ti <= window_s]
+        if len(group) >= need:
+            return t, tuple(sorted(group))
+    return None

@@ -25,12 +25,39 @@ STATES: Final = (
     "telemetry_lost",
     "sensor_invalid",
     "out_of_envelope",
+    "command_lost",
+    "not_monitoring",
 )
 """Per-motor states. ``starting``: below idle, spool-up grace, or too little history;
 ``warning``: a statistic above its threshold, not yet confirmed; ``fault``: confirmed
 (latched); ``telemetry_lost``: no reading for longer than the timeout; ``sensor_invalid``: NaN,
 out of physical range or a jumping error counter; ``out_of_envelope``: outside the range the
-model was trained on (the detector abstains, never alarms)."""
+model was trained on (the detector abstains, never alarms); ``command_lost``: the set-point
+paired with the reading is older than the set-point timeout, or there is none (the reading is
+never assessed against a stale command); ``not_monitoring``: a spinning motor has not been in
+a deciding state (``ok``, ``warning``, ``fault``) for longer than ``not_monitoring_s``, with
+the reason (:data:`REASONS`). Only ``fault`` is a motor fault; every other alarm state is a
+health alarm about the data or the detector."""
+
+DECIDING_STATES: Final = ("ok", "warning", "fault")
+"""States in which the detector watches the motor: every other state is abstention."""
+
+REASONS: Final = (
+    "",
+    "no_setpoints",
+    "invalid_readings",
+    "out_of_envelope",
+    "rate_too_low",
+    "too_few_motors",
+    "starting",
+)
+"""Why a motor is ``not_monitoring`` (``""`` in every other state): its set-points are stale or
+missing (``no_setpoints``); its readings are NaN, impossible or under a jumping error counter
+(``invalid_readings``); its throttle or voltage is outside the model's envelope
+(``out_of_envelope``); its readings arrive further apart than the model's gap limit, so its
+history restarts at every reading (``rate_too_low``); a common-mode channel has too few fresh
+motors to compare with (``too_few_motors``); or it is still warming up (``starting``: the
+grace and the smoothing windows keep restarting)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,7 +141,24 @@ class DetectorConfig:
             motor draws a few watts, and the same watt of sensor noise that is 1 % at hover
             would be 50 % there, and a braking motor's power passes through zero. The
             per-sample errors reported alongside keep DESIGN's floors.
-        telemetry_timeout_s: no reading for longer than this is ``telemetry_lost`` (0.1 s).
+        telemetry_timeout_s: no reading for longer than this is ``telemetry_lost`` (0.1 s);
+            another motor's smoothed value older than this never votes in the common mode.
+        setpoint_timeout_s: a reading paired with a set-point older than this is
+            ``command_lost`` (> 0; default 0.05 s: five periods of a 100 Hz command stream,
+            and PX4 sends DroneCAN RawCommand faster than that). Pairing a reading with a
+            stale command would compare the motor with a throttle it no longer receives.
+        not_monitoring_s: a motor whose throttle is at or above idle (or, without a fresh
+            set-point, whose rpm is at least ``rpm_floor``) and that has not been in a
+            deciding state for this long is ``not_monitoring`` (> ``spool_up_s``; default
+            3 s, about 1 s more than the warm-up: n_hist + 1 samples, the grace and the
+            longest smoothing window).
+        common_cause_window_s: faults confirmed on at least ceil(n/2) + 1 motors within this
+            window (s; default 1 s) are reported as one ``common_cause`` event: a battery, bus
+            or telemetry failure, not that many motor faults at once.
+        clock_step_s: an input more than this far (s) behind the newest time seen is a clock
+            step: the pipeline re-anchors its time base and reports ``time_step`` (default
+            0.25 s: far beyond a late-arriving frame, and short enough that a stepped clock
+            costs one warm-up, not blindness).
         envelope_margin: fraction of each envelope range allowed beyond it (0..0.5).
         error_jump: this many error-counter increments within ``error_window_s`` make the
             readings ``sensor_invalid`` (>= 1; default 5 in 1 s).
@@ -135,6 +179,10 @@ class DetectorConfig:
     rpm_floor: float = 1000.0
     power_floor_w: float = 50.0
     telemetry_timeout_s: float = 0.1
+    setpoint_timeout_s: float = 0.05
+    not_monitoring_s: float = 3.0
+    common_cause_window_s: float = 1.0
+    clock_step_s: float = 0.25
     envelope_margin: float = 0.02
     error_jump: int = 5
     error_window_s: float = 1.0
@@ -163,6 +211,13 @@ class DetectorConfig:
             (self.rpm_floor > 0.0, "rpm_floor must be > 0"),
             (self.power_floor_w > 0.0, "power_floor_w must be > 0"),
             (self.telemetry_timeout_s > 0.0, "telemetry_timeout_s must be > 0"),
+            (self.setpoint_timeout_s > 0.0, "setpoint_timeout_s must be > 0"),
+            (
+                self.not_monitoring_s > self.spool_up_s,
+                "not_monitoring_s must be longer than spool_up_s",
+            ),
+            (self.common_cause_window_s >= 0.0, "common_cause_window_s must be >= 0"),
+            (self.clock_step_s > 0.0, "clock_step_s must be > 0"),
             (0.0 <= self.envelope_margin <= 0.5, "envelope_margin must be 0..0.5"),
             (self.error_jump >= 1, "error_jump must be >= 1"),
             (self.error_window_s > 0.0, "error_window_s must be > 0"),

@@ -12,8 +12,11 @@ A file looks like this::
 - Metadata: ``# key: value`` lines before the header. A value that reads as a number (``12.5``,
   ``nan``) comes back as a float, anything else as a stripped string. A ``#`` line without a
   ``key:`` is a comment.
-- Columns: the nine of :data:`BASE_COLUMNS`, required, and optionally the eight of
-  :data:`PREDICTION_COLUMNS`. The writer puts them in this order; the reader takes them in any
+- Columns: the nine of :data:`BASE_COLUMNS`, required; ``setpoint_age`` (s, how old the
+  set-point paired with the reading was: the detector's ``command_lost`` rule needs it to
+  decide on a replay what it decided live), written always and optional to read (0 where a
+  file lacks it: the simulator's command and reading are simultaneous); and optionally the
+  eight of :data:`PREDICTION_COLUMNS`. The writer puts them in this order; the reader takes them in any
   order but rejects unknown, duplicate or missing ones.
 - Values: fixed-point decimals (:data:`DECIMALS`: t and throttle to 1e-6, rpm to 0.1, volts and
   amperes to 1e-4, degrees to 0.01, relative errors to 1e-6); NaN as ``nan``, infinities as
@@ -51,21 +54,23 @@ from companion.telemetry import MEASURED_FIELDS, MotorSample
 FORMAT: Final = "companion-recording/1"
 BASE_COLUMNS: Final = ("t", "motor", "throttle", "rpm", "voltage", "current", "temperature",
                        "error_count", "label")  # fmt: skip
+STREAM_COLUMNS: Final = ("setpoint_age",)
 PREDICTION_COLUMNS: Final = ("rpm_hat", "voltage_hat", "current_hat", "temperature_hat", "e_rpm",
                              "e_power", "e_temp", "state")  # fmt: skip
 #: Decimal places written for each float column.
 DECIMALS: Final[Mapping[str, int]] = {
-    "t": 6, "throttle": 6, "rpm": 1, "voltage": 4, "current": 4, "temperature": 2,
+    "t": 6, "throttle": 6, "setpoint_age": 6, "rpm": 1, "voltage": 4, "current": 4, "temperature": 2,
     "rpm_hat": 1, "voltage_hat": 4, "current_hat": 4, "temperature_hat": 2,
     "e_rpm": 6, "e_power": 6, "e_temp": 6,
 }  # fmt: skip
 INT_COLUMNS: Final = ("motor", "error_count")
 TEXT_COLUMNS: Final = ("label", "state")
-ALL_COLUMNS: Final = BASE_COLUMNS + PREDICTION_COLUMNS
+ALL_COLUMNS: Final = BASE_COLUMNS + STREAM_COLUMNS + PREDICTION_COLUMNS
 # columns the caller may leave out: integer 0, text "" (unknown), predictions NaN
 _DEFAULTS: Final[Mapping[str, float | int | str]] = {
     "error_count": 0,
     "label": "",
+    "setpoint_age": 0.0,
     **{name: ("" if name == "state" else float("nan")) for name in PREDICTION_COLUMNS},
 }
 _REQUIRED_VALUES: Final = tuple(c for c in BASE_COLUMNS if c not in _DEFAULTS)
@@ -513,7 +518,9 @@ class RecordingWriter:
         overwrite: bool = False,
     ) -> None:
         self.path = Path(path)
-        self.columns: tuple[str, ...] = BASE_COLUMNS + (PREDICTION_COLUMNS if predictions else ())
+        self.columns: tuple[str, ...] = (
+            BASE_COLUMNS + STREAM_COLUMNS + (PREDICTION_COLUMNS if predictions else ())
+        )
         self.rows_written = 0
         lines = [f"# format: {FORMAT}"] + [
             f"# {key}: {_metadata_text(key, value)}" for key, value in (metadata or {}).items()
@@ -606,6 +613,7 @@ class RecordingWriter:
             temperature=sample.temperature,
             error_count=error_count,
             label=label,
+            setpoint_age=sample.setpoint_age,
             **extra,
         )
 

@@ -11,6 +11,7 @@ import asyncio
 import itertools
 import math
 import threading
+import time
 from collections.abc import Callable, Coroutine, Iterator
 from typing import Any
 
@@ -25,6 +26,7 @@ from companion.io.can_bus import (
     BusSpec,
     CanBusError,
     EscBusReader,
+    MonotonicStamper,
     TelemetryDecoder,
     open_bus,
     parse_bus_spec,
@@ -337,3 +339,95 @@ def test_arbitrary_frames_never_crash_the_decoder(
         out = decoder.feed(msg)
         assert out is None or isinstance(out, EscReading | list)
     assert decoder.stats().frames == len(frames)
+
+
+# -- the monotonic clock -------------------------------------------------------------------------
+
+
+def test_stamper_keeps_the_spacing_and_absorbs_clock_steps() -> None:
+    """Source stamps 10 ms apart, delivered 1-3 ms late, with the wall clock stepping back
+    100 s and later forward 100 s: the mapped times keep the 10 ms spacing, never go back,
+    never run ahead of the monotonic clock, and both steps are counted."""
+    now = [1000.0]
+    stamper = MonotonicStamper(lambda: now[0])
+    out, wall = [], 5e8
+    for k in range(300):
+        if k == 100:
+            wall -= 100.0
+        if k == 200:
+            wall += 100.0
+        wall += 0.01
+        now[0] += 0.01
+        delay = 0.001 + 0.002 * ((k * 7) % 3) / 2
+        now[0] += delay
+        out.append(stamper(wall))
+        now[0] -= delay
+    dt = [b - a for a, b in itertools.pairwise(out)]
+    assert min(dt) >= 0.0
+    assert sum(1 for d in dt if abs(d - 0.01) > 0.0025) <= 4  # the re-anchoring frames only
+    assert stamper.steps == 2
+    assert out[-1] <= now[0] + 0.003
+
+
+def test_reader_stamps_each_frame_when_it_arrives_not_when_the_loop_reads_it(
+    channel: str,
+) -> None:
+    """Frames arrive every 10 ms while the event loop is busy for 0.25 s: the records still
+    carry times 10 ms apart (stamping when the queue is read would give one time to the whole
+    burst and dt = 0), on the injected monotonic clock, with the source stamp beside it."""
+    reader = EscBusReader(open_bus(f"virtual:{channel}"), shutdown_bus=True)
+    sender = open_bus(f"virtual:{channel}")
+
+    def send() -> None:
+        for k in range(20):
+            send_status(sender, status(rpm=1000 + k), node_id=20, tid=k % 32)
+            threading.Event().wait(0.01)
+
+    async def body(r: EscBusReader) -> None:
+        t0 = time.monotonic()
+        thread = threading.Thread(target=send)
+        thread.start()
+        time.sleep(0.25)  # the loop is blocked: frames pile up in the thread's hand-over
+        thread.join()
+        await until(lambda: r.readings.qsize() == 20)
+        got = [r.readings.get_nowait() for _ in range(20)]
+        ts = [x.t for x in got]
+        assert all(t0 <= t <= time.monotonic() for t in ts)
+        gaps = [b - a for a, b in itertools.pairwise(ts)]
+        assert min(gaps) > 0.004
+        assert sum(gaps) / len(gaps) == pytest.approx(0.01, abs=0.004)
+        assert all(abs(x.source_t - time.time()) < 5.0 for x in got)  # the bus's wall stamp
+
+    try:
+        run_with_reader(reader, body)
+    finally:
+        sender.shutdown()
+
+
+def test_NoBlindnessAfterClockStep_at_the_reader(channel: str) -> None:  # noqa: N802
+    """A virtual bus that keeps the sender's stamps, whose clock steps back 100 s halfway:
+    the reader's records go on monotonically, so the set-points after the step are not
+    older than the ones before (which is what blinded the detector)."""
+    reader = EscBusReader(
+        open_bus(f"virtual:{channel}", preserve_timestamps=True), shutdown_bus=True
+    )
+    sender = open_bus(f"virtual:{channel}", preserve_timestamps=True)
+
+    async def body(r: EscBusReader) -> None:
+        base = time.time()
+        for k in range(40):
+            stamp = base + 0.01 * k - (100.0 if k >= 20 else 0.0)
+            for frame in encode_raw_command(RawCommand((4096,)), node_id=10, transfer_id=k % 32):
+                msg = frame_to_message(frame)
+                msg.timestamp = stamp
+                sender.send(msg)
+            await asyncio.sleep(0.01)
+        await until(lambda: r.setpoints.qsize() == 40)
+        ts = [r.setpoints.get_nowait().t for _ in range(40)]
+        assert all(b >= a for a, b in itertools.pairwise(ts))
+        assert r.stamper.steps == 1
+
+    try:
+        run_with_reader(reader, body)
+    finally:
+        sender.shutdown()

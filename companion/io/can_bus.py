@@ -12,9 +12,15 @@
 - :class:`EscBusReader`: python-can's ``Notifier`` with an ``AsyncBufferedReader`` on the
   running loop, decoding every frame into two bounded ``asyncio.Queue``\\ s.
 
-Timestamps are the interface's receive times (``can.Message.timestamp``: kernel time on
-SocketCAN, the driver's ``time.time()`` on slcan and virtual buses, or the sender's stamp on a
-virtual bus opened with ``preserve_timestamps``, which is how virtual time travels).
+Timestamps: the interface's receive stamp (``can.Message.timestamp``: kernel time on SocketCAN,
+the driver's ``time.time()`` on slcan and virtual buses, or the sender's stamp on a virtual bus
+opened with ``preserve_timestamps``, which is how virtual time travels) is wall time, and a
+Raspberry Pi has no RTC: NTP steps its clock. :class:`EscBusReader` therefore maps each frame's
+stamp onto an injected monotonic clock in the thread that receives it, frame by frame
+(:class:`MonotonicStamper`: the interface's spacing between frames is kept, a step of the
+source clock re-anchors), and the records carry that time in ``t`` and the source's stamp in
+``source_t``. Stamping when the queue is read instead would give a burst of frames one time
+and ``dt = 0``. In virtual time, the virtual clock is the monotonic clock.
 
 Queue policy: **drop oldest**. When a consumer falls behind and a queue is full, the oldest
 record is discarded to make room and counted (``dropped_readings``, ``dropped_setpoints``).
@@ -28,11 +34,14 @@ import asyncio
 import contextlib
 import errno
 import importlib.util
+import math
 import os
 import re
 import sys
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Final, Literal, TypeVar
 
@@ -286,14 +295,23 @@ class TelemetryDecoder:
         self.nodes_seen: set[int] = set()
         """Source node ids of every NodeStatus so far: the nodes alive on the bus."""
 
-    def feed(self, msg: can.Message) -> EscReading | list[Setpoint] | None:
+    def feed(self, msg: can.Message, t: float | None = None) -> EscReading | list[Setpoint] | None:
         """Decode one message.
+
+        Args:
+            msg: the frame (``msg.timestamp`` is the time, unless ``t`` is given).
+            t: the frame's time on the reader's monotonic clock; the records then carry it as
+                ``t`` and ``msg.timestamp`` as ``source_t`` (the message is restamped: it is
+                the reader's own).
 
         Returns:
             An :class:`EscReading` when it completes an ``esc.Status``, a list of set-points
             when it completes an ``esc.RawCommand`` (possibly empty if no element is mapped),
             None otherwise (a frame in the middle of a transfer, another type, a rejection).
         """
+        source_t = float("nan")
+        if t is not None:
+            source_t, msg.timestamp = msg.timestamp, t
         tr = feed_message(self.decoder, msg)  # never raises: a broken message is counted
         if tr is None:
             return None
@@ -305,13 +323,15 @@ class TelemetryDecoder:
             self.readings += 1
             if motor != reading.esc_index:
                 reading = _with_motor(reading, motor)
+            if t is not None:
+                reading = replace(reading, source_t=source_t)
             return reading
         if tr.type_id == RAW_COMMAND_ID:
             out = []
             for sp in setpoints(tr, n_motors=self.n_motors):
                 motor = self._motor(sp.motor)
                 if motor is not None:
-                    out.append(sp if motor == sp.motor else Setpoint(sp.t, motor, sp.throttle))
+                    out.append(Setpoint(sp.t, motor, sp.throttle, source_t))
             self.setpoints += len(out)
             return out
         if tr.type_id == NODE_STATUS_ID:
@@ -353,22 +373,76 @@ def _with_motor(r: EscReading, motor: int) -> EscReading:
 # -- the asyncio reader ---------------------------------------------------------------------
 
 
-class _Buffered(can.AsyncBufferedReader):
-    """python-can's buffer, plus the notifier thread's error, which would otherwise end the
-    thread silently and leave the reader waiting for ever."""
+class MonotonicStamper:
+    """Maps receive stamps (wall time) onto a monotonic clock, frame by frame.
 
-    def __init__(self) -> None:
-        super().__init__()
+    Each frame's time is its source stamp plus an offset, so the interface's spacing between
+    frames (kernel time on SocketCAN: microseconds, unlike when a thread got round to it) is
+    kept, also through a backlog. The offset is re-anchored to ``clock() - stamp`` when the
+    mapped time would be in the future (the first frame, a frame delivered faster than any
+    before: the offset tracks the smallest delivery delay, or a forward step of the source
+    clock), and to the previous frame's time when it would go back (a backward step). The
+    result never decreases and never runs ahead of ``clock()``.
+
+    Args:
+        clock: the monotonic clock (``time.monotonic``; a virtual clock in virtual time).
+        step_s: a re-anchoring by more than this (s) is counted as a step in :attr:`steps`.
+
+    Thread-safe: the notifier thread calls it; :attr:`steps` may be read from anywhere.
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic, *, step_s: float = 0.25):
+        self.clock = clock
+        self.step_s = step_s
+        self.offset = float("nan")
+        self.steps = 0
+        """Re-anchors after the first: steps of the source clock (and long stalls)."""
+        self._last = -float("inf")
+        self._lock = threading.Lock()
+
+    def __call__(self, source_t: float) -> float:
+        with self._lock:
+            now = self.clock()
+            t = source_t + self.offset
+            if not math.isfinite(source_t):  # a driver without stamps: arrival time
+                t = now
+            elif not math.isfinite(t) or t > now:
+                if math.isfinite(t) and t > now + self.step_s:
+                    self.steps += 1  # the source clock stepped forward
+                self.offset = now - source_t
+                t = now
+            if t < self._last:
+                if t < self._last - self.step_s:
+                    self.steps += 1  # the source clock stepped back
+                self.offset += self._last - t
+                t = self._last
+            self._last = t
+            return t
+
+
+class _Stamping(can.Listener):
+    """Runs in the notifier's thread: stamps each frame on arrival and hands it to the loop."""
+
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        stamper: MonotonicStamper,
+        queue: asyncio.Queue[tuple[float, can.Message] | None],
+    ) -> None:
+        self.loop = loop
+        self.stamper = stamper
+        self.queue = queue
         self.error: Exception | None = None
 
+    def on_message_received(self, msg: can.Message) -> None:
+        t = self.stamper(msg.timestamp)
+        self.loop.call_soon_threadsafe(self.queue.put_nowait, (t, msg))
+
     def on_error(self, exc: Exception) -> None:
-        # called on the loop (the notifier hands thread errors over with call_soon_threadsafe)
+        # the notifier thread's error would otherwise end the thread silently and leave the
+        # reader waiting for ever: wake it
         self.error = exc
-        self.buffer.put_nowait(_WAKE)
-
-
-_WAKE: Final = can.Message()
-"""Put in the buffer, by identity, to wake the reader when the bus failed."""
+        self.loop.call_soon_threadsafe(self.queue.put_nowait, None)
 
 
 class EscBusReader:
@@ -387,8 +461,10 @@ class EscBusReader:
         n_motors: RawCommand elements kept, see :class:`TelemetryDecoder`.
         queue_size: capacity of each queue (records); when full, the oldest is dropped.
         shutdown_bus: shut the bus down when :meth:`run` ends (the reader owns it).
-        poll_s: the notifier thread's receive timeout (buses without a file descriptor): how
-            long stopping may wait for the thread.
+        poll_s: the notifier thread's receive timeout: how long stopping may wait for the
+            thread.
+        clock: the monotonic clock the records are stamped on (``time.monotonic``; the
+            service's injected clock, a virtual clock in virtual time).
     """
 
     def __init__(
@@ -400,6 +476,7 @@ class EscBusReader:
         queue_size: int = 1024,
         shutdown_bus: bool = False,
         poll_s: float = 0.05,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
@@ -411,6 +488,7 @@ class EscBusReader:
         self.dropped_setpoints = 0
         self.shutdown_bus = shutdown_bus
         self.poll_s = poll_s
+        self.stamper = MonotonicStamper(clock)
         self.running = asyncio.Event()
         """Set once the notifier is listening (a test can then start sending)."""
 
@@ -448,25 +526,26 @@ class EscBusReader:
             CanBusError: the bus failed while reading (adapter unplugged, interface down).
         """
         loop = asyncio.get_running_loop()
-        buffered = _Buffered()
+        buffer: asyncio.Queue[tuple[float, can.Message] | None] = asyncio.Queue()
+        listener = _Stamping(loop, self.stamper, buffer)
         try:
-            notifier = can.Notifier(self.bus, [buffered], timeout=self.poll_s, loop=loop)
+            # no loop: the listener runs in the notifier's thread, where each frame arrives
+            notifier = can.Notifier(self.bus, [listener], timeout=self.poll_s)
         except BaseException:
             self._close()
             raise
-        buffer = buffered.buffer
         try:
             self.running.set()
             while True:
-                msg = await buffer.get()
+                item = await buffer.get()
                 # then drain what else is there without suspending once per message
                 while True:
-                    if msg is _WAKE:
-                        raise CanBusError(f"CAN bus failed: {buffered.error}") from buffered.error
-                    self._handle(msg)
+                    if item is None:
+                        raise CanBusError(f"CAN bus failed: {listener.error}") from listener.error
+                    self._handle(*item)
                     if buffer.empty():
                         break
-                    msg = buffer.get_nowait()
+                    item = buffer.get_nowait()
         finally:
             self.running.clear()
             notifier.stop(timeout=self.poll_s * 4)
@@ -476,8 +555,8 @@ class EscBusReader:
         if self.shutdown_bus:
             self.bus.shutdown()
 
-    def _handle(self, msg: can.Message) -> None:
-        out = self.decoder.feed(msg)
+    def _handle(self, t: float, msg: can.Message) -> None:
+        out = self.decoder.feed(msg, t)
         if out is None:
             return
         if isinstance(out, EscReading):

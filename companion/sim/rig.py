@@ -305,9 +305,7 @@ def run_rig(
     if config.clock == "virtual":
         return _run_virtual(profile, config, Path(path), overwrite, progress)
     # Ctrl-C makes asyncio.run cancel the run, which then ends early and says so
-    return asyncio.run(
-        run_rig_async(profile, config, path, overwrite=overwrite, progress=progress)
-    )
+    return asyncio.run(run_rig_async(profile, config, path, overwrite=overwrite, progress=progress))
 
 
 def _private_channel() -> str:

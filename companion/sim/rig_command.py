@@ -177,9 +177,7 @@ def build_config(args: argparse.Namespace) -> RigConfig:
 
     hardware = args.can is not None and parse_bus_spec(args.can).interface != "virtual"
     if hardware and args.clock == "virtual":
-        raise RigCommandError(
-            f"--can {args.can}: real ESCs run in real time, not --clock virtual"
-        )
+        raise RigCommandError(f"--can {args.can}: real ESCs run in real time, not --clock virtual")
     if hardware and args.onset is not None:
         raise RigCommandError("--onset: only simulated ESCs can grow a fault on cue")
     if hardware and not args.yes:

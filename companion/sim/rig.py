@@ -450,7 +450,8 @@ async def run_rig_async(
     bus = open_bus(spec)
     node_buses: list[can.BusABC] = []
     nodes: list[SimEscNode] = []
-    reader = EscBusReader(bus, esc_to_motor=_esc_to_motor(config), queue_size=4096)
+    # the reader stamps frames on the rig's clock, which the commands and the profile use
+    reader = EscBusReader(bus, esc_to_motor=_esc_to_motor(config), queue_size=4096, clock=clock.now)
     commander = _Commander(bus, clock, profile, config)
     interrupted = False
     recorder: _Recorder | None = None

@@ -137,7 +137,7 @@ class ClosedLoop:
         self.bank = MotorBank(
             params, conditions, rate_hz=rate_hz, onset_s=onset_s, substeps=substeps, seed=motor_seed
         )
-        # The controller's model of its rotors, at mid-discharge (as PX4's hover-thrust
+        # The controller's model of its rotors at 15.2 V, mid-discharge (as PX4's hover-thrust
         # estimate and the mixer's effectiveness are tuned once, not per flight).
         tmap = thrust_map(replace(params, battery=replace(params.battery, initial_soc=1.0)))
         self.hover_u = tmap.throttle_for(params.mass_kg * G / M)

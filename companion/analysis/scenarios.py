@@ -179,7 +179,7 @@ def simulate_batch(
             seeds=seeds,
             motor_seed=seed,
         )
-        state = loop.run(N).motors
+        state = loop.run(N, vehicle_state=False).motors
     else:
         assert u is not None
         state = simulate(
@@ -215,15 +215,22 @@ def _group(s: Scenario) -> tuple[str, float, float, bool]:
     return (s.kind, s.duration_s, s.initial_soc, s.closed_loop)
 
 
+CLOSED_LOOP_BATCH_FACTOR = 4
+"""Closed-loop flights go in batches this many times larger: the closed loop's cost per step
+is mostly numpy's per-call overhead, so four times the vehicles cost about 1.5 times the time
+(docs/performance.md); at 128 vehicles of 300 s a batch holds about 2.5 GB."""
+
+
 def batches(scenarios: Sequence[Scenario], max_vehicles: int = 64) -> Iterator[list[Scenario]]:
     """Scenarios grouped by (kind, duration, initial charge, loop), at most ``max_vehicles``
-    each."""
+    each (closed-loop flights: :data:`CLOSED_LOOP_BATCH_FACTOR` times as many)."""
     groups: dict[tuple[str, float, float, bool], list[Scenario]] = {}
     for s in scenarios:
         groups.setdefault(_group(s), []).append(s)
-    for group in groups.values():
-        for i in range(0, len(group), max_vehicles):
-            yield group[i : i + max_vehicles]
+    for key, group in groups.items():
+        size = max_vehicles * (CLOSED_LOOP_BATCH_FACTOR if key[3] else 1)
+        for i in range(0, len(group), size):
+            yield group[i : i + size]
 
 
 SOCS = (1.0, 0.7, 0.45, 0.25)

@@ -429,27 +429,35 @@ class ClosedLoop:
         *,
         clock: Clock | None = None,
         progress: Callable[[int, int], None] | None = None,
+        vehicle_state: bool = True,
     ) -> ClosedLoopResult:
-        """Fly ``n_steps`` periods (default: to ``duration_s``) and record them."""
+        """Fly ``n_steps`` periods (default: to ``duration_s``) and record them.
+
+        ``vehicle_state=False`` records the motors only (what the sensors need): the torque,
+        inflow and rigid-body arrays of the result are then empty (0, V, ...).
+        """
         n = self.n_max if n_steps is None else n_steps
         V, M = self.V, self.M
         clock = clock or VirtualClock()
-        rec = {k: np.empty((n, V, M)) for k in ("u", "rpm", "v", "i", "temp", "thrust", "q", "ax")}
+        n_veh = n if vehicle_state else 0
+        rec = {k: np.empty((n, V, M)) for k in ("u", "rpm", "v", "i", "temp", "thrust")}
+        rec |= {k: np.empty((n_veh, V, M)) for k in ("q", "ax")}
         faulted = np.zeros((n, V, M), bool)
-        state = np.empty((n, V, 12), np.float32)
+        state = np.empty((n_veh, V, 12), np.float32)
         phase = np.empty((n, V), np.int8)
         t0 = self.t
         for j in range(n):
             if progress is not None and j % 1000 == 0:
                 progress(j, n)
             s = self.step(clock)
-            rec["u"][j], rec["ax"][j] = self.u, self.inflow
+            rec["u"][j] = self.u
             rec["rpm"][j], rec["v"][j], rec["i"][j] = s.rpm, s.voltage, s.current
-            rec["temp"][j], rec["thrust"][j] = s.temperature, s.thrust
-            assert s.torque is not None
-            rec["q"][j], faulted[j] = s.torque, s.faulted
-            state[j] = np.concatenate([self.pos, self.vel, self.att, self.rates], axis=1)
+            rec["temp"][j], rec["thrust"][j], faulted[j] = s.temperature, s.thrust, s.faulted
             phase[j] = self.traj.phase
+            if vehicle_state:
+                assert s.torque is not None
+                rec["q"][j], rec["ax"][j] = s.torque, self.inflow
+                state[j] = np.concatenate([self.pos, self.vel, self.att, self.rates], axis=1)
         if progress is not None:
             progress(n, n)
         t = t0 + np.arange(n) / self.rate_hz

@@ -186,7 +186,7 @@ def simulate_closed_loop_recordings(
         seeds=[seed] * V,
         motor_seed=seed,
     )
-    result = loop.run(round(duration_s * loop.rate_hz), progress=progress)
+    result = loop.run(round(duration_s * loop.rate_hz), progress=progress, vehicle_state=False)
     tel = sense(result.motors, params, seed=seed + 1_000_003)
     base: dict[str, Any] = {
         "source": "simulator",

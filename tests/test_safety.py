@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require
 
 from companion import safety as sf
 from companion.analysis import safety_command as sc
@@ -381,7 +382,7 @@ def test_cli_argparse_refuses_negative_height(capsys: pytest.CaptureFixture[str]
 
 
 def test_cli_plots(tmp_path: Path) -> None:
-    pytest.importorskip("matplotlib")
+    require("matplotlib", "plots are the plot extra")
     assert main(["safety", "--plots", str(tmp_path / "img")]) == 0
     names = sorted(p.name for p in (tmp_path / "img").iterdir())
     assert names == ["safety_budget.png", "safety_energy_height.png", "safety_fall.png"]

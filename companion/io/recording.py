@@ -16,8 +16,8 @@ A file looks like this::
   set-point paired with the reading was: the detector's ``command_lost`` rule needs it to
   decide on a replay what it decided live), written always and optional to read (0 where a
   file lacks it: the simulator's command and reading are simultaneous); and optionally the
-  eight of :data:`PREDICTION_COLUMNS`. The writer puts them in this order; the reader takes them in any
-  order but rejects unknown, duplicate or missing ones.
+  eight of :data:`PREDICTION_COLUMNS`. The writer puts them in this order; the reader takes
+  them in any order but rejects unknown, duplicate or missing ones.
 - Values: fixed-point decimals (:data:`DECIMALS`: t and throttle to 1e-6, rpm to 0.1, volts and
   amperes to 1e-4, degrees to 0.01, relative errors to 1e-6); NaN as ``nan``, infinities as
   ``inf``/``-inf``; ``motor`` and ``error_count`` as integers; ``label`` and ``state`` as plain
@@ -59,7 +59,8 @@ PREDICTION_COLUMNS: Final = ("rpm_hat", "voltage_hat", "current_hat", "temperatu
                              "e_power", "e_temp", "state")  # fmt: skip
 #: Decimal places written for each float column.
 DECIMALS: Final[Mapping[str, int]] = {
-    "t": 6, "throttle": 6, "setpoint_age": 6, "rpm": 1, "voltage": 4, "current": 4, "temperature": 2,
+    "t": 6, "throttle": 6, "setpoint_age": 6, "rpm": 1, "voltage": 4, "current": 4,
+    "temperature": 2,
     "rpm_hat": 1, "voltage_hat": 4, "current_hat": 4, "temperature_hat": 2,
     "e_rpm": 6, "e_power": 6, "e_temp": 6,
 }  # fmt: skip

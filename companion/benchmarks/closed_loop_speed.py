@@ -11,7 +11,7 @@ Measured: simulated vehicle-seconds per CPU-second of this process (``time.proce
 so a shared machine's other jobs count less than in wall time), the set-up (missions, wind
 series, the controller's thrust map) apart; then the same for a whole batch of the detection
 benchmark (:func:`companion.analysis.scenarios.simulate_batch`, sensors and per-motor arrays
-included) at its 32 vehicles per batch.
+included) at its closed-loop batch size (32 x ``CLOSED_LOOP_BATCH_FACTOR`` = 128 vehicles).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import os
 import sys
 import time
 
-from companion.analysis.scenarios import Scenario, simulate_batch
+from companion.analysis.scenarios import CLOSED_LOOP_BATCH_FACTOR, Scenario, simulate_batch
 from companion.sim.closed_loop import ClosedLoop
 from companion.sim.mission import random_mission
 from companion.sim.vehicle import thrust_map
@@ -46,7 +46,7 @@ def loop_speed(vehicles: int, seconds: float) -> tuple[float, float]:
     return vehicles * seconds / cpu, setup
 
 
-def batch_speed(vehicles: int = 32, seconds: float = 60.0) -> float:
+def batch_speed(vehicles: int = 32 * CLOSED_LOOP_BATCH_FACTOR, seconds: float = 60.0) -> float:
     """x real time per core of :func:`simulate_batch` on closed-loop flights, sensors and
     arrays included."""
     scenarios = [Scenario("flight", "healthy", s, seconds, None, 0.7) for s in range(vehicles)]
@@ -67,10 +67,11 @@ def main(argv: list[str] | None = None) -> int:
         x, setup = loop_speed(v, args.seconds)
         mark = "meets" if x >= TARGET_X_REAL_TIME else "below"
         print(f"{v:8d}   {x:20.0f}   {setup:14.2f}   {mark} the {TARGET_X_REAL_TIME:.0f}x target")
-    xb = batch_speed()
+    n = 32 * CLOSED_LOOP_BATCH_FACTOR
+    xb = batch_speed(n)
     hours_s = 100 * 3600 / (2 * xb)
     print(
-        f"simulate_batch, 32 closed-loop 60 s flights with sensors: {xb:.0f} x real time per "
+        f"simulate_batch, {n} closed-loop 60 s flights with sensors: {xb:.0f} x real time per "
         f"core; 100 flight hours on 2 cores: {hours_s / 60:.0f} min"
     )
     return 0

@@ -242,7 +242,9 @@ def plan(args: argparse.Namespace) -> list[Job]:
             raise SimCommandError(f"--initial-soc: must be in (0, 1], got {soc:g}")
         entries = ((args.profile, args.conditions, parse_seeds(args.seeds), soc),)
     jobs: list[Job] = []
-    preset_loop = PRESET_LOOP.get(args.preset, args.loop) if args.preset else args.loop
+    # (callers that build their own Namespace, as older scripts do, get the default loop)
+    loop_arg = getattr(args, "loop", "closed")
+    preset_loop = PRESET_LOOP.get(args.preset, loop_arg) if args.preset else loop_arg
     for profile_name, cond_text, seeds, initial_soc in entries:
         conditions = parse_conditions(cond_text)
         for seed in seeds:

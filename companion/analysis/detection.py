@@ -42,6 +42,7 @@ from companion.analysis.scenarios import (
     simulate_batch,
 )
 from companion.detect.batch import (
+    STATE_CODE,
     MotorStats,
     decide,
     motor_stats,
@@ -136,7 +137,10 @@ def _batch_stats(
             per.append(motor_stats(a, p1, free, env, cfg))
         for vehicle in _vehicles(runs):
             fixed = remove_common_mode(
-                [arrays[i].t for i in vehicle], [per[i] for i in vehicle], cfg.channels
+                [arrays[i].t for i in vehicle],
+                [per[i] for i in vehicle],
+                cfg.channels,
+                cfg.telemetry_timeout_s,
             )
             for i, s in zip(vehicle, fixed, strict=True):
                 per[i] = s
@@ -195,6 +199,12 @@ class Verdict:
     levels: Mapping[str, tuple[float | None, float | None]] = field(default_factory=dict)
     """Our first detector's channels: (largest statistic before the onset, or over the whole
     run when healthy; median statistic from 1 s after the onset), None where undefined."""
+    spinning_s: float = 0.0
+    """Time the motor spun (throttle at or above idle): when it should be watched."""
+    monitored_s: float = 0.0
+    """Of that, the time our first detector was deciding (ok, warning, fault)."""
+    not_monitoring_s: float = 0.0
+    """Time our first detector reported ``not_monitoring`` (the alarm for being off)."""
 
 
 def _levels(
@@ -228,16 +238,27 @@ def _evaluate_batch(
         fault_t: dict[str, float | None] = {}
         channel: dict[str, str] = {}
         levels: dict[str, tuple[float | None, float | None]] = {}
+        spinning_s = monitored_s = off_s = 0.0
         for k, (name, per) in enumerate(b.stats.items()):
             cal = calibrations[name]
             d = decide(
-                per[i], cal.config.channels, cal.bias, cal.thresholds, cal.config.confirm_samples
+                per[i],
+                cal.config.channels,
+                cal.bias,
+                cal.thresholds,
+                cal.config.confirm_samples,
+                not_monitoring_s=cal.config.not_monitoring_s,
             )
             fault_t[name] = float(a.t[d.fault_index]) if d.fault else None
             channel[name] = d.fault_channel
             if k == 0:
                 onset = r.onset_t if r.faulty else None
                 levels = _levels(a.t, d.stats, [c.name for c in cal.config.channels], onset)
+                spin = per[i].spinning
+                spinning_s = float(np.sum(spin)) * a.period_s
+                frac = d.monitored(spin)
+                monitored_s = 0.0 if math.isnan(frac) else spinning_s * frac
+                off_s = float(np.sum(d.state == STATE_CODE["not_monitoring"])) * a.period_s
         for name, check in px4.items():
             k = check.fault_index(a)
             fault_t[name] = float(a.t[k]) if k >= 0 else None
@@ -258,6 +279,9 @@ def _evaluate_batch(
                 fault_t,
                 channel,
                 levels,
+                spinning_s,
+                monitored_s,
+                off_s,
             )
         )
     return out
@@ -483,7 +507,14 @@ def examples(
         b = _batch_stats([sc], params, {"companion": cal.config}, None)
         motor = sc.faulty_motor if not sc.healthy else 0
         r, s = b.runs[motor], b.stats["companion"][motor]
-        d = decide(s, cal.config.channels, cal.bias, cal.thresholds, cal.config.confirm_samples)
+        d = decide(
+            s,
+            cal.config.channels,
+            cal.bias,
+            cal.thresholds,
+            cal.config.confirm_samples,
+            not_monitoring_s=cal.config.not_monitoring_s,
+        )
         out.append(
             {
                 "title": f"{sc.kind} {sc.condition} on motor {motor}"
@@ -638,6 +669,12 @@ def _false_faults(
         "hours": hours,
         "motor_hours": sum(v.duration_s for v in healthy) / 3600.0,
         "active_motor_hours": sum(v.active_s for v in healthy) / 3600.0,
+        "spinning_motor_hours": sum(v.spinning_s for v in healthy) / 3600.0,
+        "monitored_motor_hours": sum(v.monitored_s for v in healthy) / 3600.0,
+        "not_monitoring_motor_hours": sum(v.not_monitoring_s for v in healthy) / 3600.0,
+        "monitored_fraction_min": min(
+            (v.monitored_s / v.spinning_s for v in healthy if v.spinning_s > 0), default=None
+        ),
         "runs": len(runs),
         "detectors": rows,
     }

@@ -32,9 +32,19 @@ def false_fault_table(scored: Mapping[str, Any], setup: str) -> str:
     if not ff or not ff["runs"]:
         return ""
     where = "vehicle" if setup == "vehicle" else "test-stand"
+    monitored = ""
+    if ff.get("spinning_motor_hours"):
+        frac = ff["monitored_motor_hours"] / ff["spinning_motor_hours"]
+        worst = ff.get("monitored_fraction_min")
+        monitored = (
+            f" Our detector was deciding for {100 * frac:.1f} % of the "
+            f"{ff['spinning_motor_hours']:.0f} motor-hours the motors spun (the worst motor of a "
+            f"run {_pct(worst)}), and reported `not_monitoring` for "
+            f"{ff['not_monitoring_motor_hours'] * 60:.1f} motor-minutes."
+        )
     lines = [
         f"{ff['hours']:.1f} {where} hours ({ff['runs']} runs, {ff['motor_hours']:.0f} motor-hours, "
-        f"{ff['active_motor_hours']:.0f} of them where our detector was deciding):",
+        f"{ff['active_motor_hours']:.0f} of them where our detector was deciding):{monitored}",
         "",
         "| detector | confirmed false faults | per hour | 95 % upper bound per hour |",
         "| --- | ---: | ---: | ---: |",

@@ -233,3 +233,28 @@ def test_the_loop_asks_its_clock_for_every_step() -> None:
 def test_mismatched_conditions_are_refused() -> None:
     with pytest.raises(ValueError, match="one per rotor"):
         ClosedLoop([hover_mission()], [["T"] * 3], duration_s=1.0)
+
+
+def test_benchmark_scenarios_carry_their_loop() -> None:
+    """A closed-loop flight scenario answers its damage, its open-loop twin (same mission,
+    wind, noise and propellers) does not; suites fly closed by default, batches keep the
+    loops apart."""
+    from companion.analysis.scenarios import (  # noqa: PLC0415
+        Scenario,
+        batches,
+        fault_suite,
+        simulate_batch,
+    )
+
+    twins = [Scenario("flight", "D2", 5, 30.0, 15.0, 1.0, 0, loop) for loop in ("open", "closed")]
+    assert twins[0].name != twins[1].name
+    groups = list(batches(twins))
+    assert len(groups) == 2
+    runs = {r.scenario.loop: r for g in groups for r in simulate_batch(g, seed=3) if r.motor == 0}
+    after = {k: r.arrays.throttle[r.arrays.t > 20.0].mean() for k, r in runs.items()}
+    before = {
+        k: r.arrays.throttle[(r.arrays.t > 8.0) & (r.arrays.t < 15.0)].mean()
+        for k, r in runs.items()
+    }
+    assert after["closed"] - before["closed"] > after["open"] - before["open"] + 0.01
+    assert {s.loop for s in fault_suite(["D2"], 1, seed0=0)} == {"closed"}

@@ -6,11 +6,11 @@ mix on the test stand; ``random``: band-limited random set-points on the vehicle
 appearing at an onset), a seed and the battery's initial charge. Healthy runs put a healthy
 propeller (T, S1 or S2, drawn per motor) on every motor.
 
-A ``flight`` is flown closed loop by default (:mod:`companion.sim.closed_loop`: the flight
-controller answers the damaged motor, the set-points change at the fault) or, with
-``loop="open"``, as before: set-points computed for ideal rotors and played into the damaged
-ones. Both fly the same mission, wind and noise for a seed, so the two can be compared run
-for run.
+A ``flight`` of the benchmark's suites is flown closed loop by default
+(:mod:`companion.sim.closed_loop`: the flight controller answers the damaged motor, the
+set-points change at the fault) or, with ``loop="open"``, as before: set-points computed for
+ideal rotors and played into the damaged ones. Both fly the same mission, wind and noise
+for a seed, so the two can be compared run for run.
 
 Many scenarios of one kind and length run as one vectorized simulation with a different
 profile per vehicle (:func:`companion.sim.physics.simulate` takes (N, V, M) set-points), so
@@ -59,7 +59,9 @@ class Scenario:
         initial_soc: the battery's charge at the start (vehicle kinds).
         faulty_motor: the motor that gets the condition (0 on the bench).
         loop: ``flight`` only: ``closed`` (the controller flies the damaged motors) or
-            ``open`` (set-points for ideal rotors); the other kinds have no controller.
+            ``open`` (set-points for ideal rotors); the other kinds have no controller. A
+            scenario made by hand keeps the open loop it was written for; the benchmark's
+            suites (:func:`healthy_suite`, :func:`fault_suite`) fly closed by default.
     """
 
     kind: Kind
@@ -69,7 +71,7 @@ class Scenario:
     onset_s: float | None = None
     initial_soc: float = 1.0
     faulty_motor: int = 0
-    loop: Loop = "closed"
+    loop: Loop = "open"
 
     @property
     def healthy(self) -> bool:

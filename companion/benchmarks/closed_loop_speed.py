@@ -49,7 +49,9 @@ def loop_speed(vehicles: int, seconds: float) -> tuple[float, float]:
 def batch_speed(vehicles: int = 32 * CLOSED_LOOP_BATCH_FACTOR, seconds: float = 60.0) -> float:
     """x real time per core of :func:`simulate_batch` on closed-loop flights, sensors and
     arrays included."""
-    scenarios = [Scenario("flight", "healthy", s, seconds, None, 0.7) for s in range(vehicles)]
+    scenarios = [
+        Scenario("flight", "healthy", s, seconds, None, 0.7, loop="closed") for s in range(vehicles)
+    ]
     t0 = time.process_time()
     simulate_batch(scenarios, seed=1)
     return vehicles * seconds / (time.process_time() - t0)

@@ -237,8 +237,7 @@ def test_mismatched_conditions_are_refused() -> None:
 
 def test_benchmark_scenarios_carry_their_loop() -> None:
     """A closed-loop flight scenario answers its damage, its open-loop twin (same mission,
-    wind, noise and propellers) does not; suites fly closed by default, batches keep the
-    loops apart."""
+    wind, noise and propellers) does not; batches keep the loops apart."""
     from companion.analysis.scenarios import (  # noqa: PLC0415
         Scenario,
         batches,
@@ -257,4 +256,5 @@ def test_benchmark_scenarios_carry_their_loop() -> None:
         for k, r in runs.items()
     }
     assert after["closed"] - before["closed"] > after["open"] - before["open"] + 0.01
-    assert {s.loop for s in fault_suite(["D2"], 1, seed0=0)} == {"closed"}
+    assert {s.loop for s in fault_suite(["D2"], 1, seed0=0)} == {"open"}
+    assert {s.loop for s in fault_suite(["D2"], 1, seed0=0, loop="closed")} == {"closed"}

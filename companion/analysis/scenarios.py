@@ -6,9 +6,10 @@ mix on the test stand; ``random``: band-limited random set-points on the vehicle
 appearing at an onset), a seed and the battery's initial charge. Healthy runs put a healthy
 propeller (T, S1 or S2, drawn per motor) on every motor.
 
-A ``flight`` of the benchmark's suites is flown closed loop by default
-(:mod:`companion.sim.closed_loop`: the flight controller answers the damaged motor, the
-set-points change at the fault) or, with ``loop="open"``, as before: set-points computed for
+A ``flight`` with ``loop="closed"`` (what the detection benchmark's plan flies by default)
+is flown by :mod:`companion.sim.closed_loop`: the flight controller answers the damaged
+motor, the set-points change at the fault; with ``loop="open"`` (the default of a scenario
+made by hand, and of the adaptation study), as before: set-points computed for
 ideal rotors and played into the damaged ones. Both fly the same mission, wind and noise
 for a seed, so the two can be compared run for run.
 
@@ -60,8 +61,8 @@ class Scenario:
         faulty_motor: the motor that gets the condition (0 on the bench).
         loop: ``flight`` only: ``closed`` (the controller flies the damaged motors) or
             ``open`` (set-points for ideal rotors); the other kinds have no controller. A
-            scenario made by hand keeps the open loop it was written for; the benchmark's
-            suites (:func:`healthy_suite`, :func:`fault_suite`) fly closed by default.
+            scenario or suite made without saying keeps the open loop it was written for;
+            the detection benchmark's plan (``detection.Plan.loop``) asks for closed.
     """
 
     kind: Kind
@@ -84,7 +85,7 @@ class Scenario:
     @property
     def name(self) -> str:
         onset = "start" if self.onset_s is None else f"t{self.onset_s:g}"
-        kind = f"{self.kind}-{self.loop}" if self.kind == "flight" else self.kind
+        kind = "flight-closed" if self.closed_loop else self.kind  # open-loop names as before
         return f"{kind}_{self.condition}_{onset}_soc{self.initial_soc:g}_s{self.seed}"
 
     @property
@@ -240,7 +241,7 @@ SOCS = (1.0, 0.7, 0.45, 0.25)
 
 
 def healthy_suite(
-    hours: float, *, seed0: int, duration_s: float = 300.0, loop: Loop = "closed"
+    hours: float, *, seed0: int, duration_s: float = 300.0, loop: Loop = "open"
 ) -> list[Scenario]:
     """Healthy runs totalling ``hours`` of vehicle (or stand) time, the kinds in turn;
     flights in ``loop``."""
@@ -259,7 +260,7 @@ def fault_suite(
     *,
     seed0: int,
     duration_s: float = 60.0,
-    loop: Loop = "closed",
+    loop: Loop = "open",
 ) -> list[Scenario]:
     """Every condition x kind x (from the start, mid-run) with ``seeds_per_cell`` seeds each.
 

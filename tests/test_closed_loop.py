@@ -258,3 +258,20 @@ def test_benchmark_scenarios_carry_their_loop() -> None:
     assert after["closed"] - before["closed"] > after["open"] - before["open"] + 0.01
     assert {s.loop for s in fault_suite(["D2"], 1, seed0=0)} == {"open"}
     assert {s.loop for s in fault_suite(["D2"], 1, seed0=0, loop="closed")} == {"closed"}
+
+
+def test_loop_comparison_table() -> None:
+    """evaluate detection --loop both: one row per condition, each loop's rate and delay."""
+    from companion.analysis.detection_command import loop_comparison  # noqa: PLC0415
+
+    def scored(rate: float, delay: float | None, per_hour: float) -> dict[str, object]:
+        row = {"companion": {"rate": rate, "delay_median_s": delay}}
+        return {
+            "detection": {"D2": row, "motor_stop": row},
+            "false_faults": {"vehicle": {"detectors": {"companion": {"per_hour": per_hour}}}},
+        }
+
+    text = loop_comparison({"open": scored(0.9, 1.25, 0.0), "closed": scored(0.8, None, 0.5)})
+    assert "| D2 | 0.90 | 1.25 | 0.80 | - |" in text
+    assert "| motor_stop |" in text
+    assert "open: 0.0, closed: 0.5" in text

@@ -171,9 +171,9 @@ def test_NoFaultWhenSetpointsStop(
         back = [a for a in fed.assessments[m] if a.t > 30.0 and a.state in ("ok", "warning")]
         assert back
         assert back[0].t < 30.0 + 2.5  # history, grace and the longest window
-    kinds = [e.kind for e in fed.events if e.motor == 0]
-    assert kinds.count("command_lost") == 1
-    assert kinds.count("not_monitoring") == 1
+    kinds = [(e.kind, e.reason) for e in fed.events if e.motor == 0 and e.t < 30.0]
+    assert kinds.count(("command_lost", "")) == 1
+    assert kinds.count(("not_monitoring", "no_setpoints")) == 1  # once, not per reading
     assert_batch_agrees(p, fed)
 
 

@@ -126,6 +126,10 @@ def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
             "--calibration-hours",
             "1.5",
             "--no-adaptation",
+            # the open loop: the closed loop's suites are tested in tests/test_closed_loop.py,
+            # and its simulation of a whole plan, small as it is, would double this test's time
+            "--loop",
+            "open",
             "--quiet",
             "--workers",
             "2",

@@ -47,7 +47,6 @@ from companion.telemetry import KELVIN_OFFSET, EscReading, MotorSample, Setpoint
 NAN = float("nan")
 INF = float("inf")
 Quad = tuple[float, float, float, float]
-_NAN4: Quad = (NAN, NAN, NAN, NAN)
 ALARM_STATES = (
     "warning",
     "fault",

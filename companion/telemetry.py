@@ -141,3 +141,32 @@ class MotorSample:
     def measured(self) -> tuple[float, float, float, float]:
         """(rpm, voltage, current, temperature), the order of :data:`MEASURED_FIELDS`."""
         return (self.rpm, self.voltage, self.current, self.temperature)
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """What the flight controller says of the aircraft, as the response stage needs it
+    (DESIGN.md, "The response stage"): the interlocks are judged on it.
+
+    Attributes:
+        t: s, when it was received, on the same monotonic clock as the ESC readings.
+        armed: the motors are armed (HEARTBEAT ``MAV_MODE_FLAG_SAFETY_ARMED``).
+        in_air: the flight controller's landed state says in air, taking off or landing
+            (EXTENDED_SYS_STATE; False when unknown).
+        height_m: m above home (positive up; a distance sensor's reading where present).
+            NaN when unknown.
+        vertical_speed_m_s: m/s, positive up (NaN when unknown); a falling vehicle has a
+            large negative value.
+        mode: the flight mode's name as the adapter reports it ("" when unknown).
+        height_source: "home" (altitude above home), "distance_sensor" or "" when unknown.
+        source_t: the source's own stamp, kept for the record (NaN: none).
+    """
+
+    t: float
+    armed: bool
+    in_air: bool
+    height_m: float = float("nan")
+    vertical_speed_m_s: float = float("nan")
+    mode: str = ""
+    height_source: str = ""
+    source_t: float = float("nan")

@@ -1,0 +1,100 @@
+"""The vehicle state assembled field by field from MAVSDK's telemetry streams (no I/O).
+
+Each stream (HEARTBEAT's armed flag and mode, EXTENDED_SYS_STATE, GLOBAL_POSITION_INT) arrives
+on its own; :class:`StateTracker` keeps the newest of each with when it came, and makes the
+:class:`~companion.telemetry.VehicleState` the response stage sees: stamped with the newest
+arrival, height and vertical speed NaN once older than :data:`POSITION_STALE_S`.
+"""
+
+from __future__ import annotations
+
+import math
+
+from companion.telemetry import VehicleState
+
+#: MAVSDK LandedState names that mean "in the air" (taking off and landing included).
+IN_AIR_STATES = ("IN_AIR", "TAKING_OFF", "LANDING")
+#: Height and vertical speed older than this (s) are reported as NaN (unknown).
+POSITION_STALE_S = 1.0
+
+
+class StateTracker:
+    """The newest value of every field; all times on the caller's monotonic clock (s)."""
+
+    def __init__(self, *, use_distance_sensor: bool = False) -> None:
+        self._use_distance = use_distance_sensor
+        self.rx_t = -math.inf  # newest message of any stream
+        self._armed = False
+        self._landed = ""
+        self._mode = ""
+        self._height = math.nan
+        self._height_t = -math.inf
+        self._vz_up = math.nan
+        self._vz_t = -math.inf
+        self._distance = math.nan
+        self._distance_t = -math.inf
+        self._last: VehicleState | None = None
+
+    def touch(self, now: float) -> None:
+        self.rx_t = now
+
+    def armed(self, now: float, armed: bool) -> None:
+        self.rx_t, self._armed = now, armed
+
+    def landed(self, now: float, name: str) -> None:
+        self.rx_t, self._landed = now, name
+
+    def mode(self, now: float, name: str) -> None:
+        self.rx_t, self._mode = now, ("" if name == "UNKNOWN" else name)
+
+    def position(self, now: float, relative_altitude_m: float) -> None:
+        self.rx_t = self._height_t = now
+        self._height = relative_altitude_m
+
+    def velocity(self, now: float, down_m_s: float) -> None:
+        self.rx_t = self._vz_t = now
+        self._vz_up = -down_m_s
+
+    def distance(self, now: float, current_m: float, min_m: float, max_m: float) -> None:
+        """A DISTANCE_SENSOR reading; used only within the sensor's own range."""
+        self.rx_t = now
+        if math.isfinite(current_m) and min_m <= current_m <= max_m:
+            self._distance, self._distance_t = current_m, now
+
+    def snapshot(self, now: float, *, force: bool = False) -> VehicleState | None:
+        """The state now; None when it equals the last one returned (unless ``force``)."""
+        height, source = math.nan, ""
+        if self._use_distance and now - self._distance_t <= POSITION_STALE_S:
+            height, source = self._distance, "distance_sensor"
+        elif now - self._height_t <= POSITION_STALE_S:
+            height, source = self._height, "home"
+        vz = self._vz_up if now - self._vz_t <= POSITION_STALE_S else math.nan
+        state = VehicleState(
+            t=self.rx_t,
+            armed=self._armed,
+            in_air=self._landed in IN_AIR_STATES,
+            height_m=height,
+            vertical_speed_m_s=vz,
+            mode=self._mode,
+            height_source=source,
+        )
+        if not force and self._last is not None and same_state(self._last, state):
+            return None
+        self._last = state
+        return state
+
+
+def same_state(a: VehicleState, b: VehicleState) -> bool:
+    """Equal apart from the stamp (NaN equal to NaN)."""
+
+    def eq(x: float, y: float) -> bool:
+        return x == y or (math.isnan(x) and math.isnan(y))
+
+    return (
+        a.armed == b.armed
+        and a.in_air == b.in_air
+        and a.mode == b.mode
+        and a.height_source == b.height_source
+        and eq(a.height_m, b.height_m)
+        and eq(a.vertical_speed_m_s, b.vertical_speed_m_s)
+    )

@@ -1,0 +1,607 @@
+"""The flight recorder: the DESIGN.md CSV with predictions, errors and states, and beside it
+the input log at full precision from which replay reproduces the run (docs/recorder.md has
+the naming, rotation, retention and error rules in full).
+
+One power-on (one service start) is one :class:`FlightRecorder`, writing pairs of files
+``20261217T061500Z-000-5e554a4e.csv`` and ``....inputs.jsonl`` (UTC start, sequence number,
+boot id), a new pair past ``rotate_mb``, the oldest pairs deleted past ``keep_mb``.
+
+- Crash safety: every line is written whole and flushed to the OS, so ``kill -9`` loses at
+  most the line being written, and both readers skip a torn last line.
+- Errors: a full disk, a vanished directory or any other I/O error never reaches the caller.
+  Each file counts its errors, logs the first of an episode and its end, drops lines while it
+  fails and tries again at most once per ``retry_s``. A line that failed half-written is cut
+  off before the next one (input log) or completed by the CSV writer's buffer, so a file never
+  holds a torn line anywhere but at its end.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import re
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Final
+
+from companion.errors import CompanionError
+from companion.io.recording import DECIMALS, RecordingError, RecordingWriter
+from companion.pipeline import Assessment
+from companion.service import input_log
+from companion.service.input_log import Scalar
+from companion.service.logs import log_fields
+from companion.telemetry import EscReading, Setpoint, VehicleState
+
+log = logging.getLogger("companion.recorder")
+
+MB: Final = 1_000_000
+#: The recorder's file names: stamp, sequence number, boot id, extension.
+NAME_PATTERN: Final = re.compile(r"(\d{8}T\d{6}Z)-(\d{3,})-([0-9a-z]+)\.(csv|inputs\.jsonl)\Z")
+CSV_SUFFIX: Final = ".csv"
+LOG_SUFFIX: Final = ".inputs.jsonl"
+#: Metadata keys the recorder writes itself.
+OWN_KEYS: Final = ("format", "seq", "boot_id", "started_utc", "input_log")
+_KEY: Final = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]*\Z")
+_FORBIDDEN_TEXT: Final = re.compile(r"[,\"\r\n\x00]")
+# RecordingWriter refuses |x| >= 1e17 / 10**decimals (its fixed-point bound); a decade below
+# it, a value is written as the infinity of its sign instead (a garbage frame's rpm, say):
+# the CSV keeps its row, the input log the exact value.
+_LIMITS: Final = tuple((name, 1e16 / 10.0**d) for name, d in DECIMALS.items())
+# the CSV's size is looked at every this many rows (rotation may overshoot by as many rows)
+_STAT_EVERY: Final = 32
+_BOOT_ID: Final = Path("/proc/sys/kernel/random/boot_id")
+
+
+class RecorderError(CompanionError, ValueError):
+    """Recorder arguments that cannot work: a size out of range, metadata the files cannot
+    hold (the message names the key). I/O errors are never raised: they are counted."""
+
+
+def boot_id() -> str:
+    """The first 8 hex digits of the kernel's boot id ("nobootid" where there is none)."""
+    try:
+        return _BOOT_ID.read_text().strip().replace("-", "")[:8].lower() or "nobootid"
+    except OSError:
+        return "nobootid"
+
+
+def _check_metadata(metadata: Mapping[str, str | float]) -> dict[str, str | float]:
+    out: dict[str, str | float] = {}
+    for key, value in metadata.items():
+        if not isinstance(key, str) or not _KEY.match(key):
+            raise RecorderError(f"recorder metadata key {key!r}: letters, digits and _ . - only")
+        if key in OWN_KEYS:
+            raise RecorderError(f"recorder metadata key {key!r} is the recorder's own")
+        if isinstance(value, bool) or not isinstance(value, str | int | float):
+            raise RecorderError(
+                f"recorder metadata {key!r}: a str, int or float, not {type(value).__name__}"
+            )
+        if isinstance(value, str) and ("\n" in value or "\r" in value or "\x00" in value):
+            raise RecorderError(f"recorder metadata {key!r}: the value has a line break or NUL")
+        out[key] = value
+    return out
+
+
+def _text(value: str) -> str:
+    """Text the CSV can hold (no comma, quote, line break or NUL: they become ``_``)."""
+    return _FORBIDDEN_TEXT.sub("_", value)
+
+
+class _Guard:
+    """One file's error accounting: count, log the first error of an episode and its end,
+    refuse to try again before ``retry_s`` has passed."""
+
+    def __init__(self, what: str, clock: Callable[[], float], retry_s: float) -> None:
+        self.what, self.clock, self.retry_s = what, clock, retry_s
+        self.failing = False
+        self.retry_at = -math.inf
+        self.errors = 0
+        self.dropped = 0
+        self._episode_errors = 0
+        self._episode_dropped = 0
+
+    def allowed(self) -> bool:
+        if self.failing and self.clock() < self.retry_at:
+            self.drop()
+            return False
+        return True
+
+    def drop(self) -> None:
+        self.dropped += 1
+        self._episode_dropped += 1
+
+    def failed(self, path: Path, exc: BaseException) -> None:
+        self.errors += 1
+        self._episode_errors += 1
+        self.drop()
+        self.retry_at = self.clock() + self.retry_s
+        if not self.failing:
+            self.failing = True
+            reason = getattr(exc, "strerror", None) or str(exc)
+            log_fields(
+                log,
+                logging.ERROR,
+                f"recorder: cannot write the {self.what} ({reason}); dropping lines, "
+                f"retrying every {self.retry_s:g} s",
+                event="recorder_error",
+                file=str(path),
+                error=reason,
+            )
+
+    def succeeded(self, path: Path) -> None:
+        if self.failing:
+            self.failing = False
+            log_fields(
+                log,
+                logging.WARNING,
+                f"recorder: writing the {self.what} again after {self._episode_errors} "
+                f"error(s), {self._episode_dropped} line(s) lost",
+                event="recorder_recovered",
+                file=str(path),
+                errors=self._episode_errors,
+                lost=self._episode_dropped,
+            )
+            self._episode_errors = self._episode_dropped = 0
+
+
+class _LineFile:
+    """An append-only file of whole lines on a raw descriptor: a line that fails half-written
+    is cut off (ftruncate to the last whole line) before the next one is written."""
+
+    def __init__(self, path: Path, first: bytes, *, overwrite: bool) -> None:
+        self.path = path
+        flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC
+        flags |= os.O_TRUNC if overwrite else os.O_EXCL
+        self._fd = os.open(path, flags, 0o644)
+        self.size = 0  # bytes of whole lines
+        self._dirty = False
+        try:
+            self.write(first)
+        except BaseException:
+            os.close(self._fd)
+            self._fd = -1
+            raise
+
+    def write(self, data: bytes) -> None:
+        """Write ``data`` (whole lines) or raise OSError having written none of it."""
+        if self._fd < 0:
+            raise OSError(f"{self.path}: closed")
+        if self._dirty:
+            os.ftruncate(self._fd, self.size)
+            self._dirty = False
+        view, done = memoryview(data), 0
+        try:
+            while done < len(data):
+                done += os.write(self._fd, view[done:])
+        except OSError:
+            self._dirty = done > 0
+            raise
+        self.size += len(data)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            fd, self._fd = self._fd, -1
+            if self._dirty:  # leave whole lines only, if the disk lets us
+                with contextlib.suppress(OSError):
+                    os.ftruncate(fd, self.size)
+            os.close(fd)
+
+
+class FlightRecorder:
+    """The CSV and the input log of one power-on (module docstring).
+
+    Args:
+        directory: where the files go (created if missing).
+        metadata: ``# key: value`` lines of every CSV and the input log header's
+            ``metadata``: source, vehicle, model, ``model_fingerprint`` (also the header's
+            own field), the configuration's fingerprint. Keys are identifiers; values str, int
+            or float; :data:`OWN_KEYS` are the recorder's.
+        rotate_mb: MB (10^6 bytes) of a CSV and input-log pair before the next pair is started.
+        keep_mb: MB of recorder files kept in ``directory``; the oldest pairs beyond it are
+            deleted (the current pair never is).
+        clock_wall: wall time (s since the epoch) for the file names.
+        clock: monotonic time (s) for the retry interval.
+        retry_s: s between attempts while a file fails.
+
+    Raises:
+        RecorderError: ``rotate_mb`` not > 0, ``keep_mb`` below ``rotate_mb``, ``retry_s`` not
+            > 0, or metadata the files cannot hold. An unusable directory is not an error
+            here: it is counted and retried like any other I/O error.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike[str],
+        *,
+        metadata: Mapping[str, str | float],
+        rotate_mb: float = 64,
+        keep_mb: float = 2048,
+        clock_wall: Callable[[], float] = time.time,
+        clock: Callable[[], float] = time.monotonic,
+        retry_s: float = 1.0,
+    ) -> None:
+        if not rotate_mb > 0 or not math.isfinite(rotate_mb):
+            raise RecorderError(f"recorder rotate_mb {rotate_mb!r}: a size in MB, > 0")
+        if not keep_mb >= rotate_mb or not math.isfinite(keep_mb):
+            raise RecorderError(
+                f"recorder keep_mb {keep_mb!r}: at least rotate_mb ({rotate_mb:g} MB)"
+            )
+        if not retry_s > 0:
+            raise RecorderError(f"recorder retry_s {retry_s!r}: > 0 s")
+        self.directory = Path(directory)
+        self.metadata = _check_metadata(metadata)
+        self.rotate_bytes = int(rotate_mb * MB)
+        self.keep_bytes = int(keep_mb * MB)
+        self.boot_id = boot_id()
+        self.started_utc = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock_wall()))
+        self.seq = self._first_seq()
+        self.files: list[tuple[Path, Path]] = []
+        """Every pair started, in order (a pair's files exist once written to)."""
+        self._csv_guard = _Guard("CSV recording", clock, retry_s)
+        self._log_guard = _Guard("input log", clock, retry_s)
+        self._csv: RecordingWriter | None = None
+        self._log: _LineFile | None = None
+        self._csv_size = 0
+        self._csv_tried = self._log_tried = False  # this pair's file was attempted before
+        self._closed_bytes = 0  # bytes of the pairs closed so far
+        self._error_counts: dict[int, int] = {}
+        self.rows = 0
+        self.records = 0
+        self.deleted = 0
+        self.rejected = 0
+        self.delete_errors = 0
+        self._created = 0
+        self._closed = False
+        self._start_pair()
+        self._open_csv()
+        self._open_log()
+        self._retention()
+
+    # -- naming ---------------------------------------------------------------------------------
+
+    def _stem(self, seq: int) -> str:
+        return f"{self.started_utc}-{seq:03d}-{self.boot_id}"
+
+    def _first_seq(self) -> int:
+        """0, or one past the files a recorder of the same second and boot left."""
+        try:
+            names = [p.name for p in self.directory.iterdir()]
+        except OSError:
+            return 0
+        seqs = [
+            int(m.group(2))
+            for m in map(NAME_PATTERN.match, names)
+            if m and m.group(1) == self.started_utc and m.group(3) == self.boot_id
+        ]
+        return max(seqs, default=-1) + 1
+
+    def _start_pair(self) -> None:
+        stem = self._stem(self.seq)
+        self.csv_path = self.directory / (stem + CSV_SUFFIX)
+        self.log_path = self.directory / (stem + LOG_SUFFIX)
+        self.files.append((self.csv_path, self.log_path))
+        self._csv_tried = self._log_tried = False
+        self._csv_size = 0
+
+    def _pair_metadata(self) -> dict[str, str | float]:
+        return {
+            "source": "live",
+            **self.metadata,
+            "seq": self.seq,
+            "boot_id": self.boot_id,
+            "started_utc": self.started_utc,
+            "input_log": self.log_path.name,
+        }
+
+    # -- opening --------------------------------------------------------------------------------
+
+    def _open_csv(self) -> bool:
+        """Create this pair's CSV if it is not open; False (counted) if it cannot be."""
+        if self._csv is not None:
+            return True
+        overwrite, self._csv_tried = self._csv_tried, True  # our own earlier, failed attempt
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            self._csv = RecordingWriter(
+                self.csv_path, self._pair_metadata(), predictions=True, overwrite=overwrite
+            )
+            self._csv_size = self._stat(self.csv_path, 0)
+            self._created += 1
+        except (OSError, RecordingError) as exc:
+            self._csv_guard.failed(self.csv_path, exc)
+            return False
+        return True
+
+    def _open_log(self) -> bool:
+        if self._log is not None:
+            return True
+        overwrite, self._log_tried = self._log_tried, True
+        header = input_log.header_line(
+            self._pair_metadata(), str(self.metadata.get("model_fingerprint", ""))
+        )
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            self._log = _LineFile(self.log_path, header, overwrite=overwrite)
+            self._created += 1
+        except OSError as exc:
+            self._log_guard.failed(self.log_path, exc)
+            return False
+        return True
+
+    @staticmethod
+    def _stat(path: Path, default: int) -> int:
+        try:
+            return path.stat().st_size
+        except OSError:
+            return default
+
+    # -- writing --------------------------------------------------------------------------------
+
+    def assessment(self, a: Assessment, *, label: str = "", error_count: int | None = None) -> None:
+        """One CSV row: the reading, its set-point and age, the predictions, errors and state.
+
+        Args:
+            a: the Pipeline's assessment.
+            label: the propeller/fault condition in force ("" = unknown, live).
+            error_count: the ESC's error counter; default: that of the newest reading of ESC
+                ``a.motor`` given to :meth:`reading` (0 before any).
+        """
+        if not self._gate(self._csv_guard):
+            return
+        if error_count is None:
+            error_count = self._error_counts.get(a.motor, 0)
+        values: dict[str, Any] = {
+            "t": a.t,
+            "motor": a.motor,
+            "throttle": a.throttle,
+            "rpm": a.measured[0],
+            "voltage": a.measured[1],
+            "current": a.measured[2],
+            "temperature": a.measured[3],
+            "error_count": int(error_count),
+            "label": _text(label),
+            "setpoint_age": a.setpoint_age,
+            "rpm_hat": a.predicted[0],
+            "voltage_hat": a.predicted[1],
+            "current_hat": a.predicted[2],
+            "temperature_hat": a.predicted[3],
+            "e_rpm": a.errors[0],
+            "e_power": a.errors[1],
+            "e_temp": a.errors[2],
+            "state": _text(a.state),
+        }
+        for name, limit in _LIMITS:
+            v = values[name]
+            if abs(v) >= limit:  # False for NaN
+                values[name] = math.copysign(math.inf, v)
+        if not self._open_csv():
+            return
+        assert self._csv is not None
+        try:
+            self._csv.write_row(**values)
+        except OSError as exc:
+            self._csv_guard.failed(self.csv_path, exc)
+            return
+        except RecordingError as exc:  # a value the format cannot hold: this row only
+            self._reject(exc)
+            return
+        self._csv_guard.succeeded(self.csv_path)
+        self.rows += 1
+        if self.rows % _STAT_EVERY == 0:
+            self._csv_size = self._stat(self.csv_path, self._csv_size)
+            self._maybe_rotate()
+
+    def reading(self, r: EscReading) -> None:
+        """An ESC reading to the input log (every field, both stamps, full precision)."""
+        self._error_counts[r.esc_index] = int(r.error_count)
+        self._line(input_log.reading_line, r)
+
+    def setpoint(self, sp: Setpoint) -> None:
+        """A set-point to the input log."""
+        self._line(input_log.setpoint_line, sp)
+
+    def vehicle(self, s: VehicleState) -> None:
+        """A vehicle state to the input log."""
+        self._line(input_log.vehicle_line, s)
+
+    def record(self, kind: str, t: float, /, **fields: Scalar) -> None:
+        """Anything else to the input log: events, actions, judgements, command attempts and
+        acks, the service's start (configuration fingerprint, model, versions), the throttle
+        source chosen.
+
+        Args:
+            kind: what it is; not ``esc``, ``sp``, ``veh`` (the typed records).
+            t: s, on the Pipeline's clock.
+            **fields: scalar values (str, float, int, bool, None); not ``k``.
+
+        Raises:
+            RecorderError: a reserved kind or field name, or a value that is not a scalar
+                (programming errors, raised at once).
+        """
+        try:
+            line = input_log.other_line(kind, t, fields)
+        except (input_log.InputLogError, TypeError) as exc:
+            raise RecorderError(f"recorder record {kind!r}: {exc}") from None
+        self._write_log(line)
+
+    def _gate(self, guard: _Guard) -> bool:
+        """Whether to try writing now (a closed recorder or a failing file drops the line)."""
+        if self._closed:
+            guard.drop()
+            return False
+        return guard.allowed()
+
+    def _line(self, make: Callable[[Any], bytes], obj: object) -> None:
+        if not self._gate(self._log_guard):
+            return
+        try:
+            line = make(obj)
+        except (TypeError, ValueError) as exc:  # a field of the wrong type: this record only
+            self._reject(exc)
+            return
+        self._write_log(line, checked=True)
+
+    def _write_log(self, line: bytes, *, checked: bool = False) -> None:
+        if not checked and not self._gate(self._log_guard):
+            return
+        if not self._open_log():
+            return
+        assert self._log is not None
+        try:
+            self._log.write(line)
+        except OSError as exc:
+            self._log_guard.failed(self.log_path, exc)
+            return
+        self._log_guard.succeeded(self.log_path)
+        self.records += 1
+        self._maybe_rotate()
+
+    def _reject(self, exc: Exception) -> None:
+        self.rejected += 1
+        if self.rejected == 1:
+            log_fields(
+                log,
+                logging.ERROR,
+                f"recorder: a record refused ({exc}); counting the others silently",
+                event="recorder_rejected",
+            )
+
+    # -- rotation and retention -----------------------------------------------------------------
+
+    def _pair_bytes(self) -> int:
+        return self._csv_size + (self._log.size if self._log is not None else 0)
+
+    def _refresh_csv_size(self) -> None:
+        if self._csv is not None:
+            self._csv_size = self._stat(self.csv_path, self._csv_size)
+
+    def _maybe_rotate(self) -> None:
+        if self._pair_bytes() >= self.rotate_bytes:
+            self._close_pair()
+            self.seq += 1
+            self._start_pair()
+            self._open_csv()
+            self._open_log()
+            self._retention()
+
+    def _close_pair(self) -> None:
+        self._refresh_csv_size()
+        self._closed_bytes += self._pair_bytes()
+        if self._csv is not None:
+            csv, self._csv = self._csv, None
+            try:
+                csv.close()
+            except OSError as exc:  # the buffer's last bytes could not be written
+                self._csv_guard.failed(self.csv_path, exc)
+        if self._log is not None:
+            lf, self._log = self._log, None
+            lf.close()
+        self._csv_size = 0
+
+    def _retention(self) -> None:
+        """Delete the least recently written pairs beyond ``keep_mb`` (never the current)."""
+        try:
+            entries = list(self.directory.iterdir())
+        except OSError:
+            return  # no directory yet: nothing to delete
+        pairs: dict[str, list[tuple[Path, int, float]]] = {}
+        for p in entries:
+            m = NAME_PATTERN.match(p.name)
+            if not m:
+                continue
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            stem = p.name[: m.end(3)]
+            pairs.setdefault(stem, []).append((p, st.st_size, st.st_mtime))
+        total = sum(size for files in pairs.values() for _, size, _ in files)
+        current = self.csv_path.name[: -len(CSV_SUFFIX)]
+        oldest = sorted(
+            (max(mtime for _, _, mtime in files), stem)
+            for stem, files in pairs.items()
+            if stem != current
+        )
+        for _, stem in oldest:
+            if total <= self.keep_bytes:
+                break
+            for p, size, _ in pairs[stem]:
+                try:
+                    p.unlink()
+                except FileNotFoundError:
+                    pass
+                except OSError as exc:
+                    self.delete_errors += 1
+                    if self.delete_errors == 1:
+                        log_fields(
+                            log,
+                            logging.ERROR,
+                            f"recorder: cannot delete an old recording ({exc.strerror or exc})",
+                            event="recorder_error",
+                            file=str(p),
+                        )
+                    continue
+                total -= size
+                self.deleted += 1
+
+    # -- the rest -------------------------------------------------------------------------------
+
+    def sync(self) -> None:
+        """fsync the current pair (blocking, never raises): what a power cut could otherwise
+        lose. Safe to call from another thread: it opens the files by name."""
+        for path in (self.csv_path, self.log_path):
+            try:
+                fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+            except OSError:
+                continue
+            try:
+                os.fsync(fd)  # Linux: flushes the file's pages whichever descriptor wrote them
+            except OSError:
+                pass
+            finally:
+                os.close(fd)
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counters: ``rows`` (CSV), ``records`` (input log lines), ``bytes`` (written, the
+        files' headers included), ``files`` (created), ``write_errors``, ``dropped`` (lines
+        lost to errors), ``rejected`` (records the format could not hold), ``deleted``
+        (files removed by retention), ``delete_errors``."""
+        self._refresh_csv_size()
+        return {
+            "rows": self.rows,
+            "records": self.records,
+            "bytes": self._closed_bytes + self._pair_bytes(),
+            "files": self._created,
+            "write_errors": self._csv_guard.errors + self._log_guard.errors,
+            "dropped": self._csv_guard.dropped + self._log_guard.dropped,
+            "rejected": self.rejected,
+            "deleted": self.deleted,
+            "delete_errors": self.delete_errors,
+        }
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Close the current pair (idempotent); lines given afterwards are dropped and
+        counted."""
+        if not self._closed:
+            self._close_pair()
+            self._closed = True
+
+    def __enter__(self) -> FlightRecorder:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

@@ -1,0 +1,372 @@
+"""The flight recorder: naming, CSV rows readable by the recording reader, every line flushed,
+rotation and retention, kill -9, and I/O errors that never stop the caller."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.io.recording import read_recording
+from companion.pipeline import Assessment, Event
+from companion.service.input_log import read_input_log
+from companion.service.recorder import NAME_PATTERN, FlightRecorder, RecorderError
+from companion.telemetry import EscReading, Setpoint
+
+NAN, INF = math.nan, math.inf
+WALL = 1_797_000_000.0  # 2026-12-11T14:40:00Z
+
+
+def wall() -> float:
+    return WALL
+
+
+class Clock:
+    """A monotonic clock the test advances."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def assessment(k: int, motor: int = 0, state: str = "ok") -> Assessment:
+    t = k * 0.01
+    return Assessment(
+        t,
+        motor,
+        state,
+        0.4 + motor * 0.01,
+        (6000.0 + k, 16.0, 4.2, 31.5),
+        (6001.0 + k, 16.01, 4.19, 31.4),
+        (6002.0 + k, 16.02, 4.18, 31.3),
+        (1.5e-4, 2.5e-3, 1e-3),
+        (0.01, 0.02),
+        (),
+        "",
+        0.004,
+    )
+
+
+def data_lines(path: Path) -> list[bytes]:
+    """Complete lines after the header (CSV) or the header line (input log)."""
+    lines = path.read_bytes().split(b"\n")[:-1]
+    if path.suffix == ".csv":
+        header = next(i for i, line in enumerate(lines) if line.startswith(b"t,"))
+        return lines[header + 1 :]
+    return lines[1:]
+
+
+def test_files_are_named_per_power_on_and_rows_read_back(tmp_path: Path) -> None:
+    meta = {"vehicle": "x500", "model": "x500_v1", "model_fingerprint": "ab" * 32}
+    with FlightRecorder(tmp_path / "rec", metadata=meta, clock_wall=wall) as rec:
+        csv, log = rec.csv_path, rec.log_path
+        assert re.fullmatch("20261211T144000Z-000-[0-9a-z]{8}\\.csv", csv.name)
+        assert log.name == csv.name.removesuffix(".csv") + ".inputs.jsonl"
+        assert NAME_PATTERN.match(csv.name)
+        assert NAME_PATTERN.match(log.name)
+        rec.reading(EscReading(0.0, 1, 6000.0, 16.0, 4.2, 31.5, 7, 50))
+        for k in range(10):
+            rec.assessment(assessment(k, k % 2), label="T")
+        garbage = Assessment(
+            0.2, 1, "sensor_invalid", NAN, (1e30, NAN, -INF, 31.0), (NAN,) * 4, (NAN,) * 4,
+            (NAN, NAN, NAN), (), (), "", INF,
+        )  # fmt: skip
+        rec.assessment(garbage, label="a,b")
+        stats = rec.stats
+    assert stats["rows"] == 11
+    assert stats["files"] == 2
+    assert stats["bytes"] == csv.stat().st_size + log.stat().st_size
+    assert stats["write_errors"] == stats["dropped"] == 0
+    r = read_recording(csv)
+    assert len(r) == 11
+    assert r.has_predictions
+    assert r.metadata["vehicle"] == "x500"
+    assert r.metadata["seq"] == 0.0
+    assert r.metadata["input_log"] == log.name
+    assert r.metadata["source"] == "live"
+    assert list(r["motor"]) == [k % 2 for k in range(10)] + [1]
+    assert np.allclose(r["rpm"][:10], 6000.0 + np.arange(10))
+    assert np.allclose(r["rpm_hat"][:10], 6001.0 + np.arange(10))
+    assert np.allclose(r["e_power"][:10], 2.5e-3)
+    assert np.allclose(r["setpoint_age"][:10], 0.004)
+    assert list(r["state"]) == ["ok"] * 10 + ["sensor_invalid"]
+    # the ESC's error counter comes from the newest reading of that ESC
+    assert list(r["error_count"]) == [0, 7] * 5 + [7]
+    # a garbage frame keeps its row: too large becomes infinite, the format's text is kept
+    assert r["rpm"][10] == INF
+    assert math.isnan(r["voltage"][10])
+    assert r["current"][10] == -INF
+    assert r["setpoint_age"][10] == INF
+    assert r["label"][10] == "a_b"
+
+
+def test_every_line_is_flushed_as_it_is_written(tmp_path: Path) -> None:
+    with FlightRecorder(tmp_path, metadata={}, clock_wall=wall) as rec:
+        for k in range(50):
+            rec.assessment(assessment(k))
+            rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
+            rec.record("event", k * 0.01, motor=0, kind="warning")
+            # read while the recorder holds the files open: everything is there already
+            assert len(data_lines(rec.csv_path)) == k + 1
+            assert len(data_lines(rec.log_path)) == 2 * (k + 1)
+        assert len(read_recording(rec.csv_path)) == 50
+        with read_input_log(rec.log_path) as reader:
+            assert len(list(reader)) == 100
+
+
+def test_rotation_starts_numbered_pairs_with_the_metadata_repeated(tmp_path: Path) -> None:
+    n = 3000
+    with FlightRecorder(
+        tmp_path, metadata={"vehicle": "x500"}, rotate_mb=0.1, clock_wall=wall
+    ) as rec:
+        for k in range(n):
+            rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
+            rec.assessment(assessment(k))
+        pairs = list(rec.files)
+        stats = rec.stats
+    assert len(pairs) >= 4
+    total_rows, total_records = 0, 0
+    for seq, (csv, log) in enumerate(pairs):
+        assert f"-{seq:03d}-" in csv.name
+        # a pair ends at the first check past 0.1 MB: the CSV is looked at every 32 rows
+        assert csv.stat().st_size + log.stat().st_size < 0.1e6 + 32 * 200
+        r = read_recording(csv)
+        assert r.metadata["seq"] == seq
+        assert r.metadata["vehicle"] == "x500"
+        total_rows += len(r)
+        with read_input_log(log) as reader:
+            assert reader.header["metadata"]["seq"] == seq
+            assert reader.header["metadata"]["vehicle"] == "x500"
+            total_records += sum(1 for _ in reader)
+    assert total_rows == total_records == n
+    assert stats["files"] == 2 * len(pairs)
+    assert stats["bytes"] == sum(p.stat().st_size for pair in pairs for p in pair)
+
+
+def fake_pair(directory: Path, stamp: str, size: int, mtime: float) -> list[Path]:
+    paths = [directory / f"{stamp}-000-0badb00t{suffix}" for suffix in (".csv", ".inputs.jsonl")]
+    for p in paths:
+        p.write_bytes(b"x" * size)
+        os.utime(p, (mtime, mtime))
+    return paths
+
+
+def test_retention_deletes_the_oldest_pairs_never_the_current(tmp_path: Path) -> None:
+    old = [
+        fake_pair(tmp_path, f"2026010{d}T000000Z", 200_000, WALL - 86_400 * (10 - d))
+        for d in range(1, 6)
+    ]  # five old power-ons, 0.4 MB each, the first the least recently written
+    unrelated = tmp_path / "notes.txt"
+    unrelated.write_bytes(b"y" * 3_000_000)
+    with FlightRecorder(tmp_path, metadata={}, keep_mb=1.0, rotate_mb=0.2, clock_wall=wall) as rec:
+        # at start: 2 MB of old pairs and a new pair, 1 MB kept: the three oldest go
+        assert [all(p.exists() for p in pair) for pair in old] == [False] * 3 + [True] * 2
+        for k in range(10_000):  # about 1.7 MB
+            rec.assessment(assessment(k))
+            rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
+        current = [rec.csv_path, rec.log_path]
+        stats = rec.stats
+    assert all(p.exists() for p in current)
+    assert unrelated.exists()  # not the recorder's: never touched
+    kept = [p for p in tmp_path.iterdir() if NAME_PATTERN.match(p.name)]
+    assert sum(p.stat().st_size for p in kept) <= 1_000_000 + 200_000  # + the pair filling up
+    assert not any(p.exists() for pair in old for p in pair)
+    assert stats["deleted"] >= 10
+    # the newest of this power-on's pairs survive, in order
+    seqs = sorted({int(NAME_PATTERN.match(p.name).group(2)) for p in kept})  # type: ignore[union-attr]
+    assert seqs == list(range(seqs[0], len(rec.files)))
+    assert seqs[0] > 0  # this power-on's own first pairs went too
+
+
+def test_a_restart_in_the_same_second_continues_the_numbering(tmp_path: Path) -> None:
+    with FlightRecorder(tmp_path, metadata={}, clock_wall=wall) as first:
+        first.assessment(assessment(0))
+    with FlightRecorder(tmp_path, metadata={}, clock_wall=wall) as second:
+        second.assessment(assessment(1))
+        assert second.csv_path != first.csv_path
+        assert "-001-" in second.csv_path.name
+    assert len(read_recording(first.csv_path)) == len(read_recording(second.csv_path)) == 1
+
+
+def test_bad_arguments_are_refused(tmp_path: Path) -> None:
+    for kw, problem in [
+        ({"rotate_mb": 0}, "rotate_mb 0"),
+        ({"rotate_mb": math.nan}, "rotate_mb nan"),
+        ({"rotate_mb": 64, "keep_mb": 10}, "keep_mb 10: at least rotate_mb"),
+        ({"retry_s": 0}, "retry_s 0"),
+    ]:
+        with pytest.raises(RecorderError, match=problem):
+            FlightRecorder(tmp_path, metadata={}, **kw)  # type: ignore[arg-type]
+    for meta, problem in [
+        ({"bad key": "x"}, "key 'bad key'"),
+        ({"seq": 1}, "'seq' is the recorder's own"),
+        ({"x": True}, "'x': a str, int or float, not bool"),
+        ({"x": "a\nb"}, "line break"),
+    ]:
+        with pytest.raises(RecorderError, match=problem):
+            FlightRecorder(tmp_path, metadata=meta)  # type: ignore[arg-type]
+    assert list(tmp_path.iterdir()) == []  # refused before any file was made
+
+
+def test_lines_after_close_are_dropped_and_counted(tmp_path: Path) -> None:
+    rec = FlightRecorder(tmp_path, metadata={}, clock_wall=wall)
+    rec.close()
+    rec.close()
+    rec.assessment(assessment(0))
+    rec.setpoint(Setpoint(0.0, 0, 0.5))
+    assert rec.closed
+    assert (rec.stats["rows"], rec.stats["records"], rec.stats["dropped"]) == (0, 0, 2)
+
+
+def test_an_unusable_directory_is_counted_retried_and_recovered(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    blocker = tmp_path / "sd"
+    blocker.write_text("a file where the directory should be")  # ENOTDIR, even for root
+    clock = Clock()
+    rec = FlightRecorder(blocker / "rec", metadata={}, clock=clock, retry_s=1.0, clock_wall=wall)
+    for k in range(100):  # 1 s of samples: one attempt per file at start, then none
+        clock.t = k * 0.01
+        rec.assessment(assessment(k))
+        rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
+    stats = rec.stats
+    assert stats["write_errors"] == 2  # the CSV and the input log, once each
+    assert stats["dropped"] == 2 + 200
+    assert stats["rows"] == stats["records"] == 0
+    errors = [r for r in caplog.records if "cannot write" in r.getMessage()]
+    assert len(errors) == 2  # logged once per file, not per line
+    clock.t = 1.5  # a retry is due, and still fails
+    rec.assessment(assessment(150))
+    assert rec.stats["write_errors"] == 3
+    blocker.unlink()  # the card is back
+    clock.t = 2.6
+    for k in range(260, 270):
+        rec.assessment(assessment(k))
+        rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
+    rec.close()
+    assert rec.stats["rows"] == rec.stats["records"] == 10
+    assert len(read_recording(rec.csv_path)) == 10
+    recovered = [r for r in caplog.records if "again after" in r.getMessage()]
+    assert len(recovered) == 2
+
+
+CHILD = textwrap.dedent(
+    """
+    import os, sys, signal, json, resource
+    from pathlib import Path
+    from companion.pipeline import Assessment
+    from companion.service.recorder import FlightRecorder
+    from companion.telemetry import Setpoint
+
+    directory = Path(sys.argv[1])
+    limit, n_max, ack = (int(a) for a in sys.argv[2:5])
+    if limit:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of death, as a full disk
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    from companion.service.logs import setup_logging
+    setup_logging("info", "json")
+    q = (6000.0, 16.0, 4.2, 31.5)
+    rec = FlightRecorder(directory, metadata={"vehicle": "x500"}, rotate_mb=1000, keep_mb=1000,
+                         clock=lambda: k * 0.01, clock_wall=lambda: 1797000000.0)
+    for k in range(n_max):  # bounded: the test kills it long before, or it ends by itself
+        rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
+        rec.assessment(Assessment(k * 0.01, 0, "ok", 0.5, q, q, q, (0.0, 0.0, 0.0), ()))
+        if ack:
+            os.write(ack, k.to_bytes(4, "little"))
+    rec.close()
+    print(json.dumps(rec.stats))
+    """
+)
+
+
+def run_child(directory: Path, limit: int, n_max: int, ack: int = 0) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(directory), str(limit), str(n_max), str(ack)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        pass_fds=(ack,) if ack else (),
+    )
+
+
+def test_kill_9_loses_at_most_the_last_line(tmp_path: Path) -> None:
+    read_fd, write_fd = os.pipe()
+    child = run_child(tmp_path, 0, 2_000_000, write_fd)
+    os.close(write_fd)
+    acked = b""
+    try:
+        deadline = time.monotonic() + 60.0  # a bound on a broken child, not a timing
+        while len(acked) < 4 * 3000 and time.monotonic() < deadline:
+            chunk = os.read(read_fd, 65536)
+            if not chunk:
+                break
+            acked += chunk
+        assert len(acked) >= 4 * 3000, child.stderr.read() if child.stderr else b""
+        os.kill(child.pid, signal.SIGKILL)
+        while chunk := os.read(read_fd, 65536):  # what it acknowledged before dying
+            acked += chunk
+    finally:
+        os.close(read_fd)
+        child.kill()
+        child.communicate()
+    assert child.returncode == -signal.SIGKILL
+    last = int.from_bytes(acked[len(acked) // 4 * 4 - 4 : len(acked) // 4 * 4], "little")
+    (csv,) = tmp_path.glob("*.csv")
+    (log,) = tmp_path.glob("*.inputs.jsonl")
+    r = read_recording(csv)
+    # every row acknowledged is on disk, and at most the one being written beyond it
+    assert len(r) in (last + 1, last + 2)
+    assert np.array_equal(r["t"], np.round(np.arange(len(r)) * 0.01, 6))
+    with read_input_log(log) as reader:
+        sp = list(reader)
+        assert reader.skipped in (0, 1)
+    assert len(sp) in (last + 1, last + 2)
+    assert [round(s.t, 9) for s in sp] == [round(k * 0.01, 9) for k in range(len(sp))]
+
+
+def test_a_full_disk_is_counted_logged_once_and_never_stops_the_writer(tmp_path: Path) -> None:
+    # RLIMIT_FSIZE makes every write beyond 40 kB fail as a full disk would (EFBIG)
+    child = run_child(tmp_path, 40_000, 3000)
+    out, err = child.communicate(timeout=120)
+    assert child.returncode == 0, err.decode()
+    stats = json.loads(out)
+    assert stats["write_errors"] > 0
+    assert stats["dropped"] > 0
+    assert stats["rows"] + stats["records"] + stats["dropped"] >= 2 * 3000
+    errors = [json.loads(line) for line in err.decode().splitlines()]
+    assert [e["event"] for e in errors] == ["recorder_error", "recorder_error"]  # once per file
+    assert all(e["level"] == "error" for e in errors)
+    (csv,) = tmp_path.glob("*.csv")
+    (log,) = tmp_path.glob("*.inputs.jsonl")
+    # both files stop at the limit, whole lines up to a torn last one at most
+    r = read_recording(csv)
+    assert 0 < len(r) <= stats["rows"] + 1
+    assert np.array_equal(r["t"], np.round(np.arange(len(r)) * 0.01, 6))
+    with read_input_log(log) as reader:
+        sp = list(reader)
+    assert 0 < len(sp) <= stats["records"]
+    assert [round(s.t, 9) for s in sp] == [round(k * 0.01, 9) for k in range(len(sp))]
+
+
+def test_events_and_actions_go_to_the_input_log(tmp_path: Path) -> None:
+    e = Event(3.0, 1, "fault", "e_rpm", 0.4, 0.2)
+    with FlightRecorder(tmp_path, metadata={}, clock_wall=wall) as rec:
+        rec.record("start", 0.0, config_sha256="cd" * 32, model="x500_v1", throttle="raw_command")
+        rec.record("event", e.t, motor=e.motor, kind=e.kind, signal=e.signal, value=e.value)
+        rec.record("command", 3.01, action="parachute", attempt=1, component=161)
+        rec.record("ack", 3.05, action="parachute", result="accepted", attempt=1)
+        path = rec.log_path
+    with read_input_log(path) as reader:
+        kinds = [(r.kind, r.fields.get("attempt")) for r in reader]  # type: ignore[union-attr]
+    assert kinds == [("start", None), ("event", None), ("command", 1), ("ack", 1)]

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import math
 import os
 import re
 from collections.abc import Mapping
@@ -38,23 +39,25 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.errors import CompanionError
+# one error for every log reader, re-exported here where it was first defined
+from companion.io.log_detect import LogError, Px4Verdict
+from companion.telemetry import VehicleState
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 Bool = NDArray[np.bool_]
 ThrottleSource = Literal["auto", "actuator_motors", "actuator_outputs"]
 
+__all__ = [
+    "ESC_TOPIC", "MOTORS_TOPIC", "OUTPUTS_TOPIC", "EscSeries", "LogError", "ThrottleSeries",
+    "ThrottleSource", "TopicInfo", "UlogData", "pwm_motor_channels", "read_ulog",
+]  # fmt: skip
+
 ESC_TOPIC = "esc_status"
 MOTORS_TOPIC = "actuator_motors"
 OUTPUTS_TOPIC = "actuator_outputs"
 _US = 1e-6
 _HEADER_SIZE = 16
-
-
-class LogError(CompanionError, ValueError):
-    """A flight log that cannot be used: missing, not a ULog, cut short with nothing usable, or
-    lacking the topic or channels asked for. The message names the file and the problem."""
 
 
 @dataclass(frozen=True)
@@ -281,6 +284,86 @@ class UlogData:
             path=self.path,
         )
 
+    def vehicle_states(self, max_rate_hz: float = 10.0) -> list[VehicleState]:
+        """The vehicle's state over the log, for the response stage's interlocks.
+
+        One state at every sample of ``vehicle_status`` (armed: ``arming_state`` 2) and
+        ``vehicle_land_detected`` (in air: not ``landed``), and at ``vehicle_local_position``
+        samples at most ``max_rate_hz`` (height: ``-z``, vertical speed ``-vz``, m and m/s,
+        positive up), each with the newest value of the others (unknown before the first:
+        not armed, not in air, NaN). Empty when the log has none of the three.
+        """
+        streams: list[tuple[F64, str, F64]] = []
+        for topic, key in (
+            ("vehicle_status", "arming_state"),
+            ("vehicle_land_detected", "landed"),
+            ("vehicle_local_position", "z"),
+            ("vehicle_local_position", "vz"),
+        ):
+            if not self.has_topic(topic):
+                continue
+            data, t = self._dataset(topic, 0)
+            if key in data:
+                streams.append((t, key, np.asarray(data[key], np.float64)))
+        if not streams:
+            return []
+        times = np.unique(
+            np.concatenate(
+                [t for t, k, _ in streams if k not in ("z", "vz")]
+                + [_thin(t, max_rate_hz) for t, k, _ in streams if k == "z"]
+            )
+        )
+        latest: dict[str, F64] = {}
+        for t, key, v in streams:
+            k = np.searchsorted(t, times, side="right") - 1
+            latest[key] = np.where(k >= 0, v[np.maximum(k, 0)], np.nan)
+        nan = np.full(len(times), np.nan)
+        armed = latest.get("arming_state", nan) == 2
+        with np.errstate(invalid="ignore"):
+            in_air = latest.get("landed", nan) == 0
+        height = -latest.get("z", nan)
+        climb = -latest.get("vz", nan)
+        return [
+            VehicleState(
+                float(t), bool(a), bool(f), float(h), float(v), "", "" if math.isnan(h) else "home"
+            )
+            for t, a, f, h, v in zip(times, armed, in_air, height, climb, strict=True)
+        ]
+
+    def px4_verdict(self) -> Px4Verdict | None:
+        """PX4's own failure detector (``failure_detector_status``): each ``fd_*`` flag's first
+        raise; None when the log does not carry the topic."""
+        if not self.has_topic("failure_detector_status"):
+            return None
+        data, t = self._dataset("failure_detector_status", 0)
+        raised: list[tuple[float, str]] = []
+        for key in sorted(k for k in data if k.startswith("fd_")):
+            on = np.flatnonzero(np.asarray(data[key]).astype(bool))
+            if on.size:
+                name = key
+                if key == "fd_motor" and "motor_failure_mask" in data:
+                    mask = int(np.asarray(data["motor_failure_mask"])[on[0]])
+                    motors = [str(i) for i in range(32) if mask >> i & 1]
+                    name = f"fd_motor (motors {', '.join(motors)})" if motors else key
+                raised.append((float(t[on[0]]), name))
+        return Px4Verdict(len(t), tuple(sorted(raised)))
+
+    def multicopter(self) -> bool | None:
+        """Whether the vehicle is a multicopter: ``vehicle_status.vehicle_type`` (1 rotary wing,
+        and not a VTOL), else the ``MAV_TYPE`` parameter; None when the log says neither."""
+        if self.has_topic("vehicle_status"):
+            data, _ = self._dataset("vehicle_status", 0)
+            if "vehicle_type" in data:
+                vtol = "is_vtol" in data and bool(np.asarray(data["is_vtol"]).any())
+                return bool(int(np.asarray(data["vehicle_type"])[-1]) == 1 and not vtol)
+            if "is_rotary_wing" in data:
+                vtol = "is_vtol" in data and bool(np.asarray(data["is_vtol"]).any())
+                return bool(np.asarray(data["is_rotary_wing"])[-1]) and not vtol
+        mav_type = self.parameters.get("MAV_TYPE")
+        if mav_type is None:
+            return None
+        return int(mav_type) in _MULTICOPTER_MAV_TYPES
+
     # -- internals ---------------------------------------------------------------------------
 
     def _missing(self, what: str, instance: int) -> LogError:
@@ -345,7 +428,7 @@ class UlogData:
                     f"n_motors={n_motors} asked for more"
                 )
             return list(range(n_motors))
-        channels = _pwm_motor_channels(raw[:, :declared], pwm_min, pwm_max)
+        channels = pwm_motor_channels(raw[:, :declared], pwm_min, pwm_max)
         if not channels:
             ranges = ", ".join(
                 f"{i}: {np.nanmin(raw[:, i]):g}..{np.nanmax(raw[:, i]):g}"
@@ -362,7 +445,19 @@ class UlogData:
         return channels
 
 
-def _pwm_motor_channels(x: F64, pwm_min: float, pwm_max: float) -> list[int]:
+# MAV_TYPE of multicopters: quad, coaxial, hexa, octo, tri, dodeca, decarotor
+_MULTICOPTER_MAV_TYPES = frozenset({2, 3, 13, 14, 15, 29, 35})
+
+
+def _thin(t: F64, max_rate_hz: float) -> F64:
+    """The samples of ``t`` at least 1/max_rate_hz apart (the first of each interval)."""
+    if not len(t):
+        return t
+    bins = np.floor((t - t[0]) * max_rate_hz)
+    return t[np.r_[True, np.diff(bins) > 0]]
+
+
+def pwm_motor_channels(x: F64, pwm_min: float, pwm_max: float) -> list[int]:
     """Motor channels of raw outputs ``x`` (N, C), by the heuristic of the module docstring."""
     span = pwm_max - pwm_min
     driven: list[int] = []
@@ -485,7 +580,14 @@ def read_ulog(path: str | os.PathLike[str]) -> UlogData:
     diagnostics = tuple(line for line in printed.getvalue().splitlines() if line.strip())
     if watch.cut:
         diagnostics += (f"the file ends inside a message after {size} bytes: it was cut short",)
-    topics = tuple(sorted((_topic_info(d) for d in ulog.data_list), key=_topic_key))
+    # a topic without a timestamp field (a corrupt format definition) cannot be placed in time
+    stamped = [d for d in ulog.data_list if "timestamp" in d.data]
+    diagnostics += tuple(
+        f"topic {d.name} has no timestamp field (a corrupt definition?): ignored"
+        for d in ulog.data_list
+        if "timestamp" not in d.data
+    )
+    topics = tuple(sorted((_topic_info(d) for d in stamped), key=_topic_key))
     if not topics:
         state = "it is cut short" if watch.cut else "header and definitions only"
         raise LogError(f"{p}: no logged samples in {size} bytes ({state})")

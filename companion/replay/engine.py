@@ -1,0 +1,392 @@
+"""The replay engine: a log's records through the live :class:`~companion.pipeline.Pipeline`
+(and, where given, the response stage) on the log's own clock, as fast as the machine allows.
+
+Nothing here decides anything: the Pipeline is the one the onboard service runs, fed the same
+record types in the log's order (:attr:`FlightLog.order`), so a replay of the service's input
+log reproduces the live run sample for sample. The engine only counts, and turns what the
+Pipeline said into a verdict per motor that never claims more than the log allows
+(:func:`verdict`):
+
+- ``no_telemetry``: the log holds no ESC reading of the motor;
+- ``fault``: the Pipeline confirmed a fault;
+- ``rate_too_low``: the readings come further apart than the model's gap limit (3 sample
+  periods; PX4 logs ``esc_status`` at a few Hz by default): nothing can be judged, either way;
+- ``not_judged``: readings at a usable rate, but the motor never spun above idle, or never
+  reached a deciding state (set-points missing, readings invalid, out of the envelope);
+- ``healthy``: judged (the share of spinning samples in a deciding state is reported) and no
+  fault.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Final, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.detect.config import DECIDING_STATES
+from companion.errors import InputError
+from companion.io.log_detect import ESC, SAMPLE, SETPOINT, TICK, VEHICLE, FlightLog
+from companion.pipeline import Assessment, Event, Pipeline
+from companion.response import Action, Judgement
+from companion.telemetry import EscReading, MotorSample, Setpoint, VehicleState
+
+VERDICTS: Final = ("healthy", "fault", "no_telemetry", "rate_too_low", "not_judged")
+SIGNALS: Final = ("rpm", "power", "temperature")
+STAGE_TICK_S: Final = 0.1
+"""The response stage's tick on the log's clock where the log records no ticks (the service
+ticks a few times a second)."""
+_CHUNK: Final = 65_536
+
+
+class Stage(Protocol):
+    """What the engine asks of the response stage (:class:`companion.response.ResponseStage`)."""
+
+    def vehicle(self, s: VehicleState) -> Sequence[Any]: ...
+    def assess(self, a: Assessment) -> Sequence[Any]: ...
+    def events(self, t: float, events: Sequence[Event]) -> Sequence[Any]: ...
+    def tick(self, t: float) -> Sequence[Any]: ...
+
+
+@dataclass(frozen=True)
+class StageOutput:
+    """An action or a judgement of the response stage: time (s), what (the action's kind or
+    the judgement's trigger), whether it is an action, and its sentence."""
+
+    t: float
+    kind: str
+    action: bool
+    text: str
+
+
+@dataclass(frozen=True)
+class MotorResult:
+    """One motor's replay summary (the JSON report's ``motors`` entries).
+
+    Attributes:
+        samples: ESC readings of this motor. rate_hz: their median rate.
+        errors: per signal (rpm, power, temperature), max/mean/std of the per-sample one-step
+            errors where defined (the thesis' Table 7 layout); NaN where none is.
+        verdict: one of :data:`VERDICTS`. why: a sentence on what could and could not be
+            judged. first_fault_t: s, or None. fault_signal: the channel that confirmed it.
+        monitored_fraction: spinning samples in a deciding state (NaN if it never spun).
+        judged_s: s of readings in a deciding state. states: samples per state.
+    """
+
+    motor: int
+    samples: int
+    rate_hz: float
+    errors: dict[str, dict[str, float]]
+    verdict: str
+    why: str
+    first_fault_t: float | None
+    fault_signal: str
+    monitored_fraction: float
+    judged_s: float
+    states: dict[str, int]
+
+
+@dataclass
+class Series:
+    """Per motor, what the plots and ``--csv`` need, one row per assessment (arrays)."""
+
+    t: NDArray[np.float64]
+    throttle: NDArray[np.float64]
+    measured: NDArray[np.float64]
+    predicted: NDArray[np.float64]
+    errors: NDArray[np.float64]
+    stats: NDArray[np.float64]
+    state: NDArray[np.str_]
+
+
+@dataclass
+class ReplayResult:
+    """What a replay found (the report renders it).
+
+    Attributes:
+        log: the log replayed. motors: per motor. events: every Pipeline event, in order.
+        stage: the response stage's actions and judgements (empty without a stage).
+        wall_s: s the replay took. motor_samples: readings pushed.
+        ignored: readings and set-points of motors beyond the Pipeline's, or with no time.
+        series: per motor, when asked for (plots, CSV).
+        thresholds: the channels' names and thresholds (for the plots).
+    """
+
+    log: FlightLog
+    motors: list[MotorResult]
+    events: list[Event]
+    stage: list[StageOutput]
+    wall_s: float
+    motor_samples: int
+    ignored: int
+    series: dict[int, Series] | None = None
+    thresholds: list[tuple[str, float]] = field(default_factory=list)
+
+    @property
+    def action(self) -> StageOutput | None:
+        """The first action the response stage would have taken (None: none)."""
+        return next((s for s in self.stage if s.action), None)
+
+
+def replay(
+    log: FlightLog,
+    pipeline: Pipeline,
+    *,
+    stage: Stage | None = None,
+    keep_series: bool = False,
+    on_assessment: Callable[[Assessment], None] | None = None,
+) -> ReplayResult:
+    """Feed ``log`` to ``pipeline`` (fresh: one replay per Pipeline) and summarise.
+
+    Args:
+        stage: the response stage, asked what it would have done.
+        keep_series: keep the per-motor series for plots and the CSV of predictions.
+        on_assessment: called with every assessment (tests compare them with a live run).
+    """
+    n_motors = pipeline.n_motors
+    kinds, rows = log.order
+    esc, sp, smp = log.esc, log.setpoints, log.samples
+    # plain Python lists: indexing NumPy arrays per record would cost more than the push
+    E = _columns(esc, ("t", "motor", "rpm", "voltage", "current", "temperature",
+                       "error_count", "source_t"))  # fmt: skip
+    S = _columns(sp, ("t", "motor", "throttle", "source_t"))
+    M = _columns(smp, ("t", "motor", "throttle", "rpm", "voltage", "current", "temperature",
+                       "error_count", "setpoint_age"))  # fmt: skip
+    ticks = log.ticks.tolist()
+    vehicle = log.vehicle
+    events: list[Event] = []
+    out: list[StageOutput] = []
+    acc = _Accumulator(n_motors, keep_series)
+    ignored = 0
+    next_tick = -math.inf if stage is not None and not len(log.ticks) else math.inf
+    push, push_sp = pipeline.push, pipeline.push_setpoint
+    t0 = time.perf_counter()
+    for kind, row in zip(kinds.tolist(), rows.tolist(), strict=True):
+        a: Assessment | None = None
+        evs: tuple[Event, ...] = ()
+        t = math.nan
+        try:
+            if kind == ESC:
+                t = E[0][row]
+                a = push(
+                    EscReading(t, E[1][row], E[2][row], E[3][row], E[4][row], E[5][row],
+                               E[6][row], 0, E[7][row])
+                )  # fmt: skip
+            elif kind == SETPOINT:
+                t = S[0][row]
+                evs = push_sp(Setpoint(t, S[1][row], S[2][row], S[3][row]))
+            elif kind == SAMPLE:
+                t = M[0][row]
+                sample = MotorSample(t, M[1][row], M[2][row], M[3][row], M[4][row], M[5][row],
+                                     M[6][row], M[8][row])  # fmt: skip
+                a = push(sample, error_count=M[7][row])
+            elif kind == VEHICLE:
+                t = vehicle[row].t
+                if stage is not None:
+                    out += _outputs(stage.vehicle(vehicle[row]))
+            elif kind == TICK:
+                t = ticks[row]
+                evs = pipeline.tick(t)
+                if stage is not None:
+                    out += _outputs(stage.tick(t))
+        except InputError:  # a motor beyond the model's (counted by the Pipeline as well)
+            ignored += 1
+            continue
+        if a is not None:
+            acc.add(a)
+            evs = a.events
+            if on_assessment is not None:
+                on_assessment(a)
+            if stage is not None:
+                out += _outputs(stage.assess(a))
+        if evs:
+            events.extend(evs)
+            if stage is not None and a is None:
+                out += _outputs(stage.events(t, evs))
+        if t >= next_tick and stage is not None:
+            out += _outputs(stage.tick(t))
+            next_tick = (t // STAGE_TICK_S + 1) * STAGE_TICK_S
+    wall = time.perf_counter() - t0
+    cfg = pipeline.config
+    motors = [
+        acc.result(m, pipeline.max_gap_s, cfg.idle_throttle, cfg.rpm_floor, _rates(log, m))
+        for m in range(max(n_motors, 0))
+    ]
+    signal: dict[int, str] = {}
+    for e in events:
+        if e.kind == "fault":
+            signal.setdefault(e.motor, e.signal)
+    motors = [replace(m, fault_signal=signal.get(m.motor, "")) for m in motors]
+    return ReplayResult(
+        log=log,
+        motors=motors,
+        events=events,
+        stage=out,
+        wall_s=wall,
+        motor_samples=acc.total,
+        ignored=ignored,
+        series=acc.series() if keep_series else None,
+        thresholds=[
+            (c.name, float(tau))
+            for c, tau in zip(cfg.channels, pipeline.calibration.thresholds, strict=True)
+        ],
+    )
+
+
+def _columns(table: Any, names: tuple[str, ...]) -> list[list[Any]]:
+    if table is None:
+        return [[] for _ in names]
+    return [getattr(table, n).tolist() for n in names]
+
+
+def _outputs(items: Sequence[Any]) -> list[StageOutput]:
+    out = []
+    for item in items:
+        if isinstance(item, Action):
+            out.append(StageOutput(item.t, item.kind, True, item.describe()))
+        elif isinstance(item, Judgement):
+            out.append(StageOutput(item.t, item.trigger, False, item.describe()))
+    return out
+
+
+def _rates(log: FlightLog, motor: int) -> float:
+    """The median reading rate of one motor in the log (Hz; NaN below two readings)."""
+    table = log.samples if log.samples is not None else log.esc
+    if table is None:
+        return math.nan
+    t = np.sort(table.t[table.motor == motor])
+    d = np.diff(t)
+    d = d[d > 0]
+    return float(1.0 / np.median(d)) if d.size else math.nan
+
+
+class _Accumulator:
+    """Per-motor lists of what each assessment said, turned into arrays in chunks."""
+
+    def __init__(self, n_motors: int, keep_series: bool) -> None:
+        self.n = n_motors
+        self.keep = keep_series
+        self.total = 0
+        self._rows: list[Assessment] = []
+        self._chunks: list[dict[str, NDArray[Any]]] = []
+
+    def add(self, a: Assessment) -> None:
+        self._rows.append(a)
+        self.total += 1
+        if len(self._rows) >= _CHUNK:
+            self._flush()
+
+    def _flush(self) -> None:
+        rows = self._rows
+        if not rows:
+            return
+        chunk: dict[str, NDArray[Any]] = {
+            "t": np.array([a.t for a in rows]),
+            "motor": np.array([a.motor for a in rows], np.int64),
+            "throttle": np.array([a.throttle for a in rows]),
+            "errors": np.array([a.errors for a in rows], np.float64).reshape(-1, 3),
+            "state": np.array([a.state for a in rows]),
+            "rpm": np.array([a.measured[0] for a in rows]),
+            "age": np.array([a.setpoint_age for a in rows]),
+        }
+        if self.keep:
+            chunk["measured"] = np.array([a.measured for a in rows], np.float64).reshape(-1, 4)
+            chunk["predicted"] = np.array([a.predicted for a in rows], np.float64).reshape(-1, 4)
+            chunk["stats"] = np.array([a.stats for a in rows], np.float64).reshape(len(rows), -1)
+        self._chunks.append(chunk)
+        self._rows = []
+
+    def _all(self) -> dict[str, NDArray[Any]]:
+        self._flush()
+        if not self._chunks:
+            return {}
+        return {k: np.concatenate([c[k] for c in self._chunks]) for k in self._chunks[0]}
+
+    def series(self) -> dict[int, Series]:
+        cols = self._all()
+        out = {}
+        for m in range(self.n):
+            if not cols:
+                break
+            mine = cols["motor"] == m
+            if not mine.any():
+                continue
+            out[m] = Series(
+                cols["t"][mine], cols["throttle"][mine], cols["measured"][mine],
+                cols["predicted"][mine], cols["errors"][mine], cols["stats"][mine],
+                cols["state"][mine],
+            )  # fmt: skip
+        return out
+
+    def result(
+        self, motor: int, max_gap_s: float, idle: float, rpm_floor: float, rate: float
+    ) -> MotorResult:
+        cols = self._all()
+        mine = cols["motor"] == motor if cols else np.zeros(0, bool)
+        n = int(mine.sum())
+        errors = {name: _table(cols["errors"][mine, j] if n else np.zeros(0)) for j, name in
+                  enumerate(SIGNALS)}  # fmt: skip
+        if not n:
+            v, why = verdict_of(0, rate, max_gap_s, None, 0, 0, Counter())
+            return MotorResult(motor, 0, math.nan, errors, v, why, None, "", math.nan, 0.0, {})
+        t, u, state = cols["t"][mine], cols["throttle"][mine], cols["state"][mine]
+        rpm, age = cols["rpm"][mine], cols["age"][mine]
+        with np.errstate(invalid="ignore"):
+            fresh = np.isfinite(u) & (age < math.inf)
+            spinning = np.where(fresh, u >= idle, rpm >= rpm_floor)
+        deciding = np.isin(state, DECIDING_STATES)
+        counts = Counter(state.tolist())
+        fault = np.flatnonzero(state == "fault")
+        first_fault = float(t[fault[0]]) if fault.size else None
+        spins = int(spinning.sum())
+        decided = int((deciding & spinning).sum())
+        judged_s = float(np.sum(deciding)) / rate if rate > 0 else 0.0
+        v, why = verdict_of(n, rate, max_gap_s, first_fault, spins, decided, counts)
+        return MotorResult(
+            motor, n, rate, errors, v, why, first_fault, "",
+            decided / spins if spins else math.nan, judged_s, dict(counts),
+        )  # fmt: skip
+
+
+def _table(e: NDArray[np.float64]) -> dict[str, float]:
+    e = e[np.isfinite(e)]
+    if not e.size:
+        return {"max": math.nan, "mean": math.nan, "std": math.nan}
+    return {"max": float(e.max()), "mean": float(e.mean()), "std": float(e.std())}
+
+
+def verdict_of(
+    n: int,
+    rate: float,
+    max_gap_s: float,
+    first_fault: float | None,
+    spinning: int,
+    deciding: int,
+    states: Counter[str],
+) -> tuple[str, str]:
+    """The verdict and its sentence (module docstring)."""
+    if n == 0:
+        return "no_telemetry", "no ESC reading of this motor in the log: nothing can be judged"
+    if first_fault is not None:
+        return "fault", f"fault confirmed at {first_fault:.2f} s"
+    need = 1.0 / max_gap_s
+    if not rate >= need:
+        return "rate_too_low", (
+            f"ESC readings at {rate:.1f} Hz; the model needs at least {need:.0f} Hz (a reading "
+            f"every {max_gap_s * 1e3:.0f} ms): no fault can be detected or ruled out here"
+        )
+    if spinning == 0:
+        return "not_judged", "the motor never ran above idle throttle: nothing to judge"
+    if deciding == 0:
+        blocking = [s for s, _ in states.most_common() if s not in DECIDING_STATES]
+        what = blocking[0].replace("_", " ") if blocking else "starting"
+        return "not_judged", f"never in a deciding state while spinning (mostly {what})"
+    return (
+        "healthy",
+        f"no fault in {deciding} judged samples ({deciding / spinning:.0%} of spinning)",
+    )

@@ -1,0 +1,98 @@
+"""One log through a fresh Pipeline, as a picklable job: what ``companion replay`` runs for a
+file, for each file of a directory on a process pool (``--jobs``), and on Dask workers
+(``--scheduler``).
+"""
+
+from __future__ import annotations
+
+import os
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from companion.errors import CompanionError
+from companion.pipeline import Pipeline
+from companion.replay.engine import ReplayResult, Stage, replay
+from companion.replay.report import to_json
+from companion.replay.sources import load
+
+
+@dataclass(frozen=True)
+class Options:
+    """How to replay (the command's options that reach a worker).
+
+    Attributes:
+        model, calibration: files (None: the shipped model and its calibration).
+        pwm_min, pwm_max, n_motors: the raw-output mapping (ULog ``actuator_outputs``, tlog).
+        what_if: ``key=value`` settings of the response stage (None: do not ask it).
+        keep_series: keep the per-motor series (plots, CSV).
+    """
+
+    model: str | None = None
+    calibration: str | None = None
+    pwm_min: float = 1000.0
+    pwm_max: float = 2000.0
+    n_motors: int | None = None
+    what_if: tuple[tuple[str, str], ...] | None = None
+    keep_series: bool = False
+
+
+def make_pipeline(opts: Options, n_motors: int) -> Pipeline:
+    """A fresh Pipeline over the options' model and calibration for ``n_motors`` motors (the
+    calibration's count when the log names none)."""
+    if n_motors > 0:
+        return Pipeline.from_files(opts.model, opts.calibration, n_motors=n_motors)
+    return Pipeline.from_files(opts.model, opts.calibration)
+
+
+def make_stage(opts: Options, pipeline: Pipeline) -> Stage | None:
+    """The response stage the options ask for (``--what-if``), or None."""
+    if opts.what_if is None:
+        return None
+    from companion.replay.what_if import build_stage  # noqa: PLC0415
+
+    return build_stage(dict(opts.what_if), pipeline)
+
+
+def replay_path(path: str | os.PathLike[str], opts: Options) -> ReplayResult:
+    """Load and replay one log.
+
+    Raises:
+        CompanionError: the log, the model, the calibration or the what-if settings cannot
+            be used (the message says which).
+    """
+    log = load(path, pwm_min=opts.pwm_min, pwm_max=opts.pwm_max, n_motors=opts.n_motors)
+    pipeline = make_pipeline(opts, log.n_motors)
+    return replay(log, pipeline, stage=make_stage(opts, pipeline), keep_series=opts.keep_series)
+
+
+def replay_job(path: str, opts: Options) -> dict[str, Any]:
+    """:func:`replay_path` for a batch: the JSON report, or ``{"source", "error"}`` when the
+    file fails (a batch never stops for one file). A bug is reported as such, with its
+    traceback's last line, rather than killing the worker pool."""
+    try:
+        return to_json(replay_path(path, opts))
+    except CompanionError as exc:
+        return {"source": str(path), "error": str(exc)}
+    except Exception as exc:  # one bad file must not stop a fleet's batch
+        last = traceback.format_exception_only(exc)[-1].strip()
+        return {"source": str(path), "error": f"internal error: {last}"}
+
+
+def find_logs(directory: Path) -> tuple[list[Path], list[Path]]:
+    """The files under ``directory`` (recursively, sorted) that are logs by their content,
+    and the others."""
+    from companion.io.log_detect import sniff  # noqa: PLC0415
+
+    logs: list[Path] = []
+    others: list[Path] = []
+    for p in sorted(x for x in directory.rglob("*") if x.is_file()):
+        try:
+            with open(p, "rb") as f:
+                head = f.read(4096)
+        except OSError:
+            others.append(p)
+            continue
+        (logs if sniff(head) is not None else others).append(p)
+    return logs, others

@@ -1,0 +1,81 @@
+"""``--what-if``: the response stage a replay asks "what would you have done".
+
+``--what-if policy=land,min_height_m=5,params=FILE,calibration=FILE``: every key but ``params``
+and ``calibration`` is a ``[response]`` setting (companion/detect/response_settings.py, checked
+as the params loader checks it); ``params`` is a params file whose ``[safety]`` table describes
+the airframe (default: the X500's); ``calibration`` replays with that calibration instead of the
+model's own (an adapted one, say). Replay never sends anything: an action in the report is
+what the stage would have commanded, at that time of the log.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from companion.detect.response_settings import response_settings_from_mapping
+from companion.errors import ConfigError
+from companion.pipeline import Pipeline
+from companion.response import ResponseStage
+from companion.safety import AirframeSafety
+
+EXTRA_KEYS = ("params", "calibration")
+
+
+def parse_what_if(text: str) -> tuple[tuple[str, str], ...]:
+    """``key=value,key=value`` as pairs (an empty text: the defaults, advisory).
+
+    Raises:
+        ConfigError: a part without ``=``, an empty key, a key given twice.
+    """
+    pairs: list[tuple[str, str]] = []
+    for part in filter(None, (x.strip() for x in text.split(","))):
+        key, eq, value = part.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"--what-if: {part!r} is not key=value")
+        if any(k == key.strip() for k, _ in pairs):
+            raise ConfigError(f"--what-if: {key.strip()!r} given twice")
+        pairs.append((key.strip(), value.strip()))
+    return tuple(pairs)
+
+
+def _value(text: str) -> str | float | int | bool:
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def detector_response_time(pipeline: Pipeline) -> float:
+    """Fault onset to command (s), as the service gives it to the stage: the longest smoothing
+    window plus the confirmation, in sample periods (companion/service/app.py's function of
+    the same name; repeated here because replay sits beside the service, not above it)."""
+    cfg = pipeline.config
+    longest = max(c.n_filt for c in cfg.channels)
+    return (longest + cfg.confirm_samples) * pipeline.sample_period_s
+
+
+def build_stage(settings: Mapping[str, str], pipeline: Pipeline) -> ResponseStage:
+    """The response stage of the ``--what-if`` settings for ``pipeline``'s motors.
+
+    Raises:
+        ConfigError: an unknown setting or a value out of range (named), a params file that
+            cannot be read.
+    """
+    table = {k: _value(v) for k, v in settings.items() if k not in EXTRA_KEYS}
+    response = response_settings_from_mapping(table, "--what-if")
+    airframe = AirframeSafety()
+    if "params" in settings:
+        from companion.config import load_settings  # noqa: PLC0415
+
+        airframe = load_settings(settings["params"]).safety
+    return ResponseStage(
+        response,
+        airframe,
+        n_motors=pipeline.n_motors,
+        response_time_s=detector_response_time(pipeline),
+    )

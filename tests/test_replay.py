@@ -1,0 +1,222 @@
+"""``companion replay``: the real PX4 logs of ../shared/data/ulog, the committed tlog fixture,
+CSV recordings and input logs; verdicts, the JSON schema, exit codes, and an input log replay
+that reproduces the live run."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from conftest import require
+
+from companion.cli import main
+from companion.io.log_detect import LogError, detect_format
+from companion.pipeline import Assessment, Pipeline
+from companion.replay.engine import replay
+from companion.replay.report import to_json
+from companion.replay.run import Options, replay_job
+from companion.replay.sources import load
+from companion.service.input_log import header_line, reading_line, setpoint_line, vehicle_line
+from companion.telemetry import EscReading, Setpoint, VehicleState
+
+ROOT = Path(__file__).resolve().parents[1]
+ULOG_DIR = ROOT.parent / "shared" / "data" / "ulog"
+FIXTURE = ROOT / "tests" / "fixtures" / "sim_flight.tlog"
+SCHEMA = json.loads((ROOT / "docs" / "replay.schema.json").read_text())
+
+
+def shared(name: str) -> Path:
+    p = ULOG_DIR / name
+    if not p.is_file():
+        pytest.skip(f"{p} is absent (CI lays shared/ beside the clone; the logs live there)")
+    return p
+
+
+EXPECTED = {
+    "sample_px4_events.ulg": ("rate_too_low", 4),
+    "sample_logging_tagged_and_default_params.ulg": ("no_telemetry", 6),
+    "sample_appended_multiple.ulg": ("no_telemetry", 4),
+    "fmu_v5_empty_esc_status.ulg": ("no_telemetry", 4),
+}
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_every_shared_log_gets_an_honest_verdict(name: str) -> None:
+    report = replay_job(str(shared(name)), Options())
+    jsonschema.validate(report, SCHEMA)
+    verdict, n = EXPECTED[name]
+    assert [m["verdict"] for m in report["motors"]] == [verdict] * n
+    assert report["provided"], "a replay says what it took from the log"
+    if verdict == "no_telemetry":
+        assert any("no ESC telemetry" in w for w in report["warnings"])
+
+
+def test_slow_esc_status_names_the_measured_rate() -> None:
+    report = replay_job(str(shared("sample_px4_events.ulg")), Options())
+    for m in report["motors"]:
+        assert m["rate_hz"] == pytest.approx(4.0, abs=0.3)
+        assert "4.0 Hz" in m["why"]
+        assert m["first_fault_t"] is None
+    assert report["px4_failure_detector"]["raised"] == []
+    assert report["px4_failure_detector"]["samples"] > 0
+
+
+def test_idle_and_empty_esc_logs_say_so() -> None:
+    idle = load(shared("sample_appended_multiple.ulg"))
+    assert any(w.startswith("idle") for w in idle.warnings)
+    assert any("appended" in p for p in idle.provided)
+    empty = load(shared("fmu_v5_empty_esc_status.ulg"))
+    assert any("esc_count 0" in w for w in empty.warnings)
+
+
+def test_tlog_fixture_is_judged_healthy() -> None:
+    report = replay_job(str(FIXTURE), Options())
+    jsonschema.validate(report, SCHEMA)
+    assert [m["verdict"] for m in report["motors"]] == ["healthy"] * 4
+    for m in report["motors"]:
+        assert m["rate_hz"] == pytest.approx(100.0, rel=0.05)
+        assert 0.0 < m["errors"]["rpm"]["mean"] < 0.05
+        assert m["monitored_fraction"] > 0.5
+
+
+def test_command_line_outputs_and_exit_codes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "r.json"
+    csv = tmp_path / "p.csv"
+    assert main(["replay", str(FIXTURE), "--json", str(out), "--csv", str(csv)]) == 0
+    text = capsys.readouterr().out
+    assert "healthy" in text
+    assert "took: ESC_STATUS" in text
+    jsonschema.validate(json.loads(out.read_text()), SCHEMA)
+    # the CSV of predictions is itself a replayable recording
+    assert detect_format(csv) == "csv"
+    again = replay_job(str(csv), Options())
+    assert "error" not in again
+    assert sum(m["samples"] for m in again["motors"]) == 3196
+    junk = tmp_path / "junk.ulg"
+    junk.write_bytes(b"\x01\x02 not a log")
+    assert main(["replay", str(junk)]) == 1
+    err = capsys.readouterr().err
+    assert "not a flight log" in err
+    assert "Traceback" not in err
+
+
+def test_nothing_judged_exit_code() -> None:
+    assert main(["replay", str(shared("sample_px4_events.ulg")), "--json", "-"]) == 4
+
+
+def test_what_if_asks_the_response_stage(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["replay", str(FIXTURE), "--what-if", "policy=land,min_height_m=5"]) == 0
+    assert "response stage: no action would have fired" in capsys.readouterr().out
+    assert main(["replay", str(FIXTURE), "--what-if", "policy"]) == 1  # not key=value
+    assert "not key=value" in capsys.readouterr().err
+    assert main(["replay", str(FIXTURE), "--what-if", "policy=sometimes"]) == 1
+
+
+# -- the service's input log reproduces the live run ------------------------------------------
+
+
+def _live_run(tmp_path: Path) -> tuple[Path, list[Assessment]]:
+    """A simulated flight fed live to a Pipeline, with the input log the recorder would
+    write of it (readings restamped with jitter, set-points between them)."""
+    from companion.analysis.scenarios import Scenario, simulate_batch  # noqa: PLC0415
+
+    runs = simulate_batch([Scenario("flight", "motor_stop", 5, 10.0, onset_s=5.0)])
+    rng = np.random.default_rng(1)
+    pipeline = Pipeline.from_files()
+    live: list[Assessment] = []
+    lines = [header_line({"source": "test"})]
+    n = min(len(r.arrays.t) for r in runs)
+    for i in range(n):
+        if i % 10 == 0:
+            s = VehicleState(float(runs[0].arrays.t[i]), True, True, 20.0, 0.0, "POSCTL", "home")
+            lines.append(vehicle_line(s))
+        for m, r in enumerate(runs):
+            t = float(r.arrays.t[i]) + float(rng.uniform(0.0, 0.002))
+            sp = Setpoint(t - 0.001, m, float(r.arrays.throttle[i]))
+            pipeline.push_setpoint(sp)
+            lines.append(setpoint_line(sp))
+            x = r.arrays.measured[i]
+            reading = EscReading(t, m, float(x[0]), float(x[1]), float(x[2]), float(x[3]), 0, 0)
+            live.append(pipeline.push(reading))
+            lines.append(reading_line(reading))
+    path = tmp_path / "run.inputs.jsonl"
+    path.write_bytes(b"".join(lines))
+    return path, live
+
+
+def test_input_log_replay_reproduces_the_live_run(tmp_path: Path) -> None:
+    path, live = _live_run(tmp_path)
+    assert detect_format(path) == "input_log"
+    replayed: list[Assessment] = []
+    result = replay(load(path), Pipeline.from_files(), on_assessment=replayed.append)
+    assert len(replayed) == len(live)
+    assert [a.state for a in replayed] == [a.state for a in live]
+    assert [a.events for a in replayed] == [a.events for a in live]
+    same = [
+        all(
+            x == y or (math.isnan(x) and math.isnan(y))
+            for x, y in zip(a.stats, b.stats, strict=True)
+        )
+        for a, b in zip(replayed, live, strict=True)
+    ]
+    assert all(same)
+    live_faults = sorted({a.motor for a in live if a.state == "fault"})
+    assert [m.motor for m in result.motors if m.verdict == "fault"] == live_faults
+    assert live_faults == [0], "the stopped motor is found on replay as it was live"
+
+
+# -- batch ----------------------------------------------------------------------------------
+
+
+def test_batch_reports_failures_in_the_table(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    d = tmp_path / "logs"
+    d.mkdir()
+    (d / "a.tlog").write_bytes(FIXTURE.read_bytes())
+    (d / "b.ulg").write_bytes(b"ULog\x01\x12\x35\x01" + b"\x00" * 5)  # cut inside the header
+    (d / "notes.txt").write_text("not a log")
+    out = tmp_path / "all.json"
+    code = main(["replay", str(d), "--jobs", "2", "--json", str(out), "--quiet"])
+    assert code == 1  # one file failed; the batch went on
+    text = capsys.readouterr().out
+    assert "FAILED" in text
+    assert "b.ulg" in text
+    assert "a.tlog" in text
+    assert "1 files under" in text
+    reports = json.loads(out.read_text())["reports"]
+    assert len(reports) == 2
+    good = next(r for r in reports if r["source"].endswith("a.tlog"))
+    jsonschema.validate(good, SCHEMA)
+
+
+def test_dask_local_cluster_gives_the_serial_reports(tmp_path: Path) -> None:
+    distributed = require("distributed", "the fleet extra: pip install -e .[fleet]")
+    from companion.replay.fleet import dask_reports  # noqa: PLC0415 (needs dask)
+
+    cluster = distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+        dashboard_address=None,
+    )  # fmt: skip
+    try:
+        reports = list(dask_reports([str(FIXTURE)], Options(), cluster.scheduler_address))
+    finally:
+        cluster.close()
+    serial = replay_job(str(FIXTURE), Options())
+    assert [m["verdict"] for m in reports[0]["motors"]] == [m["verdict"] for m in serial["motors"]]
+    assert reports[0]["events"] == serial["events"]
+
+
+def test_unknown_format_is_a_log_error(tmp_path: Path) -> None:
+    p = tmp_path / "x.bin"
+    p.write_bytes(bytes(range(256)))
+    with pytest.raises(LogError, match="not a flight log"):
+        load(p)
+    report = to_json(replay(load(FIXTURE), Pipeline.from_files()))
+    assert report["format"] == "tlog"

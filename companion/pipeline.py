@@ -61,6 +61,12 @@ VEHICLE_EVENTS = ("common_cause", "time_step")
 """Events about the vehicle or the stream as a whole (``motor`` -1)."""
 HEALTH_EVENTS = ("rate_too_low", "rate_mismatch", "envelope_asymmetry")
 """Per-motor events that are not states."""
+SETPOINT_HISTORY = 16
+"""Set-points kept per motor besides the newest, for a reading that the newest ones
+overtook: the reading is stamped on arrival by the CAN reader and set-points from another
+source (PX4's actuator outputs over MAVLink) on theirs, and a busy loop can hand over a
+reading after the next set-points (seen: two at 100 Hz overtook a reading, which found no
+set-point at or before it and went command_lost, restarting the motor's streams)."""
 RATE_CHECK_READINGS = 50
 """A motor's reading period is checked once this many intervals have been seen."""
 
@@ -187,8 +193,10 @@ class _Motor:
     last_t: float = NAN
     setpoint_t: float = NAN
     throttle: float = NAN
-    prev_setpoint_t: float = NAN
-    prev_throttle: float = NAN
+    older: deque[tuple[float, float]] = field(
+        default_factory=lambda: deque(maxlen=SETPOINT_HISTORY)
+    )
+    """(t, throttle) of the set-points before the newest, newest last."""
     errors_seen: deque[tuple[float, int]] = field(default_factory=deque)
     defined_since: float = NAN
     frozen: bool = False
@@ -337,7 +345,8 @@ class Pipeline:
         t = self._clock(float(sp.t), events)
         m = self._motors[sp.motor]
         if not t < m.setpoint_t:  # the newest one wins; an older one arriving late does not
-            m.prev_setpoint_t, m.prev_throttle = m.setpoint_t, m.throttle
+            if m.setpoint_t == m.setpoint_t:
+                m.older.append((m.setpoint_t, m.throttle))
             m.setpoint_t, m.throttle = t, sp.throttle
         else:
             self.counters["late_setpoints"] += 1
@@ -391,10 +400,12 @@ class Pipeline:
             # the newest set-point at or before the reading (one may have overtaken it)
             if m.setpoint_t <= t:
                 throttle, age = m.throttle, t - m.setpoint_t
-            elif m.prev_setpoint_t <= t:
-                throttle, age = m.prev_throttle, t - m.prev_setpoint_t
             else:
                 throttle, age = NAN, INF
+                for t_sp, u in reversed(m.older):
+                    if t_sp <= t:
+                        throttle, age = u, t - t_sp
+                        break
         else:
             age = float(sample.setpoint_age)
         meas: Quad = (sample.rpm, sample.voltage, sample.current, sample.temperature)

@@ -380,3 +380,17 @@ def test_SimulatedRunsNeedNoSetpointAges(flight: list[MotorArrays]) -> None:
     assert s.command_lost.all()
     d = decide(s, cfg.channels, pipe.calibration.bias, pipe.calibration.thresholds, 10)
     assert not d.fault
+
+
+def test_ReadingOvertakenBySetpointsIsPairedWithTheOneBeforeIt() -> None:
+    """Set-points from another source (PX4's outputs over MAVLink) are stamped on their own
+    arrival, and a busy loop may hand a CAN reading over after the next two of them: the
+    reading is still paired with the newest set-point at or before its own time."""
+    p = Pipeline.from_files()
+    for k in range(5):
+        p.push_setpoint(Setpoint(k * 0.01, 0, 0.3 + 0.01 * k))
+    # the reading was stamped at 0.025 s; the set-points of 0.03 and 0.04 s came first
+    a = p.push(EscReading(0.025, 0, 4000.0, 16.0, 2.0, 25.0, 0, 0))
+    assert a.throttle == pytest.approx(0.32)
+    assert a.setpoint_age == pytest.approx(0.005)
+    assert a.state != "command_lost"

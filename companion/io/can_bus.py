@@ -59,8 +59,11 @@ from companion.io.dronecan import (
 )
 from companion.telemetry import EscReading, Setpoint
 
-Interface = Literal["virtual", "socketcan", "slcan"]
-INTERFACES: Final[tuple[Interface, ...]] = ("virtual", "socketcan", "slcan")
+Interface = Literal["virtual", "socketcan", "slcan", "socketcand"]
+INTERFACES: Final[tuple[Interface, ...]] = ("virtual", "socketcan", "slcan", "socketcand")
+_SOCKETCAND = re.compile(
+    r"(?P<host>\[[0-9a-fA-F:]+\]|[^:/\[\]]+):(?P<port>\d{1,5})/(?P<channel>\S+)\Z"
+)
 DEFAULT_BITRATE: Final = 1_000_000
 """DroneCAN's usual bit rate, and the Myxa ESC's default (bit/s)."""
 ARPHRD_CAN: Final = 280
@@ -81,9 +84,11 @@ class BusSpec:
     """Where the DroneCAN bus is.
 
     Attributes:
-        interface: ``virtual``, ``socketcan`` or ``slcan``.
-        channel: the virtual channel name, the network interface (``can0``) or the serial
-            device (``/dev/ttyACM0``).
+        interface: ``virtual``, ``socketcan``, ``slcan`` or ``socketcand``.
+        channel: the virtual channel name, the network interface (``can0``), the serial
+            device (``/dev/ttyACM0``), or for socketcand ``HOST:PORT/CHANNEL`` (a CAN bus
+            served over TCP by a socketcand daemon: another machine's bus, or another
+            process's on this one, as the service benchmark does over loopback).
         bitrate: bit/s; slcan only (a SocketCAN interface gets its bit rate from ``ip link``,
             a virtual bus has none).
     """
@@ -101,7 +106,8 @@ def parse_bus_spec(text: str) -> BusSpec:
     """The :class:`BusSpec` of ``INTERFACE:CHANNEL[@BITRATE]``.
 
     Examples: ``virtual:bench``, ``socketcan:can0``, ``slcan:/dev/ttyACM0`` (1 Mbit/s),
-    ``slcan:/dev/ttyACM0@500k``. Bit rates may be written ``1000000``, ``1000k`` or ``1M``.
+    ``slcan:/dev/ttyACM0@500k``, ``socketcand:127.0.0.1:29536/can0``. Bit rates may be
+    written ``1000000``, ``1000k`` or ``1M``.
 
     Raises:
         CanBusError: an unknown interface, no channel, or a bit rate where none applies.
@@ -118,6 +124,14 @@ def parse_bus_spec(text: str) -> BusSpec:
     if interface == "slcan":
         bitrate = _bitrate(rate_text, text) if at else DEFAULT_BITRATE
         return BusSpec("slcan", channel, bitrate)
+    if interface == "socketcand":
+        match = _SOCKETCAND.match(rest)
+        if match is None or not 0 < int(match["port"]) < 65536:
+            raise CanBusError(
+                f"CAN bus {text!r}: expected socketcand:HOST:PORT/CHANNEL, e.g. "
+                "socketcand:127.0.0.1:29536/can0"
+            )
+        return BusSpec("socketcand", rest)
     if at:
         why = (
             "set it with 'ip link set CHANNEL up type can bitrate 1000000'"
@@ -169,6 +183,18 @@ def open_bus(
         if bus_spec.interface == "socketcan":
             _check_socketcan(bus_spec.channel)
             return can.Bus(interface="socketcan", channel=bus_spec.channel, can_filters=can_filters)
+        if bus_spec.interface == "socketcand":
+            match = _SOCKETCAND.match(bus_spec.channel)
+            if match is None:
+                raise CanBusError(f"{bus_spec}: expected socketcand:HOST:PORT/CHANNEL")
+            return can.Bus(
+                interface="socketcand",
+                host=match["host"].strip("[]"),
+                port=int(match["port"]),
+                channel=match["channel"],
+                tcp_tune=True,
+                can_filters=can_filters,
+            )
         _check_slcan(bus_spec.channel)
         return can.Bus(
             interface="slcan",
@@ -238,6 +264,8 @@ class ReaderStats:
         internal_errors: exceptions the decoder swallowed (``rejections["internal_error"]``):
             bugs, 0 normally; :meth:`health_alarms` reports them.
         last_internal_error: the latest of those, ``where: Type: message`` ("" if none).
+        foreign_commands: ``esc.RawCommand`` transfers from a node other than the flight
+            controller's, dropped (:class:`TelemetryDecoder` ``command_node``).
     """
 
     frames: int
@@ -251,16 +279,23 @@ class ReaderStats:
     dropped_setpoints: int = 0
     internal_errors: int = 0
     last_internal_error: str = ""
+    foreign_commands: int = 0
 
     def health_alarms(self) -> dict[str, str]:
         """What a service publishes as the reader's health: alarm kind -> text; {} if healthy."""
-        if not self.internal_errors:
-            return {}
-        return {
-            "internal_error": f"{self.internal_errors} CAN frame(s) dropped by an internal error "
-            f"of the DroneCAN decoder (a bug; the reader goes on); last: "
-            f"{self.last_internal_error}"
-        }
+        alarms = {}
+        if self.internal_errors:
+            alarms["internal_error"] = (
+                f"{self.internal_errors} CAN frame(s) dropped by an internal error "
+                f"of the DroneCAN decoder (a bug; the reader goes on); last: "
+                f"{self.last_internal_error}"
+            )
+        if self.foreign_commands:
+            alarms["foreign_commands"] = (
+                f"{self.foreign_commands} esc.RawCommand transfer(s) from a node other than the "
+                "flight controller ignored (another commander on the bus, or stray frames)"
+            )
+        return alarms
 
 
 class TelemetryDecoder:
@@ -276,6 +311,10 @@ class TelemetryDecoder:
             ``unmapped`` and dropped.
         n_motors: keep only the first ``n_motors`` RawCommand elements (None: all).
         decoder: the DroneCAN decoder (a default one if None).
+        command_node: the flight controller's node id: ``esc.RawCommand`` from any other
+            node is counted in ``foreign_commands`` and dropped (None: any node). A single-
+            frame transfer has no CRC of its own, so a stray frame from another node that
+            happens to carry RawCommand's id would otherwise become a set-point.
     """
 
     def __init__(
@@ -284,9 +323,12 @@ class TelemetryDecoder:
         esc_to_motor: Mapping[int, int] | None = None,
         n_motors: int | None = None,
         decoder: Decoder | None = None,
+        command_node: int | None = None,
     ) -> None:
         self.esc_to_motor = None if esc_to_motor is None else dict(esc_to_motor)
         self.n_motors = n_motors
+        self.command_node = command_node
+        self.foreign_commands = 0
         self.decoder = Decoder() if decoder is None else decoder
         self.readings = 0
         self.setpoints = 0
@@ -327,6 +369,9 @@ class TelemetryDecoder:
                 reading = replace(reading, source_t=source_t)
             return reading
         if tr.type_id == RAW_COMMAND_ID:
+            if self.command_node is not None and tr.source_node != self.command_node:
+                self.foreign_commands += 1
+                return None
             out = []
             for sp in setpoints(tr, n_motors=self.n_motors):
                 motor = self._motor(sp.motor)
@@ -361,6 +406,7 @@ class TelemetryDecoder:
             dropped_setpoints=dropped_setpoints,
             internal_errors=self.decoder.internal_errors,
             last_internal_error=self.decoder.last_internal_error,
+            foreign_commands=self.foreign_commands,
         )
 
 
@@ -465,6 +511,12 @@ class EscBusReader:
             thread.
         clock: the monotonic clock the records are stamped on (``time.monotonic``; the
             service's injected clock, a virtual clock in virtual time).
+        sink: if given, every record is handed to it on the loop, in arrival order (readings
+            and set-points interleaved as they came off the bus), instead of the two queues:
+            the onboard service's core runs right there, with no queue between the frame and
+            the decision. The sink must not raise (the service's catches and counts its own
+            errors); if it does, :meth:`run` ends with that exception.
+        command_node: the flight controller's node id (:class:`TelemetryDecoder`).
     """
 
     def __init__(
@@ -477,11 +529,15 @@ class EscBusReader:
         shutdown_bus: bool = False,
         poll_s: float = 0.05,
         clock: Callable[[], float] = time.monotonic,
+        sink: Callable[[EscReading | Setpoint], None] | None = None,
+        command_node: int | None = None,
     ) -> None:
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
         self.bus = bus
-        self.decoder = TelemetryDecoder(esc_to_motor=esc_to_motor, n_motors=n_motors)
+        self.decoder = TelemetryDecoder(
+            esc_to_motor=esc_to_motor, n_motors=n_motors, command_node=command_node
+        )
         self.readings: asyncio.Queue[EscReading] = asyncio.Queue(queue_size)
         self.setpoints: asyncio.Queue[Setpoint] = asyncio.Queue(queue_size)
         self.dropped_readings = 0
@@ -489,6 +545,7 @@ class EscBusReader:
         self.shutdown_bus = shutdown_bus
         self.poll_s = poll_s
         self.stamper = MonotonicStamper(clock)
+        self.sink = sink
         self.running = asyncio.Event()
         """Set once the notifier is listening (a test can then start sending)."""
 
@@ -558,6 +615,13 @@ class EscBusReader:
     def _handle(self, t: float, msg: can.Message) -> None:
         out = self.decoder.feed(msg, t)
         if out is None:
+            return
+        if self.sink is not None:
+            if isinstance(out, EscReading):
+                self.sink(out)
+            else:
+                for sp in out:
+                    self.sink(sp)
             return
         if isinstance(out, EscReading):
             self.dropped_readings += _put_drop_oldest(self.readings, out)

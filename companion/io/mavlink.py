@@ -401,6 +401,18 @@ class VehicleLink:
 
             return callback
 
+        def stamped_to_loop(handler: Callable[[Any, float], None]) -> Callable[[Any, Any], None]:
+            # stamped here, on arrival (MAVSDK's thread), not when the loop gets to it: the
+            # set-points are paired with ESC readings that the CAN reader stamps on arrival
+            # too, and a busy loop would otherwise make every set-point look late (seen:
+            # every motor command_lost with the outputs as the throttle source under load)
+            def callback(data: Any, _user: Any) -> None:
+                t = self._clock()
+                with contextlib.suppress(RuntimeError):
+                    loop.call_soon_threadsafe(handler, data, t)
+
+            return callback
+
         system = session.system
         self._tracker.touch(self._clock())
         tel = session.telemetry = Telemetry(system)
@@ -415,7 +427,7 @@ class VehicleLink:
         if self._use_distance:
             tel.subscribe_distance_sensor(to_loop(self._on_distance))
         if self._channels is not None:
-            tel.subscribe_actuator_output_status(to_loop(self._on_output))
+            tel.subscribe_actuator_output_status(stamped_to_loop(self._on_output))
 
         def on_connection(connected: bool) -> None:
             if not connected:
@@ -545,8 +557,7 @@ class VehicleLink:
             float(sensor.maximum_distance_m),
         )
 
-    def _on_output(self, status: Any) -> None:
-        now = self._clock()
+    def _on_output(self, status: Any, now: float) -> None:
         self._tracker.touch(now)
         assert self._channels is not None
         values = map_outputs(int(status.active), status.actuator, self._channels, self._range)

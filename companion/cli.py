@@ -27,6 +27,21 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "the thesis' accuracy study (accuracy) and the detection benchmark against the "
         "baselines (detection), with tables, plots and --json",
     ),
+    "monitor": (
+        "companion.monitor.monitor_command",
+        "the ground station: a live terminal view or a browser dashboard of every vehicle on "
+        "an MQTT broker, --once --json for scripts",
+    ),
+    "replay": (
+        "companion.replay.replay_command",
+        "a PX4 .ulg, a .tlog, a recording or a directory of them through the live detector: "
+        "verdicts, events, plots, --json, --what-if",
+    ),
+    "run": (
+        "companion.service.run_command",
+        "the onboard service: watch every motor live, act through MAVSDK as the params say, "
+        "tell the ground station (MQTT, STATUSTEXT)",
+    ),
     "safety": (
         "companion.analysis.safety_command",
         "how high must I fly and how fast must I detect: impact energy, parachute, time budget",

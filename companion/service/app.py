@@ -1,0 +1,596 @@
+"""`companion run`: the asyncio shell around the Pipeline and the response stage.
+
+One ``TaskGroup`` of named tasks, each owning one kind of I/O; the decisions are made by
+:class:`~companion.service.core.ServiceCore` (synchronous, no I/O), called right where a
+record arrives:
+
+- ``can``: the DroneCAN reader (:class:`~companion.io.can_bus.EscBusReader`) hands every
+  ``esc.Status`` and ``esc.RawCommand`` to the core in arrival order, in the loop's thread,
+  with no queue between the frame and the decision. It only ever receives: the service never
+  transmits on the CAN bus. A failing bus is reopened with backoff; meanwhile the Pipeline's
+  timeouts report the silence as ``telemetry_lost``.
+- ``mavlink``: MAVSDK v4 (:class:`~companion.io.mavlink.VehicleLink`): the vehicle state, PX4's
+  actuator outputs when they are the throttle source, STATUSTEXT and the commands. It
+  reconnects by itself; while it is down the detector runs on and the response stage sees the
+  vehicle state go stale (so no command can pass the interlocks).
+- ``mqtt``: the ground station's status (:class:`~companion.io.mqtt.MqttPublisher`), outbound
+  only, from a bounded outbox: a dead broker never slows the core.
+- ``commands``: carries out the response stage's actions one attempt at a time, and tells the
+  stage how each ended; the latch is written to disk before the first attempt is sent.
+- ``statustext``: the pilot's screen, from a small bounded queue.
+- ``periodic``: the core's tick (timeouts of silent ESCs, retries, the throttle source's
+  choice), the status and motor topics, the systemd watchdog and the loop-lag measurement.
+
+SIGINT and SIGTERM stop the group cleanly. The clock (``clock`` and ``sleep``) is injected, so
+the SITL demo runs the same shell faster than real time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import signal
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import replace
+from importlib import metadata
+from typing import Any, Final
+
+import can
+
+from companion.config import Settings, check_against_calibration
+from companion.errors import CompanionError
+from companion.io.can_bus import CanBusError, EscBusReader, ReaderStats, open_bus
+from companion.io.mavlink import VehicleLink, policy_warnings
+from companion.io.mavlink_commands import PX4_POLICY_PARAMS
+from companion.io.mqtt import MqttPublisher, read_password_file
+from companion.pipeline import Pipeline
+from companion.response import Action, Judgement, Latch, ResponseStage
+from companion.service import payloads, sd_notify
+from companion.service.core import ServiceCore
+from companion.service.health import CpuMeter, Latencies, rss_mb
+from companion.service.latch_store import latch_path, load_latch, save_latch
+from companion.service.recorder import FlightRecorder
+from companion.telemetry import EscReading, Setpoint, VehicleState
+
+log = logging.getLogger("companion.service")
+
+TICK_S: Final = 0.05
+"""The periodic task's period (s): timeouts are noticed within it, status is paced by it."""
+STATUSTEXT_QUEUE: Final = 32
+ONE_SHOT_TASKS: Final = frozenset({"preflight"})
+"""Tasks that end when their work is done; every other task runs until the service stops."""
+CAN_BACKOFF_MAX_S: Final = 5.0
+
+Sleep = Callable[[float], Awaitable[None]]
+
+
+def _version() -> str:
+    try:
+        return metadata.version("companion")
+    except metadata.PackageNotFoundError:  # a source tree that was never installed
+        return "unknown"
+
+
+__version__: Final = _version()
+
+
+class Service:
+    """The onboard service for one params file.
+
+    Args:
+        settings: the loaded params (:func:`companion.config.load_settings`).
+        clock: the monotonic clock every record is stamped on (s).
+        sleep: sleeps for a duration of that clock (``asyncio.sleep`` in real time).
+        bus: an open CAN bus to read instead of opening ``settings.can.bus`` (tests, the demo).
+        dry_run: decide and report, never send a command (overrides the params).
+        handle_signals: stop on SIGINT/SIGTERM (the CLI; not in tests).
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Sleep = asyncio.sleep,
+        bus: can.BusABC | None = None,
+        dry_run: bool = False,
+        handle_signals: bool = False,
+    ) -> None:
+        self.settings = settings
+        self.clock = clock
+        self.sleep = sleep
+        self._bus = bus
+        self.handle_signals = handle_signals
+        model_path, calibration_path = check_against_calibration(settings)
+        self.model_path, self.calibration_path = model_path, calibration_path
+        self.pipeline = Pipeline.from_files(
+            model_path, calibration_path, n_motors=settings.vehicle.n_motors
+        )
+        response = settings.response
+        if dry_run and not response.dry_run:
+            response = replace(response, dry_run=True)
+        self.response_settings = response
+        self.latch_file = latch_path(settings.state_directory)
+        self.previous_latch: Latch | None = load_latch(self.latch_file)
+        self.stage = ResponseStage(
+            response,
+            settings.safety,
+            n_motors=settings.vehicle.n_motors,
+            response_time_s=detector_response_time(self.pipeline),
+            latch=self.previous_latch,
+        )
+        self._saved_latch: Latch | None = self.previous_latch
+        self.watched = payloads.watched(self.pipeline.calibration)
+        self.vehicle_id = settings.mqtt.vehicle_id or settings.vehicle.name
+        self.recorder: FlightRecorder | None = None
+        self.publisher: MqttPublisher | None = None
+        self.link: VehicleLink | None = None
+        self.reader: EscBusReader | None = None
+        self._reader_totals: list[ReaderStats] = []
+        self.core: ServiceCore  # made in run(): the recorder is opened there
+        self.decision_latency = Latencies()
+        """Frame arrival (the reader's stamp) to the core's decision, per ESC reading."""
+        self.command_latency = Latencies()
+        """The response stage's action to the command handed to MAVSDK."""
+        self.loop_lag = Latencies(1000)
+        self.can_failures = 0
+        self.statustext_dropped = 0
+        self.px4_warnings: list[str] = []
+        self._commands: asyncio.Queue[Action] = asyncio.Queue()
+        self._statustext: asyncio.Queue[tuple[str, str]] = asyncio.Queue(STATUSTEXT_QUEUE)
+        self._stop = asyncio.Event()
+        self.started = asyncio.Event()
+        """Set once every task is running (tests wait on it)."""
+
+    # -- life cycle ------------------------------------------------------------------------
+
+    def stop(self) -> None:
+        """End :meth:`run` cleanly (idempotent, safe from a signal handler)."""
+        self._stop.set()
+
+    async def run(self) -> int:
+        """Run until stopped; 0 on a clean stop."""
+        s = self.settings
+        if s.recorder.enabled:
+            self.recorder = FlightRecorder(
+                s.recorder.directory,
+                metadata=self._metadata(),
+                rotate_mb=s.recorder.rotate_mb,
+                keep_mb=s.recorder.keep_mb,
+            )
+        self.core = ServiceCore(
+            self.pipeline,
+            self.stage,
+            source=s.throttle.source,
+            auto_wait_s=s.throttle.auto_wait_s,
+            recorder=self.recorder,
+            publish_event=self._publish_event,
+            statustext=self._queue_statustext if s.mavlink.statustext else None,
+            event_payload=lambda e: payloads.event(e, vehicle=self.vehicle_id),
+            action_payload=self._item_payload,
+        )
+        if self.previous_latch is not None:
+            log.warning(
+                "a previous run latched %s at t=%.3f (%s): no action will be sent again "
+                "until %s is removed",
+                self.previous_latch.kind,
+                self.previous_latch.t,
+                self.previous_latch.reason,
+                self.latch_file,
+            )
+        if self.recorder is not None:
+            self.recorder.record("service_start", self.clock(), **self._start_fields())
+        if s.mqtt.enabled:
+            password = read_password_file(s.mqtt.password_file) if s.mqtt.password_file else ""
+            self.publisher = MqttPublisher(
+                s.mqtt.url,
+                self.vehicle_id,
+                tls_ca=s.mqtt.tls_ca,
+                tls_cert=s.mqtt.tls_cert,
+                tls_key=s.mqtt.tls_key,
+                username=s.mqtt.username,
+                password=password,
+                outbox_size=s.mqtt.outbox_size,
+                keepalive_s=s.mqtt.keepalive_s,
+                clock=self.clock,
+            )
+        wants_outputs = s.throttle.source in ("mavlink", "auto")
+        self.link = VehicleLink(
+            s.mavlink.url,
+            system_id=s.mavlink.system_id,
+            parachute_component_id=s.mavlink.parachute_component_id,
+            clock=self.clock,
+            on_state=self._on_state,
+            on_outputs=self._on_outputs if wants_outputs else None,
+            output_channels=s.throttle.output_channels if wants_outputs else None,
+            output_range=(s.throttle.output_min, s.throttle.output_max),
+            output_rate_hz=s.throttle.rate_hz,
+            reconnect_max_s=s.mavlink.reconnect_max_s,
+        )
+        loop = asyncio.get_running_loop()
+        if self.handle_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, self.stop)
+        coros = {
+            "can": self._can_task(),
+            "mavlink": self.link.run(),
+            "preflight": self._preflight_task(),
+            **({"mqtt": self.publisher.run()} if self.publisher is not None else {}),
+            "commands": self._commands_task(),
+            "statustext": self._statustext_task(),
+            "periodic": self._periodic_task(),
+        }
+        tasks = [asyncio.create_task(c, name=name) for name, c in coros.items()]
+        try:
+            await self._supervise(tasks)
+        finally:
+            if self.handle_signals:
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    loop.remove_signal_handler(sig)
+            sd_notify.stopping()
+            if self.recorder is not None:
+                self.recorder.record("service_stop", self.clock())
+                self.recorder.close()
+            log.info("stopped")
+        return 0
+
+    async def _supervise(self, tasks: list[asyncio.Task[Any]]) -> None:
+        """Run until stopped; a task that ends by itself is a bug, logged, and the rest go on
+        (a dead MQTT task must not take the detector with it).
+
+        Not a ``TaskGroup``: on Python 3.11 a cancellation can be absorbed where
+        ``asyncio.wait_for`` sees its inner call finish at the same instant (CPython gh-86296,
+        fixed in 3.12), and a TaskGroup cancels once and then waits for ever (seen: the
+        statustext task went back to its queue after a swallowed cancel, about one stop in
+        five under load). The shutdown here cancels again until every task has ended,
+        bounded.
+        """
+        stop = asyncio.create_task(self._announce_and_wait(), name="stopper")
+        running = set(tasks)
+        try:
+            while running:
+                done, running = await asyncio.wait(
+                    {*running, stop}, return_when=asyncio.FIRST_COMPLETED
+                )
+                if stop in done:
+                    running.discard(stop)
+                    break
+                for task in done:
+                    exc = None if task.cancelled() else task.exception()
+                    if exc is None and task.get_name() in ONE_SHOT_TASKS:
+                        continue  # its work is done
+                    log.error(
+                        "task %s ended: %s (the others go on)",
+                        task.get_name(),
+                        "cancelled" if exc is None else f"{type(exc).__name__}: {exc}",
+                        exc_info=exc,
+                    )
+                    self.core.internal_error(task.get_name(), exc or RuntimeError("ended"))
+                running.discard(stop)
+        finally:
+            await cancel_all([*tasks, stop])
+
+    async def _announce_and_wait(self) -> None:
+        self.started.set()
+        sd_notify.ready()
+        log.info(
+            "running: policy %s%s, throttle source %s, CAN %s, MAVLink %s",
+            self.response_settings.policy,
+            " (dry run)" if self.response_settings.dry_run else "",
+            self.settings.throttle.source,
+            self.settings.can.bus,
+            self.settings.mavlink.url,
+        )
+        await self._stop.wait()
+
+    # -- CAN -------------------------------------------------------------------------------
+
+    async def _can_task(self) -> None:
+        backoff = 0.25
+        s = self.settings
+        esc_to_motor = dict(enumerate(s.can.esc_to_motor))
+        while True:
+            try:
+                bus = self._bus if self._bus is not None else open_bus(s.can.bus)
+                self.reader = EscBusReader(
+                    bus,
+                    esc_to_motor=esc_to_motor,
+                    n_motors=len(esc_to_motor),
+                    clock=self.clock,
+                    sink=self._on_can_record,
+                    shutdown_bus=self._bus is None,
+                    command_node=s.can.fc_node_id,
+                )
+                backoff = 0.25
+                await self.reader.run()
+            except CanBusError as exc:
+                self.can_failures += 1
+                log.error("CAN: %s (reopening in %.1f s)", exc, backoff)
+                if self.recorder is not None:
+                    self.recorder.record("can_failure", self.clock(), error=str(exc))
+            finally:
+                if self.reader is not None:
+                    self._reader_totals.append(self.reader.stats())
+                    self.reader = None
+            if self._bus is not None:
+                # an injected bus that failed cannot be reopened here: the timeouts report it
+                await self._stop.wait()
+                return
+            await self.sleep(backoff)
+            backoff = min(2 * backoff, CAN_BACKOFF_MAX_S)
+
+    def _on_can_record(self, rec: EscReading | Setpoint) -> None:
+        try:
+            if isinstance(rec, EscReading):
+                actions = self.core.reading(rec)
+                self.decision_latency.add(self.clock() - rec.t)
+            else:
+                actions = self.core.setpoint(rec, "raw_command")
+        except Exception as exc:  # a bug must not end the reader: count, log, go on
+            self.core.internal_error("can", exc)
+            return
+        self._dispatch(actions)
+
+    # -- MAVLink ---------------------------------------------------------------------------
+
+    def _on_state(self, state: VehicleState) -> None:
+        try:
+            actions = self.core.vehicle(state)
+        except Exception as exc:
+            self.core.internal_error("vehicle", exc)
+            return
+        self._dispatch(actions)
+
+    def _on_outputs(self, t: float, throttles: tuple[float, ...]) -> None:
+        try:
+            actions = self.core.outputs(t, throttles)
+        except Exception as exc:
+            self.core.internal_error("outputs", exc)
+            return
+        self._dispatch(actions)
+
+    async def _preflight_task(self) -> None:
+        """Once connected: read the PX4 parameters that decide whether a command can work,
+        and say plainly if the chosen policy cannot act."""
+        assert self.link is not None
+        while not self.link.connected:
+            await self.sleep(0.1)
+        params = await self.link.read_params(PX4_POLICY_PARAMS)
+        self.px4_warnings = policy_warnings(self.response_settings.policy, params)
+        for text in self.px4_warnings:
+            log.warning("PX4: %s", text)
+            self._queue_statustext(text, "warning")
+        if self.recorder is not None:
+            self.recorder.record(
+                "px4_params",
+                self.clock(),
+                **dict(params.items()),
+            )
+
+    # -- commands --------------------------------------------------------------------------
+
+    def _dispatch(self, actions: list[Action]) -> None:
+        for a in actions:
+            self._commands.put_nowait(a)
+
+    def _persist_latch(self) -> None:
+        latch = self.stage.latch
+        if latch is None or latch == self._saved_latch:
+            return
+        try:
+            save_latch(self.latch_file, latch)
+            self._saved_latch = latch
+        except CompanionError as exc:
+            # the action goes out anyway: a latch that cannot be saved only means a restarted
+            # service might send it again, which is safer than not sending it now
+            log.error("%s", exc)
+
+    async def _commands_task(self) -> None:
+        assert self.link is not None
+        timeout = self.response_settings.ack_timeout_s
+        while True:
+            action = await self._commands.get()
+            self._persist_latch()
+            if not self.stage.still_wanted(action):
+                continue  # a retry queued while the previous attempt was being acknowledged
+            if action.dry_run:
+                log.warning("dry run: would send %s (%s)", action.kind, action.reason)
+                continue
+            self.command_latency.add(self.clock() - action.t)
+            result, detail = await self.link.command(action.kind, timeout_s=timeout)
+            try:
+                follow = self.core.outcome(self.clock(), action, result, detail)
+            except Exception as exc:
+                self.core.internal_error("outcome", exc)
+                follow = []
+            self._persist_latch()
+            self._dispatch(follow)
+
+    def _queue_statustext(self, text: str, severity: str) -> None:
+        try:
+            self._statustext.put_nowait((text, severity))
+        except asyncio.QueueFull:
+            self.statustext_dropped += 1
+
+    async def _statustext_task(self) -> None:
+        assert self.link is not None
+        while True:
+            text, severity = await self._statustext.get()
+            await self.link.statustext(text, severity)
+
+    # -- MQTT and the periodic work --------------------------------------------------------
+
+    def _publish_event(self, payload: dict[str, Any]) -> None:
+        if self.publisher is not None:
+            self.publisher.publish_event(payload)
+
+    async def _periodic_task(self) -> None:
+        s = self.settings
+        cpu = CpuMeter(self.clock)
+        status_every = 1.0 / s.mqtt.status_hz
+        motor_every = 1.0 / s.mqtt.motor_hz
+        interval = sd_notify.watchdog_interval()
+        watchdog_every = interval / 3 if interval else math.inf
+        next_status = next_motor = next_watchdog = self.clock()
+        cpu_percent = math.nan
+        due = self.clock()
+        while True:
+            due += TICK_S
+            await self.sleep(max(0.0, due - self.clock()))
+            now = self.clock()
+            self.loop_lag.add(max(0.0, now - due))
+            if now - due > 1.0:  # a stalled loop or a suspended process: don't catch up
+                due = now
+            try:
+                self._dispatch(self.core.tick(now))
+            except Exception as exc:
+                self.core.internal_error("tick", exc)
+            if now >= next_watchdog:
+                sd_notify.watchdog()
+                next_watchdog = now + watchdog_every
+            if self.publisher is None:
+                continue
+            if now >= next_motor:
+                next_motor = now + motor_every
+                for a in self.core.latest:
+                    if a is not None:
+                        self.publisher.publish_motor(
+                            a.motor, payloads.motor(a, self.watched, vehicle=self.vehicle_id)
+                        )
+            if now >= next_status:
+                next_status = now + status_every
+                cpu_percent = cpu.percent()
+                self.publisher.publish_status(self.status_payload(now, cpu_percent))
+
+    # -- reporting -------------------------------------------------------------------------
+
+    def _item_payload(self, item: Action | Judgement, result: str, detail: str) -> dict[str, Any]:
+        if isinstance(item, Action):
+            return payloads.action(
+                vehicle=self.vehicle_id,
+                t=item.t,
+                kind=item.kind,
+                reason=item.reason,
+                motors=item.motors,
+                attempt=item.attempt,
+                result=result,
+                trigger=item.trigger,
+                dry_run=item.dry_run,
+                detail=detail,
+            )
+        return payloads.judgement(
+            vehicle=self.vehicle_id,
+            t=item.t,
+            trigger=item.trigger,
+            motors=item.motors,
+            action=item.action,
+            blocked_by=item.blocked_by,
+            reason=item.describe(),
+        )
+
+    def reader_stats(self) -> ReaderStats | None:
+        """The current reader's counts (the last one's after a bus failure)."""
+        if self.reader is not None:
+            return self.reader.stats()
+        return self._reader_totals[-1] if self._reader_totals else None
+
+    def status_payload(self, now: float, cpu_percent: float = math.nan) -> dict[str, Any]:
+        state = self.core.vehicle_state
+        latch = self.stage.latch
+        stats = self.reader_stats()
+        lag = self.loop_lag.samples[-1] if self.loop_lag.samples else math.nan
+        stale = state is None or now - state.t > self.response_settings.stale_state_s
+        return payloads.status(
+            vehicle=self.vehicle_id,
+            t=now,
+            states=self.pipeline.states(),
+            reasons=self.pipeline.reasons(),
+            policy=self.response_settings.policy,
+            dry_run=self.response_settings.dry_run,
+            throttle_source=self.core.source or "choosing",
+            vehicle_state=state,
+            vehicle_state_stale=stale,
+            latched_action=None if latch is None else latch.kind,
+            latched_acknowledged=False if latch is None else latch.acknowledged,
+            loop_lag_ms=None if math.isnan(lag) else lag * 1e3,
+            loop_lag_max_ms=self.loop_lag.max * 1e3,
+            reader=stats,
+            internal_errors=self.core.stats.internal_errors,
+            cpu_percent=None if math.isnan(cpu_percent) else cpu_percent,
+            rss_mb=rss_mb(),
+            monitored_fraction=self.core.stats.monitored_fraction(),
+            mqtt=self.publisher.stats if self.publisher is not None else None,
+            mavlink=self.link.stats if self.link is not None else None,
+            version=__version__,
+        )
+
+    def _metadata(self) -> dict[str, str | float]:
+        s = self.settings
+        return {
+            "source": "companion run",
+            "vehicle": s.vehicle.name,
+            "model": str(self.model_path),
+            "calibration": str(self.calibration_path),
+            "params": str(s.path),
+            "version": __version__,
+        }
+
+    def _start_fields(self) -> dict[str, str | float | int | bool | None]:
+        s = self.settings
+        return {
+            "version": __version__,
+            "params": str(s.path),
+            "policy": self.response_settings.policy,
+            "dry_run": self.response_settings.dry_run,
+            "throttle_source": s.throttle.source,
+            "model_sha256": self.pipeline.calibration.model_sha256,
+            "latched": None if self.previous_latch is None else self.previous_latch.kind,
+        }
+
+
+DETECTION_DELAY_S: Final = 0.25
+"""s, fault onset to confirmation for a stopped motor, the fault that drops a quadrotor at
+once: p95 0.24 s in the detection benchmark (docs/evaluation.md)."""
+COMMAND_PATH_S: Final = 0.05
+"""s, confirmation to the command on the wire: the service's own path (p99 in
+docs/performance.md) with room for a retry's first attempt."""
+
+
+def detector_response_time(pipeline: Pipeline) -> float:
+    """Fault onset to command (s), as the graded policy's parachute height assumes it.
+
+    A slower fault (a lost propeller: p95 2.1 s) is not a reason to raise this: the stage adds
+    the age of a fall already under way, read from the vertical speed, to this figure when it
+    grades (companion/response_policy.py), so a fault found late, in a fall, is graded on the
+    fall's true age. ``pipeline`` is the detector whose delays these are: the shipped one
+    (docs/evaluation.md measures it; a model of your own needs its own benchmark run).
+    """
+    del pipeline  # the figure is measured per detector; the shipped one is the only one yet
+    return DETECTION_DELAY_S + COMMAND_PATH_S
+
+
+async def cancel_all(tasks: list[asyncio.Task[Any]], *, rounds: int = 50) -> None:
+    """Cancel ``tasks`` and wait for them, cancelling again while any runs on (a cancel
+    absorbed on Python 3.11: :meth:`Service._supervise`); at most ``rounds`` x 0.1 s."""
+    pending = {t for t in tasks if not t.done()}
+    for _ in range(rounds):
+        if not pending:
+            break
+        for t in pending:
+            t.cancel()
+        _, pending = await asyncio.wait(pending, timeout=0.1)
+    for t in pending:
+        log.error("task %s did not stop", t.get_name())
+    for t in tasks:
+        if t.done() and not t.cancelled():
+            t.exception()  # retrieved (logged by the supervisor where it mattered)
+
+
+async def run_service(service: Service) -> int:
+    """Run ``service`` until SIGINT/SIGTERM; the CLI's entry."""
+    with contextlib.suppress(asyncio.CancelledError):
+        return await service.run()
+    return 0

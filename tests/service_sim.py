@@ -1,0 +1,230 @@
+"""A simulated aircraft's CAN bus in virtual time, feeding the service's core as the live
+service would: simulated DroneCAN ESC nodes (the simulator's physics) obey ``esc.RawCommand``
+frames that a simulated flight controller sends at 100 Hz; every frame on the bus goes through
+the real :class:`~companion.io.can_bus.TelemetryDecoder` into
+:class:`~companion.service.core.ServiceCore`, and the vehicle state arrives every 0.1 s as the
+MAVLink adapter would hand it over. No sleeping: a minute of flight takes a few seconds.
+
+Used by tests/test_service_core.py (interlocks and failure modes, fast) beside the real-time
+end-to-end tests with MAVSDK and mosquitto (tests/test_service.py).
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+import random
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import can
+
+from companion.io.can_bus import TelemetryDecoder, open_bus
+from companion.io.dronecan import (
+    CMD_MAX,
+    RAW_COMMAND_ID,
+    RawCommand,
+    encode_raw_command,
+    frame_to_message,
+)
+from companion.response import Action
+from companion.service.core import ServiceCore
+from companion.sim.esc_nodes import (
+    EscNodeConfig,
+    SimEscNode,
+    VirtualClock,
+    start_nodes,
+)
+from companion.telemetry import VehicleState
+
+_channels = itertools.count()
+FC_NODE_ID = 1
+"""PX4's usual DroneCAN node id: the sender of RawCommand."""
+
+
+def hover_profile(t: float) -> float:
+    """Idle for 1 s, a 2 s ramp to 0.45, then hover with a slow +-0.05 wave."""
+    if t < 1.0:
+        return 0.08
+    if t < 3.0:
+        return 0.08 + (t - 1.0) / 2.0 * 0.37
+    return 0.45 + 0.05 * math.sin(2 * math.pi * (t - 3.0) / 7.0)
+
+
+def flying(
+    height_m: float = 20.0, *, armed_at: float = 0.0, vz: float = 0.0
+) -> Callable[[float], VehicleState]:
+    """Armed from ``armed_at``, in the air from a second later at ``height_m``."""
+
+    def state(t: float) -> VehicleState:
+        armed = t >= armed_at
+        in_air = t >= armed_at + 1.0
+        return VehicleState(t, armed, in_air, height_m if in_air else 0.0, vz, "POSCTL", "home")
+
+    return state
+
+
+@dataclass
+class SimResult:
+    actions: list[Action] = field(default_factory=list)
+    action_times: list[float] = field(default_factory=list)
+    states: dict[int, list[tuple[float, str]]] = field(default_factory=dict)
+    frames: int = 0
+    foreign_frames: int = 0
+
+
+class SimAircraft:
+    """ESC nodes, a RawCommand sender and a vehicle-state source around one ServiceCore.
+
+    Args:
+        core: the service core under test.
+        throttle: t -> throttle for every motor (the flight controller's mixer output).
+        vehicle: t -> the vehicle state, or None for "no MAVLink link" (nothing sent).
+        conditions: motor -> (condition, onset_s) of its ESC node (healthy "T" otherwise).
+        n_motors: ESC nodes 0..n-1 (node ids 20+).
+        seed: the physics and the node timing.
+    """
+
+    def __init__(
+        self,
+        core: ServiceCore,
+        *,
+        throttle: Callable[[float], float] = hover_profile,
+        vehicle: Callable[[float], VehicleState | None] | None = None,
+        conditions: Mapping[int, tuple[str, float | None]] | None = None,
+        n_motors: int = 4,
+        seed: int = 7,
+    ) -> None:
+        self.core = core
+        self.throttle = throttle
+        self.vehicle = vehicle if vehicle is not None else flying()
+        self.clock = VirtualClock()
+        channel = f"service-sim-{next(_channels)}"
+        self._buses: list[can.BusABC] = []
+
+        def bus() -> can.BusABC:
+            b = open_bus(f"virtual:{channel}", preserve_timestamps=True)
+            self._buses.append(b)
+            return b
+
+        conditions = conditions or {}
+        configs = [
+            EscNodeConfig(20 + i, i, None, *conditions.get(i, ("T", None))) for i in range(n_motors)
+        ]
+        # no acceptance filter on the nodes' buses: python-can filters a virtual bus in
+        # recv(), where a filtered message reads as "nothing waiting", so VirtualClock.deliver
+        # would stop draining a node's queue at the first stray frame and the RawCommands
+        # behind it would arrive late (the node's keep-alive then stops its motor). The
+        # nodes decode and ignore what is not a RawCommand, as a real ESC does.
+        self.nodes: list[SimEscNode] = start_nodes(configs, bus, self.clock, seed=seed)
+        self.fc_bus = bus()
+        self.companion_bus = bus()
+        self.decoder = TelemetryDecoder(
+            esc_to_motor={i: i for i in range(n_motors)},
+            n_motors=n_motors,
+            command_node=FC_NODE_ID,
+        )
+        self.clock.attach(self.companion_bus, self._on_frame)
+        self.result = SimResult()
+        self.commands_enabled = True
+        """False: the flight controller stops sending RawCommand (set-points lost)."""
+        self.rng = random.Random(seed)
+        self.ack: str | None = "accepted"
+        """The vehicle's answer to every command (None: no answer ever)."""
+        self.garbage_per_tick = 0
+        """Random frames (unrelated ids, random payloads) sent per 10 ms."""
+        self._tid = 0
+        self.n_motors = n_motors
+        self.clock.call_at(0.0, self._command)
+        self.clock.call_at(0.0, self._state)
+        self.clock.call_at(0.0, self._tick)
+
+    # -- the simulated flight controller --------------------------------------------------
+
+    def _command(self) -> None:
+        now = self.clock.now()
+        if self.commands_enabled:
+            u = min(1.0, max(0.0, self.throttle(now)))
+            cmd = tuple([round(u * CMD_MAX)] * self.n_motors)
+            for frame in encode_raw_command(
+                RawCommand(cmd), node_id=FC_NODE_ID, transfer_id=self._tid
+            ):
+                self.fc_bus.send(frame_to_message(frame, timestamp=now))
+            self._tid = (self._tid + 1) % 32
+        for _ in range(self.garbage_per_tick):
+            can_id = self.rng.getrandbits(29)
+            if (can_id >> 8) & 0xFFFF == RAW_COMMAND_ID:
+                # that would be a second commander, which the ESCs obey (another scenario);
+                # stray RawCommands reach the companion alone in the decoder's own tests
+                can_id ^= 1 << 8
+            self.fc_bus.send(
+                can.Message(
+                    arbitration_id=can_id,
+                    is_extended_id=True,
+                    data=bytes(self.rng.getrandbits(8) for _ in range(self.rng.randint(0, 8))),
+                    timestamp=now,
+                )
+            )
+        self.clock.call_at(now + 0.01, self._command)
+
+    def _state(self) -> None:
+        now = self.clock.now()
+        s = self.vehicle(now)
+        if s is not None:
+            self._actions(self.core.vehicle(s))
+        self.clock.call_at(now + 0.1, self._state)
+
+    def _tick(self) -> None:
+        now = self.clock.now()
+        self._actions(self.core.tick(now))
+        self.clock.call_at(now + 0.05, self._tick)
+
+    # -- the companion's end of the bus ----------------------------------------------------
+
+    def _on_frame(self, msg: can.Message) -> None:
+        self.result.frames += 1
+        out = self.decoder.feed(msg, msg.timestamp)
+        if out is None:
+            return
+        if isinstance(out, list):
+            for sp in out:
+                self._actions(self.core.setpoint(sp, "raw_command"))
+            return
+        before = self.core.pipeline.states()[out.esc_index] if out.esc_index < self.n_motors else ""
+        self._actions(self.core.reading(out))
+        if out.esc_index < self.n_motors:
+            after = self.core.pipeline.states()[out.esc_index]
+            if after != before:
+                self.result.states.setdefault(out.esc_index, []).append((out.t, after))
+
+    def _actions(self, actions: list[Action]) -> None:
+        for a in actions:
+            self.result.actions.append(a)
+            self.result.action_times.append(self.clock.now())
+            if not a.dry_run and self.ack is not None:
+                # the flight controller answers 5 ms later, as MAVSDK hands the ack back
+                self.clock.call_at(self.clock.now() + 0.005, functools.partial(self._ack, a))
+
+    def _ack(self, a: Action) -> None:
+        assert self.ack is not None
+        self._actions(self.core.outcome(self.clock.now(), a, self.ack))
+
+    def run(self, t_end: float) -> SimResult:
+        self.clock.run_until(t_end)
+        return self.result
+
+    def close(self) -> None:
+        for node in self.nodes:
+            node.stop()
+        for b in self._buses:
+            b.shutdown()
+
+    def state_at(self, motor: int, t: float) -> str:
+        """The motor's state at time ``t`` (from the recorded changes)."""
+        state = "starting"
+        for tc, s in self.result.states.get(motor, []):
+            if tc > t:
+                break
+            state = s
+        return state

@@ -1,0 +1,114 @@
+// The vehicle page: motor tiles, the statistics' plots, the event log, the last known status.
+"use strict";
+
+const vehicleId = decodeURIComponent(location.pathname.split("/").pop());
+const history = {}; // motor -> {channels, thresholds, samples}
+let windowS = 60;
+let lastMotorTimes = {};
+document.getElementById("title").textContent = vehicleId;
+document.title = "companion monitor: " + vehicleId;
+
+function motorTile(m) {
+  const t = el("div", { class: "mtile " + m.state, "data-motor": m.motor, "data-state": m.state });
+  t.append(el("h3", {}, "motor " + m.motor, el("span", { class: "state" },
+    m.state + (m.reason ? " (" + m.reason + ")" : ""))));
+  const tb = el("table");
+  const row = (k, a, b) => tb.append(el("tr", {}, el("td", {}, k), el("td", { class: "n" }, a),
+    el("td", { class: "n" }, b)));
+  row("", "measured", "predicted");
+  row("throttle", fmt(m.throttle, 2), "");
+  row("rpm", fmt(m.rpm), fmt(m.rpm_predicted));
+  row("power W", fmt(m.power_w, 1), fmt(m.power_predicted_w, 1));
+  for (const s of m.stats || []) {
+    row(s.channel, fmt(s.value, 3), "thr " + fmt(s.threshold, 3) + (s.over ? " OVER" : ""));
+  }
+  t.append(tb);
+  return t;
+}
+
+function plotTile(motor) {
+  let box = document.getElementById("plot-" + motor);
+  if (!box) {
+    box = el("div", { class: "mtile plot", id: "plot-" + motor });
+    box.append(el("h3", {}, "motor " + motor), el("canvas"), el("div", { class: "legend" }));
+    document.getElementById("plots").append(box);
+  }
+  return box;
+}
+
+function renderEvents(events) {
+  const body = document.querySelector("#events tbody");
+  const rows = events.slice().reverse().map((e) => el("tr", { class: e.severity,
+    "data-schema": e.schema }, el("td", {}, fmt(e.t, 2)), el("td", {}, e.severity),
+    el("td", {}, e.message)));
+  body.replaceChildren(...(rows.length ? rows : [el("tr", {}, el("td", { colspan: 3, class: "empty" }, "no event yet"))]));
+}
+
+function renderStatus(v) {
+  const dl = document.getElementById("status");
+  const s = v.status;
+  if (!s) { dl.replaceChildren(el("dd", { class: "empty" }, "none yet")); return; }
+  const vs = s.vehicle_state, h = s.health;
+  const items = [
+    ["received", v.status_age_s === null ? "-" : fmt(v.status_age_s, 1) + " s ago (" + s.time + ")"],
+    ["service", s.version + ", policy " + s.policy + (s.dry_run ? " (dry run)" : "")],
+    ["vehicle", (vs.armed ? "armed" : vs.armed === false ? "disarmed" : "armed ?") + ", " +
+      (vs.in_air ? "in air" : "on ground?") + ", mode " + (vs.mode || "-") + ", " +
+      fmt(vs.height_m, 1) + " m" + (vs.stale ? " (stale)" : "")],
+    ["motors", s.motors.map((m) => m.motor + ": " + m.state).join(", ")],
+    ["latched action", s.latched_action ? s.latched_action.kind +
+      (s.latched_action.acknowledged ? " (acknowledged)" : "") : "none"],
+    ["health", "loop lag " + fmt(h.loop_lag_ms, 1) + " ms, CPU " + fmt(h.cpu_percent, 1) +
+      " %, RSS " + fmt(h.rss_mb) + " MiB, drops " + h.queue_drops + ", internal errors " + h.internal_errors],
+  ];
+  dl.replaceChildren(...items.flatMap(([k, val]) => [el("dt", {}, k), el("dd", {}, val)]));
+}
+
+function render(frame) {
+  showBroker(frame.broker, false);
+  const v = frame.vehicle;
+  if (!v) {
+    document.getElementById("summary").textContent = "vehicle " + vehicleId + " not seen (yet)";
+    return;
+  }
+  windowS = v.history_s;
+  const off = document.getElementById("offline");
+  if (v.link !== "online") {
+    off.textContent = vehicleId + " is " + v.link.toUpperCase() + ": showing its last known status";
+    off.className = "banner show";
+  } else { off.className = "banner"; }
+  off.dataset.link = v.link;
+  showAlert(alarmLines(v));
+  document.getElementById("summary").textContent = v.link + " · " +
+    (v.armed ? "armed" : v.armed === false ? "disarmed" : "armed ?") + " · policy " + (v.policy || "-") +
+    " · " + v.rejected + " bad payloads from it · " + frame.rejected + " rejected in all";
+  const grid = document.getElementById("motors");
+  grid.replaceChildren(...v.motors.map(motorTile));
+  for (const [motor, h] of Object.entries(v.history)) {
+    let mine = history[motor];
+    if (!mine || (h.samples.length && mine.samples.length &&
+        h.samples[0][0] < mine.samples[mine.samples.length - 1][0])) {
+      mine = history[motor] = { channels: h.channels, thresholds: h.thresholds, samples: [] };
+    }
+    mine.channels = h.channels; mine.thresholds = h.thresholds;
+    mine.samples.push(...h.samples);
+    const tEnd = mine.samples.length ? mine.samples[mine.samples.length - 1][0] : 0;
+    while (mine.samples.length && mine.samples[0][0] < tEnd - windowS) mine.samples.shift();
+    const box = plotTile(motor);
+    drawPlot(box.querySelector("canvas"), mine, windowS);
+    const last = mine.samples.length ? mine.samples[mine.samples.length - 1][1] : [];
+    box.querySelector(".legend").replaceChildren(...mine.channels.map((c, k) => {
+      const s = el("span", {}, c + " " + fmt(last[k], 3) + " / " + fmt(mine.thresholds[k], 3));
+      // through the CSSOM: the page's CSP refuses style attributes
+      s.style.setProperty("--c", PLOT_COLOURS[k % PLOT_COLOURS.length]);
+      return s;
+    }));
+  }
+  renderEvents(v.events);
+  renderStatus(v);
+  for (const [motor, p] of Object.entries(v.motor_payloads)) {
+    if (lastMotorTimes[motor] !== p.time) { lastMotorTimes[motor] = p.time; noteLatency(p.time); }
+  }
+}
+
+openStream("/api/stream/" + encodeURIComponent(vehicleId), render);

@@ -1,0 +1,268 @@
+"""The dashboard in a real browser: Debian's Chromium and chromedriver, driven headless by
+selenium, against ``companion monitor --web`` and a real mosquitto, with the synthetic fleet
+publishing (``python -m companion.monitor.synthetic``, the service's payload builders) until
+the SITL demo lands. Screenshots go to screenshots/ (git-ignored) for people to look at.
+
+Everything is loopback, every wait is bounded, and each process started here is stopped here.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from datetime import datetime
+from pathlib import Path
+from typing import Any, TypeVar
+
+import pytest
+from conftest import require, require_tool
+from mosquitto import Mosquitto, accepts, free_port
+
+T = TypeVar("T")
+ROOT = Path(__file__).resolve().parents[1]
+SHOTS = ROOT / "screenshots"
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+STEP_TIMEOUT_S = 20.0
+
+pytestmark = pytest.mark.slow
+
+
+def wait_for(what: str, probe: Callable[[], T | None], timeout_s: float = STEP_TIMEOUT_S) -> T:
+    """Poll ``probe`` every 50 ms until it returns something truthy (bounded)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = probe()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.05)
+
+
+@pytest.fixture(name="browser")
+def fixture_browser(tmp_path: Path) -> Iterator[Any]:
+    require_tool(
+        CHROMIUM.exists() and CHROMEDRIVER.exists(),
+        "chromium and chromium-driver",
+        "apt-get install chromium chromium-driver",
+    )
+    require("selenium", "the dev extra: pip install -e '.[dev]'")
+    from selenium import webdriver  # noqa: PLC0415 (after the check: a skip, not an error)
+    from selenium.webdriver.chrome.service import Service  # noqa: PLC0415
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = str(CHROMIUM)
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        "--disable-dev-shm-usage",
+        f"--user-data-dir={tmp_path / 'chromium'}",
+        "--window-size=1400,1100",
+    ):
+        options.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
+    driver.set_page_load_timeout(STEP_TIMEOUT_S)
+    driver.set_script_timeout(STEP_TIMEOUT_S)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+class Procs:
+    """The monitor and the publisher, as processes; all stopped at the end."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
+        with (self.directory / f"{name}.log").open("wb") as log:  # the child keeps its own copy
+            proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=log, stderr=log)
+        self.procs.append(proc)
+        return proc
+
+    def monitor(self, broker_url: str) -> str:
+        port = free_port()
+        proc = self.start(
+            "monitor",
+            "-m",
+            "companion",
+            "monitor",
+            "--broker",
+            broker_url,
+            "--web",
+            f"127.0.0.1:{port}",
+        )
+        wait_for("the dashboard to listen", lambda: proc.poll() is not None or accepts(port))
+        assert proc.poll() is None, (self.directory / "monitor.log").read_text()
+        return f"http://127.0.0.1:{port}"
+
+    def fleet(self, broker_url: str, *args: str) -> None:
+        self.start("synthetic", "-m", "companion.monitor.synthetic", "--broker", broker_url, *args)
+
+    def stop(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in self.procs:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=10)
+
+
+@pytest.fixture(name="procs")
+def fixture_procs(tmp_path: Path) -> Iterator[Procs]:
+    procs = Procs(tmp_path)
+    try:
+        yield procs
+    finally:
+        procs.stop()
+
+
+def js(driver: Any, script: str) -> Any:
+    return driver.execute_script(script)
+
+
+def shoot(driver: Any, name: str) -> Path:
+    SHOTS.mkdir(exist_ok=True)
+    path = SHOTS / name
+    assert driver.save_screenshot(str(path)), path
+    return path
+
+
+def epoch(iso: str) -> float:
+    return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
+
+
+def test_fault_shows_within_two_seconds_and_the_action_is_logged(
+    browser: Any, procs: Procs, tmp_path: Path
+) -> None:
+    require_tool(
+        shutil.which("mosquitto") is not None or Path("/usr/sbin/mosquitto").exists(),
+        "mosquitto",
+        "apt-get install mosquitto",
+    )
+    broker = Mosquitto(tmp_path / "broker")
+    broker.start()
+    try:
+        base = procs.monitor(broker.url)
+        procs.fleet(
+            broker.url,
+            "--vehicles",
+            "3",
+            "--duration",
+            "40",
+            "--fault-vehicle",
+            "x500-01",
+            "--fault-at",
+            "6",
+        )
+        browser.get(base + "/")
+        tiles = wait_for(
+            "three vehicle tiles",
+            lambda: js(
+                browser, "return document.querySelectorAll('.tile[data-vehicle]').length === 3"
+            ),
+        )
+        assert tiles
+        shoot(browser, "monitor-fleet.png")
+        browser.get(base + "/vehicle/x500-01")
+        wait_for(
+            "motor tiles",
+            lambda: js(
+                browser, "return document.querySelectorAll('.mtile[data-motor]').length === 4"
+            ),
+        )
+        assert (
+            js(browser, "return document.querySelector('.mtile[data-motor=\"2\"]').dataset.state")
+            != "fault"
+        )
+
+        def fault_seen() -> float | None:
+            state = js(
+                browser,
+                "const m = document.querySelector('.mtile[data-motor=\"2\"]');"
+                "return m ? m.dataset.state : null",
+            )
+            return time.time() if state == "fault" else None
+
+        seen_at = wait_for("motor 2 in fault", fault_seen, timeout_s=30.0)
+        with urllib.request.urlopen(base + "/api/vehicle/x500-01", timeout=10) as r:
+            detail = json.load(r)
+        (fault,) = [e for e in detail["events"] if e.get("kind") == "fault"]
+        lag = seen_at - epoch(fault["time"])
+        assert lag <= 2.0, f"the fault tile turned {lag:.2f} s after the fault's confirmation"
+        log = wait_for(
+            "the action in the event log",
+            lambda: js(
+                browser,
+                "return [...document.querySelectorAll('#events tr')].map(r => r.textContent)"
+                ".filter(t => t.includes('parachute') && t.includes('accepted')).join('|')",
+            ),
+        )
+        assert "critical" in log
+        assert "FAULT motor 2" in js(browser, "return document.getElementById('alert').textContent")
+        time.sleep(1.0)  # a second of plot after the fault, for the people looking
+        shoot(browser, "monitor-vehicle.png")
+        browser.get(base + "/")
+        wait_for(
+            "the fleet tile in alarm",
+            lambda: js(
+                browser,
+                "return document.querySelector('.tile.alarm[data-vehicle=\"x500-01\"]') !== null",
+            ),
+        )
+        shoot(browser, "monitor-fleet-alarm.png")
+        stats = js(browser, "return window.monitorStats")
+        assert stats["frames"] > 0
+    finally:
+        broker.kill()
+
+
+def test_broker_down_shows_unreachable_and_recovers(
+    browser: Any, procs: Procs, tmp_path: Path
+) -> None:
+    broker = Mosquitto(tmp_path / "broker")  # its port is chosen; nothing listens there yet
+    try:
+        base = procs.monitor(broker.url)
+        browser.get(base + "/")
+
+        def banner(state: str) -> bool:
+            return bool(
+                js(browser, f"return document.getElementById('broker').dataset.state === '{state}'")
+            )
+
+        wait_for("the broker unreachable banner", lambda: banner("broker_unreachable"))
+        text = js(browser, "return document.getElementById('broker').textContent")
+        assert "broker unreachable" in text
+        assert str(broker.port) in text
+        shoot(browser, "monitor-broker-unreachable.png")
+        broker.start()
+        procs.fleet(broker.url, "--vehicles", "1", "--duration", "30")
+        wait_for("the banner to clear", lambda: banner("connected"))
+        wait_for(
+            "the vehicle once the broker is back",
+            lambda: js(
+                browser,
+                "return document.querySelector("
+                '\'.tile[data-vehicle="x500-01"][data-link="online"]\') !== null',
+            ),
+        )
+        broker.kill()  # and down again while the page is open
+        wait_for("the banner again", lambda: banner("broker_unreachable"))
+    finally:
+        broker.kill()

@@ -133,6 +133,10 @@ class Service:
         self.core: ServiceCore  # made in run(): the recorder is opened there
         self.decision_latency = Latencies()
         """Frame arrival (the reader's stamp) to the core's decision, per ESC reading."""
+        self.source_latency = Latencies()
+        """The frame's own receive stamp (wall time: SocketCAN's kernel stamp, python-can's
+        on other interfaces) to the core's decision, per ESC reading: the whole path through
+        the reader thread and the loop (meaningless if the wall clock steps meanwhile)."""
         self.command_latency = Latencies()
         """The response stage's action to the command handed to MAVSDK."""
         self.loop_lag = Latencies(1000)
@@ -231,10 +235,11 @@ class Service:
                 for sig in (signal.SIGINT, signal.SIGTERM):
                     loop.remove_signal_handler(sig)
             sd_notify.stopping()
+            summary = self.summary()
             if self.recorder is not None:
-                self.recorder.record("service_stop", self.clock())
+                self.recorder.record("service_stop", self.clock(), **summary)
                 self.recorder.close()
-            log.info("stopped")
+            log.info("stopped", extra={"fields": summary})
         return 0
 
     async def _supervise(self, tasks: list[asyncio.Task[Any]]) -> None:
@@ -327,6 +332,8 @@ class Service:
             if isinstance(rec, EscReading):
                 actions = self.core.reading(rec)
                 self.decision_latency.add(self.clock() - rec.t)
+                if rec.source_t == rec.source_t:
+                    self.source_latency.add(time.time() - rec.source_t)
             else:
                 actions = self.core.setpoint(rec, "raw_command")
         except Exception as exc:  # a bug must not end the reader: count, log, go on
@@ -526,6 +533,26 @@ class Service:
             mavlink=self.link.stats if self.link is not None else None,
             version=__version__,
         )
+
+    def summary(self) -> dict[str, float | int | None]:
+        """Counts and latencies of this run (logged and recorded at the stop; benchmarks)."""
+        out: dict[str, float | int | None] = {
+            "readings": self.core.stats.readings,
+            "setpoints": self.core.stats.setpoints,
+            "actions": self.core.stats.actions,
+            "internal_errors": self.core.stats.internal_errors,
+            "rss_mb": round(rss_mb(), 1),
+            "cpu_s": round(time.process_time(), 3),
+        }
+        for name, lat in (
+            ("decision", self.decision_latency),
+            ("source", self.source_latency),
+            ("command", self.command_latency),
+            ("loop_lag", self.loop_lag),
+        ):
+            for key, value in lat.summary_ms().items():
+                out[f"{name}_{key}"] = value
+        return out
 
     def _metadata(self) -> dict[str, str | float]:
         s = self.settings

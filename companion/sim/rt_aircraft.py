@@ -1,7 +1,10 @@
-"""Real-time parts for the service's end-to-end tests (tests/test_service.py): a simulated
-aircraft on a python-can virtual bus (ESC nodes with the simulator's physics, a flight
-controller sending esc.RawCommand at 100 Hz on the loop's clock), and a params file for a
-service that talks to a mock PX4 and a real mosquitto over loopback.
+"""A simulated aircraft's CAN bus in real time, for the service's end-to-end tests
+(tests/test_service.py) and its benchmark (companion/benchmarks/service_speed.py): ESC nodes
+with the simulator's physics on a python-can virtual bus, obeying a flight controller that sends
+esc.RawCommand at 100 Hz on the running loop's clock; and a params file for a service that
+talks to a mock PX4 and a broker over loopback.
+
+The virtual-time twin, for the scenario tests, is tests/service_sim.py.
 """
 
 from __future__ import annotations
@@ -116,7 +119,7 @@ def write_params(
     bus: str = "virtual:unused",
     extra: str = "",
 ) -> Path:
-    """A params file for a test service (grace 2 s so a fault at 6 s can act)."""
+    """A params file for a test or benchmark service (grace 2 s so a fault at 6 s can act)."""
     mqtt = f'enabled = true\nurl = "{mqtt_url}"' if mqtt_url else "enabled = false"
     text = f"""
 [vehicle]

@@ -1,0 +1,162 @@
+"""`companion run` as its own process, as on the Pi: its CAN traffic from this process over
+loopback TCP (socketcand, companion/sim/socketcand_relay.py), MAVSDK to the mock PX4 over
+loopback UDP. kill -9 loses at most the recorder's last line, and the restarted service does
+not send the latched action again; a bad params file is refused with its message and exit code.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import common as mav2
+
+from companion.io.recording import read_recording
+from companion.service.input_log import read_input_log
+from companion.sim.mock_px4 import MockPx4
+from companion.sim.rt_aircraft import RealTimeAircraft, write_params
+from companion.sim.socketcand_relay import SocketcandRelay
+
+TERMINATE = mav2.MAV_CMD_DO_FLIGHTTERMINATION
+FAULT_AT = 6.0
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def start_service(params: Path, state: Path, log: Path) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "STATE_DIRECTORY": str(state)}
+    with log.open("ab") as err:  # the child keeps its own descriptor
+        return subprocess.Popen(
+            [sys.executable, "-m", "companion", "run", "--params", str(params)],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
+
+
+async def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(0.05)
+
+
+def test_kill_9_loses_at_most_a_line_and_the_restart_does_not_resend(tmp_path: Path) -> None:
+    port = free_udp_port()
+    state = tmp_path / "state"
+    log = tmp_path / "service.log"
+    terminations: list[int] = []
+
+    async def main() -> None:
+        async with RealTimeAircraft(conditions={2: ("motor_stop", FAULT_AT)}) as aircraft:
+            with SocketcandRelay(aircraft.bus()) as relay:
+                params = write_params(
+                    tmp_path,
+                    mavlink_port=port,
+                    mqtt_url=None,
+                    bus=f"socketcand:127.0.0.1:{relay.port}/can0",
+                )
+                with MockPx4(port) as mock:
+                    mock.set_state(
+                        armed=True,
+                        landed_state=mav2.MAV_LANDED_STATE_IN_AIR,
+                        relative_alt_m=20.0,
+                    )
+
+                    def sent() -> int:
+                        return sum(1 for c in mock.commands if c[1] == TERMINATE)
+
+                    proc = start_service(params, state, log)
+                    try:
+                        await wait_for(lambda: sent() >= 1, FAULT_AT + 15, "the termination")
+                        await wait_for((state / "latch.json").is_file, 2, "the latch file")
+                        await asyncio.sleep(0.3)
+                        proc.send_signal(signal.SIGKILL)
+                        proc.wait(timeout=10)
+                        # the restarted service sees the same stopped motor, and must not act
+                        again = start_service(params, state, log)
+                        try:
+                            await wait_for(lambda: relay.clients >= 1, 20, "the reconnect")
+                            await asyncio.sleep(8.0)  # warm-up and a fresh confirmation
+                        finally:
+                            again.send_signal(signal.SIGTERM)
+                            again.wait(timeout=20)
+                        assert again.returncode == 0, log.read_text()[-3000:]
+                    finally:
+                        if proc.poll() is None:
+                            proc.kill()
+                            proc.wait()
+                    terminations.append(sent())
+                    assert relay.client_sends == 0  # the service never transmitted on CAN
+
+    asyncio.run(asyncio.wait_for(main(), 90))
+    assert terminations == [1], log.read_text()[-3000:]
+    text = log.read_text()
+    assert "Traceback" not in text
+    assert "latched" in text  # the restart said why it will not act
+    files = sorted((tmp_path / "recordings").glob("*.csv"))
+    assert len(files) == 2  # one per power-on
+    killed = read_recording(files[0])  # a torn last line is skipped, never an error
+    assert len(killed) > 1000
+    assert "fault" in set(killed["state"][killed["motor"] == 2].tolist())
+    logs = sorted((tmp_path / "recordings").glob("*.inputs.jsonl"))
+    with read_input_log(logs[0]) as records:
+        n = sum(1 for _ in records)
+        assert records.skipped <= 1
+    assert n > 1000
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[response]\npolicy = 'explode'\n", "policy"),
+        ("[vehicle]\nn_motors = 6\n", "n_motors"),
+        ("[nonsense]\nx = 1\n", "nonsense"),
+        ("[mqtt]\nstatus_hz = 50\n", "status_hz"),
+        ("not toml [", "TOML"),
+    ],
+)
+def test_a_bad_params_file_gives_its_message_and_exit_78(
+    tmp_path: Path, text: str, needle: str
+) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    r = subprocess.run(
+        [sys.executable, "-m", "companion", "run", "--params", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert r.returncode == 78, r.stderr
+    assert "Traceback" not in r.stderr
+    assert str(path) in r.stderr
+    assert needle in r.stderr
+
+
+def test_check_prints_the_effective_configuration() -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "companion", "run", "--check"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "[response]" in r.stdout
+    assert 'policy = "advisory"' in r.stdout
+    assert ": OK" in r.stdout

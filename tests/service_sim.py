@@ -11,6 +11,7 @@ end-to-end tests with MAVSDK and mosquitto (tests/test_service.py).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import math
@@ -132,6 +133,8 @@ class SimAircraft:
         self.rng = random.Random(seed)
         self.ack: str | None = "accepted"
         """The vehicle's answer to every command (None: no answer ever)."""
+        self.nan_motors: set[int] = set()
+        """Motors whose readings arrive with NaN current (a broken sensor), from now on."""
         self.garbage_per_tick = 0
         """Random frames (unrelated ids, random payloads) sent per 10 ms."""
         self._tid = 0
@@ -191,6 +194,8 @@ class SimAircraft:
             for sp in out:
                 self._actions(self.core.setpoint(sp, "raw_command"))
             return
+        if out.esc_index in self.nan_motors:
+            out = dataclasses.replace(out, current=math.nan)
         before = self.core.pipeline.states()[out.esc_index] if out.esc_index < self.n_motors else ""
         self._actions(self.core.reading(out))
         if out.esc_index < self.n_motors:

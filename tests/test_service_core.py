@@ -253,3 +253,17 @@ def test_auto_source_falls_back_to_mavlink_without_raw_command(
     finally:
         sim.close()
     assert core.source == "mavlink"
+
+
+def test_nan_readings_in_flight_are_sensor_invalid_never_an_action(
+    aircraft: Callable[..., SimAircraft],
+) -> None:
+    sim = aircraft()
+    sim.run(FAULT_AT)
+    sim.nan_motors = {1}  # motor 1's current sensor fails: every reading NaN
+    r = sim.run(FAULT_AT + 6.0)
+    assert r.actions == []
+    states = sim.core.pipeline.states()
+    assert states[1] in ("sensor_invalid", "not_monitoring"), states
+    assert sim.core.pipeline.reasons()[1] in ("", "invalid_readings")
+    assert "fault" not in states

@@ -176,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
         bar.update(done - bar.done)
         if done >= total:
             bar.__exit__(None, None, None)
+            del bars[phase]  # the next loop's phase of the same name gets a bar of its own
 
     by_loop: dict[str, dict[str, Any]] = {}
     for loop in loops:

@@ -22,6 +22,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "make training data: simulated recordings (sim), recordings of the DroneCAN rig "
         "(rig) and training windows (windows)",
     ),
+    "demo": (
+        "companion.demo.demo_command",
+        "the SITL demo: a simulated X500 breaks a propeller, the onboard service finds it and "
+        "acts, the mock PX4 obeys; a live view and the timeline (no hardware, no broker)",
+    ),
     "evaluate": (
         "companion.analysis.command",
         "the thesis' accuracy study (accuracy) and the detection benchmark against the "

@@ -125,8 +125,11 @@ def _peak_kib(report: dict[str, Any]) -> tuple[int, str]:
 
 
 def _run(code: str, *args: str) -> dict[str, Any]:
+    # -P: no current directory on sys.path. ``python -c`` puts it first, so run from a
+    # checkout the child imported the source tree's ``companion`` (without the compiled
+    # ``_rnn`` of a non-editable install) instead of the installed package.
     proc = subprocess.run(
-        [sys.executable, "-c", _PEAK + code, *args],
+        [sys.executable, "-P", "-c", _PEAK + code, *args],
         capture_output=True,
         text=True,
         timeout=TIMEOUT_S,

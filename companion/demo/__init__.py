@@ -1,0 +1,1 @@
+"""`companion demo`: the SITL demo (docs/demo.md)."""

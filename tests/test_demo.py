@@ -1,0 +1,300 @@
+"""`companion demo` end to end, in real time, with real parts: the closed-loop X500 behind the
+mock PX4 (MAVSDK really connected over loopback UDP), its simulated DroneCAN ESC nodes on a
+python-can virtual bus, the onboard service unchanged, and a real mosquitto receiving the
+ground-station topics (every payload checked against its schema).
+
+Each run is short (the fault soon after take-off, a low cruise): 12 to 20 s of wall time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from mosquitto import Mosquitto
+from rich.console import Console
+from test_service import Heard, check_payloads, ground_station
+
+from companion.cli import main
+from companion.demo.live import LiveView
+from companion.demo.scenario import (
+    VEHICLE_ID,
+    DemoError,
+    DemoOptions,
+    DemoRun,
+    check_options,
+    run_demo,
+)
+from companion.demo.timeline import ORDER
+from companion.demo.virtual import fly_virtual, virtual_settings
+from companion.pipeline import Pipeline
+from companion.replay.engine import replay
+from companion.replay.sources import load
+from companion.safety import SKULL_FRACTURE_J
+
+TEST_TIMEOUT_S = 90.0
+
+
+def fly(
+    options: DemoOptions, broker_port: int | None = None, view: LiveView | None = None
+) -> tuple[dict[str, Any], Heard, list[DemoRun]]:
+    runs: list[DemoRun] = []
+
+    def on_start(run: DemoRun) -> None:
+        runs.append(run)
+
+    async def go() -> tuple[dict[str, Any], Heard]:
+        async with ground_station(broker_port or 1, VEHICLE_ID) as heard:
+            summary = await run_demo(
+                options, on_start=on_start, on_tick=view.update if view else None
+            )
+            await asyncio.sleep(0.3)
+        return summary, heard
+
+    summary, heard = asyncio.run(asyncio.wait_for(go(), TEST_TIMEOUT_S))
+    return summary, heard, runs
+
+
+def milestones(summary: dict[str, Any]) -> list[str]:
+    return [e["event"] for e in summary["events"] if e["event"] in ORDER]
+
+
+# -- the demo, as the README runs it (shorter) -------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def parachute_demo(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> Iterator[tuple[dict[str, Any], Heard, DemoRun, LiveView, io.StringIO]]:
+    """One demo run shared by the tests that read it (the broker lives as long)."""
+    mosquitto = Mosquitto(tmp_path_factory.mktemp("broker"))
+    mosquitto.start()
+    try:
+        yield _parachute_demo(tmp_path_factory, mosquitto)
+    finally:
+        mosquitto.kill()
+
+
+def _parachute_demo(
+    tmp_path_factory: pytest.TempPathFactory, mosquitto: Mosquitto
+) -> tuple[dict[str, Any], Heard, DemoRun, LiveView, io.StringIO]:
+    record = tmp_path_factory.mktemp("demo") / "rec"
+    out = io.StringIO()
+    view = LiveView(Console(file=out, force_terminal=True, width=140))
+    options = DemoOptions(
+        fault="prop_loss",
+        motor=1,
+        at_s=12.0,
+        altitude_m=20.0,
+        policy="parachute",
+        record=record,
+        broker=mosquitto.url,
+    )
+    try:
+        summary, heard, runs = fly(options, mosquitto.port, view)
+    finally:
+        view.close()
+    return summary, heard, runs[0], view, out
+
+
+def test_demo_prop_loss_parachute_end_to_end(
+    parachute_demo: tuple[dict[str, Any], Heard, DemoRun, LiveView, io.StringIO],
+) -> None:
+    summary, heard, run, _, _ = parachute_demo
+    # every milestone, in order
+    assert milestones(summary) == list(ORDER), (summary["events"], summary["vehicle_lag_max_s"])
+    assert summary["in_order"]
+    d = summary["delays_s"]
+    assert 0.0 < d["onset_to_confirmation"] <= d["onset_to_command_received"] <= d["onset_to_ack"]
+    # MAVSDK really connected: it asked for messages and intervals on connecting, and the
+    # parachute command reached component 161 and was acknowledged
+    assert {511, 512} & {c[1] for c in run.px4.commands}
+    assert [(k, r) for _, k, r in run.px4.received] == [("parachute", 0)]
+    assert summary["commands"] == 1
+    assert run.service.stage.latch is not None
+    assert run.service.stage.latch.acknowledged
+    assert run.service.stage.latch.motors == (1,)
+    assert summary["service"]["throttle_source"] == "raw_command"
+    assert summary["service"]["mavlink_connected"]
+    assert summary["service"]["internal_errors"] == 0
+    # the outcome from the thesis' models: under canopy, below 19.8 J
+    o = summary["outcome"]
+    assert o["kind"] == "parachute"
+    assert o["impact_energy_j"] < SKULL_FRACTURE_J
+    assert o["ground_t"] > o["command_t"] > 12.0
+    # the ground station heard it all over mosquitto, schema-valid
+    check_payloads(heard)
+    assert {"status", "motor", "event", "action"} <= heard.kinds()
+    assert [p["motor"] for p in heard.of("event") if p["kind"] == "fault"][:1] == [1]
+    assert "accepted" in [p["result"] for p in heard.of("action")]
+    # the recording: a CSV and an input log
+    rec = Path(summary["recording"])
+    assert sorted(p.suffix for p in rec.iterdir()) == [".csv", ".jsonl"]
+
+
+def test_live_view_renders_the_monitor_view_from_valid_payloads(
+    parachute_demo: tuple[dict[str, Any], Heard, DemoRun, LiveView, io.StringIO],
+) -> None:
+    _, _, _, view, out = parachute_demo
+    assert view.rejected == 0  # every payload the view took passed the monitor's schemas
+    assert VEHICLE_ID in view.fleet.vehicles
+    text = out.getvalue()
+    for word in (VEHICLE_ID, "SITL vehicle", "timeline", "confirmation", "parachute"):
+        assert word in text, word
+
+
+def test_replaying_the_demo_recording_reproduces_its_events(
+    parachute_demo: tuple[dict[str, Any], Heard, DemoRun, LiveView, io.StringIO],
+) -> None:
+    summary, _, run, _, _ = parachute_demo
+    (log,) = Path(summary["recording"]).glob("*.inputs.jsonl")
+    result = replay(load(log), Pipeline.from_files(n_motors=4))
+    live = [
+        (round(p["t"], 6), p["motor"], p["kind"])
+        for p in run.timeline.kind("event")
+        if p["kind"] in ("warning", "fault")
+    ]
+    again = [
+        (round(e.t, 6), e.motor, e.kind) for e in result.events if e.kind in ("warning", "fault")
+    ]
+    assert live
+    assert again == live
+
+
+# -- no fault, a denied command ----------------------------------------------------------------
+
+
+def test_a_healthy_flight_sends_no_command(tmp_path: Path) -> None:
+    summary, _, runs = fly(
+        DemoOptions(fault="none", duration_s=12.0, altitude_m=8.0, policy="terminate")
+    )
+    assert summary["commands"] == 0
+    assert runs[0].px4.received == []
+    assert summary["outcome"]["kind"] == "flying"
+    kinds = {e["event"] for e in summary["events"]}
+    assert "confirmation" not in kinds
+    assert "fault" not in kinds
+    assert summary["service"]["readings"] > 4 * 100 * 8  # the telemetry did flow
+
+
+def test_a_denied_termination_falls_back_to_land(tmp_path: Path) -> None:
+    options = DemoOptions(
+        fault="prop_loss",
+        motor=2,
+        at_s=8.0,
+        altitude_m=8.0,
+        policy="terminate",
+        fallback="land",
+        deny="terminate",
+        duration_s=14.0,
+    )
+    summary, _, runs = fly(options)
+    assert [(k, r) for _, k, r in runs[0].px4.received] == [("terminate", 2), ("land", 0)]
+    events = [e["event"] for e in summary["events"]]
+    assert events.index("command_decided") < events.index("command_denied")
+    assert events.index("command_denied") < events.index("fallback_decided")
+    assert summary["outcome"]["kind"] in ("landing", "landed", "crashed")
+    assert runs[0].vehicle.commands
+    assert runs[0].vehicle.commands[0][1] == "land"
+
+
+# -- options -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("options", "words"),
+    [
+        (DemoOptions(fault="chipped"), ["--fault", "chipped", "prop_loss"]),
+        (DemoOptions(motor=4), ["--motor 4", "0..3"]),
+        (DemoOptions(speed=0.0), ["--speed"]),
+        (DemoOptions(policy="pray"), ["--policy", "graded"]),
+        (DemoOptions(broker="http://x"), ["--broker", "mqtt://"]),
+        (DemoOptions(at_s=99.0, duration_s=30.0), ["--at 99", "0..30"]),
+    ],
+)
+def test_bad_options_say_which(options: DemoOptions, words: list[str]) -> None:
+    with pytest.raises(DemoError) as err:
+        check_options(options)
+    for w in words:
+        assert w in str(err.value)
+
+
+def test_a_busy_mavlink_port_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        assert main(["demo", "--headless", "--mavlink-port", str(port)]) == 1
+    err = capsys.readouterr().err
+    assert f"--mavlink-port {port}: busy" in err
+    assert "Traceback" not in err
+
+
+def test_the_cli_names_an_unknown_fault(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--json", "--fault", "nope"]) == 1
+    err = capsys.readouterr().err
+    assert "--fault 'nope': unknown" in err
+    assert json.dumps("x")  # nothing printed on stdout for a refused run
+    assert capsys.readouterr().out == ""
+
+
+# -- faster than real time, and virtual time ---------------------------------------------------
+
+
+def test_the_cli_demo_at_twice_real_time_gives_the_json_timeline(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["demo", "--json", "--speed", "2", "--fault", "prop_loss", "--motor", "0", "--at", "8",
+            "--altitude", "8", "--policy", "terminate", "--duration", "18",
+            "--record", str(tmp_path / "rec")]  # fmt: skip
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary == json.loads((tmp_path / "rec" / "timeline.json").read_text())
+    assert summary["scenario"]["speed"] == 2.0
+    # the command reached the vehicle and it obeyed; the milestones' order is checked in real
+    # time only: on a loaded machine the vehicle falls behind a faster clock (reported)
+    assert [c["kind"] for c in summary["vehicle_commands"]] == ["terminate"]
+    assert summary["outcome"]["kind"] == "terminated"
+    assert summary["vehicle_lag_max_s"] >= 0.0
+    assert {"fault_onset", "confirmation", "command_received", "ack", "impact"} <= {
+        e["event"] for e in summary["events"]
+    }
+    # a free fall from 8 m: eq. 25 at the fall's speed, above the 19.8 J of a parachute
+    assert summary["outcome"]["impact_energy_j"] > SKULL_FRACTURE_J
+
+
+def test_virtual_time_run_finds_the_prop_loss_and_opens_the_parachute() -> None:
+    r = fly_virtual(["T", "T", "prop_loss", "T"], [None, None, 14.0, None], end_s=24.0, seed=3)
+    assert r.fault_motors[:1] == [2]
+    assert r.first_fault_t is not None
+    assert r.first_fault_t > 14.0
+    assert [(k, m) for _, k, m in r.actions] == [("parachute", (2,))]
+    assert [x[1:] for x in r.received] == [("parachute", "accepted")]
+    assert r.outcome.kind == "parachute"
+    assert r.outcome.impact_energy_j is not None
+    assert r.outcome.impact_energy_j < SKULL_FRACTURE_J
+
+
+@pytest.mark.parametrize("policy", ["advisory", "graded"])
+def test_virtual_time_run_per_remaining_policy(policy: str) -> None:
+    """The policies the real-time tests above do not fly: advisory warns and never acts;
+    graded picks the parachute at 20 m (above its safe height plus the margin)."""
+    r = fly_virtual(
+        ["T", "prop_loss", "T", "T"],
+        [None, 14.0, None, None],
+        end_s=24.0,
+        seed=4,
+        settings=virtual_settings(policy),
+    )
+    assert r.fault_motors[:1] == [1]
+    if policy == "advisory":
+        assert r.actions == []
+        assert r.outcome.kind == "flying"
+    else:
+        assert [k for _, k, _ in r.actions] == ["parachute"]
+        assert r.outcome.kind == "parachute"

@@ -29,23 +29,19 @@ import asyncio
 import json
 import os
 import platform
-import random
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import can
 from pymavlink.dialects.v20 import common as mav2
 
 from companion.hostinfo import cpu_model
-from companion.io.dronecan import RAW_COMMAND_ID
 from companion.service.input_log import OtherRecord, read_input_log
 from companion.sim.mock_px4 import MockPx4
 from companion.sim.rt_aircraft import RealTimeAircraft, write_params
@@ -76,35 +72,11 @@ def _hwm_mb(pid: int) -> float:
     return float("nan")
 
 
-class _Unrelated(threading.Thread):
-    """``rate`` frames/s of other traffic, in batches every 10 ms (bounded by ``stop``)."""
-
-    def __init__(self, bus: can.BusABC, rate: int, stop: threading.Event) -> None:
-        super().__init__(name="unrelated", daemon=True)
-        self.bus, self.rate, self.stop_event = bus, rate, stop
-        self.sent = 0
-
-    def run(self) -> None:
-        rng = random.Random(5)
-        per_tick = self.rate // 100
-        t_next = time.monotonic()
-        while not self.stop_event.is_set():
-            for _ in range(per_tick):
-                can_id = rng.getrandbits(29)
-                if (can_id >> 8) & 0xFFFF == RAW_COMMAND_ID:
-                    can_id ^= 1 << 8
-                data = bytes(rng.getrandbits(8) for _ in range(8))
-                self.bus.send(can.Message(arbitration_id=can_id, is_extended_id=True, data=data))
-                self.sent += 1
-            t_next += 0.01
-            time.sleep(max(0.0, t_next - time.monotonic()))
-
-
 async def _measure(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     mav_port = _free_udp_port()
     async with RealTimeAircraft() as aircraft:
         relay_bus = aircraft.bus()
-        with SocketcandRelay(relay_bus) as relay:
+        with SocketcandRelay(relay_bus, unrelated_per_s=args.unrelated) as relay:
             params = write_params(
                 work,
                 mavlink_port=mav_port,
@@ -112,8 +84,6 @@ async def _measure(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                 policy="advisory",
                 bus=f"socketcand:127.0.0.1:{relay.port}/can0",
             )
-            stop = threading.Event()
-            unrelated = _Unrelated(aircraft.bus(), args.unrelated, stop)
             with MockPx4(mav_port) as mock:
                 mock.set_state(
                     armed=True,
@@ -137,21 +107,23 @@ async def _measure(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                                 f"the service did not connect; see {work / 'service.log'}"
                             )
                         await asyncio.sleep(0.1)
-                    unrelated.start()
                     await asyncio.sleep(args.warmup)
                     cpu0, t0 = _cpu_s(proc.pid), time.monotonic()
                     await asyncio.sleep(args.duration)
                     cpu1, t1 = _cpu_s(proc.pid), time.monotonic()
                     hwm = _hwm_mb(proc.pid)
                 finally:
-                    stop.set()
                     proc.send_signal(signal.SIGTERM)
                     try:
                         proc.wait(timeout=20)
                     except subprocess.TimeoutExpired:
                         proc.kill()
                         proc.wait()
-                frames, sends, unrelated_sent = relay.frames, relay.client_sends, unrelated.sent
+                frames, sends, unrelated_sent = (
+                    relay.frames,
+                    relay.client_sends,
+                    relay.unrelated_sent,
+                )
     (log,) = sorted((work / "recordings").glob("*.inputs.jsonl"))[-1:]
     summary: dict[str, Any] = {}
     with read_input_log(log) as records:

@@ -153,6 +153,21 @@ def _bitrate(rate_text: str, text: str) -> int:
     return value
 
 
+def telemetry_filters() -> can.typechecking.CanFilters:
+    """Acceptance filters of the message frames the reader decodes: esc.Status, esc.RawCommand
+    and NodeStatus (type id in bits 8-23 of the 29-bit id, service flag clear).
+
+    On SocketCAN the kernel applies them, so other traffic on a busy bus (GNSS, airspeed, a
+    gimbal) never reaches the process; on other interfaces python-can applies them in the
+    receiving thread, before a frame is handed to the event loop (measured with 5,000 other
+    frames/s over socketcand: docs/performance.md).
+    """
+    return [
+        {"can_id": type_id << 8, "can_mask": 0xFFFF80, "extended": True}
+        for type_id in (ESC_STATUS_ID, RAW_COMMAND_ID, NODE_STATUS_ID)
+    ]
+
+
 def open_bus(
     spec: str | BusSpec,
     *,

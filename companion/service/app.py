@@ -42,7 +42,13 @@ import can
 
 from companion.config import Settings, check_against_calibration
 from companion.errors import CompanionError
-from companion.io.can_bus import CanBusError, EscBusReader, ReaderStats, open_bus
+from companion.io.can_bus import (
+    CanBusError,
+    EscBusReader,
+    ReaderStats,
+    open_bus,
+    telemetry_filters,
+)
 from companion.io.mavlink import VehicleLink, policy_warnings
 from companion.io.mavlink_commands import PX4_POLICY_PARAMS
 from companion.io.mqtt import MqttPublisher, read_password_file
@@ -299,7 +305,11 @@ class Service:
         esc_to_motor = dict(enumerate(s.can.esc_to_motor))
         while True:
             try:
-                bus = self._bus if self._bus is not None else open_bus(s.can.bus)
+                bus = (
+                    self._bus
+                    if self._bus is not None
+                    else open_bus(s.can.bus, can_filters=telemetry_filters())
+                )
                 self.reader = EscBusReader(
                     bus,
                     esc_to_motor=esc_to_motor,

@@ -20,7 +20,13 @@ import can
 
 from companion.io.can_bus import open_bus
 from companion.io.dronecan import CMD_MAX, RawCommand, encode_raw_command, frame_to_message
-from companion.sim.esc_nodes import EscNodeConfig, SimEscNode, WallClock, start_nodes
+from companion.sim.esc_nodes import (
+    EscNodeConfig,
+    SimEscNode,
+    WallClock,
+    raw_command_filter,
+    start_nodes,
+)
 
 _channels = itertools.count()
 FC_NODE_ID = 1
@@ -61,8 +67,8 @@ class RealTimeAircraft:
         self.t0 = math.nan
         self._task: asyncio.Task[None] | None = None
 
-    def bus(self) -> can.BusABC:
-        b = open_bus(f"virtual:{self.channel}")
+    def bus(self, *, filters: can.typechecking.CanFilters | None = None) -> can.BusABC:
+        b = open_bus(f"virtual:{self.channel}", can_filters=filters)
         self._buses.append(b)
         return b
 
@@ -77,7 +83,11 @@ class RealTimeAircraft:
             EscNodeConfig(20 + i, i, None, *self.conditions.get(i, ("T", None)))
             for i in range(self.n_motors)
         ]
-        self.nodes = start_nodes(configs, self.bus, self.clock, seed=self.seed)
+        # the nodes hear RawCommand only (their notifier threads would decode everything else
+        # for nothing; a filtered recv() with a timeout, as the notifier's, keeps draining)
+        self.nodes = start_nodes(
+            configs, lambda: self.bus(filters=raw_command_filter()), self.clock, seed=self.seed
+        )
         self.fc_bus = self.bus()
         self._task = asyncio.create_task(self._commander(), name="sim-fc")
         return self

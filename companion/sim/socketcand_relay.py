@@ -17,12 +17,15 @@ stops reading is dropped once its buffer holds ``max_buffer`` bytes.
 from __future__ import annotations
 
 import contextlib
+import random
 import socket
 import threading
 import time
 from typing import Final
 
 import can
+
+from companion.io.dronecan import RAW_COMMAND_ID
 
 MAX_BUFFER: Final = 4 << 20
 
@@ -35,11 +38,22 @@ class SocketcandRelay:
         host: loopback address.
         port: 0 picks a free one (:attr:`port` says which).
         channel: the channel name clients must open.
+        unrelated_per_s: this many frames/s of other traffic mixed in (random 29-bit ids of
+            other DroneCAN types, 8 random bytes), as a busy bus carries them: generated here,
+            in the relay's own thread, so they load the service and not the simulated bus.
     """
 
     def __init__(
-        self, bus: can.BusABC, *, host: str = "127.0.0.1", port: int = 0, channel: str = "can0"
+        self,
+        bus: can.BusABC,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        channel: str = "can0",
+        unrelated_per_s: int = 0,
     ) -> None:
+        self.unrelated_per_s = unrelated_per_s
+        self.unrelated_sent = 0
         self.bus = bus
         self.channel = channel
         self._server = socket.create_server((host, port))
@@ -144,20 +158,43 @@ class SocketcandRelay:
             conn.close()
 
     def _pump(self) -> None:
+        rng = random.Random(5)
+        per_tick = self.unrelated_per_s / 100.0
+        owed = 0.0
+        t_tick = time.monotonic() + 0.01
         while not self._stop.is_set():
-            msg = self.bus.recv(0.05)
-            if msg is None:
+            msg = self.bus.recv(0.002 if per_tick else 0.05)
+            lines = []
+            if msg is not None:
+                lines.append(self.encode(msg, time.time()))
+            now = time.monotonic()
+            if per_tick and now >= t_tick:
+                t_tick += 0.01
+                owed += per_tick
+                while owed >= 1.0:
+                    owed -= 1.0
+                    lines.append(self._unrelated(rng))
+                    self.unrelated_sent += 1
+            if not lines:
                 continue
-            line = self.encode(msg, time.time())
-            self.frames += 1
+            data = b"".join(lines)
+            self.frames += len(lines)
             with self._lock:
                 clients = list(self._clients)
             for c in clients:
                 try:
-                    c.sendall(line)
+                    c.sendall(data)
                 except OSError:
                     self.dropped_clients += 1
                     self._drop(c)
+
+    @staticmethod
+    def _unrelated(rng: random.Random) -> bytes:
+        can_id = rng.getrandbits(29)
+        if (can_id >> 8) & 0xFFFF == RAW_COMMAND_ID:
+            can_id ^= 1 << 8  # another commander would be another test
+        data = rng.getrandbits(64).to_bytes(8, "little")
+        return f"< frame {can_id:08X} {time.time():.6f} {data.hex().upper()} >".encode()
 
     @staticmethod
     def encode(msg: can.Message, stamp: float) -> bytes:

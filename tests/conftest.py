@@ -4,7 +4,9 @@ saying why, where it is absent."""
 from __future__ import annotations
 
 import importlib
+import logging
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
@@ -46,3 +48,18 @@ def shared_dir() -> Path:
     if not SHARED.is_dir():
         pytest.skip(f"{SHARED} is absent (CI lays shared/ beside the clone)")
     return SHARED
+
+
+@pytest.fixture(autouse=True)
+def _restore_root_logging() -> Iterator[None]:
+    """A command run in-process (``companion demo``, ``companion run``) configures the root
+    logger for a real terminal: its level and a handler on the stream of that moment. Left in
+    place, a later test's log records are filtered out or written to a closed stream (seen: a
+    recorder test missed its warnings after the demo's tests set the root level to error)."""
+    root = logging.getLogger()
+    level, handlers = root.level, list(root.handlers)
+    yield
+    for h in list(root.handlers):
+        if h not in handlers:
+            root.removeHandler(h)
+    root.setLevel(level)

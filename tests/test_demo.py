@@ -95,6 +95,12 @@ def _parachute_demo(
         policy="parachute",
         record=record,
         broker=mosquitto.url,
+        # 0.6 x real time: this run carries the live view, a broker and the test's schema-
+        # checking subscriber in one interpreter beside the closed-loop vehicle, and at full
+        # speed on 2 loaded cores the vehicle fell a second behind its clock (its readings then
+        # arrived in bursts, and the gaps restarted the motors' histories). The service runs
+        # on the same scaled clock, unchanged; what is checked does not depend on the speed.
+        speed=0.6,
     )
     try:
         summary, heard, runs = fly(options, mosquitto.port, view)

@@ -58,7 +58,12 @@ def build_messages(n: int, escs: int = 8) -> list[can.Message]:
     stream = build_stream(seconds, escs)[:n]
     if len(stream) < n:
         raise ValueError(f"stream too short: {len(stream)} < {n}")
-    return [frame_to_message(Frame(can_id, data)) for can_id, data, _ in stream]
+    # each frame carries the stream's own time, and the reader's bus keeps it
+    # (preserve_timestamps): the decoder's transfer timeout and transfer-id rules then see
+    # the bus's real spacing however fast the sender thread runs. Stamped on arrival
+    # instead, a sender descheduled mid-transfer on a loaded machine tore a transfer
+    # (a rejection the test counted: seen twice in CI).
+    return [frame_to_message(Frame(can_id, data), timestamp=t) for can_id, data, t in stream]
 
 
 async def measure(messages: Sequence[can.Message], *, timeout_s: float = 60.0) -> SpeedResult:
@@ -68,7 +73,9 @@ async def measure(messages: Sequence[can.Message], *, timeout_s: float = 60.0) -
         TimeoutError: not all decoded within ``timeout_s``.
     """
     channel = f"companion-can-speed-{os.getpid()}"
-    reader = EscBusReader(open_bus(f"virtual:{channel}"), queue_size=4096, shutdown_bus=True)
+    reader = EscBusReader(
+        open_bus(f"virtual:{channel}", preserve_timestamps=True), queue_size=4096, shutdown_bus=True
+    )
     sender = open_bus(f"virtual:{channel}")
     n = len(messages)
     sent: list[float] = []

@@ -40,6 +40,7 @@ from urllib.parse import urlsplit
 import aiomqtt
 from aiomqtt.exceptions import MqttConnectError
 
+from companion.aio import cancel_all
 from companion.errors import CompanionError
 
 LOG = logging.getLogger(__name__)
@@ -399,7 +400,7 @@ class MqttPublisher:
         try:
             done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
-            await _cancel_all(tasks)
+            await cancel_all(tasks)
         for task in done:
             task.result()  # the connection's error
         raise aiomqtt.MqttError("the session ended")  # neither task ends without an error
@@ -559,23 +560,3 @@ def _describe(exc: BaseException) -> str:
     if cause is not None and str(cause) and str(cause) not in text:
         text = f"{text} ({cause})"
     return f"{type(exc).__name__}: {text}"
-
-
-async def _cancel_all(tasks: tuple[asyncio.Task[None], ...]) -> None:
-    """Cancel ``tasks`` and wait for them, cancelling again while any runs on.
-
-    One cancel is not always enough: a cancellation that lands inside aiomqtt's publish can be
-    absorbed there (seen: the sender went back to waiting for work, and the service's shutdown
-    waited for it for ever, about one stop in three under load). Bounded: after 50 rounds
-    (about 5 s) the task is left to the loop's own teardown and the shutdown goes on.
-    """
-    pending = {t for t in tasks if not t.done()}
-    for _ in range(50):
-        if not pending:
-            break
-        for t in pending:
-            t.cancel()
-        _, pending = await asyncio.wait(pending, timeout=0.1)
-    for t in tasks:
-        if t.done() and not t.cancelled():
-            t.exception()  # retrieved: its error was the session's, reported by the caller

@@ -40,6 +40,7 @@ from typing import Any, Final
 
 import can
 
+from companion.aio import cancel_all
 from companion.config import Settings, check_against_calibration
 from companion.errors import CompanionError
 from companion.io.can_bus import (
@@ -607,23 +608,6 @@ def detector_response_time(pipeline: Pipeline) -> float:
     """
     del pipeline  # the figure is measured per detector; the shipped one is the only one yet
     return DETECTION_DELAY_S + COMMAND_PATH_S
-
-
-async def cancel_all(tasks: list[asyncio.Task[Any]], *, rounds: int = 50) -> None:
-    """Cancel ``tasks`` and wait for them, cancelling again while any runs on (a cancel
-    absorbed on Python 3.11: :meth:`Service._supervise`); at most ``rounds`` x 0.1 s."""
-    pending = {t for t in tasks if not t.done()}
-    for _ in range(rounds):
-        if not pending:
-            break
-        for t in pending:
-            t.cancel()
-        _, pending = await asyncio.wait(pending, timeout=0.1)
-    for t in pending:
-        log.error("task %s did not stop", t.get_name())
-    for t in tasks:
-        if t.done() and not t.cancelled():
-            t.exception()  # retrieved (logged by the supervisor where it mattered)
 
 
 async def run_service(service: Service) -> int:

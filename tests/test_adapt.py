@@ -12,21 +12,40 @@ from conftest import require
 
 from companion.analysis.scenarios import MotorRun, Scenario, simulate_batch
 from companion.cli import main
-from companion.detect.adapt import AdaptMotor, AdaptRefused, adapt, healthy_check
-from companion.detect.batch import MotorArrays, motor_stats, predictions, remove_common_mode
+from companion.detect.adapt import (
+    MAX_RATIO,
+    OFF_LEVEL,
+    AdaptMotor,
+    AdaptRefused,
+    adapt,
+    healthy_check,
+    stand_config,
+)
+from companion.detect.batch import (
+    MotorArrays,
+    decide,
+    motor_stats,
+    predictions,
+    remove_common_mode,
+)
 from companion.detect.calibration import (
     Calibration,
     CalibrationData,
     CalibrationError,
     calibration_path_for,
+    check_motor_count,
+    fit_gev,
+    fit_gev_shape_fixed,
+    gev_quantile,
     load_calibration,
 )
-from companion.detect.config import Channel, DetectorConfig
+from companion.detect.config import DEFAULT_CHANNELS, Channel, DetectorConfig
 from companion.io.recording import RecordingWriter
 from companion.model.default import default_model_path
 from companion.model.format import load_model
 from companion.model.predictor import Predictor
 from companion.sim.vehicle_params import X500
+from companion.train.adapt_command import report_lines
 
 OTHER = replace(
     X500,
@@ -93,6 +112,18 @@ def base(pred: Predictor, sim: dict[str, list[MotorRun]]) -> Calibration:
     return _calibrate(pred, sim["base"], DetectorConfig())
 
 
+@pytest.fixture(scope="module")
+def large(base: Calibration) -> Calibration:
+    """``base`` as if its tails had been fitted on the shipped calibration's hours: the
+    shipped file's GEV shapes and block counts (its thresholds stay ``base``'s)."""
+    shipped = load_calibration(calibration_path_for(default_model_path()))
+    channels = tuple(
+        replace(c, gev_shape=s.gev_shape, n_blocks=s.n_blocks)
+        for c, s in zip(base.channels, shipped.channels, strict=True)
+    )
+    return replace(base, channels=channels)
+
+
 def test_new_airframe_accepted(
     pred: Predictor, sim: dict[str, list[MotorRun]], base: Calibration
 ) -> None:
@@ -105,7 +136,17 @@ def test_new_airframe_accepted(
     # thresholds never tighter than the base's, and the fit is recorded
     for new, old in zip(cal.channels, base.channels, strict=True):
         assert new.threshold >= old.threshold
-        assert new.threshold == max(old.threshold, result.threshold_fit[new.name])
+        capped = min(result.threshold_fit[new.name], MAX_RATIO * new.observed_max)
+        assert new.threshold == max(old.threshold, capped)
+        # this base was fitted on 152 blocks: its shapes are no better known than the
+        # recording's, so the full fit, bounded
+        record = result.channel_report[new.name]
+        assert record["method"] == "full_fit"
+        assert "rests on 152 blocks" in record["full_fit_reason"]
+        assert record["ratio_to_observed_max"] == pytest.approx(new.threshold / new.observed_max)
+        assert record["ratio_to_observed_max"] <= MAX_RATIO or record["floored_by_base"]
+    assert cal.data["adapt"]["channels"] == result.channel_report
+    assert not result.check.stand_shift  # a vehicle's check keeps the base thresholds
     # the one-step power error is larger on the new airframe: its threshold rises
     e1p = cal.config.channels[2].name
     assert result.threshold_fit[e1p] > base.channels[2].threshold
@@ -210,7 +251,14 @@ def test_command_csv_round_trip(files: dict[str, Path], capsys: pytest.CaptureFi
     assert code == 0, text
     assert "other2.csv motor 3: ok" in text
     assert "free_run.power" in text
+    assert "x observed max" in text
     cal = load_calibration(calibration_path_for(out))
+    for name, rec in cal.data["adapt"]["channels"].items():
+        row = next(line for line in text.splitlines() if line.strip().startswith(name))
+        assert f"{rec['ratio_to_observed_max']:.2f} x" in row
+        assert ("EFFECTIVELY OFF" in row) == rec["effectively_off"]
+        if rec["effectively_off"]:
+            assert f"warning: {name}: effectively OFF" in text
     cal.check_model(load_model(out))
     assert json.loads(report.read_text())["calibration"]["model_sha256"] == cal.model_sha256
     # an existing output is not replaced without --overwrite
@@ -243,3 +291,207 @@ def test_fine_tune(files: dict[str, Path], capsys: pytest.CaptureFixture[str]) -
     assert model.provenance["fine_tuned"]["epochs_run"] == 1
     assert cal.data["fine_tuned"]["from_model_sha256"] == cal.data["adapted_from"]["model_sha256"]
     assert np.isfinite(model.provenance["fine_tuned"]["val_loss_after"])
+
+
+# -- issue 16.4: thresholds that keep the detector on ------------------------------------------
+
+
+def _gev_sample(rng: np.random.Generator, k: float, alpha: float, xi: float, n: int) -> np.ndarray:
+    """n draws of the GEV (Hosking's sign of k) by inversion."""
+    y = -np.log(rng.uniform(size=n))
+    return xi + alpha * (1 - y**k) / k if k else xi - alpha * np.log(y)
+
+
+def test_shape_fixed_fit_recovers_location_and_scale() -> None:
+    x = _gev_sample(np.random.default_rng(3), -0.1, 0.02, 0.1, 20_000)
+    k, alpha, xi = fit_gev_shape_fixed(x, -0.1)
+    assert k == -0.1
+    assert alpha == pytest.approx(0.02, rel=0.03)
+    assert xi == pytest.approx(0.1, rel=0.01)
+    # with the fitted shape handed back, the full fit's location and scale are reproduced
+    full = fit_gev(x)
+    assert fit_gev_shape_fixed(x, full[0]) == pytest.approx(full)
+    with pytest.raises(CalibrationError, match="outside"):
+        fit_gev_shape_fixed(x, -1.5)
+
+
+def test_small_sample_tail_bounded_by_base_shape() -> None:
+    # 150 blocks whose sample tail looks heavy (as the user's 3 x 7 minutes did): the full
+    # fit's shape runs to the estimator's limit and its 2.3e-7 quantile switches the channel
+    # off; the base's shape (-0.03, the shipped free_run.power.50) keeps it near the data
+    p = 2.3148148148148148e-07
+    x = _gev_sample(np.random.default_rng(11), -0.45, 0.004, 0.03, 150)
+    k, alpha, xi = fit_gev(x)
+    old = gev_quantile(k, alpha, xi, p) / x.max()
+    new = gev_quantile(*fit_gev_shape_fixed(x, -0.03), p) / x.max()
+    assert k < -0.3
+    assert old > 20, old
+    assert new < MAX_RATIO, new
+
+
+def test_shape_from_large_base(
+    pred: Predictor, sim: dict[str, list[MotorRun]], large: Calibration
+) -> None:
+    result = adapt(pred, _healthy(sim), large)
+    for new, old in zip(result.calibration.channels, large.channels, strict=True):
+        rec = result.channel_report[new.name]
+        assert rec["method"] == "base_shape"
+        assert new.gev_shape == old.gev_shape == rec["base_gev_shape"]
+        assert rec["threshold_fit"] <= MAX_RATIO * new.observed_max, rec
+        capped = min(rec["threshold_fit"], MAX_RATIO * new.observed_max)
+        assert new.threshold == max(capped, old.threshold)
+
+
+def test_heavy_base_shape_is_capped(
+    pred: Predictor, sim: dict[str, list[MotorRun]], large: Calibration
+) -> None:
+    base = large
+    heavy = replace(base.channels[0], gev_shape=-0.5)
+    result = adapt(pred, _healthy(sim), replace(base, channels=(heavy, *base.channels[1:])))
+    name = heavy.name
+    rec = result.channel_report[name]
+    new = result.calibration.channels[0]
+    assert rec["threshold_fit"] > MAX_RATIO * new.observed_max
+    assert rec["capped"]
+    assert new.threshold == pytest.approx(max(MAX_RATIO * new.observed_max, heavy.threshold))
+    assert any(f"{name}: the fit's threshold" in w and "capped" in w for w in result.warnings)
+    lines = report_lines(
+        result, result.check, Path("m.npz"), Path("b.json"), None, Path("c.json"), None, 1.0
+    )
+    row = next(line for line in lines if line.strip().startswith(name))
+    assert f"{new.threshold / new.observed_max:.2f} x" in row
+    assert "capped at" in row
+
+
+def test_channel_effectively_off_is_reported(
+    pred: Predictor, sim: dict[str, list[MotorRun]], large: Calibration
+) -> None:
+    base = large
+    # a base whose one_step.power.50 threshold is above a stopped motor's error: the floor
+    # keeps it there, and everything says the channel is off
+    off = replace(base.channels[2], threshold=1.5)
+    result = adapt(
+        pred, _healthy(sim), replace(base, channels=(*base.channels[:2], off, base.channels[3]))
+    )
+    assert off.name in result.effectively_off
+    rec = result.channel_report[off.name]
+    assert rec["effectively_off"]
+    assert rec["floored_by_base"]
+    assert rec["threshold"] == 1.5 >= OFF_LEVEL
+    assert any(r.startswith("threshold 1.5 >= 1") for r in rec["off_reasons"])
+    assert any(f"{off.name}: effectively OFF" in w for w in result.warnings)
+    data = json.loads(json.dumps(result.calibration.to_json()))["data"]
+    assert off.name in data["adapt"]["effectively_off"]
+    assert any("effectively OFF" in w for w in data["warnings"])
+    lines = report_lines(
+        result, result.check, Path("m.npz"), Path("b.json"), None, Path("c.json"), None, 1.0
+    )
+    text = "\n".join(lines)
+    assert "EFFECTIVELY OFF" in text
+    assert f"warning: {off.name}: effectively OFF" in text
+
+
+def test_channel_missing_from_base_gets_full_fit(
+    pred: Predictor, sim: dict[str, list[MotorRun]], large: Calibration
+) -> None:
+    base = large
+    extra = Channel("one_step", "power", n_filt=100)
+    cfg = replace(base.config, channels=(*DEFAULT_CHANNELS, extra))
+    result = adapt(pred, _healthy(sim), base, config=cfg)
+    rec = result.channel_report[extra.name]
+    assert rec["method"] == "full_fit"
+    assert rec["base_threshold"] is None
+    assert rec["threshold"] <= MAX_RATIO * rec["observed_max"]
+    assert any(extra.name in w and "no such channel" in w for w in result.warnings)
+    assert result.channel_report[DEFAULT_CHANNELS[0].name]["method"] == "base_shape"
+    lines = report_lines(
+        result, result.check, Path("m.npz"), Path("b.json"), None, Path("c.json"), None, 1.0
+    )
+    row = next(line for line in lines if line.strip().startswith(extra.name))
+    assert "full fit: no base shape" in row
+
+
+def test_check_motor_count(base: Calibration) -> None:
+    check_motor_count(base, 4)
+    check_motor_count(base, 3)
+    with pytest.raises(CalibrationError) as info:
+        check_motor_count(base, 1)
+    message = str(info.value)
+    assert "free_run.power.50, free_run.rpm.50" in message
+    assert "need at least 3 motors" in message
+    assert "fitted on vehicles of 4 motors" in message
+    assert "companion train adapt" in message
+    with pytest.raises(CalibrationError, match="need at least 3 motors"):
+        check_motor_count(base, 2)
+    stand = replace(base, config=replace(base.config, n_motors=1))
+    check_motor_count(stand, 1)
+    with pytest.raises(CalibrationError, match="without the common-mode step on a stand"):
+        check_motor_count(stand, 4)
+    # no common-mode channels: any count
+    plain = tuple(replace(c, common_mode=False) for c in base.config.channels)
+    check_motor_count(replace(base, config=replace(base.config, channels=plain)), 1)
+
+
+def _ripple(a: MotorArrays, amp: float, hz: float = 7.0) -> MotorArrays:
+    """A bench supply's ripple on the current: raises the one-step E_P over the recording."""
+    m = a.measured.copy()
+    m[:, 2] *= 1 + amp * np.sin(2 * np.pi * hz * a.t)
+    return replace(a, measured=m)
+
+
+@pytest.fixture(scope="module")
+def stand() -> dict[str, list[MotorRun]]:
+    return {
+        "healthy": simulate_batch([Scenario("bench", "healthy", 1, 120.0)]),
+        "prop_loss": simulate_batch([Scenario("bench", "prop_loss", 2, 120.0, onset_s=70.0)]),
+        "long": simulate_batch([Scenario("bench", "healthy", s, 300.0) for s in (5, 6, 7, 8)]),
+    }
+
+
+def test_stand_check_judged_by_its_own_level(
+    pred: Predictor, stand: dict[str, list[MotorRun]], base: Calibration
+) -> None:
+    healthy = _ripple(stand["healthy"][0].arrays, 0.3)
+    check = healthy_check(pred, [AdaptMotor("stand.csv", 0, healthy)], base)
+    assert check.ok, check.problems
+    shift = check.stand_shift["stand.csv"]
+    assert shift["one_step.power.150"] > 0.05
+    assert any("test stand" in w for w in check.warnings)
+    # the base thresholds as they are refuse it (the user's 'anomalous' stand)
+    s = check.stats[0]
+    dec = decide(s, base.config.channels, [0.0] * 4, base.thresholds, base.config.confirm_samples)
+    assert dec.fault
+    # a propeller lost at 70 s of the same stand is still refused, after its onset
+    lost = _ripple(stand["prop_loss"][0].arrays, 0.3)
+    with pytest.raises(AdaptRefused, match="raised by the stand's level") as info:
+        adapt(pred, [AdaptMotor("lost.csv", 0, lost)], base)
+    assert info.value.check.motors[0].fault_channel.startswith("one_step.power")
+    assert "t = 7" in str(info.value)
+
+
+def test_stand_calibration_is_for_one_motor(
+    pred: Predictor, stand: dict[str, list[MotorRun]], base: Calibration
+) -> None:
+    motors = [AdaptMotor(f"stand{i}.csv", 0, r.arrays) for i, r in enumerate(stand["long"])]
+    result = adapt(pred, motors, base)
+    cal = result.calibration
+    assert cal.config.n_motors == 1
+    assert cal.data["adapt"]["n_motors"] == 1
+    assert cal.data["adapted_from"]["n_motors"] == 4
+    check_motor_count(cal, 1)
+    with pytest.raises(CalibrationError, match="stand"):
+        check_motor_count(cal, 4)
+    for ch in cal.config.channels:
+        rec = result.channel_report[ch.name]
+        assert rec["common_mode"] is False
+        assert rec["threshold"] >= base.channels[cal.config.channels.index(ch)].threshold
+    assert any("n_motors 1" in w and "without the common-mode step" in w for w in result.warnings)
+    Calibration.from_json(json.loads(json.dumps(cal.to_json())))
+    # a stand and a vehicle in one adaptation: refused
+    with pytest.raises(CalibrationError, match="adapt a stand and a vehicle separately"):
+        stand_config(base.config, [motors[0], *_fake_vehicle()])
+
+
+def _fake_vehicle() -> list[AdaptMotor]:
+    a = MotorArrays(np.zeros(2), np.zeros(2), np.zeros((2, 4)))
+    return [AdaptMotor("vehicle.csv", m, a) for m in range(4)]

@@ -34,7 +34,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.batch import MotorArrays, MotorStats
+from companion.detect.batch import MIN_OTHERS, MotorArrays, MotorStats
 from companion.detect.config import DetectorConfig
 from companion.errors import CompanionError
 from companion.model.format import Model
@@ -141,6 +141,43 @@ class Calibration:
         return p
 
 
+def check_motor_count(calibration: Calibration, n_motors: int, where: str = "calibration") -> None:
+    """Raises CalibrationError unless ``calibration`` can watch a vehicle of ``n_motors``.
+
+    A common-mode channel subtracts the median of the other motors' values, which needs at
+    least ``1 + MIN_OTHERS`` (3) motors; below that the detector runs it without the step
+    (``Channel.common_mode``). Its threshold is only right for the statistic it was fitted
+    on: a calibration fitted on vehicles (config ``n_motors`` >= 3: with the common mode
+    removed) used for fewer motors would judge the raw statistic by the common-mode
+    threshold, and one fitted on a stand (``n_motors`` < 3: without the step) used for a
+    vehicle would judge the common-mode statistic by the stand's. Both are refused. A
+    calibration without common-mode channels fits any count.
+    """
+    need = 1 + MIN_OTHERS
+    common = [c.name for c in calibration.config.channels if c.common_mode]
+    fitted = calibration.config.n_motors
+    if not common or (fitted >= need) == (n_motors >= need):
+        return
+    names = ", ".join(common)
+    if fitted >= need:
+        raise CalibrationError(
+            f"{where}: channels {names} remove the common mode (the median of the other "
+            f"motors) and need at least {need} motors; their thresholds were fitted on "
+            f"vehicles of {fitted} motors with that step, and with {n_motors} motor(s) the "
+            "detector would run them without it against those thresholds. For a test stand "
+            "or a single ESC make a calibration for it: 'companion train adapt RECORDING.csv "
+            "-o stand.calibration.json' on a known-healthy recording of the motor(s) fits "
+            f"these channels without the common-mode step (n_motors {n_motors}); or use a "
+            f"calibration made for {n_motors} motor(s)"
+        )
+    raise CalibrationError(
+        f"{where}: channels {names} were fitted without the common-mode step on a stand of "
+        f"{fitted} motor(s); on {n_motors} motors the detector removes the common mode, a "
+        "different statistic: use the vehicle's calibration, or 'companion train adapt' on a "
+        "known-healthy recording of this vehicle"
+    )
+
+
 def load_calibration(path: str | os.PathLike[str]) -> Calibration:
     """Read a calibration file. Raises CalibrationError naming the file and the problem."""
     p = Path(path)
@@ -189,30 +226,57 @@ def block_maxima(t: F64, c: F64, block_s: float) -> F64:
     return maxima[keep]
 
 
-def fit_gev(maxima: F64) -> tuple[float, float, float]:
-    """(shape k, scale alpha, location xi) by probability-weighted moments, Hosking's sign of k
-    (k < 0: heavy tail). k > 0 (a bounded tail) is replaced by the Gumbel fit (k = 0)."""
+def _pwm(maxima: F64) -> tuple[F64, float, float, float]:
+    """The sorted sample and its probability-weighted moments b0, b1, b2."""
     x = np.sort(np.asarray(maxima, np.float64))
     n = len(x)
     i = np.arange(n)
     b0 = float(x.mean())
     b1 = float(np.sum(i / (n - 1) * x) / n)
     b2 = float(np.sum(i * (i - 1) / ((n - 1) * (n - 2)) * x) / n)
+    return x, b0, b1, b2
+
+
+def _gev_given_shape(k: float, b0: float, b1: float) -> tuple[float, float, float]:
+    """(k, alpha, xi) with the shape ``k`` given: scale and location from the first two
+    L-moments, lambda1 = b0 and lambda2 = 2 b1 - b0 (Hosking 1990)."""
+    l2 = 2 * b1 - b0
+    if k == 0.0:
+        alpha = l2 / math.log(2)  # Gumbel
+        return 0.0, alpha, b0 - 0.5772156649015329 * alpha
+    g = math.gamma(1 + k)
+    alpha = l2 * k / (g * (1 - 2.0**-k))
+    return k, alpha, b0 + alpha * (g - 1) / k
+
+
+def fit_gev(maxima: F64) -> tuple[float, float, float]:
+    """(shape k, scale alpha, location xi) by probability-weighted moments, Hosking's sign of k
+    (k < 0: heavy tail). k > 0 (a bounded tail) is replaced by the Gumbel fit (k = 0)."""
+    _, b0, b1, b2 = _pwm(maxima)
     denom = 3 * b2 - b0
     c = (2 * b1 - b0) / denom - math.log(2) / math.log(3) if denom != 0 else 0.0
     k = 7.8590 * c + 2.9554 * c * c
-    if k < 0 and k > -0.5:
-        g = math.gamma(1 + k)
-        alpha = (2 * b1 - b0) * k / (g * (1 - 2.0**-k))
-        xi = b0 + alpha * (g - 1) / k
-        return k, alpha, xi
-    if k <= -0.5:  # beyond the PWM estimator's range: cap at the heaviest tail it supports
-        k = -0.5
-        g = math.gamma(1 + k)
-        alpha = (2 * b1 - b0) * k / (g * (1 - 2.0**-k))
-        return k, alpha, b0 + alpha * (g - 1) / k
-    alpha = (2 * b1 - b0) / math.log(2)  # Gumbel
-    return 0.0, alpha, b0 - 0.5772156649015329 * alpha
+    # k <= -0.5 is beyond the PWM estimator's range: capped at the heaviest tail it supports
+    k = min(max(k, -0.5), 0.0) if math.isfinite(k) else 0.0
+    return _gev_given_shape(k, b0, b1)
+
+
+def fit_gev_shape_fixed(maxima: F64, k: float) -> tuple[float, float, float]:
+    """(k, alpha, xi) with the shape ``k`` kept (e.g. from a fit on far more data) and only
+    scale and location fitted, by probability-weighted moments: the index-flood idea of
+    regional frequency analysis (Hosking and Wallis 1997), where the shape, the hardest
+    parameter to estimate, comes from the large sample and the level and spread from the
+    small one.
+
+    Raises:
+        CalibrationError: ``k`` outside (-1, 1) (no finite mean), or fewer than 3 maxima.
+    """
+    if not (math.isfinite(k) and -1.0 < k < 1.0):
+        raise CalibrationError(f"GEV shape {k} outside (-1, 1): no finite mean to fit")
+    if len(maxima) < 3:
+        raise CalibrationError(f"{len(maxima)} block maxima: too few to fit")
+    _, b0, b1, _ = _pwm(maxima)
+    return _gev_given_shape(float(k), b0, b1)
 
 
 def gev_quantile(k: float, alpha: float, xi: float, p_exceed: float) -> float:
@@ -275,8 +339,21 @@ class CalibrationData:
         self.active_s += other.active_s
         self.motors += other.motors
 
-    def fit(self, model: Model, description: Mapping[str, Any] | None = None) -> Calibration:
+    def fit(
+        self,
+        model: Model,
+        description: Mapping[str, Any] | None = None,
+        *,
+        shapes: Mapping[str, float] | None = None,
+    ) -> Calibration:
         """Bias, block-maximum fit and threshold per channel (see the module docstring).
+
+        Args:
+            model: the model the statistics were computed with.
+            description: merged into the calibration's data.
+            shapes: per channel name, a GEV shape to keep: only scale and location are
+                fitted for it (:func:`fit_gev_shape_fixed`; adaptation borrows the shape of
+                the base calibration's fit). Channels not named get the full fit.
 
         Raises:
             CalibrationError: fewer than :data:`MIN_BLOCKS` blocks of active healthy data.
@@ -301,7 +378,10 @@ class CalibrationData:
             # a block maximum per side and block: the rate is shared by sides, so each side's
             # block probability is p_block; the larger of two sides exceeds with about 2 p
             p_channel = p_block * (2 if ch.signed else 1)
-            k, alpha, xi = fit_gev(maxima)
+            if shapes is not None and ch.name in shapes:
+                k, alpha, xi = fit_gev_shape_fixed(maxima, shapes[ch.name])
+            else:
+                k, alpha, xi = fit_gev(maxima)
             tau = gev_quantile(k, alpha, xi, p_channel)
             out.append(
                 ChannelCalibration(

@@ -42,12 +42,23 @@ away silently. A new airframe shifts all motors alike; damage shifts one. Refuse
     (companion train), which recalibration would only hide;
   - a motor confirms a fault against the base thresholds after the common shift is removed.
 --force adapts anyway and records the overridden problems in the calibration. A single-motor
-(bench) recording cannot be compared across motors: only the last two checks apply (a
-warning says so). The mildest damage (D1) is within the healthy spread and passes.
+(bench, stand) recording cannot be compared across motors: only the last two checks apply (a
+warning says so), and the last raises each base threshold by how far the stand's typical
+level lies above the base's (a stand's supply and load move the level; a fault rises above
+it). The mildest damage (D1) is within the healthy spread and passes.
 
-Thresholds: each adapted threshold is max(fit on the recording, base threshold): minutes of
-data cannot justify a tighter threshold than the hours behind the base. The fit needs 1,000 s
-of active motor time (above idle, in the envelope), e.g. 4 motors x 4.5 min of flight.
+Thresholds: the extreme-value law of each channel keeps the base calibration's shape (fitted
+on hours: minutes cannot estimate a tail); its location and scale are fitted on the
+recording. Each adapted threshold is then at most 5 x the recording's largest healthy value
+of the statistic and at least the base threshold (minutes of data cannot justify a tighter
+threshold than the hours behind the base). The report gives every threshold's ratio to that
+maximum and warns when a channel is effectively off (threshold >= 1, beyond a stopped motor's
+error, or more than 10 x the maximum). The fit needs 1,000 s of active motor time (above
+idle, in the envelope), e.g. 4 motors x 4.5 min of flight.
+
+A recording of fewer than 3 motors (a stand, one ESC) gives a calibration for that stand
+(n_motors 1): the free-run channels are fitted without the common-mode step, which needs 3
+motors. The detector refuses it on a vehicle, and the shipped calibration on a stand.
 
 Recordings: the project's CSV recordings (companion dataset sim/bench, the onboard recorder;
 every motor in the file) and PX4 logs (.ulg: esc_status paired with actuator_motors or
@@ -427,13 +438,42 @@ def report_lines(
         lines.append(f"  problem: {p}")
     for w in check.warnings:
         lines.append(f"  warning: {w}")
-    lines.append("channel              bias before -> after    threshold before -> after (fit)")
-    for old, ch in zip(base.channels, new.channels, strict=True):
-        fit = result.threshold_fit[ch.name]
+    if new.config.n_motors != base.config.n_motors:
         lines.append(
-            f"  {ch.name:18s} {old.bias:+.4f} -> {ch.bias:+.4f}      "
-            f"{old.threshold:.4g} -> {ch.threshold:.4g} ({fit:.4g})"
+            f"for {new.config.n_motors} motor(s) (the base: {base.config.n_motors}): a stand's "
+            "calibration"
         )
+    lines.append(
+        "channel              bias before -> after    threshold before -> after"
+        "   x observed max   (fit; full fit)"
+    )
+    old_of = {c.name: c for c in base.channels}
+    for ch in new.channels:
+        old = old_of.get(ch.name)
+        rec = result.channel_report.get(ch.name, {})
+        ratio = rec.get("ratio_to_observed_max")
+        flags = [
+            flag
+            for key, flag in (
+                ("capped", f"capped at {rec.get('cap') or 0:.4g}"),
+                ("floored_by_base", "base floor"),
+                ("effectively_off", "EFFECTIVELY OFF"),
+            )
+            if rec.get(key)
+        ]
+        if rec.get("method") == "full_fit":
+            flags.insert(0, "full fit: no base shape")
+        before = f"{old.bias:+.4f}" if old is not None else "   -   "
+        tau_before = f"{old.threshold:.4g}" if old is not None else "-"
+        full = rec.get("threshold_full_fit", math.nan)
+        lines.append(
+            f"  {ch.name:18s} {before} -> {ch.bias:+.4f}      {tau_before} -> {ch.threshold:.4g}"
+            f"   {'-' if ratio is None else f'{ratio:.2f}'} x {ch.observed_max:.4g}"
+            f"   ({result.threshold_fit[ch.name]:.4g}; {full:.4g})"
+            + (f"  [{', '.join(flags)}]" if flags else "")
+        )
+    for note in result.notes:
+        lines.append(f"  warning: {note}")
     if tuned is not None:
         lines.append(
             f"fine-tuned {tuned['epochs_run']} epoch(s) on {tuned['windows_train']:,} windows: "

@@ -36,8 +36,14 @@ from math import isnan
 from statistics import median
 
 from companion.detect.batch import FREE_RUN_OUTPUTS, MIN_OTHERS, common_cause
-from companion.detect.calibration import Calibration, calibration_path_for, load_calibration
-from companion.detect.config import DECIDING_STATES, SIGNAL_INDEX, DetectorConfig
+from companion.detect.calibration import (
+    Calibration,
+    calibration_path_for,
+    check_motor_count,
+    load_calibration,
+)
+from companion.detect.config import DECIDING_STATES, SIGNAL_INDEX, STALL, DetectorConfig
+from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
 from companion.detect.residuals import POWER_FLOOR_W, RPM_FLOOR
 from companion.errors import InputError
 from companion.model.default import default_model_path
@@ -85,6 +91,8 @@ class Event:
             period and the limit it broke, for time_step the step (s) and ``clock_step_s``.
         reason: for ``not_monitoring``, why (:data:`companion.detect.config.REASONS`).
         motors, signals: for ``common_cause``, the motors that confirmed and their channels.
+        diagnosis, thrust_loss_pct: for ``fault``, which fault and the estimated loss of thrust in
+            per cent (NaN where not estimated): :mod:`companion.detect.diagnosis`.
     """
 
     t: float
@@ -96,6 +104,8 @@ class Event:
     reason: str = ""
     motors: tuple[int, ...] = ()
     signals: tuple[str, ...] = ()
+    diagnosis: str = ""
+    thrust_loss_pct: float = NAN
 
     def describe(self) -> str:  # noqa: PLR0911 (one sentence per kind)
         """One line for a person (log, STATUSTEXT, the terminal)."""
@@ -107,8 +117,21 @@ class Event:
             )
         if self.kind == "time_step":
             return f"clock step of {self.value:+.3f} s: time base re-anchored"
+        what = ""
+        if self.diagnosis:
+            what = f": {self.diagnosis.replace('_', ' ')}"
+            if self.thrust_loss_pct == self.thrust_loss_pct:
+                what += f", about {self.thrust_loss_pct:.0f} % thrust lost"
+        if self.kind in ("warning", "fault") and self.signal == STALL:
+            return (
+                f"{who}: {self.kind}: stopped ({self.value:.0f} rpm, below {self.threshold:.0f} "
+                f"rpm while commanded to turn){what}"
+            )
         if self.kind in ("warning", "fault"):
-            return f"{who}: {self.kind} on {self.signal} ({self.value:.3g} > {self.threshold:.3g})"
+            return (
+                f"{who}: {self.kind} on {self.signal} ({self.value:.3g} > "
+                f"{self.threshold:.3g}){what}"
+            )
         if self.kind == "not_monitoring":
             return f"{who}: not monitoring ({self.reason.replace('_', ' ')})"
         if self.kind == "telemetry_lost":
@@ -199,6 +222,9 @@ class _Motor:
     """(t, throttle) of the set-points before the newest, newest last."""
     errors_seen: deque[tuple[float, int]] = field(default_factory=deque)
     defined_since: float = NAN
+    driven_since: float = NAN
+    """Start of the run of valid, fresh readings at or above idle (the stall rule's grace)."""
+    stall_count: int = 0
     frozen: bool = False
     undecided_since: float = NAN
     in_envelope: bool = True
@@ -208,6 +234,7 @@ class _Motor:
     faulted: bool = False
     fault_t: float | None = None
     fault_signal: str = ""
+    diagnosis: Diagnosis = UNDIAGNOSED
     state: str = "starting"
     reason: str = ""
 
@@ -228,6 +255,7 @@ class Pipeline:
         self, predictor: Predictor, calibration: Calibration, *, n_motors: int | None = None
     ) -> None:
         calibration.check_model(predictor.model)
+        check_motor_count(calibration, int(n_motors or calibration.config.n_motors))
         self.predictor = predictor
         self.calibration = calibration
         self.config: DetectorConfig = calibration.config
@@ -306,6 +334,10 @@ class Pipeline:
     def states(self) -> list[str]:
         """The current state of every motor."""
         return [m.state for m in self._motors]
+
+    def diagnoses(self) -> list[Diagnosis | None]:
+        """Each motor's diagnosis once a fault is confirmed (None before)."""
+        return [m.diagnosis if m.faulted else None for m in self._motors]
 
     def reasons(self) -> list[str]:
         """Why each motor is ``not_monitoring`` ("" where it is not)."""
@@ -498,7 +530,10 @@ class Pipeline:
         abstained = False
         crossed: tuple[str, float, float] | None = None
         confirmed: tuple[str, float, float] | None = None
+        side = 0
+        devs: list[float] = []  # per channel, what the diagnosis reads (batch.decide)
         for c, (free, sig, n, signed, common) in enumerate(self._chan):
+            devs.append(NAN)
             if hold:
                 stats.append(NAN)
                 continue
@@ -533,6 +568,7 @@ class Pipeline:
                     continue
                 raw -= median([*others, raw])  # batch.remove_common_mode says why
             dev = raw - self._bias[c] if signed else raw
+            devs[c] = dev
             s = abs(dev)
             stats.append(s)
             tau = self._tau[c]
@@ -550,8 +586,32 @@ class Pipeline:
                 crossed = (name, s, tau)
             if abs(m.counts[c]) >= cfg.confirm_samples and confirmed is None:
                 confirmed = (name, s, tau)
+                side = 1 if m.counts[c] > 0 else -1
+        # the stall rule: no model, no envelope (batch.stall_mask)
+        if feed and u >= idle and cfg.stall_rpm > 0.0:
+            if m.driven_since != m.driven_since:
+                m.driven_since = t
+            stalled = (
+                t - m.driven_since >= cfg.spool_up_s
+                and u >= cfg.stall_throttle
+                and x[0] < cfg.stall_rpm
+            )
+        else:
+            m.driven_since = NAN
+            stalled = False
+        if stalled:
+            m.stall_count += 1
+            over_any = True
+            if crossed is None:
+                crossed = (STALL, x[0], cfg.stall_rpm)
+            if m.stall_count >= cfg.confirm_samples and confirmed is None:
+                confirmed = (STALL, x[0], cfg.stall_rpm)
+                side = -1
+        else:
+            m.stall_count = 0
         if confirmed is not None and not m.faulted:
             m.faulted, m.fault_t, m.fault_signal = True, t, confirmed[0]
+            m.diagnosis = diagnose(cfg.channels, confirmed[0], side, devs, self._tau)
             self._common_cause(t, t_in, events)
         full = not any(isnan(s) for s in stats)
         if lost:
@@ -591,7 +651,14 @@ class Pipeline:
         changed = state != m.state or (state == "not_monitoring" and reason != m.reason)
         if changed and state in ALARM_STATES:
             detail = confirmed if state == "fault" else crossed if state == "warning" else None
-            if detail is not None:
+            if detail is not None and state == "fault":
+                d = m.diagnosis
+                events.append(
+                    Event(
+                        t_in, i, state, *detail, diagnosis=d.kind, thrust_loss_pct=d.thrust_loss_pct
+                    )
+                )
+            elif detail is not None:
                 events.append(Event(t_in, i, state, *detail))
             else:
                 events.append(Event(t_in, i, state, reason=reason))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from companion.analysis.scenarios import MotorRun, Scenario, simulate_batch
 from companion.detect.batch import (
     STATE_CODE,
     MotorArrays,
+    MotorStats,
     decide,
     motor_stats,
     predictions,
@@ -127,7 +129,7 @@ def test_run_lengths() -> None:
 def test_pipeline_decides_exactly_what_batch_decides(
     predictor: Predictor, runs: list[MotorRun]
 ) -> None:
-    cal = _calibration(predictor, (0.15, 0.03, 0.15, 0.12), (0.002, -0.001, 0.0, 0.0))
+    cal = _calibration(predictor, (0.15, 0.03, 0.15, 0.12, 0.04), (0.002, -0.001, 0.0, 0.0, 0.0))
     cfg = cal.config
     by_vehicle: dict[str, list[MotorRun]] = {}
     for r in runs:
@@ -155,6 +157,13 @@ def test_pipeline_decides_exactly_what_batch_decides(
             )
             got = np.array(s_m).T
             np.testing.assert_allclose(got, d.stats, rtol=1e-9, atol=1e-12, equal_nan=True)
+            # the same diagnosis from the same statistics
+            found = pipeline.diagnoses()[r.motor]
+            assert (found is None) == (not d.fault)
+            if found is not None:
+                assert (found.kind, found.basis) == (d.diagnosis.kind, d.diagnosis.basis)
+                loss = d.diagnosis.thrust_loss_pct
+                assert found.thrust_loss_pct == pytest.approx(loss, nan_ok=True)
             seen_states |= set(c_m)
             faults += d.fault
     # the scenarios exercise every state a sample can have, and both verdicts
@@ -164,7 +173,7 @@ def test_pipeline_decides_exactly_what_batch_decides(
 
 
 def test_telemetry_loss_setpoints_and_bad_input(predictor: Predictor) -> None:
-    cal = _calibration(predictor, (0.5, 0.5, 0.5, 0.5))
+    cal = _calibration(predictor, (0.5,) * 5)
     p = Pipeline(predictor, cal)
     # an ESC reading before any set-point cannot be assessed
     out = p.push(EscReading(0.0, 0, 5000.0, 16.2, 4.0, 25.0, 0, 50))
@@ -195,7 +204,7 @@ def test_telemetry_loss_setpoints_and_bad_input(predictor: Predictor) -> None:
 
 
 def test_out_of_envelope_abstains_even_when_the_errors_are_huge(predictor: Predictor) -> None:
-    cal = _calibration(predictor, (1e-6, 1e-6, 1e-6, 1e-6))  # anything at all would be a fault
+    cal = _calibration(predictor, (1e-6,) * 5)  # anything at all would be a fault
     p = Pipeline(predictor, cal)
     lo, _ = predictor.model.envelope["voltage"]
     states = set()
@@ -206,7 +215,7 @@ def test_out_of_envelope_abstains_even_when_the_errors_are_huge(predictor: Predi
 
 
 def test_calibration_mismatch_and_file_errors(predictor: Predictor, tmp_path: Path) -> None:
-    cal = _calibration(predictor, (0.1, 0.02, 0.1, 0.08))
+    cal = _calibration(predictor, (0.1, 0.02, 0.1, 0.08, 0.03))
     path = cal.save(tmp_path / "m.calibration.json")
     again = load_calibration(path)
     assert again.thresholds == cal.thresholds
@@ -253,3 +262,98 @@ def test_calibration_needs_enough_data(predictor: Predictor, runs: list[MotorRun
     data.add(r.arrays, motor_stats(r.arrays, p1, pf, predictor.model.envelope, cfg))
     with pytest.raises(CalibrationError, match="need at least 100"):
         data.fit(predictor.model)
+
+
+def test_a_motor_stopped_beyond_the_envelope_is_a_stall_fault(predictor: Predictor) -> None:
+    """Closed loop, the controller drives a stopped motor to full throttle within 0.1 s, above
+    the model's envelope, where every channel abstains: the stall rule still confirms it, and
+    the pipeline and the batch detector agree on the sample."""
+    (sc,) = [Scenario("flight", "motor_stop", 21, 40.0, 20.0, 1.0, 2, loop="closed")]
+    runs = simulate_batch([sc], seed=sc.seed)
+    cal = _calibration(predictor, (10.0,) * len(DetectorConfig().channels))  # channels mute
+    cfg = cal.config
+    arrays = [r.arrays for r in runs]
+    preds = predictions(predictor, arrays, cfg)
+    per_motor = [
+        motor_stats(a, p1, pf, predictor.model.envelope, cfg)
+        for a, (p1, pf) in zip(arrays, preds, strict=True)
+    ]
+    per_motor = remove_common_mode([a.t for a in arrays], per_motor, cfg.channels)
+    codes, _ = _pipeline_states(Pipeline(predictor, cal), arrays)
+    a = arrays[2]
+    d = decide(per_motor[2], cfg.channels, cal.bias, cal.thresholds, cfg.confirm_samples)
+    assert d.fault_channel == "stall"
+    delay = a.t[d.fault_index] - 20.0
+    assert 0.0 < delay < 0.3
+    assert codes[2] == d.state.tolist()
+    # the stopped motor was out of the envelope when confirmed: no channel could have judged
+    hi = predictor.model.envelope["throttle"][1]
+    assert a.throttle[d.fault_index] > hi
+    for k in (0, 1, 3):
+        dk = decide(per_motor[k], cfg.channels, cal.bias, cal.thresholds, cfg.confirm_samples)
+        assert not dk.fault, f"motor {k}"
+
+
+def test_stall_rule_spares_a_spool_up_and_can_be_switched_off(predictor: Predictor) -> None:
+    cal = _calibration(predictor, (10.0,) * len(DetectorConfig().channels))
+
+    def run(cfg: DetectorConfig, rpm_of: Callable[[float], float]) -> list[str]:
+        p = Pipeline(predictor, replace(cal, config=cfg))
+        out = []
+        for i in range(200):
+            t = i * 0.01
+            for k in range(4):
+                out.append(p.push(MotorSample(t, k, 0.5, rpm_of(t), 16.0, 4.0, 25.0)).state)
+        return out
+
+    cfg = DetectorConfig()
+    # from standstill to 6,000 rpm in 0.4 s: below 1,000 rpm only inside the grace
+    assert "fault" not in run(cfg, lambda t: min(6000.0, 15000.0 * t))
+    stopped = run(cfg, lambda t: 0.0)
+    assert "fault" in stopped
+    # first fault after the grace (0.5 s) and 10 readings: sample 59 of each motor
+    assert stopped.index("fault") == 4 * (50 + 9)
+    assert "fault" not in run(replace(cfg, stall_rpm=0.0), lambda t: 0.0)
+    with pytest.raises(ConfigError, match="stall_throttle"):
+        replace(cfg, stall_throttle=0.05)
+    ev = Event(1.0, 2, "fault", "stall", 0.0, 1000.0)
+    assert "stopped" in ev.describe()
+    assert "motor 2" in ev.describe()
+
+
+def _synthetic_stats(raw: np.ndarray, period: float = 0.01) -> tuple[MotorArrays, MotorStats]:
+    n = raw.shape[1]
+    t = np.arange(n) * period
+    ones = np.ones(n, bool)
+    zeros = np.zeros(n, bool)
+    a = MotorArrays(t, np.full(n, 0.5), np.tile([5000.0, 16.0, 4.0, 25.0], (n, 1)))
+    s = MotorStats(
+        ones, ones, ones, raw, np.zeros((n, 3)), zeros, ones, ones, zeros, zeros, t, zeros
+    )
+    return a, s
+
+
+def test_strata_are_fitted_apart_and_the_largest_threshold_kept(predictor: Predictor) -> None:
+    """Two populations of block maxima pooled are no GEV sample (the pooled fit of a calm and
+    a busy kind extrapolates a heavy tail neither has); fitted apart, each stratum's own
+    quantile, and the largest is the threshold. One stratum: the pooled fit, unchanged."""
+    cfg = replace(DetectorConfig(), channels=(DetectorConfig().channels[2],))  # one_step.power.50
+    rng = np.random.default_rng(3)
+    calm = [np.abs(rng.normal(0.01, 0.002, (1, 30_000))) for _ in range(8)]
+    busy = [np.abs(rng.normal(0.05, 0.004, (1, 30_000))) for _ in range(8)]
+    both, single, only_busy = CalibrationData(cfg), CalibrationData(cfg), CalibrationData(cfg)
+    for x in calm:
+        both.add(*_synthetic_stats(x), stratum="flight")
+        single.add(*_synthetic_stats(x))
+    for x in busy:
+        both.add(*_synthetic_stats(x), stratum="random")
+        single.add(*_synthetic_stats(x))
+        only_busy.add(*_synthetic_stats(x), stratum="random")
+    strat = both.fit(predictor.model)
+    pooled = single.fit(predictor.model)
+    alone = only_busy.fit(predictor.model)
+    assert set(strat.data["strata"]["one_step.power.50"]) == {"flight", "random"}
+    assert strat.thresholds[0] == pytest.approx(alone.thresholds[0])
+    assert "strata" not in pooled.data
+    # the pooled mixture's fit is far above what either population reaches
+    assert pooled.thresholds[0] > 1.5 * strat.thresholds[0]

@@ -26,7 +26,7 @@ simulated X500 is not your vehicle."""
 
 EPILOG = """\
 examples:
-  companion train calibrate                      the shipped model, 20 simulated hours
+  companion train calibrate                      the shipped model, 20 simulated hours per loop
   companion train calibrate --model my.npz --hours 40 --workers 4"""
 
 
@@ -54,6 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1e-3,
         help="confirmed false faults per flight hour per vehicle (default 0.001)",
     )
+    parser.add_argument(
+        "--loop",
+        choices=("open", "closed", "both"),
+        default="both",
+        help="how the healthy flights are flown: open (set-points for ideal rotors), closed "
+        "(the simulated flight controller answers the rotors, as on an aircraft) or both, "
+        "--hours of each (default both: thresholds that hold in either)",
+    )
     parser.add_argument("--workers", type=int, default=None, help="processes (default: CPUs, <=4)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing file")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -63,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from dataclasses import replace  # noqa: PLC0415 (keep --help light)
 
     from companion.analysis.detection import Plan, calibrate_ours, default_workers  # noqa: PLC0415
+    from companion.analysis.scenarios import Loop  # noqa: PLC0415
     from companion.detect.calibration import calibration_path_for  # noqa: PLC0415
     from companion.detect.config import DetectorConfig  # noqa: PLC0415
     from companion.model.default import default_model_path  # noqa: PLC0415
@@ -77,7 +86,11 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < args.target_rate < 1:
         raise CalibrateCommandError("--target-rate must be below 1 per hour")
     workers = args.workers or default_workers()
-    plan = Plan(calibration_hours=args.hours)
+    # both: the open-loop suite the earlier calibrations were made on, and as many closed-loop
+    # hours of other missions (detection.CALIBRATION_SEEDS)
+    loop: Loop = "closed" if args.loop == "closed" else "open"
+    extra: tuple[Loop, ...] = ("closed",) if args.loop == "both" else ()
+    plan = Plan(calibration_hours=args.hours, loop=loop)
     ours = replace(DetectorConfig(), target_false_faults_per_hour=args.target_rate)
     t0 = time.perf_counter()
     with Progress(0, "calibrate", quiet=args.quiet) as bar:
@@ -86,7 +99,9 @@ def run(args: argparse.Namespace) -> int:
             bar.total = total
             bar.update(done - bar.done)
 
-        cal = calibrate_ours(Path(model), plan, ours=ours, workers=workers, progress=progress)
+        cal = calibrate_ours(
+            Path(model), plan, ours=ours, workers=workers, progress=progress, extra_loops=extra
+        )
     cal.save(out)
     print(
         f"wrote {out} ({time.perf_counter() - t0:.0f} s, "

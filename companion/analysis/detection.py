@@ -32,6 +32,7 @@ from companion.analysis.baselines import (
     thesis_config,
     tuned_c2t,
 )
+from companion.analysis.diagnosis_score import diagnosis_score
 from companion.analysis.scenarios import (
     Loop,
     MotorRun,
@@ -175,8 +176,16 @@ def _calibrate_batch(
     data = {name: CalibrationData(configs[name]) for name in b.stats}
     for name, per in b.stats.items():
         for r, s in zip(b.runs, per, strict=True):
-            data[name].add(r.arrays, s)
+            data[name].add(r.arrays, s, stratum=stratum_of(r.scenario))
     return data
+
+
+def stratum_of(s: Scenario) -> str:
+    """The calibration stratum of a scenario (``CalibrationData.add``): its kind, and for a
+    flight its loop. Random set-points keep the model's errors higher all along than a
+    mission does, and a controller answering the rotors differs from set-points for ideal
+    ones: three populations of block maxima, fitted apart."""
+    return f"{s.kind}-{s.loop}" if s.kind == "flight" else s.kind
 
 
 @dataclass(frozen=True, slots=True)
@@ -205,6 +214,10 @@ class Verdict:
     """Of that, the time our first detector was deciding (ok, warning, fault)."""
     not_monitoring_s: float = 0.0
     """Time our first detector reported ``not_monitoring`` (the alarm for being off)."""
+    diagnosis: str = ""
+    """Our first detector's diagnosis of its confirmed fault ("" without one)."""
+    thrust_loss_pct: float | None = None
+    """Its estimated loss of thrust (per cent), None where not estimated."""
 
 
 def _levels(
@@ -239,6 +252,7 @@ def _evaluate_batch(
         channel: dict[str, str] = {}
         levels: dict[str, tuple[float | None, float | None]] = {}
         spinning_s = monitored_s = off_s = 0.0
+        diagnosis, loss = "", None
         for k, (name, per) in enumerate(b.stats.items()):
             cal = calibrations[name]
             d = decide(
@@ -259,6 +273,10 @@ def _evaluate_batch(
                 frac = d.monitored(spin)
                 monitored_s = 0.0 if math.isnan(frac) else spinning_s * frac
                 off_s = float(np.sum(d.state == STATE_CODE["not_monitoring"])) * a.period_s
+                if d.fault:
+                    diagnosis = d.diagnosis.kind
+                    sev = d.diagnosis.thrust_loss_pct
+                    loss = None if math.isnan(sev) else sev
         for name, check in px4.items():
             k = check.fault_index(a)
             fault_t[name] = float(a.t[k]) if k >= 0 else None
@@ -282,12 +300,19 @@ def _evaluate_batch(
                 spinning_s,
                 monitored_s,
                 off_s,
+                diagnosis,
+                loss,
             )
         )
     return out
 
 
 # -- orchestration ------------------------------------------------------------------------------
+
+
+CALIBRATION_SEEDS: Mapping[Loop, int] = {"open": 1_000_000, "closed": 1_500_000}
+"""First seed of a calibration suite added in a second loop (``calibrate_ours``'s
+``extra_loops``): other missions than the first loop's, and than every evaluated suite's."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -306,10 +331,10 @@ class Plan:
     """How the flights are flown (``open``: set-points for ideal rotors; ``closed``: the
     controller answers the damaged motor); the other kinds have no controller."""
 
-    def calibration_suite(self) -> list[Scenario]:
+    def calibration_suite(self, seed0: int = 1_000_000) -> list[Scenario]:
         return healthy_suite(
             self.calibration_hours,
-            seed0=1_000_000,
+            seed0=seed0,
             duration_s=self.healthy_duration_s,
             loop=self.loop,
         )
@@ -464,11 +489,17 @@ def calibrate_ours(
     params: VehicleParams = X500,
     workers: int = 2,
     progress: Callable[[int, int], None] | None = None,
+    extra_loops: Sequence[Loop] = (),
 ) -> Calibration:
     """Our detector's vehicle calibration from the plan's healthy calibration suite (the
-    shipped calibration file is this, for the shipped model: ``companion train calibrate``)."""
+    shipped calibration file is this, for the shipped model: ``companion train calibrate``),
+    and as many hours again flown in each of ``extra_loops`` (their own seeds:
+    :data:`CALIBRATION_SEEDS`)."""
     model = Predictor.from_file(model_path).model
     suite = [s for s in plan.calibration_suite() if setup_of(s) == "vehicle"]
+    for loop in extra_loops:
+        more = replace(plan, loop=loop).calibration_suite(seed0=CALIBRATION_SEEDS[loop])
+        suite += [s for s in more if setup_of(s) == "vehicle"]
     jobs = [(b, params, ours, None, ("companion",)) for b in batches(suite, plan.max_vehicles)]
     parts = _map(_calibrate_batch, jobs, workers, str(model_path), progress)
     data: CalibrationData = parts[0]["companion"]
@@ -482,6 +513,7 @@ def calibrate_ours(
             "scenarios": len(suite),
             "seeds_from": suite[0].seed if suite else None,
             "kinds": sorted({s.kind for s in suite}),
+            "loops": sorted({s.loop for s in suite if s.kind == "flight"}),
         },
     )
 
@@ -746,6 +778,7 @@ def score(verdicts: Sequence[Verdict], detectors: Sequence[str] = DETECTORS) -> 
     """False faults per hour on healthy runs, detection rate and delays per class."""
     conditions = sorted({v.condition for v in verdicts} - {"healthy"})
     return {
+        "diagnosis": diagnosis_score(verdicts),
         "separability": separability(verdicts),
         "false_faults": {s: _false_faults(verdicts, s, detectors) for s in ("vehicle", "bench")},
         "detection": {

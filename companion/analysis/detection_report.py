@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.analysis.detection import DETECTORS, LABELS
+from companion.analysis.diagnosis_score import diagnosis_table
 
 TARGETS = {
     "D2": 1.0, "D3": 1.0, "prop_loss": 1.0, "motor_stop": 1.0, "D1": 0.95, "D4": 0.95,
@@ -190,6 +191,10 @@ def markdown(report: Mapping[str, Any]) -> str:
         detection_table(scored),
         "",
         kind_table(scored),
+        "",
+        "### Which fault: the diagnosis of each detected fault",
+        "",
+        diagnosis_table(scored["diagnosis"]) if "diagnosis" in scored else "(not scored)",
         "",
         "### Why: the statistics before the threshold",
         "",

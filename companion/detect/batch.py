@@ -54,10 +54,12 @@ from companion.detect.config import (
     DECIDING_STATES,
     REASONS,
     SIGNAL_INDEX,
+    STALL,
     STATES,
     Channel,
     DetectorConfig,
 )
+from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
 from companion.detect.residuals import signed_errors
 
 F64 = NDArray[np.float64]
@@ -227,6 +229,7 @@ class MotorStats:
         abstained: (N,) a common-mode channel had too few fresh other motors (set by
             :func:`remove_common_mode`).
         t: (N,) the sample times (for :func:`decide`'s not-monitoring timer).
+        stalled: (N,) the stall rule holds at the sample (:func:`stall_mask`).
     """
 
     valid: B
@@ -240,6 +243,26 @@ class MotorStats:
     gap: B
     abstained: B
     t: F64
+    stalled: B
+
+
+def stall_mask(m: MotorArrays, cfg: DetectorConfig, valid: B, command_lost: B) -> B:
+    """Readings of a stopped motor (``DetectorConfig.stall_rpm``): valid, paired with a fresh
+    set-point at or above ``stall_throttle``, ``spool_up_s`` or longer into a run of such
+    readings at or above idle, and an rpm below ``stall_rpm``. No model and no envelope: a
+    stopped rotor is told from the readings alone, also where the channels abstain."""
+    if cfg.stall_rpm <= 0.0 or not len(m):
+        return np.zeros(len(m), bool)
+    with np.errstate(invalid="ignore"):
+        driven = valid & ~command_lost & (m.throttle >= cfg.idle_throttle)
+        start = _runs_start(driven)
+        since = np.where(driven, m.t - m.t[np.maximum(start, 0)], -1.0)
+        return (
+            driven
+            & (since >= cfg.spool_up_s)
+            & (m.throttle >= cfg.stall_throttle)
+            & (m.measured[:, 0] < cfg.stall_rpm)
+        )
 
 
 def _runs_start(mask: B) -> NDArray[np.int64]:
@@ -332,6 +355,7 @@ def motor_stats(
         gap,
         np.zeros(len(m), bool),
         m.t,
+        stall_mask(m, cfg, valid, lost),
     )
 
 
@@ -418,6 +442,11 @@ class Decision:
     fault_channel: str
     stats: F64
     reason: NDArray[np.int8]
+    fault_side: int = 0
+    """+1: the confirming statistic was above (measured more than predicted, or an absolute
+    channel); -1: below (a signed channel's lower side, or the stall rule); 0: no fault."""
+    diagnosis: Diagnosis = UNDIAGNOSED
+    """Which fault and how bad (:mod:`companion.detect.diagnosis`)."""
 
     @property
     def fault(self) -> bool:
@@ -452,7 +481,7 @@ def decide(
     stats = channel_stats(s.raw, channels, bias)
     n = stats.shape[1]
     over_any = np.zeros(n, bool)
-    fault_index, fault_channel = -1, ""
+    fault_index, fault_channel, fault_side = -1, "", 0
     idx = np.flatnonzero(s.touched)
     with np.errstate(invalid="ignore"):
         for c, (ch, tau) in enumerate(zip(channels, thresholds, strict=True)):
@@ -461,11 +490,16 @@ def decide(
                 if ch.signed
                 else [s.raw[c] > tau]
             )
-            for over in sides:
+            for side, over in zip((1, -1), sides, strict=False):
                 over_any |= over
                 hits = idx[np.flatnonzero(run_lengths(over[idx]) >= confirm_samples)]
                 if hits.size and (fault_index < 0 or hits[0] < fault_index):
-                    fault_index, fault_channel = int(hits[0]), ch.name
+                    fault_index, fault_channel, fault_side = int(hits[0]), ch.name, side
+    # the stall rule counts every reading (a held or invalid one breaks its run: stall_mask)
+    over_any |= s.stalled
+    hits = np.flatnonzero(run_lengths(s.stalled) >= confirm_samples)
+    if hits.size and (fault_index < 0 or hits[0] < fault_index):
+        fault_index, fault_channel, fault_side = int(hits[0]), STALL, -1
     state = np.full(n, STATE_CODE["ok"], np.int8)
     state[over_any] = STATE_CODE["warning"]
     full = np.all(np.isfinite(stats), axis=0) if len(channels) else np.ones(n, bool)
@@ -490,10 +524,17 @@ def decide(
         why[state == STATE_CODE["command_lost"]] = REASON_CODE["no_setpoints"]
         reason[off] = why[off]
         state[off] = STATE_CODE["not_monitoring"]
+    found = UNDIAGNOSED
     if fault_index >= 0:
         state[fault_index:] = STATE_CODE["fault"]
         reason[fault_index:] = 0
-    return Decision(state, fault_index, fault_channel, stats, reason)
+        at = s.raw[:, fault_index]
+        dev = [
+            float(v - b) if ch.signed else float(v)
+            for ch, v, b in zip(channels, at, bias, strict=True)
+        ]
+        found = diagnose(channels, fault_channel, fault_side, dev, thresholds)
+    return Decision(state, fault_index, fault_channel, stats, reason, fault_side, found)
 
 
 def common_cause_quorum(n_motors: int) -> int:

@@ -309,13 +309,20 @@ class CalibrationData:
         self._hi: list[list[F64]] = [[] for _ in range(C)]  # block max of rollmin(raw)
         self._lo: list[list[F64]] = [[] for _ in range(C)]  # block max of -rollmax(raw)
         self._sample: list[list[F64]] = [[] for _ in range(C)]
+        self._strata: list[str] = []  # per add(), aligned with every _hi[c] (and signed _lo[c])
         self.active_s = 0.0
         self.motors = 0
 
-    def add(self, m: MotorArrays, s: MotorStats) -> None:
-        """One healthy motor's statistics (:func:`companion.detect.batch.motor_stats`)."""
+    def add(self, m: MotorArrays, s: MotorStats, stratum: str = "") -> None:
+        """One healthy motor's statistics (:func:`companion.detect.batch.motor_stats`).
+
+        Args:
+            stratum: the kind of operation it comes from (e.g. ``flight-closed``, ``random``):
+                block maxima are fitted per stratum (:meth:`fit`).
+        """
         cfg = self.cfg
         self.motors += 1
+        self._strata.append(stratum)
         self.active_s += float(np.sum(s.active)) * m.period_s
         for c, ch in enumerate(cfg.channels):
             raw = s.raw[c]
@@ -336,6 +343,7 @@ class CalibrationData:
             self._hi[c] += other._hi[c]
             self._lo[c] += other._lo[c]
             self._sample[c] += other._sample[c]
+        self._strata += other._strata
         self.active_s += other.active_s
         self.motors += other.motors
 
@@ -362,12 +370,19 @@ class CalibrationData:
         sides = sum(2 if ch.signed else 1 for ch in cfg.channels)
         p_block = cfg.target_false_faults_per_hour * (cfg.block_s / 3600.0) / (cfg.n_motors * sides)
         out: list[ChannelCalibration] = []
+        groups = self._groups()
+        per_stratum: dict[str, dict[str, Any]] = {}
         for c, ch in enumerate(cfg.channels):
             pooled = np.concatenate(self._sample[c]) if self._sample[c] else np.zeros(0)
             bias = float(np.median(pooled)) if ch.signed and pooled.size else 0.0
-            hi = np.concatenate(self._hi[c]) - bias if self._hi[c] else np.zeros(0)
             # per block, the larger side: |raw - bias| confirmed on either side
-            maxima = np.maximum(hi, np.concatenate(self._lo[c]) + bias) if ch.signed else hi
+            parts = [
+                np.maximum(h - bias, lo + bias) if ch.signed else h
+                for h, lo in zip(
+                    self._hi[c], self._lo[c] if ch.signed else self._hi[c], strict=True
+                )
+            ]
+            maxima = np.concatenate(parts) if parts else np.zeros(0)
             if len(maxima) < MIN_BLOCKS:
                 raise CalibrationError(
                     f"channel {ch.name}: {len(maxima)} blocks of {cfg.block_s:g} s of active "
@@ -378,11 +393,24 @@ class CalibrationData:
             # a block maximum per side and block: the rate is shared by sides, so each side's
             # block probability is p_block; the larger of two sides exceeds with about 2 p
             p_channel = p_block * (2 if ch.signed else 1)
-            if shapes is not None and ch.name in shapes:
-                k, alpha, xi = fit_gev_shape_fixed(maxima, shapes[ch.name])
-            else:
-                k, alpha, xi = fit_gev(maxima)
-            tau = gev_quantile(k, alpha, xi, p_channel)
+            # one fit per stratum, the largest threshold: each stratum's exceedance is at most
+            # p there, so the mixture's is too (a pooled fit of a mixture is not a GEV fit)
+            best: tuple[float, float, float, float] | None = None
+            fits: dict[str, Any] = {}
+            for name, members in groups.items():
+                x = np.concatenate([parts[i] for i in members])
+                if shapes is not None and ch.name in shapes:
+                    k, alpha, xi = fit_gev_shape_fixed(x, shapes[ch.name])
+                else:
+                    k, alpha, xi = fit_gev(x)
+                tau_s = gev_quantile(k, alpha, xi, p_channel)
+                fits[name] = {"threshold": tau_s, "blocks": len(x), "observed_max": float(x.max())}
+                if best is None or tau_s > best[0]:
+                    best = (tau_s, k, alpha, xi)
+            assert best is not None
+            tau, k, alpha, xi = best
+            if len(groups) > 1:
+                per_stratum[ch.name] = fits
             out.append(
                 ChannelCalibration(
                     ch.name,
@@ -402,4 +430,30 @@ class CalibrationData:
             "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             **(dict(description) if description else {}),
         }
+        if per_stratum:
+            data["strata"] = per_stratum
         return Calibration(model_fingerprint(model), cfg, tuple(out), data)
+
+    def _groups(self) -> dict[str, list[int]]:
+        """The strata to fit apart: each with at least :data:`MIN_BLOCKS` blocks of every
+        channel alone; smaller ones together as ``other``, and that, if still too small, with
+        the largest stratum."""
+        by: dict[str, list[int]] = {}
+        for i, name in enumerate(self._strata):
+            by.setdefault(name, []).append(i)
+        if len(by) <= 1:
+            return {"": list(range(len(self._strata)))}
+
+        def blocks(members: list[int]) -> int:
+            return min(sum(len(self._hi[c][i]) for i in members) for c in range(len(self._hi)))
+
+        big = {k: v for k, v in by.items() if blocks(v) >= MIN_BLOCKS}
+        rest = sorted(i for k, v in by.items() if k not in big for i in v)
+        if not big:
+            return {"": list(range(len(self._strata)))}
+        if rest and blocks(rest) >= MIN_BLOCKS:
+            big["other"] = rest
+        elif rest:
+            largest = max(big, key=lambda k: blocks(big[k]))
+            big[largest] = sorted(big[largest] + rest)
+        return big

@@ -39,6 +39,10 @@ a deciding state (``ok``, ``warning``, ``fault``) for longer than ``not_monitori
 the reason (:data:`REASONS`). Only ``fault`` is a motor fault; every other alarm state is a
 health alarm about the data or the detector."""
 
+STALL: Final = "stall"
+"""The name a stopped motor's fault carries in place of a channel's
+(``DetectorConfig.stall_rpm``)."""
+
 DECIDING_STATES: Final = ("ok", "warning", "fault")
 """States in which the detector watches the motor: every other state is abstention."""
 
@@ -107,13 +111,21 @@ DEFAULT_CHANNELS: Final = (
     Channel("free_run", "rpm", n_filt=50, signed=True, common_mode=True),
     Channel("one_step", "power", n_filt=50, signed=False),
     Channel("one_step", "power", n_filt=150, signed=False),
+    Channel("one_step", "rpm", n_filt=5, signed=False),
 )
 """Our detector: the free-running model's power and rpm against the other motors' (steady
 offsets: a stopped motor, weakened magnets, worn bearings, blade damage), smoothed over 0.5 s,
 and DESIGN.md's one-step E_P (dynamic misbehaviour: the vibration of a lost or broken
 propeller) smoothed over 0.5 s and over 1.5 s: the short window is fast, the long one's
 lower threshold catches what stays just below the short one's (measured on prop loss in
-flight: 38 of 40 in 1.1 s at p95 with the short alone, 40 of 40 in 2.0 s with the long)."""
+flight: 38 of 40 in 1.1 s at p95 with the short alone, 40 of 40 in 2.0 s with the long).
+
+The one-step rpm error over 0.05 s (E_rpm, 5 readings) is the lost blade's fast signal: the
+unbalanced rotor's rpm ripples from reading to reading, which a healthy rotor's never does
+against a model that is handed the measured history (measured in closed-loop flight during
+design, on seeds of its own: healthy 10 s maxima at most 0.023 in 2 hours, a lost blade
+above twice that 0.17-0.38 s after onset in 8 of 8 runs, where the one-step E_P channels
+took 2-35 s)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -159,6 +171,17 @@ class DetectorConfig:
             step: the pipeline re-anchors its time base and reports ``time_step`` (default
             0.25 s: far beyond a late-arriving frame, and short enough that a stepped clock
             costs one warm-up, not blindness).
+        stall_throttle, stall_rpm: a motor commanded at or above ``stall_throttle`` (default
+            0.2) for longer than ``spool_up_s`` whose rpm stays below ``stall_rpm`` (default
+            1,000 rpm; 0 turns the rule off) for ``confirm_samples`` readings has stopped: a
+            fault (channel ``stall``), judged with no model and so also outside the envelope.
+            A failing motor's command rises to saturation within about 0.1 s in closed loop
+            (docs/evaluation.md), beyond the model's throttle envelope, where the channels
+            abstain; a stopped rotor is physics the model is not needed for. The healthy X500
+            at 0.2 throttle or more spins at 1,943 rpm at least (10-readings maxima over 3
+            simulated hours, on a quarter-charged battery and on the 16 V stand): half of that,
+            rounded down. ``companion train calibrate`` and ``adapt`` check it against the
+            airframe's own healthy data.
         envelope_margin: fraction of each envelope range allowed beyond it (0..0.5).
         error_jump: this many error-counter increments within ``error_window_s`` make the
             readings ``sensor_invalid`` (>= 1; default 5 in 1 s).
@@ -183,6 +206,8 @@ class DetectorConfig:
     not_monitoring_s: float = 3.0
     common_cause_window_s: float = 1.0
     clock_step_s: float = 0.25
+    stall_throttle: float = 0.2
+    stall_rpm: float = 1000.0
     envelope_margin: float = 0.02
     error_jump: int = 5
     error_window_s: float = 1.0
@@ -218,6 +243,11 @@ class DetectorConfig:
             ),
             (self.common_cause_window_s >= 0.0, "common_cause_window_s must be >= 0"),
             (self.clock_step_s > 0.0, "clock_step_s must be > 0"),
+            (
+                self.idle_throttle <= self.stall_throttle <= 1.0,
+                "stall_throttle must be between idle_throttle and 1",
+            ),
+            (0.0 <= self.stall_rpm <= 60_000.0, "stall_rpm must be 0..60000 (0: off)"),
             (0.0 <= self.envelope_margin <= 0.5, "envelope_margin must be 0..0.5"),
             (self.error_jump >= 1, "error_jump must be >= 1"),
             (self.error_window_s > 0.0, "error_window_s must be > 0"),

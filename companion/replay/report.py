@@ -39,6 +39,9 @@ def event_json(e: Event) -> dict[str, Any]:
     if e.motors:
         out["motors"] = list(e.motors)
         out["signals"] = list(e.signals)
+    if e.diagnosis:
+        out["diagnosis"] = e.diagnosis
+        out["thrust_loss_pct"] = _num(e.thrust_loss_pct)
     return out
 
 

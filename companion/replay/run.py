@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from companion.detect.calibration import CalibrationError
 from companion.errors import CompanionError
 from companion.pipeline import Pipeline
 from companion.replay.engine import ReplayResult, Stage, replay
@@ -63,7 +64,13 @@ def replay_path(path: str | os.PathLike[str], opts: Options) -> ReplayResult:
             be used (the message says which).
     """
     log = load(path, pwm_min=opts.pwm_min, pwm_max=opts.pwm_max, n_motors=opts.n_motors)
-    pipeline = make_pipeline(opts, log.n_motors)
+    try:
+        pipeline = make_pipeline(opts, log.n_motors)
+    except CalibrationError as exc:
+        raise CalibrationError(
+            f"{path}: {log.n_motors} motor(s) in the log (--motors N if the vehicle has more): "
+            f"{exc}"
+        ) from exc
     return replay(log, pipeline, stage=make_stage(opts, pipeline), keep_series=opts.keep_series)
 
 

@@ -301,6 +301,8 @@ def event(e: Event, *, vehicle: str, now: datetime | None = None) -> dict[str, A
         "reason": e.reason or None,
         "motors": list(e.motors),
         "signals": list(e.signals),
+        "diagnosis": e.diagnosis or None,
+        "thrust_loss_pct": num(e.thrust_loss_pct) if e.diagnosis else None,
         "message": e.describe(),
     }
 

@@ -1,0 +1,169 @@
+"""Which fault, how bad: a confirmed fault's diagnosis and severity, from documented rules.
+
+A confirmed fault says *that* a motor misbehaves; an operator and the response stage also
+need to know *what*: a lost blade and a worn bearing call for different haste. The rules read
+the detector's own statistics at the confirming reading, so the pipeline and the batch
+detector give the same diagnosis (the tests hold them together), and need no model of their
+own (no torch, no classifier file).
+
+The physics (docs/evaluation.md, "Which fault"): at a given throttle and voltage,
+
+- a **stopped motor** does not turn while commanded to (the stall rule, ``stall``);
+- a **lost blade** halves the rotor's torque and thrust and leaves the other blade's mass
+  unbalanced: the motor unloads (rpm up, power down against the free-running model) and the
+  rpm ripples once per revolution (the one-step rpm channels: reading-to-reading errors a
+  healthy rotor never shows);
+- **blade damage** (a chipped or shortened blade) lowers the torque coefficient less and
+  vibrates less: rpm up a little, power down;
+- **weakened magnets** raise the KV: the motor spins faster at the same throttle and draws
+  more current (rpm up, power up);
+- **bearing wear** adds friction: more current for slightly fewer rpm (rpm down, power up);
+- an **ESC over temperature** shows in the temperature channel; none is watched yet, so it
+  is never diagnosed (``unknown`` at most).
+
+Severity is the estimated loss of thrust in per cent, for the rotor classes (stopped motor:
+100; lost blade and blade damage: from the torque-coefficient ratio, below); NaN for the motor
+classes, where thrust is not what is lost.
+
+The torque-coefficient estimate: the free-running model predicts the healthy rotor's rpm and
+power at this throttle, so the signed smoothed errors ``dr`` (rpm) and ``dp`` (power) give the
+propeller's torque coefficient against the healthy one's as ``(1 + dp) / (1 + dr)^3`` (torque
+``Q = P / omega``, ``Q = k_Q omega^2``). A blade cut at radius ``r - c`` keeps ``((r-c)/r)^5``
+of the torque and ``((r-c)/r)^4`` of the thrust coefficient (blade-element scaling, the
+simulator's too), so the thrust coefficient ratio is the torque one to the power 4/5. The
+bounded free run shows only part of a steady offset (it restarts from measurements every
+``free_run_horizon`` readings; about 0.6 of it, docs/evaluation.md), which
+:data:`FREE_RUN_SHARE` undoes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Final
+
+from companion.detect.config import STALL, Channel
+
+DIAGNOSES: Final = (
+    "stopped_motor",
+    "lost_blade",
+    "blade_damage",
+    "bearing_wear",
+    "weakened_magnets",
+    "esc_over_temperature",
+    "unknown",
+)
+"""What a confirmed fault can be diagnosed as."""
+
+FREE_RUN_SHARE: Final = 0.6
+"""The share of a steady offset the bounded free run shows (docs/evaluation.md, "Bounded free
+run": a D4 propeller's median error -0.086 bounded against -0.144 unbounded)."""
+
+LOST_BLADE_LOSS: Final = 35.0
+"""An estimated thrust loss (per cent) from which a rotor fault without ripple is called a lost
+blade rather than blade damage (a lost blade takes half the thrust; the thesis' worst damage,
+D4, about a fifth)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Diagnosis:
+    """Attributes:
+    kind: one of :data:`DIAGNOSES`.
+    thrust_loss_pct: estimated loss of thrust in per cent (0-100), NaN where not estimated.
+    basis: one line for a person: which evidence decided.
+    """
+
+    kind: str
+    thrust_loss_pct: float
+    basis: str
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "diagnosis": self.kind,
+            "thrust_loss_pct": None
+            if math.isnan(self.thrust_loss_pct)
+            else round(self.thrust_loss_pct, 1),
+            "basis": self.basis,
+        }
+
+
+UNDIAGNOSED: Final = Diagnosis("unknown", math.nan, "")
+
+
+def _first(channels: Sequence[Channel], values: Sequence[float], source: str, signal: str) -> float:
+    for c, v in zip(channels, values, strict=True):
+        if c.source == source and c.signal == signal and c.signed:
+            return float(v)
+    return math.nan
+
+
+def thrust_loss(dr: float, dp: float) -> float:
+    """Estimated loss of thrust coefficient (per cent) from the free run's signed rpm and power
+    errors (module docstring); NaN if either is undefined."""
+    if not (math.isfinite(dr) and math.isfinite(dp)):
+        return math.nan
+    r = 1.0 + dr / FREE_RUN_SHARE
+    p = 1.0 + dp / FREE_RUN_SHARE
+    if r <= 0.0 or p <= 0.0:
+        return 100.0
+    k_q = p / r**3
+    return float(min(100.0, max(0.0, 100.0 * (1.0 - k_q**0.8))))
+
+
+def diagnose(  # noqa: PLR0911 (one return per rule of the table)
+    channels: Sequence[Channel],
+    signal: str,
+    side: int,
+    deviations: Sequence[float],
+    thresholds: Sequence[float],
+) -> Diagnosis:
+    """The diagnosis of a fault confirmed on ``signal`` (a channel's name or ``stall``).
+
+    Args:
+        channels: the detector's channels.
+        signal: the confirming channel's name, or :data:`~companion.detect.config.STALL`.
+        side: +1 if the confirming statistic was above (measured more than predicted), -1 if
+            below; absolute channels +1.
+        deviations: per channel at the confirming reading, the signed deviation (``raw -
+            bias``, common mode removed) for a signed channel and the statistic for an
+            absolute one; NaN where undefined.
+        thresholds: per channel.
+    """
+    if signal == STALL:
+        return Diagnosis("stopped_motor", 100.0, "stopped while commanded to turn")
+    dr = _first(channels, deviations, "free_run", "rpm")
+    dp = _first(channels, deviations, "free_run", "power")
+    ripple = any(
+        c.source == "one_step" and c.signal == "rpm" and v > tau
+        for c, v, tau in zip(channels, deviations, thresholds, strict=True)
+    )
+    conf = next((c for c in channels if c.name == signal), None)
+    if conf is not None and conf.signal == "temperature":
+        return Diagnosis("esc_over_temperature", math.nan, f"{signal} above its threshold")
+    if ripple:
+        loss = thrust_loss(dr, dp)
+        return Diagnosis(
+            "lost_blade",
+            50.0 if math.isnan(loss) else max(loss, 0.0),
+            "rpm ripple reading to reading (an unbalanced rotor)",
+        )
+    # the signs of the free run's rpm and power errors (the confirming side where that is one)
+    if conf is not None and conf.source == "free_run" and conf.signed:
+        if conf.signal == "rpm":
+            dr = math.copysign(max(abs(dr), 1e-9) if math.isfinite(dr) else 1e-9, side)
+        else:
+            dp = math.copysign(max(abs(dp), 1e-9) if math.isfinite(dp) else 1e-9, side)
+    if math.isfinite(dr) and math.isfinite(dp):
+        if dp < 0.0 <= dr:
+            loss = thrust_loss(dr, dp)
+            kind = "lost_blade" if loss >= LOST_BLADE_LOSS else "blade_damage"
+            return Diagnosis(kind, loss, "unloaded: rpm up, power down (less torque)")
+        if dp >= 0.0 and dr >= 0.0:
+            return Diagnosis("weakened_magnets", math.nan, "rpm and power up (higher KV)")
+        if dp >= 0.0 > dr:
+            return Diagnosis("bearing_wear", math.nan, "power up, rpm down (more friction)")
+        return Diagnosis("unknown", math.nan, "rpm and power both down")
+    if conf is not None and conf.source == "one_step" and conf.signal == "power":
+        return Diagnosis("blade_damage", math.nan, "power ripple (an uneven rotor)")
+    return Diagnosis("unknown", math.nan, f"{signal}: no rule")

@@ -1,0 +1,111 @@
+"""The diagnosis rules (companion/detect/diagnosis.py) and their scoring."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import pytest
+
+from companion.analysis.diagnosis_score import diagnosis_score, diagnosis_table, true_thrust_loss
+from companion.detect.config import DEFAULT_CHANNELS, STALL
+from companion.detect.diagnosis import diagnose, thrust_loss
+
+NAMES = [c.name for c in DEFAULT_CHANNELS]
+TAUS = [0.77, 0.09, 0.18, 0.13, 0.05]
+
+
+def _devs(**kw: float) -> list[float]:
+    """Per channel deviations, NaN unless given (keys: the channel names, dots as '_')."""
+    return [kw.get(n.replace(".", "_"), math.nan) for n in NAMES]
+
+
+def test_stall_is_a_stopped_motor() -> None:
+    d = diagnose(DEFAULT_CHANNELS, STALL, -1, _devs(), TAUS)
+    assert (d.kind, d.thrust_loss_pct) == ("stopped_motor", 100.0)
+
+
+def test_ripple_is_a_lost_blade() -> None:
+    d = diagnose(
+        DEFAULT_CHANNELS,
+        "one_step.rpm.5",
+        1,
+        _devs(one_step_rpm_5=0.2, free_run_rpm_50=0.1, free_run_power_50=-0.2),
+        TAUS,
+    )
+    assert d.kind == "lost_blade"
+    assert 0.0 < d.thrust_loss_pct <= 100.0
+
+
+@pytest.mark.parametrize(
+    ("rpm", "power", "kind"),
+    [
+        (0.01, -0.05, "blade_damage"),  # unloaded a little
+        (0.10, -0.30, "lost_blade"),  # unloaded a lot
+        (0.03, 0.05, "weakened_magnets"),
+        (-0.01, 0.08, "bearing_wear"),
+        (-0.05, -0.2, "unknown"),
+    ],
+)
+def test_the_signs_of_the_free_run_tell_the_motor_classes(
+    rpm: float, power: float, kind: str
+) -> None:
+    d = diagnose(
+        DEFAULT_CHANNELS,
+        "free_run.power.50",
+        1 if power > 0 else -1,
+        _devs(free_run_rpm_50=rpm, free_run_power_50=power),
+        TAUS,
+    )
+    assert d.kind == kind, d
+
+
+def test_the_confirming_side_decides_where_its_own_value_is_missing() -> None:
+    # free_run.rpm confirmed above; the power error is down: blade damage or lost blade
+    d = diagnose(DEFAULT_CHANNELS, "free_run.rpm.50", 1, _devs(free_run_power_50=-0.02), TAUS)
+    assert d.kind == "blade_damage"
+    # and below with power up: bearing wear
+    d = diagnose(DEFAULT_CHANNELS, "free_run.rpm.50", -1, _devs(free_run_power_50=0.05), TAUS)
+    assert d.kind == "bearing_wear"
+
+
+def test_thrust_loss_follows_the_blade_scaling() -> None:
+    # a rotor at the predicted rpm drawing (0.8^5) of the power: the blade kept 80 % of its
+    # span; its thrust coefficient 0.8^4 (the free run shows 0.6 of the offset)
+    dp = (0.8**5 - 1.0) * 0.6
+    assert thrust_loss(0.0, dp) == pytest.approx(100 * (1 - 0.8**4), abs=1e-9)
+    assert thrust_loss(0.0, 0.1) == 0.0  # more torque: no loss of thrust
+    assert math.isnan(thrust_loss(math.nan, -0.1))
+
+
+@dataclass
+class _V:
+    condition: str
+    faulty: bool
+    onset_t: float | None
+    fault_t: dict[str, float | None] = field(default_factory=dict)
+    diagnosis: str = ""
+    thrust_loss_pct: float | None = None
+
+
+def test_confusion_matrix_counts_detections_after_onset_only() -> None:
+    loss = true_thrust_loss("prop_loss")
+    assert loss == pytest.approx(50.0)
+    vs = [
+        _V("prop_loss", True, 10.0, {"companion": 10.2}, "lost_blade", loss + 4.0),
+        _V("prop_loss", True, 10.0, {"companion": 10.3}, "blade_damage", loss - 10.0),
+        _V("prop_loss", True, 10.0, {"companion": 9.0}, "lost_blade", loss),  # before onset
+        _V("prop_loss", True, 10.0, {"companion": None}),  # missed
+        _V("motor_stop", True, 5.0, {"companion": 5.2}, "stopped_motor", 100.0),
+        _V("healthy", False, None, {"companion": None}),
+    ]
+    s = diagnosis_score(vs)
+    row = s["conditions"]["prop_loss"]
+    assert row["detected"] == 2
+    assert row["counts"]["lost_blade"] == 1
+    assert row["correct"] == 0.5
+    assert row["severity_error_max"] == pytest.approx(10.0)
+    assert s["correct"] == pytest.approx(2 / 3)
+    table = diagnosis_table(s)
+    assert "| prop_loss | 2 |" in table
+    assert "67 %" in table

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any, Final, TypeAlias
 
 from companion.detect.response_settings import ResponseSettings
 from companion.errors import ConfigError, InputError
-from companion.response_policy import ACTION_KINDS, UNKNOWN, Diagnosis, choose
+from companion.response_policy import ACTION_KINDS, UNKNOWN, Diagnosis, choose, from_detector
 from companion.safety import AirframeSafety
 from companion.telemetry import VehicleState
 
@@ -422,7 +422,8 @@ class ResponseStage:
                 return [Judgement(e.t, kind, (m,), None, ("common_cause",), e.describe())]
             if any(p.trigger == kind and p.motors == (m,) for p in self._pending):
                 return []  # already pending (the Pipeline reports a fault once; be sure)
-            self._pending.append(_Pending(kind, (m,), e.t, e.describe(), math.inf))
+            found = from_detector(e.diagnosis, e.thrust_loss_pct, self.n_motors)
+            self._pending.append(_Pending(kind, (m,), e.t, e.describe(), math.inf, found))
             return []  # judged by _review, in this same call
         if kind == "common_cause":
             group = tuple(x for x in e.motors if 0 <= x < self.n_motors)

@@ -20,8 +20,8 @@ from rest (:func:`fall_age`), so the canopy opens that much later in its fall. T
 parachute's height conservative: it is the height the whole fall needs, asked of the height
 that is left.
 
-"Controllable" comes from the fault's :class:`Diagnosis` when it says (the hook for the
-detection-quality issue: its kind and severity join the grading there), else from the vehicle
+"Controllable" comes from the fault's :class:`Diagnosis` when it says (:func:`from_detector`:
+a rotor that still turns can land, a stopped one on a quadrotor cannot), else from the vehicle
 state: descending faster than ``common_cause_fall_speed_m_s`` is not controllable.
 """
 
@@ -52,11 +52,10 @@ time to reach this fraction of it (about 3.8 s for the X500: the parachute is ru
 
 @dataclass(frozen=True, slots=True)
 class Diagnosis:
-    """What is known of a fault beyond "confirmed" (a hook: the detection-quality issue fills
-    it; today every fault is :data:`UNKNOWN`).
+    """What is known of a fault beyond "confirmed" (:func:`from_detector`).
 
     Attributes:
-        kind: the fault class ("motor_stop", "prop_loss", ...; "" unknown).
+        kind: the detector's diagnosis ("stopped_motor", "lost_blade", ...; "" unknown).
         severity: 0 (negligible) .. 1 (total loss of the rotor); NaN unknown.
         controllable: the vehicle can still fly with it (None: judge from the vehicle state).
     """
@@ -67,6 +66,29 @@ class Diagnosis:
 
 
 UNKNOWN: Final = Diagnosis()
+
+STILL_FLIES: Final = ("blade_damage", "bearing_wear", "weakened_magnets", "esc_over_temperature")
+"""Diagnoses whose rotor still gives most of its thrust: the vehicle can land itself."""
+
+
+def from_detector(kind: str, thrust_loss_pct: float, n_motors: int) -> Diagnosis:
+    """The response's view of the detector's diagnosis (:mod:`companion.detect.diagnosis`).
+
+    Controllable: yes for the classes that leave the rotor turning (:data:`STILL_FLIES`); no
+    for a stopped motor on a vehicle of fewer than six motors (a quadrotor cannot hold its
+    attitude on three; a hexa- or octocopter can land on the rest); otherwise (a lost blade,
+    unknown) the vehicle state decides. A stopped motor must not wait for the vehicle to be
+    seen falling: 0.2 s after the stop it has not started to.
+    """
+    if not kind:
+        return UNKNOWN
+    loss = thrust_loss_pct / 100.0 if math.isfinite(thrust_loss_pct) else math.nan
+    controllable: bool | None = None
+    if kind in STILL_FLIES:
+        controllable = True
+    elif kind == "stopped_motor":
+        controllable = n_motors >= 6
+    return Diagnosis(kind, loss, controllable)
 
 
 @dataclass(frozen=True, slots=True)

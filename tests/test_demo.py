@@ -304,3 +304,37 @@ def test_virtual_time_run_per_remaining_policy(policy: str) -> None:
     else:
         assert [k for _, k, _ in r.actions] == ["parachute"]
         assert r.outcome.kind == "parachute"
+
+
+def test_the_embedded_broker_carries_mqtt_and_refuses_a_busy_port() -> None:
+    """--embedded-broker: amqtt (the demo extra) on loopback, reached by the same aiomqtt
+    client the service and the monitor use; a busy port is a clear error."""
+    pytest.importorskip("amqtt", reason="the demo extra (amqtt) is not installed")
+    import aiomqtt  # noqa: PLC0415
+
+    from companion.demo.demo_command import _embedded_broker  # noqa: PLC0415
+    from companion.errors import CompanionError  # noqa: PLC0415
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+
+    async def roundtrip() -> bytes:
+        async with _embedded_broker(port), aiomqtt.Client("127.0.0.1", port) as c:
+            await c.subscribe("companion/demo/#")
+            await c.publish("companion/demo/status", b'{"ok": true}', qos=1)
+            async for m in c.messages:
+                return bytes(m.payload)  # type: ignore[arg-type,unused-ignore]
+        raise AssertionError("no message")
+
+    assert asyncio.run(asyncio.wait_for(roundtrip(), 20.0)) == b'{"ok": true}'
+
+    async def busy() -> None:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            s.listen()
+            async with _embedded_broker(s.getsockname()[1]):
+                pass
+
+    with pytest.raises(CompanionError, match="cannot listen"):
+        asyncio.run(busy())

@@ -561,3 +561,27 @@ def test_SettingsAreCheckedWhereverMade() -> None:
     assert got == ResponseSettings(policy="graded", min_height_m=3.0)
     assert isinstance(got.min_height_m, float)
     assert set(RESPONSE_FIELDS) == set(ResponseSettings.__dataclass_fields__)
+
+
+@pytest.mark.parametrize(
+    ("diagnosis", "vz", "kind"),
+    [
+        # a stopped motor on a quadrotor: not controllable, although not yet seen falling
+        ("stopped_motor", 0.0, "terminate"),
+        # a rotor that still turns lands, even while the vehicle sinks fast
+        ("bearing_wear", -5.0, "land"),
+        ("blade_damage", -5.0, "land"),
+        # a lost blade, or no diagnosis: the vehicle state decides
+        ("lost_blade", 0.0, "land"),
+        ("lost_blade", -5.0, "terminate"),
+        ("", 0.0, "land"),
+    ],
+)
+def test_GradedUsesTheDetectorsDiagnosis(diagnosis: str, vz: float, kind: str) -> None:
+    s = make("graded")
+    airborne(s, h=8.0, vz=vz)  # between the harmless free fall and the parachute's height
+    e = Event(10.0, 2, "fault", "stall", 0.0, 1000.0, diagnosis=diagnosis, thrust_loss_pct=100.0)
+    (a,) = actions(s.events(10.0, [e]))
+    assert a.kind == kind, a.reason
+    if diagnosis:
+        assert diagnosis.replace("_", " ") in a.reason

@@ -14,6 +14,7 @@ import argparse
 import asyncio
 import logging
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -165,18 +166,25 @@ class _embedded_broker:  # noqa: N801 (used as a context manager, like a functio
         if self.port is None:
             return
         try:
-            from amqtt.broker import Broker  # type: ignore[import-not-found]
+            with warnings.catch_warnings():  # amqtt's passlib imports crypt (deprecated in 3.11)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                from amqtt.broker import Broker  # type: ignore[import-untyped,import-not-found,unused-ignore]
         except ImportError:
             raise CompanionError(
                 "--embedded-broker needs amqtt (pip install amqtt; MQTT 3.1.1), or use --broker "
                 "with a mosquitto of your own"
             ) from None
+        # amqtt >= 0.11's own plugin section (its older "auth"/entry-point form is deprecated):
+        # anonymous clients on loopback only, no $SYS chatter
         config = {
             "listeners": {"default": {"type": "tcp", "bind": f"127.0.0.1:{self.port}"}},
-            "auth": {"allow-anonymous": True, "plugins": ["auth_anonymous"]},
-            "topic-check": {"enabled": False},
+            "plugins": {
+                "amqtt.plugins.authentication.AnonymousAuthPlugin": {"allow_anonymous": True}
+            },
         }
-        self.broker = Broker(config)
+        with warnings.catch_warnings():  # the plugins import passlib, which imports crypt
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self.broker = Broker(config)
         try:
             await self.broker.start()
         except Exception as exc:  # amqtt raises its own BrokerError or OSError for a busy port

@@ -24,6 +24,7 @@ from companion.detect.batch import (
     run_lengths,
 )
 from companion.detect.calibration import (
+    OBSERVED_CAP_RATIO,
     Calibration,
     CalibrationData,
     CalibrationError,
@@ -357,3 +358,24 @@ def test_strata_are_fitted_apart_and_the_largest_threshold_kept(predictor: Predi
     assert "strata" not in pooled.data
     # the pooled mixture's fit is far above what either population reaches
     assert pooled.thresholds[0] > 1.5 * strat.thresholds[0]
+
+
+def test_a_heavy_fitted_tail_is_capped_at_five_times_the_largest_healthy_value(
+    predictor: Predictor,
+) -> None:
+    cfg = replace(DetectorConfig(), channels=(DetectorConfig().channels[2],))
+    rng = np.random.default_rng(5)
+    data = CalibrationData(cfg)
+    for _ in range(20):  # calm 10 s blocks, and now and then a manoeuvre: a very heavy tail
+        x = np.abs(rng.normal(0.01, 0.001, (1, 30_000)))
+        for b in np.flatnonzero(rng.random(30) < 0.05):
+            x[0, b * 1000 : b * 1000 + 300] += 0.02 * (1.0 + rng.pareto(1.5))
+        data.add(*_synthetic_stats(x))
+    free = data.fit(predictor.model)
+    capped = data.fit(predictor.model, cap_ratio=OBSERVED_CAP_RATIO)
+    obs = capped.channels[0].observed_max
+    assert free.thresholds[0] > OBSERVED_CAP_RATIO * obs  # the fit alone: beyond the cap
+    assert capped.thresholds[0] == pytest.approx(OBSERVED_CAP_RATIO * obs)
+    (rec,) = capped.data["strata"]["one_step.power.50"].values()
+    assert rec["capped"]
+    assert rec["fitted"] == pytest.approx(free.thresholds[0])

@@ -50,7 +50,7 @@ from companion.detect.batch import (
     predictions,
     remove_common_mode,
 )
-from companion.detect.calibration import Calibration, CalibrationData
+from companion.detect.calibration import OBSERVED_CAP_RATIO, Calibration, CalibrationData
 from companion.detect.config import DetectorConfig
 from companion.model.predictor import Predictor
 from companion.sim.vehicle_params import X500, VehicleParams
@@ -452,7 +452,11 @@ def fit_and_calibrate(
     for setup, datas in merged.items():
         calibrations[setup] = {}
         for name, data in datas.items():
-            cal = data.fit(model, {"source": f"companion evaluate detection, {setup} calibration"})
+            cal = data.fit(
+                model,
+                {"source": f"companion evaluate detection, {setup} calibration"},
+                cap_ratio=OBSERVED_CAP_RATIO,
+            )
             calibrations[setup][name] = cal
         recal[setup] = calibrations[setup]["companion"]
         if setup == "vehicle" and shipped is not None:
@@ -509,12 +513,14 @@ def calibrate_ours(
         model,
         {
             "source": "companion train calibrate: simulated healthy flights (analysis/scenarios)",
+            "cap_ratio": OBSERVED_CAP_RATIO,
             "vehicle_hours": sum(s.duration_s for s in suite) / 3600.0,
             "scenarios": len(suite),
             "seeds_from": suite[0].seed if suite else None,
             "kinds": sorted({s.kind for s in suite}),
             "loops": sorted({s.loop for s in suite if s.kind == "flight"}),
         },
+        cap_ratio=OBSERVED_CAP_RATIO,
     )
 
 

@@ -40,6 +40,14 @@ from companion.errors import CompanionError
 from companion.model.format import Model
 
 CALIBRATION_FORMAT: Final = "companion-calibration/1"
+OBSERVED_CAP_RATIO: Final = 5.0
+"""A vehicle calibration's threshold is at most this many times the largest healthy
+confirmation statistic of its stratum (``CalibrationData.fit``'s ``cap_ratio``): beyond it the
+probability-weighted-moment fit is extrapolating a tail so heavy (shape at or near the
+estimator's limit, -0.5) that its quantile says more about the estimator than the data; the
+false-fault rate then rests on the cap, and the benchmark on independent hours is its check.
+With a light tail (Gumbel) over thousands of blocks the quantile is 2-4 times the maximum, so
+the cap binds only heavy fits."""
 MIN_BLOCKS: Final = 100
 """Fewer healthy blocks than this (1,000 s of active motor time at 10 s) cannot be fitted."""
 F64 = NDArray[np.float64]
@@ -353,6 +361,7 @@ class CalibrationData:
         description: Mapping[str, Any] | None = None,
         *,
         shapes: Mapping[str, float] | None = None,
+        cap_ratio: float | None = None,
     ) -> Calibration:
         """Bias, block-maximum fit and threshold per channel (see the module docstring).
 
@@ -362,6 +371,9 @@ class CalibrationData:
             shapes: per channel name, a GEV shape to keep: only scale and location are
                 fitted for it (:func:`fit_gev_shape_fixed`; adaptation borrows the shape of
                 the base calibration's fit). Channels not named get the full fit.
+            cap_ratio: each stratum's threshold at most this many times its largest healthy
+                statistic (:data:`OBSERVED_CAP_RATIO`; None: uncapped, as adaptation, which
+                bounds its own).
 
         Raises:
             CalibrationError: fewer than :data:`MIN_BLOCKS` blocks of active healthy data.
@@ -403,13 +415,22 @@ class CalibrationData:
                     k, alpha, xi = fit_gev_shape_fixed(x, shapes[ch.name])
                 else:
                     k, alpha, xi = fit_gev(x)
-                tau_s = gev_quantile(k, alpha, xi, p_channel)
-                fits[name] = {"threshold": tau_s, "blocks": len(x), "observed_max": float(x.max())}
+                fitted = gev_quantile(k, alpha, xi, p_channel)
+                cap = math.inf if cap_ratio is None else cap_ratio * float(x.max())
+                tau_s = min(fitted, cap)
+                fits[name] = {
+                    "threshold": tau_s,
+                    "fitted": fitted,
+                    "capped": fitted > cap,
+                    "gev_shape": k,
+                    "blocks": len(x),
+                    "observed_max": float(x.max()),
+                }
                 if best is None or tau_s > best[0]:
                     best = (tau_s, k, alpha, xi)
             assert best is not None
             tau, k, alpha, xi = best
-            if len(groups) > 1:
+            if len(groups) > 1 or cap_ratio is not None:
                 per_stratum[ch.name] = fits
             out.append(
                 ChannelCalibration(

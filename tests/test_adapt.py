@@ -114,12 +114,12 @@ def base(pred: Predictor, sim: dict[str, list[MotorRun]]) -> Calibration:
 
 @pytest.fixture(scope="module")
 def large(base: Calibration) -> Calibration:
-    """``base`` as if its tails had been fitted on the shipped calibration's hours: the
-    shipped file's GEV shapes and block counts (its thresholds stay ``base``'s)."""
-    shipped = load_calibration(calibration_path_for(default_model_path()))
+    """``base`` as if its tails had been fitted on many hours with light tails: the shapes and
+    block counts of the shipped file before its closed-loop recalibration (one pooled fit of
+    16,000 blocks; shapes -0.03 and Gumbel), its thresholds ``base``'s."""
+    shapes = {"free_run.power.50": -0.0307}
     channels = tuple(
-        replace(c, gev_shape=s.gev_shape, n_blocks=s.n_blocks)
-        for c, s in zip(base.channels, shipped.channels, strict=True)
+        replace(c, gev_shape=shapes.get(c.name, 0.0), n_blocks=16_458) for c in base.channels
     )
     return replace(base, channels=channels)
 
@@ -371,7 +371,7 @@ def test_channel_effectively_off_is_reported(
     # keeps it there, and everything says the channel is off
     off = replace(base.channels[2], threshold=1.5)
     result = adapt(
-        pred, _healthy(sim), replace(base, channels=(*base.channels[:2], off, base.channels[3]))
+        pred, _healthy(sim), replace(base, channels=(*base.channels[:2], off, *base.channels[3:]))
     )
     assert off.name in result.effectively_off
     rec = result.channel_report[off.name]
@@ -459,7 +459,8 @@ def test_stand_check_judged_by_its_own_level(
     assert any("test stand" in w for w in check.warnings)
     # the base thresholds as they are refuse it (the user's 'anomalous' stand)
     s = check.stats[0]
-    dec = decide(s, base.config.channels, [0.0] * 4, base.thresholds, base.config.confirm_samples)
+    zero = [0.0] * len(base.config.channels)
+    dec = decide(s, base.config.channels, zero, base.thresholds, base.config.confirm_samples)
     assert dec.fault
     # a propeller lost at 70 s of the same stand is still refused, after its onset
     lost = _ripple(stand["prop_loss"][0].arrays, 0.3)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -305,6 +305,15 @@ def test_SaturationDoesNotResetConfirmation(
     excursion cleared its windows and counts, and the fault came a full window and grace
     later; now they are held, the fault confirms within the grace after the return, and the
     excursion is an ``envelope_asymmetry`` event."""
+    # the hold is the point here, not the shipped thresholds: those before the closed-loop
+    # recalibration (free-run power 0.771), at which the 40 % loss confirms
+    shipped = pipeline_factory()
+    cal = shipped.calibration
+    before = {"free_run.power.50": 0.771, "free_run.rpm.50": 0.092}
+    before |= {"one_step.power.50": 0.183, "one_step.power.150": 0.131}
+    tuned = tuple(replace(c, threshold=before.get(c.name, c.threshold)) for c in cal.channels)
+    tight = replace(cal, channels=tuned)
+    pipeline_factory = lambda: Pipeline(shipped.predictor, tight)  # noqa: E731
     weak = lambda m, t, x: x * np.array([1, 1, 0.6, 1]) if m == 1 and t >= 20.0 else x  # noqa: E731
     base = feed(pipeline_factory(), flight, measured=weak)
     t_fault = t_of(base, 1, "fault")

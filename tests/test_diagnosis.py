@@ -109,3 +109,16 @@ def test_confusion_matrix_counts_detections_after_onset_only() -> None:
     table = diagnosis_table(s)
     assert "| prop_loss | 2 |" in table
     assert "67 %" in table
+
+
+@pytest.mark.parametrize(
+    ("rpm", "power", "kind"),
+    [
+        (0.1, -0.2, "lost_blade"),  # unloaded and rippling
+        (-0.3, -0.5, "stopped_motor"),  # a rotor losing its drive: rpm falling fast
+        (0.05, 0.06, "weakened_magnets"),  # a ripple does not overrule the signs
+    ],
+)
+def test_a_ripple_is_read_with_the_signs(rpm: float, power: float, kind: str) -> None:
+    devs = _devs(one_step_rpm_5=0.3, free_run_rpm_50=rpm, free_run_power_50=power)
+    assert diagnose(DEFAULT_CHANNELS, "one_step.rpm.5", 1, devs, TAUS).kind == kind

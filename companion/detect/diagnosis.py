@@ -141,13 +141,6 @@ def diagnose(  # noqa: PLR0911 (one return per rule of the table)
     conf = next((c for c in channels if c.name == signal), None)
     if conf is not None and conf.signal == "temperature":
         return Diagnosis("esc_over_temperature", math.nan, f"{signal} above its threshold")
-    if ripple:
-        loss = thrust_loss(dr, dp)
-        return Diagnosis(
-            "lost_blade",
-            50.0 if math.isnan(loss) else max(loss, 0.0),
-            "rpm ripple reading to reading (an unbalanced rotor)",
-        )
     # the signs of the free run's rpm and power errors (the confirming side where that is one)
     if conf is not None and conf.source == "free_run" and conf.signed:
         if conf.signal == "rpm":
@@ -157,13 +150,21 @@ def diagnose(  # noqa: PLR0911 (one return per rule of the table)
     if math.isfinite(dr) and math.isfinite(dp):
         if dp < 0.0 <= dr:
             loss = thrust_loss(dr, dp)
+            if ripple:
+                why = "unloaded (rpm up, power down) and its rpm ripples: an unbalanced rotor"
+                return Diagnosis("lost_blade", loss, why)
             kind = "lost_blade" if loss >= LOST_BLADE_LOSS else "blade_damage"
             return Diagnosis(kind, loss, "unloaded: rpm up, power down (less torque)")
         if dp >= 0.0 and dr >= 0.0:
             return Diagnosis("weakened_magnets", math.nan, "rpm and power up (higher KV)")
         if dp >= 0.0 > dr:
             return Diagnosis("bearing_wear", math.nan, "power up, rpm down (more friction)")
+        if ripple:
+            why = "rpm and power down, the rpm falling faster than a healthy rotor's: no drive"
+            return Diagnosis("stopped_motor", 100.0, why)
         return Diagnosis("unknown", math.nan, "rpm and power both down")
+    if ripple:
+        return Diagnosis("lost_blade", 50.0, "rpm ripple reading to reading (an unbalanced rotor)")
     if conf is not None and conf.source == "one_step" and conf.signal == "power":
         return Diagnosis("blade_damage", math.nan, "power ripple (an uneven rotor)")
     return Diagnosis("unknown", math.nan, f"{signal}: no rule")

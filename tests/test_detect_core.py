@@ -324,7 +324,7 @@ def test_stall_rule_spares_a_spool_up_and_can_be_switched_off(predictor: Predict
 
 def _synthetic_stats(raw: np.ndarray, period: float = 0.01) -> tuple[MotorArrays, MotorStats]:
     n = raw.shape[1]
-    t = np.arange(n) * period
+    t = np.arange(n, dtype=np.float64) * np.float64(period)
     ones = np.ones(n, bool)
     zeros = np.zeros(n, bool)
     a = MotorArrays(t, np.full(n, 0.5), np.tile([5000.0, 16.0, 4.0, 25.0], (n, 1)))

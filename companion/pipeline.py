@@ -44,6 +44,7 @@ from companion.detect.calibration import (
 )
 from companion.detect.config import DECIDING_STATES, SIGNAL_INDEX, STALL, DetectorConfig
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
+from companion.detect.load import load_error
 from companion.detect.residuals import POWER_FLOOR_W, RPM_FLOOR
 from companion.errors import InputError
 from companion.model.default import default_model_path
@@ -74,6 +75,8 @@ source (PX4's actuator outputs over MAVLink) on theirs, and a busy loop can hand
 reading after the next set-points (seen: two at 100 Hz overtook a reading, which found no
 set-point at or before it and went command_lost, restarting the motor's streams)."""
 RATE_CHECK_READINGS = 50
+SOURCE_CODE = {"one_step": 0, "free_run": 1, "load": 2}
+"""A channel's source, as the index of its per-reading errors in ``_assess``."""
 """A motor's reading period is checked once this many intervals have been seen."""
 
 
@@ -225,6 +228,9 @@ class _Motor:
     driven_since: float = NAN
     """Start of the run of valid, fresh readings at or above idle (the stall rule's grace)."""
     stall_count: int = 0
+    prev_t: float = NAN
+    prev_rpm: float = NAN
+    """The previous reading's time and rpm (the load channels' acceleration)."""
     frozen: bool = False
     undecided_since: float = NAN
     in_envelope: bool = True
@@ -279,7 +285,7 @@ class Pipeline:
         common = self.n_motors >= 1 + MIN_OTHERS
         self._chan = [
             (
-                c.source == "free_run",
+                SOURCE_CODE[c.source],
                 SIGNAL_INDEX[c.signal],
                 c.n_filt,
                 c.signed,
@@ -287,6 +293,7 @@ class Pipeline:
             )
             for c in cfg.channels
         ]
+        self._has_load = any(c.source == "load" for c in cfg.channels)
         self._env = []
         for key, col in (("throttle", -1), ("voltage", 1)):
             if key in self.envelope:
@@ -532,7 +539,14 @@ class Pipeline:
         confirmed: tuple[str, float, float] | None = None
         side = 0
         devs: list[float] = []  # per channel, what the diagnosis reads (batch.decide)
-        for c, (free, sig, n, signed, common) in enumerate(self._chan):
+        el = NAN
+        if self._has_load:
+            el = load_error(t - m.prev_t, m.prev_rpm, *x[:3], u, cfg.load, idle)
+            if isnan(el):
+                el = 0.0  # only an active reading uses it (batch.motor_stats says why)
+        m.prev_t, m.prev_rpm = t, x[0]
+        errs = (e1, ef, (el,))
+        for c, (src, sig, n, signed, common) in enumerate(self._chan):
             devs.append(NAN)
             if hold:
                 stats.append(NAN)
@@ -545,7 +559,7 @@ class Pipeline:
                 m.latest[c] = NAN
                 stats.append(NAN)
                 continue
-            e = (ef if free else e1)[sig]
+            e = errs[src][sig]
             ring.append(e if signed else abs(e))
             if len(ring) < n:
                 m.counts[c] = 0

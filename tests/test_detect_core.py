@@ -130,7 +130,11 @@ def test_run_lengths() -> None:
 def test_pipeline_decides_exactly_what_batch_decides(
     predictor: Predictor, runs: list[MotorRun]
 ) -> None:
-    cal = _calibration(predictor, (0.15, 0.03, 0.15, 0.12, 0.04), (0.002, -0.001, 0.0, 0.0, 0.0))
+    cal = _calibration(
+        predictor,
+        (0.15, 0.03, 0.15, 0.12, 0.04, 0.3, 0.08),
+        (0.002, -0.001, 0.0, 0.0, 0.0, 0.0, 0.001),
+    )
     cfg = cal.config
     by_vehicle: dict[str, list[MotorRun]] = {}
     for r in runs:
@@ -174,7 +178,7 @@ def test_pipeline_decides_exactly_what_batch_decides(
 
 
 def test_telemetry_loss_setpoints_and_bad_input(predictor: Predictor) -> None:
-    cal = _calibration(predictor, (0.5,) * 5)
+    cal = _calibration(predictor, (0.5,) * len(DetectorConfig().channels))
     p = Pipeline(predictor, cal)
     # an ESC reading before any set-point cannot be assessed
     out = p.push(EscReading(0.0, 0, 5000.0, 16.2, 4.0, 25.0, 0, 50))
@@ -205,7 +209,7 @@ def test_telemetry_loss_setpoints_and_bad_input(predictor: Predictor) -> None:
 
 
 def test_out_of_envelope_abstains_even_when_the_errors_are_huge(predictor: Predictor) -> None:
-    cal = _calibration(predictor, (1e-6,) * 5)  # anything at all would be a fault
+    cal = _calibration(predictor, (1e-6,) * len(DetectorConfig().channels))  # anything: a fault
     p = Pipeline(predictor, cal)
     lo, _ = predictor.model.envelope["voltage"]
     states = set()
@@ -216,7 +220,7 @@ def test_out_of_envelope_abstains_even_when_the_errors_are_huge(predictor: Predi
 
 
 def test_calibration_mismatch_and_file_errors(predictor: Predictor, tmp_path: Path) -> None:
-    cal = _calibration(predictor, (0.1, 0.02, 0.1, 0.08, 0.03))
+    cal = _calibration(predictor, (0.1, 0.02, 0.1, 0.08, 0.03, 0.3, 0.08))
     path = cal.save(tmp_path / "m.calibration.json")
     again = load_calibration(path)
     assert again.thresholds == cal.thresholds

@@ -9,10 +9,10 @@ import pytest
 
 from companion.analysis.diagnosis_score import diagnosis_score, diagnosis_table, true_thrust_loss
 from companion.detect.config import DEFAULT_CHANNELS, STALL
-from companion.detect.diagnosis import diagnose, thrust_loss
+from companion.detect.diagnosis import diagnose, loss_from_torque, thrust_loss
 
 NAMES = [c.name for c in DEFAULT_CHANNELS]
-TAUS = [0.77, 0.09, 0.18, 0.13, 0.05]
+TAUS = [0.77, 0.09, 0.18, 0.13, 0.05, 0.3, 0.06]
 
 
 def _devs(**kw: float) -> list[float]:
@@ -67,6 +67,55 @@ def test_the_confirming_side_decides_where_its_own_value_is_missing() -> None:
     # and below with power up: bearing wear
     d = diagnose(DEFAULT_CHANNELS, "free_run.rpm.50", -1, _devs(free_run_power_50=0.05), TAUS)
     assert d.kind == "bearing_wear"
+
+
+@pytest.mark.parametrize(
+    ("signal", "side", "devs", "kind"),
+    [
+        # D2 on the long window: 16 % less torque at its speed, a blade shortened
+        ("load.torque.150", -1, {"load_torque_150": -0.16}, "blade_damage"),
+        # half the torque: a lost blade, even without the ripple
+        ("load.torque.10", -1, {"load_torque_10": -0.5, "load_torque_150": -0.1}, "lost_blade"),
+        # the ripple says lost blade whatever the load's sign at that reading
+        ("load.torque.10", 1, {"load_torque_10": 0.4, "one_step_rpm_5": 0.2}, "lost_blade"),
+        # more torque at its speed: friction
+        ("load.torque.150", 1, {"load_torque_150": 0.16}, "bearing_wear"),
+        # ... unless the free run has rpm and power both up: a higher KV
+        (
+            "free_run.rpm.50",
+            1,
+            {"load_torque_150": 0.03, "free_run_rpm_50": 0.1, "free_run_power_50": 0.02},
+            "weakened_magnets",
+        ),
+        # another channel confirmed: the longest defined load window decides
+        (
+            "one_step.power.150",
+            1,
+            {"one_step_power_150": 0.2, "load_torque_10": 0.05, "load_torque_150": -0.15},
+            "blade_damage",
+        ),
+    ],
+)
+def test_the_load_signature_decides_where_it_has_a_value(
+    signal: str, side: int, devs: dict[str, float], kind: str
+) -> None:
+    d = diagnose(DEFAULT_CHANNELS, signal, side, _devs(**devs), TAUS)
+    assert d.kind == kind, d
+    assert "load.torque" in d.basis or kind == "weakened_magnets"
+
+
+def test_severity_from_the_load_follows_the_blade_scaling() -> None:
+    # the simulator's D2: one blade 10 mm shorter on a 127 mm radius; torque and thrust
+    # coefficients the blades' mean of (117/127)^5 and ^4
+    share = 117.0 / 127.0
+    dq = 0.5 * (1 + share**5) - 1.0
+    true_loss = 100.0 * (1.0 - 0.5 * (1 + share**4))
+    assert loss_from_torque(dq) == pytest.approx(true_loss, abs=1.5)
+    d = diagnose(DEFAULT_CHANNELS, "load.torque.150", -1, _devs(load_torque_150=dq), TAUS)
+    assert d.thrust_loss_pct == pytest.approx(loss_from_torque(dq))
+    assert loss_from_torque(0.1) == 0.0
+    assert loss_from_torque(-1.2) == 100.0
+    assert math.isnan(loss_from_torque(math.nan))
 
 
 def test_thrust_loss_follows_the_blade_scaling() -> None:

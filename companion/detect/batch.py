@@ -60,6 +60,7 @@ from companion.detect.config import (
     DetectorConfig,
 )
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
+from companion.detect.load import load_errors
 from companion.detect.residuals import signed_errors
 
 F64 = NDArray[np.float64]
@@ -339,8 +340,18 @@ def motor_stats(
     touched = active | clear | (waiting & ~frozen)
     raw = np.full((len(cfg.channels), len(m)), np.nan)
     idx = np.flatnonzero(touched)
+    el = None
+    if any(ch.source == "load" for ch in cfg.channels):
+        rpm, volt, amp = m.measured[:, 0], m.measured[:, 1], m.measured[:, 2]
+        el = load_errors(m.t, rpm, volt, amp, m.throttle, cfg.load, idle_throttle=idle)
     for c, ch in enumerate(cfg.channels):
-        e = (ef if ch.source == "free_run" else e1)[idx, SIGNAL_INDEX[ch.signal]]
+        if ch.source == "load":
+            assert el is not None
+            # undefined at an active reading only after a reading not later than the one
+            # before: no evidence, as the pipeline counts it (never a poisoned window)
+            e = np.where(np.isfinite(el[idx]), el[idx], 0.0)
+        else:
+            e = (ef if ch.source == "free_run" else e1)[idx, SIGNAL_INDEX[ch.signal]]
         raw[c, idx] = _moving_mean(e if ch.signed else np.abs(e), active[idx], ch.n_filt)
     gap = np.r_[False, np.diff(m.t) > max_gap_s] if len(m) else np.zeros(0, bool)
     return MotorStats(

@@ -11,11 +11,13 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any, Final, Literal
 
+from companion.detect.load import LoadModel
 from companion.errors import ConfigError
 
-Source = Literal["one_step", "free_run"]
-Signal = Literal["rpm", "power", "temperature"]
-SIGNAL_INDEX: Final[Mapping[str, int]] = {"rpm": 0, "power": 1, "temperature": 2}
+Source = Literal["one_step", "free_run", "load"]
+Signal = Literal["rpm", "power", "temperature", "torque"]
+SIGNAL_INDEX: Final[Mapping[str, int]] = {"rpm": 0, "power": 1, "temperature": 2, "torque": 0}
+"""Where a signal sits in its source's per-reading errors (``load`` has one: ``torque``)."""
 
 STATES: Final = (
     "starting",
@@ -82,6 +84,9 @@ class Channel:
             rotor's load alike, and a free-running model cannot see the inflow that causes it;
             a damaged propeller or a failing motor changes one. Ignored on a vehicle of fewer
             than three motors (a test stand), where nothing is common.
+
+    The source ``load`` (signal ``torque``) needs no model: the propeller's torque at the
+    measured speed against a healthy one's (:mod:`companion.detect.load`), signed.
     """
 
     source: Source
@@ -96,10 +101,21 @@ class Channel:
         return f"{self.source}.{self.signal}.{self.n_filt}"
 
     def check(self) -> None:
-        if self.source not in ("one_step", "free_run"):
-            raise ConfigError(f"channel source must be one_step or free_run, got {self.source!r}")
+        if self.source not in ("one_step", "free_run", "load"):
+            raise ConfigError(
+                f"channel source must be one_step, free_run or load, got {self.source!r}"
+            )
         if self.signal not in SIGNAL_INDEX:
-            raise ConfigError(f"channel signal must be rpm, power or temperature: {self.signal!r}")
+            raise ConfigError(
+                f"channel signal must be rpm, power, temperature or torque: {self.signal!r}"
+            )
+        if (self.source == "load") != (self.signal == "torque"):
+            raise ConfigError(
+                f"channel {self.name}: the load source has the one signal torque, and torque "
+                "comes only from the load source"
+            )
+        if self.source == "load" and not self.signed:
+            raise ConfigError(f"channel {self.name}: a load channel is signed")
         if self.common_mode and not self.signed:
             raise ConfigError(f"channel {self.name}: common_mode needs a signed channel")
         if not 1 <= self.n_filt <= 1000:
@@ -112,6 +128,8 @@ DEFAULT_CHANNELS: Final = (
     Channel("one_step", "power", n_filt=50, signed=False),
     Channel("one_step", "power", n_filt=150, signed=False),
     Channel("one_step", "rpm", n_filt=5, signed=False),
+    Channel("load", "torque", n_filt=10, signed=True, common_mode=True),
+    Channel("load", "torque", n_filt=150, signed=True, common_mode=True),
 )
 """Our detector: the free-running model's power and rpm against the other motors' (steady
 offsets: a stopped motor, weakened magnets, worn bearings, blade damage), smoothed over 0.5 s,
@@ -125,7 +143,16 @@ unbalanced rotor's rpm ripples from reading to reading, which a healthy rotor's 
 against a model that is handed the measured history (measured in closed-loop flight during
 design, on seeds of its own: healthy 10 s maxima at most 0.023 in 2 hours, a lost blade
 above twice that 0.17-0.38 s after onset in 8 of 8 runs, where the one-step E_P channels
-took 2-35 s)."""
+took 2-35 s).
+
+The load signature (:mod:`companion.detect.load`: the propeller's torque at its measured speed,
+from the current, against the other motors') over 0.1 s and 1.5 s: the signal manoeuvres do
+not disturb. Measured in closed-loop flight during design (seeds of their own, 8 healthy
+flights of 5 min and one of each fault from 150 s): healthy largest values 0.14 (0.1 s) and
+0.029 (1.5 s); after onset, median -0.15 for D2, -0.16 for D4, -0.11 for D3, -0.20 (swinging
+from -0.84 to +0.45) for a lost blade, +0.16 for worn bearings, -0.03 for D1.
+The short window is the lost blade's (1.5 times the healthy largest in 0.05 s), the long
+one the damaged blade's and the worn bearing's."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,6 +219,8 @@ class DetectorConfig:
             (default 1e-3: one confirmed false fault per 1,000 flight hours).
         n_motors: motors per vehicle, to share the target rate among them.
         block_s: calibration block length (s) for the extreme-value fit.
+        load: the airframe's motor, ESC and propeller constants the ``load`` channels read
+            (:class:`companion.detect.load.LoadModel`; default the X500's).
     """
 
     channels: tuple[Channel, ...] = DEFAULT_CHANNELS
@@ -218,6 +247,7 @@ class DetectorConfig:
     target_false_faults_per_hour: float = 1e-3
     n_motors: int = 4
     block_s: float = 10.0
+    load: LoadModel = field(default_factory=LoadModel)
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -269,6 +299,8 @@ class DetectorConfig:
         try:
             kw = dict(d)
             kw["channels"] = tuple(Channel(**c) for c in kw.get("channels", ()))
+            if isinstance(kw.get("load"), Mapping):
+                kw["load"] = LoadModel(**kw["load"])
             for key in ("rpm_range", "voltage_range", "current_range", "temperature_range"):
                 if key in kw:
                     kw[key] = tuple(float(v) for v in kw[key])

@@ -18,6 +18,12 @@ The physics (docs/evaluation.md, "Which fault"): at a given throttle and voltage
 - **weakened magnets** raise the KV: the motor spins faster at the same throttle and draws
   more current (rpm up, power up);
 - **bearing wear** adds friction: more current for slightly fewer rpm (rpm down, power up);
+- with a **load** channel (the propeller's torque at its measured speed, from the current,
+  :mod:`companion.detect.load`), the torque-coefficient deviation is measured directly: less
+  torque is blade damage or, from :data:`LOST_BLADE_LOSS`, a lost blade; more torque is worn
+  bearings (or weakened magnets, where the free run has rpm and power both up); the rpm's
+  reading-to-reading ripple says lost blade whatever the sign. These rules come first where a
+  load channel has a value;
 - an **ESC over temperature** shows in the temperature channel; none is watched yet, so it
   is never diagnosed (``unknown`` at most).
 
@@ -111,6 +117,57 @@ def thrust_loss(dr: float, dp: float) -> float:
     return float(min(100.0, max(0.0, 100.0 * (1.0 - k_q**0.8))))
 
 
+def loss_from_torque(dq: float) -> float:
+    """Estimated loss of thrust (per cent) from the propeller's torque-coefficient deviation
+    ``dq`` (the load channels': ``k_Q / k_Q,healthy - 1``), by blade-element scaling."""
+    if not math.isfinite(dq):
+        return math.nan
+    k_q = 1.0 + dq
+    if k_q <= 0.0:
+        return 100.0
+    return float(min(100.0, max(0.0, 100.0 * (1.0 - k_q**0.8))))
+
+
+def _load_rule(
+    channels: Sequence[Channel],
+    signal: str,
+    side: int,
+    deviations: Sequence[float],
+    thresholds: Sequence[float],
+) -> Diagnosis | None:
+    """The rules over the load signature (a direct estimate of the propeller's torque
+    coefficient, :mod:`companion.detect.load`), where a load channel has a value: the
+    confirming one if it is a load channel, else the longest defined one. None: no value."""
+    loads = [
+        (c, v)
+        for c, v in zip(channels, deviations, strict=True)
+        if c.source == "load" and math.isfinite(v)
+    ]
+    if not loads:
+        return None
+    conf = next(((c, v) for c, v in loads if c.name == signal), None)
+    ch, dq = conf if conf is not None else max(loads, key=lambda cv: cv[0].n_filt)
+    if conf is not None:
+        dq = math.copysign(max(abs(dq), 1e-9), side)
+    ripple = any(
+        c.source == "one_step" and c.signal == "rpm" and v > tau
+        for c, v, tau in zip(channels, deviations, thresholds, strict=True)
+    )
+    if ripple:
+        loss = loss_from_torque(dq) if dq < 0.0 else 50.0
+        why = f"rpm ripples reading to reading ({ch.name} {dq:+.2f})"
+        return Diagnosis("lost_blade", loss, why)
+    if dq < 0.0:
+        loss = loss_from_torque(dq)
+        kind = "lost_blade" if loss >= LOST_BLADE_LOSS else "blade_damage"
+        return Diagnosis(kind, loss, f"less torque at its speed: {ch.name} {dq:+.2f}")
+    dr = _first(channels, deviations, "free_run", "rpm")
+    dp = _first(channels, deviations, "free_run", "power")
+    if dr > 0.0 and dp > 0.0:
+        return Diagnosis("weakened_magnets", math.nan, "more current, rpm and power up (higher KV)")
+    return Diagnosis("bearing_wear", math.nan, f"more torque at its speed: {ch.name} {dq:+.2f}")
+
+
 def diagnose(  # noqa: PLR0911 (one return per rule of the table)
     channels: Sequence[Channel],
     signal: str,
@@ -132,6 +189,9 @@ def diagnose(  # noqa: PLR0911 (one return per rule of the table)
     """
     if signal == STALL:
         return Diagnosis("stopped_motor", 100.0, "stopped while commanded to turn")
+    load = _load_rule(channels, signal, side, deviations, thresholds)
+    if load is not None:
+        return load
     dr = _first(channels, deviations, "free_run", "rpm")
     dp = _first(channels, deviations, "free_run", "power")
     ripple = any(

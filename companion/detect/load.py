@@ -1,0 +1,201 @@
+"""The load signature: the torque a rotor takes at its measured speed, against a healthy one's.
+
+A propeller's drag torque is ``Q = k_Q omega^2``; a shortened or broken blade has a smaller
+``k_Q`` (a cut at ``r - c`` keeps ``((r - c) / r)^5`` of it: 17 % less for the thesis' D2, half
+for a lost blade), worn bearings add friction torque. The motor tells us its torque through its
+current, so from the ESC's telemetry alone, per reading:
+
+    P_bus = V I                                       the ESC's input power (bus voltage, current)
+    eta P_bus = V_m I_m = (Ke omega + R I_m) I_m       the winding's power, solved for I_m
+    Q_load = Ke I_m - Q_friction(omega) - J d omega/dt  the torque the propeller took
+    e = (Q_load - k_Q omega^2) / (k_Q max(omega, omega_floor)^2)   its deviation from a healthy k_Q
+
+Nothing here uses the recurrent model or the set-point: the error is what the rotor's physics
+says about its propeller. Its healthy spread in flight is dominated by what changes ``k_Q`` for
+every rotor alike (the inflow of a climb or descent, the air's density, a wrong constant), so
+the channels built on it (``Channel("load", "torque", ...)``) are signed and common-mode: the
+motor's smoothed error against the median of the others'. Measured in closed-loop flight
+(docs/evaluation.md, "The load signature"): what is left of a healthy rotor is a few per cent
+(gusts across the frame change the rotors' inflow apart), against -17 % for D2 and -50 % for a
+lost blade, and errors of 10-30 % in Ke, R, the efficiency or the friction change it little; the
+inertia ``J`` matters (the acceleration term), so it is a parameter of the airframe.
+
+The derivative is the difference to the motor's previous reading over their time difference:
+the smoothed error of ``n`` readings then holds ``J (omega_k - omega_{k-n}) / (n dt)``, the
+rotor's change of kinetic energy over the window, without the noise of a numerical derivative.
+The ESC's current is a sample at the end of the period over which the duty was held; the
+winding's current moved over it with the back-EMF (``dI = -Ke d omega / R``), so the period's
+mean drive torque is the sample's plus ``Ke^2 (omega_k - omega_{k-1}) / (2 R)``. Left out, it
+shows as an inertia 7 % too large: on random set-points' spool-ups (2,000 rpm in 0.1 s, the
+acceleration torque four times the drag) the healthy 0.1 s error reached 0.35 instead of 0.16.
+
+While the ESC brakes (bus power at or below zero: a rotor slowing faster than its load alone
+would slow it regenerates into the battery) the current measures the braking, not the
+propeller; below ``min_throttle`` the drag is small beside the friction and the acceleration
+term. Such a reading counts as no evidence (0, a healthy rotor's value), so a descent neither
+alarms nor empties the smoothing window (measured in closed-loop flight: with those readings
+kept, every largest healthy value came from the landing, up to 0.78 over 0.1 s; without, 0.12).
+Below idle throttle, without a previous reading, or with readings not after each other, the
+error is undefined (NaN). :func:`load_errors` (arrays, the batch detector) and
+:func:`load_error` (one reading, the pipeline) compute the same number.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from math import isnan
+from typing import Final
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from companion.errors import ConfigError
+
+F64 = NDArray[np.float64]
+TWO_PI: Final = 2.0 * math.pi
+RPM_TO_RAD_S: Final = TWO_PI / 60.0
+COULOMB_SMOOTHING_RAD_S: Final = 5.0
+"""The Coulomb friction torque rises through zero speed as ``tanh(omega / 5 rad/s)``."""
+
+
+@dataclass(frozen=True, slots=True)
+class LoadModel:
+    """An airframe's motor, ESC and propeller, in datasheet terms. Defaults: the X500 (Holybro
+    2216 KV880 motors, 1045 propellers), the values the simulator flies
+    (``companion.sim.vehicle_params``; a test holds them together).
+
+    Attributes:
+        kv_rpm_per_v: the motor's speed constant (rpm/V).
+        resistance_ohm: phase-to-phase winding resistance (ohm).
+        no_load_current_a: no-load current (A): the friction the motor overcomes unloaded.
+        viscous_friction_nm_s: viscous friction (N m s/rad).
+        esc_efficiency: bus power to winding power (0..1].
+        inertia_kg_m2: rotor plus propeller about the axis (kg m^2).
+        cp_static: the propeller's static power coefficient ``P / (rho n^3 D^5)``.
+        diameter_m: propeller diameter (m).
+        air_density_kg_m3: the air the thresholds were set in (a common factor: the
+            common-mode channels cancel its changes).
+        rpm_floor: the smallest speed in the denominator (rpm; default 3,000, about half an
+            X500's hover): below it a watt of sensor noise is a large share of the torque.
+        min_throttle: below this set-point a reading is no evidence (default 0.2: near idle
+            the propeller's drag is small beside the friction and the rotor's acceleration).
+    """
+
+    kv_rpm_per_v: float = 880.0
+    resistance_ohm: float = 0.105
+    no_load_current_a: float = 0.35
+    viscous_friction_nm_s: float = 1.0e-6
+    esc_efficiency: float = 0.97
+    inertia_kg_m2: float = 1.6e-5 + 0.012 * 0.254**2 / 12.0
+    cp_static: float = 0.045
+    diameter_m: float = 0.254
+    air_density_kg_m3: float = 101_325.0 / (287.05 * 288.15)
+    rpm_floor: float = 3000.0
+    min_throttle: float = 0.2
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.kv_rpm_per_v > 0.0, "kv_rpm_per_v must be > 0"),
+            (self.resistance_ohm > 0.0, "resistance_ohm must be > 0"),
+            (self.no_load_current_a >= 0.0, "no_load_current_a must be >= 0"),
+            (self.viscous_friction_nm_s >= 0.0, "viscous_friction_nm_s must be >= 0"),
+            (0.0 < self.esc_efficiency <= 1.0, "esc_efficiency must be in (0, 1]"),
+            (self.inertia_kg_m2 >= 0.0, "inertia_kg_m2 must be >= 0"),
+            (self.cp_static > 0.0, "cp_static must be > 0"),
+            (self.diameter_m > 0.0, "diameter_m must be > 0"),
+            (self.air_density_kg_m3 > 0.0, "air_density_kg_m3 must be > 0"),
+            (self.rpm_floor > 0.0, "rpm_floor must be > 0"),
+            (0.0 <= self.min_throttle <= 1.0, "min_throttle must be in [0, 1]"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(f"load model: {message}")
+
+    @property
+    def ke_v_s(self) -> float:
+        """Back-EMF constant (V s/rad), equal to the torque constant (N m/A)."""
+        return 60.0 / (TWO_PI * self.kv_rpm_per_v)
+
+    @property
+    def k_q(self) -> float:
+        """Healthy drag torque per speed squared (N m s^2): ``C_P rho D^5 / (2 pi)^3``."""
+        return self.cp_static * self.air_density_kg_m3 * self.diameter_m**5 / TWO_PI**3
+
+    @property
+    def friction_nm(self) -> float:
+        """Coulomb friction torque (N m) the no-load current overcomes."""
+        return self.ke_v_s * self.no_load_current_a
+
+
+def load_errors(
+    t: ArrayLike,
+    rpm: ArrayLike,
+    voltage: ArrayLike,
+    current: ArrayLike,
+    throttle: ArrayLike,
+    model: LoadModel,
+    *,
+    idle_throttle: float,
+) -> F64:
+    """Per reading of one motor (time-ordered), the relative deviation of the propeller's torque
+    from a healthy one's at the measured speed (module docstring); NaN where undefined."""
+    t_ = np.asarray(t, np.float64)
+    w = np.asarray(rpm, np.float64) * RPM_TO_RAD_S
+    p = np.asarray(voltage, np.float64) * np.asarray(current, np.float64)
+    u = np.asarray(throttle, np.float64)
+    ke, r = model.ke_v_s, model.resistance_ohm
+    out = np.full(len(t_), np.nan)
+    if len(t_) < 2:
+        return out
+    with np.errstate(invalid="ignore", divide="ignore"):
+        kw = ke * w
+        i_m = (np.sqrt(np.maximum(kw * kw + 4.0 * r * model.esc_efficiency * p, 0.0)) - kw) / (
+            2.0 * r
+        )
+        friction = model.friction_nm * np.tanh(w / COULOMB_SMOOTHING_RAD_S)
+        q = ke * i_m - friction - model.viscous_friction_nm_s * w
+        dt = np.diff(t_)
+        dw = np.diff(w)
+        acc = model.inertia_kg_m2 * dw / dt
+        held = ke * ke * dw / (2.0 * r)  # the period's mean drive torque (module docstring)
+        floor = model.rpm_floor * RPM_TO_RAD_S
+        ref = model.k_q * np.maximum(w[1:], floor) ** 2
+        e = (q[1:] + held - acc - model.k_q * w[1:] ** 2) / ref
+        weak = ~(p[1:] > 0.0) | ~(u[1:] >= model.min_throttle)
+        e[weak & np.isfinite(e)] = 0.0  # braking or near idle: no evidence (module docstring)
+        e[~(dt > 0.0) | ~(u[1:] >= idle_throttle)] = np.nan
+    out[1:] = e
+    return out
+
+
+def load_error(
+    dt: float,
+    rpm_prev: float,
+    rpm: float,
+    voltage: float,
+    current: float,
+    throttle: float,
+    model: LoadModel,
+    idle_throttle: float,
+) -> float:
+    """:func:`load_errors` for one reading, ``dt`` after the motor's previous one (plain floats:
+    a NumPy call per reading would cost more than the arithmetic)."""
+    if not (dt > 0.0 and throttle >= idle_throttle):
+        return math.nan
+    ke, r = model.ke_v_s, model.resistance_ohm
+    w = rpm * RPM_TO_RAD_S
+    kw = ke * w
+    power = voltage * current
+    disc = kw * kw + 4.0 * r * model.esc_efficiency * power
+    if isnan(disc) or isnan(rpm_prev):
+        return math.nan
+    if not (power > 0.0 and throttle >= model.min_throttle):
+        return 0.0  # braking or near idle: no evidence (module docstring)
+    i_m = (math.sqrt(disc if disc > 0.0 else 0.0) - kw) / (2.0 * r)
+    friction = model.friction_nm * math.tanh(w / COULOMB_SMOOTHING_RAD_S)
+    dw = w - rpm_prev * RPM_TO_RAD_S
+    q = ke * i_m + ke * ke * dw / (2.0 * r) - friction - model.viscous_friction_nm_s * w
+    acc = model.inertia_kg_m2 * dw / dt
+    floor = model.rpm_floor * RPM_TO_RAD_S
+    return (q - acc - model.k_q * w * w) / (model.k_q * max(w, floor) ** 2)

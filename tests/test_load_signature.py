@@ -1,0 +1,138 @@
+"""The load signature (companion/detect/load.py): a propeller's torque from ESC telemetry."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.detect.config import Channel, DetectorConfig
+from companion.detect.load import LoadModel, load_error, load_errors
+from companion.errors import ConfigError
+from companion.sim.physics import simulate
+from companion.sim.vehicle_params import X500
+
+
+def test_the_default_constants_are_the_x500s() -> None:
+    m, p, esc = X500.motor, X500.propeller, X500.esc
+    lm = LoadModel()
+    assert lm.ke_v_s == pytest.approx(m.ke_v_s)
+    assert lm.friction_nm == pytest.approx(m.friction_torque_nm)
+    assert lm.resistance_ohm == m.resistance_ohm
+    assert lm.viscous_friction_nm_s == m.viscous_friction_nm_s
+    assert lm.esc_efficiency == esc.efficiency
+    assert lm.inertia_kg_m2 == pytest.approx(m.rotor_inertia_kg_m2 + p.inertia_kg_m2)
+    assert lm.cp_static == p.cp_static
+    assert lm.diameter_m == p.diameter_m
+    assert lm.air_density_kg_m3 == pytest.approx(X500.air.density_kg_m3)
+
+
+def _run(condition: str, throttle: np.ndarray) -> np.ndarray:
+    """The noise-free state of one motor on the X500's battery, as the load errors see it."""
+    u = throttle.reshape(-1, 1, 1)
+    s = simulate(X500, u, [[condition]], seed=3)
+    t = np.arange(len(throttle)) / 100.0
+    e = load_errors(
+        t,
+        s.rpm[:, 0, 0],
+        s.voltage[:, 0, 0],
+        s.current[:, 0, 0],
+        throttle,
+        LoadModel(),
+        idle_throttle=0.1,
+    )
+    return e
+
+
+@pytest.mark.parametrize(
+    ("condition", "torque_factor"),
+    [("T", 1.0), ("D2", 0.5 * (1 + (117.0 / 127.0) ** 5)), ("prop_loss", 0.5)],
+)
+def test_a_steady_rotor_shows_its_propellers_torque_coefficient(
+    condition: str, torque_factor: float
+) -> None:
+    # hover throttle, still air: the error is the torque factor the simulator applied
+    e = _run(condition, np.full(600, 0.5))
+    assert np.isnan(e[0])  # no previous reading
+    mean = float(np.mean(e[300:]))
+    if condition == "prop_loss":
+        # the other blade's mass, unbalanced, pulls on the bearings with m r w^2 (a drag the
+        # motor pays for too), and its shaking modulates the sampled rpm and current: less
+        # than the half that is gone, still far beyond any healthy spread (measured -0.43)
+        assert -0.5 < mean < -0.35
+    else:
+        assert mean == pytest.approx(torque_factor - 1.0, abs=0.01)
+
+
+def test_the_acceleration_is_accounted_for() -> None:
+    # throttle steps up and down every 0.5 s: the rotor's kinetic energy changes, the
+    # propeller's torque coefficient does not; the error stays near zero once the motor runs
+    u = np.where((np.arange(2000) // 50) % 2 == 0, 0.4, 0.6)
+    e = _run("T", u)
+    windowed = np.convolve(e[200:], np.ones(50) / 50, mode="valid")
+    assert np.max(np.abs(windowed)) < 0.03
+    # without the acceleration term the same rotor looks damaged and healthy in turn
+    naive = _run_without_inertia(u)
+    assert np.max(np.abs(naive[200:])) > 0.3
+
+
+def _run_without_inertia(u: np.ndarray) -> np.ndarray:
+    s = simulate(X500, u.reshape(-1, 1, 1), [["T"]], seed=3)
+    t = np.arange(len(u)) / 100.0
+    return load_errors(
+        t,
+        s.rpm[:, 0, 0],
+        s.voltage[:, 0, 0],
+        s.current[:, 0, 0],
+        u,
+        LoadModel(inertia_kg_m2=0.0),
+        idle_throttle=0.1,
+    )
+
+
+def test_one_reading_equals_the_arrays() -> None:
+    rng = np.random.default_rng(0)
+    n = 200
+    t = np.cumsum(rng.uniform(0.008, 0.012, n))
+    rpm = 6000 + rng.normal(0, 300, n)
+    volt = 16 + rng.normal(0, 0.2, n)
+    amp = 4 + rng.normal(0, 2, n)  # some negative: braking
+    u = rng.uniform(0.0, 0.8, n)  # some below idle
+    rpm[50] = np.nan
+    lm = LoadModel()
+    arr = load_errors(t, rpm, volt, amp, u, lm, idle_throttle=0.1)
+    one = [math.nan] + [
+        load_error(t[k] - t[k - 1], rpm[k - 1], rpm[k], volt[k], amp[k], u[k], lm, 0.1)
+        for k in range(1, n)
+    ]
+    np.testing.assert_allclose(np.array(one), arr, rtol=1e-12, atol=1e-12, equal_nan=True)
+    assert (arr[amp * volt <= 0][1:] == 0.0).all() or np.isnan(arr[amp * volt <= 0]).any()
+    assert np.isnan(arr[u < 0.1][1:]).all()
+    assert np.isnan(arr[50])
+    assert np.isnan(arr[51])
+
+
+def test_braking_is_no_evidence() -> None:
+    lm = LoadModel()
+    assert load_error(0.01, 6000.0, 5000.0, 16.0, -2.0, 0.3, lm, 0.1) == 0.0
+    assert math.isnan(load_error(0.0, 6000.0, 6000.0, 16.0, 4.0, 0.5, lm, 0.1))
+    assert math.isnan(load_error(0.01, 6000.0, 6000.0, 16.0, 4.0, 0.05, lm, 0.1))
+
+
+def test_bad_constants_and_channels_are_refused() -> None:
+    with pytest.raises(ConfigError, match="esc_efficiency"):
+        LoadModel(esc_efficiency=1.5)
+    with pytest.raises(ConfigError, match="kv_rpm_per_v"):
+        LoadModel(kv_rpm_per_v=0.0)
+    with pytest.raises(ConfigError, match="torque"):
+        Channel("load", "power", 10, signed=True).check()
+    with pytest.raises(ConfigError, match="torque"):
+        Channel("free_run", "torque", 10, signed=True).check()
+    with pytest.raises(ConfigError, match="signed"):
+        Channel("load", "torque", 10).check()
+    # the constants travel with the detector's config (the calibration file)
+    cfg = DetectorConfig(load=LoadModel(kv_rpm_per_v=920.0))
+    assert DetectorConfig.from_json(cfg.to_json()) == cfg
+    with pytest.raises(ConfigError, match="resistance_ohm"):
+        DetectorConfig.from_json({**cfg.to_json(), "load": {"resistance_ohm": -1.0}})

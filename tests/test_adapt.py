@@ -95,6 +95,7 @@ def sim() -> dict[str, list[MotorRun]]:
     )
     return {
         "base": base,
+        "bench": simulate_batch([Scenario("bench", "healthy", 1, 200.0)]),
         "healthy": other[0:4],
         "healthy2": other[4:8],
         "D2": other[8:12],
@@ -192,9 +193,11 @@ def test_damaged_motor_refused(
 def test_single_motor_warns(
     pred: Predictor, sim: dict[str, list[MotorRun]], base: Calibration
 ) -> None:
-    # one motor of the airframe the base was made on (one motor of another airframe cannot
-    # be told from a faulty one: nothing to compare it with)
-    check = healthy_check(pred, _motors(sim["base"][:1], "bench.csv"), base)
+    # a stand with one motor of the airframe the base was made on (one motor of another
+    # airframe cannot be told from a faulty one: nothing to compare it with). A stand, not one
+    # motor cut out of a flight: alone, a flying rotor's load follows the climb's inflow,
+    # which the other motors' common mode removes in flight and a stand does not have
+    check = healthy_check(pred, _motors(sim["bench"], "bench.csv"), base)
     assert check.ok, check.problems
     assert any("single motor" in w for w in check.warnings)
 

@@ -132,8 +132,8 @@ def test_pipeline_decides_exactly_what_batch_decides(
 ) -> None:
     cal = _calibration(
         predictor,
-        (0.15, 0.03, 0.15, 0.12, 0.04, 0.3, 0.08),
-        (0.002, -0.001, 0.0, 0.0, 0.0, 0.0, 0.001),
+        (0.15, 0.03, 0.15, 0.12, 0.04, 0.3, 0.2, 0.08),
+        (0.002, -0.001, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001),
     )
     cfg = cal.config
     by_vehicle: dict[str, list[MotorRun]] = {}
@@ -220,7 +220,7 @@ def test_out_of_envelope_abstains_even_when_the_errors_are_huge(predictor: Predi
 
 
 def test_calibration_mismatch_and_file_errors(predictor: Predictor, tmp_path: Path) -> None:
-    cal = _calibration(predictor, (0.1, 0.02, 0.1, 0.08, 0.03, 0.3, 0.08))
+    cal = _calibration(predictor, (0.1, 0.02, 0.1, 0.08, 0.03, 0.3, 0.2, 0.08))
     path = cal.save(tmp_path / "m.calibration.json")
     again = load_calibration(path)
     assert again.thresholds == cal.thresholds

@@ -12,7 +12,7 @@ from companion.detect.config import DEFAULT_CHANNELS, STALL
 from companion.detect.diagnosis import diagnose, loss_from_torque, thrust_loss
 
 NAMES = [c.name for c in DEFAULT_CHANNELS]
-TAUS = [0.77, 0.09, 0.18, 0.13, 0.05, 0.3, 0.06]
+TAUS = [0.77, 0.09, 0.18, 0.13, 0.05, 0.3, 0.2, 0.06]
 
 
 def _devs(**kw: float) -> list[float]:
@@ -78,6 +78,15 @@ def test_the_confirming_side_decides_where_its_own_value_is_missing() -> None:
         ("load.torque.10", -1, {"load_torque_10": -0.5, "load_torque_150": -0.1}, "lost_blade"),
         # the ripple says lost blade whatever the load's sign at that reading
         ("load.torque.10", 1, {"load_torque_10": 0.4, "one_step_rpm_5": 0.2}, "lost_blade"),
+        # slowing far faster than its drag, the rpm falling against the model: braked
+        (
+            "load.torque.10",
+            1,
+            {"load_torque_10": 6.6, "free_run_rpm_50": -0.1, "one_step_rpm_5": 0.7},
+            "stopped_motor",
+        ),
+        # the short window swinging beyond its own threshold: a shaking rotor
+        ("load.torque.25", -1, {"load_torque_10": 0.45, "load_torque_25": -0.3}, "lost_blade"),
         # more torque at its speed: friction
         ("load.torque.150", 1, {"load_torque_150": 0.16}, "bearing_wear"),
         # ... unless the free run has rpm and power both up: a higher KV
@@ -101,7 +110,9 @@ def test_the_load_signature_decides_where_it_has_a_value(
 ) -> None:
     d = diagnose(DEFAULT_CHANNELS, signal, side, _devs(**devs), TAUS)
     assert d.kind == kind, d
-    assert "load.torque" in d.basis or kind == "weakened_magnets"
+    assert "load.torque" in d.basis or kind in ("weakened_magnets", "lost_blade")
+    if kind == "lost_blade":
+        assert d.thrust_loss_pct == 50.0
 
 
 def test_severity_from_the_load_follows_the_blade_scaling() -> None:

@@ -14,8 +14,13 @@ Reported per class: detection rate (a confirmed fault on the faulty motor before
 or the run's end), commands sent, fault-onset-to-command delay p50 and p95 (s, the response
 stage's decision, which the live service hands to MAVSDK within its own path, docs/
 performance.md), and the outcomes. Targets: prop loss and motor stop 100 % with p95 <= 0.3 s;
-healthy: zero commands. The 5 full-stack real-time runs per class are ``companion demo --json``
-(tests/test_demo.py runs one). Nothing here lowers a target: a miss is printed as a miss.
+healthy: zero commands. Nothing here lowers a target: a miss is printed as a miss.
+
+``--realtime N`` runs, after the virtual flights (or alone, with ``--runs 0 --healthy 0``), N
+full-stack real-time demos per class, one at a time: ``companion demo --json`` in a process of
+its own (the onboard service, MAVSDK over loopback UDP to the mock PX4, the ESC nodes on a
+python-can bus), the fault on a random motor at a random time of the cruise; their delay is
+the timeline's fault onset to the command received by the vehicle.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import json
 import logging
 import math
 import os
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -115,6 +121,61 @@ def table(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+REALTIME_CRUISE_S = (15.0, 25.0)
+"""Onsets of the real-time runs (s after power-on): the demo's mission cruises from about 12 s."""
+
+
+def realtime(fault: str, seed: int) -> dict[str, Any]:
+    """One full-stack real-time ``companion demo --json`` (a process of its own)."""
+    rng = np.random.default_rng([seed, CLASSES.index(fault), 77])
+    motor, at = int(rng.integers(0, 4)), float(rng.uniform(*REALTIME_CRUISE_S))
+    cmd = [sys.executable, "-m", "companion", "demo", "--json", "--fault", fault]
+    cmd += ["--motor", str(motor), "--at", f"{at:.2f}", "--seed", str(seed)]
+    t = time.monotonic()
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    row: dict[str, Any] = {"fault": fault, "seed": seed, "motor": motor, "at": at}
+    row["wall_s"] = time.monotonic() - t
+    try:
+        summary = json.loads(done.stdout)
+    except json.JSONDecodeError:
+        row.update(error=(done.stderr or done.stdout)[-500:], detected=False, commands=0)
+        return row
+    delays = summary["delays_s"]
+    row.update(
+        detected=delays["onset_to_confirmation"] is not None,
+        commands=summary["commands"],
+        delay=delays["onset_to_command_received"],
+        confirmation=delays["onset_to_confirmation"],
+        outcome=summary["outcome"]["kind"],
+        energy=summary["outcome"].get("impact_energy_j"),
+        in_order=summary["in_order"],
+    )
+    return row
+
+
+def realtime_table(rows: Sequence[dict[str, Any]]) -> str:
+    lines = [
+        "| class | runs | confirmed | commanded | onset to command received, each (s) | outcomes |",
+        "|---|---|---|---|---|---|",
+    ]
+    for fault in CLASSES:
+        rs = [r for r in rows if r["fault"] == fault]
+        if not rs:
+            continue
+        delays = ", ".join("-" if r.get("delay") is None else f"{r['delay']:.2f}" for r in rs)
+        outcomes: dict[str, int] = {}
+        for r in rs:
+            k = str(r.get("outcome", "error"))
+            outcomes[k] = outcomes.get(k, 0) + 1
+        lines.append(
+            f"| {fault} | {len(rs)} | {sum(r['detected'] for r in rs)} | "
+            f"{sum(r['commands'] > 0 for r in rs)} | {delays} | "
+            + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items()))
+            + " |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", type=int, default=100, help="flights per fault class")
@@ -122,6 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--classes", default=",".join(CLASSES), help="comma-separated classes")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--json", help="write the rows and the summary here")
+    parser.add_argument(
+        "--realtime", type=int, default=0, metavar="N", help="full-stack real-time runs per class"
+    )
     args = parser.parse_args(argv)
     classes = [c for c in args.classes.split(",") if c]
     bad = [c for c in classes if c not in CLASSES]
@@ -130,14 +194,24 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [(c, s) for c in classes for s in range(args.runs)]
     jobs += [("none", s) for s in range(args.healthy)]
     t = time.monotonic()
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        rows = list(pool.map(one, jobs))
-    summary = summarize(rows)
-    print(table(summary))
-    print(f"{len(rows)} flights in {time.monotonic() - t:.0f} s wall", file=sys.stderr)
+    rows: list[dict[str, Any]] = []
+    if jobs:
+        with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+            rows = list(pool.map(one, jobs))
+        print(table(summarize(rows)))
+        print(f"{len(rows)} flights in {time.monotonic() - t:.0f} s wall", file=sys.stderr)
+    live = []
+    for c in classes:
+        for s in range(args.realtime):
+            live.append(realtime(c, s))
+            r = live[-1]
+            print(f"real time {c} {s}: {r.get('delay')} s, {r.get('outcome')}", file=sys.stderr)
+    if live:
+        print(realtime_table(live))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"summary": summary, "rows": rows}, f, indent=1)
+            out = {"summary": summarize(rows), "rows": rows, "realtime": live}
+            json.dump(out, f, indent=1)
     return 0
 
 

@@ -49,7 +49,11 @@ recording's healthy majority: a fault in less than half of the recording still c
 above it (tested: a propeller lost at 70 s of 120 s on a stand with a bench supply's ripple is
 refused, the same recording without the loss accepted). A fault present from the start of a
 single-motor recording moves the level itself: only the sanity limits (3) see it, as before
-(nothing to compare a single motor with). Fewer than :data:`STAND_MIN_BLOCKS` blocks: no
+(nothing to compare a single motor with). The load channels (:mod:`companion.detect.load`) are
+not checked on a stand at all (a warning says so): they read the current as torque, so a bench
+supply's current ripple reads as a torque ripple, and the steps of a stand profile as
+accelerations against the airframe's constants; the adapted stand calibration fits them on the
+stand's own data. Fewer than :data:`STAND_MIN_BLOCKS` blocks: no
 shift (a warning). Recordings of two motors or more keep the base thresholds unchanged.
 
 **The limits** (measured with the shipped model on the simulator: 4 seeds x {flight, random}
@@ -500,9 +504,17 @@ def healthy_check(
             raised, note = _stand_shift(motors[i].arrays, detected[i], bias, base)
             stand_shift[rec] = raised
             thresholds[i] = [
-                t + raised[ch.name] for t, ch in zip(base.thresholds, cfg.channels, strict=True)
+                math.inf if ch.source == "load" else t + raised[ch.name]
+                for t, ch in zip(base.thresholds, cfg.channels, strict=True)
             ]
             warnings.append(f"{rec}: {note}")
+            if any(ch.source == "load" for ch in cfg.channels):
+                warnings.append(
+                    f"{rec}: the load channels are not checked on a single motor: with no other "
+                    "motor to compare with, its torque against the airframe's constants moves "
+                    "with the stand's supply, mount and steps (a supply's current ripple alone "
+                    "reads as a torque ripple); the adapted calibration fits them on the stand"
+                )
         decisions = {
             i: decide(
                 detected[i],

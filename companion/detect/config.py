@@ -129,6 +129,7 @@ DEFAULT_CHANNELS: Final = (
     Channel("one_step", "power", n_filt=150, signed=False),
     Channel("one_step", "rpm", n_filt=5, signed=False),
     Channel("load", "torque", n_filt=10, signed=True, common_mode=True),
+    Channel("load", "torque", n_filt=25, signed=True, common_mode=True),
     Channel("load", "torque", n_filt=150, signed=True, common_mode=True),
 )
 """Our detector: the free-running model's power and rpm against the other motors' (steady
@@ -151,8 +152,10 @@ not disturb. Measured in closed-loop flight during design (seeds of their own, 8
 flights of 5 min and one of each fault from 150 s): healthy largest values 0.14 (0.1 s) and
 0.029 (1.5 s); after onset, median -0.15 for D2, -0.16 for D4, -0.11 for D3, -0.20 (swinging
 from -0.84 to +0.45) for a lost blade, +0.16 for worn bearings, -0.03 for D1.
-The short window is the lost blade's (1.5 times the healthy largest in 0.05 s), the long
-one the damaged blade's and the worn bearing's."""
+The short windows are the lost blade's: its shaking makes the measured rpm, and so the
+acceleration term, swing from reading to reading, which 0.1 s follows and 0.25 s averages
+(measured on 12 closed-loop lost blades: sustained beyond 0.25 within 0.14-0.21 s over 0.25 s);
+the long one is the damaged blade's and the worn bearing's."""
 
 
 @dataclass(frozen=True, slots=True)

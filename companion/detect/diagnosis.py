@@ -21,15 +21,21 @@ The physics (docs/evaluation.md, "Which fault"): at a given throttle and voltage
 - with a **load** channel (the propeller's torque at its measured speed, from the current,
   :mod:`companion.detect.load`), the torque-coefficient deviation is measured directly: less
   torque is blade damage or, from :data:`LOST_BLADE_LOSS`, a lost blade; more torque is worn
-  bearings (or weakened magnets, where the free run has rpm and power both up); the rpm's
-  reading-to-reading ripple says lost blade whatever the sign. These rules come first where a
-  load channel has a value;
+  bearings (or weakened magnets, where the free run has rpm and power both up); a shaking rotor
+  (the rpm's reading-to-reading ripple, or the shortest load window beyond its own threshold:
+  the unbalanced rotor's measured rpm swings) is a lost blade whatever the sign; a rotor braked
+  far beyond its drag (:data:`BRAKED_TORQUE`) is a stopped motor. These rules come first where
+  a load channel has a value;
 - an **ESC over temperature** shows in the temperature channel; none is watched yet, so it
   is never diagnosed (``unknown`` at most).
 
 Severity is the estimated loss of thrust in per cent, for the rotor classes (stopped motor:
-100; lost blade and blade damage: from the torque-coefficient ratio, below); NaN for the motor
-classes, where thrust is not what is lost.
+100; lost blade: 50, one blade of two; blade damage: from the torque-coefficient ratio, below);
+NaN for the motor classes, where thrust is not what is lost. With a load channel the ratio is
+measured directly (:func:`loss_from_torque`), on its shortest window: the longer window that
+confirms a slow fault still holds readings from before the onset at that moment (measured on
+D2-D4 in closed-loop flight: within 4 points of the simulated loss, against up to 5 below it
+from the confirming window).
 
 The torque-coefficient estimate: the free-running model predicts the healthy rotor's rpm and
 power at this throttle, so the signed smoothed errors ``dr`` (rpm) and ``dp`` (power) give the
@@ -70,6 +76,16 @@ LOST_BLADE_LOSS: Final = 35.0
 """An estimated thrust loss (per cent) from which a rotor fault without ripple is called a lost
 blade rather than blade damage (a lost blade takes half the thrust; the thesis' worst damage,
 D4, about a fifth)."""
+
+
+BRAKED_TORQUE: Final = 2.0
+"""A load deviation above this (three times a healthy propeller's torque at that speed), with
+the rpm not above the model's, is a rotor slowing far faster than its propeller's drag
+explains: a motor whose ESC stopped driving it and brakes it (measured on stopped motors in
+closed-loop flight: +6.6 over 0.1 s; worn bearings +0.16, a lost blade's swings up to +0.5)."""
+
+LOST_BLADE_THRUST_LOSS: Final = 50.0
+"""A lost blade's loss of thrust (per cent): one of a two-blade propeller's two."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -128,7 +144,7 @@ def loss_from_torque(dq: float) -> float:
     return float(min(100.0, max(0.0, 100.0 * (1.0 - k_q**0.8))))
 
 
-def _load_rule(
+def _load_rule(  # noqa: PLR0911 (one return per rule of the table)
     channels: Sequence[Channel],
     signal: str,
     side: int,
@@ -153,15 +169,29 @@ def _load_rule(
         c.source == "one_step" and c.signal == "rpm" and v > tau
         for c, v, tau in zip(channels, deviations, thresholds, strict=True)
     )
-    if ripple:
-        loss = loss_from_torque(dq) if dq < 0.0 else 50.0
-        why = f"rpm ripples reading to reading ({ch.name} {dq:+.2f})"
-        return Diagnosis("lost_blade", loss, why)
-    if dq < 0.0:
-        loss = loss_from_torque(dq)
-        kind = "lost_blade" if loss >= LOST_BLADE_LOSS else "blade_damage"
-        return Diagnosis(kind, loss, f"less torque at its speed: {ch.name} {dq:+.2f}")
     dr = _first(channels, deviations, "free_run", "rpm")
+    if dq > BRAKED_TORQUE and not dr > 0.0:
+        why = f"slowing far faster than its propeller's drag: braked ({ch.name} {dq:+.1f})"
+        return Diagnosis("stopped_motor", 100.0, why)
+    # the shaking: the shortest configured load window beyond its own threshold
+    k = min(
+        (i for i, c in enumerate(channels) if c.source == "load"), key=lambda i: channels[i].n_filt
+    )
+    short_ch, short = channels[k], float(deviations[k])
+    if ripple or abs(short) > thresholds[k]:
+        what = (
+            "rpm ripples reading to reading" if ripple else f"{short_ch.name} swings {short:+.2f}"
+        )
+        return Diagnosis("lost_blade", LOST_BLADE_THRUST_LOSS, f"a shaking rotor: {what}")
+    if dq < 0.0:
+        if loss_from_torque(dq) >= LOST_BLADE_LOSS:
+            why = f"half the torque at its speed: {ch.name} {dq:+.2f}"
+            return Diagnosis("lost_blade", LOST_BLADE_THRUST_LOSS, why)
+        # severity from the shortest window: the longer one that confirmed still holds
+        # readings from before the onset, so at confirmation it shows part of the loss only
+        first = min(loads, key=lambda cv: cv[0].n_filt)[1]
+        loss = loss_from_torque(first if first < 0.0 else dq)
+        return Diagnosis("blade_damage", loss, f"less torque at its speed: {ch.name} {dq:+.2f}")
     dp = _first(channels, deviations, "free_run", "power")
     if dr > 0.0 and dp > 0.0:
         return Diagnosis("weakened_magnets", math.nan, "more current, rpm and power up (higher KV)")

@@ -44,7 +44,7 @@ from companion.detect.calibration import (
 )
 from companion.detect.config import DECIDING_STATES, SIGNAL_INDEX, STALL, DetectorConfig
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
-from companion.detect.load import load_error
+from companion.detect.load import LoadConstants, load_error
 from companion.detect.residuals import POWER_FLOOR_W, RPM_FLOOR
 from companion.errors import InputError
 from companion.model.default import default_model_path
@@ -206,6 +206,13 @@ def _signed(
     )
 
 
+def _median(xs: list[float]) -> float:
+    """``statistics.median`` for the few values of a vehicle's motors, sorting in place."""
+    xs.sort()
+    k = len(xs) // 2
+    return xs[k] if len(xs) % 2 else (xs[k - 1] + xs[k]) / 2.0
+
+
 def _abs3(e: tuple[float, float, float]) -> tuple[float, float, float]:
     return (abs(e[0]), abs(e[1]), abs(e[2]))
 
@@ -213,6 +220,10 @@ def _abs3(e: tuple[float, float, float]) -> tuple[float, float, float]:
 @dataclass(slots=True)
 class _Motor:
     rings: list[deque[float]]
+    totals: list[float]
+    """Each window's running sum."""
+    fresh: list[int]
+    """Readings added to each running sum since it was last summed afresh."""
     latest: list[float]
     latest_t: list[float]
     counts: list[int]
@@ -294,6 +305,7 @@ class Pipeline:
             for c in cfg.channels
         ]
         self._has_load = any(c.source == "load" for c in cfg.channels)
+        self._load = LoadConstants.of(cfg.load)
         self._env = []
         for key, col in (("throttle", -1), ("voltage", 1)):
             if key in self.envelope:
@@ -333,6 +345,8 @@ class Pipeline:
         n = len(self.config.channels)
         return _Motor(
             rings=[deque(maxlen=c.n_filt) for c in self.config.channels],
+            totals=[0.0] * n,
+            fresh=[0] * n,
             latest=[NAN] * n,
             latest_t=[NAN] * n,
             counts=[0] * n,
@@ -541,7 +555,7 @@ class Pipeline:
         devs: list[float] = []  # per channel, what the diagnosis reads (batch.decide)
         el = NAN
         if self._has_load:
-            el = load_error(t - m.prev_t, m.prev_rpm, *x[:3], u, cfg.load, idle)
+            el = load_error(t - m.prev_t, m.prev_rpm, *x[:3], u, self._load, idle)
             if isnan(el):
                 el = 0.0  # only an active reading uses it (batch.motor_stats says why)
         m.prev_t, m.prev_rpm = t, x[0]
@@ -555,18 +569,30 @@ class Pipeline:
             m.latest_t[c] = t
             if not active:
                 ring.clear()
+                m.totals[c] = 0.0
+                m.fresh[c] = 0
                 m.counts[c] = 0
                 m.latest[c] = NAN
                 stats.append(NAN)
                 continue
             e = errs[src][sig]
-            ring.append(e if signed else abs(e))
+            v = e if signed else abs(e)
+            # a running total (a window's sum each reading would cost n additions), summed
+            # afresh once per window length so that rounding cannot accumulate
+            m.fresh[c] += 1
+            if m.fresh[c] >= n:
+                ring.append(v)
+                m.totals[c] = sum(ring)
+                m.fresh[c] = 0
+            else:
+                m.totals[c] += v - ring[0] if len(ring) == n else v
+                ring.append(v)
             if len(ring) < n:
                 m.counts[c] = 0
                 m.latest[c] = NAN
                 stats.append(NAN)
                 continue
-            raw = m.latest[c] = sum(ring) / n
+            raw = m.latest[c] = m.totals[c] / n
             if common:
                 limit = cfg.telemetry_timeout_s
                 others = [
@@ -580,7 +606,8 @@ class Pipeline:
                     abstained = True
                     self.counters["common_mode_abstained"] += 1
                     continue
-                raw -= median([*others, raw])  # batch.remove_common_mode says why
+                others.append(raw)
+                raw -= _median(others)  # batch.remove_common_mode says why
             dev = raw - self._bias[c] if signed else raw
             devs[c] = dev
             s = abs(dev)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from companion.detect.config import Channel, DetectorConfig
-from companion.detect.load import LoadModel, load_error, load_errors
+from companion.detect.load import LoadConstants, LoadModel, load_error, load_errors
 from companion.errors import ConfigError
 from companion.sim.physics import simulate
 from companion.sim.vehicle_params import X500
@@ -101,10 +101,11 @@ def test_one_reading_equals_the_arrays() -> None:
     u = rng.uniform(0.0, 0.8, n)  # some below idle
     rpm[50] = np.nan
     lm = LoadModel()
+    k = LoadConstants.of(lm)
     arr = load_errors(t, rpm, volt, amp, u, lm, idle_throttle=0.1)
     one = [math.nan] + [
-        load_error(t[k] - t[k - 1], rpm[k - 1], rpm[k], volt[k], amp[k], u[k], lm, 0.1)
-        for k in range(1, n)
+        load_error(t[i] - t[i - 1], rpm[i - 1], rpm[i], volt[i], amp[i], u[i], k, 0.1)
+        for i in range(1, n)
     ]
     np.testing.assert_allclose(np.array(one), arr, rtol=1e-12, atol=1e-12, equal_nan=True)
     assert (arr[amp * volt <= 0][1:] == 0.0).all() or np.isnan(arr[amp * volt <= 0]).any()
@@ -114,7 +115,7 @@ def test_one_reading_equals_the_arrays() -> None:
 
 
 def test_braking_is_no_evidence() -> None:
-    lm = LoadModel()
+    lm = LoadConstants.of(LoadModel())
     assert load_error(0.01, 6000.0, 5000.0, 16.0, -2.0, 0.3, lm, 0.1) == 0.0
     assert math.isnan(load_error(0.0, 6000.0, 6000.0, 16.0, 4.0, 0.5, lm, 0.1))
     assert math.isnan(load_error(0.01, 6000.0, 6000.0, 16.0, 4.0, 0.05, lm, 0.1))
@@ -136,3 +137,42 @@ def test_bad_constants_and_channels_are_refused() -> None:
     assert DetectorConfig.from_json(cfg.to_json()) == cfg
     with pytest.raises(ConfigError, match="resistance_ohm"):
         DetectorConfig.from_json({**cfg.to_json(), "load": {"resistance_ohm": -1.0}})
+
+
+def test_arrival_jitter_does_not_read_as_acceleration() -> None:
+    # a spooling rotor's readings stamped on arrival with up to 4 ms of scheduling jitter (a
+    # loaded companion computer): counted in ESC periods, the error is the one of the evenly
+    # stamped readings; taken as stamped, the same rotor swings far beyond any healthy 0.1 s
+    # value
+    throttle = np.where((np.arange(1000) // 50) % 2 == 0, 0.4, 0.6)
+    s = simulate(X500, throttle.reshape(-1, 1, 1), [["T"]], seed=3)
+    t = np.arange(1000) / 100.0
+    jittered = t + np.random.default_rng(1).uniform(-0.004, 0.004, 1000)
+    cols = (s.rpm[:, 0, 0], s.voltage[:, 0, 0], s.current[:, 0, 0], throttle)
+    even = load_errors(t, *cols, LoadModel(), idle_throttle=0.1)
+    rounded = load_errors(jittered, *cols, LoadModel(), idle_throttle=0.1)
+    stamped = load_errors(jittered, *cols, LoadModel(telemetry_period_s=0.0), idle_throttle=0.1)
+    np.testing.assert_allclose(rounded[1:], even[1:], rtol=1e-12, atol=1e-12)
+    # lost frames: one (20 ms) counts as one period, two (30 ms) as three; at readings where
+    # the rotor still accelerates (just after a step up)
+    keep = np.ones(1000, bool)
+    keep[[552, 654, 655]] = False
+    idx = np.flatnonzero(keep)
+    lost = load_errors(t[keep], *(c[keep] for c in cols), LoadModel(), idle_throttle=0.1)
+    rpm, volt, amp = cols[0], cols[1], cols[2]
+    k = LoadConstants.of(LoadModel())
+    stamped_k = LoadConstants.of(LoadModel(telemetry_period_s=0.0))
+    for gone, periods in ((552, 1), (654, 3)):
+        j = int(np.searchsorted(idx, gone + periods - (1 if periods == 1 else 2)))
+        now, before = idx[j], idx[j - 1]
+        args = (rpm[before], rpm[now], volt[now], amp[now], throttle[now])
+        assert amp[now] > 0
+        assert lost[j] == pytest.approx(load_error(0.01 * periods, *args, k, 0.1), rel=1e-12)
+        if periods == 1:  # as stamped, the 20 ms would halve the acceleration term
+            assert lost[j] != pytest.approx(load_error(0.02, *args, stamped_k, 0.1), rel=1e-3)
+
+    def window(e: np.ndarray) -> np.ndarray:
+        return np.convolve(e[100:], np.ones(10) / 10, mode="valid")
+
+    assert np.max(np.abs(window(even))) < 0.1
+    assert np.max(np.abs(window(stamped))) > 0.3

@@ -20,6 +20,17 @@ motor's smoothed error against the median of the others'. Measured in closed-loo
 lost blade, and errors of 10-30 % in Ke, R, the efficiency or the friction change it little; the
 inertia ``J`` matters (the acceleration term), so it is a parameter of the airframe.
 
+The interval between two readings counts as one ESC reporting period
+(``telemetry_period_s``) unless it spans :data:`LOST_FRAME_PERIODS` or more, then as the whole
+number of periods it spans: an ESC samples on its own clock, and what varies from reading to
+reading is when its frame arrived (a busy bus, the reader thread, a loaded machine: 5 ms of
+scheduling jitter against a 10 ms period is not rare, and two frames delivered together are
+0 and 20 ms apart). A rotor's speed change over one period divided by a stamped interval half
+as long would read as twice the acceleration, and J d omega/dt of a manoeuvring rotor is of
+the order of the drag torque itself; counted in periods, the window's sum telescopes to the
+speed change over the window whatever the stamps. A single lost frame costs one period of
+the window's acceleration term (a tenth of it over 0.1 s).
+
 The derivative is the difference to the motor's previous reading over their time difference:
 the smoothed error of ``n`` readings then holds ``J (omega_k - omega_{k-n}) / (n dt)``, the
 rotor's change of kinetic energy over the window, without the noise of a numerical derivative.
@@ -45,7 +56,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from math import isnan
-from typing import Final
+from typing import Final, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -55,6 +66,9 @@ from companion.errors import ConfigError
 F64 = NDArray[np.float64]
 TWO_PI: Final = 2.0 * math.pi
 RPM_TO_RAD_S: Final = TWO_PI / 60.0
+LOST_FRAME_PERIODS: Final = 2.5
+"""An interval shorter than this many ESC periods is one period (arrival jitter); a longer one
+is as many whole periods as it spans (lost frames)."""
 COULOMB_SMOOTHING_RAD_S: Final = 5.0
 """The Coulomb friction torque rises through zero speed as ``tanh(omega / 5 rad/s)``."""
 
@@ -80,6 +94,9 @@ class LoadModel:
             X500's hover): below it a watt of sensor noise is a large share of the torque.
         min_throttle: below this set-point a reading is no evidence (default 0.2: near idle
             the propeller's drag is small beside the friction and the rotor's acceleration).
+        telemetry_period_s: the ESC's reporting period (s; default 0.01, 100 Hz; 0: take the
+            intervals as stamped). An interval between readings counts as one period unless
+            it spans several (module docstring).
     """
 
     kv_rpm_per_v: float = 880.0
@@ -93,6 +110,7 @@ class LoadModel:
     air_density_kg_m3: float = 101_325.0 / (287.05 * 288.15)
     rpm_floor: float = 3000.0
     min_throttle: float = 0.2
+    telemetry_period_s: float = 0.01
 
     def __post_init__(self) -> None:
         checks = [
@@ -107,6 +125,7 @@ class LoadModel:
             (self.air_density_kg_m3 > 0.0, "air_density_kg_m3 must be > 0"),
             (self.rpm_floor > 0.0, "rpm_floor must be > 0"),
             (0.0 <= self.min_throttle <= 1.0, "min_throttle must be in [0, 1]"),
+            (0.0 <= self.telemetry_period_s <= 1.0, "telemetry_period_s must be 0..1 s"),
         ]
         for ok, message in checks:
             if not ok:
@@ -156,6 +175,10 @@ def load_errors(
         friction = model.friction_nm * np.tanh(w / COULOMB_SMOOTHING_RAD_S)
         q = ke * i_m - friction - model.viscous_friction_nm_s * w
         dt = np.diff(t_)
+        period = model.telemetry_period_s
+        if period > 0.0:  # whole periods: the ESC samples on its clock (module docstring)
+            periods = np.where(dt < LOST_FRAME_PERIODS * period, 1.0, np.round(dt / period))
+            dt = np.where(dt > 0.0, period * periods, dt)
         dw = np.diff(w)
         acc = model.inertia_kg_m2 * dw / dt
         held = ke * ke * dw / (2.0 * r)  # the period's mean drive torque (module docstring)
@@ -169,6 +192,37 @@ def load_errors(
     return out
 
 
+class LoadConstants(NamedTuple):
+    """A :class:`LoadModel`'s constants in the units :func:`load_error` computes in (made once:
+    a property per reading would cost more than the arithmetic)."""
+
+    ke: float
+    resistance: float
+    efficiency: float
+    friction: float
+    viscous: float
+    inertia: float
+    k_q: float
+    floor_rad_s: float
+    min_throttle: float
+    period: float
+
+    @classmethod
+    def of(cls, m: LoadModel) -> LoadConstants:
+        return cls(
+            m.ke_v_s,
+            m.resistance_ohm,
+            m.esc_efficiency,
+            m.friction_nm,
+            m.viscous_friction_nm_s,
+            m.inertia_kg_m2,
+            m.k_q,
+            m.rpm_floor * RPM_TO_RAD_S,
+            m.min_throttle,
+            m.telemetry_period_s,
+        )
+
+
 def load_error(
     dt: float,
     rpm_prev: float,
@@ -176,26 +230,27 @@ def load_error(
     voltage: float,
     current: float,
     throttle: float,
-    model: LoadModel,
+    k: LoadConstants,
     idle_throttle: float,
 ) -> float:
     """:func:`load_errors` for one reading, ``dt`` after the motor's previous one (plain floats:
     a NumPy call per reading would cost more than the arithmetic)."""
     if not (dt > 0.0 and throttle >= idle_throttle):
         return math.nan
-    ke, r = model.ke_v_s, model.resistance_ohm
+    if k.period > 0.0:  # whole periods (module docstring)
+        dt = k.period * (1 if dt < LOST_FRAME_PERIODS * k.period else round(dt / k.period))
+    ke, r = k.ke, k.resistance
     w = rpm * RPM_TO_RAD_S
     kw = ke * w
     power = voltage * current
-    disc = kw * kw + 4.0 * r * model.esc_efficiency * power
+    disc = kw * kw + 4.0 * r * k.efficiency * power
     if isnan(disc) or isnan(rpm_prev):
         return math.nan
-    if not (power > 0.0 and throttle >= model.min_throttle):
+    if not (power > 0.0 and throttle >= k.min_throttle):
         return 0.0  # braking or near idle: no evidence (module docstring)
     i_m = (math.sqrt(disc if disc > 0.0 else 0.0) - kw) / (2.0 * r)
-    friction = model.friction_nm * math.tanh(w / COULOMB_SMOOTHING_RAD_S)
     dw = w - rpm_prev * RPM_TO_RAD_S
-    q = ke * i_m + ke * ke * dw / (2.0 * r) - friction - model.viscous_friction_nm_s * w
-    acc = model.inertia_kg_m2 * dw / dt
-    floor = model.rpm_floor * RPM_TO_RAD_S
-    return (q - acc - model.k_q * w * w) / (model.k_q * max(w, floor) ** 2)
+    q = ke * i_m + ke * ke * dw / (2.0 * r) - k.friction * math.tanh(w / COULOMB_SMOOTHING_RAD_S)
+    q -= k.viscous * w + k.inertia * dw / dt
+    floor = w if w > k.floor_rad_s else k.floor_rad_s
+    return (q - k.k_q * w * w) / (k.k_q * floor * floor)

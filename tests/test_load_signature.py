@@ -158,8 +158,9 @@ def test_arrival_jitter_does_not_read_as_acceleration() -> None:
     keep = np.ones(1000, bool)
     keep[[552, 654, 655]] = False
     idx = np.flatnonzero(keep)
-    lost = load_errors(t[keep], *(c[keep] for c in cols), LoadModel(), idle_throttle=0.1)
     rpm, volt, amp = cols[0], cols[1], cols[2]
+    kept = (rpm[keep], volt[keep], amp[keep], throttle[keep])
+    lost = load_errors(t[keep], *kept, LoadModel(), idle_throttle=0.1)
     k = LoadConstants.of(LoadModel())
     stamped_k = LoadConstants.of(LoadModel(telemetry_period_s=0.0))
     for gone, periods in ((552, 1), (654, 3)):

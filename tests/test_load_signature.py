@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +14,7 @@ from companion.detect.load import LoadConstants, LoadModel, load_error, load_err
 from companion.errors import ConfigError
 from companion.sim.physics import simulate
 from companion.sim.vehicle_params import X500
+from companion.train.adapt_command import AdaptCommandError, load_model_file
 
 
 def test_the_default_constants_are_the_x500s() -> None:
@@ -177,3 +180,25 @@ def test_arrival_jitter_does_not_read_as_acceleration() -> None:
 
     assert np.max(np.abs(window(even))) < 0.1
     assert np.max(np.abs(window(stamped))) > 0.3
+
+
+def test_the_load_model_file_for_adapt(tmp_path: Path) -> None:
+    shipped = load_model_file(Path(__file__).parent.parent / "params" / "x500_load.toml")
+    for f in dataclasses.fields(LoadModel):
+        assert getattr(shipped, f.name) == pytest.approx(getattr(LoadModel(), f.name), rel=1e-4)
+    mine = tmp_path / "x8.toml"
+    mine.write_text("[load]\nkv_rpm_per_v = 920\ninertia_kg_m2 = 9e-5\n")
+    got = load_model_file(mine)
+    assert (got.kv_rpm_per_v, got.inertia_kg_m2, got.resistance_ohm) == (920.0, 9e-5, 0.105)
+    for text, why in (
+        ("[load]\nkv = 920\n", "unknown key.*kv.*known: kv_rpm_per_v"),
+        ("[load]\nkv_rpm_per_v = 'fast'\n", "must be numbers"),
+        ("[load]\nesc_efficiency = 2.0\n", "esc_efficiency must be in"),
+        ("[motor]\nkv_rpm_per_v = 920\n", r"no \[load\] table"),
+        ("[load\n", "not a TOML file"),
+    ):
+        mine.write_text(text)
+        with pytest.raises(AdaptCommandError, match=why):
+            load_model_file(mine)
+    with pytest.raises(AdaptCommandError, match="no such file"):
+        load_model_file(tmp_path / "missing.toml")

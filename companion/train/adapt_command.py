@@ -8,6 +8,7 @@ readers and (with ``--fine-tune``) torch come in when the command runs.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import math
@@ -21,6 +22,7 @@ from companion.errors import CompanionError
 if TYPE_CHECKING:
     from companion.detect.adapt import AdaptMotor, AdaptResult, HealthCheck
     from companion.detect.calibration import Calibration
+    from companion.detect.load import LoadModel
     from companion.model.format import Model
 
 HELP = "recalibrate (or fine-tune) the model for a new airframe from a healthy recording"
@@ -76,7 +78,13 @@ examples:
   companion train adapt bench.csv --model models/my.npz --calibration base.calibration.json \\
       -o my-airframe.calibration.json
   companion train adapt flight.csv --fine-tune --epochs 5 --lr 1e-4 -o models/my-x8.npz
-  companion train adapt flight.csv --force -o x8.npz   # adapt despite a refused check"""
+  companion train adapt flight.csv --force -o x8.npz   # adapt despite a refused check
+  companion train adapt flight1.ulg flight2.ulg --load-model my-x8-load.toml -o my-x8.npz
+
+the load channels (the propeller's torque from the current) read the airframe's motor KV,
+winding resistance, no-load current, ESC efficiency, rotor-plus-propeller inertia and the
+propeller's power coefficient and diameter: give yours with --load-model (a copy of
+params/x500_load.toml, edited); the inertia matters most, the rest shifts every motor alike"""
 
 
 class AdaptCommandError(CompanionError):
@@ -126,6 +134,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the calibration to adapt (default: the model's own, MODEL.calibration.json)",
     )
     parser.add_argument(
+        "--load-model",
+        type=Path,
+        metavar="TOML",
+        help="the airframe's motor, ESC and propeller constants for the load channels (a [load] "
+        "table, params/x500_load.toml shows every key; default: the base calibration's)",
+    )
+    parser.add_argument(
         "--force", action="store_true", help="adapt even when the healthy check refuses"
     )
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -141,6 +156,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--lr", type=_positive(float), default=1e-4, metavar="X", help="learning rate (1e-4)"
     )
     tune.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def load_model_file(path: Path) -> LoadModel:
+    """The ``[load]`` table of a TOML file as the load channels' constants.
+
+    Raises:
+        AdaptCommandError: no such file, not TOML, no ``[load]`` table, an unknown key (the
+            message lists the known ones) or a value the constants refuse.
+    """
+    import tomllib  # noqa: PLC0415
+
+    from companion.detect.load import LoadModel  # noqa: PLC0415
+
+    try:
+        table = tomllib.loads(path.read_text()).get("load")
+    except FileNotFoundError:
+        raise AdaptCommandError(f"--load-model {path}: no such file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise AdaptCommandError(f"--load-model {path}: not a TOML file ({exc})") from None
+    if not isinstance(table, dict):
+        raise AdaptCommandError(f"--load-model {path}: no [load] table")
+    known = [f.name for f in dataclasses.fields(LoadModel)]
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise AdaptCommandError(
+            f"--load-model {path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(known)}"
+        )
+    bad = [k for k, v in table.items() if isinstance(v, bool) or not isinstance(v, int | float)]
+    if bad:
+        raise AdaptCommandError(f"--load-model {path}: {', '.join(bad)} must be numbers")
+    try:
+        return LoadModel(**{k: float(v) for k, v in table.items()})
+    except CompanionError as exc:
+        raise AdaptCommandError(f"--load-model {path}: {exc}") from None
 
 
 # -- recordings ----------------------------------------------------------------------------------
@@ -364,9 +413,20 @@ def run(args: argparse.Namespace) -> int:
             "adapt with --calibration BASE"
         )
     base = load_calibration(base_path)
+    config = None
+    if args.load_model is not None:
+        config = dataclasses.replace(base.config, load=load_model_file(args.load_model))
     motors = load_motors(list(args.recordings))
     check = healthy_check(predictor, motors, base)
-    result = adapt(predictor, motors, base, force=args.force, base_file=str(base_path), check=check)
+    result = adapt(
+        predictor,
+        motors,
+        base,
+        force=args.force,
+        base_file=str(base_path),
+        check=check,
+        config=config,
+    )
     tuned: dict[str, Any] | None = None
     if args.fine_tune:
         assert model_out is not None
@@ -374,7 +434,13 @@ def run(args: argparse.Namespace) -> int:
             predictor.model, motors, model_out, epochs=args.epochs, lr=args.lr, quiet=args.quiet
         )
         result = adapt(
-            Predictor(new_model), motors, base, force=True, base_file=str(base_path), check=check
+            Predictor(new_model),
+            motors,
+            base,
+            force=True,
+            base_file=str(base_path),
+            check=check,
+            config=config,
         )
         result = _with_overridden(result, args.force, tuned)
     elif model_out is not None:

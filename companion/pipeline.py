@@ -76,6 +76,7 @@ reading after the next set-points (seen: two at 100 Hz overtook a reading, which
 set-point at or before it and went command_lost, restarting the motor's streams)."""
 RATE_CHECK_READINGS = 50
 SOURCE_CODE = {"one_step": 0, "free_run": 1, "load": 2}
+LOAD_SOURCE = SOURCE_CODE["load"]
 """A channel's source, as the index of its per-reading errors in ``_assess``."""
 """A motor's reading period is checked once this many intervals have been seen."""
 
@@ -241,6 +242,8 @@ class _Motor:
     stall_count: int = 0
     prev_t: float = NAN
     prev_rpm: float = NAN
+    load_stale: bool = False
+    """The previous reading was held: the load windows restart at the next active one."""
     """The previous reading's time and rpm (the load channels' acceleration)."""
     frozen: bool = False
     undecided_since: float = NAN
@@ -560,6 +563,10 @@ class Pipeline:
                 el = 0.0  # only an active reading uses it (batch.motor_stats says why)
         m.prev_t, m.prev_rpm = t, x[0]
         errs = (e1, ef, (el,))
+        # a load window does not outlive a hold (batch.motor_stats says why): the first active
+        # reading after one restarts it
+        restart_load = active and m.load_stale
+        m.load_stale = hold
         for c, (src, sig, n, signed, common) in enumerate(self._chan):
             devs.append(NAN)
             if hold:
@@ -567,7 +574,7 @@ class Pipeline:
                 continue
             ring = m.rings[c]
             m.latest_t[c] = t
-            if not active:
+            if not active or (restart_load and src == LOAD_SOURCE):
                 ring.clear()
                 m.totals[c] = 0.0
                 m.fresh[c] = 0

@@ -344,14 +344,24 @@ def motor_stats(
     if any(ch.source == "load" for ch in cfg.channels):
         rpm, volt, amp = m.measured[:, 0], m.measured[:, 1], m.measured[:, 2]
         el = load_errors(m.t, rpm, volt, amp, m.throttle, cfg.load, idle_throttle=idle)
+    # A load window restarts at the first active reading after a held one. Held, a motor's
+    # windows stop while the other motors' go on; the model channels' errors barely move
+    # with the flight, but the load's common part does (a climb's inflow lowers every
+    # rotor's torque coefficient by tenths), so a 1.5 s window held over an excursion and
+    # compared with windows that moved on reads the flight's change as this motor's:
+    # measured, a healthy motor whose voltage reading dipped below the envelope on a
+    # quarter-charged battery confirmed load.torque.150 at +0.087 (40 closed-loop hours).
+    held = ~touched
+    load_active = active & ~np.r_[False, held[:-1]] if len(m) else active
     for c, ch in enumerate(cfg.channels):
         if ch.source == "load":
             assert el is not None
             # undefined at an active reading only after a reading not later than the one
             # before: no evidence, as the pipeline counts it (never a poisoned window)
             e = np.where(np.isfinite(el[idx]), el[idx], 0.0)
-        else:
-            e = (ef if ch.source == "free_run" else e1)[idx, SIGNAL_INDEX[ch.signal]]
+            raw[c, idx] = _moving_mean(e, load_active[idx], ch.n_filt)
+            continue
+        e = (ef if ch.source == "free_run" else e1)[idx, SIGNAL_INDEX[ch.signal]]
         raw[c, idx] = _moving_mean(e if ch.signed else np.abs(e), active[idx], ch.n_filt)
     gap = np.r_[False, np.diff(m.t) > max_gap_s] if len(m) else np.zeros(0, bool)
     return MotorStats(

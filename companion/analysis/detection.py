@@ -59,7 +59,7 @@ Setup = Literal["vehicle", "bench"]
 MODEL_DETECTORS = ("companion", "thesis", "static")
 DETECTORS = (*MODEL_DETECTORS, "px4", "px4_tuned")
 LABELS = {
-    "companion": "companion (free-run + one-step, smoothed, confirmed)",
+    "companion": "companion (load, free-run and one-step, smoothed, confirmed)",
     "thesis": "thesis: plain threshold on unsmoothed E_P",
     "static": "static model f(throttle, V) + our detector",
     "px4": "PX4 motor-failure check, defaults",

@@ -86,7 +86,21 @@ def test_the_confirming_side_decides_where_its_own_value_is_missing() -> None:
             "stopped_motor",
         ),
         # the short window swinging beyond its own threshold: a shaking rotor
-        ("load.torque.25", -1, {"load_torque_10": 0.45, "load_torque_25": -0.3}, "lost_blade"),
+        ("load.torque.25", -1, {"load_torque_10": -0.45, "load_torque_25": -0.3}, "lost_blade"),
+        # ... downwards: a step of friction (worn bearings at spool-up) swings it upwards
+        ("load.torque.10", 1, {"load_torque_10": 0.5}, "bearing_wear"),
+        # braked far beyond its drag on the short window, confirmed by the ripple
+        (
+            "one_step.rpm.5",
+            1,
+            {
+                "one_step_rpm_5": 0.6,
+                "load_torque_10": 4.5,
+                "load_torque_150": 0.3,
+                "free_run_rpm_50": -0.12,
+            },
+            "stopped_motor",
+        ),
         # more torque at its speed: friction
         ("load.torque.150", 1, {"load_torque_150": 0.16}, "bearing_wear"),
         # ... unless the free run has rpm and power both up: a higher KV
@@ -110,7 +124,7 @@ def test_the_load_signature_decides_where_it_has_a_value(
 ) -> None:
     d = diagnose(DEFAULT_CHANNELS, signal, side, _devs(**devs), TAUS)
     assert d.kind == kind, d
-    assert "load.torque" in d.basis or kind in ("weakened_magnets", "lost_blade")
+    assert "load.torque" in d.basis or kind in ("weakened_magnets", "lost_blade", "stopped_motor")
     if kind == "lost_blade":
         assert d.thrust_loss_pct == 50.0
 

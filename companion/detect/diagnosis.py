@@ -22,9 +22,10 @@ The physics (docs/evaluation.md, "Which fault"): at a given throttle and voltage
   :mod:`companion.detect.load`), the torque-coefficient deviation is measured directly: less
   torque is blade damage or, from :data:`LOST_BLADE_LOSS`, a lost blade; more torque is worn
   bearings (or weakened magnets, where the free run has rpm and power both up); a shaking rotor
-  (the rpm's reading-to-reading ripple, or the shortest load window beyond its own threshold:
-  the unbalanced rotor's measured rpm swings) is a lost blade whatever the sign; a rotor braked
-  far beyond its drag (:data:`BRAKED_TORQUE`) is a stopped motor. These rules come first where
+  (the rpm's reading-to-reading ripple, or the shortest load window below minus its own
+  threshold: the unbalanced rotor's measured rpm swings) is a lost blade whatever the
+  confirming sign; a rotor braked far beyond its drag (:data:`BRAKED_TORQUE`, on any load
+  window) is a stopped motor. These rules come first where
   a load channel has a value;
 - an **ESC over temperature** shows in the temperature channel; none is watched yet, so it
   is never diagnosed (``unknown`` at most).
@@ -170,15 +171,17 @@ def _load_rule(  # noqa: PLR0911 (one return per rule of the table)
         for c, v, tau in zip(channels, deviations, thresholds, strict=True)
     )
     dr = _first(channels, deviations, "free_run", "rpm")
-    if dq > BRAKED_TORQUE and not dr > 0.0:
-        why = f"slowing far faster than its propeller's drag: braked ({ch.name} {dq:+.1f})"
+    top_ch, top = max(loads, key=lambda cv: cv[1])
+    if top > BRAKED_TORQUE and not dr > 0.0:
+        why = f"slowing far faster than its propeller's drag: braked ({top_ch.name} {top:+.1f})"
         return Diagnosis("stopped_motor", 100.0, why)
-    # the shaking: the shortest configured load window beyond its own threshold
+    # the shaking: the shortest configured load window below minus its own threshold (a lost
+    # blade's swings reach past it mostly downwards; a step of friction, upwards, is not one)
     k = min(
         (i for i, c in enumerate(channels) if c.source == "load"), key=lambda i: channels[i].n_filt
     )
     short_ch, short = channels[k], float(deviations[k])
-    if ripple or abs(short) > thresholds[k]:
+    if ripple or short < -thresholds[k]:
         what = (
             "rpm ripples reading to reading" if ripple else f"{short_ch.name} swings {short:+.2f}"
         )

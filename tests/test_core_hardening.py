@@ -306,11 +306,15 @@ def test_SaturationDoesNotResetConfirmation(
     later; now they are held, the fault confirms within the grace after the return, and the
     excursion is an ``envelope_asymmetry`` event."""
     # the hold is the point here, not the shipped thresholds: those before the closed-loop
-    # recalibration (free-run power 0.771), at which the 40 % loss confirms
+    # recalibration (free-run power 0.771), at which the 40 % loss confirms; the load
+    # channels muted: they see the loss in 0.15 s and, by design, restart after a hold
+    # (batch.motor_stats says why), so the excursion would land before the model channels
+    # confirm
     shipped = pipeline_factory()
     cal = shipped.calibration
     before = {"free_run.power.50": 0.771, "free_run.rpm.50": 0.092}
     before |= {"one_step.power.50": 0.183, "one_step.power.150": 0.131}
+    before |= {c.name: 1e6 for c in cal.config.channels if c.source == "load"}
     tuned = tuple(replace(c, threshold=before.get(c.name, c.threshold)) for c in cal.channels)
     tight = replace(cal, channels=tuned)
     pipeline_factory = lambda: Pipeline(shipped.predictor, tight)  # noqa: E731
@@ -334,6 +338,31 @@ def test_SaturationDoesNotResetConfirmation(
     asym = [e for e in fed.events if e.kind == "envelope_asymmetry"]
     assert [e.motor for e in asym] == [1]
     assert a <= asym[0].t < a + 0.02
+    assert_batch_agrees(p, fed)
+
+
+def test_LoadWindowsRestartAfterAHoldAndStillFindTheFault(
+    pipeline_factory: Callable[[], Pipeline], flight: list[MotorArrays]
+) -> None:
+    """The same failing motor with the shipped thresholds: the load channels find it first.
+    Saturated for 0.2 s starting 0.05 s after the onset, before anything confirms: its load
+    windows restart after the excursion (a window held over it must not be compared with the
+    other motors' windows that moved on) and the fault still confirms within the grace and a
+    0.25 s window after the return."""
+    weak = lambda m, t, x: x * np.array([1, 1, 0.6, 1]) if m == 1 and t >= 20.0 else x  # noqa: E731
+    base = feed(pipeline_factory(), flight, measured=weak)
+    t_fault = t_of(base, 1, "fault")
+    assert t_fault is not None
+    assert t_fault < 20.3
+    p = pipeline_factory()
+    hi = p.envelope["throttle"][1]
+    a, b = 20.05, 20.25
+    saturate = lambda m, t, u: min(1.0, hi + 0.1) if m == 1 and a <= t < b else u  # noqa: E731
+    fed = feed(p, flight, measured=weak, throttle=saturate)
+    t2 = t_of(fed, 1, "fault")
+    assert t2 is not None
+    assert b <= t2 <= b + p.config.spool_up_s + 0.25 + 0.2
+    assert p.diagnoses()[1] is not None
     assert_batch_agrees(p, fed)
 
 

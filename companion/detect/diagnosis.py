@@ -121,6 +121,16 @@ def _first(channels: Sequence[Channel], values: Sequence[float], source: str, si
     return math.nan
 
 
+def _ripple(
+    channels: Sequence[Channel], deviations: Sequence[float], thresholds: Sequence[float]
+) -> bool:
+    """A one-step rpm channel over its threshold: the rpm ripples reading to reading."""
+    return any(
+        c.source == "one_step" and c.signal == "rpm" and v > tau
+        for c, v, tau in zip(channels, deviations, thresholds, strict=True)
+    )
+
+
 def thrust_loss(dr: float, dp: float) -> float:
     """Estimated loss of thrust coefficient (per cent) from the free run's signed rpm and power
     errors (module docstring); NaN if either is undefined."""
@@ -130,8 +140,7 @@ def thrust_loss(dr: float, dp: float) -> float:
     p = 1.0 + dp / FREE_RUN_SHARE
     if r <= 0.0 or p <= 0.0:
         return 100.0
-    k_q = p / r**3
-    return float(min(100.0, max(0.0, 100.0 * (1.0 - k_q**0.8))))
+    return loss_from_torque(p / r**3 - 1.0)
 
 
 def loss_from_torque(dq: float) -> float:
@@ -166,10 +175,7 @@ def _load_rule(  # noqa: PLR0911 (one return per rule of the table)
     ch, dq = conf if conf is not None else max(loads, key=lambda cv: cv[0].n_filt)
     if conf is not None:
         dq = math.copysign(max(abs(dq), 1e-9), side)
-    ripple = any(
-        c.source == "one_step" and c.signal == "rpm" and v > tau
-        for c, v, tau in zip(channels, deviations, thresholds, strict=True)
-    )
+    ripple = _ripple(channels, deviations, thresholds)
     dr = _first(channels, deviations, "free_run", "rpm")
     top_ch, top = max(loads, key=lambda cv: cv[1])
     if top > BRAKED_TORQUE and not dr > 0.0:
@@ -227,10 +233,7 @@ def diagnose(  # noqa: PLR0911 (one return per rule of the table)
         return load
     dr = _first(channels, deviations, "free_run", "rpm")
     dp = _first(channels, deviations, "free_run", "power")
-    ripple = any(
-        c.source == "one_step" and c.signal == "rpm" and v > tau
-        for c, v, tau in zip(channels, deviations, thresholds, strict=True)
-    )
+    ripple = _ripple(channels, deviations, thresholds)
     conf = next((c for c in channels if c.name == signal), None)
     if conf is not None and conf.signal == "temperature":
         return Diagnosis("esc_over_temperature", math.nan, f"{signal} above its threshold")

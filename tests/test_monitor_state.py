@@ -16,6 +16,7 @@ require("fastjsonschema", "the monitor extra: pip install -e '.[monitor]'")
 
 from rich.console import Console  # noqa: E402 (after the extra's check)
 
+from companion.monitor.render import clock as event_clock  # noqa: E402
 from companion.monitor.render import render  # noqa: E402
 from companion.monitor.state import FleetState  # noqa: E402
 from companion.monitor.synthetic import SyntheticVehicle, default_watched  # noqa: E402
@@ -232,6 +233,16 @@ def test_terminal_view_shows_fault_banner_bars_and_rejections() -> None:
     console = Console(record=True, width=200, color_system=None)
     console.print(render(state.snapshot()))
     assert "UNREACHABLE: ConnectionRefusedError" in console.export_text()
+
+
+def test_event_times_read_as_a_clock_or_as_flight_seconds() -> None:
+    # A live vehicle stamps events with Unix time, the demo and a replay with the flight's own
+    # seconds: each is shown the way a person reads it, never as 1797517928.89.
+    assert event_clock(1_797_517_928.894) == "14:32:08.89"
+    assert event_clock(15.127) == "15.13 s"
+    assert event_clock(None) == "-"
+    assert event_clock("soon") == "-"
+    assert event_clock(True) == "-"
 
 
 def test_big_fleet_gets_one_line_per_vehicle() -> None:

@@ -11,6 +11,7 @@ at the bottom. Bigger fleets (more than ``detail_limit`` vehicles) get one line 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from datetime import UTC, datetime
 from typing import Any, Final
 
 from rich.console import Group, RenderableType
@@ -40,6 +41,22 @@ BAR_WIDTH: Final = 16
 
 def _num(x: Any, fmt: str = "{:.0f}") -> str:
     return "-" if x is None else fmt.format(x)
+
+
+EPOCH_AFTER: Final = 1e9
+"""An event time above this is wall-clock (Unix seconds, a live vehicle); below it, seconds
+of a flight (the demo's and a replay's virtual clock)."""
+
+
+def clock(t: Any) -> str:
+    """An event's time as a person reads it: UTC ``HH:MM:SS.ss`` for wall-clock times,
+    ``12.34 s`` for a flight's own clock."""
+    if not isinstance(t, int | float) or isinstance(t, bool):
+        return "-"
+    if t >= EPOCH_AFTER:
+        stamp = datetime.fromtimestamp(float(t), tz=UTC)
+        return stamp.strftime("%H:%M:%S.") + f"{stamp.microsecond // 10_000:02d}"
+    return f"{t:.2f} s"
 
 
 def bar(value: float | None, threshold: float | None, width: int = BAR_WIDTH) -> Text:
@@ -137,7 +154,7 @@ def _events(v: Mapping[str, Any], n: int) -> Text:
     t = Text()
     for e in list(v.get("events") or [])[-n:]:
         style = {"critical": "bold red", "warning": "yellow"}.get(e.get("severity", ""), "dim")
-        t.append(f"  t={_num(e.get('t'), '{:.2f}')}  {e.get('message', '')}\n", style=style)
+        t.append(f"  {clock(e.get('t'))}  {e.get('message', '')}\n", style=style)
     return t
 
 

@@ -142,44 +142,48 @@ def test_bad_constants_and_channels_are_refused() -> None:
         DetectorConfig.from_json({**cfg.to_json(), "load": {"resistance_ohm": -1.0}})
 
 
-def test_arrival_jitter_does_not_read_as_acceleration() -> None:
-    # a spooling rotor's readings stamped on arrival with up to 4 ms of scheduling jitter (a
-    # loaded companion computer): counted in ESC periods, the error is the one of the evenly
-    # stamped readings; taken as stamped, the same rotor swings far beyond any healthy 0.1 s
-    # value
+def test_stamp_jitter_and_lost_frames_do_not_read_as_acceleration() -> None:
+    # a spooling rotor's readings stamped with up to 2.4 ms of jitter (within half an ESC
+    # period): counted in ESC periods, the error is the one of the evenly stamped readings;
+    # taken as stamped, the same rotor swings far beyond any healthy 0.1 s value
     throttle = np.where((np.arange(1000) // 50) % 2 == 0, 0.4, 0.6)
     s = simulate(X500, throttle.reshape(-1, 1, 1), [["T"]], seed=3)
     t = np.arange(1000) / 100.0
-    jittered = t + np.random.default_rng(1).uniform(-0.004, 0.004, 1000)
+    jittered = t + np.random.default_rng(1).uniform(-0.0024, 0.0024, 1000)
     cols = (s.rpm[:, 0, 0], s.voltage[:, 0, 0], s.current[:, 0, 0], throttle)
     even = load_errors(t, *cols, LoadModel(), idle_throttle=0.1)
     rounded = load_errors(jittered, *cols, LoadModel(), idle_throttle=0.1)
     stamped = load_errors(jittered, *cols, LoadModel(telemetry_period_s=0.0), idle_throttle=0.1)
     np.testing.assert_allclose(rounded[1:], even[1:], rtol=1e-12, atol=1e-12)
-    # lost frames: one (20 ms) counts as one period, two (30 ms) as three; at readings where
-    # the rotor still accelerates (just after a step up)
+    # lost frames count as the periods they span: one lost (20 ms) as two, two lost (30 ms) as
+    # three, at readings where the rotor still accelerates (just after a step up); counted as
+    # one period, the lost frame's reading would carry twice the acceleration (measured: it set
+    # the 0.1 s window's threshold five times higher in random set-points)
     keep = np.ones(1000, bool)
     keep[[552, 654, 655]] = False
     idx = np.flatnonzero(keep)
     rpm, volt, amp = cols[0], cols[1], cols[2]
     kept = (rpm[keep], volt[keep], amp[keep], throttle[keep])
-    lost = load_errors(t[keep], *kept, LoadModel(), idle_throttle=0.1)
+    lost = load_errors(t[keep] + jittered[keep] - t[keep], *kept, LoadModel(), idle_throttle=0.1)
     k = LoadConstants.of(LoadModel())
-    stamped_k = LoadConstants.of(LoadModel(telemetry_period_s=0.0))
-    for gone, periods in ((552, 1), (654, 3)):
-        j = int(np.searchsorted(idx, gone + periods - (1 if periods == 1 else 2)))
+    for gone, periods in ((552, 2), (654, 3)):
+        j = int(np.searchsorted(idx, gone + periods - 1))
         now, before = idx[j], idx[j - 1]
+        assert now - before == periods
         args = (rpm[before], rpm[now], volt[now], amp[now], throttle[now])
         assert amp[now] > 0
         assert lost[j] == pytest.approx(load_error(0.01 * periods, *args, k, 0.1), rel=1e-12)
-        if periods == 1:  # as stamped, the 20 ms would halve the acceleration term
-            assert lost[j] != pytest.approx(load_error(0.02, *args, stamped_k, 0.1), rel=1e-3)
+        assert lost[j] != pytest.approx(load_error(0.01, *args, k, 0.1), rel=1e-3)
+        # the scalar form counts the same from the stamps themselves
+        stamped_dt = jittered[now] - jittered[before]
+        assert load_error(stamped_dt, *args, k, 0.1) == pytest.approx(lost[j], rel=1e-12)
 
     def window(e: np.ndarray) -> np.ndarray:
         return np.convolve(e[100:], np.ones(10) / 10, mode="valid")
 
-    assert np.max(np.abs(window(even))) < 0.1
-    assert np.max(np.abs(window(stamped))) > 0.3
+    assert np.max(np.abs(window(even))) < 0.05
+    assert np.max(np.abs(window(np.nan_to_num(lost)))) < 0.05
+    assert np.max(np.abs(window(stamped))) > 0.12  # healthy flights reach about 0.07
 
 
 def test_the_load_model_file_for_adapt(tmp_path: Path) -> None:

@@ -20,16 +20,19 @@ motor's smoothed error against the median of the others'. Measured in closed-loo
 lost blade, and errors of 10-30 % in Ke, R, the efficiency or the friction change it little; the
 inertia ``J`` matters (the acceleration term), so it is a parameter of the airframe.
 
-The interval between two readings counts as one ESC reporting period
-(``telemetry_period_s``) unless it spans :data:`LOST_FRAME_PERIODS` or more, then as the whole
-number of periods it spans: an ESC samples on its own clock, and what varies from reading to
-reading is when its frame arrived (a busy bus, the reader thread, a loaded machine: 5 ms of
-scheduling jitter against a 10 ms period is not rare, and two frames delivered together are
-0 and 20 ms apart). A rotor's speed change over one period divided by a stamped interval half
-as long would read as twice the acceleration, and J d omega/dt of a manoeuvring rotor is of
-the order of the drag torque itself; counted in periods, the window's sum telescopes to the
-speed change over the window whatever the stamps. A single lost frame costs one period of
-the window's acceleration term (a tenth of it over 0.1 s).
+The interval between two readings counts as the whole number of ESC reporting periods
+(``telemetry_period_s``) nearest to it, at least one: an ESC samples on its own clock, so a
+reading stamped 9 or 11.5 ms after the one before was sampled one period later, and one 20 ms
+after it follows a lost frame (two periods). A rotor's speed change over one period divided by
+a stamped interval half as long would read as twice the acceleration, and ``J dw/dt`` of a
+spooling rotor is of the order of the drag torque itself; counted in periods, the window's sum
+telescopes to the speed change over the window whatever the stamps. This is exact while the
+stamps are within half a period of the ESC's clock: the receive stamps of SocketCAN (the
+kernel's), of the virtual bus and of the simulator (0.5 ms of sampling jitter) are. Counting a
+lost frame's interval as one period instead doubled that reading's acceleration term: measured
+in random set-points' spool-ups (0.1 % of frames lost), one such reading moved the 0.1 s window
+by 0.2 and set its threshold five times higher. A source whose stamps wander further (a
+user-space reader on a loaded machine) loses the exactness at the readings it misplaces.
 
 The derivative is the difference to the motor's previous reading over their time difference:
 the smoothed error of ``n`` readings then holds ``J (omega_k - omega_{k-n}) / (n dt)``, the
@@ -66,9 +69,6 @@ from companion.errors import ConfigError
 F64 = NDArray[np.float64]
 TWO_PI: Final = 2.0 * math.pi
 RPM_TO_RAD_S: Final = TWO_PI / 60.0
-LOST_FRAME_PERIODS: Final = 2.5
-"""An interval shorter than this many ESC periods is one period (arrival jitter); a longer one
-is as many whole periods as it spans (lost frames)."""
 COULOMB_SMOOTHING_RAD_S: Final = 5.0
 """The Coulomb friction torque rises through zero speed as ``tanh(omega / 5 rad/s)``."""
 
@@ -177,7 +177,7 @@ def load_errors(
         dt = np.diff(t_)
         period = model.telemetry_period_s
         if period > 0.0:  # whole periods: the ESC samples on its clock (module docstring)
-            periods = np.where(dt < LOST_FRAME_PERIODS * period, 1.0, np.round(dt / period))
+            periods = np.maximum(1.0, np.round(dt / period))
             dt = np.where(dt > 0.0, period * periods, dt)
         dw = np.diff(w)
         acc = model.inertia_kg_m2 * dw / dt
@@ -238,7 +238,7 @@ def load_error(
     if not (dt > 0.0 and throttle >= idle_throttle):
         return math.nan
     if k.period > 0.0:  # whole periods (module docstring)
-        dt = k.period * (1 if dt < LOST_FRAME_PERIODS * k.period else round(dt / k.period))
+        dt = k.period * max(1, round(dt / k.period))
     ke, r = k.ke, k.resistance
     w = rpm * RPM_TO_RAD_S
     kw = ke * w

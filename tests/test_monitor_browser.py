@@ -9,6 +9,7 @@ Everything is loopback, every wait is bounded, and each process started here is 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -215,6 +216,8 @@ def test_fault_shows_within_two_seconds_and_the_action_is_logged(
             ),
         )
         assert "critical" in log
+        # the event's time reads as a clock (a live vehicle's) or flight seconds, not epoch
+        assert re.search(r"\d\d:\d\d:\d\d\.\d\d|\d\.\d\d s", log), log
         assert "FAULT motor 2" in js(browser, "return document.getElementById('alert').textContent")
         time.sleep(1.0)  # a second of plot after the fault, for the people looking
         shoot(browser, "monitor-vehicle.png")

@@ -18,6 +18,14 @@ function fmt(x, digits) {
   return x === null || x === undefined ? "-" : Number(x).toFixed(digits === undefined ? 0 : digits);
 }
 
+// An event's time as a person reads it (render.clock in the terminal view): UTC HH:MM:SS.ss
+// for wall-clock (Unix) times, "12.34 s" for a flight's own clock (the demo, a replay).
+function clock(t) {
+  if (typeof t !== "number" || !Number.isFinite(t)) return "-";
+  if (t >= 1e9) return new Date(t * 1000).toISOString().slice(11, 22);
+  return t.toFixed(2) + " s";
+}
+
 function noteLatency(timeText) {
   const ms = Date.now() - Date.parse(timeText);
   if (Number.isFinite(ms)) {

@@ -39,7 +39,7 @@ function plotTile(motor) {
 function renderEvents(events) {
   const body = document.querySelector("#events tbody");
   const rows = events.slice().reverse().map((e) => el("tr", { class: e.severity,
-    "data-schema": e.schema }, el("td", {}, fmt(e.t, 2)), el("td", {}, e.severity),
+    "data-schema": e.schema }, el("td", {}, clock(e.t)), el("td", {}, e.severity),
     el("td", {}, e.message)));
   body.replaceChildren(...(rows.length ? rows : [el("tr", {}, el("td", { colspan: 3, class: "empty" }, "no event yet"))]));
 }

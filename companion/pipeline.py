@@ -242,9 +242,9 @@ class _Motor:
     stall_count: int = 0
     prev_t: float = NAN
     prev_rpm: float = NAN
+    """The previous reading's time and rpm (the load channels' acceleration)."""
     load_stale: bool = False
     """The previous reading was held: the load windows restart at the next active one."""
-    """The previous reading's time and rpm (the load channels' acceleration)."""
     frozen: bool = False
     undecided_since: float = NAN
     in_envelope: bool = True
@@ -307,6 +307,8 @@ class Pipeline:
             )
             for c in cfg.channels
         ]
+        self._ranges = (cfg.rpm_range, cfg.voltage_range, cfg.current_range, cfg.temperature_range)
+        """What a valid reading's rpm, voltage, current and temperature lie within."""
         self._has_load = any(c.source == "load" for c in cfg.channels)
         self._load = LoadConstants.of(cfg.load)
         self._env = []
@@ -316,6 +318,8 @@ class Pipeline:
                 pad = cfg.envelope_margin * (hi - lo)
                 self._env.append((col, lo - pad, hi + pad))
         self._motors = [self._new_motor() for _ in range(self.n_motors)]
+        self._peers = [[o for o in self._motors if o is not m] for m in self._motors]
+        """Each motor's others (the common-mode vote)."""
         self._t_first = NAN
         self._t_newest = NAN
         self._offset = 0.0  # internal time = input time + offset (re-anchored on a clock step)
@@ -484,14 +488,13 @@ class Pipeline:
 
     def _valid(self, m: _Motor, t: float, u: float, x: Quad, error_count: int | None) -> bool:
         cfg = self.config
-        ok = math.isfinite(t) and math.isfinite(u) and all(math.isfinite(v) for v in x)
+        isfinite = math.isfinite
+        ok = isfinite(t) and isfinite(u)
         if ok:
-            for v, (lo, hi) in zip(
-                x,
-                (cfg.rpm_range, cfg.voltage_range, cfg.current_range, cfg.temperature_range),
-                strict=True,
-            ):
-                ok = ok and lo <= v <= hi
+            for v, (lo, hi) in zip(x, self._ranges, strict=True):
+                if not (isfinite(v) and lo <= v <= hi):
+                    ok = False
+                    break
         if error_count is not None:
             seen = m.errors_seen
             seen.append((t, error_count))
@@ -567,74 +570,78 @@ class Pipeline:
         # reading after one restarts it
         restart_load = active and m.load_stale
         m.load_stale = hold
+        # the loop runs 8 channels per reading: what it reads is bound to locals once (an
+        # attribute lookup per use was a measurable share of the Pipeline's cost)
+        rings, totals, fresh, counts = m.rings, m.totals, m.fresh, m.counts
+        latest, latest_t = m.latest, m.latest_t
+        peers, bias, taus = self._peers[i], self._bias, self._tau
+        limit, confirm = cfg.telemetry_timeout_s, cfg.confirm_samples
         for c, (src, sig, n, signed, common) in enumerate(self._chan):
             devs.append(NAN)
             if hold:
                 stats.append(NAN)
                 continue
-            ring = m.rings[c]
-            m.latest_t[c] = t
+            ring = rings[c]
+            latest_t[c] = t
             if not active or (restart_load and src == LOAD_SOURCE):
                 ring.clear()
-                m.totals[c] = 0.0
-                m.fresh[c] = 0
-                m.counts[c] = 0
-                m.latest[c] = NAN
+                totals[c] = 0.0
+                fresh[c] = 0
+                counts[c] = 0
+                latest[c] = NAN
                 stats.append(NAN)
                 continue
             e = errs[src][sig]
             v = e if signed else abs(e)
             # a running total (a window's sum each reading would cost n additions), summed
             # afresh once per window length so that rounding cannot accumulate
-            m.fresh[c] += 1
-            if m.fresh[c] >= n:
+            fresh[c] += 1
+            if fresh[c] >= n:
                 ring.append(v)
-                m.totals[c] = sum(ring)
-                m.fresh[c] = 0
+                totals[c] = sum(ring)
+                fresh[c] = 0
             else:
-                m.totals[c] += v - ring[0] if len(ring) == n else v
+                totals[c] += v - ring[0] if len(ring) == n else v
                 ring.append(v)
             if len(ring) < n:
-                m.counts[c] = 0
-                m.latest[c] = NAN
+                counts[c] = 0
+                latest[c] = NAN
                 stats.append(NAN)
                 continue
-            raw = m.latest[c] = m.totals[c] / n
+            raw = latest[c] = totals[c] / n
             if common:
-                limit = cfg.telemetry_timeout_s
-                others = [
-                    o.latest[c]
-                    for o in self._motors
-                    if o is not m and t - o.latest_t[c] <= limit and not isnan(o.latest[c])
-                ]
-                if len(others) < MIN_OTHERS:
-                    m.counts[c] = 0
+                others = [raw]
+                for o in peers:
+                    w = o.latest[c]
+                    if t - o.latest_t[c] <= limit and not isnan(w):
+                        others.append(w)
+                if len(others) <= MIN_OTHERS:
+                    counts[c] = 0
                     stats.append(NAN)
                     abstained = True
                     self.counters["common_mode_abstained"] += 1
                     continue
-                others.append(raw)
                 raw -= _median(others)  # batch.remove_common_mode says why
-            dev = raw - self._bias[c] if signed else raw
+            dev = raw - bias[c] if signed else raw
             devs[c] = dev
             s = abs(dev)
             stats.append(s)
-            tau = self._tau[c]
+            tau = taus[c]
             # signed channels count each side apart (batch.decide says why): +k above, -k below
+            k = counts[c]
             if dev > tau:
-                m.counts[c] = m.counts[c] + 1 if m.counts[c] > 0 else 1
+                k = counts[c] = k + 1 if k > 0 else 1
             elif signed and dev < -tau:
-                m.counts[c] = m.counts[c] - 1 if m.counts[c] < 0 else -1
+                k = counts[c] = k - 1 if k < 0 else -1
             else:
-                m.counts[c] = 0
+                counts[c] = 0
                 continue
             over_any = True
-            name = cfg.channels[c].name
             if crossed is None:
-                crossed = (name, s, tau)
-            if abs(m.counts[c]) >= cfg.confirm_samples and confirmed is None:
-                confirmed = (name, s, tau)
-                side = 1 if m.counts[c] > 0 else -1
+                crossed = (cfg.channels[c].name, s, tau)
+            if confirmed is None and abs(k) >= confirm:
+                confirmed = (cfg.channels[c].name, s, tau)
+                side = 1 if k > 0 else -1
         # the stall rule: no model, no envelope (batch.stall_mask)
         if feed and u >= idle and cfg.stall_rpm > 0.0:
             if m.driven_since != m.driven_since:

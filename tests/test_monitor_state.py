@@ -16,8 +16,8 @@ require("fastjsonschema", "the monitor extra: pip install -e '.[monitor]'")
 
 from rich.console import Console  # noqa: E402 (after the extra's check)
 
+from companion.monitor.render import channel_label, render  # noqa: E402
 from companion.monitor.render import clock as event_clock  # noqa: E402
-from companion.monitor.render import render  # noqa: E402
 from companion.monitor.state import FleetState  # noqa: E402
 from companion.monitor.synthetic import SyntheticVehicle, default_watched  # noqa: E402
 from companion.monitor.validate import (  # noqa: E402
@@ -222,7 +222,7 @@ def test_terminal_view_shows_fault_banner_bars_and_rejections() -> None:
     text = console.export_text()
     assert "ALERT" in text
     assert "x500-01: FAULT motor 2; ACTION parachute (acknowledged)" in text
-    assert "one_step.power.50" in text
+    assert "step P" in text  # one_step.power.50's header
     assert "|" in text
     assert "█" in text
     assert "1 rejected" in text
@@ -243,6 +243,29 @@ def test_event_times_read_as_a_clock_or_as_flight_seconds() -> None:
     assert event_clock(None) == "-"
     assert event_clock("soon") == "-"
     assert event_clock(True) == "-"
+
+
+def test_the_motor_table_fits_the_terminal() -> None:
+    # eight statistics as 16-wide bars need about 230 columns: narrower, the bars narrow, and
+    # in a small terminal one column names each motor's closest statistic; nothing is cut
+    assert channel_label("one_step.power.150") == "step P\n1.5s"
+    assert channel_label("load.torque.10") == "load Q\n0.1s"
+    assert channel_label("custom") == "custom"
+    clock = Clock()
+    state = FleetState(clock=clock)
+    feed_vehicle(
+        state, SyntheticVehicle("x500-01", fault_motor=2, fault_at_s=5.0), clock, 0.0, 0.45
+    )
+    for width in (80, 120, 170, 240):
+        console = Console(record=True, width=width, color_system=None)
+        console.print(render(state.snapshot()))
+        text = console.export_text()
+        assert "…" not in text, (width, text)
+        rows = [ln for ln in text.splitlines() if ln.startswith("│     2  ok")]
+        assert len(rows) == 1, (width, text)
+        assert "|" in rows[0]
+        assert "0." in rows[0]
+        assert ("closest statistic" in text) == (width < 140), width
 
 
 def test_big_fleet_gets_one_line_per_vehicle() -> None:

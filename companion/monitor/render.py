@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from typing import Any, Final
 
-from rich.console import Group, RenderableType
+from rich.console import Console, ConsoleOptions, Group, RenderableType, RenderResult
 from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
@@ -118,8 +118,35 @@ def _header(v: Mapping[str, Any]) -> Text:
     return t
 
 
-def motor_table(v: Mapping[str, Any]) -> Table:
-    """One row per motor: state, throttle, rpm and power (measured / predicted), the bars."""
+SOURCE_LABEL: Final[Mapping[str, str]] = {"free_run": "free", "one_step": "step", "load": "load"}
+SIGNAL_LABEL: Final[Mapping[str, str]] = {"power": "P", "rpm": "rpm", "torque": "Q"}
+READINGS_PER_S: Final = 100.0
+"""The ESC telemetry rate a channel's window (in readings) is shown in seconds at."""
+MIN_BAR: Final = 4
+"""Narrower than this, the bars give way to one column: each motor's closest statistic."""
+
+
+def channel_label(name: str) -> str:
+    """A channel's name as a two-line column header: ``one_step.power.150`` -> ``step P`` over
+    ``1.5s`` (the window at 100 readings per second); other names as they are."""
+    parts = name.split(".")
+    if len(parts) != 3 or not parts[2].isdigit():
+        return name
+    src, sig, n = parts
+    return (
+        f"{SOURCE_LABEL.get(src, src)} {SIGNAL_LABEL.get(sig, sig)}\n{int(n) / READINGS_PER_S:g}s"
+    )
+
+
+def _state_text(m: Mapping[str, Any]) -> str:
+    return str(m["state"]) + (f" ({m['reason']})" if m.get("reason") else "")
+
+
+def motor_table(v: Mapping[str, Any], width: int | None = None) -> Table:
+    """One row per motor: state, throttle, rpm and power (measured / predicted), then each
+    statistic against its threshold as a bar. Within ``width`` columns (a terminal's): the
+    bars narrow to fit, and below :data:`MIN_BAR` one column shows each motor's statistic
+    closest to (or furthest past) its threshold, named."""
     table = Table(box=None, pad_edge=False, show_edge=False, header_style="bold dim")
     for col in ("motor", "state", "thr", "rpm", "pred", "P W", "pred"):
         table.add_column(col, justify="right" if col not in ("state",) else "left")
@@ -128,26 +155,66 @@ def motor_table(v: Mapping[str, Any]) -> Table:
         for s in m.get("stats") or []:
             if s["channel"] not in channels:
                 channels.append(s["channel"])
-    for c in channels:
-        table.add_column(c, no_wrap=True)
+    bar_w = BAR_WIDTH
+    compact = False
+    if width is not None and channels:
+        state_w = max((len(_state_text(m)) for m in v["motors"]), default=5)
+        # motor, thr, rpm, pred, P W, pred, each column's padding of 2, the panel's edges
+        free = width - (state_w + 25 + 7 * 2 + 4)
+        bar_w = min(BAR_WIDTH, free // len(channels) - 7)  # " 1.23" and the padding
+        if bar_w < MIN_BAR:
+            compact = True
+            bar_w = max(MIN_BAR, min(BAR_WIDTH, free - 8 - 14))  # a label of up to 14
+    if compact:
+        table.add_column("closest statistic", no_wrap=True)
+    else:
+        for c in channels:
+            table.add_column(channel_label(c), no_wrap=True)
     for m in v["motors"]:
-        state = m["state"] + (f" ({m['reason']})" if m.get("reason") else "")
         stats = {s["channel"]: s for s in m.get("stats") or []}
         row: list[RenderableType] = [
             str(m["motor"]),
-            Text(state, style=STATE_STYLE.get(m["state"], "")),
+            Text(_state_text(m), style=STATE_STYLE.get(m["state"], "")),
             _num(m.get("throttle"), "{:.2f}"),
             _num(m.get("rpm")),
             _num(m.get("rpm_predicted")),
             _num(m.get("power_w")),
             _num(m.get("power_predicted_w")),
         ]
-        row += [
-            bar(stats[c]["value"], stats[c]["threshold"]) if c in stats else Text("")
-            for c in channels
-        ]
+        if compact:
+            row.append(_closest(list(stats.values()), bar_w))
+        else:
+            row += [
+                bar(stats[c]["value"], stats[c]["threshold"], bar_w) if c in stats else Text("")
+                for c in channels
+            ]
         table.add_row(*row)
     return table
+
+
+def _closest(stats: Sequence[Mapping[str, Any]], width: int) -> Text:
+    """The statistic with the largest value against its threshold, named, as a bar."""
+    rated = [
+        (s["value"] / s["threshold"], s)
+        for s in stats
+        if isinstance(s.get("value"), int | float) and (s.get("threshold") or 0) > 0
+    ]
+    if not rated:
+        return Text("·" * width, style="dim")
+    _, s = max(rated, key=lambda r: r[0])
+    t = Text(f"{channel_label(s['channel']).replace(chr(10), ' '):<14} ")
+    t.append_text(bar(s["value"], s["threshold"], width))
+    return t
+
+
+class MotorTable:
+    """:func:`motor_table` sized to where it is drawn (the terminal's width, at each refresh)."""
+
+    def __init__(self, vehicle: Mapping[str, Any]) -> None:
+        self.vehicle = vehicle
+
+    def __rich_console__(self, console: Console, options: ConsoleOptions) -> RenderResult:
+        yield motor_table(self.vehicle, options.max_width)
 
 
 def _events(v: Mapping[str, Any], n: int) -> Text:
@@ -160,7 +227,7 @@ def _events(v: Mapping[str, Any], n: int) -> Text:
 
 def vehicle_panel(v: Mapping[str, Any], events: int = 4) -> Panel:
     """One vehicle in full."""
-    parts: list[RenderableType] = [_header(v), motor_table(v)]
+    parts: list[RenderableType] = [_header(v), MotorTable(v)]
     if v.get("events"):
         parts.append(_events(v, events))
     border = "red" if v.get("alarm") else LINK_STYLE.get(v["link"], "")

@@ -149,6 +149,7 @@ def realtime(fault: str, seed: int) -> dict[str, Any]:
         outcome=summary["outcome"]["kind"],
         energy=summary["outcome"].get("impact_energy_j"),
         in_order=summary["in_order"],
+        timeline=summary,  # the whole run, to read a slow one afterwards
     )
     return row
 

@@ -12,6 +12,7 @@ import asyncio
 import io
 import json
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -338,3 +339,46 @@ def test_the_embedded_broker_carries_mqtt_and_refuses_a_busy_port() -> None:
 
     with pytest.raises(CompanionError, match="cannot listen"):
         asyncio.run(busy())
+
+
+def _mqtt_packet(kind: int, body: bytes) -> bytes:
+    """An MQTT 3.1.1 control packet (remaining length below 128)."""
+    assert len(body) < 128
+    return bytes([kind, len(body)]) + body
+
+
+def test_the_embedded_broker_stops_although_a_monitor_never_acknowledges() -> None:
+    """A monitor that subscribed at QoS 1 and then stopped reading (hung, or its network
+    gone): amqtt's shutdown waits for every delivery in flight, 5 s each; measured, a demo
+    with two monitors attached stayed up 47 minutes after its timeline. The run ends within
+    the broker's few seconds of grace, with a warning instead of a traceback."""
+    pytest.importorskip("amqtt", reason="the demo extra (amqtt) is not installed")
+    import aiomqtt  # noqa: PLC0415
+
+    from companion.demo import demo_command  # noqa: PLC0415
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    topic = b"companion/#"
+    connect = b"\x00\x04MQTT\x04\x02\x00\x3c" + b"\x00\x04hang"
+    subscribe = b"\x00\x01" + len(topic).to_bytes(2, "big") + topic + b"\x01"
+
+    async def run() -> float:
+        async with demo_command._embedded_broker(port):
+            reader, writer = await asyncio.open_connection("127.0.0.1", port)
+            writer.write(_mqtt_packet(0x10, connect))
+            assert (await reader.readexactly(4))[0] == 0x20  # CONNACK
+            writer.write(_mqtt_packet(0x82, subscribe))
+            assert (await reader.readexactly(5))[0] == 0x90  # SUBACK
+            async with aiomqtt.Client("127.0.0.1", port) as c:
+                for k in range(20):
+                    await c.publish("companion/demo/status", b"%d" % k, qos=1)
+            await asyncio.sleep(0.5)  # the deliveries to the silent subscriber are in flight
+            t0 = time.monotonic()
+        took = time.monotonic() - t0
+        writer.close()
+        return took
+
+    took = asyncio.run(asyncio.wait_for(run(), 60.0))
+    assert took <= demo_command.BROKER_SHUTDOWN_S + 2.0

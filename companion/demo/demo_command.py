@@ -155,6 +155,10 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+BROKER_SHUTDOWN_S = 3.0
+"""How long the embedded broker may take to stop once the run is over."""
+
+
 class _embedded_broker:  # noqa: N801 (used as a context manager, like a function)
     """amqtt on 127.0.0.1:``port`` for the run (nothing when ``port`` is None)."""
 
@@ -196,5 +200,23 @@ class _embedded_broker:  # noqa: N801 (used as a context manager, like a functio
         )
 
     async def __aexit__(self, *exc: object) -> None:
-        if self.broker is not None:
-            await self.broker.shutdown()
+        if self.broker is None:
+            return
+        # amqtt's shutdown waits for every QoS 1 delivery in flight, 5 s each, to a monitor
+        # that may be slow or gone: measured, a demo with two monitors attached stayed up for
+        # 47 minutes after its timeline. The run is over; the broker gets a few seconds.
+        log = logging.getLogger("companion.demo")
+        try:
+            await asyncio.wait_for(self.broker.shutdown(), BROKER_SHUTDOWN_S)
+        except asyncio.CancelledError:
+            task = asyncio.current_task()
+            if task is not None and task.cancelling():
+                raise  # the run itself is being cancelled (Ctrl-C): not ours to swallow
+            log.warning("embedded MQTT broker: its shutdown was cancelled; stopped anyway")
+        except TimeoutError:
+            log.warning(
+                "embedded MQTT broker: deliveries still pending after %.0f s; stopped anyway",
+                BROKER_SHUTDOWN_S,
+            )
+        except Exception as e:  # amqtt's own errors at shutdown: the run is already over
+            log.warning("embedded MQTT broker: shutdown failed (%s); stopped anyway", e)

@@ -31,8 +31,12 @@ stamps are within half a period of the ESC's clock: the receive stamps of Socket
 kernel's), of the virtual bus and of the simulator (0.5 ms of sampling jitter) are. Counting a
 lost frame's interval as one period instead doubled that reading's acceleration term: measured
 in random set-points' spool-ups (0.1 % of frames lost), one such reading moved the 0.1 s window
-by 0.2 and set its threshold five times higher. A source whose stamps wander further (a
-user-space reader on a loaded machine) loses the exactness at the readings it misplaces.
+by 0.2 and set its threshold five times higher. A source whose stamps wander further loses
+the exactness at the readings it misplaces: the SITL demo's frames, stamped when the simulated
+node sends them, carry about 2 ms of scheduling jitter and 0.3-0.8 % of their intervals reach
+15 ms (a late frame, counted as two periods: measured, one lost blade confirmed 0.08 s later
+than under the older one-period-below-2.5 rule). Tracking the ESC's sample clock (a phase-locked
+grid the stamps are rounded to) would serve both; not built.
 
 The derivative is the difference to the motor's previous reading over their time difference:
 the smoothed error of ``n`` readings then holds ``J (omega_k - omega_{k-n}) / (n dt)``, the

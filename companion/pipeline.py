@@ -610,18 +610,18 @@ class Pipeline:
                 continue
             raw = latest[c] = totals[c] / n
             if common:
-                others = [raw]
+                votes = [raw]  # this motor's and every fresh peer's
                 for o in peers:
                     w = o.latest[c]
                     if t - o.latest_t[c] <= limit and not isnan(w):
-                        others.append(w)
-                if len(others) <= MIN_OTHERS:
+                        votes.append(w)
+                if len(votes) - 1 < MIN_OTHERS:
                     counts[c] = 0
                     stats.append(NAN)
                     abstained = True
                     self.counters["common_mode_abstained"] += 1
                     continue
-                raw -= _median(others)  # batch.remove_common_mode says why
+                raw -= _median(votes)  # batch.remove_common_mode says why
             dev = raw - bias[c] if signed else raw
             devs[c] = dev
             s = abs(dev)

@@ -126,16 +126,16 @@ MIN_BAR: Final = 4
 """Narrower than this, the bars give way to one column: each motor's closest statistic."""
 
 
-def channel_label(name: str) -> str:
+def channel_label(name: str, sep: str = "\n") -> str:
     """A channel's name as a two-line column header: ``one_step.power.150`` -> ``step P`` over
-    ``1.5s`` (the window at 100 readings per second); other names as they are."""
+    ``1.5s`` (the window at 100 readings per second; ``sep`` between them); other names as
+    they are."""
     parts = name.split(".")
     if len(parts) != 3 or not parts[2].isdigit():
         return name
     src, sig, n = parts
-    return (
-        f"{SOURCE_LABEL.get(src, src)} {SIGNAL_LABEL.get(sig, sig)}\n{int(n) / READINGS_PER_S:g}s"
-    )
+    what = f"{SOURCE_LABEL.get(src, src)} {SIGNAL_LABEL.get(sig, sig)}"
+    return f"{what}{sep}{int(n) / READINGS_PER_S:g}s"
 
 
 def _state_text(m: Mapping[str, Any]) -> str:
@@ -202,7 +202,7 @@ def _closest(stats: Sequence[Mapping[str, Any]], width: int) -> Text:
     if not rated:
         return Text("·" * width, style="dim")
     _, s = max(rated, key=lambda r: r[0])
-    t = Text(f"{channel_label(s['channel']).replace(chr(10), ' '):<14} ")
+    t = Text(f"{channel_label(s['channel'], sep=' '):<14} ")
     t.append_text(bar(s["value"], s["threshold"], width))
     return t
 

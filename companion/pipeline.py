@@ -44,7 +44,7 @@ from companion.detect.calibration import (
 )
 from companion.detect.config import DECIDING_STATES, SIGNAL_INDEX, STALL, DetectorConfig
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
-from companion.detect.load import LoadConstants, load_error
+from companion.detect.load import LoadConstants, emf_error, load_error
 from companion.detect.residuals import POWER_FLOOR_W, RPM_FLOOR
 from companion.errors import InputError
 from companion.model.default import default_model_path
@@ -207,13 +207,6 @@ def _signed(
     )
 
 
-def _median(xs: list[float]) -> float:
-    """``statistics.median`` for the few values of a vehicle's motors, sorting in place."""
-    xs.sort()
-    k = len(xs) // 2
-    return xs[k] if len(xs) % 2 else (xs[k - 1] + xs[k]) / 2.0
-
-
 def _abs3(e: tuple[float, float, float]) -> tuple[float, float, float]:
     return (abs(e[0]), abs(e[1]), abs(e[2]))
 
@@ -309,7 +302,8 @@ class Pipeline:
         ]
         self._ranges = (cfg.rpm_range, cfg.voltage_range, cfg.current_range, cfg.temperature_range)
         """What a valid reading's rpm, voltage, current and temperature lie within."""
-        self._has_load = any(c.source == "load" for c in cfg.channels)
+        self._has_load = any(c.signal == "torque" for c in cfg.channels)
+        self._has_emf = any(c.signal == "emf" for c in cfg.channels)
         self._load = LoadConstants.of(cfg.load)
         self._env = []
         for key, col in (("throttle", -1), ("voltage", 1)):
@@ -318,8 +312,11 @@ class Pipeline:
                 pad = cfg.envelope_margin * (hi - lo)
                 self._env.append((col, lo - pad, hi + pad))
         self._motors = [self._new_motor() for _ in range(self.n_motors)]
-        self._peers = [[o for o in self._motors if o is not m] for m in self._motors]
-        """Each motor's others (the common-mode vote)."""
+        self._peers = [
+            [(o.latest, o.latest_t) for o in self._motors if o is not m] for m in self._motors
+        ]
+        """Each motor's others' newest smoothed values and their times (the common-mode vote;
+        the lists are only ever written in place, so these stay theirs)."""
         self._t_first = NAN
         self._t_newest = NAN
         self._offset = 0.0  # internal time = input time + offset (re-anchored on a clock step)
@@ -519,7 +516,11 @@ class Pipeline:
         cfg = self.config
         valid = self._valid(m, t, u, x, error_count)
         lost = isnan(u) or not age <= cfg.setpoint_timeout_s
-        env = all(lo <= (u if col < 0 else x[col]) <= hi for col, lo, hi in self._env)
+        env = True
+        for col, lo, hi in self._env:  # a loop, not all() over a generator: per reading
+            if not lo <= (u if col < 0 else x[col]) <= hi:
+                env = False
+                break
         m.in_envelope = env
         gone = (NAN, NAN, NAN, NAN, NAN)
         feed = valid and not lost
@@ -552,20 +553,26 @@ class Pipeline:
             hold = not active and m.frozen
             if active:
                 m.frozen = False
-        stats: list[float] = []
+        n_chan = len(self._chan)
+        stats = [NAN] * n_chan
+        filled = 0  # channels with a statistic (NaN where none)
         over_any = False
         abstained = False
         crossed: tuple[str, float, float] | None = None
         confirmed: tuple[str, float, float] | None = None
         side = 0
-        devs: list[float] = []  # per channel, what the diagnosis reads (batch.decide)
-        el = NAN
+        devs = [NAN] * n_chan  # per channel, what the diagnosis reads (batch.decide)
+        el = em = NAN
         if self._has_load:
             el = load_error(t - m.prev_t, m.prev_rpm, *x[:3], u, self._load, idle)
             if isnan(el):
                 el = 0.0  # only an active reading uses it (batch.motor_stats says why)
+        if self._has_emf and active:  # no state of its own: only an active reading needs it
+            em = emf_error(*x[:3], u, self._load, idle)
+            if isnan(em):
+                em = 0.0
         m.prev_t, m.prev_rpm = t, x[0]
-        errs = (e1, ef, (el,))
+        errs = (e1, ef, (el, em))
         # a load window does not outlive a hold (batch.motor_stats says why): the first active
         # reading after one restarts it
         restart_load = active and m.load_stale
@@ -577,9 +584,7 @@ class Pipeline:
         peers, bias, taus = self._peers[i], self._bias, self._tau
         limit, confirm = cfg.telemetry_timeout_s, cfg.confirm_samples
         for c, (src, sig, n, signed, common) in enumerate(self._chan):
-            devs.append(NAN)
             if hold:
-                stats.append(NAN)
                 continue
             ring = rings[c]
             latest_t[c] = t
@@ -589,7 +594,6 @@ class Pipeline:
                 fresh[c] = 0
                 counts[c] = 0
                 latest[c] = NAN
-                stats.append(NAN)
                 continue
             e = errs[src][sig]
             v = e if signed else abs(e)
@@ -606,26 +610,30 @@ class Pipeline:
             if len(ring) < n:
                 counts[c] = 0
                 latest[c] = NAN
-                stats.append(NAN)
                 continue
             raw = latest[c] = totals[c] / n
             if common:
                 votes = [raw]  # this motor's and every fresh peer's
-                for o in peers:
-                    w = o.latest[c]
-                    if t - o.latest_t[c] <= limit and not isnan(w):
+                for o_latest, o_t in peers:
+                    w = o_latest[c]
+                    if t - o_t[c] <= limit and w == w:  # noqa: PLR0124 (fresh, not NaN: no call)
                         votes.append(w)
-                if len(votes) - 1 < MIN_OTHERS:
+                nv = len(votes)
+                if nv - 1 < MIN_OTHERS:
                     counts[c] = 0
-                    stats.append(NAN)
                     abstained = True
                     self.counters["common_mode_abstained"] += 1
                     continue
-                raw -= _median(votes)  # batch.remove_common_mode says why
+                # batch.remove_common_mode says why; statistics.median, inline (per channel)
+                votes.sort()
+                h = nv // 2
+                raw -= votes[h] if nv % 2 else (votes[h - 1] + votes[h]) / 2.0
             dev = raw - bias[c] if signed else raw
             devs[c] = dev
             s = abs(dev)
-            stats.append(s)
+            stats[c] = s
+            if s == s:  # noqa: PLR0124 (not NaN)
+                filled += 1
             tau = taus[c]
             # signed channels count each side apart (batch.decide says why): +k above, -k below
             k = counts[c]
@@ -668,7 +676,7 @@ class Pipeline:
             m.faulted, m.fault_t, m.fault_signal = True, t, confirmed[0]
             m.diagnosis = diagnose(cfg.channels, confirmed[0], side, devs, self._tau)
             self._common_cause(t, t_in, events)
-        full = not any(isnan(s) for s in stats)
+        full = filled == n_chan
         if lost:
             state = "command_lost"
         elif not valid:

@@ -17,6 +17,7 @@ from companion.detect.adapt import (
     OFF_LEVEL,
     AdaptMotor,
     AdaptRefused,
+    _bound,
     adapt,
     healthy_check,
     stand_config,
@@ -32,6 +33,7 @@ from companion.detect.calibration import (
     Calibration,
     CalibrationData,
     CalibrationError,
+    ChannelCalibration,
     calibration_path_for,
     check_motor_count,
     fit_gev,
@@ -340,8 +342,13 @@ def test_shape_from_large_base(
         rec = result.channel_report[new.name]
         assert rec["method"] == "base_shape"
         assert new.gev_shape == old.gev_shape == rec["base_gev_shape"]
-        assert rec["threshold_fit"] <= MAX_RATIO * new.observed_max, rec
         capped = min(rec["threshold_fit"], MAX_RATIO * new.observed_max)
+        if new.name.startswith("load.emf."):  # the KV tolerance floors the fit itself
+            tol = large.config.load.kv_tolerance
+            assert rec["threshold_fit"] == pytest.approx(tol)
+            assert new.threshold == max(capped, old.threshold, tol)
+            continue
+        assert rec["threshold_fit"] <= MAX_RATIO * new.observed_max, rec
         assert new.threshold == max(capped, old.threshold)
 
 
@@ -499,3 +506,17 @@ def test_stand_calibration_is_for_one_motor(
 def _fake_vehicle() -> list[AdaptMotor]:
     a = MotorArrays(np.zeros(2), np.zeros(2), np.zeros((2, 4)))
     return [AdaptMotor("vehicle.csv", m, a) for m in range(4)]
+
+
+def test_a_back_emf_threshold_stays_at_the_kv_tolerance_and_says_why() -> None:
+    """Bounded by five times a quiet airframe's maximum, a back-EMF channel would sit below
+    the spread of healthy motors' KV: it stays at the tolerance, and the report says so rather
+    than calling the channel off."""
+    quiet = ChannelCalibration("load.emf.50", 0.0, 0.04, 0.0, 5e-4, 1e-3, 150, 0.003, 1e-7)
+    tau, _, notes = _bound(quiet, quiet, None, "", True, 0.04)
+    assert tau == pytest.approx(0.04)
+    assert any("KV tolerance" in n for n in notes)
+    assert not any("effectively OFF" in n for n in notes)
+    # the same numbers on a channel without a tolerance: bounded by the data, no floor
+    tau, _, _ = _bound(replace(quiet, name="load.torque.150", threshold=0.5), quiet, None, "", True)
+    assert tau == pytest.approx(MAX_RATIO * 0.003)

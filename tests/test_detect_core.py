@@ -34,7 +34,8 @@ from companion.detect.calibration import (
     load_calibration,
     model_fingerprint,
 )
-from companion.detect.config import STATES, DetectorConfig
+from companion.detect.config import STATES, Channel, DetectorConfig
+from companion.detect.load import LoadModel
 from companion.detect.residuals import errors, signed_errors
 from companion.errors import ConfigError, InputError
 from companion.model.default import default_model_path
@@ -132,8 +133,10 @@ def test_pipeline_decides_exactly_what_batch_decides(
 ) -> None:
     cal = _calibration(
         predictor,
-        (0.15, 0.03, 0.15, 0.12, 0.04, 0.3, 0.2, 0.08),
-        (0.002, -0.001, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001),
+        # the back-EMF threshold low (0.003: a lost blade's ripple reaches it) so that both
+        # detectors count and confirm it here
+        (0.15, 0.03, 0.15, 0.12, 0.04, 0.3, 0.2, 0.08, 0.003),
+        (0.002, -0.001, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001, 0.0005),
     )
     cfg = cal.config
     by_vehicle: dict[str, list[MotorRun]] = {}
@@ -220,7 +223,7 @@ def test_out_of_envelope_abstains_even_when_the_errors_are_huge(predictor: Predi
 
 
 def test_calibration_mismatch_and_file_errors(predictor: Predictor, tmp_path: Path) -> None:
-    cal = _calibration(predictor, (0.1, 0.02, 0.1, 0.08, 0.03, 0.3, 0.2, 0.08))
+    cal = _calibration(predictor, (0.1, 0.02, 0.1, 0.08, 0.03, 0.3, 0.2, 0.08, 0.04))
     path = cal.save(tmp_path / "m.calibration.json")
     again = load_calibration(path)
     assert again.thresholds == cal.thresholds
@@ -383,3 +386,33 @@ def test_a_heavy_fitted_tail_is_capped_at_five_times_the_largest_healthy_value(
     (rec,) = capped.data["strata"]["one_step.power.50"].values()
     assert rec["capped"]
     assert rec["fitted"] == pytest.approx(free.thresholds[0])
+
+
+def test_a_back_emf_threshold_is_never_below_the_airframes_kv_tolerance(
+    predictor: Predictor,
+) -> None:
+    """Simulated motors are identical, real ones differ in KV by a few per cent: a back-EMF
+    channel fitted on quiet data gets the tolerance, not the fit; with a looser tolerance the
+    fit itself, and another channel on the same data its fit."""
+    emf = Channel("load", "emf", n_filt=50, signed=True, common_mode=True)
+    rng = np.random.default_rng(7)
+    quiet = [rng.normal(0.0, 0.001, (1, 30_000)) for _ in range(8)]
+    for tol, floored in ((0.04, True), (0.0, False)):
+        cfg = replace(DetectorConfig(), channels=(emf,), load=LoadModel(kv_tolerance=tol))
+        data = CalibrationData(cfg)
+        for x in quiet:
+            data.add(*_synthetic_stats(x))
+        cal = data.fit(predictor.model)
+        (ch,) = cal.channels
+        assert ch.observed_max < 0.01
+        if floored:
+            assert ch.threshold == pytest.approx(0.04)
+            assert cal.data["floors"]["load.emf.50"]["fitted"] < 0.02
+        else:
+            assert ch.observed_max < ch.threshold < 0.02
+            assert "floors" not in cal.data
+    torque = replace(emf, signal="torque")
+    data = CalibrationData(replace(DetectorConfig(), channels=(torque,)))
+    for x in quiet:
+        data.add(*_synthetic_stats(x))
+    assert data.fit(predictor.model).thresholds[0] < 0.02

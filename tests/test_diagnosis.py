@@ -12,7 +12,7 @@ from companion.detect.config import DEFAULT_CHANNELS, STALL
 from companion.detect.diagnosis import diagnose, loss_from_torque, thrust_loss
 
 NAMES = [c.name for c in DEFAULT_CHANNELS]
-TAUS = [0.77, 0.09, 0.18, 0.13, 0.05, 0.3, 0.2, 0.06]
+TAUS = [0.77, 0.09, 0.18, 0.13, 0.05, 0.3, 0.2, 0.06, 0.04]
 
 
 def _devs(**kw: float) -> list[float]:
@@ -196,3 +196,31 @@ def test_confusion_matrix_counts_detections_after_onset_only() -> None:
 def test_a_ripple_is_read_with_the_signs(rpm: float, power: float, kind: str) -> None:
     devs = _devs(one_step_rpm_5=0.3, free_run_rpm_50=rpm, free_run_power_50=power)
     assert diagnose(DEFAULT_CHANNELS, "one_step.rpm.5", 1, devs, TAUS).kind == kind
+
+
+@pytest.mark.parametrize(
+    ("signal", "side", "devs", "kind"),
+    [
+        # the motor's own constant below the others': weakened magnets, whatever the load says
+        ("load.emf.50", -1, {"load_emf_50": -0.09, "load_torque_150": 0.02}, "weakened_magnets"),
+        ("load.torque.150", 1, {"load_emf_50": -0.09, "load_torque_150": 0.09}, "weakened_magnets"),
+        # within its threshold it says nothing: the torque's rule
+        ("load.torque.150", 1, {"load_emf_50": -0.01, "load_torque_150": 0.16}, "bearing_wear"),
+        # a shaking rotor moves it too: the lost blade's rule comes first
+        (
+            "load.emf.50",
+            1,
+            {"load_emf_50": 0.05, "load_torque_10": -0.5, "load_torque_150": -0.3},
+            "lost_blade",
+        ),
+        # above, alone: slower than its drive, which no rule names
+        ("load.emf.50", 1, {"load_emf_50": 0.06, "load_torque_150": 0.01}, "unknown"),
+    ],
+)
+def test_the_back_emf_constant_names_weakened_magnets(
+    signal: str, side: int, devs: dict[str, float], kind: str
+) -> None:
+    d = diagnose(DEFAULT_CHANNELS, signal, side, _devs(**devs), TAUS)
+    assert d.kind == kind, d
+    if kind in ("weakened_magnets", "unknown"):
+        assert "back-EMF" in d.basis

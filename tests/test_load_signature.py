@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 
 from companion.detect.config import Channel, DetectorConfig
-from companion.detect.load import LoadConstants, LoadModel, load_error, load_errors
+from companion.detect.load import (
+    LoadConstants,
+    LoadModel,
+    emf_error,
+    emf_errors,
+    load_error,
+    load_errors,
+)
 from companion.errors import ConfigError
 from companion.sim.physics import simulate
 from companion.sim.vehicle_params import X500
@@ -129,8 +136,13 @@ def test_bad_constants_and_channels_are_refused() -> None:
         LoadModel(esc_efficiency=1.5)
     with pytest.raises(ConfigError, match="kv_rpm_per_v"):
         LoadModel(kv_rpm_per_v=0.0)
-    with pytest.raises(ConfigError, match="torque"):
+    with pytest.raises(ConfigError, match="torque and emf"):
         Channel("load", "power", 10, signed=True).check()
+    with pytest.raises(ConfigError, match="torque and emf"):
+        Channel("one_step", "emf", 10, signed=True).check()
+    Channel("load", "emf", 50, signed=True, common_mode=True).check()
+    with pytest.raises(ConfigError, match="kv_tolerance"):
+        LoadModel(kv_tolerance=-0.01)
     with pytest.raises(ConfigError, match="torque"):
         Channel("free_run", "torque", 10, signed=True).check()
     with pytest.raises(ConfigError, match="signed"):
@@ -206,3 +218,60 @@ def test_the_load_model_file_for_adapt(tmp_path: Path) -> None:
             load_model_file(mine)
     with pytest.raises(AdaptCommandError, match="no such file"):
         load_model_file(tmp_path / "missing.toml")
+
+
+def _emf_run(condition: str, throttle: np.ndarray) -> np.ndarray:
+    s = simulate(X500, throttle.reshape(-1, 1, 1), [[condition]], seed=3)
+    return emf_errors(
+        s.rpm[:, 0, 0],
+        s.voltage[:, 0, 0],
+        s.current[:, 0, 0],
+        throttle,
+        LoadModel(),
+        idle_throttle=0.1,
+    )
+
+
+@pytest.mark.parametrize(
+    ("condition", "expected"),
+    [("T", 0.0), ("D2", 0.0), ("bearing_wear", 0.0), ("magnet_weakening", 1.0 / 1.1 - 1.0)],
+)
+def test_the_back_emf_constant_is_the_motors_own(condition: str, expected: float) -> None:
+    """Weakened magnets (KV up 10 %) read Ke / 1.1; a shorter blade or more friction change
+    the load, not the motor's constant: the same number whether the rotor holds or steps."""
+    u = np.where((np.arange(1500) // 50) % 2 == 0, 0.4, 0.6)
+    e = _emf_run(condition, u)
+    assert np.isnan(e[u < 0.1]).all()
+    # a step down brakes the rotor for a few readings: no evidence (0), not a reading
+    braked = e[300:] == 0.0
+    assert 0 < braked.sum() < 0.1 * braked.size
+    evidence = e[300:][~braked]
+    # per reading a blade's ripple torque moves it by up to 2 %; on the whole, not at all
+    assert np.abs(evidence - expected).max() < 0.03
+    assert abs(float(np.mean(evidence)) - expected) < 0.002
+    # the torque error hardly sees the magnets: the shaft power is the same whatever Ke, and
+    # only the larger current's copper loss, which the nominal Ke misplaces, shows (+3 %)
+    if condition == "magnet_weakening":
+        torque = _run(condition, u)[300:]
+        assert 0.0 < float(np.mean(torque)) < 0.05
+
+
+def test_one_back_emf_reading_equals_the_arrays() -> None:
+    rng = np.random.default_rng(1)
+    n = 300
+    rpm = 6000 + rng.normal(0, 2000, n)  # some below the rpm floor
+    volt = 16 + rng.normal(0, 0.2, n)
+    amp = 4 + rng.normal(0, 2, n)  # some negative: braking
+    u = rng.uniform(0.0, 0.8, n)  # some below idle and below min_throttle
+    rpm[10], volt[20], amp[30], u[40] = math.nan, math.nan, math.nan, math.nan
+    lm = LoadModel()
+    k = LoadConstants.of(lm)
+    arr = emf_errors(rpm, volt, amp, u, lm, idle_throttle=0.1)
+    one = [emf_error(rpm[i], volt[i], amp[i], u[i], k, 0.1) for i in range(n)]
+    np.testing.assert_allclose(np.array(one), arr, rtol=1e-12, atol=1e-12, equal_nan=True)
+    assert np.isnan(arr[[10, 20, 30, 40]]).all()
+    assert np.isnan(arr[u < 0.1]).all()
+    no_evidence = (u >= 0.1) & ((amp * volt <= 0) | (u < 0.2) | (rpm < 3000))
+    no_evidence[[10, 20, 30, 40]] = False
+    assert no_evidence.sum() > 20
+    assert (arr[no_evidence] == 0.0).all()

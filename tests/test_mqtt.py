@@ -308,6 +308,18 @@ def test_read_password_file(tmp_path: Path) -> None:
 # -- the core loop's side ---------------------------------------------------------------------
 
 
+def _publisher_memory() -> int:
+    """Bytes now held by allocations made in the publisher's code (with frames anywhere in
+    companion/io/mqtt.py). The process's total, measured before, counted whatever else
+    allocated meanwhile: up to 93 KB of growth in 3 runs of 8 with the publisher unchanged
+    (not pinned to one cause); an outbox that kept growing still shows here (its deque's
+    blocks are allocated in publish_event)."""
+    snap = tracemalloc.take_snapshot().filter_traces(
+        [tracemalloc.Filter(True, "*companion/io/mqtt.py", all_frames=True)]
+    )
+    return sum(s.size for s in snap.statistics("filename"))
+
+
 def test_publish_never_blocks_and_memory_stays_bounded() -> None:
     """10,000 calls of each while no broker exists: the outbox stays at its bound, the drops
     are counted, bad calls are counted, nothing raises."""
@@ -317,7 +329,7 @@ def test_publish_never_blocks_and_memory_stays_bounded() -> None:
         pub = MqttPublisher(f"mqtt://127.0.0.1:{port}", vehicle(), outbox_size=100)
         task = await running(pub)
         await until(lambda: pub.stats["attempts"] >= 1 and not pub.connected, "a failed attempt")
-        tracemalloc.start()
+        tracemalloc.start(25)
         try:
             for rounds in range(2):
                 for k in range(10_000):
@@ -328,8 +340,8 @@ def test_publish_never_blocks_and_memory_stays_bounded() -> None:
                 pub.publish_motor(-1, {})
                 pub.publish_motor("2", {})  # type: ignore[arg-type]
                 if rounds == 0:
-                    first, _ = tracemalloc.get_traced_memory()
-            second, _ = tracemalloc.get_traced_memory()
+                    first = _publisher_memory()
+            second = _publisher_memory()
         finally:
             tracemalloc.stop()
         stats = pub.stats

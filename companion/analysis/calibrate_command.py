@@ -107,11 +107,14 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {out} ({time.perf_counter() - t0:.0f} s, "
         f"{cal.data['motor_hours_active']:.1f} active motor-hours)"
     )
+    floors = cal.data.get("floors", {})
     for c in cal.channels:
+        floored = floors.get(c.name)
+        why = f"; at the KV tolerance, fitted {floored['fitted']:.4f}" if floored else ""
         print(
             f"  {c.name:16s} bias {c.bias:+.4f}  threshold {c.threshold:.4f}  "
             f"(GEV shape {c.gev_shape:+.2f}, {c.n_blocks} blocks, observed max "
-            f"{c.observed_max:.4f})"
+            f"{c.observed_max:.4f}{why})"
         )
     sys.stdout.flush()
     return 0

@@ -326,6 +326,10 @@ class Plan:
     fit_hours: float = 3.0
     healthy_duration_s: float = 300.0
     fault_duration_s: float = 60.0
+    fault_seed0: int = 4_000_000
+    """First seed of the fault runs: the evaluation's own range by default (the diagnosis
+    rules were last corrected on it); another (``--fault-seed0``) gives a check on
+    held-apart seeds."""
     max_vehicles: int = 32
     loop: Loop = "closed"
     """How the flights are flown (``open``: set-points for ideal rotors; ``closed``: the
@@ -369,7 +373,7 @@ class Plan:
         return fault_suite(
             FAULT_CONDITIONS,
             self.fault_seeds,
-            seed0=4_000_000,
+            seed0=self.fault_seed0,
             duration_s=self.fault_duration_s,
             loop=self.loop,
         )
@@ -733,6 +737,11 @@ def _detection_row(verdicts: Sequence[Verdict], cond: str, det: str) -> dict[str
         )
         for kind in ("bench", "random", "flight")
     }
+    # the issue's delay targets are for flight missions: each kind's own delays beside the pool
+    delays_by_kind = {
+        kind: [d for v in mid if v.kind == kind and (d := _delay(v, det)) is not None]
+        for kind in ("bench", "random", "flight")
+    }
     return {
         "runs": len(faulty),
         "detected": detected,
@@ -744,6 +753,15 @@ def _detection_row(verdicts: Sequence[Verdict], cond: str, det: str) -> dict[str
         "before_onset": sum(1 for v in mid if _early(v, det)),
         "healthy_motors_flagged": sum(1 for v in others if v.fault_t.get(det) is not None),
         "by_kind": by_kind,
+        "delay_by_kind": {
+            kind: {
+                "n": len(d),
+                "median_s": _percentile(d, 50),
+                "p95_s": _percentile(d, 95),
+                "max_s": max(d, default=None),
+            }
+            for kind, d in delays_by_kind.items()
+        },
     }
 
 

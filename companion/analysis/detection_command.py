@@ -78,6 +78,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="runs per condition, kind and onset (default 20)",
     )
     plan.add_argument(
+        "--fault-seed0",
+        type=int,
+        default=4_000_000,
+        help="first seed of the fault runs (default 4000000, the evaluation's own; the "
+        "diagnosis rules were last corrected on it: e.g. 8000000 for held-apart seeds)",
+    )
+    plan.add_argument(
         "--calibration-hours",
         type=positive_number,
         default=20.0,
@@ -159,10 +166,13 @@ def run(args: argparse.Namespace) -> int:
             healthy_hours=args.healthy_hours,
             bench_hours=args.bench_hours,
             fault_seeds=args.fault_seeds,
+            fault_seed0=args.fault_seed0,
             calibration_hours=args.calibration_hours,
         )
     if plan.fault_seeds < 1:
         raise DetectionCommandError("--fault-seeds must be at least 1")
+    if not 0 <= plan.fault_seed0 <= 2**31:
+        raise DetectionCommandError(f"--fault-seed0 must be 0..2^31, got {plan.fault_seed0}")
     loops: tuple[Loop, ...] = ("open", "closed") if args.loop == "both" else (args.loop,)
     workers = args.workers or det.default_workers()
     machine = f"{cpu_model()}, {os.cpu_count()} cores, revision {source_revision()}"

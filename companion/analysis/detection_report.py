@@ -81,21 +81,26 @@ def detection_table(scored: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _kind_cell(row: Mapping[str, Any], kind: str) -> str:
+    n, runs = row["by_kind"][kind]
+    d = row.get("delay_by_kind", {}).get(kind)
+    if not d or not d["n"]:
+        return f"{n}/{runs}"
+    return f"{n}/{runs}; {_s(d['median_s'])} / {_s(d['p95_s'])} / {_s(d['max_s'])}"
+
+
 def kind_table(scored: Mapping[str, Any], det: str = "companion") -> str:
     lines = [
-        f"Detected / runs by profile kind ({det}):",
+        f"Detected / runs by profile kind ({det}), and the median / p95 / largest delay from a "
+        "mid-run onset in seconds (the issue's delay targets are for the flight missions):",
         "",
         "| condition | bench | random | flight | before onset | healthy motors flagged |",
         "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for cond, rows in scored["detection"].items():
         r = rows[det]
-        k = r["by_kind"]
-        lines.append(
-            f"| {cond} | {k['bench'][0]}/{k['bench'][1]} | {k['random'][0]}/{k['random'][1]} | "
-            f"{k['flight'][0]}/{k['flight'][1]} | {r['before_onset']} | "
-            f"{r['healthy_motors_flagged']} |"
-        )
+        cells = " | ".join(_kind_cell(r, kind) for kind in ("bench", "random", "flight"))
+        lines.append(f"| {cond} | {cells} | {r['before_onset']} | {r['healthy_motors_flagged']} |")
     return "\n".join(lines)
 
 

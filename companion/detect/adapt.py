@@ -163,6 +163,7 @@ from companion.detect.calibration import (
     CalibrationError,
     ChannelCalibration,
     block_maxima,
+    channel_floor,
     gev_quantile,
     model_fingerprint,
     rolling_max,
@@ -666,14 +667,20 @@ def _bound(
     old: ChannelCalibration | None,
     why_full: str,
     common_mode: bool,
+    tolerance: float = 0.0,
 ) -> tuple[float, dict[str, Any], list[str]]:
-    """The bounded threshold of one channel, its record and its warnings (module docstring)."""
+    """The bounded threshold of one channel, its record and its warnings (module docstring).
+
+    Args:
+        tolerance: the channel's own floor (:func:`~companion.detect.calibration.channel_floor`:
+            the airframe's KV tolerance for a back-EMF channel), below which no bound takes it.
+    """
     fit = new.threshold
     obs = new.observed_max
     cap = MAX_RATIO * obs if obs > 0 else math.inf
     bounded = min(fit, cap)
     floor = old.threshold if old is not None else 0.0
-    final = max(bounded, floor)
+    final = max(bounded, floor, tolerance)
     ratio = final / obs if obs > 0 else math.inf
     capped = fit > cap
     floored = floor > bounded
@@ -696,7 +703,12 @@ def _bound(
             f"threshold {final:.4g} >= {OFF_LEVEL:g}: no simulated fault (a stopped motor is "
             "-1) confirms above it"
         )
-    if ratio > OFF_RATIO:
+    if ratio > OFF_RATIO and final <= tolerance:
+        notes.append(
+            f"{name}: threshold {final:.4g} is the airframe's KV tolerance ({ratio:.1f} x the "
+            f"largest healthy value {obs:.4g}): motors differing by less read as healthy"
+        )
+    elif ratio > OFF_RATIO:
         off.append(
             f"threshold {final:.4g} is {ratio:.1f} x the largest healthy value {obs:.4g} (limit "
             f"{OFF_RATIO:g} x)" + (": the base threshold floors it" if floored else "")
@@ -804,7 +816,14 @@ def adapt(
         )
     for ch, new, whole in zip(cfg.channels, fitted.channels, full.channels, strict=True):
         old = old_of.get(ch.name)
-        tau, record, more = _bound(new, whole, old, why_full[ch.name], ch.common_mode and not stand)
+        tau, record, more = _bound(
+            new,
+            whole,
+            old,
+            why_full[ch.name],
+            ch.common_mode and not stand,
+            channel_floor(cfg, ch.signal),
+        )
         fit_tau[ch.name] = new.threshold
         if record["floored_by_base"]:
             floored.append(ch.name)

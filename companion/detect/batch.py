@@ -60,7 +60,7 @@ from companion.detect.config import (
     DetectorConfig,
 )
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
-from companion.detect.load import load_errors
+from companion.detect.load import emf_errors, load_errors
 from companion.detect.residuals import signed_errors
 
 F64 = NDArray[np.float64]
@@ -340,10 +340,12 @@ def motor_stats(
     touched = active | clear | (waiting & ~frozen)
     raw = np.full((len(cfg.channels), len(m)), np.nan)
     idx = np.flatnonzero(touched)
-    el = None
-    if any(ch.source == "load" for ch in cfg.channels):
-        rpm, volt, amp = m.measured[:, 0], m.measured[:, 1], m.measured[:, 2]
-        el = load_errors(m.t, rpm, volt, amp, m.throttle, cfg.load, idle_throttle=idle)
+    loads: dict[str, F64] = {}
+    rpm, volt, amp = m.measured[:, 0], m.measured[:, 1], m.measured[:, 2]
+    if any(ch.signal == "torque" for ch in cfg.channels):
+        loads["torque"] = load_errors(m.t, rpm, volt, amp, m.throttle, cfg.load, idle_throttle=idle)
+    if any(ch.signal == "emf" for ch in cfg.channels):
+        loads["emf"] = emf_errors(rpm, volt, amp, m.throttle, cfg.load, idle_throttle=idle)
     # A load window restarts at the first active reading after a held one. Held, a motor's
     # windows stop while the other motors' go on; the model channels' errors barely move
     # with the flight, but the load's common part does (a climb's inflow lowers every
@@ -355,7 +357,7 @@ def motor_stats(
     load_active = active & ~np.r_[False, held[:-1]] if len(m) else active
     for c, ch in enumerate(cfg.channels):
         if ch.source == "load":
-            assert el is not None
+            el = loads[ch.signal]
             # undefined at an active reading only after a reading not later than the one
             # before: no evidence, as the pipeline counts it (never a poisoned window)
             e = np.where(np.isfinite(el[idx]), el[idx], 0.0)

@@ -17,6 +17,10 @@ Method (docs/evaluation.md has the derivation and its check on independent data)
    equally among the vehicle's motors and the channels (a union bound), giving a per-block
    exceedance probability ``p = rate * block_h / (motors * channels)``; the threshold is the
    fitted law's ``1 - p`` quantile.
+5. A back-EMF channel's threshold (``load.emf.N``) is at least the airframe's KV tolerance
+   (``LoadModel.kv_tolerance``, :func:`channel_floor`): healthy motors of one airframe differ
+   in KV by a few per cent, which a channel that compares motors reads as a steady offset,
+   and simulated motors do not differ at all (their fitted threshold is a tenth of it).
 """
 
 from __future__ import annotations
@@ -55,6 +59,12 @@ F64 = NDArray[np.float64]
 
 class CalibrationError(CompanionError, ValueError):
     """A calibration file or calibration data that cannot be used; the message says why."""
+
+
+def channel_floor(cfg: DetectorConfig, signal: str) -> float:
+    """The smallest threshold a channel of this signal may have (module docstring, 5): the
+    KV tolerance for ``emf``, else 0."""
+    return cfg.load.kv_tolerance if signal == "emf" else 0.0
 
 
 def model_fingerprint(model: Model) -> str:
@@ -384,6 +394,7 @@ class CalibrationData:
         out: list[ChannelCalibration] = []
         groups = self._groups()
         per_stratum: dict[str, dict[str, Any]] = {}
+        floors: dict[str, dict[str, float]] = {}
         for c, ch in enumerate(cfg.channels):
             pooled = np.concatenate(self._sample[c]) if self._sample[c] else np.zeros(0)
             bias = float(np.median(pooled)) if ch.signed and pooled.size else 0.0
@@ -430,6 +441,10 @@ class CalibrationData:
                     best = (tau_s, k, alpha, xi)
             assert best is not None
             tau, k, alpha, xi = best
+            floor = channel_floor(cfg, ch.signal)
+            if tau < floor:  # the airframe's KV tolerance (module docstring, 5)
+                floors[ch.name] = {"floor": floor, "fitted": tau}
+                tau = floor
             if len(groups) > 1 or cap_ratio is not None:
                 per_stratum[ch.name] = fits
             out.append(
@@ -453,6 +468,8 @@ class CalibrationData:
         }
         if per_stratum:
             data["strata"] = per_stratum
+        if floors:
+            data["floors"] = floors
         return Calibration(model_fingerprint(model), cfg, tuple(out), data)
 
     def _groups(self) -> dict[str, list[int]]:

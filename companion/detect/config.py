@@ -15,9 +15,18 @@ from companion.detect.load import LoadModel
 from companion.errors import ConfigError
 
 Source = Literal["one_step", "free_run", "load"]
-Signal = Literal["rpm", "power", "temperature", "torque"]
-SIGNAL_INDEX: Final[Mapping[str, int]] = {"rpm": 0, "power": 1, "temperature": 2, "torque": 0}
-"""Where a signal sits in its source's per-reading errors (``load`` has one: ``torque``)."""
+Signal = Literal["rpm", "power", "temperature", "torque", "emf"]
+SIGNAL_INDEX: Final[Mapping[str, int]] = {
+    "rpm": 0,
+    "power": 1,
+    "temperature": 2,
+    "torque": 0,
+    "emf": 1,
+}
+"""Where a signal sits in its source's per-reading errors (``load`` has two: ``torque`` and
+``emf``)."""
+LOAD_SIGNALS: Final = ("torque", "emf")
+"""The signals of the ``load`` source, and only of it."""
 
 STATES: Final = (
     "starting",
@@ -75,7 +84,8 @@ class Channel:
             to dynamic misbehaviour such as vibration) or ``free_run`` (the history holds the
             model's own rpm and current: a steady offset, such as a shorter blade drawing less
             power at the same throttle, is not absorbed by feeding the measurement back).
-        signal: ``rpm``, ``power`` or ``temperature``.
+        signal: ``rpm``, ``power`` or ``temperature`` (the model's), ``torque`` or ``emf``
+            (the ``load`` source's).
         n_filt: moving-average length in samples (1..1000).
         signed: smooth the signed error and compare ``|mean - bias|`` with the threshold
             (True), or smooth the magnitude ``E`` as the thesis does (False).
@@ -85,8 +95,9 @@ class Channel:
             a damaged propeller or a failing motor changes one. Ignored on a vehicle of fewer
             than three motors (a test stand), where nothing is common.
 
-    The source ``load`` (signal ``torque``) needs no model: the propeller's torque at the
-    measured speed against a healthy one's (:mod:`companion.detect.load`), signed.
+    The source ``load`` needs no model: the propeller's torque at the measured speed against a
+    healthy one's (signal ``torque``) and the motor's back-EMF constant against its datasheet
+    value (signal ``emf``), signed (:mod:`companion.detect.load`).
     """
 
     source: Source
@@ -107,12 +118,12 @@ class Channel:
             )
         if self.signal not in SIGNAL_INDEX:
             raise ConfigError(
-                f"channel signal must be rpm, power, temperature or torque: {self.signal!r}"
+                f"channel signal must be rpm, power, temperature, torque or emf: {self.signal!r}"
             )
-        if (self.source == "load") != (self.signal == "torque"):
+        if (self.source == "load") != (self.signal in LOAD_SIGNALS):
             raise ConfigError(
-                f"channel {self.name}: the load source has the one signal torque, and torque "
-                "comes only from the load source"
+                f"channel {self.name}: the load source has the signals torque and emf, and "
+                "they come only from the load source"
             )
         if self.source == "load" and not self.signed:
             raise ConfigError(f"channel {self.name}: a load channel is signed")
@@ -131,6 +142,7 @@ DEFAULT_CHANNELS: Final = (
     Channel("load", "torque", n_filt=10, signed=True, common_mode=True),
     Channel("load", "torque", n_filt=25, signed=True, common_mode=True),
     Channel("load", "torque", n_filt=150, signed=True, common_mode=True),
+    Channel("load", "emf", n_filt=50, signed=True, common_mode=True),
 )
 """Our detector: the free-running model's power and rpm against the other motors' (steady
 offsets: a stopped motor, weakened magnets, worn bearings, blade damage), smoothed over 0.5 s,
@@ -155,7 +167,13 @@ from -0.84 to +0.45) for a lost blade, +0.16 for worn bearings, -0.03 for D1.
 The short windows are the lost blade's: its shaking makes the measured rpm, and so the
 acceleration term, swing from reading to reading, which 0.1 s follows and 0.25 s averages
 (measured on 12 closed-loop lost blades: sustained beyond 0.25 within 0.14-0.21 s over 0.25 s);
-the long one is the damaged blade's and the worn bearing's."""
+the long one is the damaged blade's and the worn bearing's.
+
+The back-EMF constant over 0.5 s (:mod:`companion.detect.load`, "The back-EMF constant"):
+the motor's own magnets, which no propeller or manoeuvre moves. Measured during design
+(closed loop, seeds of their own, 12 healthy runs of 300 s of random set-points and missions):
+healthy largest 0.003, weakened magnets -0.091; its threshold is at least the airframe's KV
+tolerance (``LoadModel.kv_tolerance``, 0.04)."""
 
 
 @dataclass(frozen=True, slots=True)

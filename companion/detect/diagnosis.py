@@ -27,6 +27,10 @@ The physics (docs/evaluation.md, "Which fault"): at a given throttle and voltage
   confirming sign; a rotor braked far beyond its drag (:data:`BRAKED_TORQUE`, on any load
   window) is a stopped motor. These rules come first where
   a load channel has a value;
+- with a **back-EMF** channel (the motor's ``Ke`` from its drive voltage, current and speed,
+  :mod:`companion.detect.load`), weakened magnets are measured directly: ``Ke`` below the
+  other motors' by more than the threshold is weakened magnets (after the stopped-motor and
+  shaking rules: a lost blade's ripple moves it too);
 - an **ESC over temperature** shows in the temperature channel; none is watched yet, so it
   is never diagnosed (``unknown`` at most).
 
@@ -154,6 +158,31 @@ def loss_from_torque(dq: float) -> float:
     return float(min(100.0, max(0.0, 100.0 * (1.0 - k_q**0.8))))
 
 
+def _emf_rule(
+    channels: Sequence[Channel],
+    signal: str,
+    side: int,
+    deviations: Sequence[float],
+    thresholds: Sequence[float],
+) -> Diagnosis | None:
+    """The back-EMF constant's rule: the confirming channel if it is a back-EMF one, else any
+    back-EMF channel beyond its threshold; None where none is. Below (the magnets' flux, the
+    KV up) is weakened magnets; above is a motor turning slower than its drive voltage
+    explains, which no simulated fault gives (``unknown``)."""
+    for c, v, tau in zip(channels, deviations, thresholds, strict=True):
+        if c.source != "load" or c.signal != "emf" or not math.isfinite(v):
+            continue
+        below = side < 0 if c.name == signal else v < -tau
+        above = side > 0 if c.name == signal else v > tau
+        if below:
+            why = f"back-EMF constant {v:+.1%} against the others' ({c.name}): KV up"
+            return Diagnosis("weakened_magnets", math.nan, why)
+        if above:
+            why = f"back-EMF constant {v:+.1%} against the others' ({c.name}): slower than driven"
+            return Diagnosis("unknown", math.nan, why)
+    return None
+
+
 def _load_rule(  # noqa: PLR0911 (one return per rule of the table)
     channels: Sequence[Channel],
     signal: str,
@@ -164,13 +193,14 @@ def _load_rule(  # noqa: PLR0911 (one return per rule of the table)
     """The rules over the load signature (a direct estimate of the propeller's torque
     coefficient, :mod:`companion.detect.load`), where a load channel has a value: the
     confirming one if it is a load channel, else the longest defined one. None: no value."""
+    emf = _emf_rule(channels, signal, side, deviations, thresholds)
     loads = [
         (c, v)
         for c, v in zip(channels, deviations, strict=True)
-        if c.source == "load" and math.isfinite(v)
+        if c.source == "load" and c.signal == "torque" and math.isfinite(v)
     ]
     if not loads:
-        return None
+        return emf
     conf = next(((c, v) for c, v in loads if c.name == signal), None)
     ch, dq = conf if conf is not None else max(loads, key=lambda cv: cv[0].n_filt)
     if conf is not None:
@@ -192,6 +222,8 @@ def _load_rule(  # noqa: PLR0911 (one return per rule of the table)
             "rpm ripples reading to reading" if ripple else f"{short_ch.name} swings {short:+.2f}"
         )
         return Diagnosis("lost_blade", LOST_BLADE_THRUST_LOSS, f"a shaking rotor: {what}")
+    if emf is not None:
+        return emf
     if dq < 0.0:
         if loss_from_torque(dq) >= LOST_BLADE_LOSS:
             why = f"half the torque at its speed: {ch.name} {dq:+.2f}"

@@ -56,6 +56,25 @@ kept, every largest healthy value came from the landing, up to 0.78 over 0.1 s; 
 Below idle throttle, without a previous reading, or with readings not after each other, the
 error is undefined (NaN). :func:`load_errors` (arrays, the batch detector) and
 :func:`load_error` (one reading, the pipeline) compute the same number.
+
+**The back-EMF constant** (``Channel("load", "emf", ...)``): the same power balance read the
+other way. A duty-cycle ESC puts ``V_m = u V`` on the winding (``u`` the set-point it was
+sent), so the winding current is ``I_m = eta V I / V_m = eta I / u`` and the motor's back-EMF
+constant at this reading is ``Ke_hat = (u V - R I_m) / omega``; its deviation
+``Ke_hat / Ke - 1`` is a property of the motor alone. Weakened magnets (the simulator's: KV up
+10 %) read -9 %, whatever the propeller, the inflow or the manoeuvre; the torque error above
+hardly sees them (``Q omega`` is the shaft power whatever ``Ke``: a motor with weaker magnets
+draws more current for the same torque, and the torque solved from the power is right but
+for the larger current's copper loss, which the nominal ``Ke`` misplaces: +3 %).
+Measured in closed loop during design (seeds of their own, 12 healthy runs of 300 s of random
+set-points and missions): healthy largest 0.003 over 0.5 s with the common mode removed,
+weakened magnets -0.091, a lost blade's rpm ripple up to +0.048, the blade and bearing classes
+below 0.01. It needs the set-point to be the duty (a duty-cycle ESC, PX4's
+DroneCAN RawCommand to most ESCs; an ESC that closes its own speed loop makes ``u`` a speed
+and the channel must be left out of the detector's channels). Braking, near idle or below the
+rpm floor a reading is no evidence (0), as for the torque; the motors of one airframe differ
+in KV by a few per cent, which the simulator does not model, so a calibration's threshold for
+this channel is at least ``LoadModel.kv_tolerance`` (:func:`emf_errors`, :func:`emf_error`).
 """
 
 from __future__ import annotations
@@ -99,8 +118,13 @@ class LoadModel:
         min_throttle: below this set-point a reading is no evidence (default 0.2: near idle
             the propeller's drag is small beside the friction and the rotor's acceleration).
         telemetry_period_s: the ESC's reporting period (s; default 0.01, 100 Hz; 0: take the
-            intervals as stamped). An interval between readings counts as one period unless
-            it spans several (module docstring).
+            intervals as stamped). An interval between readings counts as the nearest whole
+            number of periods, at least one (module docstring).
+        kv_tolerance: the spread of KV between healthy motors of the airframe that the
+            back-EMF channels tolerate (fraction; default 0.04, a datasheet's +-4 %): their
+            calibrated threshold is never below it (module docstring). The simulator's motors
+            are identical, so without it a threshold fitted there would be a tenth of a real
+            airframe's spread.
     """
 
     kv_rpm_per_v: float = 880.0
@@ -115,6 +139,7 @@ class LoadModel:
     rpm_floor: float = 3000.0
     min_throttle: float = 0.2
     telemetry_period_s: float = 0.01
+    kv_tolerance: float = 0.04
 
     def __post_init__(self) -> None:
         checks = [
@@ -130,6 +155,7 @@ class LoadModel:
             (self.rpm_floor > 0.0, "rpm_floor must be > 0"),
             (0.0 <= self.min_throttle <= 1.0, "min_throttle must be in [0, 1]"),
             (0.0 <= self.telemetry_period_s <= 1.0, "telemetry_period_s must be 0..1 s"),
+            (0.0 <= self.kv_tolerance < 0.5, "kv_tolerance must be in [0, 0.5)"),
         ]
         for ok, message in checks:
             if not ok:
@@ -258,3 +284,48 @@ def load_error(
     q -= k.viscous * w + k.inertia * dw / dt
     floor = w if w > k.floor_rad_s else k.floor_rad_s
     return (q - k.k_q * w * w) / (k.k_q * floor * floor)
+
+
+def emf_errors(
+    rpm: ArrayLike,
+    voltage: ArrayLike,
+    current: ArrayLike,
+    throttle: ArrayLike,
+    model: LoadModel,
+    *,
+    idle_throttle: float,
+) -> F64:
+    """Per reading, the relative deviation of the motor's back-EMF constant from the
+    datasheet's (module docstring, "The back-EMF constant"); 0 where a reading is no evidence,
+    NaN below idle throttle or where an input is NaN."""
+    w = np.asarray(rpm, np.float64) * RPM_TO_RAD_S
+    v = np.asarray(voltage, np.float64)
+    i = np.asarray(current, np.float64)
+    u = np.asarray(throttle, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        i_m = model.esc_efficiency * i / u
+        e = (u * v - model.resistance_ohm * i_m) / (model.ke_v_s * w) - 1.0
+        floor = model.rpm_floor * RPM_TO_RAD_S
+        weak = ~(v * i > 0.0) | ~(u >= model.min_throttle) | ~(u > 0.0) | ~(w >= floor)
+        e[weak & ~np.isnan(w) & ~np.isnan(v) & ~np.isnan(i) & ~np.isnan(u)] = 0.0
+        e[~(u >= idle_throttle)] = np.nan
+    return np.asarray(e, np.float64)
+
+
+def emf_error(
+    rpm: float,
+    voltage: float,
+    current: float,
+    throttle: float,
+    k: LoadConstants,
+    idle_throttle: float,
+) -> float:
+    """:func:`emf_errors` for one reading (plain floats, as :func:`load_error`)."""
+    if not throttle >= idle_throttle or isnan(rpm) or isnan(voltage) or isnan(current):
+        return math.nan
+    w = rpm * RPM_TO_RAD_S
+    evidence = voltage * current > 0.0 and throttle >= k.min_throttle and throttle > 0.0
+    if not (evidence and w >= k.floor_rad_s):
+        return 0.0  # braking, near idle or below the floor: no evidence (module docstring)
+    i_m = k.efficiency * current / throttle
+    return (throttle * voltage - k.resistance * i_m) / (k.ke * w) - 1.0

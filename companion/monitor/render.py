@@ -119,7 +119,7 @@ def _header(v: Mapping[str, Any]) -> Text:
 
 
 SOURCE_LABEL: Final[Mapping[str, str]] = {"free_run": "free", "one_step": "step", "load": "load"}
-SIGNAL_LABEL: Final[Mapping[str, str]] = {"power": "P", "rpm": "rpm", "torque": "Q"}
+SIGNAL_LABEL: Final[Mapping[str, str]] = {"power": "P", "rpm": "rpm", "torque": "Q", "emf": "Ke"}
 READINGS_PER_S: Final = 100.0
 """The ESC telemetry rate a channel's window (in readings) is shown in seconds at."""
 MIN_BAR: Final = 4

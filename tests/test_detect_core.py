@@ -416,3 +416,37 @@ def test_a_back_emf_threshold_is_never_below_the_airframes_kv_tolerance(
     for x in quiet:
         data.add(*_synthetic_stats(x))
     assert data.fit(predictor.model).thresholds[0] < 0.02
+
+
+def test_weakened_magnets_are_confirmed_by_the_back_emf_alike_in_both_detectors(
+    predictor: Predictor,
+) -> None:
+    """A motor whose magnets weakened mid-flight (KV up 10 %), the other channels muted: the
+    back-EMF channel confirms it at the same reading in the Pipeline and the batch detector,
+    within a second, as weakened magnets; no other motor is flagged."""
+    (sc,) = [Scenario("flight", "magnet_weakening", 23, 30.0, 15.0, 1.0, 1, loop="closed")]
+    runs = simulate_batch([sc], seed=sc.seed)
+    n = len(DetectorConfig().channels)
+    cal = _calibration(predictor, (10.0,) * (n - 1) + (0.04,))
+    cfg = cal.config
+    assert cfg.channels[-1].name == "load.emf.50"
+    arrays = [r.arrays for r in runs]
+    preds = predictions(predictor, arrays, cfg)
+    per_motor = [
+        motor_stats(a, p1, pf, predictor.model.envelope, cfg)
+        for a, (p1, pf) in zip(arrays, preds, strict=True)
+    ]
+    per_motor = remove_common_mode([a.t for a in arrays], per_motor, cfg.channels)
+    pipeline = Pipeline(predictor, cal)
+    codes, _ = _pipeline_states(pipeline, arrays)
+    for r, st, c_m in zip(runs, per_motor, codes, strict=True):
+        d = decide(st, cfg.channels, cal.bias, cal.thresholds, cfg.confirm_samples)
+        assert list(c_m) == d.state.tolist()
+        assert d.fault == r.faulty, r.motor
+        if r.faulty:
+            assert d.fault_channel == "load.emf.50"
+            assert 0.0 < r.arrays.t[d.fault_index] - 15.0 < 1.0
+            assert d.diagnosis.kind == "weakened_magnets"
+            found = pipeline.diagnoses()[r.motor]
+            assert found is not None
+            assert (found.kind, found.basis) == (d.diagnosis.kind, d.diagnosis.basis)

@@ -69,12 +69,14 @@ for the larger current's copper loss, which the nominal ``Ke`` misplaces: +3 %).
 Measured in closed loop during design (seeds of their own, 12 healthy runs of 300 s of random
 set-points and missions): healthy largest 0.003 over 0.5 s with the common mode removed,
 weakened magnets -0.091, a lost blade's rpm ripple up to +0.048, the blade and bearing classes
-below 0.01. It needs the set-point to be the duty (a duty-cycle ESC, PX4's
-DroneCAN RawCommand to most ESCs; an ESC that closes its own speed loop makes ``u`` a speed
-and the channel must be left out of the detector's channels). Braking, near idle or below the
-rpm floor a reading is no evidence (0), as for the torque; the motors of one airframe differ
-in KV by a few per cent, which the simulator does not model, so a calibration's threshold for
-this channel is at least ``LoadModel.kv_tolerance`` (:func:`emf_errors`, :func:`emf_error`).
+below 0.01. It needs the set-point to be the duty (a duty-cycle ESC, PX4's DroneCAN
+RawCommand to most ESCs); an ESC that closes its own speed loop makes ``u`` a speed command,
+and what the channel reads then has not been measured (``companion train adapt`` reports its
+healthy values against its threshold on the airframe's own recording). Braking, near idle or
+below the rpm floor a reading is no evidence (0), as for the torque. The motors of one
+airframe differ in KV by a few per cent, which the simulator does not model, so a
+calibration's threshold for this channel is at least ``LoadModel.kv_tolerance``
+(:func:`emf_errors`, :func:`emf_error`).
 """
 
 from __future__ import annotations

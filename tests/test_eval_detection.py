@@ -99,6 +99,7 @@ def test_score_counts_detections_delays_and_false_faults() -> None:
         _verdict("D2", True, 30.6, 30.0),
         _verdict("D2", True, None, 30.0),
         _verdict("D2", True, 10.0, 30.0),  # before the onset: a false fault, not a detection
+        _verdict("D2", True, 31.0, 30.0, kind="random"),
     ]
     s = score(verdicts)
     ff = s["false_faults"]["vehicle"]
@@ -106,8 +107,14 @@ def test_score_counts_detections_delays_and_false_faults() -> None:
     assert ff["detectors"]["companion"]["false_faults"] == 1
     assert ff["detectors"]["companion"]["upper95_per_hour"] == pytest.approx(4.7439 / 2, rel=1e-3)
     row = s["detection"]["D2"]["companion"]
-    assert (row["detected"], row["runs"], row["before_onset"]) == (2, 4, 1)
-    assert row["delay_median_s"] == pytest.approx(0.4)
+    assert (row["detected"], row["runs"], row["before_onset"]) == (3, 5, 1)
+    assert row["delay_median_s"] == pytest.approx(0.6)
+    # each kind's own delays beside the pool (the issue's delay targets are the missions')
+    flight, random = row["delay_by_kind"]["flight"], row["delay_by_kind"]["random"]
+    assert (flight["n"], flight["max_s"]) == (2, pytest.approx(0.6))
+    assert flight["median_s"] == pytest.approx(0.4)
+    assert (random["n"], random["max_s"]) == (1, pytest.approx(1.0))
+    assert row["delay_by_kind"]["bench"]["n"] == 0
 
 
 def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
@@ -125,6 +132,8 @@ def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
             "1",
             "--calibration-hours",
             "1.5",
+            "--fault-seed0",
+            "8000000",  # held apart from the evaluation's own range
             "--no-adaptation",
             # the open loop: the closed loop's suites are tested in tests/test_closed_loop.py,
             # and its simulation of a whole plan, small as it is, would double this test's time
@@ -144,6 +153,10 @@ def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
     assert set(report["scored"]["detection"]) >= {"D2", "prop_loss", "motor_stop"}
     assert report["calibration_source"].endswith("(shipped)")
     assert "| motor_stop |" in md.read_text()
+    assert "from seed 8000000 (held apart" in md.read_text()
+    faulty = [v for v in report["verdicts"] if v["faulty"]]
+    assert faulty
+    assert all(int(v["scenario"].rsplit("_s", 1)[1]) >= 8_000_000 for v in faulty)
     # a motor that stops in flight is found by ours, from the shipped thresholds
     assert report["scored"]["detection"]["motor_stop"]["companion"]["detected"] >= 4
 

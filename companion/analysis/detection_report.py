@@ -178,12 +178,27 @@ def adaptation_table(study: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _plan_line(plan: Mapping[str, Any] | None) -> list[str]:
+    """The plan in one line (what was run, on which seeds), if the report has one."""
+    if not plan:
+        return []
+    seed0 = plan.get("fault_seed0", 4_000_000)
+    held = "" if seed0 == 4_000_000 else " (held apart from the evaluation's own, 4000000)"
+    return [
+        "",
+        f"Plan: {plan['healthy_hours']:g} healthy vehicle hours, {plan['bench_hours']:g} stand "
+        f"hours, {plan['fault_seeds']} runs per condition, kind and onset from seed "
+        f"{seed0}{held}, flown {plan['loop']} loop.",
+    ]
+
+
 def markdown(report: Mapping[str, Any]) -> str:
     scored = report["scored"]
     parts = [
         f"Model `{report['model']}` (sha256 `{report['model_sha256'][:16]}...`); "
         f"calibration: {report['calibration_source']}. Run: {report['wall_s']:.0f} s on "
         f"{report['workers']} processes, {report['machine']}.",
+        *_plan_line(report.get("plan")),
         "",
         "### False faults on healthy runs",
         "",

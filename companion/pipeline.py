@@ -577,8 +577,8 @@ class Pipeline:
         # reading after one restarts it
         restart_load = active and m.load_stale
         m.load_stale = hold
-        # the loop runs 8 channels per reading: what it reads is bound to locals once (an
-        # attribute lookup per use was a measurable share of the Pipeline's cost)
+        # the loop runs every channel (nine shipped) per reading: what it reads is bound to
+        # locals once (an attribute lookup per use was a measurable share of the Pipeline's cost)
         rings, totals, fresh, counts = m.rings, m.totals, m.fresh, m.counts
         latest, latest_t = m.latest, m.latest_t
         peers, bias, taus = self._peers[i], self._bias, self._tau

@@ -2,7 +2,7 @@
 
 ``python -m companion.benchmarks.demo_speed [--runs 100] [--healthy 100] [--jobs 2] [--json F]``
 
-Per fault class (D2, D3, D4, prop loss, motor stop) ``--runs`` flights of the demo's mission
+Per fault class (D2, D3, D4, prop loss, motor stop, weakened magnets) ``--runs`` flights of the demo's mission
 (:func:`companion.sim.mock_vehicle.demo_mission`, 20 m) with the fault on a random motor at a
 random time in the cruise (12-30 s), each through the whole stack the demo runs except the
 sockets: the closed-loop vehicle, its four simulated DroneCAN ESC nodes and its RawCommand on a
@@ -41,7 +41,9 @@ import numpy as np
 
 from companion.demo.virtual import fly_virtual, onset_to_action
 
-CLASSES = ("D2", "D3", "D4", "prop_loss", "motor_stop")
+CLASSES = ("D2", "D3", "D4", "prop_loss", "motor_stop", "magnet_weakening")
+"""The classes, in the order their seeds were drawn in (a class added goes last: the others'
+flights stay the same)."""
 TARGET_P95_S = 0.3
 TARGET_CLASSES = ("prop_loss", "motor_stop")
 CRUISE_S = (12.0, 30.0)

@@ -2,13 +2,14 @@
 
 ``python -m companion.benchmarks.demo_speed [--runs 100] [--healthy 100] [--jobs 2] [--json F]``
 
-Per fault class (D2, D3, D4, prop loss, motor stop, weakened magnets) ``--runs`` flights of the demo's mission
-(:func:`companion.sim.mock_vehicle.demo_mission`, 20 m) with the fault on a random motor at a
-random time in the cruise (12-30 s), each through the whole stack the demo runs except the
-sockets: the closed-loop vehicle, its four simulated DroneCAN ESC nodes and its RawCommand on a
-python-can virtual bus, the real DroneCAN decoder, the service's core (Pipeline and response
-stage, the shipped model, calibration and params, policy parachute) on a discrete-event clock
-(:mod:`companion.demo.virtual`). Plus ``--healthy`` flights of the same length with no fault.
+Per fault class (D2, D3, D4, prop loss, motor stop, weakened magnets) ``--runs`` flights of
+the demo's mission (:func:`companion.sim.mock_vehicle.demo_mission`, 20 m) with the fault on a
+random motor at a random time in the cruise (12-30 s), each through the whole stack the demo
+runs except the sockets: the closed-loop vehicle, its four simulated DroneCAN ESC nodes and its
+RawCommand on a python-can virtual bus, the real DroneCAN decoder, the service's core
+(Pipeline and response stage, the shipped model, calibration and params, policy parachute) on
+a discrete-event clock (:mod:`companion.demo.virtual`). Plus ``--healthy`` flights of the same
+length with no fault.
 
 Reported per class: detection rate (a confirmed fault on the faulty motor before the impact
 or the run's end), commands sent, fault-onset-to-command delay p50 and p95 (s, the response

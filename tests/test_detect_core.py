@@ -61,6 +61,18 @@ def _calibration(
     return Calibration(model_fingerprint(predictor.model), cfg, chans)
 
 
+def _batch_stats(
+    predictor: Predictor, arrays: list[MotorArrays], cfg: DetectorConfig
+) -> list[MotorStats]:
+    """The batch detector's statistics of one vehicle's motors, common mode removed."""
+    preds = predictions(predictor, arrays, cfg)
+    per_motor = [
+        motor_stats(a, p1, pf, predictor.model.envelope, cfg)
+        for a, (p1, pf) in zip(arrays, preds, strict=True)
+    ]
+    return remove_common_mode([a.t for a in arrays], per_motor, cfg.channels)
+
+
 @pytest.fixture(scope="module")
 def runs() -> list[MotorRun]:
     scenarios = [
@@ -146,13 +158,8 @@ def test_pipeline_decides_exactly_what_batch_decides(
     faults = 0
     for k, (name, motors) in enumerate(by_vehicle.items()):
         arrays = [_corrupt(r.arrays, k * 10 + r.motor) for r in motors]
-        preds = predictions(predictor, arrays, cfg)
         pipeline = Pipeline(predictor, cal)
-        per_motor = [
-            motor_stats(a, p1, pf, predictor.model.envelope, cfg)
-            for a, (p1, pf) in zip(arrays, preds, strict=True)
-        ]
-        per_motor = remove_common_mode([a.t for a in arrays], per_motor, cfg.channels)
+        per_motor = _batch_stats(predictor, arrays, cfg)
         codes, stats = _pipeline_states(pipeline, arrays)
         for r, st, c_m, s_m in zip(motors, per_motor, codes, stats, strict=True):
             d = decide(st, cfg.channels, cal.bias, cal.thresholds, cfg.confirm_samples)
@@ -281,12 +288,7 @@ def test_a_motor_stopped_beyond_the_envelope_is_a_stall_fault(predictor: Predict
     cal = _calibration(predictor, (10.0,) * len(DetectorConfig().channels))  # channels mute
     cfg = cal.config
     arrays = [r.arrays for r in runs]
-    preds = predictions(predictor, arrays, cfg)
-    per_motor = [
-        motor_stats(a, p1, pf, predictor.model.envelope, cfg)
-        for a, (p1, pf) in zip(arrays, preds, strict=True)
-    ]
-    per_motor = remove_common_mode([a.t for a in arrays], per_motor, cfg.channels)
+    per_motor = _batch_stats(predictor, arrays, cfg)
     codes, _ = _pipeline_states(Pipeline(predictor, cal), arrays)
     a = arrays[2]
     d = decide(per_motor[2], cfg.channels, cal.bias, cal.thresholds, cfg.confirm_samples)
@@ -431,12 +433,7 @@ def test_weakened_magnets_are_confirmed_by_the_back_emf_alike_in_both_detectors(
     cfg = cal.config
     assert cfg.channels[-1].name == "load.emf.50"
     arrays = [r.arrays for r in runs]
-    preds = predictions(predictor, arrays, cfg)
-    per_motor = [
-        motor_stats(a, p1, pf, predictor.model.envelope, cfg)
-        for a, (p1, pf) in zip(arrays, preds, strict=True)
-    ]
-    per_motor = remove_common_mode([a.t for a in arrays], per_motor, cfg.channels)
+    per_motor = _batch_stats(predictor, arrays, cfg)
     pipeline = Pipeline(predictor, cal)
     codes, _ = _pipeline_states(pipeline, arrays)
     for r, st, c_m in zip(runs, per_motor, codes, strict=True):

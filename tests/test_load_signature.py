@@ -38,21 +38,21 @@ def test_the_default_constants_are_the_x500s() -> None:
     assert lm.air_density_kg_m3 == pytest.approx(X500.air.density_kg_m3)
 
 
-def _run(condition: str, throttle: np.ndarray) -> np.ndarray:
-    """The noise-free state of one motor on the X500's battery, as the load errors see it."""
-    u = throttle.reshape(-1, 1, 1)
-    s = simulate(X500, u, [[condition]], seed=3)
+def _run(
+    condition: str,
+    throttle: np.ndarray,
+    model: LoadModel | None = None,
+    signal: str = "torque",
+) -> np.ndarray:
+    """The noise-free state of one motor on the X500's battery, as the load errors (signal
+    ``torque``) or the back-EMF errors (``emf``) see it."""
+    s = simulate(X500, throttle.reshape(-1, 1, 1), [[condition]], seed=3)
+    rpm, volt, amp = s.rpm[:, 0, 0], s.voltage[:, 0, 0], s.current[:, 0, 0]
+    model = model or LoadModel()
+    if signal == "emf":
+        return emf_errors(rpm, volt, amp, throttle, model, idle_throttle=0.1)
     t = np.arange(len(throttle)) / 100.0
-    e = load_errors(
-        t,
-        s.rpm[:, 0, 0],
-        s.voltage[:, 0, 0],
-        s.current[:, 0, 0],
-        throttle,
-        LoadModel(),
-        idle_throttle=0.1,
-    )
-    return e
+    return load_errors(t, rpm, volt, amp, throttle, model, idle_throttle=0.1)
 
 
 @pytest.mark.parametrize(
@@ -83,22 +83,8 @@ def test_the_acceleration_is_accounted_for() -> None:
     windowed = np.convolve(e[200:], np.ones(50) / 50, mode="valid")
     assert np.max(np.abs(windowed)) < 0.03
     # without the acceleration term the same rotor looks damaged and healthy in turn
-    naive = _run_without_inertia(u)
+    naive = _run("T", u, LoadModel(inertia_kg_m2=0.0))
     assert np.max(np.abs(naive[200:])) > 0.3
-
-
-def _run_without_inertia(u: np.ndarray) -> np.ndarray:
-    s = simulate(X500, u.reshape(-1, 1, 1), [["T"]], seed=3)
-    t = np.arange(len(u)) / 100.0
-    return load_errors(
-        t,
-        s.rpm[:, 0, 0],
-        s.voltage[:, 0, 0],
-        s.current[:, 0, 0],
-        u,
-        LoadModel(inertia_kg_m2=0.0),
-        idle_throttle=0.1,
-    )
 
 
 def test_one_reading_equals_the_arrays() -> None:
@@ -220,18 +206,6 @@ def test_the_load_model_file_for_adapt(tmp_path: Path) -> None:
         load_model_file(tmp_path / "missing.toml")
 
 
-def _emf_run(condition: str, throttle: np.ndarray) -> np.ndarray:
-    s = simulate(X500, throttle.reshape(-1, 1, 1), [[condition]], seed=3)
-    return emf_errors(
-        s.rpm[:, 0, 0],
-        s.voltage[:, 0, 0],
-        s.current[:, 0, 0],
-        throttle,
-        LoadModel(),
-        idle_throttle=0.1,
-    )
-
-
 @pytest.mark.parametrize(
     ("condition", "expected"),
     [("T", 0.0), ("D2", 0.0), ("bearing_wear", 0.0), ("magnet_weakening", 1.0 / 1.1 - 1.0)],
@@ -240,7 +214,7 @@ def test_the_back_emf_constant_is_the_motors_own(condition: str, expected: float
     """Weakened magnets (KV up 10 %) read Ke / 1.1; a shorter blade or more friction change
     the load, not the motor's constant: the same number whether the rotor holds or steps."""
     u = np.where((np.arange(1500) // 50) % 2 == 0, 0.4, 0.6)
-    e = _emf_run(condition, u)
+    e = _run(condition, u, signal="emf")
     assert np.isnan(e[u < 0.1]).all()
     # a step down brakes the rotor for a few readings: no evidence (0), not a reading
     braked = e[300:] == 0.0

@@ -238,6 +238,9 @@ class _Motor:
     """The previous reading's time and rpm (the load channels' acceleration)."""
     load_stale: bool = False
     """The previous reading was held: the load windows restart at the next active one."""
+    torque_recent: deque[float] = field(default_factory=deque)
+    """The torque errors of the last ``torque_smoothing`` active readings (the torque windows
+    take their mean: batch.motor_stats)."""
     frozen: bool = False
     undecided_since: float = NAN
     in_envelope: bool = True
@@ -354,6 +357,7 @@ class Pipeline:
             latest=[NAN] * n,
             latest_t=[NAN] * n,
             counts=[0] * n,
+            torque_recent=deque(maxlen=self.config.torque_smoothing),
         )
 
     def states(self) -> list[str]:
@@ -562,21 +566,28 @@ class Pipeline:
         confirmed: tuple[str, float, float] | None = None
         side = 0
         devs = [NAN] * n_chan  # per channel, what the diagnosis reads (batch.decide)
+        # a load window does not outlive a hold (batch.motor_stats says why): the first active
+        # reading after one restarts it
+        restart_load = active and m.load_stale
+        m.load_stale = hold
         el = em = NAN
         if self._has_load:
-            el = load_error(t - m.prev_t, m.prev_rpm, *x[:3], u, self._load, idle)
-            if isnan(el):
-                el = 0.0  # only an active reading uses it (batch.motor_stats says why)
+            # only an active reading that a torque window takes needs its error, and the
+            # smoothing's readings are the window run's (batch.motor_stats); any other reading
+            # restarts both, the window in the loop below
+            recent = m.torque_recent
+            if active and not restart_load:
+                el = load_error(t - m.prev_t, m.prev_rpm, *x[:3], u, self._load, idle)
+                recent.append(0.0 if isnan(el) else el)  # NaN: no evidence (batch says why)
+                el = sum(recent) / len(recent)
+            elif recent:
+                recent.clear()
         if self._has_emf and active:  # no state of its own: only an active reading needs it
             em = emf_error(*x[:3], u, self._load, idle)
             if isnan(em):
                 em = 0.0
         m.prev_t, m.prev_rpm = t, x[0]
         errs = (e1, ef, (el, em))
-        # a load window does not outlive a hold (batch.motor_stats says why): the first active
-        # reading after one restarts it
-        restart_load = active and m.load_stale
-        m.load_stale = hold
         # the loop runs every channel (nine shipped) per reading: what it reads is bound to
         # locals once (an attribute lookup per use was a measurable share of the Pipeline's cost)
         rings, totals, fresh, counts = m.rings, m.totals, m.fresh, m.counts

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from companion.detect.batch import _moving_mean, _trailing_mean
 from companion.detect.config import Channel, DetectorConfig
 from companion.detect.load import (
     LoadConstants,
@@ -36,6 +37,11 @@ def test_the_default_constants_are_the_x500s() -> None:
     assert lm.cp_static == p.cp_static
     assert lm.diameter_m == p.diameter_m
     assert lm.air_density_kg_m3 == pytest.approx(X500.air.density_kg_m3)
+
+
+def _rpm(condition: str, throttle: np.ndarray) -> np.ndarray:
+    """The simulated rotor's speed (rpm) that :func:`_run` reads."""
+    return simulate(X500, throttle.reshape(-1, 1, 1), [[condition]], seed=3).rpm[:, 0, 0]
 
 
 def _run(
@@ -249,3 +255,39 @@ def test_one_back_emf_reading_equals_the_arrays() -> None:
     no_evidence[[10, 20, 30, 40]] = False
     assert no_evidence.sum() > 20
     assert (arr[no_evidence] == 0.0).all()
+
+
+def test_a_shaking_rotors_window_reads_its_mean_speed_at_the_ends() -> None:
+    # a lost blade at 0.3 throttle (about 4,200 rpm): the measured speed swings by about a
+    # hundred rpm from reading to reading, and a window's acceleration term telescopes to its
+    # end readings; the mean over four readings first (the torque channels' smoothing) leaves
+    # the torque deviation where it was and the 0.25 s window far steadier
+    throttle = np.full(1000, 0.3)
+    e = _run("prop_loss", throttle)[200:]
+    assert np.std(np.diff(_rpm("prop_loss", throttle)[200:])) > 80.0
+    active = np.ones(len(e), bool)
+    plain = _moving_mean(e, active, 25)[25:]
+    smoothed = _moving_mean(_trailing_mean(e, active, 4), active, 25)[25:]
+    assert np.mean(smoothed) == pytest.approx(np.mean(plain), abs=0.005)
+    assert np.mean(plain) == pytest.approx(-0.43, abs=0.03)
+    assert np.std(smoothed) < 0.3 * np.std(plain)
+
+
+def test_the_torque_smoothing_stays_inside_a_windows_run() -> None:
+    x = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0])
+    run = np.array([True, True, True, True, True, False, True, True])
+    got = _trailing_mean(x, run, 3)
+    # fewer at a run's start (the window fills as fast as without), none across a break
+    np.testing.assert_allclose(got, [1.0, 1.5, 2.0, 3.0, 4.0, np.nan, 7.0, 7.5])
+    np.testing.assert_array_equal(_trailing_mean(x, run, 1)[run], x[run])
+
+
+def test_a_calibration_without_the_torque_smoothing_keeps_the_plain_windows() -> None:
+    cfg = DetectorConfig()
+    assert cfg.torque_smoothing == 4
+    old = {k: v for k, v in cfg.to_json().items() if k != "torque_smoothing"}
+    # its thresholds were fitted to plain windows: it must not read smoothed ones
+    assert DetectorConfig.from_json(old).torque_smoothing == 1
+    assert DetectorConfig.from_json(cfg.to_json()) == cfg
+    with pytest.raises(ConfigError, match=r"torque_smoothing must be 1\.\.10"):
+        DetectorConfig(torque_smoothing=0)

@@ -288,6 +288,20 @@ def _moving_mean(x: F64, mask: B, n: int) -> F64:
     return out
 
 
+def _trailing_mean(x: F64, mask: B, m: int) -> F64:
+    """Mean of each value and the ones before it inside its run of ``mask``, ``m`` in all (fewer
+    at a run's start: a window's fill time stays its own); NaN outside the runs."""
+    out = np.full(len(x), np.nan)
+    if not len(x):
+        return out
+    start = _runs_start(mask)
+    i = np.flatnonzero(mask)
+    lo = np.maximum(start[i], i + 1 - m)
+    cs = np.concatenate([[0.0], np.cumsum(np.where(mask, x, 0.0))])
+    out[i] = (cs[i + 1] - cs[lo]) / (i + 1 - lo)
+    return out
+
+
 def _last_set(setter: NDArray[np.int8]) -> B:
     """For each index, the value (1 or 0) of the last non-negative ``setter`` strictly before
     it (0 before any): a sequential flag, vectorised."""
@@ -361,6 +375,8 @@ def motor_stats(
             # undefined at an active reading only after a reading not later than the one
             # before: no evidence, as the pipeline counts it (never a poisoned window)
             e = np.where(np.isfinite(el[idx]), el[idx], 0.0)
+            if ch.signal == "torque" and cfg.torque_smoothing > 1:  # load.py, "A shaking rotor"
+                e = _trailing_mean(e, load_active[idx], cfg.torque_smoothing)
             raw[c, idx] = _moving_mean(e, load_active[idx], ch.n_filt)
             continue
         e = (ef if ch.source == "free_run" else e1)[idx, SIGNAL_INDEX[ch.signal]]

@@ -242,6 +242,12 @@ class DetectorConfig:
         block_s: calibration block length (s) for the extreme-value fit.
         load: the airframe's motor, ESC and propeller constants the ``load`` channels read
             (:class:`companion.detect.load.LoadModel`; default the X500's).
+        torque_smoothing: the torque channels' windows take the mean of each reading's
+            torque error and the ones before it, this many in all (1..10; default 4): their
+            window then telescopes to the rotor's mean speed over its last readings against
+            that over its first, not to two single readings, which a shaking rotor moves
+            (:mod:`companion.detect.load`, "A shaking rotor"). 1 is the plain window; a
+            calibration written without the key was fitted with 1 and keeps it.
     """
 
     channels: tuple[Channel, ...] = DEFAULT_CHANNELS
@@ -269,6 +275,7 @@ class DetectorConfig:
     n_motors: int = 4
     block_s: float = 10.0
     load: LoadModel = field(default_factory=LoadModel)
+    torque_smoothing: int = 4
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -305,6 +312,7 @@ class DetectorConfig:
             (0.0 < self.target_false_faults_per_hour < 1.0, "target rate must be in (0, 1)/h"),
             (1 <= self.n_motors <= 16, "n_motors must be 1..16"),
             (self.block_s > 0.0, "block_s must be > 0"),
+            (1 <= self.torque_smoothing <= 10, "torque_smoothing must be 1..10 readings"),
         ]
         for ok, message in checks:
             if not ok:
@@ -322,6 +330,9 @@ class DetectorConfig:
             kw["channels"] = tuple(Channel(**c) for c in kw.get("channels", ()))
             if isinstance(kw.get("load"), Mapping):
                 kw["load"] = LoadModel(**kw["load"])
+            # its thresholds were fitted to the windows it was written with: before the key,
+            # the plain ones
+            kw.setdefault("torque_smoothing", 1)
             for key in ("rpm_range", "voltage_range", "current_range", "temperature_range"):
                 if key in kw:
                     kw[key] = tuple(float(v) for v in kw[key])

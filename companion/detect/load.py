@@ -47,6 +47,19 @@ mean drive torque is the sample's plus ``Ke^2 (omega_k - omega_{k-1}) / (2 R)``.
 shows as an inertia 7 % too large: on random set-points' spool-ups (2,000 rpm in 0.1 s, the
 acceleration torque four times the drag) the healthy 0.1 s error reached 0.35 instead of 0.16.
 
+**A shaking rotor.** A lost blade makes the simulated rotor's measured speed swing by about
++-90 rpm from reading to reading at 4,100-4,300 rpm (the 1/rev shake seen at 100 Hz), more at
+higher speeds. The window's acceleration term telescopes to its two end readings, so that swing
+enters whole: about +-0.17 of the drag torque over 0.1 s, +-0.07 over 0.25 s, against what the
+windows must tell apart. The torque channels therefore take, per reading, the mean of its error
+and the ones before it (``DetectorConfig.torque_smoothing``, 4 readings by default, inside the
+window's run): the window becomes a trapezoid of ``n + 3`` readings whose acceleration term is
+the rotor's mean speed over its last four readings against that over its first four. Measured
+(docs/evaluation.md, "Prop loss, in a blink"): the shaking rotor's 0.25 s window spreads five
+times less at 4,200 rpm, and the healthy spool-ups' extremes, which set the thresholds, are
+quieter too (a calibration on the same 4 + 4 simulated hours: the 0.1 s window's threshold
+0.46 -> 0.27, the 0.25 s one's 0.18 -> 0.14). It costs 1.5 readings of delay.
+
 While the ESC brakes (bus power at or below zero: a rotor slowing faster than its load alone
 would slow it regenerates into the battery) the current measures the braking, not the
 propeller; below ``min_throttle`` the drag is small beside the friction and the acceleration

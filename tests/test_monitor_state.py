@@ -16,8 +16,8 @@ require("fastjsonschema", "the monitor extra: pip install -e '.[monitor]'")
 
 from rich.console import Console  # noqa: E402 (after the extra's check)
 
+from companion.clock_text import clock as event_clock  # noqa: E402
 from companion.monitor.render import channel_label, render  # noqa: E402
-from companion.monitor.render import clock as event_clock  # noqa: E402
 from companion.monitor.state import FleetState  # noqa: E402
 from companion.monitor.synthetic import SyntheticVehicle, default_watched  # noqa: E402
 from companion.monitor.validate import (  # noqa: E402

@@ -220,3 +220,21 @@ def test_unknown_format_is_a_log_error(tmp_path: Path) -> None:
         load(p)
     report = to_json(replay(load(FIXTURE), Pipeline.from_files()))
     assert report["format"] == "tlog"
+
+
+def test_a_live_recordings_times_read_as_clock_times(tmp_path: Path) -> None:
+    # a live recording is stamped in Unix seconds: its first fault is a time of day, not
+    # "1797541580.89 s"; a log's own clock (time since boot, the demo's) stays in seconds
+    from companion.replay.replay_command import batch_table  # noqa: PLC0415
+    from companion.replay.report import when  # noqa: PLC0415
+
+    assert when(1_797_541_580.894) == "21:06:20.89 UTC"
+    assert when(1_797_541_580.894, 3) == "21:06:20.894 UTC"
+    assert when(12.5) == "12.50 s"
+    assert when(None) == when(math.nan) == "-"
+    motors = [{"motor": 0, "verdict": "fault", "first_fault_t": 1_797_541_580.894, "samples": 9}]
+    live = {"source": str(tmp_path / "live.csv"), "format": "csv", "duration_s": 60.0}
+    text = batch_table([{**live, "motors": motors}], tmp_path)
+    assert "first fault 21:06:20.89 UTC" in text
+    log = {**live, "motors": [{**motors[0], "first_fault_t": 31.25}]}
+    assert "first fault 31.25 s" in batch_table([log], tmp_path)

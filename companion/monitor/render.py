@@ -11,13 +11,14 @@ at the bottom. Bigger fleets (more than ``detail_limit`` vehicles) get one line 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from datetime import UTC, datetime
 from typing import Any, Final
 
 from rich.console import Console, ConsoleOptions, Group, RenderableType, RenderResult
 from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
+
+from companion.clock_text import clock
 
 STATE_STYLE: Final[Mapping[str, str]] = {
     "ok": "bold green",
@@ -41,22 +42,6 @@ BAR_WIDTH: Final = 16
 
 def _num(x: Any, fmt: str = "{:.0f}") -> str:
     return "-" if x is None else fmt.format(x)
-
-
-EPOCH_AFTER: Final = 1e9
-"""An event time above this is wall-clock (Unix seconds, a live vehicle); below it, seconds
-of a flight (the demo's and a replay's virtual clock)."""
-
-
-def clock(t: Any) -> str:
-    """An event's time as a person reads it: UTC ``HH:MM:SS.ss`` for wall-clock times,
-    ``12.34 s`` for a flight's own clock."""
-    if not isinstance(t, int | float) or isinstance(t, bool):
-        return "-"
-    if t >= EPOCH_AFTER:
-        stamp = datetime.fromtimestamp(float(t), tz=UTC)
-        return stamp.strftime("%H:%M:%S.") + f"{stamp.microsecond // 10_000:02d}"
-    return f"{t:.2f} s"
 
 
 def bar(value: float | None, threshold: float | None, width: int = BAR_WIDTH) -> Text:

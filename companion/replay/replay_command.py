@@ -175,6 +175,8 @@ def _batch_reports(
 
 def batch_table(reports: list[dict[str, Any]], root: Path) -> str:
     """One line per file: its verdicts by motor, first fault, samples, or its error."""
+    from companion.replay.report import when  # noqa: PLC0415 (keep --help light)
+
     lines = [f"{'file':<40} {'format':<9} {'s':>7} {'samples':>8}  verdicts (motor: verdict)"]
     for r in reports:
         name = str(r["source"])
@@ -185,7 +187,7 @@ def batch_table(reports: list[dict[str, Any]], root: Path) -> str:
             continue
         verdicts = ", ".join(f"{m['motor']}: {m['verdict']}" for m in r["motors"])
         faults = [m["first_fault_t"] for m in r["motors"] if m["first_fault_t"] is not None]
-        first = f"  first fault {min(faults):.2f} s" if faults else ""
+        first = f"  first fault {when(min(faults))}" if faults else ""
         samples = sum(m["samples"] for m in r["motors"])
         duration = r["duration_s"] or 0.0
         lines.append(f"{name:<40} {r['format']:<9} {duration:7.1f} {samples:8d}  {verdicts}{first}")

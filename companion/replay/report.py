@@ -10,6 +10,7 @@ import math
 from collections import Counter
 from typing import Any, Final
 
+from companion.clock_text import EPOCH_AFTER, clock
 from companion.pipeline import Event
 from companion.replay.engine import SIGNALS, ReplayResult
 
@@ -98,6 +99,14 @@ def _f(x: float | None, spec: str = ".3f") -> str:
     return "-" if x is None or not math.isfinite(x) else format(x, spec)
 
 
+def when(t: float | None, decimals: int = 2) -> str:
+    """A recording's time as a person reads it: a live recording's (Unix seconds) as UTC clock
+    time, a log's or the demo's own clock as seconds; ``-`` for none."""
+    if t is None or not math.isfinite(t):
+        return "-"
+    return clock(t, decimals) + (" UTC" if t >= EPOCH_AFTER else "")
+
+
 def summary(r: ReplayResult, *, stage_asked: bool = False) -> str:
     """The terminal summary: what the log provided, warnings, per motor the verdict, samples,
     rate, first fault and the max/mean/std of E_rpm, E_P and E_T, the events, PX4's own
@@ -107,7 +116,7 @@ def summary(r: ReplayResult, *, stage_asked: bool = False) -> str:
     lines += [f"  took: {p}" for p in log.provided] or ["  took: nothing"]
     lines += [f"  warning: {w}" for w in log.warnings]
     head = (
-        f"{'motor':>5}  {'verdict':<12} {'samples':>8} {'rate Hz':>8} {'1st fault':>9}  "
+        f"{'motor':>5}  {'verdict':<12} {'samples':>8} {'rate Hz':>8} {'1st fault':>15}  "
         + "  ".join(f"{name + ' max/mean/std':>18}" for name in ("E_rpm", "E_P", "E_T"))
     )
     lines += ["", head]
@@ -118,7 +127,7 @@ def summary(r: ReplayResult, *, stage_asked: bool = False) -> str:
         )
         lines.append(
             f"{m.motor:>5}  {m.verdict:<12} {m.samples:>8} {_f(m.rate_hz, '.1f'):>8} "
-            f"{_f(m.first_fault_t, '.2f'):>9}  {errs}"
+            f"{when(m.first_fault_t):>15}  {errs}"
         )
     whys = Counter(m.why for m in r.motors)
     for why, n in whys.items():
@@ -140,7 +149,7 @@ def summary(r: ReplayResult, *, stage_asked: bool = False) -> str:
         )
         shown = [e for e in r.events if e.kind in ("fault", "common_cause", "time_step")]
         shown = (shown + [e for e in r.events if e not in shown])[:MAX_EVENTS_SHOWN]
-        lines += [f"  {e.t:9.3f} s  {e.describe()}" for e in sorted(shown, key=lambda e: e.t)]
+        lines += [f"  {when(e.t, 3):>16}  {e.describe()}" for e in sorted(shown, key=lambda e: e.t)]
     else:
         lines.append("events: none")
     if log.px4 is not None:
@@ -150,8 +159,9 @@ def summary(r: ReplayResult, *, stage_asked: bool = False) -> str:
         if action is None:
             lines.append("response stage: no action would have fired")
         else:
-            lines.append(f"response stage: {action.kind} at {action.t:.2f} s ({action.text})")
-        lines += [f"  {s.t:9.3f} s  {s.text}" for s in r.stage[:MAX_EVENTS_SHOWN] if not s.action]
+            lines.append(f"response stage: {action.kind} at {when(action.t)} ({action.text})")
+        shown_stage = [s for s in r.stage[:MAX_EVENTS_SHOWN] if not s.action]
+        lines += [f"  {when(s.t, 3):>16}  {s.text}" for s in shown_stage]
     rate = r.motor_samples / r.wall_s if r.wall_s > 0 else math.inf
     lines.append(
         f"replayed {r.motor_samples:,} motor-samples in {r.wall_s:.2f} s ({rate:,.0f}/s)"

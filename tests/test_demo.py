@@ -23,7 +23,7 @@ from rich.console import Console
 from test_service import Heard, check_payloads, ground_station
 
 from companion.cli import main
-from companion.demo.live import LiveView
+from companion.demo.live import TIMELINE_LINES, LiveView, timeline_panel
 from companion.demo.scenario import (
     VEHICLE_ID,
     DemoError,
@@ -382,3 +382,36 @@ def test_the_embedded_broker_stops_although_a_monitor_never_acknowledges() -> No
 
     took = asyncio.run(asyncio.wait_for(run(), 60.0))
     assert took <= demo_command.BROKER_SHUTDOWN_S + 2.0
+
+
+def test_the_timeline_panel_keeps_the_story_through_a_burst_of_events() -> None:
+    # after the parachute the disarmed motors' set-points stop: a burst of command_lost events
+    # must not push the onset, the confirmation or the command off the live panel
+    story = ["fault_onset", "first_warning", "confirmation", "command_decided"]
+    events = [{"t": 12.0 + 0.01 * k, "event": e, "detail": e} for k, e in enumerate(story)]
+    events += [
+        {"t": 13.0 + 0.1 * k, "event": "command_lost", "detail": f"lost {k}"} for k in range(15)
+    ]
+    events += [{"t": 20.0, "event": "impact", "detail": "impact"}]
+
+    class Timeline:
+        def events(self, outcome: object) -> list[dict[str, Any]]:
+            return events
+
+    class Vehicle:
+        outcome = None
+
+    class Run:
+        timeline = Timeline()
+        vehicle = Vehicle()
+
+    out = io.StringIO()
+    Console(file=out, width=100).print(timeline_panel(Run()))  # type: ignore[arg-type]
+    lines = [ln for ln in out.getvalue().splitlines() if ln.startswith("│") and ln.strip("│ ")]
+    assert len(lines) == TIMELINE_LINES
+    text = "\n".join(lines)
+    for name in [*story, "impact"]:
+        assert name in text, name
+    assert "lost 14" in text  # the newest others fill the rest
+    assert "lost 10" in text
+    assert "lost 9" not in text

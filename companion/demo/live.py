@@ -99,13 +99,36 @@ def vehicle_line(run: DemoRun) -> Text:
     return line
 
 
+TIMELINE_LINES = 10
+MILESTONES = frozenset(
+    {
+        "fault_onset",
+        "first_warning",
+        "confirmation",
+        "command_decided",
+        "fallback_decided",
+        "command_received",
+        "ack",
+        "vehicle_obeys",
+        "impact",
+    }
+)
+"""Timeline lines the panel always shows: the story from onset to impact. Other events (a
+motor's ``command_lost`` once the vehicle disarms, ``telemetry_lost``...) fill what is left
+with the newest, so that a burst of them cannot push the confirmation off the panel."""
+
+
 def timeline_panel(run: DemoRun) -> Panel:
     events = run.timeline.events(run.vehicle.outcome)
+    kept = [e for e in events if e["event"] in MILESTONES][-TIMELINE_LINES:]
+    others = [e for e in events if e["event"] not in MILESTONES]
+    room = TIMELINE_LINES - len(kept)
+    shown = {id(e) for e in kept + (others[-room:] if room > 0 else [])}
     body = Text()
-    for e in events[-10:]:
+    for e in (e for e in events if id(e) in shown):
         t = "   ?   " if e["t"] is None else f"{e['t']:7.2f}"
         body.append(f"{t}  {e['event']:<18} {e['detail']}\n")
     return Panel(body or Text("waiting for the fault", style="dim"), title="timeline")
 
 
-__all__ = ["LiveView", "timeline_panel", "vehicle_line"]
+__all__ = ["MILESTONES", "LiveView", "timeline_panel", "vehicle_line"]

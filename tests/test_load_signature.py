@@ -257,19 +257,25 @@ def test_one_back_emf_reading_equals_the_arrays() -> None:
     assert (arr[no_evidence] == 0.0).all()
 
 
-def test_a_shaking_rotors_window_reads_its_mean_speed_at_the_ends() -> None:
-    # a lost blade at 0.3 throttle (about 4,200 rpm): the measured speed swings by about a
-    # hundred rpm from reading to reading, and a window's acceleration term telescopes to its
-    # end readings; the mean over four readings first (the torque channels' smoothing) leaves
-    # the torque deviation where it was and the 0.25 s window far steadier
-    throttle = np.full(1000, 0.3)
-    e = _run("prop_loss", throttle)[200:]
-    assert np.std(np.diff(_rpm("prop_loss", throttle)[200:])) > 80.0
+@pytest.mark.parametrize(("throttle", "swing_rpm"), [(0.3, 80.0), (0.6, 600.0)])
+def test_a_shaking_rotor_reads_its_lost_blade_and_its_window_its_mean_speed_at_the_ends(
+    throttle: float, swing_rpm: float
+) -> None:
+    # a lost blade (half the torque coefficient): its imbalance modulates the measured speed
+    # at the rotor's phase, by about a hundred rpm from reading to reading at 0.3 throttle
+    # (about 4,200 rpm) and by over a thousand at 0.6 (8,000 rpm, nearly alternating). The
+    # acceleration term, divided by the drag at the interval's two speeds, telescopes: the
+    # error is the propeller's -0.5 at both (divided by the newest speed squared it read
+    # -0.43 and -0.03); and the mean over four readings first (the torque channels'
+    # smoothing) leaves that where it is and the 0.25 s window far steadier
+    u = np.full(1000, throttle)
+    e = _run("prop_loss", u)[200:]
+    assert np.std(np.diff(_rpm("prop_loss", u)[200:])) > swing_rpm
+    assert np.mean(e) == pytest.approx(-0.5, abs=0.03)
     active = np.ones(len(e), bool)
     plain = _moving_mean(e, active, 25)[25:]
     smoothed = _moving_mean(_trailing_mean(e, active, 4), active, 25)[25:]
     assert np.mean(smoothed) == pytest.approx(np.mean(plain), abs=0.005)
-    assert np.mean(plain) == pytest.approx(-0.43, abs=0.03)
     assert np.std(smoothed) < 0.3 * np.std(plain)
 
 

@@ -8,7 +8,8 @@ current, so from the ESC's telemetry alone, per reading:
     P_bus = V I                                       the ESC's input power (bus voltage, current)
     eta P_bus = V_m I_m = (Ke omega + R I_m) I_m       the winding's power, solved for I_m
     Q_load = Ke I_m - Q_friction(omega) - J d omega/dt  the torque the propeller took
-    e = (Q_load - k_Q omega^2) / (k_Q max(omega, omega_floor)^2)   its deviation from a healthy k_Q
+    e = (Q_load - k_Q omega^2) / (k_Q w_k w_{k-1})     its deviation from a healthy k_Q
+                                                      (w = max(omega, omega_floor); below)
 
 Nothing here uses the recurrent model or the set-point: the error is what the rotor's physics
 says about its propeller. Its healthy spread in flight is dominated by what changes ``k_Q`` for
@@ -59,6 +60,19 @@ the rotor's mean speed over its last four readings against that over its first f
 times less at 4,200 rpm, and the healthy spool-ups' extremes, which set the thresholds, are
 quieter too (a calibration on the same 4 + 4 simulated hours: the 0.1 s window's threshold
 0.46 -> 0.27, the 0.25 s one's 0.18 -> 0.14). It costs 1.5 readings of delay.
+
+The same shake, read per reading, biased the torque error: at high throttle the simulated lost
+blade's imbalance (over 200 N at 9,000 rpm) modulates the ESC's speed reading by about +-10 %
+at the rotor's phase, which at 100 Hz alternates nearly reading by reading (8,000 and 10,000
+rpm), so the acceleration term ``J (omega_k - omega_{k-1}) / T`` is eight times the drag and
+alternates too. Divided by ``omega_k^2``, its large negative values (a reading low in speed)
+are divided by less than its large positive ones, so its sum no longer telescopes: a lost
+blade at 0.75-0.8 throttle read +0.5 to +1.0 (the opposite side) after -0.4, and confirmation
+waited for the crossing (0.37 s, a held-apart mission). Divided by ``omega_k omega_{k-1}``
+instead (the drag at the interval's two speeds' geometric mean), the acceleration term is
+``J (1 / omega_{k-1} - 1 / omega_k) / (T k_Q)`` and telescopes exactly; measured on that
+mission the lost blade then reads -0.33 to -0.8 throughout, and on healthy random set-points'
+spool-ups the largest values moved by at most 0.003 (0.1 s) (docs/evaluation.md).
 
 While the ESC brakes (bus power at or below zero: a rotor slowing faster than its load alone
 would slow it regenerates into the battery) the current measures the braking, not the
@@ -228,7 +242,9 @@ def load_errors(
         acc = model.inertia_kg_m2 * dw / dt
         held = ke * ke * dw / (2.0 * r)  # the period's mean drive torque (module docstring)
         floor = model.rpm_floor * RPM_TO_RAD_S
-        ref = model.k_q * np.maximum(w[1:], floor) ** 2
+        # the drag at the interval's two speeds' geometric mean (module docstring, "A shaking
+        # rotor": the acceleration term then telescopes exactly)
+        ref = model.k_q * np.maximum(w[1:], floor) * np.maximum(w[:-1], floor)
         e = (q[1:] + held - acc - model.k_q * w[1:] ** 2) / ref
         weak = ~(p[1:] > 0.0) | ~(u[1:] >= model.min_throttle)
         e[weak & np.isfinite(e)] = 0.0  # braking or near idle: no evidence (module docstring)
@@ -298,7 +314,9 @@ def load_error(
     q = ke * i_m + ke * ke * dw / (2.0 * r) - k.friction * math.tanh(w / COULOMB_SMOOTHING_RAD_S)
     q -= k.viscous * w + k.inertia * dw / dt
     floor = w if w > k.floor_rad_s else k.floor_rad_s
-    return (q - k.k_q * w * w) / (k.k_q * floor * floor)
+    w_prev = rpm_prev * RPM_TO_RAD_S
+    floor_prev = w_prev if w_prev > k.floor_rad_s else k.floor_rad_s
+    return (q - k.k_q * w * w) / (k.k_q * floor * floor_prev)
 
 
 def emf_errors(

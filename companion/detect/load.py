@@ -310,13 +310,12 @@ def load_error(
     if not (power > 0.0 and throttle >= k.min_throttle):
         return 0.0  # braking or near idle: no evidence (module docstring)
     i_m = (math.sqrt(disc if disc > 0.0 else 0.0) - kw) / (2.0 * r)
-    dw = w - rpm_prev * RPM_TO_RAD_S
+    w_prev = rpm_prev * RPM_TO_RAD_S
+    dw = w - w_prev
     q = ke * i_m + ke * ke * dw / (2.0 * r) - k.friction * math.tanh(w / COULOMB_SMOOTHING_RAD_S)
     q -= k.viscous * w + k.inertia * dw / dt
-    floor = w if w > k.floor_rad_s else k.floor_rad_s
-    w_prev = rpm_prev * RPM_TO_RAD_S
-    floor_prev = w_prev if w_prev > k.floor_rad_s else k.floor_rad_s
-    return (q - k.k_q * w * w) / (k.k_q * floor * floor_prev)
+    lo, k_q = k.floor_rad_s, k.k_q
+    return (q - k_q * w * w) / (k_q * (w if w > lo else lo) * (w_prev if w_prev > lo else lo))
 
 
 def emf_errors(

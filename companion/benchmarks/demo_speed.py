@@ -86,7 +86,7 @@ def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         if not rs:
             continue
         delays = np.array([r["delay"] for r in rs if r["commands"] and r["detected"]])
-        entry = {
+        entry: dict[str, Any] = {
             "runs": len(rs),
             "detected": sum(r["detected"] for r in rs),
             "with_command": sum(r["commands"] > 0 for r in rs),

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -131,7 +132,10 @@ def _from_ulog(p: Path, pwm_min: float, pwm_max: float, n_motors: int | None) ->
                 )
             )  # fmt: skip
         if cols:
-            joined = [np.concatenate([c[i] for c in cols]) for i in range(8)]
+            # one dtype per column, as EscTable's fields (the tuple's mixed types meet here)
+            joined: list[np.ndarray[Any, Any]] = [
+                np.concatenate([c[i] for c in cols]) for i in range(8)
+            ]
             idx = np.argsort(joined[0], kind="stable")
             esc = EscTable(*(x[idx] for x in joined))
             mapping = "by actuator_function" if s.actuator_function else "ESC i = motor i"

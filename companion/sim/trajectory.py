@@ -170,9 +170,9 @@ class Trajectory:
         maybe = landing & (self.t_touch >= 0.0) & (t - self.t_touch >= self.maybe_landed)
         self.t_landed = np.where(maybe, t, self.t_landed)
         disarm: NDArray[np.bool_] = (ph == LANDED) & (t - self.t_landed >= self.disarm_delay)
-        disarm = disarm | (crashed & (ph != DISARMED))
-        self.phase = np.where(disarm, DISARMED, np.where(maybe, LANDED, ph))
-        return disarm
+        out: NDArray[np.bool_] = disarm | (crashed & (ph != DISARMED))
+        self.phase = np.where(out, DISARMED, np.where(maybe, LANDED, ph))
+        return out
 
 
 def wrap_pi(x: F64) -> F64:

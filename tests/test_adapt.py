@@ -20,6 +20,7 @@ from companion.detect.adapt import (
     _bound,
     adapt,
     healthy_check,
+    measured_kv,
     stand_config,
 )
 from companion.detect.batch import (
@@ -135,7 +136,11 @@ def test_new_airframe_accepted(
     assert result.check.ok
     assert not result.overridden
     cal.check_model(pred.model)
-    assert cal.config == base.config
+    # the config is the base's but for the motors' KV, measured on the airframe (920 rpm/V)
+    kv = cal.config.load.kv_rpm_per_v
+    assert kv == pytest.approx(920.0, rel=0.02)
+    assert cal.config == replace(base.config, load=replace(base.config.load, kv_rpm_per_v=kv))
+    assert any("uses the measured KV" in w and "880 rpm/V" in w for w in result.warnings)
     # thresholds never tighter than the base's, and the fit is recorded
     for new, old in zip(cal.channels, base.channels, strict=True):
         assert new.threshold >= old.threshold
@@ -157,6 +162,25 @@ def test_new_airframe_accepted(
     assert cal.data["recordings"] == ["other1.csv", "other2.csv"]
     assert cal.data["motor_minutes_active"] > 16.0
     Calibration.from_json(json.loads(json.dumps(cal.to_json())))
+
+
+def test_the_motors_kv_is_measured_and_kept_where_it_is_right(
+    sim: dict[str, list[MotorRun]],
+) -> None:
+    # a datasheet KV that is not the airframe's moves every motor alike, hidden by the common
+    # mode, but reads differently at different loads (false faults on load.emf: measured in
+    # the benchmark's adaptation study); the back-EMF level gives the airframe's KV back
+    cfg = DetectorConfig()
+    got, note = measured_kv(cfg, _healthy(sim))
+    assert got.load.kv_rpm_per_v == pytest.approx(920.0, rel=0.02)
+    assert got == replace(cfg, load=replace(cfg.load, kv_rpm_per_v=got.load.kv_rpm_per_v))
+    assert "880 rpm/V" in note
+    assert f"{got.load.kv_rpm_per_v:.0f} rpm/V" in note
+    # the X500's own motors: the load model's KV is right, kept, nothing said
+    assert measured_kv(cfg, _motors(sim["base"], "x500.csv")) == (cfg, "")
+    # no back-EMF channel: nothing to measure with
+    no_emf = replace(cfg, channels=tuple(c for c in cfg.channels if c.signal != "emf"))
+    assert measured_kv(no_emf, _healthy(sim)) == (no_emf, "")
 
 
 def test_biases_move_without_common_mode(pred: Predictor, sim: dict[str, list[MotorRun]]) -> None:

@@ -84,7 +84,11 @@ examples:
 the load channels (the propeller's torque from the current) read the airframe's motor KV,
 winding resistance, no-load current, ESC efficiency, rotor-plus-propeller inertia and the
 propeller's power coefficient and diameter: give yours with --load-model (a copy of
-params/x500_load.toml, edited); the inertia matters most, the rest shifts every motor alike"""
+params/x500_load.toml, edited); the inertia matters most, the rest shifts every motor alike;
+the KV is measured on the recording (the motors' back-EMF against the load model's) and used
+where it differs by 0.5 % or more (the report says so): a wrong KV reads differently at
+different loads, which the back-EMF channel took for a fault (10.8 false faults per hour in
+the benchmark's adaptation study, docs/evaluation.md)"""
 
 
 class AdaptCommandError(CompanionError):

@@ -383,6 +383,9 @@ def test_link_paused_then_resumed_reconnects_and_state_flows() -> None:
             flying(mock)
             async with running(make_link(port, rec)) as link:
                 await wait_for(lambda: link.connected, 10.0, "connection")
+                # a state before the pause: connected is the heartbeat's, the first state can
+                # come later on a loaded machine (seen once: no state at all before the pause)
+                await wait_for(lambda: bool(rec.states), 10.0, "a first state")
                 mock.pause()
                 await wait_for(lambda: not link.connected, 8.0, "the loss noticed")
                 stale = rec.states[-1]

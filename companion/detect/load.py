@@ -56,10 +56,11 @@ windows must tell apart. The torque channels therefore take, per reading, the me
 and the ones before it (``DetectorConfig.torque_smoothing``, 4 readings by default, inside the
 window's run): the window becomes a trapezoid of ``n + 3`` readings whose acceleration term is
 the rotor's mean speed over its last four readings against that over its first four. Measured
-(docs/evaluation.md, "Prop loss, in a blink"): the shaking rotor's 0.25 s window spreads five
-times less at 4,200 rpm, and the healthy spool-ups' extremes, which set the thresholds, are
-quieter too (a calibration on the same 4 + 4 simulated hours: the 0.1 s window's threshold
-0.46 -> 0.27, the 0.25 s one's 0.18 -> 0.14). It costs 1.5 readings of delay.
+(docs/evaluation.md, "Prop loss, in a blink"): a lost blade in design missions is confirmed
+in 0.16 s at p95 where it took 0.24 s, and the healthy spool-ups' extremes, which set the
+thresholds, are quieter too (a calibration on the same 4 + 4 simulated hours: the 0.1 s
+window's threshold 0.46 -> 0.27, the 0.25 s one's 0.18 -> 0.14). It costs 1.5 readings of
+delay.
 
 The same shake, read per reading, biased the torque error: at high throttle the simulated lost
 blade's imbalance (over 200 N at 9,000 rpm) modulates the ESC's speed reading by about +-10 %

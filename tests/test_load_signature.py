@@ -61,6 +61,17 @@ def _run(
     return load_errors(t, rpm, volt, amp, throttle, model, idle_throttle=0.1)
 
 
+def test_the_adaptation_studys_datasheet_constants_are_the_airframes() -> None:
+    # the study's third row adapts with what a user would write in --load-model
+    from companion.analysis.detection import OTHER_AIRFRAME, datasheet_load  # noqa: PLC0415
+
+    x500 = datasheet_load(LoadModel(), X500)
+    assert x500.inertia_kg_m2 == pytest.approx(LoadModel().inertia_kg_m2)
+    assert dataclasses.replace(x500, inertia_kg_m2=LoadModel().inertia_kg_m2) == LoadModel()
+    other = datasheet_load(LoadModel(), OTHER_AIRFRAME)
+    assert (other.kv_rpm_per_v, other.resistance_ohm, other.cp_static) == (920.0, 0.095, 0.050)
+
+
 @pytest.mark.parametrize(
     ("condition", "torque_factor"),
     [("T", 1.0), ("D2", 0.5 * (1 + (117.0 / 127.0) ** 5)), ("prop_loss", 0.5)],

@@ -52,6 +52,7 @@ from companion.detect.batch import (
 )
 from companion.detect.calibration import OBSERVED_CAP_RATIO, Calibration, CalibrationData
 from companion.detect.config import DetectorConfig
+from companion.detect.load import LoadModel
 from companion.model.predictor import Predictor
 from companion.sim.vehicle_params import X500, VehicleParams
 
@@ -611,6 +612,28 @@ def _other_eval_suite(plan: AdaptationPlan) -> list[Scenario]:
     return healthy + faults
 
 
+ADAPTED = ("unadapted", "adapted", "adapted_load_model")
+"""The adaptation study's detectors: the shipped thresholds; adapted from the recording with
+the base's load model (the motors' KV measured on it); adapted with the airframe's datasheet
+constants as well (``companion train adapt --load-model``)."""
+
+
+def datasheet_load(base: LoadModel, params: VehicleParams) -> LoadModel:
+    """The load model a user would write from ``params``' datasheets (``--load-model``)."""
+    m, p = params.motor, params.propeller
+    return replace(
+        base,
+        kv_rpm_per_v=m.kv_rpm_per_v,
+        resistance_ohm=m.resistance_ohm,
+        no_load_current_a=m.no_load_current_a,
+        viscous_friction_nm_s=m.viscous_friction_nm_s,
+        esc_efficiency=params.esc.efficiency,
+        inertia_kg_m2=m.rotor_inertia_kg_m2 + p.inertia_kg_m2,
+        cp_static=p.cp_static,
+        diameter_m=p.diameter_m,
+    )
+
+
 def adaptation_study(
     model_path: Path,
     shipped: Calibration,
@@ -630,7 +653,9 @@ def adaptation_study(
     runs = simulate_batch(_adapt_suite(plan), params, seed=5_000_000)
     motors = [AdaptMotor(r.scenario.name, r.motor, r.arrays) for r in runs]
     result = adapt(pred, motors, shipped, base_file="shipped")
-    cals = {"unadapted": shipped, "adapted": result.calibration}
+    own = replace(shipped.config, load=datasheet_load(shipped.config.load, params))
+    with_load = adapt(pred, motors, shipped, base_file="shipped", config=own)
+    cals = dict(zip(ADAPTED, (shipped, result.calibration, with_load.calibration), strict=True))
     jobs: list[tuple[Any, ...]] = [
         (b, params, cals, None, {}) for b in batches(_other_eval_suite(plan), 32)
     ]
@@ -641,8 +666,9 @@ def adaptation_study(
         "airframe": "X500 frame, 920 KV motors (0.095 ohm), propellers C_T 0.118, C_P 0.050",
         "adapt_motor_minutes": result.motor_minutes,
         "adapt_warnings": list(result.warnings),
+        "adapt_warnings_load_model": list(with_load.warnings),
         "calibrations": {k: c.to_json() for k, c in cals.items()},
-        "scored": score(verdicts, ("unadapted", "adapted")),
+        "scored": score(verdicts, ADAPTED),
     }
 
 

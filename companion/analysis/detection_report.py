@@ -155,24 +155,38 @@ def calibration_table(calibrations: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _rate_delay(d: Mapping[str, Any]) -> str:
+    """A detection rate, then the median / p95 delay from a mid-run onset where there is one."""
+    med, p95 = d.get("delay_median_s"), d.get("delay_p95_s")
+    return _pct(d["rate"]) + (
+        f"; {med:.2f} / {p95:.2f} s" if med is not None and p95 is not None else ""
+    )
+
+
 def adaptation_table(study: Mapping[str, Any]) -> str:
     sc = study["scored"]
     ff = sc["false_faults"]["vehicle"]
     lines = [
         f"Airframe: {study['airframe']}. Adapted from {study['adapt_motor_minutes']:.0f} active "
         f"motor-minutes of healthy flight; evaluated on {ff['hours']:.1f} healthy hours and "
-        f"{sum(r['unadapted']['runs'] for r in sc['detection'].values())} faulty runs of it.",
+        f"{sum(r['unadapted']['runs'] for r in sc['detection'].values())} faulty runs of it "
+        "(detected, then the median / p95 delay from a mid-run onset).",
         "",
         "| thresholds | false faults (healthy) | per hour | 95 % upper bound | "
         + " | ".join(sc["detection"])
         + " |",
         "| --- | ---: | ---: | ---: | " + " | ".join("---:" for _ in sc["detection"]) + " |",
     ]
-    for det in ("unadapted", "adapted"):
+    names = {
+        "unadapted": "unadapted",
+        "adapted": "adapted (KV measured on the recording)",
+        "adapted_load_model": "adapted with the airframe's constants (--load-model)",
+    }
+    for det in (d for d in names if d in ff["detectors"]):
         r = ff["detectors"][det]
-        cells = [_pct(sc["detection"][c][det]["rate"]) for c in sc["detection"]]
+        cells = [_rate_delay(sc["detection"][c][det]) for c in sc["detection"]]
         lines.append(
-            f"| {det} | {r['false_faults']} | {_rate(r['per_hour'])} | "
+            f"| {names[det]} | {r['false_faults']} | {_rate(r['per_hour'])} | "
             f"{_rate(r['upper95_per_hour'])} | " + " | ".join(cells) + " |"
         )
     return "\n".join(lines)

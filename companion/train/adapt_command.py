@@ -84,11 +84,12 @@ examples:
 the load channels (the propeller's torque from the current) read the airframe's motor KV,
 winding resistance, no-load current, ESC efficiency, rotor-plus-propeller inertia and the
 propeller's power coefficient and diameter: give yours with --load-model (a copy of
-params/x500_load.toml, edited); the inertia matters most, the rest shifts every motor alike;
-the KV is measured on the recording (the motors' back-EMF against the load model's) and used
-where it differs by 0.5 % or more (the report says so): a wrong KV reads differently at
-different loads, which the back-EMF channel took for a fault (10.8 false faults per hour in
-the benchmark's adaptation study, docs/evaluation.md)"""
+params/x500_load.toml, edited). A wrong constant does not shift every motor alike: it reads
+differently at different loads, and motors carry different loads. The KV is measured on the
+recording (the motors' back-EMF against the load model's) and used where it differs by 0.5 %
+or more (the report says so); the rest is not: in the benchmark's adaptation study (another
+airframe, docs/evaluation.md) the X500's constants gave 10.8 false faults per hour, with the
+KV measured 2 in 10 hours, with the airframe's own constants none"""
 
 
 class AdaptCommandError(CompanionError):

@@ -46,6 +46,7 @@ from companion.detect.config import DECIDING_STATES, SIGNAL_INDEX, STALL, Detect
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
 from companion.detect.load import LoadConstants, emf_error, load_error
 from companion.detect.residuals import POWER_FLOOR_W, RPM_FLOOR
+from companion.detect.thermal import ThermalState
 from companion.errors import InputError
 from companion.model.default import default_model_path
 from companion.model.predictor import Predictor
@@ -75,10 +76,10 @@ source (PX4's actuator outputs over MAVLink) on theirs, and a busy loop can hand
 reading after the next set-points (seen: two at 100 Hz overtook a reading, which found no
 set-point at or before it and went command_lost, restarting the motor's streams)."""
 RATE_CHECK_READINGS = 50
-SOURCE_CODE = {"one_step": 0, "free_run": 1, "load": 2}
-LOAD_SOURCE = SOURCE_CODE["load"]
-"""A channel's source, as the index of its per-reading errors in ``_assess``."""
 """A motor's reading period is checked once this many intervals have been seen."""
+SOURCE_CODE = {"one_step": 0, "free_run": 1, "load": 2, "thermal": 3}
+"""A channel's source, as the index of its per-reading errors in ``_assess``."""
+LOAD_SOURCE = SOURCE_CODE["load"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -241,6 +242,8 @@ class _Motor:
     torque_recent: deque[float] = field(default_factory=deque)
     """The torque errors of the last ``torque_smoothing`` active readings (the torque windows
     take their mean: batch.motor_stats)."""
+    thermal: ThermalState | None = None
+    """The ESC's thermal model (the thermal channels'), fed every valid reading."""
     frozen: bool = False
     undecided_since: float = NAN
     in_envelope: bool = True
@@ -307,6 +310,7 @@ class Pipeline:
         """What a valid reading's rpm, voltage, current and temperature lie within."""
         self._has_load = any(c.signal == "torque" for c in cfg.channels)
         self._has_emf = any(c.signal == "emf" for c in cfg.channels)
+        self._has_thermal = any(c.source == "thermal" for c in cfg.channels)
         self._load = LoadConstants.of(cfg.load)
         self._env = []
         for key, col in (("throttle", -1), ("voltage", 1)):
@@ -358,6 +362,7 @@ class Pipeline:
             latest_t=[NAN] * n,
             counts=[0] * n,
             torque_recent=deque(maxlen=self.config.torque_smoothing),
+            thermal=ThermalState(self.config.thermal) if self._has_thermal else None,
         )
 
     def states(self) -> list[str]:
@@ -587,8 +592,12 @@ class Pipeline:
             if isnan(em):
                 em = 0.0
         m.prev_t, m.prev_rpm = t, x[0]
-        errs = (e1, ef, (el, em))
-        # the loop runs every channel (nine shipped) per reading: what it reads is bound to
+        eth = NAN
+        th = m.thermal
+        if th is not None:  # every valid reading, whatever the detector's (batch.motor_stats)
+            eth = th.push(t, x[1], x[2], x[3]) if valid else th.error
+        errs = (e1, ef, (el, em), (NAN, NAN, eth))
+        # the loop runs every channel (ten shipped) per reading: what it reads is bound to
         # locals once (an attribute lookup per use was a measurable share of the Pipeline's cost)
         rings, totals, fresh, counts = m.rings, m.totals, m.fresh, m.counts
         latest, latest_t = m.latest, m.latest_t

@@ -145,10 +145,10 @@ def test_pipeline_decides_exactly_what_batch_decides(
 ) -> None:
     cal = _calibration(
         predictor,
-        # the back-EMF threshold low (0.003: a lost blade's ripple reaches it) so that both
-        # detectors count and confirm it here
-        (0.15, 0.03, 0.15, 0.12, 0.04, 0.3, 0.2, 0.08, 0.003),
-        (0.002, -0.001, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001, 0.0005),
+        # the back-EMF threshold low (0.003: a lost blade's ripple reaches it) and the thermal
+        # one (0.05 K) so that both detectors count and confirm them here
+        (0.15, 0.03, 0.15, 0.12, 0.04, 0.3, 0.2, 0.08, 0.003, 0.05),
+        (0.002, -0.001, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001, 0.0005, 0.001),
     )
     cfg = cal.config
     by_vehicle: dict[str, list[MotorRun]] = {}
@@ -230,7 +230,7 @@ def test_out_of_envelope_abstains_even_when_the_errors_are_huge(predictor: Predi
 
 
 def test_calibration_mismatch_and_file_errors(predictor: Predictor, tmp_path: Path) -> None:
-    cal = _calibration(predictor, (0.1, 0.02, 0.1, 0.08, 0.03, 0.3, 0.2, 0.08, 0.04))
+    cal = _calibration(predictor, (0.1, 0.02, 0.1, 0.08, 0.03, 0.3, 0.2, 0.08, 0.04, 0.4))
     path = cal.save(tmp_path / "m.calibration.json")
     again = load_calibration(path)
     assert again.thresholds == cal.thresholds
@@ -428,10 +428,9 @@ def test_weakened_magnets_are_confirmed_by_the_back_emf_alike_in_both_detectors(
     within a second, as weakened magnets; no other motor is flagged."""
     (sc,) = [Scenario("flight", "magnet_weakening", 23, 30.0, 15.0, 1.0, 1, loop="closed")]
     runs = simulate_batch([sc], seed=sc.seed)
-    n = len(DetectorConfig().channels)
-    cal = _calibration(predictor, (10.0,) * (n - 1) + (0.04,))
+    names = [c.name for c in DetectorConfig().channels]
+    cal = _calibration(predictor, tuple(0.04 if c == "load.emf.50" else 10.0 for c in names))
     cfg = cal.config
-    assert cfg.channels[-1].name == "load.emf.50"
     arrays = [r.arrays for r in runs]
     per_motor = _batch_stats(predictor, arrays, cfg)
     pipeline = Pipeline(predictor, cal)
@@ -447,3 +446,35 @@ def test_weakened_magnets_are_confirmed_by_the_back_emf_alike_in_both_detectors(
             found = pipeline.diagnoses()[r.motor]
             assert found is not None
             assert (found.kind, found.basis) == (d.diagnosis.kind, d.diagnosis.basis)
+
+
+def test_a_hot_esc_is_confirmed_by_the_thermal_channel_alike_in_both_detectors(
+    predictor: Predictor,
+) -> None:
+    """An ESC whose cooling is blocked from take-off (thermal resistance x3), the other channels
+    muted: the thermal channel confirms it at the same reading in the Pipeline and the batch
+    detector, once the ESC has warmed, as an over-temperature; no other ESC is flagged."""
+    sc = Scenario("flight", "hot_esc", 31, 60.0, None, 1.0, 2, loop="closed")
+    runs = simulate_batch([sc], seed=sc.seed)
+    names = [c.name for c in DetectorConfig().channels]
+    cal = _calibration(
+        predictor, tuple(0.3 if c == "thermal.temperature.50" else 10.0 for c in names)
+    )
+    cfg = cal.config
+    arrays = [r.arrays for r in runs]
+    per_motor = _batch_stats(predictor, arrays, cfg)
+    pipeline = Pipeline(predictor, cal)
+    codes, _ = _pipeline_states(pipeline, arrays)
+    for r, st, c_m in zip(runs, per_motor, codes, strict=True):
+        d = decide(st, cfg.channels, cal.bias, cal.thresholds, cfg.confirm_samples)
+        assert list(c_m) == d.state.tolist()
+        assert d.fault == r.faulty, r.motor
+        if r.faulty:
+            assert d.fault_channel == "thermal.temperature.50"
+            # the initial heating rate is the loss over the capacity, whatever the cooling:
+            # it takes the ESC tens of seconds to show
+            assert 10.0 < r.arrays.t[d.fault_index] < 60.0
+            assert d.diagnosis.kind == "esc_over_temperature"
+            found = pipeline.diagnoses()[r.motor]
+            assert found is not None
+            assert found.kind == "esc_over_temperature"

@@ -250,6 +250,7 @@ def test_the_motor_table_fits_the_terminal() -> None:
     # in a small terminal one column names each motor's closest statistic; nothing is cut
     assert channel_label("one_step.power.150") == "step P\n1.5s"
     assert channel_label("load.torque.10") == "load Q\n0.1s"
+    assert channel_label("thermal.temperature.50") == "ESC T\n0.5s"
     assert channel_label("custom") == "custom"
     clock = Clock()
     state = FleetState(clock=clock)

@@ -175,7 +175,7 @@ from companion.detect.calibration import (
     rolling_max,
     rolling_min,
 )
-from companion.detect.config import DetectorConfig
+from companion.detect.config import Channel, DetectorConfig
 from companion.detect.load import emf_errors
 from companion.errors import CompanionError
 
@@ -236,7 +236,8 @@ class AdaptLimits:
 
     Attributes:
         deviation: per signal, the largest allowed |motor median - median of the others| of
-            a signed channel's smoothed error.
+            a signed channel's smoothed error (the thermal channels' under ``thermal``, in K:
+            the model's ``temperature`` limit is a relative error).
         vibration_ratio: the largest allowed ratio of an absolute channel's mean to the
             median of the other motors' means.
         sanity: per signal, the largest allowed |common shift - base bias|.
@@ -247,7 +248,15 @@ class AdaptLimits:
         # measured with an unbounded free run (healthy up to 0.047 / 0.006, the mildest D3
         # 0.076 / 0.010), then scaled by 0.57, the ratio of the D2-D4 offsets with the
         # default 0.3 s free-run horizon to those without (docs/evaluation.md)
-        default_factory=lambda: {"power": 0.040, "rpm": 0.005, "temperature": 0.02}
+        # thermal: an ESC 0.5 K warmer than its losses explain, against the others, over a
+        # whole recording (healthy simulated ESCs: 0.14 K at most at any moment; a hot one
+        # several K within minutes: companion.detect.thermal)
+        default_factory=lambda: {
+            "power": 0.040,
+            "rpm": 0.005,
+            "temperature": 0.02,
+            "thermal": 0.5,
+        }
     )
     vibration_ratio: float = 1.4
     sanity: Mapping[str, float] = field(
@@ -257,6 +266,12 @@ class AdaptLimits:
 
 
 DEFAULT_LIMITS: Final = AdaptLimits()
+
+
+def _limit_key(ch: Channel) -> str:
+    """Where a channel's limits are: by signal, the thermal source's apart (kelvin, not a
+    relative error; a common thermal shift is the constants', not a reason to refuse)."""
+    return "thermal" if ch.source == "thermal" else ch.signal
 
 
 @dataclass(frozen=True, slots=True)
@@ -474,7 +489,7 @@ def healthy_check(
                 if ch.signed:
                     d = levels[i][ch.name] - ref
                     deviations[i][ch.name] = d
-                    lim = limits.deviation.get(ch.signal, math.inf)
+                    lim = limits.deviation.get(_limit_key(ch), math.inf)
                     if abs(d) > lim:
                         problems_of[i].append(
                             f"{motors[i].label}: {ch.name} median error {_fmt(levels[i][ch.name])}"
@@ -495,7 +510,7 @@ def healthy_check(
             # a common-mode channel's base bias is that of motor minus the others, not the
             # model's own offset: the model's offset on the airframe it was trained on is ~0
             shift = common[rec][ch.name] - (0.0 if ch.common_mode else base.channels[c].bias)
-            lim = limits.sanity.get(ch.signal, math.inf)
+            lim = limits.sanity.get(_limit_key(ch), math.inf)
             if ch.signed and checked and abs(shift) > lim:
                 recording_problems.append(
                     f"{rec}: every motor is off: {ch.name} common error "

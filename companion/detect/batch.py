@@ -62,6 +62,7 @@ from companion.detect.config import (
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
 from companion.detect.load import emf_errors, load_errors
 from companion.detect.residuals import signed_errors
+from companion.detect.thermal import thermal_errors
 
 F64 = NDArray[np.float64]
 B = NDArray[np.bool_]
@@ -369,7 +370,14 @@ def motor_stats(
     # quarter-charged battery confirmed load.torque.150 at +0.087 (40 closed-loop hours).
     held = ~touched
     load_active = active & ~np.r_[False, held[:-1]] if len(m) else active
+    if any(ch.source == "thermal" for ch in cfg.channels):
+        # the thermal state takes every valid reading, whatever the detector's (module docstring
+        # of companion.detect.thermal): the temperature does not restart when the windows do
+        loads["thermal"] = thermal_errors(m.t, volt, amp, m.measured[:, 3], valid, cfg.thermal)
     for c, ch in enumerate(cfg.channels):
+        if ch.source == "thermal":
+            raw[c, idx] = _moving_mean(loads["thermal"][idx], active[idx], ch.n_filt)
+            continue
         if ch.source == "load":
             el = loads[ch.signal]
             # undefined at an active reading only after a reading not later than the one

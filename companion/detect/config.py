@@ -12,9 +12,10 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Final, Literal
 
 from companion.detect.load import LoadModel
+from companion.detect.thermal import ThermalModel
 from companion.errors import ConfigError
 
-Source = Literal["one_step", "free_run", "load"]
+Source = Literal["one_step", "free_run", "load", "thermal"]
 Signal = Literal["rpm", "power", "temperature", "torque", "emf"]
 SIGNAL_INDEX: Final[Mapping[str, int]] = {
     "rpm": 0,
@@ -27,6 +28,8 @@ SIGNAL_INDEX: Final[Mapping[str, int]] = {
 ``emf``)."""
 LOAD_SIGNALS: Final = ("torque", "emf")
 """The signals of the ``load`` source, and only of it."""
+THERMAL_SIGNAL: Final = "temperature"
+"""The ``thermal`` source's one signal (its error sits where the model's E_T does)."""
 
 STATES: Final = (
     "starting",
@@ -97,7 +100,9 @@ class Channel:
 
     The source ``load`` needs no model: the propeller's torque at the measured speed against a
     healthy one's (signal ``torque``) and the motor's back-EMF constant against its datasheet
-    value (signal ``emf``), signed (:mod:`companion.detect.load`).
+    value (signal ``emf``), signed (:mod:`companion.detect.load`). The source ``thermal``
+    neither: the ESC's temperature against a first-order model of its own losses, smoothed
+    over seconds (signal ``temperature``, signed; :mod:`companion.detect.thermal`).
     """
 
     source: Source
@@ -112,9 +117,9 @@ class Channel:
         return f"{self.source}.{self.signal}.{self.n_filt}"
 
     def check(self) -> None:
-        if self.source not in ("one_step", "free_run", "load"):
+        if self.source not in ("one_step", "free_run", "load", "thermal"):
             raise ConfigError(
-                f"channel source must be one_step, free_run or load, got {self.source!r}"
+                f"channel source must be one_step, free_run, load or thermal, got {self.source!r}"
             )
         if self.signal not in SIGNAL_INDEX:
             raise ConfigError(
@@ -127,6 +132,10 @@ class Channel:
             )
         if self.source == "load" and not self.signed:
             raise ConfigError(f"channel {self.name}: a load channel is signed")
+        if self.source == "thermal" and (self.signal != THERMAL_SIGNAL or not self.signed):
+            raise ConfigError(
+                f"channel {self.name}: the thermal source has one signal, temperature, signed"
+            )
         if self.common_mode and not self.signed:
             raise ConfigError(f"channel {self.name}: common_mode needs a signed channel")
         if not 1 <= self.n_filt <= 1000:
@@ -143,6 +152,7 @@ DEFAULT_CHANNELS: Final = (
     Channel("load", "torque", n_filt=25, signed=True, common_mode=True),
     Channel("load", "torque", n_filt=150, signed=True, common_mode=True),
     Channel("load", "emf", n_filt=50, signed=True, common_mode=True),
+    Channel("thermal", "temperature", n_filt=50, signed=True, common_mode=True),
 )
 """Our detector: the free-running model's power and rpm against the other motors' (steady
 offsets: a stopped motor, weakened magnets, worn bearings, blade damage), smoothed over 0.5 s,
@@ -173,7 +183,14 @@ The back-EMF constant over 0.5 s (:mod:`companion.detect.load`, "The back-EMF co
 the motor's own magnets, which no propeller or manoeuvre moves. Measured during design
 (closed loop, seeds of their own, 12 healthy runs of 300 s of random set-points and missions):
 healthy largest 0.003, weakened magnets -0.091; its threshold is at least the airframe's KV
-tolerance (``LoadModel.kv_tolerance``, 0.04)."""
+tolerance (``LoadModel.kv_tolerance``, 0.04).
+
+The thermal signature over 0.5 s (:mod:`companion.detect.thermal`): each ESC's temperature
+against a first-order model of its own losses, smoothed over 5 s inside the model, against the
+other ESCs': blocked cooling or a failing ESC, which no other channel sees (the model's
+temperature prediction restarts with the bounded free run every 0.3 s). Measured during
+design (closed loop, seeds of their own): healthy largest 0.14 K in 36 motor-runs of 300 s, a
+hot ESC 0.3-2.7 K by the end of its 60 s run."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -248,6 +265,8 @@ class DetectorConfig:
             that over its first, not to two single readings, which a shaking rotor moves
             (:mod:`companion.detect.load`, "A shaking rotor"). 1 is the plain window; a
             calibration written without the key was fitted with 1 and keeps it.
+        thermal: the ESC's thermal constants the ``thermal`` channels read
+            (:class:`companion.detect.thermal.ThermalModel`; default the simulated X500's).
     """
 
     channels: tuple[Channel, ...] = DEFAULT_CHANNELS
@@ -276,6 +295,7 @@ class DetectorConfig:
     block_s: float = 10.0
     load: LoadModel = field(default_factory=LoadModel)
     torque_smoothing: int = 4
+    thermal: ThermalModel = field(default_factory=ThermalModel)
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -330,6 +350,8 @@ class DetectorConfig:
             kw["channels"] = tuple(Channel(**c) for c in kw.get("channels", ()))
             if isinstance(kw.get("load"), Mapping):
                 kw["load"] = LoadModel(**kw["load"])
+            if isinstance(kw.get("thermal"), Mapping):
+                kw["thermal"] = ThermalModel(**kw["thermal"])
             # its thresholds were fitted to the windows it was written with: before the key,
             # the plain ones
             kw.setdefault("torque_smoothing", 1)

@@ -260,6 +260,11 @@ def diagnose(  # noqa: PLR0911 (one return per rule of the table)
     """
     if signal == STALL:
         return Diagnosis("stopped_motor", 100.0, "stopped while commanded to turn")
+    # a temperature channel's fault is the ESC's, whatever the rotor's channels read
+    if any(c.name == signal and c.signal == "temperature" for c in channels):
+        if side < 0:  # cooler than its losses explain: a sensor or a model, not a hot ESC
+            return Diagnosis("unknown", math.nan, f"{signal} below its threshold (cooler)")
+        return Diagnosis("esc_over_temperature", math.nan, f"{signal} above its threshold")
     load = _load_rule(channels, signal, side, deviations, thresholds)
     if load is not None:
         return load
@@ -267,8 +272,6 @@ def diagnose(  # noqa: PLR0911 (one return per rule of the table)
     dp = _first(channels, deviations, "free_run", "power")
     ripple = _ripple(channels, deviations, thresholds)
     conf = next((c for c in channels if c.name == signal), None)
-    if conf is not None and conf.signal == "temperature":
-        return Diagnosis("esc_over_temperature", math.nan, f"{signal} above its threshold")
     # the signs of the free run's rpm and power errors (the confirming side where that is one)
     if conf is not None and conf.source == "free_run" and conf.signed:
         if conf.signal == "rpm":

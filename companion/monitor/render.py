@@ -103,8 +103,19 @@ def _header(v: Mapping[str, Any]) -> Text:
     return t
 
 
-SOURCE_LABEL: Final[Mapping[str, str]] = {"free_run": "free", "one_step": "step", "load": "load"}
-SIGNAL_LABEL: Final[Mapping[str, str]] = {"power": "P", "rpm": "rpm", "torque": "Q", "emf": "Ke"}
+SOURCE_LABEL: Final[Mapping[str, str]] = {
+    "free_run": "free",
+    "one_step": "step",
+    "load": "load",
+    "thermal": "ESC",
+}
+SIGNAL_LABEL: Final[Mapping[str, str]] = {
+    "power": "P",
+    "rpm": "rpm",
+    "torque": "Q",
+    "emf": "Ke",
+    "temperature": "T",
+}
 READINGS_PER_S: Final = 100.0
 """The ESC telemetry rate a channel's window (in readings) is shown in seconds at."""
 MIN_BAR: Final = 4

@@ -19,10 +19,11 @@ from companion.detect.load import (
     load_error,
     load_errors,
 )
+from companion.detect.thermal import ThermalModel
 from companion.errors import ConfigError
 from companion.sim.physics import simulate
 from companion.sim.vehicle_params import X500
-from companion.train.adapt_command import AdaptCommandError, load_model_file
+from companion.train.adapt_command import AdaptCommandError, load_model_file, thermal_model_file
 
 
 def test_the_default_constants_are_the_x500s() -> None:
@@ -221,6 +222,26 @@ def test_the_load_model_file_for_adapt(tmp_path: Path) -> None:
             load_model_file(mine)
     with pytest.raises(AdaptCommandError, match="no such file"):
         load_model_file(tmp_path / "missing.toml")
+
+
+def test_the_thermal_table_of_the_load_model_file(tmp_path: Path) -> None:
+    shipped = thermal_model_file(Path(__file__).parent.parent / "params" / "x500_load.toml")
+    assert shipped == ThermalModel()
+    mine = tmp_path / "x8.toml"
+    mine.write_text("[load]\nkv_rpm_per_v = 920\n")
+    assert thermal_model_file(mine) is None  # the base calibration's constants stay
+    mine.write_text("[load]\n[thermal]\nresistance_k_per_w = 4\n")
+    got = thermal_model_file(mine)
+    assert got is not None
+    assert (got.resistance_k_per_w, got.capacity_j_per_k) == (4.0, 15.0)
+    for text, why in (
+        ("[thermal]\nr_th = 4\n", r"unknown key.*\[thermal\] r_th.*known: loss_fraction"),
+        ("[thermal]\nloss_fraction = 0.9\n", "thermal model: loss_fraction must be in"),
+        ("thermal = 3\n", r"no \[thermal\] table"),
+    ):
+        mine.write_text(text)
+        with pytest.raises(AdaptCommandError, match=why):
+            thermal_model_file(mine)
 
 
 @pytest.mark.parametrize(

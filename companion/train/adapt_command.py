@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     from companion.detect.adapt import AdaptMotor, AdaptResult, HealthCheck
     from companion.detect.calibration import Calibration
     from companion.detect.load import LoadModel
+    from companion.detect.thermal import ThermalModel
     from companion.model.format import Model
 
 HELP = "recalibrate (or fine-tune) the model for a new airframe from a healthy recording"
@@ -89,7 +90,9 @@ differently at different loads, and motors carry different loads. The KV is meas
 recording (the motors' back-EMF against the load model's) and used where it differs by 0.5 %
 or more (the report says so); the rest is not: in the benchmark's adaptation study (another
 airframe, docs/evaluation.md) the X500's constants gave 10.8 false faults per hour, with the
-KV measured 2 in 10 hours, with the airframe's own constants none"""
+KV measured 2 in 10 hours, with the airframe's own constants none. The same file may hold a
+[thermal] table, the ESCs' thermal constants the thermal channel's model reads (loss share,
+thermal resistance, heat capacity: params/x500_load.toml); without one the X500's stay"""
 
 
 class AdaptCommandError(CompanionError):
@@ -143,7 +146,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         metavar="TOML",
         help="the airframe's motor, ESC and propeller constants for the load channels (a [load] "
-        "table, params/x500_load.toml shows every key; default: the base calibration's)",
+        "table) and optionally its ESCs' thermal constants (a [thermal] table); "
+        "params/x500_load.toml shows every key; default: the base calibration's",
     )
     parser.add_argument(
         "--force", action="store_true", help="adapt even when the healthy check refuses"
@@ -163,6 +167,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tune.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _constants(path: Path, name: str, cls: Any, *, required: bool) -> Any:
+    """The ``[name]`` table of a TOML file as ``cls`` (a dataclass of float constants); None
+    when the table is absent and not ``required``."""
+    import tomllib  # noqa: PLC0415
+
+    try:
+        table = tomllib.loads(path.read_text()).get(name)
+    except FileNotFoundError:
+        raise AdaptCommandError(f"--load-model {path}: no such file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise AdaptCommandError(f"--load-model {path}: not a TOML file ({exc})") from None
+    if table is None and not required:
+        return None
+    if not isinstance(table, dict):
+        raise AdaptCommandError(f"--load-model {path}: no [{name}] table")
+    known = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise AdaptCommandError(
+            f"--load-model {path}: unknown key(s) in [{name}] {', '.join(unknown)}; known: "
+            f"{', '.join(known)}"
+        )
+    bad = [k for k, v in table.items() if isinstance(v, bool) or not isinstance(v, int | float)]
+    if bad:
+        raise AdaptCommandError(f"--load-model {path}: {', '.join(bad)} must be numbers")
+    try:
+        return cls(**{k: float(v) for k, v in table.items()})
+    except CompanionError as exc:
+        raise AdaptCommandError(f"--load-model {path}: {exc}") from None
+
+
 def load_model_file(path: Path) -> LoadModel:
     """The ``[load]`` table of a TOML file as the load channels' constants.
 
@@ -170,31 +205,23 @@ def load_model_file(path: Path) -> LoadModel:
         AdaptCommandError: no such file, not TOML, no ``[load]`` table, an unknown key (the
             message lists the known ones) or a value the constants refuse.
     """
-    import tomllib  # noqa: PLC0415
-
     from companion.detect.load import LoadModel  # noqa: PLC0415
 
-    try:
-        table = tomllib.loads(path.read_text()).get("load")
-    except FileNotFoundError:
-        raise AdaptCommandError(f"--load-model {path}: no such file") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise AdaptCommandError(f"--load-model {path}: not a TOML file ({exc})") from None
-    if not isinstance(table, dict):
-        raise AdaptCommandError(f"--load-model {path}: no [load] table")
-    known = [f.name for f in dataclasses.fields(LoadModel)]
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise AdaptCommandError(
-            f"--load-model {path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(known)}"
-        )
-    bad = [k for k, v in table.items() if isinstance(v, bool) or not isinstance(v, int | float)]
-    if bad:
-        raise AdaptCommandError(f"--load-model {path}: {', '.join(bad)} must be numbers")
-    try:
-        return LoadModel(**{k: float(v) for k, v in table.items()})
-    except CompanionError as exc:
-        raise AdaptCommandError(f"--load-model {path}: {exc}") from None
+    model: LoadModel = _constants(path, "load", LoadModel, required=True)
+    return model
+
+
+def thermal_model_file(path: Path) -> ThermalModel | None:
+    """The optional ``[thermal]`` table of the same file as the thermal channel's ESC constants
+    (None without one: the base calibration's stay).
+
+    Raises:
+        AdaptCommandError: as :func:`load_model_file`, for the ``[thermal]`` table.
+    """
+    from companion.detect.thermal import ThermalModel  # noqa: PLC0415
+
+    model: ThermalModel | None = _constants(path, "thermal", ThermalModel, required=False)
+    return model
 
 
 # -- recordings ----------------------------------------------------------------------------------
@@ -421,6 +448,9 @@ def run(args: argparse.Namespace) -> int:
     config = None
     if args.load_model is not None:
         config = dataclasses.replace(base.config, load=load_model_file(args.load_model))
+        thermal = thermal_model_file(args.load_model)
+        if thermal is not None:
+            config = dataclasses.replace(config, thermal=thermal)
     motors = load_motors(list(args.recordings))
     check = healthy_check(predictor, motors, base)
     result = adapt(

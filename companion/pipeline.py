@@ -220,8 +220,11 @@ class _Motor:
     fresh: list[int]
     """Readings added to each running sum since it was last summed afresh."""
     latest: list[float]
-    latest_t: list[float]
+    """Each window's newest smoothed value (NaN while filling or restarted)."""
     counts: list[int]
+    window_t: float = NAN
+    """When the windows last took a reading (a hold leaves them, and it, as they were): the
+    common-mode vote's freshness, the same for every channel of the motor."""
     last_t: float = NAN
     setpoint_t: float = NAN
     throttle: float = NAN
@@ -319,11 +322,10 @@ class Pipeline:
                 pad = cfg.envelope_margin * (hi - lo)
                 self._env.append((col, lo - pad, hi + pad))
         self._motors = [self._new_motor() for _ in range(self.n_motors)]
-        self._peers = [
-            [(o.latest, o.latest_t) for o in self._motors if o is not m] for m in self._motors
-        ]
-        """Each motor's others' newest smoothed values and their times (the common-mode vote;
-        the lists are only ever written in place, so these stay theirs)."""
+        self._peers = [[(o.latest, o) for o in self._motors if o is not m] for m in self._motors]
+        """Each motor's others' newest smoothed values, and the others (whose ``window_t`` says
+        how fresh those are: the common-mode vote; the lists are only ever written in place, so
+        these stay theirs)."""
         self._t_first = NAN
         self._t_newest = NAN
         self._offset = 0.0  # internal time = input time + offset (re-anchored on a clock step)
@@ -359,7 +361,6 @@ class Pipeline:
             totals=[0.0] * n,
             fresh=[0] * n,
             latest=[NAN] * n,
-            latest_t=[NAN] * n,
             counts=[0] * n,
             torque_recent=deque(maxlen=self.config.torque_smoothing),
             thermal=ThermalState(self.config.thermal) if self._has_thermal else None,
@@ -599,15 +600,17 @@ class Pipeline:
         errs = (e1, ef, (el, em), (NAN, NAN, eth))
         # the loop runs every channel (ten shipped) per reading: what it reads is bound to
         # locals once (an attribute lookup per use was a measurable share of the Pipeline's cost)
-        rings, totals, fresh, counts = m.rings, m.totals, m.fresh, m.counts
-        latest, latest_t = m.latest, m.latest_t
-        peers, bias, taus = self._peers[i], self._bias, self._tau
-        limit, confirm = cfg.telemetry_timeout_s, cfg.confirm_samples
-        for c, (src, sig, n, signed, common) in enumerate(self._chan):
-            if hold:
-                continue
+        rings, totals, fresh, counts, latest = m.rings, m.totals, m.fresh, m.counts, m.latest
+        bias, taus, confirm = self._bias, self._tau, cfg.confirm_samples
+        if not hold:
+            m.window_t = t
+        # the peers whose windows took a reading within the telemetry timeout (the same for
+        # every channel: a window's time is its motor's), found once per reading
+        limit = cfg.telemetry_timeout_s
+        voters = [o_latest for o_latest, o in self._peers[i] if t - o.window_t <= limit]
+        # a hold leaves every window as it was
+        for c, (src, sig, n, signed, common) in enumerate(() if hold else self._chan):
             ring = rings[c]
-            latest_t[c] = t
             if not active or (restart_load and src == LOAD_SOURCE):
                 ring.clear()
                 totals[c] = 0.0
@@ -619,24 +622,29 @@ class Pipeline:
             v = e if signed else abs(e)
             # a running total (a window's sum each reading would cost n additions), summed
             # afresh once per window length so that rounding cannot accumulate
-            fresh[c] += 1
-            if fresh[c] >= n:
+            # (fresh counts a filling window's readings too: it reaches n as the window fills)
+            f = fresh[c] + 1
+            if f >= n:
                 ring.append(v)
-                totals[c] = sum(ring)
+                total = totals[c] = sum(ring)
                 fresh[c] = 0
-            else:
-                totals[c] += v - ring[0] if len(ring) == n else v
+            elif len(ring) == n:
+                total = totals[c] = totals[c] + (v - ring[0])
                 ring.append(v)
-            if len(ring) < n:
+                fresh[c] = f
+            else:  # filling: no statistic yet
+                totals[c] += v
+                ring.append(v)
+                fresh[c] = f
                 counts[c] = 0
                 latest[c] = NAN
                 continue
-            raw = latest[c] = totals[c] / n
+            raw = latest[c] = total / n
             if common:
                 votes = [raw]  # this motor's and every fresh peer's
-                for o_latest, o_t in peers:
+                for o_latest in voters:
                     w = o_latest[c]
-                    if t - o_t[c] <= limit and w == w:  # noqa: PLR0124 (fresh, not NaN: no call)
+                    if w == w:  # noqa: PLR0124 (not NaN: no call)
                         votes.append(w)
                 nv = len(votes)
                 if nv - 1 < MIN_OTHERS:

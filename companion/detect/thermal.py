@@ -168,14 +168,13 @@ class ThermalState:
     """One motor's thermal model, a reading at a time (equal to :func:`thermal_errors`)."""
 
     __slots__ = (
-        "_amb",
-        "_cap",
+        "_amb_c",
         "_hat",
-        "_loss",
+        "_inv_rc",
+        "_loss_c",
         "_n",
         "_offset",
         "_r",
-        "_r_th",
         "_reset",
         "_settle",
         "_start",
@@ -185,9 +184,10 @@ class ThermalState:
     )
 
     def __init__(self, model: ThermalModel) -> None:
-        self._loss = model.loss_fraction
-        self._r_th = model.resistance_k_per_w
-        self._cap = model.capacity_j_per_k
+        # the constants as the step reads them (the pipeline pushes every reading of every
+        # motor: docs/performance.md)
+        self._loss_c = model.loss_fraction / model.capacity_j_per_k
+        self._inv_rc = 1.0 / (model.resistance_k_per_w * model.capacity_j_per_k)
         self._tau = model.smoothing_s
         self._reset = model.reset_gap_s
         self._settle = model.settle_s
@@ -195,7 +195,7 @@ class ThermalState:
         self._sum = 0.0
         self._n = 0
         self._offset = NAN
-        self._amb = NAN
+        self._amb_c = NAN  # the ambient's drive, T_amb / (R_th C)
         self._hat = NAN
         self._r = NAN
         self._t = NAN
@@ -208,26 +208,30 @@ class ThermalState:
     def push(self, t: float, voltage: float, current: float, temperature: float) -> float:
         """Take a valid reading; the smoothed error after it (K)."""
         dt = t - self._t
-        if dt != dt or dt > self._reset:  # noqa: PLR0124 (the first reading: NaN)
-            if self._amb != self._amb:
-                self._amb = temperature
+        if not dt <= self._reset:  # the first reading (NaN) or after a gap: a (re)start
+            if self._amb_c != self._amb_c:  # NaN: no ambient yet
+                self._amb_c = temperature * self._inv_rc
             self._hat, self._r = temperature, 0.0
             self._start, self._sum, self._n, self._offset = t, 0.0, 1, NAN
+            self._t = t
+            return 0.0
+        if dt < 0.0:  # noqa: PLR1730 (a stamp before the one before: max() is a call)
+            dt = 0.0
+        hat = self._hat = (
+            self._hat + dt * (self._loss_c * abs(voltage * current) + self._amb_c)
+        ) / (1.0 + dt * self._inv_rc)
+        e = temperature - hat
+        offset = self._offset
+        if offset == offset:  # noqa: PLR0124 (settled: not NaN)
+            r = self._r
+            r += dt / (self._tau + dt) * (e - offset - r)
+            self._r = r
+        elif t - self._start < self._settle:
+            self._sum += e
+            self._n += 1
+            r = 0.0
         else:
-            dt = max(dt, 0.0)
-            a = 1.0 / (1.0 + dt / (self._r_th * self._cap))
-            drive = self._loss * abs(voltage * current) + self._amb / self._r_th
-            self._hat = a * self._hat + a * dt * drive / self._cap
-            e = temperature - self._hat
-            if self._offset == self._offset:  # settled (not NaN)
-                g = dt / (self._tau + dt)
-                self._r = (1.0 - g) * self._r + g * (e - self._offset)
-            elif t - self._start < self._settle:
-                self._sum += e
-                self._n += 1
-            else:
-                self._offset = self._sum / self._n
-                g = dt / (self._tau + dt)
-                self._r = g * (e - self._offset)
+            offset = self._offset = self._sum / self._n
+            r = self._r = dt / (self._tau + dt) * (e - offset)
         self._t = t
-        return self._r
+        return r

@@ -12,7 +12,7 @@ from companion.detect.config import DEFAULT_CHANNELS, STALL
 from companion.detect.diagnosis import diagnose, loss_from_torque, thrust_loss
 
 NAMES = [c.name for c in DEFAULT_CHANNELS]
-TAUS = [0.77, 0.09, 0.18, 0.13, 0.05, 0.3, 0.2, 0.06, 0.04]
+TAUS = [0.77, 0.09, 0.18, 0.13, 0.05, 0.3, 0.2, 0.06, 0.04, 0.33]
 
 
 def _devs(**kw: float) -> list[float]:

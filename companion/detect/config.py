@@ -190,7 +190,7 @@ against a first-order model of its own losses, smoothed over 5 s inside the mode
 other ESCs': blocked cooling or a failing ESC, which no other channel sees (the model's
 temperature prediction restarts with the bounded free run every 0.3 s). Measured during
 design (closed loop, seeds of their own): healthy largest 0.14 K in 36 motor-runs of 300 s, a
-hot ESC 0.3-2.7 K by the end of its 60 s run."""
+hot ESC 0.3-2.5 K by the end of its 60 s run (the benchmark: 28 of 30 confirmed)."""
 
 
 @dataclass(frozen=True, slots=True)

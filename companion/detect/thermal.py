@@ -22,10 +22,11 @@ which, unlike the channels' windows, lives on while the motor idles, is held or 
 envelope: the temperature does not restart when the detector does. Measured during design
 (closed loop, seeds of their own from 9,600,000: 36 healthy motor-runs of 300 s, 18 hot ESCs
 of 60 s; a scratch script, not committed): healthy largest 0.14 K (random set-points, whose
-motors differ most in load), a hot ESC 0.3-2.7 K at the end of its run, crossing 0.3 K 4-42 s
-after onset. It is slow by nature: a blocked fan takes tens of seconds to show, and a hot ESC
-from take-off shows only once the ESC has warmed (the initial heating rate ``f |V I| / C`` does
-not depend on ``R_th``).
+motors differ most in load), a hot ESC 0.3-2.5 K at the end of its run. The benchmark
+(docs/evaluation.md, "A hot ESC"): threshold 0.334 K, 28 of 30 hot ESCs confirmed, 13.5 s
+after a mid-run onset at the median. It is slow by nature: a blocked fan takes tens of
+seconds to show, and a hot ESC from take-off shows only once the ESC has warmed (the initial
+heating rate ``f |V I| / C`` does not depend on ``R_th``).
 
 Both forms step the model by backward Euler, unconditionally stable whatever the interval:
 

@@ -282,16 +282,31 @@ def test_shipped_params_document_every_field() -> None:
 # --- the shipped detector (eq. 21 from the calibration and the benchmark) -------------------
 
 
-def test_class_medians_are_the_evaluation_table() -> None:
-    text = (REPO / "docs" / "evaluation.md").read_text()
+def _report_rows(kind: str) -> dict[str, dict[str, float]]:
+    """The closed-loop benchmark report's separability rows of ``kind`` ("-" left out)."""
+    text = (REPO / "docs" / "evaluation-detection-closed.md").read_text()
     header = next(ln for ln in text.splitlines() if ln.startswith("| kind | channel | threshold"))
     classes = [c.strip() for c in header.strip("|").split("|")][4:]
-    rows = [ln for ln in text.splitlines() if ln.startswith("| flight | ")]
-    assert len(rows) == len(sc.FLIGHT_CLASS_MEDIANS)
-    for ln in rows:
-        cells = [c.strip() for c in ln.strip("|").split("|")]
-        medians = sc.FLIGHT_CLASS_MEDIANS[cells[1]]
-        assert dict(zip(classes, map(float, cells[4:]), strict=True)) == medians
+    out = {}
+    for ln in text.splitlines():
+        if ln.startswith(f"| {kind} | "):
+            cells = [c.strip() for c in ln.strip("|").split("|")]
+            out[cells[1]] = {
+                c: float(v) for c, v in zip(classes, cells[4:], strict=True) if v != "-"
+            }
+    return out
+
+
+def test_class_medians_are_the_benchmark_report() -> None:
+    flight = _report_rows("flight")
+    assert flight == sc.FLIGHT_CLASS_MEDIANS
+    # every channel of the shipped detector has its statistics
+    cal = json.loads(sf_calibration_path().read_text())
+    assert {c["name"] for c in cal["channels"]} == set(flight)
+    # a stopped motor has none in closed-loop flight: the random set-points' rows
+    assert all("motor_stop" not in m for m in flight.values())
+    random = _report_rows("random")
+    assert {ch: m["motor_stop"] for ch, m in random.items()} == sc.STOPPED_MOTOR_MEDIANS
 
 
 def test_detector_response_from_the_shipped_calibration() -> None:
@@ -305,12 +320,43 @@ def test_detector_response_from_the_shipped_calibration() -> None:
     assert r.response_bound_s is not None
     assert r.response_s is not None
     assert r.response_bound_s >= r.response_s  # E_s = 0 is the slower bound
-    # damaged propellers stay below every threshold (docs/evaluation.md): never detected
-    assert det.fastest["D2"] is None
-    best = det.fastest["motor_stop"]
-    assert best is not None
-    assert best.response_s is not None
-    assert best.response_s < 0.5
+    # the load signature finds damaged propellers; a 2 mm chip stays below every threshold
+    assert det.fastest["D1"] is None
+    d2 = det.fastest["D2"]
+    assert d2 is not None
+    assert d2.channel.startswith("load.torque.")
+    for fault in sc.FALLING_CLASSES:
+        best = det.fastest[fault]
+        assert best is not None
+        assert best.response_s is not None
+        assert best.response_s < 0.25, fault  # the benchmark measures 0.11 / 0.15 s medians
+
+
+def test_a_falling_class_the_detector_misses_is_named_not_dropped(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # thresholds above every prop_loss median (<= 0.51) but below a stopped motor's (>= 0.86
+    # on the model channels): eq. 21 finds the stopped motor only
+    cal = json.loads(sf_calibration_path().read_text())
+    for c in cal["channels"]:
+        c["threshold"] = 0.6
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(cal))
+    assert main(["safety", "--calibration", str(path), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["detector"]["classes"]["prop_loss"] is None
+    assert r["falling_classes_not_covered"] == ["prop_loss"]
+    assert "prop_loss" not in r["response_source"]
+    assert main(["safety", "--calibration", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "WARNING: eq. 21 finds no channel of this detector for prop_loss" in out
+    # a measured delay given by the user covers every class
+    assert main(["safety", "--calibration", str(path), "--response-time", "0.3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["falling_classes_not_covered"] == []
+
+
+def sf_calibration_path() -> Path:
+    return REPO / "models" / "default" / "rnn-1x72.calibration.json"
 
 
 # --- the CLI -------------------------------------------------------------------------------

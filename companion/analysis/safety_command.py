@@ -23,32 +23,71 @@ from typing import Any, Final
 from companion import safety as sf
 from companion.errors import CompanionError, InputError
 
-# docs/evaluation.md, "Why: the statistics before the threshold", the `flight` rows: each
-# fault class's median statistic from 1 s after a mid-run onset (median over runs), the
-# benchmark of `companion evaluate detection` with the shipped model and calibration. Eq. 21's
-# E_t. tests/test_safety.py checks these against the table in docs/evaluation.md, so a new
-# benchmark that changes them fails the tests until they are copied here.
+# docs/evaluation-detection-closed.md (the closed-loop benchmark of the shipped detector),
+# "Why: the statistics before the threshold", the `flight` rows: each fault class's median
+# statistic from 1 s after a mid-run onset (median over runs), eq. 21's E_t. A stopped motor
+# has none in closed-loop flight (the quadrotor falls and the crash disarms it about as soon
+# as the medians start): its E_t are the `random` rows', the same vehicle with set-points
+# that keep commanding the stopped motor. tests/test_safety.py checks both against that
+# report, so a new benchmark that changes them fails the tests until they are copied here.
 FLIGHT_CLASS_MEDIANS: Final[Mapping[str, Mapping[str, float]]] = {
     "free_run.power.50": {
-        "D1": 0.015, "D2": 0.068, "D3": 0.050, "D4": 0.072, "bearing_wear": 0.069,
-        "hot_esc": 0.006, "magnet_weakening": 0.250, "motor_stop": 0.970, "prop_loss": 0.235,
+        "D1": 0.006, "D2": 0.032, "D3": 0.029, "D4": 0.047, "bearing_wear": 0.076,
+        "hot_esc": 0.010, "magnet_weakening": 0.241, "prop_loss": 0.253,
     },
     "free_run.rpm.50": {
-        "D1": 0.002, "D2": 0.008, "D3": 0.006, "D4": 0.009, "bearing_wear": 0.009,
-        "hot_esc": 0.001, "magnet_weakening": 0.058, "motor_stop": 0.995, "prop_loss": 0.028,
+        "D1": 0.001, "D2": 0.003, "D3": 0.003, "D4": 0.004, "bearing_wear": 0.010,
+        "hot_esc": 0.002, "magnet_weakening": 0.055, "prop_loss": 0.033,
     },
     "one_step.power.50": {
-        "D1": 0.014, "D2": 0.031, "D3": 0.017, "D4": 0.018, "bearing_wear": 0.018,
-        "hot_esc": 0.014, "magnet_weakening": 0.368, "motor_stop": 1.000, "prop_loss": 0.165,
+        "D1": 0.015, "D2": 0.031, "D3": 0.017, "D4": 0.016, "bearing_wear": 0.020,
+        "hot_esc": 0.015, "magnet_weakening": 0.348, "prop_loss": 0.168,
     },
     "one_step.power.150": {
-        "D1": 0.014, "D2": 0.031, "D3": 0.017, "D4": 0.018, "bearing_wear": 0.018,
-        "hot_esc": 0.014, "magnet_weakening": 0.368, "motor_stop": 1.000, "prop_loss": 0.166,
+        "D1": 0.015, "D2": 0.030, "D3": 0.017, "D4": 0.015, "bearing_wear": 0.020,
+        "hot_esc": 0.014, "magnet_weakening": 0.348, "prop_loss": 0.168,
+    },
+    "one_step.rpm.5": {
+        "D1": 0.002, "D2": 0.003, "D3": 0.002, "D4": 0.002, "bearing_wear": 0.002,
+        "hot_esc": 0.002, "magnet_weakening": 0.023, "prop_loss": 0.068,
+    },
+    "load.torque.10": {
+        "D1": 0.031, "D2": 0.163, "D3": 0.124, "D4": 0.180, "bearing_wear": 0.170,
+        "hot_esc": 0.004, "magnet_weakening": 0.018, "prop_loss": 0.497,
+    },
+    "load.torque.25": {
+        "D1": 0.033, "D2": 0.169, "D3": 0.126, "D4": 0.181, "bearing_wear": 0.172,
+        "hot_esc": 0.003, "magnet_weakening": 0.019, "prop_loss": 0.496,
+    },
+    "load.torque.150": {
+        "D1": 0.033, "D2": 0.172, "D3": 0.127, "D4": 0.181, "bearing_wear": 0.173,
+        "hot_esc": 0.003, "magnet_weakening": 0.020, "prop_loss": 0.498,
+    },
+    "load.emf.50": {
+        "D1": 0.000, "D2": 0.000, "D3": 0.000, "D4": 0.000, "bearing_wear": 0.000,
+        "hot_esc": 0.000, "magnet_weakening": 0.091, "prop_loss": 0.004,
+    },
+    "thermal.temperature.50": {
+        "D1": 0.003, "D2": 0.005, "D3": 0.003, "D4": 0.009, "bearing_wear": 0.004,
+        "hot_esc": 0.138, "magnet_weakening": 0.011, "prop_loss": 0.003,
     },
 }  # fmt: skip
+STOPPED_MOTOR_MEDIANS: Final[Mapping[str, float]] = {
+    "free_run.power.50": 0.858,
+    "free_run.rpm.50": 0.991,
+    "one_step.power.50": 1.000,
+    "one_step.power.150": 1.000,
+    "one_step.rpm.5": 1.000,
+    "load.torque.10": 0.524,
+    "load.torque.25": 0.523,
+    "load.torque.150": 0.520,
+    "load.emf.50": 0.000,
+    "thermal.temperature.50": 0.021,
+}  # fmt: skip
+"""``motor_stop``'s E_t per channel, from the report's ``random`` rows (above)."""
 CLASS_SOURCE: Final = (
-    "docs/evaluation.md 'Why: the statistics before the threshold', flight rows: the median "
-    "statistic from 1 s after a mid-run onset"
+    "docs/evaluation-detection-closed.md 'Why: the statistics before the threshold', flight "
+    "rows (a stopped motor: random rows): the median statistic from 1 s after a mid-run onset"
 )
 FALLING_CLASSES: Final = ("motor_stop", "prop_loss")
 """The faults that bring a multirotor down (a quadrotor cannot fly on three propellers): the
@@ -253,6 +292,7 @@ def detector_response(
         medians = FLIGHT_CLASS_MEDIANS.get(ch_cal.name)
         if medians is None:
             continue  # a calibration of other channels: no benchmark statistics for them
+        medians = {**medians, "motor_stop": STOPPED_MOTOR_MEDIANS[ch_cal.name]}
         e_s = max(0.0, ch_cal.gev_location)
         e_f = ch_cal.threshold
         for fault, e_t in medians.items():
@@ -491,14 +531,20 @@ def build_report(args: argparse.Namespace) -> dict[str, Any]:
     """Every answer of the command as one JSON-able dict (``inf`` kept as a float)."""
     af, af_source = _airframe(args)
     det = detector_response(args.calibration, args.sample_period)
-    falling = [det.fastest.get(f) for f in FALLING_CLASSES]
-    falling_times = [r.response_s for r in falling if r is not None and r.response_s is not None]
+    falling = {f: det.fastest.get(f) for f in FALLING_CLASSES}
+    falling_times = {
+        f: r.response_s for f, r in falling.items() if r is not None and r.response_s is not None
+    }
+    # a falling class eq. 21 does not find is not covered by the height answered: said, never
+    # dropped silently from the slowest-of (the answer names it)
+    uncovered = [f for f in FALLING_CLASSES if f not in falling_times]
     if args.response_time is not None:
         response, response_source = args.response_time, "--response-time"
+        uncovered = []
     elif falling_times:
-        response = max(falling_times)
+        response = max(falling_times.values())
         response_source = "the shipped detector's slowest eq. 21 response to " + ", ".join(
-            FALLING_CLASSES
+            falling_times
         )
     else:
         response, response_source = sf.THESIS_RESPONSE_S, "the thesis' 0.1 s (none detected)"
@@ -548,6 +594,7 @@ def build_report(args: argparse.Namespace) -> dict[str, Any]:
         ),
         "response_s": response,
         "response_source": response_source,
+        "falling_classes_not_covered": uncovered,
         "at_height": asdict(at),
         "detector": {
             "calibration": det.calibration,
@@ -672,6 +719,13 @@ def format_report(r: dict[str, Any]) -> str:
     else:
         lines.append(
             f"  without a parachute only {_m(ff['max_termination_height_m'])} or lower is safe"
+        )
+    if r.get("falling_classes_not_covered"):
+        missing = ", ".join(r["falling_classes_not_covered"])
+        lines.append(
+            f"  WARNING: eq. 21 finds no channel of this detector for {missing}: the height "
+            "above does not cover it; give --response-time from a measured delay "
+            "(docs/evaluation.md) to include it"
         )
     budget = at["response_budget_s"]
     if budget is None:

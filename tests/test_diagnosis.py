@@ -37,6 +37,19 @@ def test_ripple_is_a_lost_blade() -> None:
     assert 0.0 < d.thrust_loss_pct <= 100.0
 
 
+def test_a_louder_damage_is_scored_as_its_blade_damage() -> None:
+    truth = true_thrust_loss("D2*4")
+    assert truth == pytest.approx(4.0 * true_thrust_loss("D2"))
+    vs = [
+        _V("D2*4", True, 10.0, {"companion": 10.4}, "blade_damage", truth - 3.0),
+        _V("D2*4", True, 10.0, {"companion": 10.2}, "lost_blade", truth + 1.0),
+    ]
+    row = diagnosis_score(vs)["conditions"]["D2*4"]
+    assert row["correct"] == 0.5
+    assert row["true_thrust_loss_pct"] == pytest.approx(truth)
+    assert row["severity_error_max"] == pytest.approx(3.0)
+
+
 @pytest.mark.parametrize(
     ("rpm", "power", "kind"),
     [

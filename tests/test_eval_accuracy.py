@@ -166,6 +166,10 @@ def _run_cli(argv: list[str]) -> int:
         (["--seeds", "a,b"], "--seeds: expected comma-separated integers"),
         (["--seeds", ""], "--seeds: none given"),
         (["--flight-duration", "1"], "--flight-duration: expected 5 to 3600 seconds"),
+        (["--propellers", "D2,D4"], "--propellers: T must be among them"),
+        (["--propellers", "T,D9"], "--propellers: unknown condition 'D9'"),
+        (["--propellers", "T,prop_loss"], "--propellers: 'prop_loss' is a fault, not a propeller"),
+        (["--propellers", "T,D2*5"], "is a lost blade, not a damaged one"),
     ],
 )
 def test_cli_errors_are_one_clear_line(
@@ -194,6 +198,24 @@ def test_help_names_the_default_model() -> None:
 def test_command_line_reproduces_the_run() -> None:
     cmd = accuracy_command.command_line(None, (0, 1), (), 60.0)
     assert cmd == ("companion evaluate accuracy --seeds 0,1 --flight-seeds '' --flight-duration 60")
+    cmd = accuracy_command.command_line(None, (0,), (1,), 60.0, ("T", "D2*4"))
+    assert cmd.endswith("--flight-duration 60 --propellers 'T,D2*4'")
+    assert accuracy_command.DEFAULT_PROPELLERS == PROPELLERS
+
+
+def test_a_louder_damage_raises_the_flight_power_error(predictor: Predictor) -> None:
+    # the sensitivity study's loudness (companion.analysis.sensitivity.THESIS_LOUDNESS): D2 four
+    # times as loud is far louder in E_P than D2 (10.1 and 1.7 times T's over three 60 s flights)
+    rep = run_accuracy(
+        predictor,
+        seeds=(0,),
+        flight_seeds=(0,),
+        flight_duration_s=30.0,
+        propellers=("T",),
+        flight_propellers=("T", "D2", "D2*4"),
+    )
+    ratio = rep.comparison()["flight"]["mean_ratio_to_T"]["power"]
+    assert ratio["D2*4"] > 2.0 * ratio["D2"] > 2.0
 
 
 def test_plots_are_written(report: AccuracyReport, tmp_path: Path) -> None:

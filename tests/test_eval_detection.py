@@ -13,6 +13,9 @@ from numpy.typing import NDArray
 
 from companion.analysis.baselines import Px4Check, StaticModel, tuned_c2t
 from companion.analysis.detection import Verdict, poisson_upper, score
+from companion.analysis.detection_report import bench_sweep_table, sensitivity_table
+from companion.analysis.scenarios import SWEEP_ONSET, bench_sweep_suite, simulate_batch
+from companion.analysis.sensitivity import bench_sweep_score
 from companion.cli import main
 from companion.detect.batch import MotorArrays
 
@@ -117,6 +120,48 @@ def test_score_counts_detections_delays_and_false_faults() -> None:
     assert row["delay_by_kind"]["bench"]["n"] == 0
 
 
+def test_the_bench_sweep_runs_each_thesis_profile_with_an_onset_inside_it() -> None:
+    suite = bench_sweep_suite(("D2",), 2, seed0=100)
+    profiles = {s.profile for s in suite}
+    assert {"constant_0.2", "ramp_0.1", "step_0.4"} <= profiles
+    assert len(suite) == len(profiles) * 2 * 2  # healthy and D2, two seeds each
+    assert len({s.seed for s in suite}) == len(suite)
+    d2 = [s for s in suite if s.condition == "D2"]
+    assert all(s.onset_s == pytest.approx(SWEEP_ONSET * s.duration_s, abs=0.01) for s in d2)
+    assert all(s.onset_s is None for s in suite if s.healthy)
+    # the run is the profile's own set-points, its whole length
+    run = simulate_batch([s for s in suite if s.profile == "constant_0.7"][:1])[0]
+    assert run.arrays.t[-1] - run.arrays.t[0] == pytest.approx(30.0, abs=0.1)
+    spinning = run.arrays.throttle[run.arrays.t > 1.0]
+    assert np.allclose(spinning, 0.7)
+    assert "bench-constant_0.7_healthy" in run.scenario.name
+
+
+def test_the_bench_sweep_and_the_louder_damage_are_scored_and_tabled() -> None:
+    verdicts = [
+        _verdict("healthy", False, None, None, scenario="a", kind="bench"),
+        _verdict("healthy", False, 3.0, None, scenario="b", kind="bench"),
+        _verdict("D2", True, 12.5, 12.0, scenario="c", kind="bench"),
+        _verdict("D2", True, None, 12.0, scenario="d", kind="bench"),
+    ]
+    sweep = bench_sweep_score(verdicts, dict.fromkeys("abcd", "constant_0.2"))
+    cell = sweep["constant_0.2"]
+    assert (cell["healthy"]["companion"]["detected"], cell["healthy"]["companion"]["runs"]) == (
+        1,
+        2,
+    )
+    assert cell["D2"]["companion"]["detected"] == 1
+    assert cell["D2"]["companion"]["delay_median_s"] == pytest.approx(0.5)
+    table = bench_sweep_table(sweep)
+    assert "| constant_0.2 | 1/2 ; 1/2 | 1/2 0.50 ; 1/2 0.50 |" in table
+    base = score([_verdict("D2", True, 30.5, 30.0)])
+    loud = score([_verdict("D2*4", True, 30.2, 30.0)])
+    table = sensitivity_table(loud, base)
+    rows = [line for line in table.splitlines() if line.startswith("| D2")]
+    assert [r.split(" |")[0] for r in rows] == ["| D2", "| D2*4"]
+    assert "0.20 / 0.20" in rows[1]
+
+
 def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
     out = tmp_path / "eval.json"
     md = tmp_path / "eval.md"
@@ -135,6 +180,7 @@ def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
             "--fault-seed0",
             "8000000",  # held apart from the evaluation's own range
             "--no-adaptation",
+            "--no-sensitivity",  # tested on its own below, on a plan of its own size
             # the open loop: the closed loop's suites are tested in tests/test_closed_loop.py,
             # and its simulation of a whole plan, small as it is, would double this test's time
             "--loop",
@@ -159,6 +205,34 @@ def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
     assert all(int(v["scenario"].rsplit("_s", 1)[1]) >= 8_000_000 for v in faulty)
     # a motor that stops in flight is found by ours, from the shipped thresholds
     assert report["scored"]["detection"]["motor_stop"]["companion"]["detected"] >= 4
+
+
+def test_the_extra_studies_run_louder_damage_and_the_bench_sweep() -> None:
+    from companion.analysis import detection as det  # noqa: PLC0415
+    from companion.analysis import sensitivity  # noqa: PLC0415
+    from companion.detect.calibration import load_calibration  # noqa: PLC0415
+    from companion.model.default import default_model_path  # noqa: PLC0415
+
+    model = Path(default_model_path())
+    shipped = load_calibration(model.with_name(model.stem + ".calibration.json"))
+    # the shipped thresholds for both setups (the benchmark fits the stand's own: plumbing here)
+    cals = {"companion": shipped}
+    fitted = det.Fitted(StaticModel.empty(), 2.0, {"vehicle": cals, "bench": cals})
+    splan = sensitivity.SensitivityPlan(
+        loudness=(4.0,), fault_seeds=1, sweep_seeds=1, conditions=("D2",)
+    )
+    plan = det.Plan(loop="open")
+    out = sensitivity.extra_studies(model, plan, fitted, splan, workers=1)
+    loud = out["sensitivity"]["detection"]
+    assert set(loud) == {"D2*4"}
+    assert loud["D2*4"]["companion"]["runs"] == 6  # three kinds, from the start and mid-run
+    assert loud["D2*4"]["companion"]["detected"] >= 5  # four times D2: found
+    sweep = out["bench_sweep"]
+    assert len(sweep) == 10  # the thesis' profiles
+    assert all(set(cells) == {"healthy", "D2"} for cells in sweep.values())
+    assert sum(c["healthy"]["companion"]["detected"] for c in sweep.values()) == 0
+    assert "| D2*4 |" in sensitivity_table(out["sensitivity"], out["sensitivity"])
+    assert "| step_0.4 |" in bench_sweep_table(sweep)
 
 
 def test_command_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

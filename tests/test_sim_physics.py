@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 
 from companion.sim import physics
-from companion.sim.conditions import BLADE_CUTS, CONDITIONS, PROPELLERS, effect
+from companion.sim.conditions import (
+    BLADE_CUTS,
+    CONDITIONS,
+    PROPELLERS,
+    effect,
+    is_condition,
+    louder,
+    parse_condition,
+)
 from companion.sim.physics import MotorState, simulate
 from companion.sim.sensors import KELVIN, sense
 from companion.sim.vehicle_params import X500
@@ -136,6 +144,37 @@ def test_every_condition_has_an_effect_and_unknown_is_named() -> None:
     with pytest.raises(ValueError, match="unknown condition 'D9'"):
         effect("D9", X500.propeller, X500.arm_blockage)
     assert set(PROPELLERS) == {"T", "S1", "S2", "D1", "D2", "D3", "D4"}
+
+
+def test_a_louder_damage_scales_every_departure_from_healthy() -> None:
+    d2 = effect("D2", X500.propeller, X500.arm_blockage)
+    loud = effect(louder("D2", 4.0), X500.propeller, X500.arm_blockage)
+    assert louder("D2", 4.0) == "D2*4"
+    assert louder("D2", 1.0) == "D2"
+    assert 1.0 - loud.thrust_factor == pytest.approx(4.0 * (1.0 - d2.thrust_factor))
+    assert 1.0 - loud.torque_factor == pytest.approx(4.0 * (1.0 - d2.torque_factor))
+    assert loud.ripple_torque_frac == pytest.approx(4.0 * d2.ripple_torque_frac)
+    assert loud.imbalance_kg_m == pytest.approx(4.0 * d2.imbalance_kg_m)
+    assert parse_condition("D3*2.5") == ("D3", 2.5)
+    assert parse_condition("T") == ("T", 1.0)
+    assert is_condition("D1*2")
+    assert not is_condition("D9*2")
+
+
+@pytest.mark.parametrize(
+    ("label", "message"),
+    [
+        ("prop_loss*2", "only blade damage"),
+        ("D2*x", "not a number"),
+        ("D2*0", "finite and > 0"),
+        ("D2*inf", "finite and > 0"),
+        ("D2*5", "is a lost blade, not a damaged one"),  # torque 0.16 of a healthy blade's
+        ("D9*2", "unknown condition 'D9'"),
+    ],
+)
+def test_a_louder_damage_that_cannot_be_is_refused(label: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        effect(label, X500.propeller, X500.arm_blockage)
 
 
 def test_averaged_ripple_matches_a_fine_integration(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -16,6 +16,10 @@ from typing import Any
 
 from companion.errors import CompanionError
 
+DEFAULT_PROPELLERS = ("T", "S1", "S2", "D1", "D2", "D3", "D4")
+"""companion.sim.conditions.PROPELLERS, written out so that ``--help`` imports nothing (a test
+holds them equal)."""
+
 DESCRIPTION = """\
 The thesis' accuracy study, simulated: each of the 7 propellers (T, S1, S2 healthy; D1-D4
 damaged) runs the thesis' constant (0.2, 0.7), ramp and step inputs on the test stand, and flies
@@ -92,6 +96,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="length of each mission in seconds (60)",
     )
     parser.add_argument(
+        "--propellers",
+        default=",".join(DEFAULT_PROPELLERS),
+        metavar="LIST",
+        help="the propellers, comma-separated, T among them (the ratios are to T's); a blade "
+        "damage may be made louder for the sensitivity study: D2*4 is D2 four times as loud "
+        f"(default {','.join(DEFAULT_PROPELLERS)})",
+    )
+    parser.add_argument(
         "--json", type=Path, default=None, metavar="OUT", help="write everything as JSON"
     )
     parser.add_argument(
@@ -121,8 +133,32 @@ def parse_seeds(text: str, option: str, *, allow_empty: bool = False) -> tuple[i
     return seeds
 
 
+def parse_propellers(text: str) -> tuple[str, ...]:
+    """The ``--propellers`` list: known labels (a blade damage may be louder), T among them."""
+    from companion.sim.conditions import FAULTS, effect  # noqa: PLC0415 (keep --help light)
+    from companion.sim.vehicle_params import X500  # noqa: PLC0415
+
+    props = tuple(dict.fromkeys(p.strip() for p in text.split(",") if p.strip()))
+    if "T" not in props:
+        raise AccuracyCommandError(
+            f"--propellers: T must be among them (the ratios are to T's), got {text!r}"
+        )
+    for prop in props:
+        if prop in FAULTS:
+            raise AccuracyCommandError(f"--propellers: {prop!r} is a fault, not a propeller")
+        try:
+            effect(prop, X500.propeller, X500.arm_blockage)
+        except ValueError as exc:
+            raise AccuracyCommandError(f"--propellers: {exc}") from None
+    return props
+
+
 def command_line(
-    model: Path | None, seeds: tuple[int, ...], flight_seeds: tuple[int, ...], duration: float
+    model: Path | None,
+    seeds: tuple[int, ...],
+    flight_seeds: tuple[int, ...],
+    duration: float,
+    propellers: tuple[str, ...] = DEFAULT_PROPELLERS,
 ) -> str:
     """The canonical command that reproduces a report (outputs left out)."""
     parts = ["companion", "evaluate", "accuracy"]
@@ -131,6 +167,8 @@ def command_line(
     parts += ["--seeds", ",".join(map(str, seeds))]
     parts += ["--flight-seeds", ",".join(map(str, flight_seeds)) or "''"]
     parts += ["--flight-duration", f"{duration:g}"]
+    if propellers != DEFAULT_PROPELLERS:
+        parts += ["--propellers", "'" + ",".join(propellers) + "'"]
     return " ".join(parts)
 
 
@@ -149,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
     seeds = parse_seeds(args.seeds, "--seeds")
     flight_seeds = parse_seeds(args.flight_seeds, "--flight-seeds", allow_empty=True)
     duration = float(args.flight_duration)
+    propellers = parse_propellers(args.propellers)
     if flight_seeds and not (5.0 <= duration <= 3600.0):
         raise AccuracyCommandError(
             f"--flight-duration: expected 5 to 3600 seconds, got {args.flight_duration:g}"
@@ -166,7 +205,15 @@ def run(args: argparse.Namespace) -> int:
 
     model_path: Path = args.model if args.model is not None else default_model_path()
     predictor = Predictor.from_file(model_path)  # ModelError names the file and the problem
-    total = total_samples(plan(seeds=seeds, flight_seeds=flight_seeds, flight_duration_s=duration))
+    total = total_samples(
+        plan(
+            seeds=seeds,
+            flight_seeds=flight_seeds,
+            flight_duration_s=duration,
+            propellers=propellers,
+            flight_propellers=propellers,
+        )
+    )
     with Progress(total, "accuracy study (simulated samples)", quiet=args.quiet) as bar:
 
         def tick(done: int, _total: int) -> None:
@@ -177,10 +224,12 @@ def run(args: argparse.Namespace) -> int:
             seeds=seeds,
             flight_seeds=flight_seeds,
             flight_duration_s=duration,
+            propellers=propellers,
+            flight_propellers=propellers,
             model_path=model_path,
             progress=tick,
         )
-    report.command = command_line(args.model, seeds, flight_seeds, duration)
+    report.command = command_line(args.model, seeds, flight_seeds, duration, propellers)
     text = report.markdown()
     sys.stdout.write(text)
     if args.markdown is not None:

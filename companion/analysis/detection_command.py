@@ -117,12 +117,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="skip the adaptation study (another airframe, unadapted vs adapted)",
     )
+    plan.add_argument(
+        "--no-sensitivity",
+        action="store_true",
+        help="skip the sensitivity study (D1-D4 made 2 and 4 times as loud: 4 is as loud in "
+        "the free-running power error as the thesis' real D2) and the thesis' bench sweep "
+        "(D1-D4 on each of its constant, ramp and step profiles)",
+    )
     parser.add_argument("--workers", type=int, default=None, help="processes (default: CPUs, <=4)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     from companion.analysis import detection as det  # noqa: PLC0415 (keep --help light)
+    from companion.analysis import sensitivity  # noqa: PLC0415
     from companion.analysis.detection_report import markdown, plot_examples  # noqa: PLC0415
     from companion.bench.machine import source_revision  # noqa: PLC0415
     from companion.detect.calibration import (  # noqa: PLC0415
@@ -197,6 +205,14 @@ def run(args: argparse.Namespace) -> int:
         verdicts = det.evaluate(model_path, plan, fitted, workers=workers, progress=progress)
         scored = det.score(verdicts)
         by_loop[loop] = {"fitted": fitted, "verdicts": verdicts, "scored": scored}
+    extra = None
+    if not args.no_sensitivity:
+        # 5 seeds per cell (the benchmark's closed-loop plan), fewer in a smaller plan
+        seeds = min(sensitivity.SENSITIVITY_SEEDS, plan.fault_seeds)
+        splan = sensitivity.SensitivityPlan(fault_seeds=seeds, sweep_seeds=seeds)
+        extra = sensitivity.extra_studies(
+            model_path, plan, fitted, splan, workers=workers, progress=progress
+        )
     adaptation = None
     if shipped is not None and not args.no_adaptation:
         aplan = (
@@ -228,6 +244,7 @@ def run(args: argparse.Namespace) -> int:
         "ours_recalibrated_here": {s: c.to_json() for s, c in fitted.ours_recalibrated.items()},
         "scored": scored,
         "adaptation": adaptation,
+        "sensitivity": extra,
     }
     text = markdown(report)
     if len(by_loop) > 1:

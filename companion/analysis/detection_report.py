@@ -192,6 +192,66 @@ def adaptation_table(study: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def sensitivity_table(sens: Mapping[str, Any], base: Mapping[str, Any]) -> str:
+    """Per blade damage: each detector's rate and delays at the simulator's loudness (the
+    benchmark's own rows) and louder (``D2*4``: D2 four times as loud)."""
+    rows = {c: r for c, r in base["detection"].items() if c[:1] == "D"}
+    rows.update(sens["detection"])
+    order = sorted(rows, key=lambda c: (c.split("*")[0], float(c.split("*")[1]) if "*" in c else 1))
+    lines = [
+        "Each blade damage as the simulator makes it, then with every departure from a healthy "
+        "propeller (thrust and torque lost, ripple, imbalance) scaled: `D2*4` is D2 four "
+        "times as loud, as loud in the free-running power error as the thesis' real D2. "
+        "Detected (all runs), median / p95 delay from a mid-run onset (s):",
+        "",
+        "| condition | " + " | ".join(DETECTORS) + " |",
+        "| --- | " + " | ".join("---:" for _ in DETECTORS) + " |",
+    ]
+    for cond in order:
+        cells = []
+        for det in DETECTORS:
+            r = rows[cond][det]
+            cells.append(
+                f"{_pct(r['rate'])} ({r['detected']}/{r['runs']}); "
+                f"{_s(r['delay_median_s'])} / {_s(r['delay_p95_s'])}"
+            )
+        lines.append(f"| {cond} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def bench_sweep_table(sweep: Mapping[str, Any]) -> str:
+    """Per stand profile: each condition's detected / runs and median delay for our detector
+    and the thesis' plain threshold; healthy runs' faults are false ones."""
+    conds = sorted({c for cells in sweep.values() for c in cells} - {"healthy"})
+    dets = ("companion", "thesis")
+    lines = [
+        "Each condition appears 40 % into the profile; detected / runs and the median delay "
+        "(s), ours then the thesis' plain threshold on E_P; `healthy`: runs with a (false) "
+        "confirmed fault:",
+        "",
+        "| profile | healthy (false) | " + " | ".join(conds) + " |",
+        "| --- | ---: | " + " | ".join("---:" for _ in conds) + " |",
+    ]
+    for prof, cells in sweep.items():
+        h = cells.get("healthy", {})
+        healthy = " ; ".join(f"{h[d]['detected']}/{h[d]['runs']}" if d in h else "-" for d in dets)
+        row = []
+        for c in conds:
+            parts = []
+            for d in dets:
+                r = cells.get(c, {}).get(d)
+                if r is None:
+                    parts.append("-")
+                    continue
+                delay = r["delay_median_s"]
+                parts.append(
+                    f"{r['detected']}/{r['runs']}" + ("" if delay is None else f" {delay:.2f}")
+                )
+            row.append(" ; ".join(parts))
+        lines.append(f"| {prof} | {healthy} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
 def _plan_line(plan: Mapping[str, Any] | None) -> list[str]:
     """The plan in one line (what was run, on which seeds), if the report has one."""
     if not plan:
@@ -246,6 +306,24 @@ def markdown(report: Mapping[str, Any]) -> str:
         "",
         f"PX4 tuned: FD_ACT_MOT_C2T = {report['c2t_tuned']:.2f} A per unit thrust (defaults 2.0).",
     ]
+    if report.get("sensitivity"):
+        extra = report["sensitivity"]
+        parts += [
+            "",
+            "### Louder damage: the sensitivity study",
+            "",
+            sensitivity_table(extra["sensitivity"], scored),
+            "",
+            "The diagnosis of the louder damage (right: `blade_damage`; the rules call a rotor "
+            "fault without ripple a lost blade from an estimated 35 % loss of thrust, and any "
+            "shaking rotor one, and a louder damage shakes more):",
+            "",
+            diagnosis_table(extra["sensitivity"]["diagnosis"]),
+            "",
+            "### The thesis' bench sweep: D1-D4 on each of its stand profiles",
+            "",
+            bench_sweep_table(extra["bench_sweep"]),
+        ]
     if report.get("adaptation"):
         parts += [
             "",

@@ -8,7 +8,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Final, Protocol
 
 from companion.detect.diagnosis import DIAGNOSES
-from companion.sim.conditions import BLADE_CUTS, effect
+from companion.sim.conditions import BLADE_CUTS, effect, parse_condition
 from companion.sim.vehicle_params import X500, VehicleParams
 
 EXPECTED: Final[Mapping[str, str]] = {
@@ -63,7 +63,8 @@ def diagnosis_score(verdicts: Sequence[_Verdict], det: str = "companion") -> dic
             and (v.onset_t is None or t >= v.onset_t)
         ]
         counts = {d: sum(1 for v in found if v.diagnosis == d) for d in DIAGNOSES}
-        ok = counts.get(EXPECTED.get(cond, ""), 0)
+        base = parse_condition(cond)[0]  # D2*4 (the sensitivity study's) is still D2
+        ok = counts.get(EXPECTED.get(base, ""), 0)
         right += ok
         total += len(found)
         row: dict[str, Any] = {
@@ -71,7 +72,7 @@ def diagnosis_score(verdicts: Sequence[_Verdict], det: str = "companion") -> dic
             "counts": counts,
             "correct": ok / len(found) if found else None,
         }
-        if cond in ROTOR:
+        if base in ROTOR:
             truth = true_thrust_loss(cond)
             errs = sorted(
                 abs(v.thrust_loss_pct - truth) for v in found if v.thrust_loss_pct is not None

@@ -33,7 +33,7 @@ from companion.sim.flight import flight_profile
 from companion.sim.log_profiles import ThrottleProfile
 from companion.sim.mission import random_mission
 from companion.sim.physics import simulate
-from companion.sim.profiles import random_profile, training_profile
+from companion.sim.profiles import accuracy_profiles, random_profile, training_profile
 from companion.sim.scenario import BENCH_SUPPLY_V
 from companion.sim.sensors import sense
 from companion.sim.vehicle_params import X500, VehicleParams
@@ -63,6 +63,10 @@ class Scenario:
             ``open`` (set-points for ideal rotors); the other kinds have no controller. A
             scenario or suite made without saying keeps the open loop it was written for;
             the detection benchmark's plan (``detection.Plan.loop``) asks for closed.
+        profile: ``bench`` only: one of the thesis' accuracy profiles
+            (:func:`companion.sim.profiles.accuracy_profiles`: ``constant_0.2``,
+            ``ramp_0.1``, ``step_0.4``, ...) instead of the training mix; ``duration_s``
+            must be its length (:func:`bench_sweep_suite` makes such runs).
     """
 
     kind: Kind
@@ -73,6 +77,7 @@ class Scenario:
     initial_soc: float = 1.0
     faulty_motor: int = 0
     loop: Loop = "open"
+    profile: str = ""
 
     @property
     def healthy(self) -> bool:
@@ -85,7 +90,9 @@ class Scenario:
     @property
     def name(self) -> str:
         onset = "start" if self.onset_s is None else f"t{self.onset_s:g}"
-        kind = "flight-closed" if self.closed_loop else self.kind  # open-loop names as before
+        kind: str = "flight-closed" if self.closed_loop else self.kind  # open-loop names as before
+        if self.profile:
+            kind = f"{kind}-{self.profile}"
         return f"{kind}_{self.condition}_{onset}_soc{self.initial_soc:g}_s{self.seed}"
 
     @property
@@ -115,6 +122,8 @@ class MotorRun:
 
 def _profile(sc: Scenario) -> ThrottleProfile:
     n = round(sc.duration_s * RATE_HZ)
+    if sc.profile:
+        return _accuracy_profile(sc.profile)
     if sc.kind == "bench":
         return training_profile(seed=50_000 + sc.seed, n_samples=n)
     if sc.kind == "random":
@@ -123,6 +132,13 @@ def _profile(sc: Scenario) -> ThrottleProfile:
             60_000 + sc.seed, sc.duration_s, lo=0.15, hi=0.8, mean=0.47, std=0.1, n_motors=4
         )
     return flight_profile(seed=FLIGHT_SEED0 + sc.seed, duration_s=sc.duration_s)
+
+
+def _accuracy_profile(name: str) -> ThrottleProfile:
+    profiles = accuracy_profiles(RATE_HZ)
+    if name not in profiles:
+        raise ValueError(f"unknown bench profile {name!r}; known: {', '.join(profiles)}")
+    return profiles[name]
 
 
 def _labels(sc: Scenario) -> list[str]:
@@ -279,4 +295,27 @@ def fault_suite(
                     motor = 0 if kind == "bench" else int(rng.integers(4))
                     out.append(Scenario(kind, cond, seed, duration_s, onset, soc, motor, loop))
                     seed += 1
+    return out
+
+
+SWEEP_ONSET = 0.4
+"""Where in a bench-sweep profile the condition appears (a share of its length): after the
+detector's warm-up, with 60 % of the profile (16 s or more) left to find it."""
+
+
+def bench_sweep_suite(
+    conditions: Sequence[str], seeds_per_cell: int, *, seed0: int
+) -> list[Scenario]:
+    """The thesis' own bench sweep (4.3): each of its constant, ramp and step profiles on the
+    test stand, each condition appearing at :data:`SWEEP_ONSET` of the profile, and healthy
+    runs of every profile, ``seeds_per_cell`` seeds each (noise, propeller spread)."""
+    out = []
+    seed = seed0
+    for name, prof in accuracy_profiles(RATE_HZ).items():
+        duration = prof.n_samples / prof.rate_hz
+        for cond in ("healthy", *conditions):
+            onset = None if cond == "healthy" else round(SWEEP_ONSET * duration, 2)
+            for _ in range(seeds_per_cell):
+                out.append(Scenario("bench", cond, seed, duration, onset, profile=name))
+                seed += 1
     return out

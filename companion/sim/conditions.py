@@ -13,19 +13,30 @@ never fail. Every effect is derived from the geometry in one place (``effect``):
   m r w^2 on the bearings, and vibration.
 - A blade-to-blade torque difference becomes a once-per-revolution torque ripple as each
   blade passes the arm (``VehicleParams.arm_blockage``).
+
+For the detection benchmark's sensitivity study only, a damage can be made louder than its
+geometry: ``louder("D2", 2)`` is the label ``"D2*2"``, whose every departure from a healthy
+propeller (the thrust and torque lost, the ripple, the imbalance, the inertia lost) is twice
+D2's. It asks "what if real damage were louder than this simulator's"; the sizes above, and
+every other evaluation, stay as they are.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from companion.sim.vehicle_params import PropellerParams
+from companion.sim.vehicle_params import X500, PropellerParams
 
 HEALTHY = ("T", "S1", "S2")
 DAMAGED = ("D1", "D2", "D3", "D4")
 PROPELLERS = HEALTHY + DAMAGED
 FAULTS = ("prop_loss", "motor_stop", "bearing_wear", "magnet_weakening", "hot_esc")
 CONDITIONS = PROPELLERS + FAULTS
+LOUDER_SEP = "*"
+"""``"D2*2"``: D2 with every departure from a healthy propeller doubled (:func:`louder`)."""
+MIN_FACTOR = 0.2
+"""The smallest thrust or torque factor a louder damage may reach: below it the blade is
+not damaged but gone (``prop_loss`` keeps half)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,16 +83,84 @@ class Effect:
     output_enabled: bool = True
 
 
+def louder(condition: str, factor: float) -> str:
+    """The label of blade damage ``condition`` (D1-D4) made ``factor`` times as loud
+    (``effect`` scales each of its departures from a healthy propeller by ``factor``).
+
+    Raises:
+        ValueError: not a blade damage, a factor that is not finite and > 0, or one that takes
+            the X500's thrust or torque factor below :data:`MIN_FACTOR`.
+    """
+    label = condition if factor == 1.0 else f"{condition}{LOUDER_SEP}{factor:g}"
+    effect(label, X500.propeller, X500.arm_blockage)
+    return label
+
+
+def parse_condition(label: str) -> tuple[str, float]:
+    """``(condition, loudness)`` of a label: ``"D2"`` -> ("D2", 1.0), ``"D2*2"`` -> ("D2", 2.0).
+
+    Raises:
+        ValueError: an unknown condition, a loudness on anything but D1-D4, or a bad factor.
+    """
+    name, sep, text = label.partition(LOUDER_SEP)
+    if name not in CONDITIONS:
+        raise ValueError(f"unknown condition {name!r}; known: {', '.join(CONDITIONS)}")
+    if not sep:
+        return name, 1.0
+    if name not in DAMAGED:
+        raise ValueError(f"{label!r}: only blade damage ({', '.join(DAMAGED)}) can be louder")
+    try:
+        factor = float(text)
+    except ValueError:
+        raise ValueError(f"{label!r}: the loudness {text!r} is not a number") from None
+    if not (factor > 0.0 and factor < float("inf")):
+        raise ValueError(f"{label!r}: the loudness must be finite and > 0")
+    return name, factor
+
+
+def is_condition(label: str) -> bool:
+    """A label :func:`effect` knows the syntax of: a condition, or a blade damage made
+    louder (whether it is too loud for a propeller, only :func:`effect` can say)."""
+    try:
+        parse_condition(label)
+    except ValueError:
+        return False
+    return True
+
+
 def _blade_share(radius_m: float, cut_mm: float, power: int) -> float:
     return ((radius_m - cut_mm / 1000.0) / radius_m) ** power
 
 
 def effect(condition: str, prop: PropellerParams, arm_blockage: float) -> Effect:
-    """The physical effect of ``condition`` on a propeller ``prop``.
+    """The physical effect of ``condition`` (a label: ``D2``, or ``D2*4`` made louder) on a
+    propeller ``prop``.
 
     Raises:
-        ValueError: an unknown condition (the message lists the known ones).
+        ValueError: an unknown condition (the message lists the known ones), or a louder
+            damage whose thrust or torque factor would fall below :data:`MIN_FACTOR`.
     """
+    name, loudness = parse_condition(condition)
+    base = _condition_effect(name, prop, arm_blockage)
+    if loudness == 1.0:
+        return base
+    scaled = Effect(
+        thrust_factor=1.0 - loudness * (1.0 - base.thrust_factor),
+        torque_factor=1.0 - loudness * (1.0 - base.torque_factor),
+        ripple_torque_frac=loudness * base.ripple_torque_frac,
+        imbalance_kg_m=loudness * base.imbalance_kg_m,
+        inertia_factor=1.0 - loudness * (1.0 - base.inertia_factor),
+    )
+    smallest = min(scaled.thrust_factor, scaled.torque_factor)
+    if smallest < MIN_FACTOR:
+        raise ValueError(
+            f"{condition!r}: a thrust or torque factor of {smallest:.2f} (< {MIN_FACTOR}) "
+            "is a lost blade, not a damaged one"
+        )
+    return scaled
+
+
+def _condition_effect(condition: str, prop: PropellerParams, arm_blockage: float) -> Effect:
     if condition in BLADE_CUTS:
         cut = BLADE_CUTS[condition]
         r = prop.radius_m

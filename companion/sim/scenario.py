@@ -21,7 +21,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.sim.conditions import CONDITIONS
+from companion.sim.conditions import CONDITIONS, is_condition
 from companion.sim.log_profiles import ProfileError, ThrottleProfile
 from companion.sim.mission import Mission
 from companion.sim.physics import simulate
@@ -79,7 +79,7 @@ def simulate_recordings(
     Raises:
         ValueError: an unknown condition, or a profile that does not fit the mode.
     """
-    unknown = [c for c in conditions if c not in CONDITIONS]
+    unknown = [c for c in conditions if not is_condition(c)]
     if unknown or not conditions:
         raise ValueError(f"unknown conditions {unknown}; known: {', '.join(CONDITIONS)}")
     V = len(conditions)
@@ -166,7 +166,7 @@ def simulate_closed_loop_recordings(
     """
     from companion.sim.closed_loop import ClosedLoop  # noqa: PLC0415 (a heavy import)
 
-    unknown = [c for c in conditions if c not in CONDITIONS]
+    unknown = [c for c in conditions if not is_condition(c)]
     if unknown or not conditions:
         raise ValueError(f"unknown conditions {unknown}; known: {', '.join(CONDITIONS)}")
     V, M = len(conditions), params.n_motors

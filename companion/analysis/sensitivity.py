@@ -28,6 +28,7 @@ from companion.analysis.detection import (
     _percentile,
     score,
     setup_of,
+    verdicts_json,
 )
 from companion.analysis.scenarios import Scenario, batches, bench_sweep_suite, fault_suite
 from companion.sim.conditions import DAMAGED, louder
@@ -108,6 +109,7 @@ def extra_studies(
         "loudness": list(splan.loudness),
         "sensitivity": score([v for v in verdicts if v.scenario not in profile]),
         "bench_sweep": bench_sweep_score(swept, profile),
+        "verdicts": verdicts_json(verdicts),
     }
 
 

@@ -32,8 +32,11 @@ PX4's motor-failure check with its defaults and tuned to the airframe. Every thr
 shipped one is set here, on healthy runs of other seeds, at the same target rate.
 
 Per class: detection rate, delay from onset (median, p95); false faults per hour on healthy
-runs with the 95 % upper bound. The default plan is the committed docs/evaluation.md; --quick
-is a few minutes' look."""
+runs with the 95 % upper bound; the diagnosis of each detected fault and its severity. Then,
+at the same thresholds: the sensitivity study (D1-D4 made 2 and 4 times as loud, 4 being as
+loud in E_P as the thesis' real damage) and the thesis' bench sweep (D1-D4 per constant, ramp
+and step profile on the stand), and the adaptation study (another airframe). The default
+plan is the committed docs/evaluation.md; --quick is a few minutes' look."""
 
 EPILOG = """\
 examples:

@@ -210,8 +210,9 @@ def run(args: argparse.Namespace) -> int:
         by_loop[loop] = {"fitted": fitted, "verdicts": verdicts, "scored": scored}
     extra = None
     if not args.no_sensitivity:
-        # 5 seeds per cell (the benchmark's closed-loop plan), fewer in a smaller plan
-        seeds = min(sensitivity.SENSITIVITY_SEEDS, plan.fault_seeds)
+        # 5 seeds per cell (the benchmark's closed-loop plan), fewer in a smaller plan, one in
+        # --quick's (a few minutes' look)
+        seeds = 1 if args.quick else min(sensitivity.SENSITIVITY_SEEDS, plan.fault_seeds)
         splan = sensitivity.SensitivityPlan(fault_seeds=seeds, sweep_seeds=seeds)
         extra = sensitivity.extra_studies(
             model_path, plan, fitted, splan, workers=workers, progress=progress

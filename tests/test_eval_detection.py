@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from companion.analysis.baselines import Px4Check, StaticModel, tuned_c2t
 from companion.analysis.detection import Verdict, poisson_upper, score
 from companion.analysis.detection_report import bench_sweep_table, sensitivity_table
-from companion.analysis.scenarios import SWEEP_ONSET, bench_sweep_suite, simulate_batch
+from companion.analysis.scenarios import SWEEP_ONSET, Scenario, bench_sweep_suite, simulate_batch
 from companion.analysis.sensitivity import bench_sweep_score
 from companion.cli import main
 from companion.detect.batch import MotorArrays
@@ -135,6 +135,10 @@ def test_the_bench_sweep_runs_each_thesis_profile_with_an_onset_inside_it() -> N
     spinning = run.arrays.throttle[run.arrays.t > 1.0]
     assert np.allclose(spinning, 0.7)
     assert "bench-constant_0.7_healthy" in run.scenario.name
+    with pytest.raises(ValueError, match="has no profile of its own"):
+        Scenario("flight", "D2", 1, 30.0, profile="ramp_0.1")
+    with pytest.raises(ValueError, match="unknown bench profile 'ramp_9'"):
+        simulate_batch([Scenario("bench", "D2", 1, 30.0, profile="ramp_9")])
 
 
 def test_the_bench_sweep_and_the_louder_damage_are_scored_and_tabled() -> None:

@@ -79,6 +79,10 @@ class Scenario:
     loop: Loop = "open"
     profile: str = ""
 
+    def __post_init__(self) -> None:
+        if self.profile and self.kind != "bench":
+            raise ValueError(f"a {self.kind} scenario has no profile of its own: {self.profile!r}")
+
     @property
     def healthy(self) -> bool:
         return self.condition == "healthy"

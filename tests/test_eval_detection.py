@@ -180,7 +180,9 @@ def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
             "--fault-seeds",
             "1",
             "--calibration-hours",
-            "1.5",
+            "0.8",  # the stand's 100 blocks at least (calibration.fit's minimum)
+            "--fit-hours",
+            "0.5",
             "--fault-seed0",
             "8000000",  # held apart from the evaluation's own range
             "--no-adaptation",

@@ -94,6 +94,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="healthy hours the baselines' thresholds are set on (default 20)",
     )
     plan.add_argument(
+        "--fit-hours",
+        type=positive_number,
+        default=3.0,
+        help="healthy hours the static model and PX4's tuned current slope are fitted on "
+        "(default 3)",
+    )
+    plan.add_argument(
         "--quick",
         action="store_true",
         help="a small plan (2 healthy hours, 2 seeds, 3 calibration hours)",
@@ -179,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
             fault_seeds=args.fault_seeds,
             fault_seed0=args.fault_seed0,
             calibration_hours=args.calibration_hours,
+            fit_hours=args.fit_hours,
         )
     if plan.fault_seeds < 1:
         raise DetectionCommandError("--fault-seeds must be at least 1")

@@ -52,6 +52,30 @@ NOT_A_FAULT: Final = ("command_lost", "sensor_invalid", "not_monitoring", "out_o
 _FALL_TRIGGERS: Final = ("common_cause", "telemetry_lost")
 LATCH_VERSION: Final = 1
 
+DETECTION_DELAY_S: Final = 0.25
+"""s, fault onset to confirmation for the faults that drop a quadrotor at once: p95 0.22 s
+for a stopped motor and 0.20 s for a lost propeller in the closed-loop detection benchmark
+(docs/evaluation.md)."""
+COMMAND_PATH_S: Final = 0.05
+"""s, confirmation to the command on the wire: the service's own path (p99 in
+docs/performance.md) with room for a retry's first attempt."""
+
+
+def detector_response_time(pipeline: object) -> float:
+    """Fault onset to command (s), as the graded policy's parachute height assumes it: the one
+    figure the live service, replay's ``--what-if`` and the demo give the response stage, so
+    that a replayed flight is graded as the live one was.
+
+    A slower fault (D3: p95 1.3 s) is not a reason to raise this: the stage adds the age of a
+    fall already under way, read from the vertical speed, to this figure when it grades
+    (companion/response_policy.py), so a fault found late, in a fall, is graded on the fall's
+    true age. ``pipeline`` is the detector whose delays these are: the shipped one
+    (docs/evaluation.md measures it; a model of your own needs its own benchmark run).
+    """
+    del pipeline  # the figure is measured per detector; the shipped one is the only one yet
+    return DETECTION_DELAY_S + COMMAND_PATH_S
+
+
 Output: TypeAlias = list["Action | Judgement"]
 
 

@@ -118,6 +118,17 @@ def test_what_if_asks_the_response_stage(capsys: pytest.CaptureFixture[str]) -> 
     assert main(["replay", str(FIXTURE), "--what-if", "policy=sometimes"]) == 1
 
 
+def test_what_if_grades_with_the_live_service_response_time() -> None:
+    # one figure for the live service, replay and the demo: a replayed flight is graded as the
+    # live one was (replay once used its own, the longest window plus the confirmation: 1.6 s)
+    from companion.replay.what_if import build_stage  # noqa: PLC0415
+    from companion.response import detector_response_time  # noqa: PLC0415 (the service's)
+
+    pipeline = Pipeline.from_files()
+    stage = build_stage({"policy": "graded"}, pipeline)
+    assert stage.response_time_s == detector_response_time(pipeline) == pytest.approx(0.30)
+
+
 # -- the service's input log reproduces the live run ------------------------------------------
 
 

@@ -16,9 +16,8 @@ from service_sim import SimAircraft, flying
 
 from companion.detect.response_settings import ResponseSettings
 from companion.pipeline import Pipeline
-from companion.response import ResponseStage
+from companion.response import ResponseStage, detector_response_time
 from companion.safety import X500_V1
-from companion.service.app import detector_response_time
 from companion.service.core import ServiceCore
 from companion.telemetry import VehicleState
 

@@ -21,10 +21,9 @@ import can
 from companion.config import Settings, load_settings
 from companion.io.can_bus import TelemetryDecoder
 from companion.pipeline import Pipeline
-from companion.response import Action, ResponseStage
+from companion.response import Action, ResponseStage, detector_response_time
 from companion.safety import shipped_params_path
 from companion.service import payloads
-from companion.service.app import detector_response_time
 from companion.service.core import ServiceCore
 from companion.sim.esc_nodes import VirtualClock
 from companion.sim.mock_vehicle import FC_NODE_ID, MockVehicle, Outcome, VehicleBus, demo_mission

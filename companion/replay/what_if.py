@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from companion.detect.response_settings import response_settings_from_mapping
 from companion.errors import ConfigError
 from companion.pipeline import Pipeline
-from companion.response import ResponseStage
+from companion.response import ResponseStage, detector_response_time
 from companion.safety import AirframeSafety
 
 EXTRA_KEYS = ("params", "calibration")
@@ -48,15 +48,6 @@ def _value(text: str) -> str | float | int | bool:
         except ValueError:
             pass
     return text
-
-
-def detector_response_time(pipeline: Pipeline) -> float:
-    """Fault onset to command (s), as the service gives it to the stage: the longest smoothing
-    window plus the confirmation, in sample periods (companion/service/app.py's function of
-    the same name; repeated here because replay sits beside the service, not above it)."""
-    cfg = pipeline.config
-    longest = max(c.n_filt for c in cfg.channels)
-    return (longest + cfg.confirm_samples) * pipeline.sample_period_s
 
 
 def build_stage(settings: Mapping[str, str], pipeline: Pipeline) -> ResponseStage:

@@ -54,7 +54,13 @@ from companion.io.mavlink import VehicleLink, policy_warnings
 from companion.io.mavlink_commands import PX4_POLICY_PARAMS
 from companion.io.mqtt import MqttPublisher, read_password_file
 from companion.pipeline import Pipeline
-from companion.response import Action, Judgement, Latch, ResponseStage
+from companion.response import (
+    Action,
+    Judgement,
+    Latch,
+    ResponseStage,
+    detector_response_time,
+)
 from companion.service import payloads, sd_notify
 from companion.service.core import ServiceCore
 from companion.service.health import CpuMeter, Latencies, rss_mb
@@ -587,27 +593,6 @@ class Service:
             "model_sha256": self.pipeline.calibration.model_sha256,
             "latched": None if self.previous_latch is None else self.previous_latch.kind,
         }
-
-
-DETECTION_DELAY_S: Final = 0.25
-"""s, fault onset to confirmation for a stopped motor, the fault that drops a quadrotor at
-once: p95 0.24 s in the detection benchmark (docs/evaluation.md)."""
-COMMAND_PATH_S: Final = 0.05
-"""s, confirmation to the command on the wire: the service's own path (p99 in
-docs/performance.md) with room for a retry's first attempt."""
-
-
-def detector_response_time(pipeline: Pipeline) -> float:
-    """Fault onset to command (s), as the graded policy's parachute height assumes it.
-
-    A slower fault (a lost propeller: p95 2.1 s) is not a reason to raise this: the stage adds
-    the age of a fall already under way, read from the vertical speed, to this figure when it
-    grades (companion/response_policy.py), so a fault found late, in a fall, is graded on the
-    fall's true age. ``pipeline`` is the detector whose delays these are: the shipped one
-    (docs/evaluation.md measures it; a model of your own needs its own benchmark run).
-    """
-    del pipeline  # the figure is measured per detector; the shipped one is the only one yet
-    return DETECTION_DELAY_S + COMMAND_PATH_S
 
 
 async def run_service(service: Service) -> int:

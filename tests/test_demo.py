@@ -232,6 +232,15 @@ def test_bad_options_say_which(options: DemoOptions, words: list[str]) -> None:
         assert w in str(err.value)
 
 
+def test_a_run_lasts_long_enough_for_its_fault_to_be_found() -> None:
+    assert DemoOptions().end_s == pytest.approx(32.0)  # a lost blade: found in tenths
+    assert DemoOptions(fault="none").end_s == pytest.approx(30.0)
+    # a hot ESC warms for 13-20 s before the thermal channel confirms it (23 s in virtual time
+    # on the demo's mission): 12 s would end the run before the detector could answer
+    assert DemoOptions(fault="hot_esc").end_s == pytest.approx(60.0)
+    assert DemoOptions(fault="hot_esc", duration_s=25.0).end_s == pytest.approx(25.0)
+
+
 def test_a_busy_mavlink_port_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

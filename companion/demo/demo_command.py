@@ -66,7 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--duration",
         type=float,
         dest="duration_s",
-        help="the longest run, s (default: the fault + 12 s, or 30 s)",
+        help="the longest run, s (default: the fault + 12 s, a hot ESC's + 40 s, or 30 s)",
     )
     p.add_argument("--headless", action="store_true", help="no live view: the timeline at the end")
     p.add_argument(

@@ -57,6 +57,10 @@ AFTER_IMPACT_S: Final = 1.5
 """s of vehicle time the run goes on after the impact (the status after it reaches the view)."""
 NO_ACTION_S: Final = 12.0
 """s after the onset a run without a command ends (advisory, blocked, or a missed fault)."""
+SLOW_FAULT_S: Final = {"hot_esc": 40.0}
+""":data:`NO_ACTION_S` of a fault that shows only over tens of seconds: a hot ESC warms for
+13-20 s before the thermal channel confirms it (docs/evaluation.md: 20.6 s the slowest mission
+in the benchmark), so 12 s would end every such run before the detector could answer."""
 MAX_SPEED: Final = 20.0
 
 
@@ -78,7 +82,8 @@ class DemoOptions:
         seed: wind, noise, the rotors' phases, the nodes' timing.
         speed: simulated seconds per wall second (1 = real time).
         altitude_m: the mission's cruise height (m).
-        duration_s: the longest run (vehicle time, s); None: the fault plus 12 s, or 30 s.
+        duration_s: the longest run (vehicle time, s); None: the fault plus 12 s (a hot ESC:
+            40 s), or 30 s.
         record: the recorder's directory (None: a temporary one, removed after).
         broker: an ``mqtt://host:port`` broker for the status, or None.
         deny: a command the mock PX4 denies (``terminate``, ``parachute``, ``land``).
@@ -109,7 +114,9 @@ class DemoOptions:
     def end_s(self) -> float:
         if self.duration_s is not None:
             return self.duration_s
-        return self.at_s + NO_ACTION_S if self.faulty else 30.0
+        if not self.faulty:
+            return 30.0
+        return self.at_s + SLOW_FAULT_S.get(self.fault, NO_ACTION_S)
 
 
 def check_options(o: DemoOptions, n_motors: int = 4) -> None:

@@ -1,7 +1,7 @@
 """The detection benchmark's two extra studies, judged with the thresholds it fitted.
 
 - **Louder damage** (the issue's sensitivity study): the simulator's D2 raises the free-running
-  power error in flight to 1.8 times a healthy propeller's, the thesis' real one to 9.6 times.
+  power error in flight to 1.7 times a healthy propeller's, the thesis' real one to 9.6 times.
   Each of D1-D4 made 2 and 4 times as loud (:func:`companion.sim.conditions.louder`: every
   departure from a healthy propeller scaled) goes through the benchmark's fault suite: how
   the detectors' results would change if real damage were as loud as the thesis measured.

@@ -479,13 +479,31 @@ def evaluate(
     progress: Callable[[str, int, int], None] | None = None,
 ) -> list[Verdict]:
     """Phase 3 over the healthy and fault suites."""
-    px4 = {"px4": Px4Check(), "px4_tuned": Px4Check(c2t=fitted.c2t)}
     scenarios = plan.healthy_eval_suite() + plan.fault_eval_suite()
+    return evaluate_scenarios(
+        model_path, scenarios, plan, fitted, params=params, workers=workers, progress=progress
+    )
+
+
+def evaluate_scenarios(
+    model_path: Path,
+    scenarios: Sequence[Scenario],
+    plan: Plan,
+    fitted: Fitted,
+    *,
+    params: VehicleParams = X500,
+    workers: int = 2,
+    progress: Callable[[str, int, int], None] | None = None,
+    phase: str = "evaluate",
+) -> list[Verdict]:
+    """Every detector over ``scenarios``, at the thresholds of phase 2 (each setup's own),
+    in batches of the plan's size; ``progress(phase, done, total)``."""
+    px4 = {"px4": Px4Check(), "px4_tuned": Px4Check(c2t=fitted.c2t)}
     jobs = [
         (b, params, fitted.calibrations[setup_of(b[0])], fitted.static, px4)
         for b in batches(scenarios, plan.max_vehicles)
     ]
-    prog = (lambda d, n: progress("evaluate", d, n)) if progress else None
+    prog = (lambda d, n: progress(phase, d, n)) if progress else None
     parts = _map(_evaluate_batch, jobs, workers, str(model_path), prog)
     return [v for part in parts for v in part]
 

@@ -16,21 +16,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.analysis.baselines import Px4Check
 from companion.analysis.detection import (
     MODEL_DETECTORS,
     Fitted,
     Plan,
     Verdict,
     _delay,
-    _evaluate_batch,
-    _map,
     _percentile,
+    evaluate_scenarios,
     score,
-    setup_of,
     verdicts_json,
 )
-from companion.analysis.scenarios import Scenario, batches, bench_sweep_suite, fault_suite
+from companion.analysis.scenarios import Scenario, bench_sweep_suite, fault_suite
 from companion.sim.conditions import DAMAGED, louder
 from companion.sim.vehicle_params import X500, VehicleParams
 
@@ -93,16 +90,17 @@ def extra_studies(
 ) -> dict[str, Any]:
     """The sensitivity study (D1-D4 louder) and the thesis' bench sweep (D1-D4 on each of
     its constant, ramp and step profiles), every detector at the thresholds of phase 2."""
-    px4 = {"px4": Px4Check(), "px4_tuned": Px4Check(c2t=fitted.c2t)}
-    louder_runs = splan.louder_suite(plan)
     sweep = splan.sweep_suite()
-    jobs = [
-        (b, params, fitted.calibrations[setup_of(b[0])], fitted.static, px4)
-        for b in batches(louder_runs + sweep, plan.max_vehicles)
-    ]
-    prog = (lambda d, n: progress("louder damage, bench sweep", d, n)) if progress else None
-    parts = _map(_evaluate_batch, jobs, workers, str(model_path), prog)
-    verdicts = [v for part in parts for v in part]
+    verdicts = evaluate_scenarios(
+        model_path,
+        splan.louder_suite(plan) + sweep,
+        plan,
+        fitted,
+        params=params,
+        workers=workers,
+        progress=progress,
+        phase="louder damage, bench sweep",
+    )
     profile = {s.name: s.profile for s in sweep}
     swept = [v for v in verdicts if v.scenario in profile]
     return {

@@ -16,3 +16,8 @@ class ConfigError(CompanionError, ValueError):
 
 class InputError(CompanionError, ValueError):
     """Arrays handed to the predictor that have the wrong dtype, shape or layout."""
+
+
+class CanBusError(CompanionError):
+    """A CAN bus that cannot be opened or read: a malformed spec, a missing or down interface, a
+    missing driver. The message says what to do about it."""

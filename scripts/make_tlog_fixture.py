@@ -5,7 +5,7 @@ then the frame).
 
 What the sender sends, from system 1 (component 1) unless said:
 - ESC_STATUS (291) at 100 Hz and ESC_INFO (290) at 10 Hz, MAVLink 2 (pymavlink's wheels lack
-  both: the frames are packed by companion.io.tlog.pack_frame with the upstream crc_extra);
+  both: the frames are packed by companion.io.logs.tlog.pack_frame with the upstream crc_extra);
 - ACTUATOR_OUTPUT_STATUS (375) at 100 Hz (PWM 1000 + 1000 u), MAVLink 2, from pymavlink;
 - SERVO_OUTPUT_RAW (36) at 10 Hz and HEARTBEAT at 1 Hz (armed, quadrotor) as MAVLink 1
   frames (old links mix them), EXTENDED_SYS_STATE (in air) at 2 Hz, GLOBAL_POSITION_INT
@@ -31,7 +31,7 @@ from pymavlink.dialects.v10 import common as v1
 from pymavlink.dialects.v20 import common as v2
 
 from companion.analysis.scenarios import Scenario, simulate_batch
-from companion.io.tlog import (
+from companion.io.logs.tlog import (
     ESC_INFO,
     ESC_STATUS,
     esc_info_payload,

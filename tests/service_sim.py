@@ -1,8 +1,8 @@
 """A simulated aircraft's CAN bus in virtual time, feeding the service's core as the live
 service would: simulated DroneCAN ESC nodes (the simulator's physics) obey ``esc.RawCommand``
 frames that a simulated flight controller sends at 100 Hz; every frame on the bus goes through
-the real :class:`~companion.io.can_bus.TelemetryDecoder` into
-:class:`~companion.service.core.ServiceCore`, and the vehicle state arrives every 0.1 s as the
+the real :class:`~companion.io.dronecan.can_bus.TelemetryDecoder` into
+:class:`~companion.core.session.ServiceCore`, and the vehicle state arrives every 0.1 s as the
 MAVLink adapter would hand it over. No sleeping: a minute of flight takes a few seconds.
 
 Used by tests/test_service_core.py (interlocks and failure modes, fast) beside the real-time
@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from companion.io.can_bus import TelemetryDecoder, open_bus
+from companion.core.session import ServiceCore
 from companion.io.dronecan import (
     CMD_MAX,
     RAW_COMMAND_ID,
@@ -29,9 +29,9 @@ from companion.io.dronecan import (
     encode_raw_command,
     frame_to_message,
 )
-from companion.response import Action
-from companion.service.core import ServiceCore
-from companion.sim.esc_nodes import (
+from companion.io.dronecan.can_bus import TelemetryDecoder, open_bus
+from companion.respond.stage import Action
+from companion.sitl.esc_nodes import (
     EscNodeConfig,
     SimEscNode,
     VirtualClock,

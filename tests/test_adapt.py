@@ -43,7 +43,7 @@ from companion.detect.calibration import (
     load_calibration,
 )
 from companion.detect.config import DEFAULT_CHANNELS, Channel, DetectorConfig
-from companion.io.recording import RecordingWriter
+from companion.io.logs.recording import RecordingWriter
 from companion.model.default import default_model_path
 from companion.model.format import load_model
 from companion.model.predictor import Predictor

@@ -24,7 +24,7 @@ from companion.bench.timing import Timing, algorithm1, chunk_sizes
 from companion.cli import main
 from companion.model import Predictor, random_model, random_windows, reference
 from companion.model.fixtures import fixture_path
-from companion.progress import Progress, progress
+from companion.util.progress import Progress, progress
 
 # ----------------------------------------------------------------------------- ONNX graph
 

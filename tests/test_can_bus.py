@@ -20,17 +20,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.benchmarks.can_speed import build_messages, measure
-from companion.io.can_bus import (
-    DEFAULT_BITRATE,
-    BusSpec,
-    CanBusError,
-    EscBusReader,
-    MonotonicStamper,
-    TelemetryDecoder,
-    open_bus,
-    parse_bus_spec,
-)
+from companion.bench.speed.can_speed import build_messages, measure
+from companion.config.bus_spec import DEFAULT_BITRATE, BusSpec, parse_bus_spec
+from companion.errors import CanBusError
 from companion.io.dronecan import (
     RAW_COMMAND_ID,
     EscStatus,
@@ -42,6 +34,7 @@ from companion.io.dronecan import (
     frame_to_message,
 )
 from companion.io.dronecan import decoder as decoder_module
+from companion.io.dronecan.can_bus import EscBusReader, MonotonicStamper, TelemetryDecoder, open_bus
 from companion.telemetry import EscReading, Setpoint
 
 _names = itertools.count()

@@ -1,4 +1,4 @@
-"""The service's params file (companion.config): the shipped file, every kind of refusal with
+"""The service's params file (companion.config.params): the shipped file, every kind of refusal with
 its message, path resolution, the calibration check, --help-params and --check's printout."""
 
 from __future__ import annotations
@@ -15,12 +15,13 @@ from conftest import REPO
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from companion import config as cfg
-from companion.config_fields import SAFETY_DOCS, TABLES
-from companion.config_text import table_docs, toml_value
-from companion.detect.response_settings import RESPONSE_FIELDS, ResponseSettings
+from companion.config import params as cfg
+from companion.core.assemble import check_against_calibration
+from companion.config.airframe import AIRFRAME_FIELDS, X500_V1
+from companion.config.fields import SAFETY_DOCS, TABLES
+from companion.config.response import RESPONSE_FIELDS, ResponseSettings
+from companion.config.text import table_docs, toml_value
 from companion.errors import ConfigError
-from companion.safety import AIRFRAME_FIELDS, X500_V1
 
 SHIPPED = REPO / "params" / "x500_v1.toml"
 ENV: dict[str, str] = {}
@@ -65,7 +66,7 @@ def test_shipped_file_is_the_installed_one_and_loads_as_the_defaults(tmp_path: P
 
 
 def test_shipped_file_is_valid_for_the_shipped_model() -> None:
-    model, cal = cfg.check_against_calibration(load(SHIPPED))
+    model, cal = check_against_calibration(load(SHIPPED))
     assert model.name == "rnn-1x72.npz"
     assert cal.name == "rnn-1x72.calibration.json"
     assert model.is_file()
@@ -73,7 +74,7 @@ def test_shipped_file_is_valid_for_the_shipped_model() -> None:
 
 
 def test_shipped_file_is_generated_from_the_field_tables() -> None:
-    # Regenerate with: .venv/bin/python -c "import sys; from companion.config import
+    # Regenerate with: .venv/bin/python -c "import sys; from companion.config.params import
     # params_template; sys.stdout.write(params_template())" > params/x500_v1.toml
     assert SHIPPED.read_text() == cfg.params_template()
 
@@ -260,7 +261,7 @@ def test_relative_paths_resolve_against_the_file_not_the_working_directory(
     assert s.recorder.directory == tmp_path / "data" / "rec"
     assert (s.mqtt.host, s.mqtt.port, s.mqtt.use_tls) == ("broker.example", 8884, True)
     # the calibration beside the model, and the model it was made for
-    assert cfg.check_against_calibration(s) == (conf / "m.npz", conf / "m.calibration.json")
+    assert check_against_calibration(s) == (conf / "m.npz", conf / "m.calibration.json")
 
 
 def test_state_directory_from_systemd(tmp_path: Path) -> None:
@@ -295,7 +296,7 @@ def test_a_hexacopter(tmp_path: Path) -> None:
     with pytest.raises(
         ConfigError, match=r"vehicle\.n_motors = 6, but the calibration .* is for 4"
     ):
-        cfg.check_against_calibration(s)
+        check_against_calibration(s)
 
 
 # --- against the calibration ---------------------------------------------------------------
@@ -309,21 +310,21 @@ def test_a_calibration_of_another_model_is_refused(tmp_path: Path) -> None:
         f"calibration = '{cal}'\n",
     )
     with pytest.raises(ConfigError, match=r"\[model\]: .*was made for model .* recalibrate"):
-        cfg.check_against_calibration(load(p))
+        check_against_calibration(load(p))
 
 
 def test_a_model_without_its_calibration_is_refused(tmp_path: Path) -> None:
     shutil.copy(REPO / "models" / "default" / "rnn-1x72.npz", tmp_path / "m.npz")
     p = write(tmp_path, "[model]\nmodel = 'm.npz'\n")
     with pytest.raises(ConfigError, match=r"m\.calibration\.json: no such calibration file"):
-        cfg.check_against_calibration(load(p))
+        check_against_calibration(load(p))
 
 
 def test_lists_that_disagree_with_the_calibration_are_refused(tmp_path: Path) -> None:
     s = load(SHIPPED)
     bad = dataclasses.replace(s, can=dataclasses.replace(s.can, esc_to_motor=(0, 1, 2)))
     with pytest.raises(ConfigError, match=r"can\.esc_to_motor has 3 entries, the calibration"):
-        cfg.check_against_calibration(bad)
+        check_against_calibration(bad)
 
 
 @pytest.mark.parametrize(
@@ -335,11 +336,11 @@ def test_an_output_rate_slower_than_the_setpoint_timeout(
     s = load(write(tmp_path, f"[throttle]\nsource = '{source}'\nrate_hz = 39.5\n"))
     if refused:
         with pytest.raises(ConfigError, match=r"rate_hz = 39.5 Hz is too slow .* at least 40 Hz"):
-            cfg.check_against_calibration(s)
+            check_against_calibration(s)
     else:
-        cfg.check_against_calibration(s)
+        check_against_calibration(s)
     fast_enough = dataclasses.replace(s, throttle=dataclasses.replace(s.throttle, rate_hz=40.0))
-    cfg.check_against_calibration(fast_enough)
+    check_against_calibration(fast_enough)
 
 
 # --- the effective configuration -----------------------------------------------------------

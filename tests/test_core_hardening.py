@@ -26,7 +26,7 @@ from companion.detect.batch import (
     remove_common_mode,
 )
 from companion.detect.config import REASONS, STATES
-from companion.pipeline import Assessment, Event, Pipeline
+from companion.detect.stream import Assessment, Event, Pipeline
 from companion.telemetry import EscReading, Setpoint
 
 DURATION_S = 50.0

@@ -10,9 +10,9 @@ import pytest
 from conftest import require
 
 from companion.cli import main
-from companion.dataset.windows import load_windows
-from companion.io.recording import read_recording
-from companion.sim.command import PRESETS, parse_conditions, plan, recording_name
+from companion.dataset.sim_command import PRESETS, parse_conditions, plan, recording_name
+from companion.io.logs.recording import read_recording
+from companion.train.windows import load_windows
 
 
 def test_bench_recordings_and_windows(tmp_path: Path) -> None:

@@ -14,7 +14,9 @@ import pytest
 
 from companion import cli
 from companion.dataset import command
-from companion.dataset.windows import (
+from companion.io.logs.recording import RecordingError, RecordingWriter, read_recording
+from companion.model.reference import build_windows
+from companion.train.windows import (
     DatasetError,
     WindowSet,
     load_windows,
@@ -23,8 +25,6 @@ from companion.dataset.windows import (
     split_by_recording,
     windows_from_recordings,
 )
-from companion.io.recording import RecordingError, RecordingWriter, read_recording
-from companion.model.reference import build_windows
 
 N_MOTORS = 3
 

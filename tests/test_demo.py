@@ -34,10 +34,10 @@ from companion.demo.scenario import (
 )
 from companion.demo.timeline import ORDER
 from companion.demo.virtual import fly_virtual, virtual_settings
-from companion.pipeline import Pipeline
+from companion.detect.stream import Pipeline
+from companion.io.logs.sources import load
 from companion.replay.engine import replay
-from companion.replay.sources import load
-from companion.safety import SKULL_FRACTURE_J
+from companion.respond.safety import SKULL_FRACTURE_J
 
 TEST_TIMEOUT_S = 90.0
 

@@ -37,10 +37,10 @@ from companion.detect.calibration import (
 from companion.detect.config import STATES, Channel, DetectorConfig
 from companion.detect.load import LoadModel
 from companion.detect.residuals import errors, signed_errors
+from companion.detect.stream import Event, Pipeline
 from companion.errors import ConfigError, InputError
 from companion.model.default import default_model_path
 from companion.model.predictor import Predictor
-from companion.pipeline import Event, Pipeline
 from companion.telemetry import EscReading, MotorSample, Setpoint
 
 

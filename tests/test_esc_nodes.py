@@ -15,7 +15,6 @@ import can
 import numpy as np
 import pytest
 
-from companion.io.can_bus import open_bus
 from companion.io.dronecan import (
     ESC_STATUS_ID,
     NODE_STATUS_ID,
@@ -28,7 +27,8 @@ from companion.io.dronecan import (
     feed_message,
     frame_to_message,
 )
-from companion.sim.esc_nodes import (
+from companion.io.dronecan.can_bus import open_bus
+from companion.sitl.esc_nodes import (
     HEALTH_OK,
     HEALTH_WARNING,
     MODE_OPERATIONAL,

@@ -14,16 +14,16 @@ import pytest
 from companion.analysis.scenarios import Scenario, simulate_batch
 from companion.detect.batch import MotorArrays
 from companion.detect.calibration import model_fingerprint
-from companion.io.recording import read_recording
-from companion.pipeline import Assessment, Pipeline
-from companion.service import input_log
-from companion.service.input_log import (
+from companion.detect.stream import Assessment, Pipeline
+from companion.io.logs import input_log
+from companion.io.logs.input_log import (
     FORMAT,
     InputLogError,
     InputRecord,
     OtherRecord,
     read_input_log,
 )
+from companion.io.logs.recording import read_recording
 from companion.service.recorder import FlightRecorder, RecorderError
 from companion.telemetry import EscReading, Setpoint, VehicleState
 

@@ -19,10 +19,10 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mav2
 
-from companion.io.mavlink import VehicleLink, policy_warnings
-from companion.io.mavlink_commands import map_outputs, statustext_chunks
-from companion.io.mavlink_state import StateTracker
-from companion.sim.mock_px4 import MockPx4
+from companion.io.mavlink.commands import map_outputs, statustext_chunks
+from companion.io.mavlink.link import VehicleLink, policy_warnings
+from companion.io.mavlink.state import StateTracker
+from companion.sitl.mock_px4 import MockPx4
 from companion.telemetry import VehicleState
 
 TEST_TIMEOUT_S = 30.0

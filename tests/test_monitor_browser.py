@@ -1,6 +1,6 @@
 """The dashboard in a real browser: Debian's Chromium and chromedriver, driven headless by
 selenium, against ``companion monitor --web`` and a real mosquitto, with the synthetic fleet
-publishing (``python -m companion.monitor.synthetic``, the service's payload builders) until
+publishing (``python -m companion.sitl.fleet``, the service's payload builders) until
 the SITL demo lands. Screenshots go to screenshots/ (git-ignored) for people to look at.
 
 Everything is loopback, every wait is bounded, and each process started here is stopped here.
@@ -111,7 +111,7 @@ class Procs:
         return f"http://127.0.0.1:{port}"
 
     def fleet(self, broker_url: str, *args: str) -> None:
-        self.start("synthetic", "-m", "companion.monitor.synthetic", "--broker", broker_url, *args)
+        self.start("synthetic", "-m", "companion.sitl.fleet", "--broker", broker_url, *args)
 
     def stop(self) -> None:
         for proc in self.procs:

@@ -1,7 +1,7 @@
 """The monitor against a real mosquitto on a free loopback port: the subscriber, ``companion
 monitor --once --json`` as a process, and the web server's API (the pages themselves are in
 tests/test_monitor_browser.py). The publisher is the synthetic fleet
-(companion.monitor.synthetic: the service's payload builders behind real MqttPublishers)."""
+(companion.sitl.fleet: the service's payload builders behind real MqttPublishers)."""
 
 from __future__ import annotations
 
@@ -30,9 +30,9 @@ import aiomqtt  # noqa: E402
 from companion.cli import main as cli_main  # noqa: E402
 from companion.monitor.state import FleetState  # noqa: E402
 from companion.monitor.subscriber import BrokerSettings, MonitorSubscriber  # noqa: E402
-from companion.monitor.synthetic import fleet, publish_fleet  # noqa: E402
 from companion.monitor.validate import MonitorError  # noqa: E402
 from companion.monitor.web import WebServer  # noqa: E402
+from companion.sitl.fleet import fleet, publish_fleet  # noqa: E402
 
 T = TypeVar("T")
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,5 +1,5 @@
 """The monitor's fleet model, payload checks and terminal view, without a broker: payloads
-built by the service's own builders (companion.monitor.synthetic), time advanced by hand."""
+built by the service's own builders (companion.sitl.fleet), time advanced by hand."""
 
 from __future__ import annotations
 
@@ -16,10 +16,8 @@ require("fastjsonschema", "the monitor extra: pip install -e '.[monitor]'")
 
 from rich.console import Console  # noqa: E402 (after the extra's check)
 
-from companion.clock_text import clock as event_clock  # noqa: E402
 from companion.monitor.render import channel_label, render  # noqa: E402
 from companion.monitor.state import FleetState  # noqa: E402
-from companion.monitor.synthetic import SyntheticVehicle, default_watched  # noqa: E402
 from companion.monitor.validate import (  # noqa: E402
     KINDS,
     Message,
@@ -28,6 +26,8 @@ from companion.monitor.validate import (  # noqa: E402
     check,
 )
 from companion.monitor.web import WebServer, is_loopback, parse_address  # noqa: E402
+from companion.sitl.fleet import SyntheticVehicle, default_watched  # noqa: E402
+from companion.util.clock_text import clock as event_clock  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

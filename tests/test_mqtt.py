@@ -32,9 +32,14 @@ from mosquitto import (  # noqa: F401 (the fixtures mosquitto and mosquitto_fact
     make_tls,
 )
 
-from companion.io.mqtt import MAX_MOTORS, MqttConfigError, MqttPublisher, read_password_file
-from companion.pipeline import Assessment, Event, Pipeline
-from companion.service import payloads
+from companion.core import payloads
+from companion.detect.stream import Assessment, Event, Pipeline
+from companion.io.mqtt.publisher import (
+    MAX_MOTORS,
+    MqttConfigError,
+    MqttPublisher,
+    read_password_file,
+)
 from companion.telemetry import MotorSample, VehicleState
 
 SCHEMAS = REPO / "docs" / "schemas"
@@ -310,12 +315,12 @@ def test_read_password_file(tmp_path: Path) -> None:
 
 def _publisher_memory() -> int:
     """Bytes now held by allocations made in the publisher's code (with frames anywhere in
-    companion/io/mqtt.py). The process's total, measured before, counted whatever else
+    companion/io/mqtt/publisher.py). The process's total, measured before, counted whatever else
     allocated meanwhile: up to 93 KB of growth in 3 runs of 8 with the publisher unchanged
     (not pinned to one cause); an outbox that kept growing still shows here (its deque's
     blocks are allocated in publish_event)."""
     snap = tracemalloc.take_snapshot().filter_traces(
-        [tracemalloc.Filter(True, "*companion/io/mqtt.py", all_frames=True)]
+        [tracemalloc.Filter(True, "*companion/io/mqtt/publisher.py", all_frames=True)]
     )
     return sum(s.size for s in snap.statistics("filename"))
 
@@ -364,7 +369,7 @@ def test_online_retained_and_last_will_on_kill_9(mosquitto: Mosquitto) -> None:
     vid = vehicle()
     script = (
         "import asyncio, sys\n"
-        "from companion.io.mqtt import MqttPublisher\n"
+        "from companion.io.mqtt.publisher import MqttPublisher\n"
         "async def main():\n"
         f"    p = MqttPublisher({mosquitto.url!r}, {vid!r})\n"
         "    p.publish_status({'alive': True})\n"
@@ -564,7 +569,7 @@ def test_broker_down_at_start(
         assert not pub.connected
         assert pub.stats["outages"] == 1
         assert "Connection refused" in pub.stats["last_error"]
-        warnings = [r for r in caplog.records if r.name == "companion.io.mqtt"
+        warnings = [r for r in caplog.records if r.name == "companion.io.mqtt.publisher"
                     and r.levelname == "WARNING"]  # fmt: skip
         assert len(warnings) == 1, "one line per outage, not one per attempt"
         await asyncio.to_thread(broker.start)
@@ -576,7 +581,7 @@ def test_broker_down_at_start(
         assert pub.stats["connects"] == 1
         await stop(task)
 
-    with caplog.at_level("INFO", logger="companion.io.mqtt"):
+    with caplog.at_level("INFO", logger="companion.io.mqtt.publisher"):
         run_async(main)
 
 
@@ -612,7 +617,7 @@ def test_wrong_password_is_a_logged_counted_refusal(
             await stop(task)
         assert good.stats["refusals"] == 0
 
-    with caplog.at_level("INFO", logger="companion.io.mqtt"):
+    with caplog.at_level("INFO", logger="companion.io.mqtt.publisher"):
         run_async(main)
 
 

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from companion.io.ulog import ThrottleSeries
+from companion.io.logs.ulog import ThrottleSeries
 from companion.sim.log_profiles import (
     ProfileError,
     ThrottleProfile,

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.io.recording import read_recording
-from companion.pipeline import Assessment, Event
-from companion.service.input_log import read_input_log
+from companion.detect.stream import Assessment, Event
+from companion.io.logs.input_log import read_input_log
+from companion.io.logs.recording import read_recording
 from companion.service.recorder import NAME_PATTERN, FlightRecorder, RecorderError
 from companion.telemetry import EscReading, Setpoint
 
@@ -266,7 +266,7 @@ CHILD = textwrap.dedent(
     """
     import os, sys, signal, json, resource
     from pathlib import Path
-    from companion.pipeline import Assessment
+    from companion.detect.stream import Assessment
     from companion.service.recorder import FlightRecorder
     from companion.telemetry import Setpoint
 

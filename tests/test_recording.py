@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from companion.errors import CompanionError
-from companion.io.recording import (
+from companion.io.logs.recording import (
     BASE_COLUMNS,
     DECIMALS,
     PREDICTION_COLUMNS,

@@ -14,13 +14,13 @@ import pytest
 from conftest import require
 
 from companion.cli import main
-from companion.io.log_detect import LogError, detect_format
-from companion.pipeline import Assessment, Pipeline
+from companion.detect.stream import Assessment, Pipeline
+from companion.io.logs.detect import LogError, detect_format
+from companion.io.logs.input_log import header_line, reading_line, setpoint_line, vehicle_line
+from companion.io.logs.sources import load
 from companion.replay.engine import replay
 from companion.replay.report import to_json
 from companion.replay.run import Options, replay_job
-from companion.replay.sources import load
-from companion.service.input_log import header_line, reading_line, setpoint_line, vehicle_line
 from companion.telemetry import EscReading, Setpoint, VehicleState
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -122,7 +122,7 @@ def test_what_if_grades_with_the_live_service_response_time() -> None:
     # one figure for the live service, replay and the demo: a replayed flight is graded as the
     # live one was (replay once used its own, the longest window plus the confirmation: 1.6 s)
     from companion.replay.what_if import build_stage  # noqa: PLC0415
-    from companion.response import detector_response_time  # noqa: PLC0415 (the service's)
+    from companion.respond.stage import detector_response_time  # noqa: PLC0415 (the service's)
 
     pipeline = Pipeline.from_files()
     stage = build_stage({"policy": "graded"}, pipeline)

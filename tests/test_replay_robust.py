@@ -79,7 +79,7 @@ def test_byte_flips_never_trace_back(fmt: str, sources: dict[str, bytes], tmp_pa
 
 
 def test_time_going_backwards_and_duplicates_are_named(tmp_path: Path) -> None:
-    from companion.io.tlog import ESC_STATUS, esc_status_payload, pack_frame, tlog_record  # noqa: PLC0415
+    from companion.io.logs.tlog import ESC_STATUS, esc_status_payload, pack_frame, tlog_record  # noqa: PLC0415
 
     stamps = [1_000_000, 1_010_000, 1_010_000, 1_005_000, 1_020_000]
     out = b"".join(

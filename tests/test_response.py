@@ -1,7 +1,7 @@
-"""The response stage (companion.response): interlocks, the graded policy, retries and the
+"""The response stage (companion.respond.stage): interlocks, the graded policy, retries and the
 fallback, the latch, common cause, a silent ESC, stale vehicle state, properties over random
 inputs, and the shipped Pipeline on a simulated stopped motor. Scenario tests are named after
-what they prove; the Assessments and Events are the real dataclasses of companion.pipeline."""
+what they prove; the Assessments and Events are the real dataclasses of companion.detect.stream."""
 
 # ruff: noqa: N802 (scenario tests are named after what they prove: NoActionWhenDisarmed)
 from __future__ import annotations
@@ -13,26 +13,26 @@ from typing import Any
 
 import pytest
 
-from companion.detect.response_settings import (
+from companion.config.airframe import X500_V1
+from companion.config.response import (
     RESPONSE_FIELDS,
     ResponseSettings,
     response_settings_from_mapping,
 )
+from companion.detect.stream import HEALTH_EVENTS, Assessment, Event
 from companion.errors import ConfigError, InputError
-from companion.pipeline import HEALTH_EVENTS, Assessment, Event
-from companion.response import (
+from companion.respond.policy import Diagnosis, choose, fall_age, grading_heights
+from companion.respond.safety import (
+    free_fall_velocity,
+    max_termination_height,
+    parachute_min_height,
+)
+from companion.respond.stage import (
     NOT_A_FAULT,
     Action,
     Judgement,
     Latch,
     ResponseStage,
-)
-from companion.response_policy import Diagnosis, choose, fall_age, grading_heights
-from companion.safety import (
-    X500_V1,
-    free_fall_velocity,
-    max_termination_height,
-    parachute_min_height,
 )
 from companion.telemetry import VehicleState
 

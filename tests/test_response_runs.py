@@ -29,8 +29,8 @@ from test_response import (
 
 from companion.analysis.scenarios import Scenario, simulate_batch
 from companion.detect.config import STATES
-from companion.pipeline import HEALTH_EVENTS, Event, Pipeline
-from companion.response import NOT_A_FAULT, RESULTS, TRIGGERS, Action, ResponseStage
+from companion.detect.stream import HEALTH_EVENTS, Event, Pipeline
+from companion.respond.stage import NOT_A_FAULT, RESULTS, TRIGGERS, Action, ResponseStage
 from companion.telemetry import EscReading, Setpoint, VehicleState
 
 # -- common cause and the silent ESC --------------------------------------------------------

@@ -18,7 +18,7 @@ import pytest
 from numpy.typing import NDArray
 
 from companion.cli import main
-from companion.io.can_bus import open_bus
+from companion.dataset.rig import RigConfig, RigError, run_rig, run_rig_async
 from companion.io.dronecan import (
     CMD_MAX,
     Decoder,
@@ -27,11 +27,11 @@ from companion.io.dronecan import (
     feed_message,
     frame_to_message,
 )
-from companion.io.recording import read_recording
+from companion.io.dronecan.can_bus import open_bus
+from companion.io.logs.recording import read_recording
 from companion.sim import profiles, rig
-from companion.sim.esc_nodes import EscNodeConfig, VirtualClock
-from companion.sim.rig import RigConfig, RigError, run_rig, run_rig_async
 from companion.sim.scenario import simulate_recordings
+from companion.sitl.esc_nodes import EscNodeConfig, VirtualClock
 
 _names = itertools.count()
 FIELDS = ("rpm", "voltage", "current", "temperature")

@@ -1,4 +1,4 @@
-"""companion.safety and ``companion safety``: the thesis' section 5.3 numbers to its stated
+"""companion.respond.safety and ``companion safety``: the thesis' section 5.3 numbers to its stated
 precision, the closed forms against the integration, limits, bad input, the params file and
 the CLI."""
 
@@ -16,12 +16,13 @@ import numpy as np
 import pytest
 from conftest import require
 
-from companion import safety as sf
 from companion.analysis import safety_command as sc
 from companion.cli import main
+from companion.config import airframe
 from companion.errors import CompanionError, ConfigError, InputError
+from companion.respond import safety as sf
 
-AF = sf.X500_V1
+AF = airframe.X500_V1
 REPO = Path(__file__).resolve().parent.parent
 
 # --- the thesis' worked numbers (section 5.3) ---------------------------------------------------
@@ -225,26 +226,26 @@ def test_bad_values_refused() -> None:
     with pytest.raises(InputError, match="dt"):
         sf.simulate(AF, 1.0, 0.0)
     with pytest.raises(ConfigError, match=r"mass_kg must be 0.05..50 kg"):
-        sf.AirframeSafety(mass_kg=0.0)
+        airframe.AirframeSafety(mass_kg=0.0)
     with pytest.raises(ConfigError, match="unfold_time_s"):
-        sf.AirframeSafety(deploy_time_s=0.1, unfold_time_s=0.2)
+        airframe.AirframeSafety(deploy_time_s=0.1, unfold_time_s=0.2)
     with pytest.raises(ConfigError, match="number"):
-        sf.AirframeSafety(mass_kg="2")  # type: ignore[arg-type]
+        airframe.AirframeSafety(mass_kg="2")  # type: ignore[arg-type]
 
 
 # --- params files --------------------------------------------------------------------------
 
 
 def test_shipped_params_are_the_thesis_defaults() -> None:
-    path = sf.shipped_params_path()
+    path = airframe.shipped_params_path()
     assert path.name == "x500_v1.toml"
-    assert sf.load_airframe_safety(path) == AF
+    assert airframe.load_airframe_safety(path) == AF
 
 
 def test_params_partial_table_keeps_defaults(tmp_path: Path) -> None:
     p = tmp_path / "v.toml"
     p.write_text("[safety]\nmass_kg = 2.5\n[other]\nx = 1\n")
-    assert sf.load_airframe_safety(p) == replace(AF, mass_kg=2.5)
+    assert airframe.load_airframe_safety(p) == replace(AF, mass_kg=2.5)
 
 
 @pytest.mark.parametrize(
@@ -263,18 +264,18 @@ def test_params_refused_naming_file_and_key(tmp_path: Path, body: str, match: st
     p = tmp_path / "bad.toml"
     p.write_text(body)
     with pytest.raises(ConfigError, match=match) as info:
-        sf.load_airframe_safety(p)
+        airframe.load_airframe_safety(p)
     assert str(p) in str(info.value)
 
 
 def test_params_missing_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot read"):
-        sf.load_airframe_safety(tmp_path / "none.toml")
+        airframe.load_airframe_safety(tmp_path / "none.toml")
 
 
 def test_shipped_params_document_every_field() -> None:
-    text = sf.shipped_params_path().read_text()
-    for name, spec in sf.AIRFRAME_FIELDS.items():
+    text = airframe.shipped_params_path().read_text()
+    for name, spec in airframe.AIRFRAME_FIELDS.items():
         assert re.search(rf"^{name} = ", text, re.M), name
         assert f"Range {spec.low:g}..{spec.high:g}" in text, name
 
@@ -450,13 +451,14 @@ def test_errors_are_companion_errors() -> None:
 
 def test_safety_is_a_low_floor_module() -> None:
     # the response stage and the mock vehicle import it: it must not pull in the detector,
-    # the model or matplotlib
+    # the model or matplotlib (only the airframe's parameters, which it computes with)
     import subprocess  # noqa: PLC0415
 
     code = (
-        "import sys, companion.safety; "
+        "import sys, companion.respond.safety; "
         "bad = [m for m in sys.modules if m.startswith(('companion.', 'matplotlib')) "
-        "and m not in ('companion.safety', 'companion.errors')]; print(bad)"
+        "and m not in ('companion.respond', 'companion.respond.safety', 'companion.config', "
+        "'companion.config.airframe', 'companion.errors')]; print(bad)"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True

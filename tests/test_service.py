@@ -26,12 +26,12 @@ import pytest
 from mosquitto import Mosquitto, fixture_mosquitto, fixture_mosquitto_factory  # noqa: F401
 from pymavlink.dialects.v20 import common as mav2
 
-from companion.config import load_settings
-from companion.io.recording import read_recording
+from companion.config.params import load_settings
+from companion.io.logs.input_log import read_input_log
+from companion.io.logs.recording import read_recording
 from companion.service.app import Service
-from companion.service.input_log import read_input_log
-from companion.sim.mock_px4 import MockPx4
-from companion.sim.rt_aircraft import RealTimeAircraft, write_params
+from companion.sitl.mock_px4 import MockPx4
+from companion.sitl.rt_aircraft import RealTimeAircraft, write_params
 
 ROOT = Path(__file__).resolve().parent.parent
 SCHEMAS = ROOT / "docs" / "schemas"

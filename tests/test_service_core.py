@@ -14,11 +14,11 @@ from collections.abc import Callable, Iterator, Mapping
 import pytest
 from service_sim import SimAircraft, flying
 
-from companion.detect.response_settings import ResponseSettings
-from companion.pipeline import Pipeline
-from companion.response import ResponseStage, detector_response_time
-from companion.safety import X500_V1
-from companion.service.core import ServiceCore
+from companion.config.airframe import X500_V1
+from companion.config.response import ResponseSettings
+from companion.core.session import ServiceCore
+from companion.detect.stream import Pipeline
+from companion.respond.stage import ResponseStage, detector_response_time
 from companion.telemetry import VehicleState
 
 FAULT_AT = 12.0

@@ -13,8 +13,8 @@ from collections.abc import Iterator
 
 import pytest
 
+from companion.detect.stream import Assessment, Event
 from companion.errors import ConfigError
-from companion.pipeline import Assessment, Event
 from companion.service.logs import (
     JsonFormatter,
     LogfmtFormatter,

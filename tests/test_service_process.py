@@ -1,5 +1,5 @@
 """`companion run` as its own process, as on the Pi: its CAN traffic from this process over
-loopback TCP (socketcand, companion/sim/socketcand_relay.py), MAVSDK to the mock PX4 over
+loopback TCP (socketcand, companion/sitl/socketcand_relay.py), MAVSDK to the mock PX4 over
 loopback UDP. kill -9 loses at most the recorder's last line, and the restarted service does
 not send the latched action again; a bad params file is refused with its message and exit code.
 """
@@ -19,11 +19,11 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mav2
 
-from companion.io.recording import read_recording
-from companion.service.input_log import read_input_log
-from companion.sim.mock_px4 import MockPx4
-from companion.sim.rt_aircraft import RealTimeAircraft, write_params
-from companion.sim.socketcand_relay import SocketcandRelay
+from companion.io.logs.input_log import read_input_log
+from companion.io.logs.recording import read_recording
+from companion.sitl.mock_px4 import MockPx4
+from companion.sitl.rt_aircraft import RealTimeAircraft, write_params
+from companion.sitl.socketcand_relay import SocketcandRelay
 
 TERMINATE = mav2.MAV_CMD_DO_FLIGHTTERMINATION
 FAULT_AT = 6.0

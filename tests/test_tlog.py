@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.io.log_detect import ESC, SETPOINT, LogError, detect_format
-from companion.io.tlog import (
+from companion.io.logs.detect import ESC, SETPOINT, LogError, detect_format
+from companion.io.logs.tlog import (
     ESC_INFO,
     ESC_STATUS,
     esc_info_payload,

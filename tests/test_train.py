@@ -14,9 +14,9 @@ import pytest
 from conftest import require
 
 from companion import cli
-from companion.dataset.windows import WindowSet, save_windows, windows_from_recordings
-from companion.io.recording import RecordingWriter
+from companion.io.logs.recording import RecordingWriter
 from companion.model import Predictor, load_model
+from companion.train.windows import WindowSet, save_windows, windows_from_recordings
 
 torch = require("torch", "torch is in the train extra")
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from companion.errors import CompanionError
-from companion.io.ulog import LogError, UlogData, read_ulog
+from companion.io.logs.ulog import LogError, UlogData, read_ulog
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 ULOG_DIR = SHARED / "data" / "ulog"

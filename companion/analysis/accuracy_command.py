@@ -201,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from companion.model import Predictor  # noqa: PLC0415
     from companion.model.default import default_model_path  # noqa: PLC0415
-    from companion.progress import Progress  # noqa: PLC0415
+    from companion.util.progress import Progress  # noqa: PLC0415
 
     model_path: Path = args.model if args.model is not None else default_model_path()
     predictor = Predictor.from_file(model_path)  # ModelError names the file and the problem

@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from companion.detect.calibration import calibration_path_for  # noqa: PLC0415
     from companion.detect.config import DetectorConfig  # noqa: PLC0415
     from companion.model.default import default_model_path  # noqa: PLC0415
-    from companion.progress import Progress  # noqa: PLC0415
+    from companion.util.progress import Progress  # noqa: PLC0415
 
     model = args.model or default_model_path()
     if not Path(model).is_file():

@@ -142,17 +142,19 @@ def run(args: argparse.Namespace) -> int:
     from companion.analysis import detection as det  # noqa: PLC0415 (keep --help light)
     from companion.analysis import sensitivity  # noqa: PLC0415
     from companion.analysis.detection_report import markdown, plot_examples  # noqa: PLC0415
-    from companion.bench.machine import source_revision  # noqa: PLC0415
     from companion.detect.calibration import (  # noqa: PLC0415
         CalibrationError,
         calibration_path_for,
         load_calibration,
         model_fingerprint,
     )
-    from companion.hostinfo import cpu_model  # noqa: PLC0415
     from companion.model.default import default_model_path  # noqa: PLC0415
     from companion.model.predictor import Predictor  # noqa: PLC0415
-    from companion.progress import Progress  # noqa: PLC0415
+    from companion.util.hostinfo import (
+        cpu_model,
+        source_revision,
+    )
+    from companion.util.progress import Progress  # noqa: PLC0415
 
     model_path = Path(args.model or default_model_path())
     if not model_path.is_file():

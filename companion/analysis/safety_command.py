@@ -1,11 +1,11 @@
 """``companion safety``: how high must I fly, and how fast must I detect (thesis 5.3).
 
-The falling-object and parachute models are :mod:`companion.safety`; this module adds the
+The falling-object and parachute models are :mod:`companion.respond.safety`; this module adds the
 shipped detector's response time (eqs. 21 and 18 from its calibration and the benchmark's
 fault statistics), the terminal report, ``--json`` and the plots.
 
 ``companion --help`` imports this module for its options, so it imports only
-:mod:`companion.safety` (NumPy) at the top: the calibration loader, the model and matplotlib
+:mod:`companion.respond.safety` (NumPy) at the top: the calibration loader, the model and matplotlib
 are imported when the command runs.
 """
 
@@ -20,8 +20,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Final
 
-from companion import safety as sf
+from companion.config import airframe
 from companion.errors import CompanionError, InputError
+from companion.respond import safety as sf
 
 # docs/evaluation-detection-closed.md (the closed-loop benchmark of the shipped detector),
 # "Why: the statistics before the threshold", the `flight` rows: each fault class's median
@@ -145,8 +146,8 @@ def _positive(text: str) -> float:
 
 
 def _range(name: str) -> str:
-    spec = sf.AIRFRAME_FIELDS[name]
-    default = getattr(sf.X500_V1, name)
+    spec = airframe.AIRFRAME_FIELDS[name]
+    default = getattr(airframe.X500_V1, name)
     return f"{spec.unit}, {spec.low:g}..{spec.high:g}; X500 default {default:g}"
 
 
@@ -371,7 +372,7 @@ def _limits(ax: Any, energy_j: float) -> None:
 
 
 def write_plots(
-    af: sf.AirframeSafety,
+    af: airframe.AirframeSafety,
     out_dir: Path,
     *,
     height: float,
@@ -490,12 +491,12 @@ def write_plots(
 # --- the command ------------------------------------------------------------------------------
 
 
-def _airframe(args: argparse.Namespace) -> tuple[sf.AirframeSafety, str]:
+def _airframe(args: argparse.Namespace) -> tuple[airframe.AirframeSafety, str]:
     if args.params is not None:
-        af = sf.load_airframe_safety(args.params)
+        af = airframe.load_airframe_safety(args.params)
         source = str(args.params)
     else:
-        af = sf.X500_V1
+        af = airframe.X500_V1
         source = "X500 v1 defaults (thesis eqs. 22-26)"
     overrides = {
         "mass_kg": ("--mass", args.mass),
@@ -508,14 +509,14 @@ def _airframe(args: argparse.Namespace) -> tuple[sf.AirframeSafety, str]:
     }
     given = {k: v for k, (_, v) in overrides.items() if v is not None}
     for key, value in given.items():
-        sf.airframe_from_mapping({key: value}, overrides[key][0])  # names the option
+        airframe.airframe_from_mapping({key: value}, overrides[key][0])  # names the option
     if given:
-        af = sf.airframe_from_mapping({**asdict(af), **given}, "the options")
+        af = airframe.airframe_from_mapping({**asdict(af), **given}, "the options")
         source += " with " + ", ".join(overrides[k][0] for k in given)
     return af, source
 
 
-def _thesis_check(af: sf.AirframeSafety) -> dict[str, Any]:
+def _thesis_check(af: airframe.AirframeSafety) -> dict[str, Any]:
     """The thesis' own worked numbers, from the same functions (for the X500 only)."""
     return {
         "free_fall_s_to_19.8J": sf.time_to_energy(af, sf.SKULL_FRACTURE_J),
@@ -606,7 +607,7 @@ def build_report(args: argparse.Namespace) -> dict[str, Any]:
             "channels": [asdict(r) for r in det.channels],
             "classes": classes,
         },
-        "thesis_check": _thesis_check(sf.X500_V1),
+        "thesis_check": _thesis_check(airframe.X500_V1),
     }
 
 

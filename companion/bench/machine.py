@@ -9,15 +9,14 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
-import subprocess
 import sys
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 from companion import _rnn
-from companion.hostinfo import cpu_model
 from companion.model.predictor import ISAS, isa_available
+from companion.util.hostinfo import cpu_model, source_revision
 
 PACKAGES = ("numpy", "torch", "onnxruntime", "onnx")
 # env variables that change how numpy's BLAS or the kernel dispatch behave; recorded as found
@@ -43,29 +42,6 @@ def kernel_module() -> dict[str, str]:
     except OSError:
         digest = "unreadable"
     return {"path": str(path), "sha256": digest}
-
-
-def source_revision() -> str | None:
-    """The git commit of the source tree (with "+dirty" if it has changes), or None."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        head = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None  # not a checkout, or no git (an installed package on the Pi)
-    return head + ("+dirty" if dirty else "") if head else None
 
 
 def machine_info(isa_used: str) -> dict[str, Any]:

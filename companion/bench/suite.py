@@ -25,7 +25,7 @@ from companion.bench.backends import (
 from companion.bench.timing import REPEATS, Timing, algorithm1, warmup_calls
 from companion.model import random_windows, reference
 from companion.model.predictor import Predictor
-from companion.progress import Progress
+from companion.util.progress import Progress
 
 Status = Literal["measured", "not installed", "unavailable", "failed"]
 BATCH_LABELS = {1: "1 window", 4: "4-motor batch"}

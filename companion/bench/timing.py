@@ -14,7 +14,7 @@ import statistics
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from companion.progress import Progress
+from companion.util.progress import Progress
 
 Runner = Callable[[int], int]
 """Make ``calls`` prediction calls; return the elapsed nanoseconds."""

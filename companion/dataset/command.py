@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from companion.dataset.windows import WindowSet
+    from companion.train.windows import WindowSet
 
 # name -> (target, one-line help). The target is "package.module" (its add_arguments(parser)
 # and run(args) -> int, the contract of companion.cli.COMMANDS) or "package.module:Object" for
@@ -25,11 +25,11 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "cut CSV recordings into the training windows file (.npz) the model is fitted on",
     ),
     "sim": (
-        "companion.sim.command",
+        "companion.dataset.sim_command",
         "simulate recordings of chosen propellers, faults, profiles and seeds (CSV)",
     ),
     "rig": (
-        "companion.sim.rig_command",
+        "companion.dataset.rig_command",
         "drive ESCs over DroneCAN from a profile and record their telemetry (CSV); "
         "simulated ESC nodes in virtual time by default, or real ones on socketcan/slcan",
     ),
@@ -168,7 +168,7 @@ class WindowsCommand:
             DatasetError: bad parameters, no windows at all, or the output cannot be written.
         """
         # NumPy and the windowing only now (see the module docstring)
-        from companion.dataset.windows import (  # noqa: PLC0415
+        from companion.train.windows import (  # noqa: PLC0415
             DatasetError,
             save_windows,
             windows_from_recordings,

@@ -18,10 +18,10 @@ from rich.live import Live
 from rich.panel import Panel
 from rich.text import Text
 
+from companion.core import payloads
 from companion.demo.timeline import impact_text
 from companion.monitor.render import render
 from companion.monitor.state import FleetState
-from companion.service import payloads
 
 if TYPE_CHECKING:
     from companion.demo.scenario import DemoRun

@@ -1,12 +1,12 @@
 """One SITL demo run: the onboard service, unchanged, against a simulated aircraft.
 
-- the vehicle: :class:`~companion.sim.mock_vehicle.MockVehicle` (the closed-loop X500 flying
-  :func:`~companion.sim.mock_vehicle.demo_mission`), a propeller fault on one motor at a chosen
+- the vehicle: :class:`~companion.sitl.mock_vehicle.MockVehicle` (the closed-loop X500 flying
+  :func:`~companion.sitl.mock_vehicle.demo_mission`), a propeller fault on one motor at a chosen
   time;
 - its CAN bus: four simulated DroneCAN ESC nodes reporting its motors and its flight
   controller's esc.RawCommand, on a python-can virtual channel
-  (:class:`~companion.sim.mock_vehicle.VehicleBus`);
-- its PX4: :class:`~companion.sim.mock_vehicle.VehiclePx4` over loopback UDP, MAVLink 2, to
+  (:class:`~companion.sitl.mock_vehicle.VehicleBus`);
+- its PX4: :class:`~companion.sitl.mock_vehicle.VehiclePx4` over loopback UDP, MAVLink 2, to
   which the service's MAVSDK really connects;
 - the service: :class:`companion.service.app.Service` on the shipped params, with the demo's
   overrides only (:func:`demo_settings`): its bus, its MAVLink port, its policy, its recorder's
@@ -14,7 +14,7 @@
   MQTT only with a broker.
 
 Time: real time by default; ``speed`` > 1 runs the nodes, the commander and the service's
-injected clock faster (:class:`~companion.sim.mock_vehicle.ScaledWallClock`); MAVLink and
+injected clock faster (:class:`~companion.sitl.mock_vehicle.ScaledWallClock`); MAVLink and
 MAVSDK stay in real time.
 """
 
@@ -31,15 +31,15 @@ from pathlib import Path
 from typing import Any, Final
 from urllib.parse import urlsplit
 
-from companion.config import Settings, load_settings
+from companion.config.airframe import shipped_params_path
+from companion.config.params import Settings, load_settings
+from companion.config.response import FALLBACKS, POLICIES
 from companion.demo.timeline import Timeline
-from companion.detect.response_settings import FALLBACKS, POLICIES
 from companion.errors import CompanionError
-from companion.safety import shipped_params_path
 from companion.service.app import Service
 from companion.sim.conditions import CONDITIONS
-from companion.sim.esc_nodes import WallClock
-from companion.sim.mock_vehicle import (
+from companion.sitl.esc_nodes import WallClock
+from companion.sitl.mock_vehicle import (
     MockVehicle,
     ScaledWallClock,
     VehicleBus,

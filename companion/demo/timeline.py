@@ -16,8 +16,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
-from companion.safety import FATAL_J, SKULL_FRACTURE_J
-from companion.sim.mock_vehicle import Outcome
+from companion.respond.safety import FATAL_J, SKULL_FRACTURE_J
+from companion.sitl.mock_vehicle import Outcome
 
 SCHEMA: Final = "companion.demo-timeline/1"
 ORDER: Final = (

@@ -1,11 +1,11 @@
 """The demo's scenario in virtual time: the same mock vehicle, ESC nodes and bus as
-``companion demo``, and the service's synchronous core (:class:`~companion.service.core.
+``companion demo``, and the service's synchronous core (:class:`~companion.core.session.
 ServiceCore`, the decisions the live service makes) fed frame by frame through the real
 DroneCAN decoder, on a discrete-event clock. No sleeping and no MAVLink: the vehicle state
 reaches the core every 0.1 s as the MAVLink adapter hands it over, and the vehicle answers
 every command 5 ms later (accepting it, or denying it when asked).
 
-A minute of flight takes a few seconds: the benchmark (companion/benchmarks/demo_speed.py)
+A minute of flight takes a few seconds: the benchmark (companion/bench/speed/demo_speed.py)
 runs hundreds of these.
 """
 
@@ -18,15 +18,15 @@ from typing import Any, Final
 
 import can
 
-from companion.config import Settings, load_settings
-from companion.io.can_bus import TelemetryDecoder
-from companion.pipeline import Pipeline
-from companion.response import Action, ResponseStage, detector_response_time
-from companion.safety import shipped_params_path
-from companion.service import payloads
-from companion.service.core import ServiceCore
-from companion.sim.esc_nodes import VirtualClock
-from companion.sim.mock_vehicle import FC_NODE_ID, MockVehicle, Outcome, VehicleBus, demo_mission
+from companion.config.airframe import shipped_params_path
+from companion.config.params import Settings, load_settings
+from companion.core import payloads
+from companion.core.session import ServiceCore
+from companion.detect.stream import Pipeline
+from companion.io.dronecan.can_bus import TelemetryDecoder
+from companion.respond.stage import Action, ResponseStage, detector_response_time
+from companion.sitl.esc_nodes import VirtualClock
+from companion.sitl.mock_vehicle import FC_NODE_ID, MockVehicle, Outcome, VehicleBus, demo_mission
 from companion.telemetry import VehicleState
 
 STATE_PERIOD_S: Final = 0.1
@@ -74,7 +74,7 @@ def fly_virtual(
     """Fly one demo scenario in virtual time to vehicle time ``end_s`` (or the impact + 1 s).
 
     Args:
-        conditions, onset_s: per motor, as :class:`~companion.sim.mock_vehicle.MockVehicle`.
+        conditions, onset_s: per motor, as :class:`~companion.sitl.mock_vehicle.MockVehicle`.
         settings: the params (default: the shipped ones with the demo's policy, parachute).
         deny: a command kind the vehicle denies.
         pipeline: a fresh Pipeline to use (default: the settings' model and calibration).

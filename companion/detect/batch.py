@@ -1,6 +1,6 @@
 """The detector over one motor's whole recording at once: calibration and bulk evaluation.
 
-It decides exactly what :class:`companion.pipeline.Pipeline` decides sample by sample (the
+It decides exactly what :class:`companion.detect.stream.Pipeline` decides sample by sample (the
 tests hold the two together); arrays instead of a loop make hundreds of simulated flight
 hours affordable. Predictions come from the same compiled streams the pipeline runs
 (:func:`predictions`), so the only difference is where the loop is.

@@ -163,7 +163,7 @@ async def _terminal(settings: BrokerSettings, state: FleetState, *, bell: bool) 
 async def _web(
     settings: BrokerSettings, state: FleetState, address: str, password_file: Path | None
 ) -> None:
-    from companion.io.mqtt import MqttConfigError, read_password_file
+    from companion.io.mqtt.publisher import MqttConfigError, read_password_file
     from companion.monitor.subscriber import MonitorSubscriber
     from companion.monitor.web import WebServer, parse_address
 

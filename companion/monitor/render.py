@@ -18,7 +18,7 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from companion.clock_text import clock
+from companion.util.clock_text import clock
 
 STATE_STYLE: Final[Mapping[str, str]] = {
     "ok": "bold green",

@@ -1,7 +1,7 @@
 """The monitor's MQTT side: subscribe to every vehicle's topics and feed a
 :class:`~companion.monitor.state.FleetState`.
 
-:class:`MonitorSubscriber` is the read-only mirror of :class:`companion.io.mqtt.MqttPublisher`:
+:class:`MonitorSubscriber` is the read-only mirror of :class:`companion.io.mqtt.publisher.MqttPublisher`:
 the same URL forms, TLS and credentials (the service's ``[mqtt]`` settings: docs/mqtt.md), one
 connection that reconnects with jittered exponential backoff and never raises for a broker
 problem; the state shows the broker as unreachable, with the reason, meanwhile. It publishes
@@ -23,7 +23,7 @@ from typing import Final
 
 import aiomqtt
 
-from companion.io.mqtt import (
+from companion.io.mqtt.publisher import (
     MqttConfigError,
     _describe,
     _parse_url,

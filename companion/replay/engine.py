@@ -1,4 +1,4 @@
-"""The replay engine: a log's records through the live :class:`~companion.pipeline.Pipeline`
+"""The replay engine: a log's records through the live :class:`~companion.detect.stream.Pipeline`
 (and, where given, the response stage) on the log's own clock, as fast as the machine allows.
 
 Nothing here decides anything: the Pipeline is the one the onboard service runs, fed the same
@@ -30,10 +30,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.detect.config import DECIDING_STATES
+from companion.detect.stream import Assessment, Event, Pipeline
 from companion.errors import InputError
-from companion.io.log_detect import ESC, SAMPLE, SETPOINT, TICK, VEHICLE, FlightLog
-from companion.pipeline import Assessment, Event, Pipeline
-from companion.response import Action, Judgement
+from companion.io.logs.detect import ESC, SAMPLE, SETPOINT, TICK, VEHICLE, FlightLog
+from companion.respond.stage import Action, Judgement
 from companion.telemetry import EscReading, MotorSample, Setpoint, VehicleState
 
 VERDICTS: Final = ("healthy", "fault", "no_telemetry", "rate_too_low", "not_judged")
@@ -45,7 +45,7 @@ _CHUNK: Final = 65_536
 
 
 class Stage(Protocol):
-    """What the engine asks of the response stage (:class:`companion.response.ResponseStage`)."""
+    """What the engine asks of the response stage (:class:`companion.respond.stage.ResponseStage`)."""
 
     def vehicle(self, s: VehicleState) -> Sequence[Any]: ...
     def assess(self, a: Assessment) -> Sequence[Any]: ...

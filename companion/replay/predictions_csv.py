@@ -1,6 +1,6 @@
 """``--csv``: a replay's predictions as a CSV recording with the prediction columns
 (shared/DESIGN.md "CSV recording"), readable by ``companion replay`` itself and by
-:func:`companion.io.recording.read_recording`."""
+:func:`companion.io.logs.recording.read_recording`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.io.recording import RecordingWriter
+from companion.io.logs.recording import RecordingWriter
 from companion.replay.engine import ReplayResult
 
 

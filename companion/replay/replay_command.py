@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from companion.errors import CompanionError
-from companion.progress import Progress
 from companion.replay.run import Options, find_logs, replay_job, replay_path
+from companion.util.progress import Progress
 
 EXIT_OK, EXIT_ERROR, EXIT_FAULT, EXIT_NOTHING_JUDGED = 0, 1, 3, 4
 EPILOG = """\

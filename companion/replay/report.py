@@ -10,9 +10,9 @@ import math
 from collections import Counter
 from typing import Any, Final
 
-from companion.clock_text import EPOCH_AFTER, clock
-from companion.pipeline import Event
+from companion.detect.stream import Event
 from companion.replay.engine import SIGNALS, ReplayResult
+from companion.util.clock_text import EPOCH_AFTER, clock
 
 SCHEMA: Final = "companion-replay/1"
 MAX_EVENTS_SHOWN: Final = 8

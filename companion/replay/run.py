@@ -12,11 +12,11 @@ from pathlib import Path
 from typing import Any
 
 from companion.detect.calibration import CalibrationError
+from companion.detect.stream import Pipeline
 from companion.errors import CompanionError
-from companion.pipeline import Pipeline
+from companion.io.logs.sources import load
 from companion.replay.engine import ReplayResult, Stage, replay
 from companion.replay.report import to_json
-from companion.replay.sources import load
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,7 @@ def replay_job(path: str, opts: Options) -> dict[str, Any]:
 def find_logs(directory: Path) -> tuple[list[Path], list[Path]]:
     """The files under ``directory`` (recursively, sorted) that are logs by their content,
     and the others."""
-    from companion.io.log_detect import sniff  # noqa: PLC0415
+    from companion.io.logs.detect import sniff  # noqa: PLC0415
 
     logs: list[Path] = []
     others: list[Path] = []

@@ -1,7 +1,7 @@
 """``--what-if``: the response stage a replay asks "what would you have done".
 
 ``--what-if policy=land,min_height_m=5,params=FILE,calibration=FILE``: every key but ``params``
-and ``calibration`` is a ``[response]`` setting (companion/detect/response_settings.py, checked
+and ``calibration`` is a ``[response]`` setting (companion/config/response.py, checked
 as the params loader checks it); ``params`` is a params file whose ``[safety]`` table describes
 the airframe (default: the X500's); ``calibration`` replays with that calibration instead of the
 model's own (an adapted one, say). Replay never sends anything: an action in the report is
@@ -12,11 +12,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from companion.detect.response_settings import response_settings_from_mapping
+from companion.config.airframe import AirframeSafety
+from companion.config.response import response_settings_from_mapping
+from companion.detect.stream import Pipeline
 from companion.errors import ConfigError
-from companion.pipeline import Pipeline
-from companion.response import ResponseStage, detector_response_time
-from companion.safety import AirframeSafety
+from companion.respond.stage import ResponseStage, detector_response_time
 
 EXTRA_KEYS = ("params", "calibration")
 
@@ -61,7 +61,7 @@ def build_stage(settings: Mapping[str, str], pipeline: Pipeline) -> ResponseStag
     response = response_settings_from_mapping(table, "--what-if")
     airframe = AirframeSafety()
     if "params" in settings:
-        from companion.config import load_settings  # noqa: PLC0415
+        from companion.config.params import load_settings  # noqa: PLC0415
 
         airframe = load_settings(settings["params"]).safety
     return ResponseStage(

@@ -1,19 +1,19 @@
 """`companion run`: the asyncio shell around the Pipeline and the response stage.
 
 One ``TaskGroup`` of named tasks, each owning one kind of I/O; the decisions are made by
-:class:`~companion.service.core.ServiceCore` (synchronous, no I/O), called right where a
+:class:`~companion.core.session.ServiceCore` (synchronous, no I/O), called right where a
 record arrives:
 
-- ``can``: the DroneCAN reader (:class:`~companion.io.can_bus.EscBusReader`) hands every
+- ``can``: the DroneCAN reader (:class:`~companion.io.dronecan.can_bus.EscBusReader`) hands every
   ``esc.Status`` and ``esc.RawCommand`` to the core in arrival order, in the loop's thread,
   with no queue between the frame and the decision. It only ever receives: the service never
   transmits on the CAN bus. A failing bus is reopened with backoff; meanwhile the Pipeline's
   timeouts report the silence as ``telemetry_lost``.
-- ``mavlink``: MAVSDK v4 (:class:`~companion.io.mavlink.VehicleLink`): the vehicle state, PX4's
+- ``mavlink``: MAVSDK v4 (:class:`~companion.io.mavlink.link.VehicleLink`): the vehicle state, PX4's
   actuator outputs when they are the throttle source, STATUSTEXT and the commands. It
   reconnects by itself; while it is down the detector runs on and the response stage sees the
   vehicle state go stale (so no command can pass the interlocks).
-- ``mqtt``: the ground station's status (:class:`~companion.io.mqtt.MqttPublisher`), outbound
+- ``mqtt``: the ground station's status (:class:`~companion.io.mqtt.publisher.MqttPublisher`), outbound
   only, from a bounded outbox: a dead broker never slows the core.
 - ``commands``: carries out the response stage's actions one attempt at a time, and tells the
   stage how each ended; the latch is written to disk before the first attempt is sent.
@@ -40,33 +40,29 @@ from typing import Any, Final
 
 import can
 
-from companion.aio import cancel_all
-from companion.config import Settings, check_against_calibration
-from companion.errors import CompanionError
-from companion.io.can_bus import (
-    CanBusError,
-    EscBusReader,
-    ReaderStats,
-    open_bus,
-    telemetry_filters,
-)
-from companion.io.mavlink import VehicleLink, policy_warnings
-from companion.io.mavlink_commands import PX4_POLICY_PARAMS
-from companion.io.mqtt import MqttPublisher, read_password_file
-from companion.pipeline import Pipeline
-from companion.response import (
+from companion.config.params import Settings
+from companion.core import payloads
+from companion.core.assemble import check_against_calibration
+from companion.core.latch_store import latch_path, load_latch, save_latch
+from companion.core.session import ServiceCore
+from companion.detect.stream import Pipeline
+from companion.errors import CanBusError, CompanionError
+from companion.io.dronecan.can_bus import EscBusReader, ReaderStats, open_bus, telemetry_filters
+from companion.io.mavlink.commands import PX4_POLICY_PARAMS
+from companion.io.mavlink.link import VehicleLink, policy_warnings
+from companion.io.mqtt.publisher import MqttPublisher, read_password_file
+from companion.respond.stage import (
     Action,
     Judgement,
     Latch,
     ResponseStage,
     detector_response_time,
 )
-from companion.service import payloads, sd_notify
-from companion.service.core import ServiceCore
+from companion.service import sd_notify
 from companion.service.health import CpuMeter, Latencies, rss_mb
-from companion.service.latch_store import latch_path, load_latch, save_latch
 from companion.service.recorder import FlightRecorder
 from companion.telemetry import EscReading, Setpoint, VehicleState
+from companion.util.aio import cancel_all
 
 log = logging.getLogger("companion.service")
 
@@ -94,7 +90,7 @@ class Service:
     """The onboard service for one params file.
 
     Args:
-        settings: the loaded params (:func:`companion.config.load_settings`).
+        settings: the loaded params (:func:`companion.config.params.load_settings`).
         clock: the monotonic clock every record is stamped on (s).
         sleep: sleeps for a duration of that clock (``asyncio.sleep`` in real time).
         bus: an open CAN bus to read instead of opening ``settings.can.bus`` (tests, the demo).

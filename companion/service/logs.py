@@ -28,8 +28,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal, TextIO
 
+from companion.detect.stream import ALARM_STATES, Assessment, Event
 from companion.errors import ConfigError
-from companion.pipeline import ALARM_STATES, Assessment, Event
 
 LogFormat = Literal["json", "logfmt"]
 FORMATS: Final = ("json", "logfmt")
@@ -213,7 +213,7 @@ def event_fields(e: Event) -> dict[str, Field]:
 
 
 def log_event(logger: logging.Logger, e: Event, /, **fields: Any) -> None:
-    """One line for a Pipeline event (its :meth:`~companion.pipeline.Event.describe` text)."""
+    """One line for a Pipeline event (its :meth:`~companion.detect.stream.Event.describe` text)."""
     log_fields(
         logger, event_level(e.kind), e.describe(), event="event", **event_fields(e), **fields
     )

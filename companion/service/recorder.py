@@ -28,11 +28,11 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Final
 
+from companion.detect.stream import Assessment
 from companion.errors import CompanionError
-from companion.io.recording import DECIMALS, RecordingError, RecordingWriter
-from companion.pipeline import Assessment
-from companion.service import input_log
-from companion.service.input_log import Scalar
+from companion.io.logs import input_log
+from companion.io.logs.input_log import Scalar
+from companion.io.logs.recording import DECIMALS, RecordingError, RecordingWriter
 from companion.service.logs import log_fields
 from companion.telemetry import EscReading, Setpoint, VehicleState
 

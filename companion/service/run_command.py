@@ -8,9 +8,10 @@ import os
 import sys
 from pathlib import Path
 
-from companion.config import check_against_calibration, effective_text, load_settings, params_help
+from companion.config.airframe import shipped_params_path
+from companion.config.params import effective_text, load_settings, params_help
+from companion.core.assemble import check_against_calibration
 from companion.errors import ConfigError
-from companion.safety import shipped_params_path
 
 DESCRIPTION = """\
 The onboard service: reads the ESC telemetry and the throttle off the DroneCAN bus (or PX4's

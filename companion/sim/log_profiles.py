@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import CompanionError
-from companion.io.ulog import ThrottleSeries, ThrottleSource, read_ulog
+from companion.io.logs.ulog import ThrottleSeries, ThrottleSource, read_ulog
 
 F64 = NDArray[np.float64]
 
@@ -260,7 +260,7 @@ def profile_from_ulog(
     """Read a PX4 log's throttle set-points and put them on a ``rate_hz`` grid.
 
     Arguments after ``path`` are those of
-    :meth:`companion.io.ulog.UlogData.motor_throttle` and :func:`resample`.
+    :meth:`companion.io.logs.ulog.UlogData.motor_throttle` and :func:`resample`.
 
     Raises:
         LogError: the file cannot be read or lacks throttle (see ``read_ulog``).

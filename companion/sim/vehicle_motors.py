@@ -1,6 +1,6 @@
 """The motors of one vehicle, shared by its simulated ESC nodes.
 
-A :class:`~companion.sim.esc_nodes.SimEscNode` steps a motor of its own on a bench supply by
+A :class:`~companion.sitl.esc_nodes.SimEscNode` steps a motor of its own on a bench supply by
 default. Given a :class:`MotorSource`, the nodes of one vehicle step one shared set of
 motors instead, once per ESC period, so a rig or a mock vehicle sees what
 ``companion dataset sim`` simulates:

@@ -251,7 +251,7 @@ def load_motors(paths: list[Path]) -> list[AdaptMotor]:
 def _csv_motors(p: Path) -> list[AdaptMotor]:
     from companion.detect.adapt import AdaptMotor  # noqa: PLC0415
     from companion.detect.batch import MotorArrays  # noqa: PLC0415
-    from companion.io.recording import read_recording  # noqa: PLC0415
+    from companion.io.logs.recording import read_recording  # noqa: PLC0415
 
     rec = read_recording(p)
     return [
@@ -264,7 +264,7 @@ def _ulog_motors(p: Path) -> list[AdaptMotor]:
 
     from companion.detect.adapt import AdaptMotor  # noqa: PLC0415
     from companion.detect.batch import MotorArrays  # noqa: PLC0415
-    from companion.io.ulog import read_ulog  # noqa: PLC0415
+    from companion.io.logs.ulog import read_ulog  # noqa: PLC0415
 
     log = read_ulog(p)
     esc = log.esc_status()

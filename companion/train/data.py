@@ -3,7 +3,7 @@ the standardization and the envelope. NumPy only.
 
 Everything is fitted on the training split alone, so validation measures what the model does
 on recordings it has never seen, standardization included. The split is by recording
-(:func:`companion.dataset.windows.split_by_recording`): windows of one recording overlap by
+(:func:`companion.train.windows.split_by_recording`): windows of one recording overlap by
 all but one sample, and a split by window would validate on the training data.
 """
 
@@ -18,15 +18,15 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.dataset.windows import (
+from companion.io.logs.recording import RecordingError
+from companion.train.config import TrainConfig, TrainError
+from companion.train.windows import (
     DatasetError,
     WindowSet,
     load_windows,
     split_by_recording,
     windows_from_recordings,
 )
-from companion.io.recording import RecordingError
-from companion.train.config import TrainConfig, TrainError
 
 F32 = NDArray[np.float32]
 STD_FLOOR_REL: Final = 1e-2

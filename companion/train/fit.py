@@ -22,12 +22,12 @@ import torch
 
 from companion.model.format import Model
 from companion.model.randomize import random_model
-from companion.progress import Progress
 from companion.train.checkpoint import load_checkpoint, save_checkpoint
 from companion.train.config import TrainConfig, TrainError
 from companion.train.data import TrainingData
 from companion.train.objective import learning_rate, weighted_euclidean
 from companion.train.torch_nets import PredictionNet
+from companion.util.progress import Progress
 
 EVAL_BATCH = 16_384
 PROGRESS_EVERY = 64  # batches between two updates of the bar's loss (a redraw costs little)

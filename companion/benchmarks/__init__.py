@@ -1,4 +1,0 @@
-"""Timing scripts of each part, run as ``python -m companion.benchmarks.<name>``.
-
-Not imported by the product: each prints its own numbers (docs/performance.md records them).
-"""

@@ -1,0 +1,363 @@
+"""``params/<vehicle>.toml``: the onboard service's configuration, loaded once and checked.
+
+:func:`load_settings` reads the file with the standard library's ``tomllib`` and checks every
+value against the field table of :mod:`companion.config.fields` (our tables),
+:mod:`companion.config.response` (``[response]``) and :mod:`companion.respond.safety`
+(``[safety]``), then the rules between fields (one entry per motor, TLS only with ``mqtts://``,
+files that must exist). Anything wrong raises :class:`~companion.errors.ConfigError` naming the
+file, ``table.key`` and what is allowed, before anything connects.
+:func:`check_against_calibration` then holds the file against the model and calibration it names.
+docs/configuration.md says why there is no validation library.
+
+The text forms (``companion run --help-params``, ``--check``, the shipped file) are in
+:mod:`companion.config.text` and re-exported here.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Mapping
+from dataclasses import fields
+from pathlib import Path
+from typing import Any, Final
+from urllib.parse import urlsplit
+
+from companion.config.airframe import airframe_from_mapping, shipped_params_path
+from companion.config.bus_spec import parse_bus_spec
+from companion.config.fields import (
+    NAME_PATTERN,
+    NAME_RULE,
+    TABLES,
+    CanSettings,
+    LogSettings,
+    MavlinkSettings,
+    ModelSettings,
+    MqttSettings,
+    RecorderSettings,
+    Settings,
+    Spec,
+    ThrottleSettings,
+    VehicleSettings,
+    split_host_port,
+)
+from companion.config.response import ResponseSettings, response_settings_from_mapping
+from companion.config.text import effective_text, params_help, params_template
+from companion.errors import CanBusError, ConfigError
+
+__all__ = [
+    "CanSettings",
+    "LogSettings",
+    "MavlinkSettings",
+    "ModelSettings",
+    "MqttSettings",
+    "RecorderSettings",
+    "ResponseSettings",
+    "Settings",
+    "ThrottleSettings",
+    "VehicleSettings",
+    "effective_text",
+    "load_settings",
+    "params_help",
+    "params_template",
+    "shipped_params_path",
+    "state_directory",
+]
+
+STATE_FALLBACK: Final = "companion-state"
+"""The state directory outside systemd, relative to the working directory."""
+MAVSDK_SCHEMES: Final = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol")
+_REFUSED_TABLES: Final = {
+    "detector": "the detector's settings come from the calibration file ([model] calibration) "
+    "and are never overridden by params; recalibrate instead (companion train calibrate, or "
+    "companion train adapt for a new airframe)",
+}
+
+
+def state_directory(environ: Mapping[str, str] | None = None) -> Path:
+    """Where the service keeps its state: the first entry of ``$STATE_DIRECTORY`` (systemd sets
+    it from StateDirectory=, colon-separated when there are several), else ``./companion-state``;
+    absolute."""
+    env = os.environ if environ is None else environ
+    first = env.get("STATE_DIRECTORY", "").split(":", 1)[0]
+    return Path(first or STATE_FALLBACK).absolute()
+
+
+def load_settings(
+    path: str | os.PathLike[str], *, environ: Mapping[str, str] | None = None
+) -> Settings:
+    """Read and check a params file.
+
+    Args:
+        path: the TOML file. Every table and key is optional (a missing one keeps the X500
+            default); relative paths in it resolve against its directory.
+        environ: the environment for ``$STATE_DIRECTORY`` (default ``os.environ``).
+
+    Raises:
+        ConfigError: the file is missing or not TOML; an unknown or refused table ([detector]);
+            an unknown key; a value of the wrong type, out of range or not one of the choices;
+            lists whose length is not vehicle.n_motors; a bad CAN spec, MAVSDK or MQTT URL; a
+            TLS, password or model file that does not exist. The message names the file,
+            ``table.key`` and what is allowed.
+    """
+    p = Path(path).absolute()
+    try:
+        with p.open("rb") as f:
+            doc = tomllib.load(f)
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    known = [*TABLES, "response", "safety"]
+    for name, table in doc.items():
+        if name in _REFUSED_TABLES:
+            raise ConfigError(f"{p}: a [{name}] table is not allowed: {_REFUSED_TABLES[name]}")
+        if name not in known:
+            raise ConfigError(f"{p}: unknown table [{name}] (known: {', '.join(known)})")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{p}: {name} must be a table ([{name}]), got {table!r}")
+
+    base = p.parent
+    state = state_directory(environ)
+    raw = {name: _table(p, name, doc.get(name, {})) for name in TABLES}
+    vehicle = VehicleSettings(**raw["vehicle"])
+    n = vehicle.n_motors
+    _check_name(p, "vehicle.name", vehicle.name)
+    _check_per_motor(p, "vehicle.motor_order", vehicle.motor_order, n, distinct=True)
+    _check_per_motor(p, "vehicle.spin", vehicle.spin, n, distinct=False)
+
+    can_s = CanSettings(**raw["can"])
+    _check_bus(p, can_s.bus)
+    _check_per_motor(p, "can.esc_to_motor", can_s.esc_to_motor, n, distinct=True)
+    if sorted(can_s.esc_to_motor) != list(range(n)):
+        raise ConfigError(
+            f"{p}: can.esc_to_motor = {list(can_s.esc_to_motor)} must name each motor "
+            f"0..{n - 1} exactly once"
+        )
+
+    throttle = ThrottleSettings(**raw["throttle"])
+    _check_per_motor(p, "throttle.output_channels", throttle.output_channels, n, distinct=True)
+    if throttle.output_max <= throttle.output_min:
+        raise ConfigError(
+            f"{p}: throttle.output_max ({throttle.output_max:g}) must be above "
+            f"throttle.output_min ({throttle.output_min:g})"
+        )
+
+    mavlink = MavlinkSettings(**raw["mavlink"])
+    _check_mavsdk_url(p, mavlink.url)
+
+    model = ModelSettings(
+        **{k: _path(p, base, f"model.{k}", v, must_exist=True) for k, v in raw["model"].items()}
+    )
+
+    mqtt = _mqtt(p, base, raw["mqtt"], vehicle.name)
+
+    rec = dict(raw["recorder"])
+    directory = _path(p, base, "recorder.directory", rec.pop("directory", ""), must_exist=False)
+    recorder = RecorderSettings(directory=directory or state / "recordings", **rec)
+    if recorder.keep_mb < recorder.rotate_mb:
+        raise ConfigError(
+            f"{p}: recorder.keep_mb ({recorder.keep_mb:g} MB) must be at least "
+            f"recorder.rotate_mb ({recorder.rotate_mb:g} MB)"
+        )
+
+    response = response_settings_from_mapping(doc.get("response", {}), f"{p}: [response]")
+    safety = airframe_from_mapping(doc.get("safety", {}), f"{p}: [safety]")
+    return Settings(
+        path=p,
+        vehicle=vehicle,
+        can=can_s,
+        throttle=throttle,
+        mavlink=mavlink,
+        model=model,
+        response=response,
+        mqtt=mqtt,
+        recorder=recorder,
+        log=LogSettings(**raw["log"]),
+        safety=safety,
+        state_directory=state,
+    )
+
+
+# --- checking values ------------------------------------------------------------------------------
+
+
+def range_text(spec: Spec) -> str:
+    """The allowed values as the errors and the docs say them: ``1..2 Hz``, ``one of a, b``."""
+    unit = f" {spec.unit}" if spec.unit else ""
+    if spec.kind == "bool":
+        return "true or false"
+    if spec.kind in ("choice", "choices"):
+        return "one of " + ", ".join(spec.choices)
+    if spec.kind in ("int", "float", "ints"):
+        return f"{spec.low:g}..{spec.high:g}{unit}"
+    if spec.kind == "path":
+        return "a path (relative to this file's directory)"
+    return "a string"
+
+
+def check_value(spec: Spec, value: Any, where: str) -> Any:
+    """``value`` from the TOML file, type- and range-checked; ints become floats for floats,
+    lists become tuples. Paths and strings are returned as given (the loader resolves and
+    checks their meaning).
+
+    Raises:
+        ConfigError: ``where`` (``FILE: table.key``) is named with the allowed values.
+    """
+    rng = range_text(spec)
+    if spec.kind == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
+        return value
+    if spec.kind in ("str", "path"):
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        if "\x00" in value:
+            raise ConfigError(f"{where} must not contain a NUL character")
+        return value
+    if spec.kind == "choice":
+        if not isinstance(value, str) or value not in spec.choices:
+            raise ConfigError(f"{where} must be {rng}, got {value!r}")
+        return value
+    if spec.kind in ("int", "float"):
+        return _number(spec, value, where, spec.kind == "int", rng)
+    if not isinstance(value, list) or not value:
+        what = "integers" if spec.kind == "ints" else "strings"
+        raise ConfigError(f"{where} must be a list of {what} ({rng}), one per motor, got {value!r}")
+    if spec.kind == "ints":
+        return tuple(_number(spec, v, f"{where}[{i}]", True, rng) for i, v in enumerate(value))
+    for i, v in enumerate(value):
+        if not isinstance(v, str) or v not in spec.choices:
+            raise ConfigError(f"{where}[{i}] must be {rng}, got {v!r}")
+    return tuple(value)
+
+
+def _number(spec: Spec, value: Any, where: str, integral: bool, rng: str) -> int | float:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or (integral and not isinstance(value, int))
+    ):
+        kind = "an integer" if integral else "a number"
+        raise ConfigError(f"{where} must be {kind} in {rng}, got {value!r}")
+    if not (math.isfinite(value) and spec.low <= value <= spec.high):
+        raise ConfigError(f"{where} = {value!r} is outside {rng}")
+    return int(value) if integral else float(value)
+
+
+# --- helpers -----------------------------------------------------------------------------------
+
+
+def _table(p: Path, name: str, table: Mapping[str, Any]) -> dict[str, Any]:
+    """A table's values checked one by one (not yet against each other)."""
+    specs: Mapping[str, Spec] = TABLES[name].fields
+    known = [f.name for f in fields(TABLES[name].cls)]
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if key not in specs:
+            raise ConfigError(f"{p}: unknown key {name}.{key} (known: {', '.join(known)})")
+        out[key] = check_value(specs[key], value, f"{p}: {name}.{key}")
+    return out
+
+
+def _check_name(p: Path, where: str, value: str) -> None:
+    if not NAME_PATTERN.fullmatch(value):
+        raise ConfigError(f"{p}: {where} = {value!r} must be {NAME_RULE}")
+
+
+def _check_per_motor(
+    p: Path, where: str, values: tuple[Any, ...], n_motors: int, *, distinct: bool
+) -> None:
+    if len(values) != n_motors:
+        raise ConfigError(
+            f"{p}: {where} has {len(values)} entries, vehicle.n_motors is {n_motors}: one per motor"
+        )
+    if distinct and len(set(values)) != len(values):
+        raise ConfigError(f"{p}: {where} = {list(values)} repeats an entry: each must be distinct")
+
+
+def _check_bus(p: Path, spec: str) -> None:
+    # Parsed, never opened: loading the params must not touch the bus.
+    try:
+        parse_bus_spec(spec)
+    except CanBusError as exc:
+        raise ConfigError(f"{p}: can.bus: {exc}") from exc
+
+
+def _check_mavsdk_url(p: Path, url: str) -> None:
+    scheme, sep, rest = url.partition("://")
+    where = f"{p}: mavlink.url = {url!r}"
+    if not sep or scheme not in MAVSDK_SCHEMES:
+        raise ConfigError(
+            f"{where}: the scheme must be one of {', '.join(s + '://' for s in MAVSDK_SCHEMES)}"
+        )
+    if scheme.startswith("serial"):
+        device, colon, baud = rest.rpartition(":") if ":" in rest else (rest, "", "")
+        if not device or (colon and not (baud.isdigit() and int(baud) > 0)):
+            raise ConfigError(
+                f"{where}: expected {scheme}://DEVICE[:BAUD], e.g. /dev/ttyAMA0:921600"
+            )
+        return
+    try:
+        host, port = split_host_port(rest)
+    except ValueError:
+        host, port = "", None
+    if not host or port is None or "/" in host:
+        raise ConfigError(f"{where}: expected {scheme}://HOST:PORT with PORT 1..65535")
+
+
+def _mqtt(p: Path, base: Path, raw: Mapping[str, Any], vehicle_name: str) -> MqttSettings:
+    values = dict(raw)
+    for key in ("tls_ca", "tls_cert", "tls_key", "password_file"):
+        if key in values:
+            values[key] = _path(p, base, f"mqtt.{key}", values[key], must_exist=True)
+    values["vehicle_id"] = values.get("vehicle_id", "") or vehicle_name
+    m = MqttSettings(**values)
+    _check_name(p, "mqtt.vehicle_id", m.vehicle_id)
+    where = f"{p}: mqtt.url = {m.url!r}"
+    parts = urlsplit(m.url)
+    if parts.scheme not in ("mqtt", "mqtts"):
+        raise ConfigError(f"{where}: the scheme must be mqtt:// or mqtts://")
+    if "@" in parts.netloc:
+        raise ConfigError(
+            f"{where}: no credentials in the URL; use mqtt.username and mqtt.password_file"
+        )
+    if parts.path not in ("", "/") or parts.query or parts.fragment:
+        raise ConfigError(f"{where}: expected {parts.scheme}://HOST[:PORT] and nothing after it")
+    try:
+        host, _ = split_host_port(parts.netloc)
+    except ValueError:
+        raise ConfigError(f"{where}: the port must be 1..65535") from None
+    if not host:
+        raise ConfigError(f"{where}: no host")
+    if not m.use_tls:
+        given = [k for k in ("tls_ca", "tls_cert", "tls_key") if getattr(m, k) is not None]
+        if given:
+            raise ConfigError(
+                f"{p}: mqtt.{given[0]} is set but mqtt.url is mqtt:// (plain TCP): use "
+                "mqtts:// for TLS"
+            )
+    if (m.tls_cert is None) != (m.tls_key is None):
+        raise ConfigError(f"{p}: mqtt.tls_cert and mqtt.tls_key go together: set both or neither")
+    if m.password_file is not None and not m.username:
+        raise ConfigError(
+            f"{p}: mqtt.password_file needs mqtt.username (MQTT has no "
+            "password without a user name)"
+        )
+    return m
+
+
+def _path(p: Path, base: Path, where: str, value: str, *, must_exist: bool) -> Path | None:
+    """A path of the file: ``""`` = None, relative = relative to ``base`` (the file's
+    directory), normalized but symlinks kept (what the operator wrote)."""
+    if value == "":
+        return None
+    path = Path(os.path.normpath(base / Path(value).expanduser()))
+    if must_exist:
+        if not path.is_file():
+            what = "does not exist" if not path.exists() else "is not a file"
+            raise ConfigError(f"{p}: {where} = {value!r}: {path} {what}")
+        if not os.access(path, os.R_OK):
+            raise ConfigError(f"{p}: {where} = {value!r}: {path} is not readable by this user")
+    return path

@@ -1,0 +1,386 @@
+"""Typed, versioned MQTT payloads (docs/mqtt.md; one JSON Schema each in docs/schemas/).
+
+Every payload is a plain dict that :class:`companion.io.mqtt.publisher.MqttPublisher` sends as JSON, with
+the same envelope: ``schema`` (``companion.<kind>/<version>``: a consumer checks it before
+reading anything else), ``vehicle``, ``t`` (s, the service's monotonic clock, the one the
+readings and the events are stamped on) and ``time`` (UTC ISO 8601 wall clock, for people and
+for lining up with other logs). Values that are unknown are ``null`` (never NaN: MQTT consumers
+are JSON parsers), so the builders turn NaN and infinities into None.
+
+A change that removes or retypes a field bumps the kind's version; adding an optional field
+does not (the schemas allow additional properties for that reason).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from functools import cache
+from importlib import metadata
+from typing import TYPE_CHECKING, Any, Final
+
+if TYPE_CHECKING:  # types only: building a payload needs none of these modules loaded
+    from companion.detect.calibration import Calibration
+    from companion.detect.stream import Assessment, Event
+    from companion.io.dronecan.can_bus import ReaderStats
+    from companion.telemetry import VehicleState
+
+VERSIONS: Final[Mapping[str, int]] = {
+    "status": 1,
+    "motor": 1,
+    "event": 1,
+    "action": 1,
+    "judgement": 1,
+}
+"""The current version of each payload kind (``schema`` is ``companion.<kind>/<version>``)."""
+
+SEVERITY: Final[Mapping[str, str]] = {
+    "fault": "critical",
+    "common_cause": "critical",
+    "warning": "warning",
+    "telemetry_lost": "warning",
+    "sensor_invalid": "warning",
+    "command_lost": "warning",
+    "not_monitoring": "warning",
+    "rate_too_low": "warning",
+    "out_of_envelope": "info",
+    "envelope_asymmetry": "info",
+    "rate_mismatch": "info",
+    "time_step": "info",
+}
+"""How loud a ground station should be about an event kind (``info`` for any other)."""
+
+QUANTITIES: Final = ("rpm", "voltage_v", "current_a", "temperature_c")
+"""Field names of measured/predicted quadruples: rpm, V, A, degC (the Assessment's order)."""
+ERRORS: Final = ("E_rpm", "E_P", "E_T")
+
+
+def num(x: float | None) -> float | None:
+    """A float for JSON: None for None, NaN or an infinity."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+@cache
+def service_version() -> str:
+    """The installed companion package's version ("unknown" when run from a bare tree)."""
+    try:
+        return metadata.version("companion")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def wall_time(now: datetime | None = None) -> str:
+    """UTC ISO 8601 with milliseconds and a ``Z``: ``2026-12-01T10:00:00.123Z``."""
+    when = now if now is not None else datetime.now(UTC)
+    return when.astimezone(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def envelope(kind: str, vehicle: str, t: float, now: datetime | None = None) -> dict[str, Any]:
+    """The fields every payload starts with."""
+    return {
+        "schema": f"companion.{kind}/{VERSIONS[kind]}",
+        "vehicle": vehicle,
+        "t": num(t),
+        "time": wall_time(now),
+    }
+
+
+# -- status --------------------------------------------------------------------------------
+
+
+def status(
+    *,
+    vehicle: str,
+    t: float,
+    states: Sequence[str],
+    reasons: Sequence[str] | None = None,
+    policy: str,
+    dry_run: bool,
+    throttle_source: str,
+    vehicle_state: VehicleState | None = None,
+    vehicle_state_stale: bool = False,
+    latched_action: str | None = None,
+    latched_acknowledged: bool = False,
+    loop_lag_ms: float | None = None,
+    loop_lag_max_ms: float | None = None,
+    reader: ReaderStats | None = None,
+    internal_errors: int = 0,
+    cpu_percent: float | None = None,
+    rss_mb: float | None = None,
+    monitored_fraction: float | None = None,
+    mqtt: Mapping[str, Any] | None = None,
+    mavlink: Mapping[str, Any] | None = None,
+    version: str | None = None,
+    now: datetime | None = None,
+) -> dict[str, Any]:
+    """``companion/<vehicle>/status`` (retained, 1-2 Hz).
+
+    Args:
+        vehicle: the vehicle id. t: s, monotonic (the service's clock).
+        states, reasons: per motor, :data:`companion.detect.config.STATES` and the
+            ``not_monitoring`` reason (Pipeline.states(), Pipeline.reasons()).
+        policy: the response policy's name. dry_run: commands are decided, never sent.
+        throttle_source: ``raw_command``, ``actuator_outputs``, ... (the one chosen).
+        vehicle_state: the latest from the flight controller (None: none yet); its age is
+            ``t - vehicle_state.t``. vehicle_state_stale: the response stage treats it as
+            stale (the MAVLink link is down or silent).
+        latched_action: the action latched (``land``, ``terminate``, ``parachute``) or None;
+            latched_acknowledged: the vehicle acknowledged it.
+        loop_lag_ms, loop_lag_max_ms: the event loop's lag, the latest and the worst (ms).
+        reader: the CAN reader's counters (queue drops, decoder rejections, internal errors).
+        internal_errors: the service's own swallowed exceptions (added to the reader's).
+        cpu_percent: of one core, the service process. rss_mb: its resident memory (MiB).
+        monitored_fraction: 0..1, of the spinning motor-time spent in a deciding state.
+        mqtt, mavlink: link statistics (MqttPublisher.stats, the MAVLink adapter's).
+        version: the service's version (default: the installed package's).
+        now: the wall clock (default: now).
+    """
+    reasons = list(reasons) if reasons is not None else [""] * len(states)
+    vs = vehicle_state
+    vehicle_part: dict[str, Any] = {
+        "known": vs is not None,
+        "stale": bool(vehicle_state_stale or vs is None),
+        "age_s": num(t - vs.t) if vs is not None else None,
+        "armed": vs.armed if vs is not None else None,
+        "in_air": vs.in_air if vs is not None else None,
+        "mode": (vs.mode or None) if vs is not None else None,
+        "height_m": num(vs.height_m) if vs is not None else None,
+        "height_source": (vs.height_source or None) if vs is not None else None,
+        "vertical_speed_m_s": num(vs.vertical_speed_m_s) if vs is not None else None,
+    }
+    can: dict[str, Any] = {
+        "frames": 0,
+        "readings": 0,
+        "setpoints": 0,
+        "dropped_readings": 0,
+        "dropped_setpoints": 0,
+        "rejections": {},
+        "internal_errors": 0,
+    }
+    if reader is not None:
+        can = {
+            "frames": reader.frames,
+            "readings": reader.readings,
+            "setpoints": reader.setpoints,
+            "dropped_readings": reader.dropped_readings,
+            "dropped_setpoints": reader.dropped_setpoints,
+            "rejections": {str(k): int(v) for k, v in reader.rejections.items()},
+            "internal_errors": reader.internal_errors,
+        }
+    return {
+        **envelope("status", vehicle, t, now),
+        "version": version or service_version(),
+        "policy": policy,
+        "dry_run": bool(dry_run),
+        "throttle_source": throttle_source,
+        "vehicle_state": vehicle_part,
+        "motors": [
+            {"motor": i, "state": s, "reason": r or None}
+            for i, (s, r) in enumerate(zip(states, reasons, strict=True))
+        ],
+        "latched_action": (
+            {"kind": latched_action, "acknowledged": bool(latched_acknowledged)}
+            if latched_action
+            else None
+        ),
+        "health": {
+            "loop_lag_ms": num(loop_lag_ms),
+            "loop_lag_max_ms": num(loop_lag_max_ms),
+            "queue_drops": can["dropped_readings"] + can["dropped_setpoints"],
+            "decoder_rejections": sum(can["rejections"].values()),
+            "internal_errors": int(internal_errors) + can["internal_errors"],
+            "cpu_percent": num(cpu_percent),
+            "rss_mb": num(rss_mb),
+            "monitored_fraction": num(monitored_fraction),
+            "can": can,
+            "mqtt": _link(mqtt),
+            "mavlink": _link(mavlink),
+        },
+    }
+
+
+def _link(stats: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """A link's counters as JSON (numbers finite or null, everything else as given)."""
+    if stats is None:
+        return None
+    return {
+        str(k): num(v) if isinstance(v, float) else v
+        for k, v in stats.items()
+        if v is None or isinstance(v, bool | int | float | str)
+    }
+
+
+# -- motor ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Watched:
+    """One watched statistic as a ground station shows it: the channel's name
+    (``source.signal.n_filt``) and its threshold."""
+
+    channel: str
+    threshold: float
+
+
+def watched(calibration: Calibration) -> tuple[Watched, ...]:
+    """The calibration's channels and thresholds, in the order of ``Assessment.stats``
+    (computed once; :func:`motor` takes the result)."""
+    return tuple(Watched(c.name, float(c.threshold)) for c in calibration.channels)
+
+
+def _quad(q: Sequence[float]) -> dict[str, float | None]:
+    return {k: num(v) for k, v in zip(QUANTITIES, q, strict=True)}
+
+
+def motor(
+    a: Assessment,
+    channels: Sequence[Watched],
+    *,
+    vehicle: str,
+    now: datetime | None = None,
+) -> dict[str, Any]:
+    """``companion/<vehicle>/motor/<i>`` (<= 10 Hz): one Assessment.
+
+    Args:
+        a: the Pipeline's assessment of one reading (``a.t`` is the payload's ``t``).
+        channels: :func:`watched` of the pipeline's calibration (one per ``a.stats``).
+        vehicle: the vehicle id. now: the wall clock (default: now).
+
+    Raises:
+        ValueError: ``channels`` does not match ``a.stats`` (a different calibration).
+    """
+    if len(channels) != len(a.stats):
+        raise ValueError(
+            f"motor payload: {len(a.stats)} statistics but {len(channels)} watched channels"
+        )
+    stats = []
+    for w, s in zip(channels, a.stats, strict=True):
+        value = num(s)
+        stats.append(
+            {
+                "channel": w.channel,
+                "value": value,
+                "threshold": num(w.threshold),
+                "over": None if value is None else value > w.threshold,
+            }
+        )
+    return {
+        **envelope("motor", vehicle, a.t, now),
+        "motor": a.motor,
+        "state": a.state,
+        "reason": a.reason or None,
+        "throttle": num(a.throttle),
+        "setpoint_age_s": num(a.setpoint_age),
+        "measured": _quad(a.measured),
+        "predicted": _quad(a.predicted),
+        "free_run": _quad(a.free_run),
+        "errors": {k: num(v) for k, v in zip(ERRORS, a.errors, strict=True)},
+        "stats": stats,
+    }
+
+
+# -- events --------------------------------------------------------------------------------
+
+
+def event(e: Event, *, vehicle: str, now: datetime | None = None) -> dict[str, Any]:
+    """``companion/<vehicle>/event`` (QoS 1): a Pipeline event; ``motor`` is null for a
+    vehicle event (``Event.motor`` -1)."""
+    return {
+        **envelope("event", vehicle, e.t, now),
+        "kind": e.kind,
+        "severity": SEVERITY.get(e.kind, "info"),
+        "motor": e.motor if e.motor >= 0 else None,
+        "signal": e.signal or None,
+        "value": num(e.value),
+        "threshold": num(e.threshold),
+        "reason": e.reason or None,
+        "motors": list(e.motors),
+        "signals": list(e.signals),
+        "diagnosis": e.diagnosis or None,
+        "thrust_loss_pct": num(e.thrust_loss_pct) if e.diagnosis else None,
+        "message": e.describe(),
+    }
+
+
+def action(
+    *,
+    vehicle: str,
+    t: float,
+    kind: str,
+    reason: str,
+    motors: Sequence[int],
+    attempt: int,
+    result: str,
+    trigger: str = "",
+    dry_run: bool = False,
+    detail: str = "",
+    now: datetime | None = None,
+) -> dict[str, Any]:
+    """An action of the response stage on ``companion/<vehicle>/event`` (QoS 1): decided,
+    sent, acknowledged or refused.
+
+    Args:
+        t: s, monotonic. kind: ``land``, ``terminate`` or ``parachute``. reason: one line
+            (which motor, which signal, which rule). motors: the motors concerned.
+        attempt: 1, 2, ... result: ``decided`` (about to be sent, or not at all in a dry
+            run), ``accepted``, ``denied``, ``timeout``, ``failed`` or ``not_connected``.
+        trigger: the event kind that led to it. dry_run: decided only, never sent.
+        detail: more about the result (the vehicle's answer), "" for none.
+    """
+    return {
+        **envelope("action", vehicle, t, now),
+        "kind": kind,
+        "severity": "critical",
+        "reason": reason,
+        "motors": [int(m) for m in motors],
+        "attempt": int(attempt),
+        "result": result,
+        "trigger": trigger or None,
+        "dry_run": bool(dry_run),
+        "detail": detail or None,
+        "message": (
+            f"{'dry run: would ' if dry_run else ''}{kind} (attempt {attempt}): {result}"
+            f"{' - ' + detail if detail else ''}; {reason}"
+        ),
+    }
+
+
+def judgement(
+    *,
+    vehicle: str,
+    t: float,
+    trigger: str,
+    motors: Sequence[int],
+    action: str | None,
+    blocked_by: Sequence[str],
+    reason: str = "",
+    now: datetime | None = None,
+) -> dict[str, Any]:
+    """A decision of the response stage about an alarm, acted on or not, on
+    ``companion/<vehicle>/event`` (QoS 1).
+
+    Args:
+        trigger: the event kind judged. motors: the motors concerned. action: what it would
+            do or did (None: nothing). blocked_by: the interlocks that stopped it (empty:
+            none). reason: one line for a person ("" for a generated one).
+    """
+    blocked = [str(b) for b in blocked_by]
+    what = action or "no action"
+    message = reason or (
+        f"{trigger} on motors {', '.join(map(str, motors)) or '-'}: {what}"
+        f"{' blocked by ' + ', '.join(blocked) if blocked else ''}"
+    )
+    return {
+        **envelope("judgement", vehicle, t, now),
+        "trigger": trigger,
+        "severity": "warning" if action and blocked else "info",
+        "motors": [int(m) for m in motors],
+        "action": action,
+        "blocked_by": blocked,
+        "message": message,
+    }

@@ -1,0 +1,1 @@
+"""The ground station link over MQTT (:mod:`.publisher`)."""

@@ -1,0 +1,631 @@
+"""The response stage: what a confirmed motor fault makes the aircraft do (DESIGN.md).
+
+A pure, synchronous, deterministic object beside the Pipeline: no I/O and no clock of its own
+(time comes with every input), so the asyncio shell, the mock vehicle and replay ask the same
+object and get the same answers. It is handed the Pipeline's assessments and events, the
+flight controller's :class:`~companion.telemetry.VehicleState`, periodic ticks and the results
+of the commands the shell sent; it returns :class:`Action` (a command to carry out) and
+:class:`Judgement` (every decision about an alarm, acted on or not, for the log and the
+recorder). docs/response.md has the rules; in short:
+
+- Only a confirmed motor fault (event ``fault``) acts by itself, and only when every interlock
+  passes: a policy other than ``advisory``, fresh vehicle state, armed, in air, at or above
+  ``min_height_m``, past ``spool_up_grace_s`` since arming (and ``common_cause_hold_s`` after
+  the confirmation). A fault blocked by an interlock stays pending while the motor is still in
+  ``fault`` (the Pipeline latches it) and acts when the interlocks clear.
+- ``common_cause`` and a silent ESC (``telemetry_lost``) act only if the vehicle falls (descends
+  faster than ``common_cause_fall_speed_m_s``) within ``fall_window_s`` of the event, under the
+  same interlocks. Every other event (``command_lost``, ``sensor_invalid``,
+  ``not_monitoring``, ``out_of_envelope``) is a Judgement ``not_a_fault``, never an action.
+- The action latches once: retried every ``ack_timeout_s`` until acknowledged, up to
+  ``max_attempts``; then, or at once when denied, the ``fallback`` (the one other action the
+  latch allows), then nothing. A latch handed to the constructor (the service restarted) is
+  never sent again: later faults get the Judgement ``latched``.
+- ``dry_run``: the Action carries ``dry_run=True`` and the shell sends nothing; the stage
+  latches it as decided and does not retry.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING, Any, Final, TypeAlias
+
+from companion.config.airframe import AirframeSafety
+from companion.config.response import ResponseSettings
+from companion.errors import ConfigError, InputError
+from companion.respond.policy import ACTION_KINDS, UNKNOWN, Diagnosis, choose, from_detector
+from companion.telemetry import VehicleState
+
+if TYPE_CHECKING:  # the same floor: read by attribute only, so no import of the model here
+    from companion.detect.stream import Assessment, Event
+
+RESULTS: Final = ("accepted", "denied", "timeout", "failed", "not_connected")
+"""What the shell reports of a command: acknowledged, refused by the vehicle, no answer in
+time, an error sending it, no link to send it on (then it never left)."""
+TRIGGERS: Final = ("fault", "common_cause", "telemetry_lost")
+"""Events that can lead to an action: a fault by itself, the other two only with a fall."""
+NOT_A_FAULT: Final = ("command_lost", "sensor_invalid", "not_monitoring", "out_of_envelope")
+"""Alarm states about the data or the detector: judged (``not_a_fault``), never acted on."""
+_FALL_TRIGGERS: Final = ("common_cause", "telemetry_lost")
+LATCH_VERSION: Final = 1
+
+DETECTION_DELAY_S: Final = 0.25
+"""s, fault onset to confirmation for the faults that drop a quadrotor at once: p95 0.22 s
+for a stopped motor and 0.20 s for a lost propeller in the closed-loop detection benchmark
+(docs/evaluation.md)."""
+COMMAND_PATH_S: Final = 0.05
+"""s, confirmation to the command on the wire: the service's own path (p99 in
+docs/performance.md) with room for a retry's first attempt."""
+
+
+def detector_response_time(pipeline: object) -> float:
+    """Fault onset to command (s), as the graded policy's parachute height assumes it: the one
+    figure the live service, replay's ``--what-if`` and the demo give the response stage, so
+    that a replayed flight is graded as the live one was.
+
+    A slower fault (D3: p95 1.3 s) is not a reason to raise this: the stage adds the age of a
+    fall already under way, read from the vertical speed, to this figure when it grades
+    (companion/respond/policy.py), so a fault found late, in a fall, is graded on the fall's
+    true age. ``pipeline`` is the detector whose delays these are: the shipped one
+    (docs/evaluation.md measures it; a model of your own needs its own benchmark run).
+    """
+    del pipeline  # the figure is measured per detector; the shipped one is the only one yet
+    return DETECTION_DELAY_S + COMMAND_PATH_S
+
+
+Output: TypeAlias = list["Action | Judgement"]
+
+
+@dataclass(frozen=True, slots=True)
+class Action:
+    """A command for the shell to carry out (one attempt of it).
+
+    Attributes:
+        t: s, when decided (the input's time). kind: ``land``, ``terminate`` or ``parachute``.
+        reason: one line for logs and STATUSTEXT: which motor, which signal, which rule.
+        motors: the motors the alarm was about. trigger: the event kind behind it.
+        attempt: 1, 2, ... of this kind (a retry is a new Action with ``attempt + 1``).
+        dry_run: decided only: the shell sends nothing.
+        fallback: sent because the first action was denied or never acknowledged.
+    """
+
+    t: float
+    kind: str
+    reason: str
+    motors: tuple[int, ...]
+    trigger: str
+    attempt: int = 1
+    dry_run: bool = False
+    fallback: bool = False
+
+    def describe(self) -> str:
+        """One line for a person."""
+        head = f"{'fallback ' if self.fallback else ''}{self.kind.upper()}"
+        dry = ", dry run: not sent" if self.dry_run else ""
+        return f"{head} (attempt {self.attempt}{dry}): {self.reason}"
+
+
+@dataclass(frozen=True, slots=True)
+class Judgement:
+    """A decision about an alarm, acted on or not.
+
+    Attributes:
+        t: s. trigger: the event kind (``fault``, ``common_cause``, ``telemetry_lost``,
+            ``command_lost``, ...). motors: the motors concerned.
+        action: what the stage did or would do (None: nothing, or not known yet).
+        blocked_by: the interlocks that stopped it (empty: it acted): ``advisory``,
+            ``disarmed``, ``landed``, ``below_min_height``, ``height_unknown``,
+            ``spool_up_grace``, ``common_cause_hold``, ``vehicle_state_stale``,
+            ``not_falling``, ``common_cause``, ``latched``, ``dry_run``, ``not_a_fault``,
+            ``denied``, ``no_ack``, ``cleared``.
+        note: the detail (the event, the grading, what happens next).
+    """
+
+    t: float
+    trigger: str
+    motors: tuple[int, ...]
+    action: str | None
+    blocked_by: tuple[str, ...] = ()
+    note: str = ""
+
+    def describe(self) -> str:
+        """One line for a person."""
+        who = ("motor " if len(self.motors) == 1 else "motors ") + ",".join(map(str, self.motors))
+        head = f"{self.trigger} ({who})" if self.motors else self.trigger
+        if not self.blocked_by:
+            text = f"{head}: {self.action or 'no action'}"
+        elif self.action is not None:
+            text = f"{head}: would {self.action}, blocked by {', '.join(self.blocked_by)}"
+        else:
+            text = f"{head}: no action ({', '.join(self.blocked_by)})"
+        return f"{text}; {self.note}" if self.note else text
+
+
+@dataclass(frozen=True)
+class Latch:
+    """The action the stage has decided, persisted by the shell so that a restarted service
+    never sends it again.
+
+    Attributes:
+        t: s, when decided (the monotonic clock of that run). kind: the action latched.
+        reason: its reason. acknowledged: the vehicle accepted the active kind.
+        motors, trigger: what it was about. attempts: commands sent of the active kind.
+        fallback: the fallback kind once sent ("" before). result: the last result reported.
+        gave_up: denied or unacknowledged with nothing left to try.
+        dry_run: decided in a dry run (nothing was sent).
+    """
+
+    t: float
+    kind: str
+    reason: str
+    acknowledged: bool = False
+    motors: tuple[int, ...] = ()
+    trigger: str = "fault"
+    attempts: int = 1
+    fallback: str = ""
+    result: str = ""
+    gave_up: bool = False
+    dry_run: bool = False
+
+    def __post_init__(self) -> None:
+        problems = []
+        if isinstance(self.t, bool) or not (
+            isinstance(self.t, float | int) and math.isfinite(self.t)
+        ):
+            problems.append(f"t must be a finite number, got {self.t!r}")
+        if self.kind not in ACTION_KINDS:
+            problems.append(f"kind must be one of {', '.join(ACTION_KINDS)}, got {self.kind!r}")
+        if self.fallback not in ("", *ACTION_KINDS):
+            problems.append(f"fallback must be empty or an action, got {self.fallback!r}")
+        if self.result not in ("", *RESULTS):
+            problems.append(f"result must be empty or one of {', '.join(RESULTS)}")
+        if not (isinstance(self.attempts, int) and self.attempts >= 1):
+            problems.append(f"attempts must be an integer >= 1, got {self.attempts!r}")
+        if not all(isinstance(m, int) and not isinstance(m, bool) for m in self.motors):
+            problems.append(f"motors must be integers, got {self.motors!r}")
+        for name in ("reason", "trigger"):
+            if not isinstance(getattr(self, name), str):
+                problems.append(f"{name} must be a string")
+        for name in ("acknowledged", "gave_up", "dry_run"):
+            if not isinstance(getattr(self, name), bool):
+                problems.append(f"{name} must be true or false")
+        if problems:
+            raise ConfigError(f"response latch: {'; '.join(problems)}")
+
+    @property
+    def active_kind(self) -> str:
+        """The kind the latch now stands for (the fallback once sent)."""
+        return self.fallback or self.kind
+
+    def describe(self) -> str:
+        state = "acknowledged" if self.acknowledged else "gave up" if self.gave_up else "sent"
+        if self.dry_run:
+            state = "dry run"
+        return f"{self.active_kind} at {self.t:.2f} s ({state}): {self.reason}"
+
+    def to_json(self) -> str:
+        d: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["motors"] = list(self.motors)
+        d["version"] = LATCH_VERSION
+        return json.dumps(d, sort_keys=True) + "\n"
+
+    @classmethod
+    def from_json(cls, text: str) -> Latch:
+        """The latch ``to_json`` wrote.
+
+        Raises:
+            ConfigError: not JSON, not an object, another version, a missing or unknown key,
+                or a value of the wrong type (the message says which).
+        """
+        try:
+            d = json.loads(text)
+        except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as exc:
+            raise ConfigError(f"response latch: not JSON ({exc})") from exc
+        if not isinstance(d, dict):
+            raise ConfigError("response latch: not a JSON object")
+        if d.pop("version", None) != LATCH_VERSION:
+            raise ConfigError(f"response latch: version must be {LATCH_VERSION}")
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ConfigError(f"response latch: unknown keys {', '.join(unknown)}")
+        missing = sorted(n for n in ("t", "kind", "reason") if n not in d)
+        if missing:
+            raise ConfigError(f"response latch: missing keys {', '.join(missing)}")
+        if not isinstance(d.get("motors", []), list):
+            raise ConfigError("response latch: motors must be a list")
+        d["motors"] = tuple(d.get("motors", ()))
+        return cls(**d)
+
+
+@dataclass(slots=True)
+class _Pending:
+    """An alarm that may still act: a fault until the interlocks clear; a common cause or a
+    silent ESC until ``until`` (the fall window)."""
+
+    trigger: str
+    motors: tuple[int, ...]
+    t: float
+    detail: str
+    until: float
+    diagnosis: Diagnosis = UNKNOWN
+    blocked: tuple[str, ...] | None = None  # last reported: a Judgement only on a change
+
+
+@dataclass(slots=True)
+class _Outstanding:
+    """The attempt awaiting its result."""
+
+    action: Action
+    deadline: float
+    counted: int  # attempts of this kind that reached (or may have reached) the vehicle
+    sent: bool = True  # False: the shell had no link; re-issued at the deadline, not counted
+
+
+class ResponseStage:
+    """The policy, the interlocks and the latch (module docstring; docs/response.md).
+
+    Args:
+        settings: the ``[response]`` table.
+        airframe: the ``[safety]`` table (the graded policy's heights).
+        n_motors: motors 0..n-1.
+        response_time_s: fault onset to command, for the parachute's minimum height (the
+            shell passes the detector's, from its calibration; replay the same).
+        latch: the latch a previous run left: nothing is sent again. A dry-run latch is
+            ignored by a stage that is not in dry run (nothing was sent).
+
+    Raises:
+        ConfigError: the parachute policy on an airframe without a canopy, a motor count
+            outside 1..16, a response time that is not a finite number >= 0.
+    """
+
+    def __init__(
+        self,
+        settings: ResponseSettings,
+        airframe: AirframeSafety,
+        *,
+        n_motors: int,
+        response_time_s: float,
+        latch: Latch | None = None,
+    ) -> None:
+        if not (isinstance(n_motors, int) and 1 <= n_motors <= 16):
+            raise ConfigError(f"response stage: n_motors must be 1..16, got {n_motors!r}")
+        if not (math.isfinite(response_time_s) and response_time_s >= 0.0):
+            raise ConfigError(
+                f"response stage: response_time_s must be a finite number >= 0, "
+                f"got {response_time_s!r}"
+            )
+        if settings.policy == "parachute" and not airframe.has_parachute:
+            raise ConfigError(
+                "response stage: policy parachute, but the airframe has no canopy "
+                "([safety] canopy_area_m2 = 0)"
+            )
+        self.settings = settings
+        self.airframe = airframe
+        self.n_motors = n_motors
+        self.response_time_s = float(response_time_s)
+        if latch is not None and latch.dry_run and not settings.dry_run:
+            self.ignored_latch: Latch | None = latch
+            latch = None
+        else:
+            self.ignored_latch = None
+        self._latch = latch
+        self.restored = latch is not None
+        """A latch came from a previous run: nothing is ever sent by this one."""
+        self._state: VehicleState | None = None
+        self._armed_since: float | None = None
+        self._motor_state = ["starting"] * n_motors
+        self._common: set[int] = set()
+        self._common_t = -math.inf  # the newest common-cause event
+        self._pending: list[_Pending] = []
+        self._out: _Outstanding | None = None
+        self.rejected = 0
+        """Inputs refused: a motor outside 0..n-1, a vehicle state older than the last."""
+        self.ignored_outcomes = 0
+        """Results for an attempt that is no longer outstanding (a late ack, a dry run)."""
+
+    # -- public ----------------------------------------------------------------------------
+
+    @property
+    def latch(self) -> Latch | None:
+        """The latched action; the shell persists it whenever it changes (compare by value
+        after every call)."""
+        return self._latch
+
+    @property
+    def vehicle_state(self) -> VehicleState | None:
+        return self._state
+
+    def pending(self) -> list[tuple[str, tuple[int, ...]]]:
+        """The alarms that may still act: (trigger, motors)."""
+        return [(p.trigger, p.motors) for p in self._pending]
+
+    def still_wanted(self, action: Action) -> bool:
+        """Whether ``action`` is the attempt the stage awaits: the shell checks it before
+        sending one that waited in its queue (an earlier attempt may have been acknowledged
+        meanwhile)."""
+        return self._out is not None and self._out.action == action
+
+    def vehicle(self, state: VehicleState) -> Output:
+        """The flight controller's newest state; pending alarms are judged again on it."""
+        prev = self._state
+        if not math.isfinite(state.t) or (prev is not None and state.t < prev.t):
+            self.rejected += 1
+            return []
+        if not state.armed:
+            self._armed_since = None
+        elif self._armed_since is None:
+            # the arming seen, or the first armed state after a restart: the grace counts
+            # from here (conservative; the detector is warming up again then anyway)
+            self._armed_since = state.t
+        self._state = state
+        return self._review(state.t)
+
+    def assess(self, a: Assessment) -> Output:
+        """One of the Pipeline's assessments: the motor's state and the events of the push."""
+        if not 0 <= a.motor < self.n_motors:
+            self.rejected += 1
+            return []
+        self._motor_state[a.motor] = a.state
+        return self.events(a.t, a.events)
+
+    def events(self, t: float, events: Sequence[Event]) -> Output:
+        """Events at time ``t`` (s): those of an assessment, or of ``Pipeline.tick`` /
+        ``push_setpoint``."""
+        out: Output = []
+        for e in events:
+            out += self._event(e)
+        return out + self._review(t)
+
+    def tick(self, t: float) -> Output:
+        """Time passes (s): attempts without an answer are retried, windows close, the
+        spool-up grace ends, the vehicle state goes stale. Call it a few times a second."""
+        out: Output = []
+        o = self._out
+        if o is not None and t >= o.deadline:
+            why = "timeout" if o.sent else "not_connected"
+            out += self._next_attempt(t, why, "no answer", counts=o.sent)
+        return out + self._review(t)
+
+    def outcome(self, t: float, action: Action, result: str, detail: str = "") -> Output:
+        """What became of ``action`` (:data:`RESULTS`): ``accepted`` acknowledges the latch;
+        ``timeout`` and ``failed`` retry at once (up to ``max_attempts``, then the fallback);
+        ``denied`` goes to the fallback at once; ``not_connected`` re-issues the attempt after
+        ``ack_timeout_s`` without counting it.
+
+        Raises:
+            InputError: ``result`` is not one of :data:`RESULTS`.
+        """
+        if result not in RESULTS:
+            raise InputError(f"command result must be one of {', '.join(RESULTS)}: {result!r}")
+        latch, o = self._latch, self._out
+        if action.dry_run or latch is None or o is None:
+            self.ignored_outcomes += 1
+            return []
+        if result == "accepted" and action.kind == latch.active_kind:
+            # any attempt's ack acknowledges the kind (a late ack of attempt 1 counts)
+            self._latch = replace(latch, acknowledged=True, result=result)
+            self._out = None
+            return []
+        if action != o.action:
+            self.ignored_outcomes += 1
+            return []
+        if result == "not_connected":
+            o.sent = False
+            o.deadline = t + self.settings.ack_timeout_s
+            self._latch = replace(latch, result=result)
+            return []
+        return self._next_attempt(t, result, detail, counts=True)
+
+    # -- alarms ----------------------------------------------------------------------------
+
+    def _motor_ok(self, m: int) -> bool:
+        if 0 <= m < self.n_motors:
+            return True
+        self.rejected += 1
+        return False
+
+    def _event(self, e: Event) -> Output:  # noqa: PLR0911 (one branch per event kind)
+        kind, m = e.kind, e.motor
+        if kind == "fault":
+            if not self._motor_ok(m):
+                return []
+            self._motor_state[m] = "fault"
+            if self._latch is not None:
+                return [self._latched(e.t, kind, (m,), e.describe())]
+            if m in self._common or (
+                e.t - self._common_t <= self.settings.fall_window_s
+                and self._common_cause_suspected(m)
+            ):
+                # a member of the group, or one that confirms after the group was reported
+                # while the others are still alarmed: the same failure, judged as the group
+                self._common.add(m)
+                return [Judgement(e.t, kind, (m,), None, ("common_cause",), e.describe())]
+            if any(p.trigger == kind and p.motors == (m,) for p in self._pending):
+                return []  # already pending (the Pipeline reports a fault once; be sure)
+            found = from_detector(e.diagnosis, e.thrust_loss_pct, self.n_motors)
+            self._pending.append(_Pending(kind, (m,), e.t, e.describe(), math.inf, found))
+            return []  # judged by _review, in this same call
+        if kind == "common_cause":
+            group = tuple(x for x in e.motors if 0 <= x < self.n_motors)
+            self._common.update(group)
+            self._common_t = e.t
+            out: Output = []
+            for p in [p for p in self._pending if p.trigger == "fault" and p.motors[0] in group]:
+                self._pending.remove(p)
+                out.append(
+                    Judgement(e.t, "fault", p.motors, None, ("common_cause",), "judged as one")
+                )
+            if self._latch is not None:
+                return [*out, self._latched(e.t, kind, group, e.describe())]
+            until = e.t + self.settings.fall_window_s
+            self._pending.append(_Pending(kind, group, e.t, e.describe(), until))
+            return out
+        if kind == "telemetry_lost":
+            if not self._motor_ok(m):
+                return []
+            self._motor_state[m] = kind
+            if self._latch is not None:
+                return [self._latched(e.t, kind, (m,), e.describe())]
+            if not self.settings.silent_motor_fall:
+                return [Judgement(e.t, kind, (m,), None, ("not_a_fault",), e.describe())]
+            until = e.t + self.settings.fall_window_s
+            self._pending.append(_Pending(kind, (m,), e.t, e.describe(), until))
+            return []
+        if kind in NOT_A_FAULT:
+            if not self._motor_ok(m):
+                return []
+            self._motor_state[m] = kind
+            return [Judgement(e.t, kind, (m,), None, ("not_a_fault",), e.describe())]
+        if kind == "warning" and 0 <= m < self.n_motors:
+            self._motor_state[m] = kind
+        # warnings and health events (rate, envelope asymmetry, clock step) decide nothing:
+        # the shell logs the events themselves
+        return []
+
+    def _latched(self, t: float, trigger: str, motors: tuple[int, ...], detail: str) -> Judgement:
+        assert self._latch is not None
+        when = "before the restart" if self.restored else "already"
+        return Judgement(
+            t, trigger, motors, None, ("latched",),
+            f"{detail}; {when} latched: {self._latch.describe()}",
+        )  # fmt: skip
+
+    def _common_cause_suspected(self, m: int) -> bool:
+        """Enough of the other motors are in ``warning`` or ``fault`` that this fault may be
+        the first of a common cause (the Pipeline's quorum, ceil(n/2) + 1 motors with this
+        one): a supply or telemetry failure moves every motor's errors at once, a failing
+        motor moves its own."""
+        others = sum(
+            1 for i, st in enumerate(self._motor_state) if i != m and st in ("warning", "fault")
+        )
+        quorum = -(-self.n_motors // 2) + 1
+        return self.n_motors >= 3 and others >= quorum - 1
+
+    def _still_alarming(self, p: _Pending) -> bool:
+        if p.trigger == "fault":
+            return self._motor_state[p.motors[0]] == "fault"
+        if p.trigger == "telemetry_lost":
+            return self._motor_state[p.motors[0]] == "telemetry_lost"
+        return True
+
+    def _review(self, t: float) -> Output:
+        """Judge every pending alarm at ``t``: act on the first that passes, report changes."""
+        out: Output = []
+        for p in list(self._pending):
+            if self._latch is not None:
+                self._pending.remove(p)
+                out.append(self._latched(t, p.trigger, p.motors, p.detail))
+                continue
+            if not self._still_alarming(p):
+                self._pending.remove(p)
+                note = f"{p.detail}; the motor left {p.trigger}: dropped"
+                out.append(Judgement(t, p.trigger, p.motors, None, ("cleared",), note))
+                continue
+            if t > p.until:
+                self._pending.remove(p)
+                note = f"{p.detail}; no fall within {self.settings.fall_window_s:g} s: not acted"
+                blocked = p.blocked or ("not_falling",)
+                out.append(Judgement(t, p.trigger, p.motors, None, blocked, note))
+                continue
+            blocked, kind, reason = self._interlocks(t, p)
+            if not blocked:
+                self._pending.remove(p)
+                assert kind is not None
+                out += self._act(t, p, kind, reason)
+                continue  # the rest are reported as latched on the next turns of the loop
+            if blocked != p.blocked:
+                p.blocked = blocked
+                note = p.detail if not reason else f"{p.detail}; {reason}"
+                out.append(Judgement(t, p.trigger, p.motors, kind, blocked, note))
+            if "advisory" in blocked:
+                self._pending.remove(p)  # it never acts: reported once
+        return out
+
+    def _interlocks(self, t: float, p: _Pending) -> tuple[tuple[str, ...], str | None, str]:
+        """(what blocks an action now, the action it would be, the policy's reason)."""
+        s, cfg = self._state, self.settings
+        blocked: list[str] = []
+        if cfg.policy == "advisory":
+            blocked.append("advisory")
+        if s is None or t - s.t > cfg.stale_state_s:
+            blocked.append("vehicle_state_stale")
+            fixed = cfg.policy if cfg.policy not in ("advisory", "graded") else None
+            age = "none received" if s is None else f"{t - s.t:.2f} s old"
+            return tuple(blocked), fixed, f"vehicle state {age}"
+        if not s.armed:
+            blocked.append("disarmed")
+        if not s.in_air:
+            blocked.append("landed")
+        if self._armed_since is not None and t - self._armed_since < cfg.spool_up_grace_s:
+            blocked.append("spool_up_grace")
+        if math.isnan(s.height_m):
+            blocked.append("height_unknown")
+        elif s.height_m < cfg.min_height_m:
+            blocked.append("below_min_height")
+        if (
+            p.trigger == "fault"
+            and t < p.t + cfg.common_cause_hold_s
+            and self._common_cause_suspected(p.motors[0])
+        ):
+            blocked.append("common_cause_hold")
+        falling = s.vertical_speed_m_s < -cfg.common_cause_fall_speed_m_s
+        if p.trigger in _FALL_TRIGGERS and not falling:
+            blocked.append("not_falling")
+        if math.isnan(s.height_m):
+            return tuple(blocked), None, ""
+        choice = choose(
+            self.airframe, cfg, s.height_m, s.vertical_speed_m_s, self.response_time_s,
+            p.diagnosis,
+        )  # fmt: skip
+        if choice is None:
+            return tuple(blocked), None, ""
+        fall = f"; falling at {-s.vertical_speed_m_s:.1f} m/s" if falling else ""
+        return tuple(blocked), choice.kind, choice.reason + fall
+
+    # -- the command -----------------------------------------------------------------------
+
+    def _act(self, t: float, p: _Pending, kind: str, reason: str) -> Output:
+        dry = self.settings.dry_run
+        text = f"{p.detail}; {reason}"
+        action = Action(t, kind, text, p.motors, p.trigger, 1, dry)
+        self._latch = Latch(t, kind, text, False, p.motors, p.trigger, 1, dry_run=dry)
+        if not dry:
+            self._out = _Outstanding(action, t + self.settings.ack_timeout_s, 0)
+        blocked = ("dry_run",) if dry else ()
+        return [Judgement(t, p.trigger, p.motors, kind, blocked, text), action]
+
+    def _next_attempt(self, t: float, result: str, detail: str, *, counts: bool) -> Output:
+        """After an attempt failed (``result``): the next attempt, the fallback, or giving up."""
+        o, latch, cfg = self._out, self._latch, self.settings
+        assert o is not None
+        assert latch is not None
+        counted = o.counted + (1 if counts else 0)
+        if result != "denied" and counted < cfg.max_attempts:
+            retry = replace(o.action, t=t, attempt=o.action.attempt + 1)
+            self._out = _Outstanding(retry, t + cfg.ack_timeout_s, counted)
+            self._latch = replace(latch, attempts=latch.attempts + 1, result=result)
+            return [retry]
+        why = (
+            f"{latch.active_kind} denied"
+            if result == "denied"
+            else f"{latch.active_kind} unacknowledged after {counted} attempts"
+        )
+        if detail:
+            why += f" ({detail})"
+        blocked = ("denied",) if result == "denied" else ("no_ack",)
+        fb = cfg.fallback
+        if fb != "none" and not latch.fallback and fb != latch.kind:
+            text = f"{why}: fallback {fb}; {latch.reason}"
+            action = Action(t, fb, text, latch.motors, latch.trigger, 1, False, fallback=True)
+            self._out = _Outstanding(action, t + cfg.ack_timeout_s, 0)
+            self._latch = replace(latch, fallback=fb, attempts=1, result=result)
+            judgement = Judgement(t, latch.trigger, latch.motors, fb, (), f"{why}: fallback")
+            return [judgement, action]
+        self._out = None
+        self._latch = replace(latch, gave_up=True, result=result)
+        note = f"{why}: nothing left to send (fallback {fb})"
+        return [Judgement(t, latch.trigger, latch.motors, latch.active_kind, blocked, note)]

@@ -16,11 +16,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from companion.config import params as cfg
-from companion.core.assemble import check_against_calibration
 from companion.config.airframe import AIRFRAME_FIELDS, X500_V1
 from companion.config.fields import SAFETY_DOCS, TABLES
 from companion.config.response import RESPONSE_FIELDS, ResponseSettings
 from companion.config.text import table_docs, toml_value
+from companion.core.assemble import check_against_calibration
 from companion.errors import ConfigError
 
 SHIPPED = REPO / "params" / "x500_v1.toml"

@@ -150,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from companion.model.default import default_model_path  # noqa: PLC0415
     from companion.model.predictor import Predictor  # noqa: PLC0415
-    from companion.util.hostinfo import (
+    from companion.util.hostinfo import (  # noqa: PLC0415
         cpu_model,
         source_revision,
     )

@@ -1,5 +1,6 @@
 """Where the DroneCAN bus is: the ``can.bus`` parameter's syntax, ``INTERFACE:CHANNEL[@BITRATE]``
-(parsed, never opened: loading the params must not touch the bus; :mod:`companion.io.dronecan.can_bus`
+(parsed, never opened: loading the params must not touch the bus;
+:mod:`companion.io.dronecan.can_bus`
 opens it)."""
 
 from __future__ import annotations

@@ -2,7 +2,8 @@
 
 Each table of the params file is a frozen dataclass here (its defaults: the Holybro X500 v1 of
 the thesis) with a :class:`Spec` per field (kind, unit, range or choices, meaning, and why the
-default is what it is). The loader (:mod:`companion.config.params`) checks values against these specs;
+default is what it is). The loader (:mod:`companion.config.params`) checks values against these
+specs;
 ``companion run --help-params`` (:func:`companion.config.params.params_help`) and the shipped
 ``params/x500_v1.toml`` (:func:`companion.config.params.params_template`) are rendered from them, so
 the documentation and the checks cannot drift apart. The ``[response]`` table is described by
@@ -494,8 +495,8 @@ SAFETY_DOCS: Final[Mapping[str, str]] = {
     "air_density_kg_m3": "air density rho; about 1.0 at 2,000 m, where the same canopy falls "
     "about 10 % faster",
 }
-"""What each ``[safety]`` field means (:data:`companion.respond.safety.AIRFRAME_FIELDS` has the unit,
-range and source of each, but not the meaning)."""
+"""What each ``[safety]`` field means (:data:`companion.config.airframe.AIRFRAME_FIELDS` has the
+unit, range and source of each, but not the meaning)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,7 +1,8 @@
 """The response stage's settings: the ``[response]`` table of ``params/<vehicle>.toml``.
 
 Low floor (standard library and :mod:`companion.errors` only) so that the params loader
-(:mod:`companion.config.params`), the response stage (:mod:`companion.respond.stage`), the mock vehicle and
+(:mod:`companion.config.params`), the response stage (:mod:`companion.respond.stage`), the mock
+vehicle and
 replay all read the same definition. Every field's unit, range and default is in
 :data:`RESPONSE_FIELDS`: the loader's errors, ``companion run --help-params`` and the shipped
 params file quote it; docs/response.md explains what each one does to a decision.

@@ -1,6 +1,7 @@
 """Typed, versioned MQTT payloads (docs/mqtt.md; one JSON Schema each in docs/schemas/).
 
-Every payload is a plain dict that :class:`companion.io.mqtt.publisher.MqttPublisher` sends as JSON, with
+Every payload is a plain dict that :class:`companion.io.mqtt.publisher.MqttPublisher` sends as
+JSON, with
 the same envelope: ``schema`` (``companion.<kind>/<version>``: a consumer checks it before
 reading anything else), ``vehicle``, ``t`` (s, the service's monotonic clock, the one the
 readings and the events are stamped on) and ``time`` (UTC ISO 8601 wall clock, for people and

@@ -57,7 +57,8 @@ class Recorder(Protocol):
 
 
 class Publisher(Protocol):
-    """What the core asks of the ground-station link (:class:`companion.io.mqtt.publisher.MqttPublisher`)."""
+    """What the core asks of the ground-station link
+    (:class:`companion.io.mqtt.publisher.MqttPublisher`)."""
 
     def publish_event(self, payload: dict[str, Any]) -> None: ...
 

@@ -1,7 +1,8 @@
 """The monitor's MQTT side: subscribe to every vehicle's topics and feed a
 :class:`~companion.monitor.state.FleetState`.
 
-:class:`MonitorSubscriber` is the read-only mirror of :class:`companion.io.mqtt.publisher.MqttPublisher`:
+:class:`MonitorSubscriber` is the read-only mirror of
+:class:`companion.io.mqtt.publisher.MqttPublisher`:
 the same URL forms, TLS and credentials (the service's ``[mqtt]`` settings: docs/mqtt.md), one
 connection that reconnects with jittered exponential backoff and never raises for a broker
 problem; the state shows the broker as unreachable, with the reason, meanwhile. It publishes

@@ -45,7 +45,8 @@ _CHUNK: Final = 65_536
 
 
 class Stage(Protocol):
-    """What the engine asks of the response stage (:class:`companion.respond.stage.ResponseStage`)."""
+    """What the engine asks of the response stage
+    (:class:`companion.respond.stage.ResponseStage`)."""
 
     def vehicle(self, s: VehicleState) -> Sequence[Any]: ...
     def assess(self, a: Assessment) -> Sequence[Any]: ...

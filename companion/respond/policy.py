@@ -1,6 +1,7 @@
 """Which action a confirmed fault gets: the fixed policies and the graded one (thesis 5.3).
 
-Pure functions over :mod:`companion.respond.safety` (the same models ``companion safety`` reports), so
+Pure functions over :mod:`companion.respond.safety` (the same models ``companion safety`` reports),
+so
 the response stage, replay and the docs' numbers agree. docs/response.md explains the grading
 with the X500's numbers.
 

@@ -63,7 +63,6 @@ _UNFOLD_STEPS: Final = 100
 tests check it), far below anything the model's own accuracy could notice."""
 
 
-
 # --- free fall (eqs. 22-25) -------------------------------------------------------------------
 
 

@@ -13,7 +13,8 @@ record arrives:
   actuator outputs when they are the throttle source, STATUSTEXT and the commands. It
   reconnects by itself; while it is down the detector runs on and the response stage sees the
   vehicle state go stale (so no command can pass the interlocks).
-- ``mqtt``: the ground station's status (:class:`~companion.io.mqtt.publisher.MqttPublisher`), outbound
+- ``mqtt``: the ground station's status (:class:`~companion.io.mqtt.publisher.MqttPublisher`),
+  outbound
   only, from a bounded outbox: a dead broker never slows the core.
 - ``commands``: carries out the response stage's actions one attempt at a time, and tells the
   stage how each ended; the latch is written to disk before the first attempt is sent.

@@ -10,7 +10,8 @@ exactly what ``companion run`` would send. An optional fault makes one motor's
 ``one_step.power.50`` climb past its threshold: a ``warning`` event when it crosses, a ``fault``
 after :data:`CONFIRM_S` over it, then the response stage's ``parachute`` action (decided, then
 accepted) and a latched action in the status. :func:`publish_fleet` sends a fleet through one
-real :class:`~companion.io.mqtt.publisher.MqttPublisher` per vehicle (topics, retained status, last will).
+real :class:`~companion.io.mqtt.publisher.MqttPublisher` per vehicle (topics, retained status, last
+will).
 """
 
 from __future__ import annotations

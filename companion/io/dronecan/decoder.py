@@ -37,7 +37,8 @@ a bug, never the bus's fault: it is swallowed so that the reader of a flight bus
 counted under ``internal_error``, kept as :attr:`Decoder.last_internal_error` and logged on the
 ``companion.io.dronecan`` logger, once per kind (where, and the exception's type) with its
 traceback, then at most once per :data:`INTERNAL_ERROR_LOG_INTERVAL_S` with the count since. A
-reader publishes it as a health alarm (:meth:`companion.io.dronecan.can_bus.ReaderStats.health_alarms`).
+reader publishes it as a health alarm
+(:meth:`companion.io.dronecan.can_bus.ReaderStats.health_alarms`).
 
 An ``esc.Status`` with an infinite or NaN voltage, current or temperature is returned with
 ``valid=False`` and ``invalid_reason="nonfinite"`` (counted under ``nonfinite``, not in

@@ -10,6 +10,7 @@ Nothing here imports beyond NumPy.
 
 from __future__ import annotations
 
+import math
 from typing import overload
 
 import numpy as np
@@ -32,7 +33,7 @@ def command_lost(throttle: float | F, setpoint_age: float | F | None, timeout_s:
             with np.errstate(invalid="ignore"):
                 lost |= ~(np.asarray(setpoint_age) <= timeout_s)
         return np.asarray(lost, bool)
-    return not (throttle == throttle and setpoint_age is not None and setpoint_age <= timeout_s)
+    return not (math.isfinite(throttle) and setpoint_age is not None and setpoint_age <= timeout_s)
 
 
 @overload

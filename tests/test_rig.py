@@ -29,7 +29,8 @@ from companion.io.dronecan import (
 )
 from companion.io.dronecan.can_bus import open_bus
 from companion.io.logs.recording import read_recording
-from companion.sim import profiles, rig
+from companion.dataset import rig
+from companion.sim import profiles
 from companion.sim.scenario import simulate_recordings
 from companion.sitl.esc_nodes import EscNodeConfig, VirtualClock
 

@@ -18,6 +18,7 @@ import pytest
 from numpy.typing import NDArray
 
 from companion.cli import main
+from companion.dataset import rig
 from companion.dataset.rig import RigConfig, RigError, run_rig, run_rig_async
 from companion.io.dronecan import (
     CMD_MAX,
@@ -29,7 +30,6 @@ from companion.io.dronecan import (
 )
 from companion.io.dronecan.can_bus import open_bus
 from companion.io.logs.recording import read_recording
-from companion.dataset import rig
 from companion.sim import profiles
 from companion.sim.scenario import simulate_recordings
 from companion.sitl.esc_nodes import EscNodeConfig, VirtualClock

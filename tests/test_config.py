@@ -4,6 +4,7 @@ its message, path resolution, the calibration check, --help-params and --check's
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import shutil
 import tomllib
@@ -17,10 +18,11 @@ from hypothesis import strategies as st
 
 from companion.config import params as cfg
 from companion.config.airframe import AIRFRAME_FIELDS, X500_V1
-from companion.config.fields import SAFETY_DOCS, TABLES
+from companion.config.fields import ALL_TABLES, TABLES
 from companion.config.response import RESPONSE_FIELDS, ResponseSettings
 from companion.config.text import table_docs, toml_value
 from companion.core.assemble import check_against_calibration
+from companion.detect.config import DETECTOR_FIELDS, DetectorConfig
 from companion.errors import ConfigError
 
 SHIPPED = REPO / "params" / "x500_v1.toml"
@@ -94,10 +96,17 @@ def test_every_field_is_in_the_shipped_file_under_its_table_with_its_range() -> 
 
 
 def test_the_field_tables_describe_exactly_the_dataclasses() -> None:
-    for name, t in TABLES.items():
+    assert list(ALL_TABLES) == [*TABLES, "response", "safety"]
+    assert ALL_TABLES["response"].fields is RESPONSE_FIELDS
+    assert ALL_TABLES["safety"].fields is AIRFRAME_FIELDS
+    for name, t in ALL_TABLES.items():
+        assert t.name == name
         assert [f.name for f in dataclasses.fields(t.cls)] == list(t.fields), name
-    assert {f.name for f in dataclasses.fields(ResponseSettings)} == set(RESPONSE_FIELDS)
-    assert set(SAFETY_DOCS) == set(AIRFRAME_FIELDS)
+        defaults = t.cls()
+        for key, spec in t.fields.items():
+            assert spec.name == key, (name, key)
+            assert spec.default == getattr(defaults, key), (name, key)
+            assert spec.doc, (name, key)
     settings_tables = {f.name for f in dataclasses.fields(cfg.Settings)}
     assert settings_tables == {"path", *[t.name for t in table_docs()], "state_directory"}
 
@@ -113,6 +122,87 @@ def test_help_params_lists_every_field_with_default_and_range() -> None:
     assert "[detector]" in text  # says why there is none
 
 
+# --- the docs' tables and the detector's specs ----------------------------------------------
+
+
+def _doc_rows(doc: str, header: str) -> dict[str, list[str]]:
+    """The rows of the markdown table whose header line is ``header``, by their first cell."""
+    lines = (REPO / "docs" / doc).read_text().splitlines()
+    rows: dict[str, list[str]] = {}
+    for line in lines[lines.index(header) + 2 :]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        rows[cells[0]] = cells[1:]
+    return rows
+
+
+def test_the_docs_list_every_table_in_file_order() -> None:
+    rows = _doc_rows("configuration.md", "| table | what | read by |")
+    assert list(rows) == [f"`[{name}]`" for name in ALL_TABLES]
+
+
+@pytest.mark.parametrize(
+    ("doc", "header", "table"),
+    [
+        ("safety.md", "| key | unit | range | X500 v1 | from |", "safety"),
+        ("response.md", "| key | unit | range | default | meaning |", "response"),
+    ],
+)
+def test_the_docs_field_tables_are_the_specs(doc: str, header: str, table: str) -> None:
+    rows = _doc_rows(doc, header)
+    specs = ALL_TABLES[table].fields
+    assert list(rows) == list(specs)
+    for key, spec in specs.items():
+        unit, allowed, default = rows[key][:3]
+        assert unit == spec.unit or (not spec.unit and unit in ("", "1", "bool")), (doc, key)
+        if spec.kind in ("int", "float"):
+            assert allowed.startswith(f"{spec.low:g}..{spec.high:g}"), (doc, key)
+            assert float(default) == spec.default, (doc, key)
+        elif spec.kind == "choice":
+            assert allowed == ", ".join(spec.choices), (doc, key)
+            assert default == spec.default, (doc, key)
+        else:
+            assert default == toml_value(spec.default), (doc, key)
+
+
+def test_every_detector_config_field_has_a_spec() -> None:
+    assert [f.name for f in dataclasses.fields(DetectorConfig)] == list(DETECTOR_FIELDS)
+    default = DetectorConfig()
+    for key, spec in DETECTOR_FIELDS.items():
+        assert spec.name == key
+        assert spec.default == getattr(default, key), key
+        assert spec.doc, key
+        if spec.kind in ("int", "float"):
+            assert spec.admits(spec.default), key
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"confirm_samples": 0}, r"confirm_samples = 0 is outside 1\.\.1000 samples$"),
+        ({"idle_throttle": 1.0}, r"idle_throttle = 1\.0 is outside \[0, 1\)$"),
+        ({"rpm_floor": 0.0}, r"rpm_floor = 0\.0 is outside > 0 rpm$"),
+        ({"common_cause_window_s": -0.1}, r"common_cause_window_s = -0\.1 is outside >= 0 s$"),
+        ({"target_false_faults_per_hour": 1.0}, r"is outside \(0, 1\) 1/h$"),
+        ({"error_jump": 0}, r"error_jump = 0 is outside >= 1$"),
+        ({"spool_up_s": float("nan")}, r"spool_up_s = nan is outside 0\.\.10 s$"),
+        ({"not_monitoring_s": 0.5}, r"not_monitoring_s \(0\.5 s\) must be longer than spool_up"),
+        ({"stall_throttle": 0.05}, r"stall_throttle \(0\.05\) must be at least idle_throttle"),
+    ],
+)
+def test_the_detector_config_is_refused_by_its_specs(change: dict[str, Any], match: str) -> None:
+    with pytest.raises(ConfigError, match=rf"^detector config: .*{match}"):
+        DetectorConfig(**change)
+
+
+def test_the_detector_config_accepts_what_it_always_did() -> None:
+    # the bounds are a comparison only, as the hand-written checks were: an unbounded side
+    # admits infinity, an integer for a float is fine
+    DetectorConfig(rpm_floor=math.inf, telemetry_timeout_s=math.inf, error_jump=10**9)
+    DetectorConfig(idle_throttle=0, stall_throttle=1, spool_up_s=0, not_monitoring_s=1e-9)
+
+
 # --- refusals ------------------------------------------------------------------------------
 
 
@@ -122,8 +212,11 @@ def test_help_params_lists_every_field_with_default_and_range() -> None:
         ("[vehicel]\nname = 'x'\n", r"unknown table \[vehicel\] \(known: vehicle, can"),
         ("name = 'x'\n", r"unknown table \[name\]"),
         ("[vehicle]\nmotors = 4\n", r"unknown key vehicle\.motors \(known: name, n_motors"),
-        ("[response]\npolicy_ = 'land'\n", r"\[response\]: unknown key 'policy_'"),
-        ("[safety]\nmass = 2.0\n", r"\[safety\]: unknown key 'mass'"),
+        (
+            "[response]\npolicy_ = 'land'\n",
+            r"unknown key response\.policy_ \(known: policy, min_height_m",
+        ),
+        ("[safety]\nmass = 2.0\n", r"unknown key safety\.mass \(known: mass_kg, drag_coeff"),
         ("[detector]\nconfirm_samples = 3\n", r"\[detector\] table is not allowed: the detector's"),
         ("vehicle = 3\n", r"vehicle must be a table"),
         # wrong types
@@ -138,15 +231,22 @@ def test_help_params_lists_every_field_with_default_and_range() -> None:
         ("[vehicle]\nmotor_order = 1\n", r"vehicle\.motor_order must be a list of integers"),
         ("[vehicle]\nmotor_order = [1, 2, 3, 4.5]\n", r"vehicle\.motor_order\[3\] must be an int"),
         ("[model]\nmodel = 3\n", r"model\.model must be a string"),
-        ("[response]\nmax_attempts = 2.5\n", r"max_attempts must be an integer in 1\.\.20"),
+        (
+            "[response]\nmax_attempts = 2.5\n",
+            r"response\.max_attempts must be an integer in 1\.\.20, got 2\.5",
+        ),
+        ("[safety]\nmass_kg = '2'\n", r"safety\.mass_kg must be a number in 0\.05\.\.50 kg"),
         # out of range
         ("[mqtt]\nstatus_hz = 5.0\n", r"mqtt\.status_hz = 5\.0 is outside 1\.\.2 Hz"),
         ("[mqtt]\nmotor_hz = 20\n", r"mqtt\.motor_hz = 20 is outside 0\.1\.\.10 Hz"),
         ("[throttle]\nrate_hz = nan\n", r"throttle\.rate_hz = nan is outside 10\.\.1000 Hz"),
         ("[mavlink]\nsystem_id = 0\n", r"mavlink\.system_id = 0 is outside 1\.\.255"),
         ("[vehicle]\nmotor_order = [1, 2, 3, 13]\n", r"motor_order\[3\] = 13 is outside 1\.\.12"),
-        ("[response]\nmin_height_m = -1\n", r"\[response\]: min_height_m = -1 is outside 0\.\.500"),
-        ("[safety]\ndrag_coefficient = 9.0\n", r"drag_coefficient = 9\.0 is outside 0\.1\.\.3"),
+        ("[response]\nmin_height_m = -1\n", r"response\.min_height_m = -1 is outside 0\.\.500 m"),
+        (
+            "[safety]\ndrag_coefficient = 9.0\n",
+            r"safety\.drag_coefficient = 9\.0 is outside 0\.1\.\.3$",
+        ),
         # choices
         ("[throttle]\nsource = 'pwm'\n", r"throttle\.source must be one of auto, raw_command, mav"),
         ("[log]\nlevel = 'INFO'\n", r"log\.level must be one of debug, info, warning, error"),
@@ -154,7 +254,7 @@ def test_help_params_lists_every_field_with_default_and_range() -> None:
             "[vehicle]\nspin = ['cw', 'ccw', 'cw', 'left']\n",
             r"vehicle\.spin\[3\] must be one of cw",
         ),
-        ("[response]\npolicy = 'panic'\n", r"policy must be one of advisory, land, terminate"),
+        ("[response]\npolicy = 'panic'\n", r"response\.policy must be one of advisory, land, term"),
         # between fields
         (
             "[vehicle]\nn_motors = 6\n",
@@ -212,6 +312,18 @@ def test_refused_naming_the_file_the_key_and_what_is_allowed(
 def test_missing_params_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"none\.toml: cannot read: No such file"):
         load(tmp_path / "none.toml")
+
+
+def test_a_file_that_is_not_utf8_is_refused_not_a_traceback(tmp_path: Path) -> None:
+    # TOML is UTF-8; tomllib raises UnicodeDecodeError (not TOMLDecodeError) on other bytes,
+    # which both readers of the params file let through as a traceback before read_toml
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(b"[vehicle]\nname = '\xe9'\n")
+    with pytest.raises(ConfigError, match=r"latin1\.toml: not valid TOML: not UTF-8") as info:
+        load(p)
+    assert str(info.value).startswith(f"{p}: ")
+    with pytest.raises(ConfigError, match=r"latin1\.toml: not valid TOML: not UTF-8"):
+        cfg.load_airframe_safety(p)
 
 
 @pytest.mark.parametrize(

@@ -1,52 +1,27 @@
 """The airframe's parameters (the ``[safety]`` table of params/*.toml): what the falling-object
-model of :mod:`companion.respond.safety` needs of an aircraft, each field's unit, range and
-source, and the shipped params file. Defaults: the thesis' X500 v1.
+model of :mod:`companion.respond.safety` needs of an aircraft, each field's
+:class:`~companion.config.spec.Spec` (meaning, unit, range and source), and the shipped params
+file. Defaults: the thesis' X500 v1. The file itself is read by
+:func:`companion.config.params.load_settings` (or, its ``[safety]`` table alone,
+:func:`companion.config.params.load_airframe_safety`).
+
+Low floor (the standard library, :mod:`companion.config.spec`, :mod:`companion.errors`): the
+falling-object model and the response stage import it.
 """
 
 from __future__ import annotations
 
-import math
-import os
-import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any, Final
 
+from companion.config.spec import Spec, bind, check_fields, check_table
 from companion.errors import ConfigError
 
 AIR_DENSITY: Final = 1.225
 """kg/m^3, ISA sea level, the thesis' value (eq. 23)."""
-
-
-@dataclass(frozen=True, slots=True)
-class FieldSpec:
-    """One airframe parameter: unit, allowed range (inclusive) and where its default is from."""
-
-    unit: str
-    low: float
-    high: float
-    source: str
-
-
-# The one place of every parameter's unit, range and source: the dataclass checks against it,
-# the params loader names it in its errors, and the CLI's --help and docs/safety.md quote it.
-AIRFRAME_FIELDS: Final[Mapping[str, FieldSpec]] = {
-    "mass_kg": FieldSpec("kg", 0.05, 50.0, "thesis eq. 22: X500 v1, 1.9 kg"),
-    "drag_coefficient": FieldSpec("1", 0.1, 3.0, "thesis eq. 24: c_w = 2.2"),
-    "frontal_area_m2": FieldSpec("m^2", 1e-4, 5.0, "thesis eq. 24: A_d = 0.058487 m^2"),
-    "canopy_area_m2": FieldSpec(
-        "m^2", 0.0, 50.0, "thesis eq. 26: A_p = 0.8938319931 m^2 (0 = no parachute)"
-    ),
-    "deploy_time_s": FieldSpec(
-        "s", 0.0, 10.0, "thesis 5.3, from the vendor [44]: about 1.5 s from command to open"
-    ),
-    "unfold_time_s": FieldSpec(
-        "s", 0.0, 10.0, "thesis 5.3 [44]: the canopy unfolds in the last 0.1 s of deployment"
-    ),
-    "air_density_kg_m3": FieldSpec("kg/m^3", 0.5, 1.5, "thesis eq. 23: 1.225 (ISA sea level)"),
-}
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,14 +49,7 @@ class AirframeSafety:
     air_density_kg_m3: float = AIR_DENSITY
 
     def __post_init__(self) -> None:
-        for name, spec in AIRFRAME_FIELDS.items():
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise ConfigError(f"{name} must be a number ({spec.unit}), got {value!r}")
-            if not (math.isfinite(value) and spec.low <= value <= spec.high):
-                raise ConfigError(
-                    f"{name} must be {spec.low:g}..{spec.high:g} {spec.unit}, got {value!r}"
-                )
+        check_fields(self, "safety", AIRFRAME_FIELDS)
         if self.unfold_time_s > self.deploy_time_s:
             raise ConfigError(
                 f"unfold_time_s ({self.unfold_time_s:g} s) cannot exceed deploy_time_s "
@@ -91,6 +59,74 @@ class AirframeSafety:
     @property
     def has_parachute(self) -> bool:
         return self.canopy_area_m2 > 0.0
+
+
+AIRFRAME_FIELDS: Final[Mapping[str, Spec]] = bind(
+    AirframeSafety,
+    {
+        "mass_kg": Spec(
+            "float",
+            "take-off mass",
+            unit="kg",
+            low=0.05,
+            high=50.0,
+            why="thesis eq. 22: X500 v1, 1.9 kg",
+        ),
+        "drag_coefficient": Spec(
+            "float",
+            "drag coefficient c_w of the falling airframe, applied to the canopy as well "
+            "(thesis eq. 23)",
+            low=0.1,
+            high=3.0,
+            why="thesis eq. 24: c_w = 2.2",
+        ),
+        "frontal_area_m2": Spec(
+            "float",
+            "area A_d the airframe presents to the fall",
+            unit="m^2",
+            low=1e-4,
+            high=5.0,
+            why="thesis eq. 24: A_d = 0.058487 m^2",
+        ),
+        "canopy_area_m2": Spec(
+            "float",
+            "area A_p of the open parachute; 0 = no parachute",
+            unit="m^2",
+            low=0.0,
+            high=50.0,
+            why="thesis eq. 26: A_p = 0.8938319931 m^2 (0 = no parachute)",
+        ),
+        "deploy_time_s": Spec(
+            "float",
+            "from the deploy command to the canopy fully open",
+            unit="s",
+            low=0.0,
+            high=10.0,
+            why="thesis 5.3, from the vendor [44]: about 1.5 s from command to open",
+        ),
+        "unfold_time_s": Spec(
+            "float",
+            "the last part of deploy_time_s during which the canopy's area grows linearly from "
+            "0; at most deploy_time_s",
+            unit="s",
+            low=0.0,
+            high=10.0,
+            why="thesis 5.3 [44]: the canopy unfolds in the last 0.1 s of deployment",
+        ),
+        "air_density_kg_m3": Spec(
+            "float",
+            "air density rho; about 1.0 at 2,000 m, where the same canopy falls about 10 % faster",
+            unit="kg/m^3",
+            low=0.5,
+            high=1.5,
+            why="thesis eq. 23: 1.225 (ISA sea level)",
+        ),
+    },
+)
+"""The one place of every ``[safety]`` field's meaning, unit, range and source: the dataclass
+checks against it, the params loader names it in its errors, ``companion run --help-params``,
+``companion safety --help`` and the shipped params file quote it (docs/safety.md's table is
+held to it by tests/test_config.py)."""
 
 
 X500_V1: Final = AirframeSafety()
@@ -120,42 +156,17 @@ def shipped_params_path(name: str = SHIPPED_PARAMS) -> Path:
 def airframe_from_mapping(table: Mapping[str, Any], where: str) -> AirframeSafety:
     """An :class:`AirframeSafety` from a ``[safety]`` table; unset keys keep the X500 defaults.
 
+    Args:
+        where: who gives the table (the file, an option of ``companion safety``): the errors
+            start with it.
+
     Raises:
-        ConfigError: an unknown key, a value that is not a number, or one out of its range;
-            the message names ``where``, the key and the allowed range.
+        ConfigError: an unknown key, a value that is not a number, or one out of its range
+            (``where: safety.key ...``, with the allowed range); an unfold time longer than the
+            deployment.
     """
-    known = {f.name for f in fields(AirframeSafety)}
-    for key, value in table.items():
-        if key not in known:
-            raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(known))})")
-        spec = AIRFRAME_FIELDS[key]
-        rng = f"{spec.low:g}..{spec.high:g} {spec.unit}"
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: {key} must be a number in {rng}, got {value!r}")
-        if not (math.isfinite(value) and spec.low <= value <= spec.high):
-            raise ConfigError(f"{where}: {key} = {value!r} is outside {rng}")
+    values = check_table(table, "safety", AIRFRAME_FIELDS, where)
     try:
-        return replace(X500_V1, **{k: float(v) for k, v in table.items()})
+        return replace(X500_V1, **values)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from exc
-
-
-def load_airframe_safety(path: str | os.PathLike[str]) -> AirframeSafety:
-    """The ``[safety]`` table of a parameters TOML file (other tables are other stages').
-
-    Raises:
-        ConfigError: the file is missing or not TOML, has no ``[safety]`` table, or a value
-            in it is refused (:func:`airframe_from_mapping`).
-    """
-    p = Path(path)
-    try:
-        with p.open("rb") as f:
-            doc = tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-    table = doc.get("safety")
-    if not isinstance(table, dict):
-        raise ConfigError(f"{p}: no [safety] table")
-    return airframe_from_mapping(table, f"{p} [safety]")

@@ -1,35 +1,30 @@
 """The one place where every field of ``params/<vehicle>.toml`` is described.
 
 Each table of the params file is a frozen dataclass here (its defaults: the Holybro X500 v1 of
-the thesis) with a :class:`Spec` per field (kind, unit, range or choices, meaning, and why the
-default is what it is). The loader (:mod:`companion.config.params`) checks values against these
-specs;
-``companion run --help-params`` (:func:`companion.config.params.params_help`) and the shipped
-``params/x500_v1.toml`` (:func:`companion.config.params.params_template`) are rendered from them, so
-the documentation and the checks cannot drift apart. The ``[response]`` table is described by
-:data:`companion.config.response.RESPONSE_FIELDS` and ``[safety]`` by
-:data:`companion.respond.safety.AIRFRAME_FIELDS`; this module only adds the safety fields' meanings,
-which that table does not carry.
+the thesis) with a :class:`~companion.config.spec.Spec` per field (kind, unit, range or choices,
+meaning, and why the default is what it is). The loader (:mod:`companion.config.params`) checks
+values against these specs; ``companion run --help-params``, the shipped ``params/x500_v1.toml``
+and ``--check``'s printout (:mod:`companion.config.text`) are rendered from them, so the
+documentation and the checks cannot drift apart. :data:`ALL_TABLES` is every table in file
+order: ours, then ``[response]`` (:data:`companion.config.response.RESPONSE_FIELDS`) and
+``[safety]`` (:data:`companion.config.airframe.AIRFRAME_FIELDS`), whose specs live beside the
+dataclasses that the response stage and the falling-object model import.
 
-Low floor: the standard library, :mod:`companion.errors` and the two low modules whose tables
-it includes (:mod:`companion.respond.safety`, :mod:`companion.config.response`).
+Low floor: the standard library and the low modules of this package (:mod:`.spec`,
+:mod:`.airframe`, :mod:`.response`).
 """
 
 from __future__ import annotations
 
-import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final, Literal
+from typing import Any, Final
 
-from companion.config.airframe import AirframeSafety
-from companion.config.response import ResponseSettings
-
-Kind = Literal["bool", "int", "float", "str", "choice", "path", "ints", "choices"]
-"""``path``: a file or directory, relative to the params file's directory, ``""`` = not set.
-``ints``/``choices``: a list with one element per motor."""
+from companion.config.airframe import AIRFRAME_FIELDS, AirframeSafety
+from companion.config.response import RESPONSE_FIELDS, ResponseSettings
+from companion.config.spec import Spec, bind
 
 NAME_PATTERN: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 """A vehicle name or MQTT vehicle id: one MQTT topic level and a safe file name (no ``/``,
@@ -41,30 +36,6 @@ MAX_MOTORS: Final = 12
 ACTUATOR_OUTPUTS: Final = 32
 """ACTUATOR_OUTPUT_STATUS carries 32 outputs (its ``actuator`` array)."""
 SPINS: Final = ("cw", "ccw")
-
-
-@dataclass(frozen=True, slots=True)
-class Spec:
-    """One field of a params table.
-
-    Attributes:
-        kind: how the value is written and checked (:data:`Kind`).
-        doc: what the field means (one sentence or two, no trailing period needed).
-        unit: SI unit, "" for none.
-        low, high: inclusive range of a number, or of each element of an ``ints`` list.
-        choices: the allowed strings of a ``choice`` or of each element of ``choices``.
-        why: why the default is what it is (the params file's comment).
-        default_doc: the default when it is not a constant (computed at load).
-    """
-
-    kind: Kind
-    doc: str
-    unit: str = ""
-    low: float = -math.inf
-    high: float = math.inf
-    choices: tuple[str, ...] = ()
-    why: str = ""
-    default_doc: str = ""
 
 
 # --- the tables --------------------------------------------------------------------------------
@@ -208,324 +179,366 @@ class Settings:
 
 # --- the specs ---------------------------------------------------------------------------------
 
-VEHICLE_FIELDS: Final[Mapping[str, Spec]] = {
-    "name": Spec(
-        "str",
-        f"the vehicle's name ({NAME_RULE}); the MQTT vehicle id when mqtt.vehicle_id is empty",
-        why="the thesis' aircraft, a Holybro X500 v1",
-    ),
-    "n_motors": Spec(
-        "int",
-        "how many motors (and ESCs); must equal the calibration's motor count",
-        low=1,
-        high=MAX_MOTORS,
-        why="a quadrotor; the shipped calibration is for 4 motors",
-    ),
-    "motor_order": Spec(
-        "ints",
-        "PX4's motor number (1-based, as in QGroundControl's actuator setup) of each of our "
-        "motors 0..n-1, distinct, one per motor",
-        low=1,
-        high=MAX_MOTORS,
-        why="PX4's quad-X: front right, rear left, front left, rear right",
-    ),
-    "spin": Spec(
-        "choices",
-        "spin direction seen from above of each of our motors, one per motor",
-        choices=SPINS,
-        why="PX4's quad-X: motors 1 and 2 counter-clockwise, 3 and 4 clockwise",
-    ),
-}
+VEHICLE_FIELDS: Final[Mapping[str, Spec]] = bind(
+    VehicleSettings,
+    {
+        "name": Spec(
+            "str",
+            f"the vehicle's name ({NAME_RULE}); the MQTT vehicle id when mqtt.vehicle_id is empty",
+            why="the thesis' aircraft, a Holybro X500 v1",
+        ),
+        "n_motors": Spec(
+            "int",
+            "how many motors (and ESCs); must equal the calibration's motor count",
+            low=1,
+            high=MAX_MOTORS,
+            why="a quadrotor; the shipped calibration is for 4 motors",
+        ),
+        "motor_order": Spec(
+            "ints",
+            "PX4's motor number (1-based, as in QGroundControl's actuator setup) of each of our "
+            "motors 0..n-1, distinct, one per motor",
+            low=1,
+            high=MAX_MOTORS,
+            why="PX4's quad-X: front right, rear left, front left, rear right",
+        ),
+        "spin": Spec(
+            "choices",
+            "spin direction seen from above of each of our motors, one per motor",
+            choices=SPINS,
+            why="PX4's quad-X: motors 1 and 2 counter-clockwise, 3 and 4 clockwise",
+        ),
+    },
+)
 
-CAN_FIELDS: Final[Mapping[str, Spec]] = {
-    "bus": Spec(
-        "str",
-        "the python-can bus, INTERFACE:CHANNEL[@BITRATE] as `companion dataset bench` takes it "
-        "(socketcan:can0, slcan:/dev/ttyACM0@1M, virtual:NAME); opened read-only: the service "
-        "never transmits",
-        why="a CAN HAT or USB adapter brought up by systemd-networkd at 1 Mbit/s (deploy/)",
-    ),
-    "esc_to_motor": Spec(
-        "ints",
-        "our motor index for each ESC index 0..n-1 (the esc_index of esc.Status and the element "
-        "of esc.RawCommand), each motor exactly once",
-        low=0,
-        high=MAX_MOTORS - 1,
-        why="PX4 numbers its DroneCAN ESCs in motor order (UAVCAN_EC_FUNC1..4 = Motor 1..4)",
-    ),
-    "fc_node_id": Spec(
-        "int",
-        "the DroneCAN node id of the flight controller: esc.RawCommand from any other node is "
-        "counted (foreign_commands) and ignored, never taken as a set-point",
-        low=1,
-        high=127,
-        why="PX4's UAVCAN_NODE_ID default; a stray or corrupt frame that decodes as a "
-        "RawCommand must not move the set-points (found with random traffic on the bus)",
-    ),
-}
+CAN_FIELDS: Final[Mapping[str, Spec]] = bind(
+    CanSettings,
+    {
+        "bus": Spec(
+            "str",
+            "the python-can bus, INTERFACE:CHANNEL[@BITRATE] as `companion dataset bench` takes it "
+            "(socketcan:can0, slcan:/dev/ttyACM0@1M, virtual:NAME); opened read-only: the service "
+            "never transmits",
+            why="a CAN HAT or USB adapter brought up by systemd-networkd at 1 Mbit/s (deploy/)",
+        ),
+        "esc_to_motor": Spec(
+            "ints",
+            "our motor index for each ESC index 0..n-1 (the esc_index of esc.Status and the "
+            "element of esc.RawCommand), each motor exactly once",
+            low=0,
+            high=MAX_MOTORS - 1,
+            why="PX4 numbers its DroneCAN ESCs in motor order (UAVCAN_EC_FUNC1..4 = Motor 1..4)",
+        ),
+        "fc_node_id": Spec(
+            "int",
+            "the DroneCAN node id of the flight controller: esc.RawCommand from any other node is "
+            "counted (foreign_commands) and ignored, never taken as a set-point",
+            low=1,
+            high=127,
+            why="PX4's UAVCAN_NODE_ID default; a stray or corrupt frame that decodes as a "
+            "RawCommand must not move the set-points (found with random traffic on the bus)",
+        ),
+    },
+)
 
-THROTTLE_FIELDS: Final[Mapping[str, Spec]] = {
-    "source": Spec(
-        "choice",
-        "where the set-points come from: raw_command = the esc.RawCommand frames on the CAN bus "
-        "(on the telemetry's clock), mavlink = PX4's ACTUATOR_OUTPUT_STATUS over MAVLink, auto = "
-        "raw_command if it is heard within auto_wait_s, else mavlink (the log says which)",
-        choices=("auto", "raw_command", "mavlink"),
-        why="PX4 drives DroneCAN ESCs with RawCommand, which is then the best source",
-    ),
-    "auto_wait_s": Spec(
-        "float",
-        "with auto, how long to listen for esc.RawCommand before choosing mavlink",
-        unit="s",
-        low=0.1,
-        high=60.0,
-        why="RawCommand comes at 100 Hz or more once PX4 runs, so 2 s is ample",
-    ),
-    "output_channels": Spec(
-        "ints",
-        "with mavlink, the ACTUATOR_OUTPUT_STATUS output index (0-based) of each of our motors, "
-        "distinct, one per motor",
-        low=0,
-        high=ACTUATOR_OUTPUTS - 1,
-        why="PX4's UAVCAN outputs 1..4 carry motors 1..4",
-    ),
-    "output_min": Spec(
-        "float",
-        "with mavlink, the output value that is throttle 0",
-        low=-1.0,
-        high=65535.0,
-        why="PX4's UAVCAN outputs are the raw command 0..8191 (a PWM output would be 1000)",
-    ),
-    "output_max": Spec(
-        "float",
-        "with mavlink, the output value that is full throttle; above output_min",
-        low=-1.0,
-        high=65535.0,
-        why="the top of the raw command (a PWM output would be 2000)",
-    ),
-    "rate_hz": Spec(
-        "float",
-        "with mavlink, the ACTUATOR_OUTPUT_STATUS rate the service requests; at least two "
-        "outputs must fall within the calibration's set-point timeout (40 Hz for 0.05 s)",
-        unit="Hz",
-        low=10.0,
-        high=1000.0,
-        why="the ESC telemetry's rate, so that every reading has a fresh set-point",
-    ),
-}
+THROTTLE_FIELDS: Final[Mapping[str, Spec]] = bind(
+    ThrottleSettings,
+    {
+        "source": Spec(
+            "choice",
+            "where the set-points come from: raw_command = the esc.RawCommand frames on the CAN "
+            "bus (on the telemetry's clock), mavlink = PX4's ACTUATOR_OUTPUT_STATUS over MAVLink, "
+            "auto = raw_command if it is heard within auto_wait_s, else mavlink (the log says "
+            "which)",
+            choices=("auto", "raw_command", "mavlink"),
+            why="PX4 drives DroneCAN ESCs with RawCommand, which is then the best source",
+        ),
+        "auto_wait_s": Spec(
+            "float",
+            "with auto, how long to listen for esc.RawCommand before choosing mavlink",
+            unit="s",
+            low=0.1,
+            high=60.0,
+            why="RawCommand comes at 100 Hz or more once PX4 runs, so 2 s is ample",
+        ),
+        "output_channels": Spec(
+            "ints",
+            "with mavlink, the ACTUATOR_OUTPUT_STATUS output index (0-based) of each of our "
+            "motors, distinct, one per motor",
+            low=0,
+            high=ACTUATOR_OUTPUTS - 1,
+            why="PX4's UAVCAN outputs 1..4 carry motors 1..4",
+        ),
+        "output_min": Spec(
+            "float",
+            "with mavlink, the output value that is throttle 0",
+            low=-1.0,
+            high=65535.0,
+            why="PX4's UAVCAN outputs are the raw command 0..8191 (a PWM output would be 1000)",
+        ),
+        "output_max": Spec(
+            "float",
+            "with mavlink, the output value that is full throttle; above output_min",
+            low=-1.0,
+            high=65535.0,
+            why="the top of the raw command (a PWM output would be 2000)",
+        ),
+        "rate_hz": Spec(
+            "float",
+            "with mavlink, the ACTUATOR_OUTPUT_STATUS rate the service requests; at least two "
+            "outputs must fall within the calibration's set-point timeout (40 Hz for 0.05 s)",
+            unit="Hz",
+            low=10.0,
+            high=1000.0,
+            why="the ESC telemetry's rate, so that every reading has a fresh set-point",
+        ),
+    },
+)
 
-MAVLINK_FIELDS: Final[Mapping[str, Spec]] = {
-    "url": Spec(
-        "str",
-        "MAVSDK connection URL: udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, "
-        "tcpout://HOST:PORT, serial://DEVICE[:BAUD] or serial_flowcontrol://DEVICE[:BAUD]",
-        why="mavlink-router on the Pi forwards PX4's TELEM2 to 127.0.0.1:14540 (deploy/)",
-    ),
-    "system_id": Spec(
-        "int",
-        "the MAVLink system id of the flight controller to command",
-        low=1,
-        high=255,
-        why="PX4's MAV_SYS_ID default",
-    ),
-    "parachute_component_id": Spec(
-        "int",
-        "the MAVLink component id MAV_CMD_DO_PARACHUTE is sent to",
-        low=1,
-        high=255,
-        why="MAV_COMP_ID_PARACHUTE",
-    ),
-    "statustext": Spec(
-        "bool",
-        "send warnings, faults and actions as MAVLink STATUSTEXT (QGroundControl shows them)",
-        why="the pilot should see a fault before anything acts",
-    ),
-    "reconnect_max_s": Spec(
-        "float",
-        "longest wait between reconnection attempts (the backoff doubles up to it)",
-        unit="s",
-        low=0.1,
-        high=60.0,
-        why="a lost link is noticed and retried within seconds; detection runs meanwhile",
-    ),
-}
+MAVLINK_FIELDS: Final[Mapping[str, Spec]] = bind(
+    MavlinkSettings,
+    {
+        "url": Spec(
+            "str",
+            "MAVSDK connection URL: udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, "
+            "tcpout://HOST:PORT, serial://DEVICE[:BAUD] or serial_flowcontrol://DEVICE[:BAUD]",
+            why="mavlink-router on the Pi forwards PX4's TELEM2 to 127.0.0.1:14540 (deploy/)",
+        ),
+        "system_id": Spec(
+            "int",
+            "the MAVLink system id of the flight controller to command",
+            low=1,
+            high=255,
+            why="PX4's MAV_SYS_ID default",
+        ),
+        "parachute_component_id": Spec(
+            "int",
+            "the MAVLink component id MAV_CMD_DO_PARACHUTE is sent to",
+            low=1,
+            high=255,
+            why="MAV_COMP_ID_PARACHUTE",
+        ),
+        "statustext": Spec(
+            "bool",
+            "send warnings, faults and actions as MAVLink STATUSTEXT (QGroundControl shows them)",
+            why="the pilot should see a fault before anything acts",
+        ),
+        "reconnect_max_s": Spec(
+            "float",
+            "longest wait between reconnection attempts (the backoff doubles up to it)",
+            unit="s",
+            low=0.1,
+            high=60.0,
+            why="a lost link is noticed and retried within seconds; detection runs meanwhile",
+        ),
+    },
+)
 
-MODEL_FIELDS: Final[Mapping[str, Spec]] = {
-    "model": Spec(
-        "path",
-        'the model file (companion-model/1 .npz); "" = the shipped model',
-        why="the shipped 1x72 RNN (models/default/MODEL_CARD.md: simulated data only)",
-        default_doc='"" (the shipped model)',
-    ),
-    "calibration": Spec(
-        "path",
-        "the calibration file (thresholds and the whole detector configuration, which params "
-        'never override); "" = NAME.calibration.json beside the model',
-        why="the shipped model's own calibration",
-        default_doc='"" (beside the model)',
-    ),
-}
+MODEL_FIELDS: Final[Mapping[str, Spec]] = bind(
+    ModelSettings,
+    {
+        "model": Spec(
+            "path",
+            'the model file (companion-model/1 .npz); "" = the shipped model',
+            why="the shipped 1x72 RNN (models/default/MODEL_CARD.md: simulated data only)",
+            default_doc='"" (the shipped model)',
+        ),
+        "calibration": Spec(
+            "path",
+            "the calibration file (thresholds and the whole detector configuration, which params "
+            'never override); "" = NAME.calibration.json beside the model',
+            why="the shipped model's own calibration",
+            default_doc='"" (beside the model)',
+        ),
+    },
+)
 
-MQTT_FIELDS: Final[Mapping[str, Spec]] = {
-    "enabled": Spec("bool", "publish status to an MQTT broker", why="the ground station's view"),
-    "url": Spec(
-        "str",
-        "the broker: mqtt://HOST[:PORT] (default port 1883) or mqtts://HOST[:PORT] (TLS, 8883); "
-        "no credentials in the URL (use username and password_file)",
-        why="the mosquitto on the Pi (deploy/); use mqtts:// for a broker off the vehicle",
-    ),
-    "vehicle_id": Spec(
-        "str",
-        f'the <vehicle> of the topics companion/<vehicle>/...; {NAME_RULE}; "" = vehicle.name',
-        why="one vehicle per broker needs nothing else",
-        default_doc='"" (vehicle.name)',
-    ),
-    "tls_ca": Spec(
-        "path",
-        "with mqtts://, the CA certificate(s) the broker's certificate is checked against; "
-        '"" = the system\'s CA store',
-        why="needed only for mqtts://",
-        default_doc='""',
-    ),
-    "tls_cert": Spec(
-        "path",
-        'with mqtts://, this client\'s certificate, with tls_key; "" = none',
-        why="needed only when the broker asks for client certificates",
-        default_doc='""',
-    ),
-    "tls_key": Spec(
-        "path",
-        'with mqtts://, the private key of tls_cert; "" = none',
-        why="needed only with tls_cert",
-        default_doc='""',
-    ),
-    "username": Spec("str", 'the broker login; "" = anonymous', why="the local broker"),
-    "password_file": Spec(
-        "path",
-        'a file holding the password (its first line), needs username; "" = none. A file, '
-        "not a value, so that the params file can be world-readable",
-        why="none for the local broker",
-        default_doc='""',
-    ),
-    "status_hz": Spec(
-        "float",
-        "rate of the retained companion/<vehicle>/status message",
-        unit="Hz",
-        low=1.0,
-        high=2.0,
-        why="DESIGN.md: 1-2 Hz",
-    ),
-    "motor_hz": Spec(
-        "float",
-        "rate of each companion/<vehicle>/motor/<i> message",
-        unit="Hz",
-        low=0.1,
-        high=10.0,
-        why="DESIGN.md: up to 10 Hz, enough to watch and light on a telemetry radio",
-    ),
-    "outbox_size": Spec(
-        "int",
-        "messages held while the broker is unreachable; beyond it the oldest are dropped and "
-        "counted",
-        low=1,
-        high=100_000,
-        why="minutes of events and the latest status without unbounded memory",
-    ),
-    "keepalive_s": Spec(
-        "int",
-        "MQTT keep-alive (whole seconds, as on the wire): a dead link is noticed within 1.5x",
-        unit="s",
-        low=1,
-        high=600,
-        why="a lost broker is noticed in seconds",
-    ),
-}
+MQTT_FIELDS: Final[Mapping[str, Spec]] = bind(
+    MqttSettings,
+    {
+        "enabled": Spec(
+            "bool", "publish status to an MQTT broker", why="the ground station's view"
+        ),
+        "url": Spec(
+            "str",
+            "the broker: mqtt://HOST[:PORT] (default port 1883) or mqtts://HOST[:PORT] (TLS, "
+            "8883); no credentials in the URL (use username and password_file)",
+            why="the mosquitto on the Pi (deploy/); use mqtts:// for a broker off the vehicle",
+        ),
+        "vehicle_id": Spec(
+            "str",
+            f'the <vehicle> of the topics companion/<vehicle>/...; {NAME_RULE}; "" = vehicle.name',
+            why="one vehicle per broker needs nothing else",
+            default_doc='"" (vehicle.name)',
+        ),
+        "tls_ca": Spec(
+            "path",
+            "with mqtts://, the CA certificate(s) the broker's certificate is checked against; "
+            '"" = the system\'s CA store',
+            why="needed only for mqtts://",
+            default_doc='""',
+        ),
+        "tls_cert": Spec(
+            "path",
+            'with mqtts://, this client\'s certificate, with tls_key; "" = none',
+            why="needed only when the broker asks for client certificates",
+            default_doc='""',
+        ),
+        "tls_key": Spec(
+            "path",
+            'with mqtts://, the private key of tls_cert; "" = none',
+            why="needed only with tls_cert",
+            default_doc='""',
+        ),
+        "username": Spec("str", 'the broker login; "" = anonymous', why="the local broker"),
+        "password_file": Spec(
+            "path",
+            'a file holding the password (its first line), needs username; "" = none. A file, '
+            "not a value, so that the params file can be world-readable",
+            why="none for the local broker",
+            default_doc='""',
+        ),
+        "status_hz": Spec(
+            "float",
+            "rate of the retained companion/<vehicle>/status message",
+            unit="Hz",
+            low=1.0,
+            high=2.0,
+            why="DESIGN.md: 1-2 Hz",
+        ),
+        "motor_hz": Spec(
+            "float",
+            "rate of each companion/<vehicle>/motor/<i> message",
+            unit="Hz",
+            low=0.1,
+            high=10.0,
+            why="DESIGN.md: up to 10 Hz, enough to watch and light on a telemetry radio",
+        ),
+        "outbox_size": Spec(
+            "int",
+            "messages held while the broker is unreachable; beyond it the oldest are dropped and "
+            "counted",
+            low=1,
+            high=100_000,
+            why="minutes of events and the latest status without unbounded memory",
+        ),
+        "keepalive_s": Spec(
+            "int",
+            "MQTT keep-alive (whole seconds, as on the wire): a dead link is noticed within 1.5x",
+            unit="s",
+            low=1,
+            high=600,
+            why="a lost broker is noticed in seconds",
+        ),
+    },
+)
 
-RECORDER_FIELDS: Final[Mapping[str, Spec]] = {
-    "enabled": Spec("bool", "write the flight recorder", why="replay needs it after a fault"),
-    "directory": Spec(
-        "path",
-        'where recordings go (created if missing); "" = recordings/ under $STATE_DIRECTORY '
-        "(systemd's StateDirectory=) when set, else under ./companion-state",
-        why="the unit's StateDirectory= (deploy/)",
-        default_doc='"" ($STATE_DIRECTORY/recordings or ./companion-state/recordings)',
-    ),
-    "rotate_mb": Spec(
-        "float",
-        "a new file is started when the current one reaches this size",
-        unit="MB",
-        low=1.0,
-        high=4096.0,
-        why="files small enough to copy off the Pi; about 20 min of 4 motors at 100 Hz",
-    ),
-    "keep_mb": Spec(
-        "float",
-        "total size kept; the oldest files are deleted beyond it; at least rotate_mb",
-        unit="MB",
-        low=1.0,
-        high=100_000.0,
-        why="a few hours of flights on a small SD card",
-    ),
-}
+RECORDER_FIELDS: Final[Mapping[str, Spec]] = bind(
+    RecorderSettings,
+    {
+        "enabled": Spec("bool", "write the flight recorder", why="replay needs it after a fault"),
+        "directory": Spec(
+            "path",
+            'where recordings go (created if missing); "" = recordings/ under $STATE_DIRECTORY '
+            "(systemd's StateDirectory=) when set, else under ./companion-state",
+            why="the unit's StateDirectory= (deploy/)",
+            default_doc='"" ($STATE_DIRECTORY/recordings or ./companion-state/recordings)',
+        ),
+        "rotate_mb": Spec(
+            "float",
+            "a new file is started when the current one reaches this size",
+            unit="MB",
+            low=1.0,
+            high=4096.0,
+            why="files small enough to copy off the Pi; about 20 min of 4 motors at 100 Hz",
+        ),
+        "keep_mb": Spec(
+            "float",
+            "total size kept; the oldest files are deleted beyond it; at least rotate_mb",
+            unit="MB",
+            low=1.0,
+            high=100_000.0,
+            why="a few hours of flights on a small SD card",
+        ),
+    },
+)
 
-LOG_FIELDS: Final[Mapping[str, Spec]] = {
-    "level": Spec(
-        "choice",
-        "least severe level written",
-        choices=("debug", "info", "warning", "error"),
-        why="one line per state change, never one per sample",
-    ),
-    "format": Spec(
-        "choice",
-        "one JSON object per line (json) or key=value pairs (logfmt)",
-        choices=("json", "logfmt"),
-        why="journald and log shippers read JSON lines",
-    ),
-}
-
-SAFETY_DOCS: Final[Mapping[str, str]] = {
-    "mass_kg": "take-off mass",
-    "drag_coefficient": "drag coefficient c_w of the falling airframe, applied to the canopy "
-    "as well (thesis eq. 23)",
-    "frontal_area_m2": "area A_d the airframe presents to the fall",
-    "canopy_area_m2": "area A_p of the open parachute; 0 = no parachute",
-    "deploy_time_s": "from the deploy command to the canopy fully open",
-    "unfold_time_s": "the last part of deploy_time_s during which the canopy's area grows "
-    "linearly from 0; at most deploy_time_s",
-    "air_density_kg_m3": "air density rho; about 1.0 at 2,000 m, where the same canopy falls "
-    "about 10 % faster",
-}
-"""What each ``[safety]`` field means (:data:`companion.config.airframe.AIRFRAME_FIELDS` has the
-unit, range and source of each, but not the meaning)."""
+LOG_FIELDS: Final[Mapping[str, Spec]] = bind(
+    LogSettings,
+    {
+        "level": Spec(
+            "choice",
+            "least severe level written",
+            choices=("debug", "info", "warning", "error"),
+            why="one line per state change, never one per sample",
+        ),
+        "format": Spec(
+            "choice",
+            "one JSON object per line (json) or key=value pairs (logfmt)",
+            choices=("json", "logfmt"),
+            why="journald and log shippers read JSON lines",
+        ),
+    },
+)
 
 
 @dataclass(frozen=True, slots=True)
 class Table:
-    """A params table of ours: its dataclass, its specs and what it is for."""
+    """A table of the params file: its name, dataclass, specs and what it is for."""
 
+    name: str
     cls: type[Any]
     fields: Mapping[str, Spec]
     doc: str
 
 
 TABLES: Final[Mapping[str, Table]] = {
-    "vehicle": Table(VehicleSettings, VEHICLE_FIELDS, "The aircraft and its motors."),
-    "can": Table(CanSettings, CAN_FIELDS, "The DroneCAN bus (listened to, never written)."),
-    "throttle": Table(
-        ThrottleSettings, THROTTLE_FIELDS, "Where the set-points fed to the model come from."
-    ),
-    "mavlink": Table(MavlinkSettings, MAVLINK_FIELDS, "The flight controller, through MAVSDK."),
-    "model": Table(
-        ModelSettings,
-        MODEL_FIELDS,
-        "Model and calibration. The detector's settings come from the calibration only: a "
-        "[detector] table is refused.",
-    ),
-    "mqtt": Table(MqttSettings, MQTT_FIELDS, "The ground-station status channel (outbound)."),
-    "recorder": Table(RecorderSettings, RECORDER_FIELDS, "The flight recorder."),
-    "log": Table(LogSettings, LOG_FIELDS, "The service's structured log."),
+    t.name: t
+    for t in (
+        Table("vehicle", VehicleSettings, VEHICLE_FIELDS, "The aircraft and its motors."),
+        Table("can", CanSettings, CAN_FIELDS, "The DroneCAN bus (listened to, never written)."),
+        Table(
+            "throttle",
+            ThrottleSettings,
+            THROTTLE_FIELDS,
+            "Where the set-points fed to the model come from.",
+        ),
+        Table("mavlink", MavlinkSettings, MAVLINK_FIELDS, "The flight controller, through MAVSDK."),
+        Table(
+            "model",
+            ModelSettings,
+            MODEL_FIELDS,
+            "Model and calibration. The detector's settings come from the calibration only: a "
+            "[detector] table is refused.",
+        ),
+        Table("mqtt", MqttSettings, MQTT_FIELDS, "The ground-station status channel (outbound)."),
+        Table("recorder", RecorderSettings, RECORDER_FIELDS, "The flight recorder."),
+        Table("log", LogSettings, LOG_FIELDS, "The service's structured log."),
+    )
 }
-"""Our tables in file order ([response] and [safety] follow them)."""
+"""Our tables in file order, read by :func:`companion.config.params.load_settings` field by
+field ([response] and [safety] follow them, read by their own modules)."""
+
+ALL_TABLES: Final[Mapping[str, Table]] = {
+    **TABLES,
+    "response": Table(
+        "response",
+        ResponseSettings,
+        RESPONSE_FIELDS,
+        "The response stage: what a confirmed motor fault does, and the interlocks that must all "
+        "pass first (docs/response.md). advisory reports only.",
+    ),
+    "safety": Table(
+        "safety",
+        AirframeSafety,
+        AIRFRAME_FIELDS,
+        "The falling-object model of thesis 5.3 (eqs. 22-26), which the graded policy and "
+        "`companion safety` use: what a falling aircraft hits with, and when a parachute helps "
+        "(docs/safety.md).",
+    ),
+}
+"""Every table of the params file, in file order: what ``--help-params``, the shipped file,
+``--check`` and the docs' tables are rendered from or held to."""
 
 
 # --- URLs ---------------------------------------------------------------------------------------

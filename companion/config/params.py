@@ -1,13 +1,15 @@
 """``params/<vehicle>.toml``: the onboard service's configuration, loaded once and checked.
 
-:func:`load_settings` reads the file with the standard library's ``tomllib`` and checks every
-value against the field table of :mod:`companion.config.fields` (our tables),
-:mod:`companion.config.response` (``[response]``) and :mod:`companion.respond.safety`
-(``[safety]``), then the rules between fields (one entry per motor, TLS only with ``mqtts://``,
+:func:`read_toml` is the one reader of a params file (open, decode, parse, with its errors).
+:func:`load_settings` checks every value of it against its :class:`~companion.config.spec.Spec`
+(the tables of :data:`companion.config.fields.ALL_TABLES`: ours, ``[response]`` and
+``[safety]``), then the rules between fields (one entry per motor, TLS only with ``mqtts://``,
 files that must exist). Anything wrong raises :class:`~companion.errors.ConfigError` naming the
 file, ``table.key`` and what is allowed, before anything connects.
-:func:`check_against_calibration` then holds the file against the model and calibration it names.
-docs/configuration.md says why there is no validation library.
+:func:`load_airframe_safety` reads the ``[safety]`` table alone (``companion safety
+--params``). :func:`companion.core.assemble.check_against_calibration` then holds the file
+against the model and calibration it names. docs/configuration.md says why there is no
+validation library.
 
 The text forms (``companion run --help-params``, ``--check``, the shipped file) are in
 :mod:`companion.config.text` and re-exported here.
@@ -15,18 +17,17 @@ The text forms (``companion run --help-params``, ``--check``, the shipped file) 
 
 from __future__ import annotations
 
-import math
 import os
 import tomllib
 from collections.abc import Mapping
-from dataclasses import fields
 from pathlib import Path
 from typing import Any, Final
 from urllib.parse import urlsplit
 
-from companion.config.airframe import airframe_from_mapping, shipped_params_path
+from companion.config.airframe import AirframeSafety, airframe_from_mapping, shipped_params_path
 from companion.config.bus_spec import parse_bus_spec
 from companion.config.fields import (
+    ALL_TABLES,
     NAME_PATTERN,
     NAME_RULE,
     TABLES,
@@ -37,12 +38,12 @@ from companion.config.fields import (
     MqttSettings,
     RecorderSettings,
     Settings,
-    Spec,
     ThrottleSettings,
     VehicleSettings,
     split_host_port,
 )
 from companion.config.response import ResponseSettings, response_settings_from_mapping
+from companion.config.spec import check_table
 from companion.config.text import effective_text, params_help, params_template
 from companion.errors import CanBusError, ConfigError
 
@@ -58,9 +59,11 @@ __all__ = [
     "ThrottleSettings",
     "VehicleSettings",
     "effective_text",
+    "load_airframe_safety",
     "load_settings",
     "params_help",
     "params_template",
+    "read_toml",
     "shipped_params_path",
     "state_directory",
 ]
@@ -102,14 +105,8 @@ def load_settings(
             ``table.key`` and what is allowed.
     """
     p = Path(path).absolute()
-    try:
-        with p.open("rb") as f:
-            doc = tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-    known = [*TABLES, "response", "safety"]
+    doc = read_toml(p)
+    known = list(ALL_TABLES)
     for name, table in doc.items():
         if name in _REFUSED_TABLES:
             raise ConfigError(f"{p}: a [{name}] table is not allowed: {_REFUSED_TABLES[name]}")
@@ -162,8 +159,8 @@ def load_settings(
             f"recorder.rotate_mb ({recorder.rotate_mb:g} MB)"
         )
 
-    response = response_settings_from_mapping(doc.get("response", {}), f"{p}: [response]")
-    safety = airframe_from_mapping(doc.get("safety", {}), f"{p}: [safety]")
+    response = response_settings_from_mapping(doc.get("response", {}), str(p))
+    safety = airframe_from_mapping(doc.get("safety", {}), str(p))
     return Settings(
         path=p,
         vehicle=vehicle,
@@ -180,70 +177,45 @@ def load_settings(
     )
 
 
-# --- checking values ------------------------------------------------------------------------------
+# --- reading ----------------------------------------------------------------------------------
 
 
-def range_text(spec: Spec) -> str:
-    """The allowed values as the errors and the docs say them: ``1..2 Hz``, ``one of a, b``."""
-    unit = f" {spec.unit}" if spec.unit else ""
-    if spec.kind == "bool":
-        return "true or false"
-    if spec.kind in ("choice", "choices"):
-        return "one of " + ", ".join(spec.choices)
-    if spec.kind in ("int", "float", "ints"):
-        return f"{spec.low:g}..{spec.high:g}{unit}"
-    if spec.kind == "path":
-        return "a path (relative to this file's directory)"
-    return "a string"
+def read_toml(path: Path) -> dict[str, Any]:
+    """The parsed document of a params file: the one place it is opened and parsed.
 
-
-def check_value(spec: Spec, value: Any, where: str) -> Any:
-    """``value`` from the TOML file, type- and range-checked; ints become floats for floats,
-    lists become tuples. Paths and strings are returned as given (the loader resolves and
-    checks their meaning).
+    Args:
+        path: the file, named in the errors as given.
 
     Raises:
-        ConfigError: ``where`` (``FILE: table.key``) is named with the allowed values.
+        ConfigError: the file cannot be read, is not UTF-8 (TOML is) or not TOML.
     """
-    rng = range_text(spec)
-    if spec.kind == "bool":
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false, got {value!r}")
-        return value
-    if spec.kind in ("str", "path"):
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
-        if "\x00" in value:
-            raise ConfigError(f"{where} must not contain a NUL character")
-        return value
-    if spec.kind == "choice":
-        if not isinstance(value, str) or value not in spec.choices:
-            raise ConfigError(f"{where} must be {rng}, got {value!r}")
-        return value
-    if spec.kind in ("int", "float"):
-        return _number(spec, value, where, spec.kind == "int", rng)
-    if not isinstance(value, list) or not value:
-        what = "integers" if spec.kind == "ints" else "strings"
-        raise ConfigError(f"{where} must be a list of {what} ({rng}), one per motor, got {value!r}")
-    if spec.kind == "ints":
-        return tuple(_number(spec, v, f"{where}[{i}]", True, rng) for i, v in enumerate(value))
-    for i, v in enumerate(value):
-        if not isinstance(v, str) or v not in spec.choices:
-            raise ConfigError(f"{where}[{i}] must be {rng}, got {v!r}")
-    return tuple(value)
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not valid TOML: not UTF-8 text (byte {exc.start}: {exc.reason})"
+        ) from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
 
 
-def _number(spec: Spec, value: Any, where: str, integral: bool, rng: str) -> int | float:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, int | float)
-        or (integral and not isinstance(value, int))
-    ):
-        kind = "an integer" if integral else "a number"
-        raise ConfigError(f"{where} must be {kind} in {rng}, got {value!r}")
-    if not (math.isfinite(value) and spec.low <= value <= spec.high):
-        raise ConfigError(f"{where} = {value!r} is outside {rng}")
-    return int(value) if integral else float(value)
+def load_airframe_safety(path: str | os.PathLike[str]) -> AirframeSafety:
+    """The ``[safety]`` table of a params file alone (``companion safety --params``): the other
+    tables are other stages' and are not looked at, so a file written for another computer
+    (its model or TLS files elsewhere) still gives its airframe.
+
+    Raises:
+        ConfigError: the file is missing or not TOML, has no ``[safety]`` table, or a value
+            in it is refused (:func:`~companion.config.airframe.airframe_from_mapping`).
+    """
+    p = Path(path)
+    table = read_toml(p).get("safety")
+    if not isinstance(table, dict):
+        raise ConfigError(f"{p}: no [safety] table")
+    return airframe_from_mapping(table, str(p))
 
 
 # --- helpers -----------------------------------------------------------------------------------
@@ -251,14 +223,7 @@ def _number(spec: Spec, value: Any, where: str, integral: bool, rng: str) -> int
 
 def _table(p: Path, name: str, table: Mapping[str, Any]) -> dict[str, Any]:
     """A table's values checked one by one (not yet against each other)."""
-    specs: Mapping[str, Spec] = TABLES[name].fields
-    known = [f.name for f in fields(TABLES[name].cls)]
-    out: dict[str, Any] = {}
-    for key, value in table.items():
-        if key not in specs:
-            raise ConfigError(f"{p}: unknown key {name}.{key} (known: {', '.join(known)})")
-        out[key] = check_value(specs[key], value, f"{p}: {name}.{key}")
-    return out
+    return check_table(table, name, TABLES[name].fields, str(p))
 
 
 def _check_name(p: Path, where: str, value: str) -> None:

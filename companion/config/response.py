@@ -1,81 +1,22 @@
 """The response stage's settings: the ``[response]`` table of ``params/<vehicle>.toml``.
 
-Low floor (standard library and :mod:`companion.errors` only) so that the params loader
-(:mod:`companion.config.params`), the response stage (:mod:`companion.respond.stage`), the mock
-vehicle and
-replay all read the same definition. Every field's unit, range and default is in
-:data:`RESPONSE_FIELDS`: the loader's errors, ``companion run --help-params`` and the shipped
-params file quote it; docs/response.md explains what each one does to a decision.
+Low floor (standard library, :mod:`companion.config.spec` and :mod:`companion.kinds` only)
+so that the params loader (:mod:`companion.config.params`), the response stage
+(:mod:`companion.respond.stage`), the mock vehicle and replay all read the same definition.
+Every field's meaning, unit and range is in :data:`RESPONSE_FIELDS` (a
+:class:`~companion.config.spec.Spec` each), its default in :class:`ResponseSettings`: the
+loader's errors, ``companion run --help-params`` and the shipped params file quote them;
+docs/response.md explains what each one does to a decision.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Final
 
-from companion.errors import ConfigError
-
-POLICIES: Final = ("advisory", "land", "terminate", "parachute", "graded")
-"""``advisory`` (the default) reports only; the others command the flight controller."""
-FALLBACKS: Final = ("none", "land", "terminate")
-"""What to send when the vehicle denies the action, or never acknowledges it."""
-
-
-@dataclass(frozen=True, slots=True)
-class ResponseFieldSpec:
-    """One setting: unit, allowed range or choices, and what it means."""
-
-    unit: str
-    low: float = -math.inf
-    high: float = math.inf
-    choices: tuple[str, ...] = ()
-    doc: str = ""
-
-
-RESPONSE_FIELDS: Final[Mapping[str, ResponseFieldSpec]] = {
-    "policy": ResponseFieldSpec("", choices=POLICIES, doc="what a confirmed motor fault does"),
-    "min_height_m": ResponseFieldSpec(
-        "m", 0.0, 500.0, doc="no action below this height above home (interlock)"
-    ),
-    "spool_up_grace_s": ResponseFieldSpec(
-        "s", 0.0, 60.0, doc="no action for this long after arming (motors spool up)"
-    ),
-    "stale_state_s": ResponseFieldSpec(
-        "s", 0.05, 10.0, doc="vehicle state older than this cannot pass the interlocks"
-    ),
-    "ack_timeout_s": ResponseFieldSpec("s", 0.05, 10.0, doc="per attempt, for the COMMAND_ACK"),
-    "max_attempts": ResponseFieldSpec("1", 1, 20, doc="attempts of one action before fallback"),
-    "fallback": ResponseFieldSpec(
-        "", choices=FALLBACKS, doc="sent when the action is denied or never acknowledged"
-    ),
-    "common_cause_fall_speed_m_s": ResponseFieldSpec(
-        "m/s",
-        0.5,
-        50.0,
-        doc="a common cause or a silent ESC acts only while descending faster than this",
-    ),
-    "fall_window_s": ResponseFieldSpec(
-        "s",
-        0.1,
-        30.0,
-        doc="a common cause or a silent ESC is judged for this long: the fall must start in it",
-    ),
-    "silent_motor_fall": ResponseFieldSpec(
-        "bool", doc="one ESC silent while the vehicle falls acts (a stopped motor); false: never"
-    ),
-    "common_cause_hold_s": ResponseFieldSpec(
-        "s",
-        0.0,
-        2.0,
-        doc="a motor fault while most other motors warn waits this long for a common cause",
-    ),
-    "parachute_margin_m": ResponseFieldSpec(
-        "m", 0.0, 100.0, doc="graded: parachute only this far above its minimum height"
-    ),
-    "dry_run": ResponseFieldSpec("bool", doc="decide and report, never send a command"),
-}
+from companion.config.spec import Spec, bind, check_fields, check_table
+from companion.kinds import FALLBACKS, POLICIES
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,54 +42,88 @@ class ResponseSettings:
     dry_run: bool = False
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            problem = _check(f.name, getattr(self, f.name), f.default)
-            if problem:
-                raise ConfigError(f"response settings: {problem}")
+        check_fields(self, "response", RESPONSE_FIELDS)
 
 
-def _check(key: str, value: Any, default: Any) -> str:
-    """What is wrong with ``value`` for ``key`` ("" if nothing)."""
-    spec = RESPONSE_FIELDS[key]
-    if spec.choices:
-        if not isinstance(value, str) or value not in spec.choices:
-            return f"{key} must be one of {', '.join(spec.choices)}, got {value!r}"
-        return ""
-    if isinstance(default, bool):
-        return "" if isinstance(value, bool) else f"{key} must be true or false, got {value!r}"
-    unit = "" if spec.unit in ("", "1") else f" {spec.unit}"
-    rng = f"{spec.low:g}..{spec.high:g}{unit}"
-    integral = isinstance(default, int)
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, int | float)
-        or (integral and not isinstance(value, int))
-    ):
-        kind = "an integer" if integral else "a number"
-        return f"{key} must be {kind} in {rng}, got {value!r}"
-    if not (math.isfinite(value) and spec.low <= value <= spec.high):
-        return f"{key} = {value!r} is outside {rng}"
-    return ""
+RESPONSE_FIELDS: Final[Mapping[str, Spec]] = bind(
+    ResponseSettings,
+    {
+        "policy": Spec("choice", "what a confirmed motor fault does", choices=POLICIES),
+        "min_height_m": Spec(
+            "float",
+            "no action below this height above home (interlock)",
+            unit="m",
+            low=0.0,
+            high=500.0,
+        ),
+        "spool_up_grace_s": Spec(
+            "float",
+            "no action for this long after arming (motors spool up)",
+            unit="s",
+            low=0.0,
+            high=60.0,
+        ),
+        "stale_state_s": Spec(
+            "float",
+            "vehicle state older than this cannot pass the interlocks",
+            unit="s",
+            low=0.05,
+            high=10.0,
+        ),
+        "ack_timeout_s": Spec(
+            "float", "per attempt, for the COMMAND_ACK", unit="s", low=0.05, high=10.0
+        ),
+        "max_attempts": Spec("int", "attempts of one action before fallback", low=1, high=20),
+        "fallback": Spec(
+            "choice", "sent when the action is denied or never acknowledged", choices=FALLBACKS
+        ),
+        "common_cause_fall_speed_m_s": Spec(
+            "float",
+            "a common cause or a silent ESC acts only while descending faster than this",
+            unit="m/s",
+            low=0.5,
+            high=50.0,
+        ),
+        "fall_window_s": Spec(
+            "float",
+            "a common cause or a silent ESC is judged for this long: the fall must start in it",
+            unit="s",
+            low=0.1,
+            high=30.0,
+        ),
+        "silent_motor_fall": Spec(
+            "bool",
+            "one ESC silent while the vehicle falls acts (a stopped motor); false: never",
+        ),
+        "common_cause_hold_s": Spec(
+            "float",
+            "a motor fault while most other motors warn waits this long for a common cause",
+            unit="s",
+            low=0.0,
+            high=2.0,
+        ),
+        "parachute_margin_m": Spec(
+            "float",
+            "graded: parachute only this far above its minimum height",
+            unit="m",
+            low=0.0,
+            high=100.0,
+        ),
+        "dry_run": Spec("bool", "decide and report, never send a command"),
+    },
+)
+"""Every ``[response]`` field's meaning, unit and range (docs/response.md's table is held to it
+by tests/test_config.py)."""
 
 
 def response_settings_from_mapping(table: Mapping[str, Any], where: str) -> ResponseSettings:
     """A :class:`ResponseSettings` from a ``[response]`` table; unset keys keep the defaults.
 
+    Args:
+        where: who gives the table (the params file, ``--what-if``): the errors start with it.
+
     Raises:
-        ConfigError: an unknown key, a wrong type or a value out of range; the message names
-            ``where``, the key and what is allowed.
+        ConfigError: an unknown key, a wrong type or a value out of range, as
+            ``where: response.key ...`` with what is allowed.
     """
-    known = {f.name: f for f in fields(ResponseSettings)}
-    values: dict[str, Any] = {}
-    for key, value in table.items():
-        if key not in known:
-            raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(known))})")
-        default = known[key].default
-        problem = _check(key, value, default)
-        if problem:
-            raise ConfigError(f"{where}: {problem}")
-        if isinstance(default, bool | str):
-            values[key] = value
-        else:
-            values[key] = int(value) if isinstance(default, int) else float(value)
-    return ResponseSettings(**values)
+    return ResponseSettings(**check_table(table, "response", RESPONSE_FIELDS, where))

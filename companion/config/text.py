@@ -1,8 +1,8 @@
 """The params file as text: ``--help-params``, the shipped file, and ``--check``'s printout.
 
-All three are rendered from the field tables (:mod:`companion.config.fields`, the response
-stage's :data:`~companion.config.response.RESPONSE_FIELDS`, the airframe's
-:data:`~companion.respond.safety.AIRFRAME_FIELDS`), so what is documented is what is checked.
+All three are rendered from the one list of :class:`~companion.config.spec.Spec` tables,
+:data:`companion.config.fields.ALL_TABLES` (ours, ``[response]``, ``[safety]``), which the loader
+also checks against, so what is documented is what is checked.
 """
 
 from __future__ import annotations
@@ -10,25 +10,13 @@ from __future__ import annotations
 import json
 import math
 import textwrap
-from collections.abc import Mapping
-from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Final
 
-from companion.config.airframe import AIRFRAME_FIELDS, AirframeSafety
-from companion.config.fields import SAFETY_DOCS, TABLES, Settings, Spec
-from companion.config.response import RESPONSE_FIELDS, ResponseSettings
+from companion.config.fields import ALL_TABLES, Settings, Table
+from companion.config.spec import Spec, range_text
 
 WIDTH: Final = 99
-RESPONSE_DOC: Final = (
-    "The response stage: what a confirmed motor fault does, and the interlocks that must all "
-    "pass first (docs/response.md). advisory reports only."
-)
-SAFETY_DOC: Final = (
-    "The falling-object model of thesis 5.3 (eqs. 22-26), which the graded policy and "
-    "`companion safety` use: what a falling aircraft hits with, and when a parachute helps "
-    "(docs/safety.md)."
-)
 HEADER: Final = """\
 # Parameters of `companion run` for the Holybro X500 v1, the thesis' aircraft: 2216 KV880
 # motors, Zubax Myxa ESCs on DroneCAN, PX4 on the flight controller, a Raspberry Pi beside it.
@@ -45,58 +33,9 @@ HEADER: Final = """\
 """
 
 
-@dataclass(frozen=True, slots=True)
-class TableDoc:
-    """One table of the file: name, purpose, default values and field specs."""
-
-    name: str
-    doc: str
-    defaults: Any
-    fields: Mapping[str, Spec]
-
-
-def _response_specs() -> dict[str, Spec]:
-    default = ResponseSettings()
-    out: dict[str, Spec] = {}
-    for f in fields(ResponseSettings):
-        rs = RESPONSE_FIELDS[f.name]
-        value = getattr(default, f.name)
-        kind: Any = (
-            "choice"
-            if rs.choices
-            else "bool"
-            if isinstance(value, bool)
-            else "int"
-            if isinstance(value, int)
-            else "float"
-        )
-        unit = "" if rs.unit in ("1", "bool") else rs.unit
-        out[f.name] = Spec(kind, rs.doc, unit=unit, low=rs.low, high=rs.high, choices=rs.choices)
-    return out
-
-
-def _safety_specs() -> dict[str, Spec]:
-    return {
-        name: Spec(
-            "float",
-            SAFETY_DOCS[name],
-            unit="" if spec.unit == "1" else spec.unit,
-            low=spec.low,
-            high=spec.high,
-            why=spec.source,
-        )
-        for name, spec in AIRFRAME_FIELDS.items()
-    }
-
-
-def table_docs() -> list[TableDoc]:
-    """Every table in file order, with its default values."""
-    ours = [TableDoc(name, t.doc, t.cls(), t.fields) for name, t in TABLES.items()]
-    return [
-        *ours,
-        TableDoc("response", RESPONSE_DOC, ResponseSettings(), _response_specs()),
-        TableDoc("safety", SAFETY_DOC, AirframeSafety(), _safety_specs()),
-    ]
+def table_docs() -> list[Table]:
+    """Every table in file order (:data:`~companion.config.fields.ALL_TABLES`)."""
+    return list(ALL_TABLES.values())
 
 
 def toml_value(value: Any) -> str:  # noqa: PLR0911 (one return per TOML type)
@@ -119,14 +58,15 @@ def toml_value(value: Any) -> str:  # noqa: PLR0911 (one return per TOML type)
 
 def allowed_text(spec: Spec) -> str:  # noqa: PLR0911 (one return per kind)
     """What may be written, as a sentence fragment: ``Range 1..2 Hz``, ``One of a, b``."""
-    unit = f" {spec.unit}" if spec.unit else ""
     match spec.kind:
         case "bool":
             return "Either true or false"
         case "int" | "float":
-            return f"Range {spec.low:g}..{spec.high:g}{unit}"
+            return f"Range {range_text(spec)}"
         case "ints":
-            return f"A list of integers, each {spec.low:g}..{spec.high:g}{unit}"
+            return f"A list of integers, each {range_text(spec)}"
+        case "floats":
+            return f"A list of numbers, each {range_text(spec)}"
         case "choice":
             return "One of " + ", ".join(spec.choices)
         case "choices":
@@ -137,8 +77,8 @@ def allowed_text(spec: Spec) -> str:  # noqa: PLR0911 (one return per kind)
             return "A string"
 
 
-def _default_text(spec: Spec, value: Any) -> str:
-    return spec.default_doc or toml_value(value)
+def _default_text(spec: Spec) -> str:
+    return spec.default_doc or toml_value(spec.default)
 
 
 def _para(text: str) -> str:
@@ -154,15 +94,11 @@ def params_template() -> str:
         out.append(f"\n[{t.name}]\n")
         out.extend(_comment(t.doc))
         for key, spec in t.fields.items():
-            value = getattr(t.defaults, key)
             why = f": {spec.why}" if spec.why else ""
-            text = (
-                f"{_para(spec.doc)} {allowed_text(spec)}. "
-                f"Default {_default_text(spec, value)}{why}."
-            )
+            text = f"{_para(spec.doc)} {allowed_text(spec)}. Default {_default_text(spec)}{why}."
             out.append("\n")
             out.extend(_comment(text))
-            shown = '""' if spec.kind == "path" else toml_value(value)
+            shown = '""' if spec.kind == "path" else toml_value(spec.default)
             out.append(f"{key} = {shown}\n")
     return "".join(out)
 
@@ -206,8 +142,7 @@ def params_help() -> str:
         out.append(f"[{t.name}]")
         out.extend(_wrap(t.doc, WIDTH, "  "))
         for key, spec in t.fields.items():
-            value = getattr(t.defaults, key)
-            out.append(f"  {key} = {_default_text(spec, value)}")
+            out.append(f"  {key} = {_default_text(spec)}")
             why = f" Default: {spec.why}." if spec.why else ""
             text = f"{allowed_text(spec)}. {_para(spec.doc)}{why}"
             out.extend(_wrap(text, WIDTH, indent))

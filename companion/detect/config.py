@@ -1,6 +1,8 @@
 """The detector's parameters: which residuals it watches and how it decides.
 
-Every parameter has its unit, range and default here, once. A calibration file
+Every parameter has its unit, range and default here, once: the default in
+:class:`DetectorConfig`, the meaning, unit and range in :data:`DETECTOR_FIELDS` (a
+:class:`~companion.config.spec.Spec` each, the type every params table uses). A calibration file
 (:mod:`companion.detect.calibration`) stores the config it was made with, because thresholds
 mean nothing without the smoothing and confirmation they were set for.
 """
@@ -11,6 +13,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any, Final, Literal
 
+from companion.config.spec import Spec, bind, range_text
 from companion.detect.load import LoadModel
 from companion.detect.thermal import ThermalModel
 from companion.errors import ConfigError
@@ -31,51 +34,9 @@ LOAD_SIGNALS: Final = ("torque", "emf")
 THERMAL_SIGNAL: Final = "temperature"
 """The ``thermal`` source's one signal (its error sits where the model's E_T does)."""
 
-STATES: Final = (
-    "starting",
-    "ok",
-    "warning",
-    "fault",
-    "telemetry_lost",
-    "sensor_invalid",
-    "out_of_envelope",
-    "command_lost",
-    "not_monitoring",
-)
-"""Per-motor states. ``starting``: below idle, spool-up grace, or too little history;
-``warning``: a statistic above its threshold, not yet confirmed; ``fault``: confirmed
-(latched); ``telemetry_lost``: no reading for longer than the timeout; ``sensor_invalid``: NaN,
-out of physical range or a jumping error counter; ``out_of_envelope``: outside the range the
-model was trained on (the detector abstains, never alarms); ``command_lost``: the set-point
-paired with the reading is older than the set-point timeout, or there is none (the reading is
-never assessed against a stale command); ``not_monitoring``: a spinning motor has not been in
-a deciding state (``ok``, ``warning``, ``fault``) for longer than ``not_monitoring_s``, with
-the reason (:data:`REASONS`). Only ``fault`` is a motor fault; every other alarm state is a
-health alarm about the data or the detector."""
-
 STALL: Final = "stall"
 """The name a stopped motor's fault carries in place of a channel's
 (``DetectorConfig.stall_rpm``)."""
-
-DECIDING_STATES: Final = ("ok", "warning", "fault")
-"""States in which the detector watches the motor: every other state is abstention."""
-
-REASONS: Final = (
-    "",
-    "no_setpoints",
-    "invalid_readings",
-    "out_of_envelope",
-    "rate_too_low",
-    "too_few_motors",
-    "starting",
-)
-"""Why a motor is ``not_monitoring`` (``""`` in every other state): its set-points are stale or
-missing (``no_setpoints``); its readings are NaN, impossible or under a jumping error counter
-(``invalid_readings``); its throttle or voltage is outside the model's envelope
-(``out_of_envelope``); its readings arrive further apart than the model's gap limit, so its
-history restarts at every reading (``rate_too_low``); a common-mode channel has too few fresh
-motors to compare with (``too_few_motors``); or it is still warming up (``starting``: the
-grace and the smoothing windows keep restarting)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -195,7 +156,8 @@ hot ESC 0.3-2.5 K by the end of its 60 s run (the benchmark: 28 of 30 confirmed)
 
 @dataclass(frozen=True, slots=True)
 class DetectorConfig:
-    """How the per-motor state machine decides. Times in seconds, rates per hour.
+    """How the per-motor state machine decides. Times in seconds, rates per hour. The range
+    of each field is in :data:`DETECTOR_FIELDS`, which ``__post_init__`` checks against.
 
     Attributes:
         channels: the statistics watched; a fault is any one confirmed.
@@ -306,37 +268,22 @@ class DetectorConfig:
         names = [c.name for c in self.channels]
         if len(set(names)) != len(names):
             raise ConfigError(f"duplicate channels: {names}")
-        checks = [
-            (1 <= self.confirm_samples <= 1000, "confirm_samples must be 1..1000"),
-            (0 <= self.free_run_horizon <= 100_000, "free_run_horizon must be 0..100000"),
-            (0.0 <= self.spool_up_s <= 10.0, "spool_up_s must be 0..10 s"),
-            (0.0 <= self.idle_throttle < 1.0, "idle_throttle must be in [0, 1)"),
-            (self.rpm_floor > 0.0, "rpm_floor must be > 0"),
-            (self.power_floor_w > 0.0, "power_floor_w must be > 0"),
-            (self.telemetry_timeout_s > 0.0, "telemetry_timeout_s must be > 0"),
-            (self.setpoint_timeout_s > 0.0, "setpoint_timeout_s must be > 0"),
-            (
-                self.not_monitoring_s > self.spool_up_s,
-                "not_monitoring_s must be longer than spool_up_s",
-            ),
-            (self.common_cause_window_s >= 0.0, "common_cause_window_s must be >= 0"),
-            (self.clock_step_s > 0.0, "clock_step_s must be > 0"),
-            (
-                self.idle_throttle <= self.stall_throttle <= 1.0,
-                "stall_throttle must be between idle_throttle and 1",
-            ),
-            (0.0 <= self.stall_rpm <= 60_000.0, "stall_rpm must be 0..60000 (0: off)"),
-            (0.0 <= self.envelope_margin <= 0.5, "envelope_margin must be 0..0.5"),
-            (self.error_jump >= 1, "error_jump must be >= 1"),
-            (self.error_window_s > 0.0, "error_window_s must be > 0"),
-            (0.0 < self.target_false_faults_per_hour < 1.0, "target rate must be in (0, 1)/h"),
-            (1 <= self.n_motors <= 16, "n_motors must be 1..16"),
-            (self.block_s > 0.0, "block_s must be > 0"),
-            (1 <= self.torque_smoothing <= 10, "torque_smoothing must be 1..10 readings"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ConfigError(f"detector config: {message}")
+        for key, spec in DETECTOR_FIELDS.items():
+            value = getattr(self, key)
+            if spec.kind in ("int", "float") and not spec.admits(value):
+                raise ConfigError(
+                    f"detector config: {key} = {value!r} is outside {range_text(spec)}"
+                )
+        if not self.not_monitoring_s > self.spool_up_s:
+            raise ConfigError(
+                f"detector config: not_monitoring_s ({self.not_monitoring_s:g} s) must be "
+                f"longer than spool_up_s ({self.spool_up_s:g} s)"
+            )
+        if not self.idle_throttle <= self.stall_throttle:
+            raise ConfigError(
+                f"detector config: stall_throttle ({self.stall_throttle:g}) must be at least "
+                f"idle_throttle ({self.idle_throttle:g})"
+            )
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -361,3 +308,151 @@ class DetectorConfig:
             return cls(**kw)
         except TypeError as exc:
             raise ConfigError(f"detector config: {exc}") from exc
+
+
+DETECTOR_FIELDS: Final[Mapping[str, Spec]] = bind(
+    DetectorConfig,
+    {
+        "channels": Spec(
+            "object",
+            "the statistics watched (Channel, each checked by Channel.check); a fault is any one "
+            "confirmed; at least one, no two alike",
+        ),
+        "confirm_samples": Spec(
+            "int",
+            "a fault is confirmed after this many consecutive samples above a threshold",
+            unit="samples",
+            low=1,
+            high=1000,
+        ),
+        "free_run_horizon": Spec(
+            "int",
+            "the free run restarts from measurements every this many samples; 0 = never",
+            unit="samples",
+            low=0,
+            high=100_000,
+        ),
+        "spool_up_s": Spec(
+            "float",
+            "grace after a motor (re)starts predicting, rises above idle or comes back into the "
+            "envelope",
+            unit="s",
+            low=0.0,
+            high=10.0,
+        ),
+        "idle_throttle": Spec(
+            "float", "below it the residuals are undefined", low=0.0, high=1.0, high_open=True
+        ),
+        "rpm_floor": Spec(
+            "float",
+            "the smallest rpm denominator of the watched statistics",
+            unit="rpm",
+            low=0.0,
+            low_open=True,
+        ),
+        "power_floor_w": Spec(
+            "float",
+            "the smallest power denominator of the watched statistics",
+            unit="W",
+            low=0.0,
+            low_open=True,
+        ),
+        "telemetry_timeout_s": Spec(
+            "float",
+            "no reading for longer than this is telemetry_lost",
+            unit="s",
+            low=0.0,
+            low_open=True,
+        ),
+        "setpoint_timeout_s": Spec(
+            "float",
+            "a reading paired with a set-point older than this is command_lost",
+            unit="s",
+            low=0.0,
+            low_open=True,
+        ),
+        "not_monitoring_s": Spec(
+            "float",
+            "a spinning motor not in a deciding state for this long is not_monitoring; longer "
+            "than spool_up_s",
+            unit="s",
+            low=0.0,
+            low_open=True,
+        ),
+        "common_cause_window_s": Spec(
+            "float",
+            "faults on most motors within this window are one common_cause event",
+            unit="s",
+            low=0.0,
+        ),
+        "clock_step_s": Spec(
+            "float",
+            "an input this far behind the newest time seen is a clock step",
+            unit="s",
+            low=0.0,
+            low_open=True,
+        ),
+        "stall_throttle": Spec(
+            "float",
+            "a motor commanded at least this high whose rpm stays below stall_rpm has stopped; "
+            "at least idle_throttle",
+            low=0.0,
+            high=1.0,
+        ),
+        "stall_rpm": Spec(
+            "float",
+            "below it a motor commanded at stall_throttle or more has stopped; 0 = off",
+            unit="rpm",
+            low=0.0,
+            high=60_000.0,
+        ),
+        "envelope_margin": Spec(
+            "float", "fraction of each envelope range allowed beyond it", low=0.0, high=0.5
+        ),
+        "error_jump": Spec(
+            "int",
+            "this many error-counter increments within error_window_s make the readings "
+            "sensor_invalid",
+            low=1,
+        ),
+        "error_window_s": Spec("float", "see error_jump", unit="s", low=0.0, low_open=True),
+        "rpm_range": Spec("floats", "physically possible readings (low, high)", unit="rpm"),
+        "voltage_range": Spec("floats", "physically possible readings (low, high)", unit="V"),
+        "current_range": Spec("floats", "physically possible readings (low, high)", unit="A"),
+        "temperature_range": Spec(
+            "floats", "physically possible readings (low, high)", unit="degC"
+        ),
+        "target_false_faults_per_hour": Spec(
+            "float",
+            "the rate of confirmed false faults per vehicle that calibration sets thresholds for",
+            unit="1/h",
+            low=0.0,
+            high=1.0,
+            low_open=True,
+            high_open=True,
+        ),
+        "n_motors": Spec(
+            "int", "motors per vehicle, to share the target rate among them", low=1, high=16
+        ),
+        "block_s": Spec(
+            "float",
+            "calibration block length for the extreme-value fit",
+            unit="s",
+            low=0.0,
+            low_open=True,
+        ),
+        "load": Spec("object", "the motor, ESC and propeller constants (LoadModel checks them)"),
+        "torque_smoothing": Spec(
+            "int",
+            "the torque channels' windows take the mean of this many readings' errors",
+            unit="readings",
+            low=1,
+            high=10,
+        ),
+        "thermal": Spec("object", "the ESC's thermal constants (ThermalModel checks them)"),
+        "extra": Spec("object", "anything else the calibration file carries, kept as written"),
+    },
+)
+"""Every :class:`DetectorConfig` field's meaning, unit and range, the one statement of what
+``__post_init__`` accepts (the rules between fields, and the channels', are its own). There is no
+``[detector]`` table in the params file: these come from the calibration file only."""

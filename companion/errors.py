@@ -18,6 +18,11 @@ class InputError(CompanionError, ValueError):
     """Arrays handed to the predictor that have the wrong dtype, shape or layout."""
 
 
-class CanBusError(CompanionError):
+class SourceError(CompanionError):
+    """A telemetry source (:mod:`companion.io.sources`) that cannot be opened or stopped
+    delivering: the service logs it and makes the source anew after a backoff."""
+
+
+class CanBusError(SourceError):
     """A CAN bus that cannot be opened or read: a malformed spec, a missing or down interface, a
     missing driver. The message says what to do about it."""

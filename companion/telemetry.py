@@ -36,10 +36,16 @@ def celsius_from_kelvin(kelvin: float) -> float:
 class EscReading:
     """One ESC status report (DroneCAN ``uavcan.equipment.esc.Status`` or a log's ``esc_status``).
 
+    Three fields say whose report it is, each one thing: ``motor`` is what every layer above the
+    reader keys on; ``esc_index`` and ``node`` are the provenance, kept for the record (the
+    params' ``can.esc_to_motor`` maps the one to the other, and a reading whose ``esc_index``
+    the mapping does not name never becomes a record). The provenance fields come last, with
+    defaults, so that a source without them (a log, the simulator, a test) builds a reading from
+    its motor alone.
+
     Attributes:
         t: reception time in seconds, on the reader's monotonic clock.
-        esc_index: the ESC's index on the bus (0-based; motor ``i`` is ESC ``i`` unless the
-            configuration maps them otherwise).
+        motor: our motor index (0-based), after the params' mapping.
         rpm: shaft speed in rpm (negative when the ESC reports reverse rotation).
         voltage: bus voltage at the ESC in volts.
         current: current drawn by the ESC in amperes.
@@ -48,10 +54,14 @@ class EscReading:
         power_rating_pct: the ESC's reported power rating, percent of its maximum (0-127).
         source_t: the source's own stamp (the CAN interface's receive time, a log's
             timestamp), kept for the record; NaN where it is the same as ``t``.
+        esc_index: the index the ESC reported (``esc.Status``'s ``esc_index``, 0-31), before
+            the mapping; -1 where the source reports none (logs, the simulator).
+        node: the DroneCAN node id that sent the report (1-127); -1 where the source has no
+            node (logs, the simulator).
     """
 
     t: float
-    esc_index: int
+    motor: int
     rpm: float
     voltage: float
     current: float
@@ -59,6 +69,8 @@ class EscReading:
     error_count: int
     power_rating_pct: int
     source_t: float = float("nan")
+    esc_index: int = -1
+    node: int = -1
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,16 +123,17 @@ class MotorSample:
         """The sample of ``reading`` under ``setpoint``.
 
         Args:
-            reading: the ESC reading; its time and index become the sample's.
+            reading: the ESC reading; its time and motor become the sample's.
             setpoint: the newest set-point of the same motor at or before ``reading.t``; the
                 caller picks it (the aligner keeps the newest per motor).
 
         Raises:
             ValueError: the set-point is for another motor or is newer than the reading.
         """
-        if setpoint.motor != reading.esc_index:
+        if setpoint.motor != reading.motor:
             raise ValueError(
-                f"set-point of motor {setpoint.motor} paired with ESC {reading.esc_index}"
+                f"set-point of motor {setpoint.motor} paired with a reading of motor "
+                f"{reading.motor}"
             )
         if setpoint.t > reading.t:
             raise ValueError(
@@ -128,7 +141,7 @@ class MotorSample:
             )
         return cls(
             reading.t,
-            reading.esc_index,
+            reading.motor,
             setpoint.throttle,
             reading.rpm,
             reading.voltage,

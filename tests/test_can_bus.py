@@ -162,7 +162,8 @@ def test_reader_gives_readings_and_setpoints_in_motor_numbers(
         await until(lambda: r.stats().node_status == 1)
         reading = r.readings.get_nowait()
         assert isinstance(reading, EscReading)
-        assert (reading.esc_index, reading.rpm, reading.voltage) == (0, 4321.0, 16.0)
+        assert (reading.motor, reading.rpm, reading.voltage) == (0, 4321.0, 16.0)
+        assert (reading.esc_index, reading.node) == (2, 22)  # what the ESC said, and who
         assert math.isclose(reading.temperature, 300.0 - 273.15)
         assert reading.error_count == 7
         assert reading.power_rating_pct == 49

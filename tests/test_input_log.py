@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from companion.analysis.scenarios import Scenario, simulate_batch
+from companion.detect.assessment import Assessment
 from companion.detect.batch import MotorArrays
 from companion.detect.calibration import model_fingerprint
-from companion.detect.stream import Assessment, Pipeline
+from companion.detect.stream import Pipeline
 from companion.io.logs import input_log
 from companion.io.logs.input_log import (
     FORMAT,
@@ -266,3 +267,17 @@ def test_hand_formatted_lines_are_the_json_encoders_text() -> None:
         assert input_log.setpoint_line(sp) == input_log.encode_line(
             {"k": "sp", "t": x, "st": x, "m": 2, "u": x}
         )
+
+
+def test_the_log_keeps_the_motor_in_i_and_not_the_readings_provenance(tmp_path: Path) -> None:
+    # "i" has held the motor (after can.esc_to_motor) since the format's first version; the
+    # index the ESC reported and its node id are the live record's, not the log's
+    r = EscReading(1.0, 1, 5000.0, 16.0, 4.0, 30.0, 0, 40, 2.0, esc_index=3, node=22)
+    line = input_log.reading_line(r)
+    assert json.loads(line)["i"] == 1
+    path = tmp_path / "one.inputs.jsonl"
+    path.write_bytes(input_log.header_line({"source": "test"}) + line)
+    (back,) = records(path)
+    assert isinstance(back, EscReading)
+    assert (back.motor, back.esc_index, back.node) == (1, -1, -1)
+    assert back == EscReading(1.0, 1, 5000.0, 16.0, 4.0, 30.0, 0, 40, 2.0)

@@ -20,10 +20,10 @@ from companion.io.logs.recording import (
     STREAM_COLUMNS,
     Recording,
     RecordingError,
-    RecordingWriter,
     parse_recording,
     read_recording,
 )
+from companion.io.logs.recording_writer import RecordingWriter
 from companion.telemetry import EscReading, MotorSample, Setpoint, celsius_from_kelvin
 
 NAN = float("nan")

@@ -18,11 +18,20 @@ if TYPE_CHECKING:
     import can
 
 
-def esc_reading(tr: Transfer) -> EscReading:
+def esc_reading(
+    tr: Transfer, *, motor: int | None = None, source_t: float = math.nan
+) -> EscReading:
     """The :class:`EscReading` of an ``esc.Status`` transfer (kelvin to Celsius, ``t = tr.t``).
 
     An invalid transfer (``tr.valid`` false) gives NaN rpm, voltage, current and temperature,
     never numbers made from its inf/NaN fields; its counters and index are kept.
+
+    Args:
+        tr: the transfer; its ``esc_index`` and source node become the reading's ``esc_index``
+            and ``node``.
+        motor: the motor after the caller's mapping (None: the ESC index itself). Given here
+            rather than replaced afterwards: the live reader builds one record per frame.
+        source_t: the source's own stamp (NaN: the same as ``t``).
 
     Raises:
         DroneCanError: ``tr`` does not carry an ``esc.Status``.
@@ -38,13 +47,16 @@ def esc_reading(tr: Transfer) -> EscReading:
         rpm = voltage = current = temperature = math.nan
     return EscReading(
         t=tr.t,
-        esc_index=msg.esc_index,
+        motor=msg.esc_index if motor is None else motor,
         rpm=rpm,
         voltage=voltage,
         current=current,
         temperature=temperature,
         error_count=msg.error_count,
         power_rating_pct=msg.power_rating_pct,
+        source_t=source_t,
+        esc_index=msg.esc_index,
+        node=tr.source_node,
     )
 
 

@@ -40,7 +40,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final, TypeVar
 
@@ -53,6 +53,7 @@ from companion.io.dronecan import (
     NODE_STATUS_ID,
     RAW_COMMAND_ID,
     Decoder,
+    EscStatus,
     esc_reading,
     feed_message,
     setpoints,
@@ -230,9 +231,10 @@ class TelemetryDecoder:
     """python-can messages to ESC readings and set-points (synchronous, no I/O, never raises).
 
     Readings and set-points come out in motor numbers: ``esc_to_motor`` maps the ESC index
-    (what ``esc.Status`` reports, and the element of ``esc.RawCommand``) to the motor, and the
-    reading's ``esc_index`` field carries the motor after mapping, so that
-    :meth:`companion.telemetry.MotorSample.pair` matches it with that motor's set-point.
+    (what ``esc.Status`` reports, and the element of ``esc.RawCommand``) to the motor. A
+    reading carries the motor in ``motor`` (what the Pipeline and
+    :meth:`companion.telemetry.MotorSample.pair` key on), the index as reported in
+    ``esc_index`` and the sending node in ``node``.
 
     Args:
         esc_to_motor: ESC index -> motor; None = identity. ESCs it does not name are counted in
@@ -286,16 +288,12 @@ class TelemetryDecoder:
         if tr is None:
             return None
         if tr.type_id == ESC_STATUS_ID:
-            reading = esc_reading(tr)
-            motor = self._motor(reading.esc_index)
+            status = tr.message  # an EscStatus: the decoder pairs each id with its type
+            motor = self._motor(status.esc_index) if isinstance(status, EscStatus) else None
             if motor is None:
                 return None
             self.readings += 1
-            if motor != reading.esc_index:
-                reading = _with_motor(reading, motor)
-            if t is not None:
-                reading = replace(reading, source_t=source_t)
-            return reading
+            return esc_reading(tr, motor=motor, source_t=source_t)
         if tr.type_id == RAW_COMMAND_ID:
             if self.command_node is not None and tr.source_node != self.command_node:
                 self.foreign_commands += 1
@@ -336,12 +334,6 @@ class TelemetryDecoder:
             last_internal_error=self.decoder.last_internal_error,
             foreign_commands=self.foreign_commands,
         )
-
-
-def _with_motor(r: EscReading, motor: int) -> EscReading:
-    return EscReading(
-        r.t, motor, r.rpm, r.voltage, r.current, r.temperature, r.error_count, r.power_rating_pct
-    )
 
 
 # -- the asyncio reader ---------------------------------------------------------------------

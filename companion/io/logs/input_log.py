@@ -136,9 +136,14 @@ _NON_FINITE: Final = {"nan": "NaN", "inf": "Infinity", "-inf": "-Infinity"}
 # The two records that arrive at 100 Hz per motor are formatted by hand: the same text as
 # encode_line gives (a test holds them together), at a fraction of the cost.
 def reading_line(r: EscReading) -> bytes:
-    """The line of an ESC reading (both stamps, every field)."""
+    """The line of an ESC reading: both stamps and every field the Pipeline reads.
+
+    ``i`` is the motor (after the params' mapping), as it has been since the format's first
+    version; the reading's provenance (``esc_index``, ``node``) is not logged, and comes back
+    as -1.
+    """
     return (
-        f'{{"k":"esc","t":{_num(r.t)},"st":{_num(r.source_t)},"i":{int(r.esc_index)},'
+        f'{{"k":"esc","t":{_num(r.t)},"st":{_num(r.source_t)},"i":{int(r.motor)},'
         f'"rpm":{_num(r.rpm)},"v":{_num(r.voltage)},"a":{_num(r.current)},'
         f'"degc":{_num(r.temperature)},"err":{int(r.error_count)},'
         f'"pwr":{int(r.power_rating_pct)}}}\n'
@@ -296,7 +301,7 @@ class InputLogReader:
         if not isinstance(kind, str) or not kind:
             raise InputLogError(f"{where}: no record kind 'k'")
         g = _Getter(obj, where)
-        if kind == "esc":
+        if kind == "esc":  # "i" is the motor
             return EscReading(
                 g.num("t"), g.integer("i"), g.num("rpm"), g.num("v"), g.num("a"),
                 g.num("degc"), g.integer("err"), g.integer("pwr"), g.num("st"),

@@ -267,7 +267,7 @@ def _from_input_log(p: Path) -> FlightLog:
         skipped = reader.skipped
     esc = (
         EscTable(
-            np.array([r.t for r in readings]), np.array([r.esc_index for r in readings], np.int64),
+            np.array([r.t for r in readings]), np.array([r.motor for r in readings], np.int64),
             np.array([r.rpm for r in readings]), np.array([r.voltage for r in readings]),
             np.array([r.current for r in readings]), np.array([r.temperature for r in readings]),
             np.array([r.error_count for r in readings], np.int64),

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Final
 
 import numpy as np
+from numpy.typing import NDArray
 
 from companion.io.logs.detect import (
     ESC,
@@ -50,7 +51,8 @@ from companion.io.logs.detect import (
     rate_hz,
     usage_warnings,
 )
-from companion.io.logs.ulog import pwm_motor_channels
+from companion.io.logs.px4_outputs import pwm_motor_channels, pwm_throttle
+from companion.io.mavlink.state import landed_in_air
 from companion.telemetry import VehicleState
 
 HEARTBEAT: Final = 0
@@ -66,7 +68,6 @@ EXTRA_MESSAGES: Final = {ESC_INFO: (46, 251), ESC_STATUS: (57, 10)}
 _ARMED_FLAG: Final = 128
 _MAV_TYPE_GCS: Final = 6
 _MAV_AUTOPILOT_INVALID: Final = 8
-_IN_AIR_STATES: Final = (2, 3, 4)
 _MULTICOPTER_TYPES: Final = frozenset({2, 3, 13, 14, 15, 29, 35})
 _US: Final = 1e-6
 _SIGNATURE_LEN: Final = 13
@@ -269,7 +270,7 @@ def read_tlog(
                 armed = bool(base_mode & _ARMED_FLAG)
                 c.vehicle_type = mav_type
             elif msgid == EXTENDED_SYS_STATE:
-                in_air = payload[1] in _IN_AIR_STATES
+                in_air = landed_in_air(payload[1])
             else:
                 rel_mm, vz = (
                     struct.unpack_from("<i", payload, 16)[0],
@@ -309,99 +310,12 @@ def _assemble(
     pwm_max: float,
     n_motors: int | None,
 ) -> FlightLog:
+    """The collected messages as a :class:`FlightLog`, with what it provides and its warnings."""
     provided: list[str] = []
     warnings: list[str] = []
-    # ESC readings: drop slots that never exist, add ESC_INFO's temperature and error count
-    esc_rows = np.array(c.esc, np.float64).reshape(-1, 6)
-    slot = esc_rows[:, 1].astype(np.int64)
-    if c.esc_count:
-        keep = slot < c.esc_count
-    else:
-        live = {int(s) for s in np.unique(slot[np.any(esc_rows[:, 2:5] != 0, axis=1)])}
-        keep = np.isin(slot, sorted(live))
-    esc: EscTable | None = None
-    n = len(esc_rows)
-    esc_index_of_row = np.full(n, -1, np.int64)
-    esc_index_of_row[np.flatnonzero(keep)] = np.arange(int(keep.sum()))
-    if keep.any():
-        rows = esc_rows[keep]
-        temp = np.full(len(rows), np.nan)
-        errors = np.zeros(len(rows), np.int64)
-        for s, info in c.info.items():
-            arr = np.array(info, np.float64)
-            mine = np.flatnonzero(rows[:, 1] == s)
-            k = np.searchsorted(arr[:, 0], rows[mine, 0], side="right") - 1
-            temp[mine] = np.where(k >= 0, arr[np.maximum(k, 0), 1], np.nan)
-            errors[mine] = np.where(k >= 0, arr[np.maximum(k, 0), 2], 0).astype(np.int64)
-        esc = EscTable(
-            rows[:, 0].copy(), rows[:, 1].astype(np.int64), rows[:, 2].copy(), rows[:, 3].copy(),
-            rows[:, 4].copy(), temp, errors, rows[:, 5].copy(),
-        )  # fmt: skip
-        motors = sorted({int(m) for m in esc.motor})
-        provided.append(
-            f"ESC_STATUS: ESCs {_list(motors)} (ESC i = motor i), {len(esc)} readings, "
-            f"{rate_hz(esc.t[esc.motor == motors[0]]):.1f} Hz per ESC, {describe_span(esc.t)}"
-        )
-        if c.info:
-            provided.append(f"ESC_INFO: temperature and error counts of {len(c.info)} ESC slots")
-        else:
-            warnings.append("no ESC_INFO: no ESC temperature, so every reading is invalid")
-    # set-points: ACTUATOR_OUTPUT_STATUS, else SERVO_OUTPUT_RAW
-    setpoints: SetpointTable | None = None
-    sp_of_output: list[int] = []
-    source, outputs = (
-        ("ACTUATOR_OUTPUT_STATUS", c.outputs) if c.outputs else ("SERVO_OUTPUT_RAW", c.servo)
-    )
-    if outputs:
-        width = max(len(v) for _, _, v in outputs)
-        raw = np.full((len(outputs), width), np.nan)
-        for i, (_, _, v) in enumerate(outputs):
-            raw[i, : len(v)] = v
-        if n_motors is not None:
-            channels = list(range(min(n_motors, width)))
-        else:
-            channels = pwm_motor_channels(raw, pwm_min, pwm_max)
-        if channels:
-            x = raw[:, channels]
-            stopped = ~np.isfinite(x) | (x < pwm_min)
-            scaled = (np.where(np.isfinite(x), x, pwm_min) - pwm_min) / (pwm_max - pwm_min)
-            u = np.clip(np.where(stopped, 0.0, scaled), 0.0, 1.0)
-            t_out = np.array([o[0] for o in outputs])
-            st_out = np.array([o[1] for o in outputs])
-            k = len(channels)
-            setpoints = SetpointTable(
-                np.repeat(t_out, k), np.tile(np.arange(k, dtype=np.int64), len(outputs)),
-                u.reshape(-1), np.repeat(st_out, k),
-            )  # fmt: skip
-            sp_of_output = [k] * len(outputs)
-            provided.append(
-                f"{source}: channels {_list(channels)} as motors 0-{k - 1}, "
-                f"{len(outputs)} messages, {rate_hz(t_out):.1f} Hz, {describe_span(t_out)} "
-                f"(PWM {pwm_min:g}-{pwm_max:g})"
-            )
-        else:
-            warnings.append(f"{source}: no channel moves in the PWM range: no set-points")
-    # the replay order: the file's, with each output message of the chosen source expanded
-    # to its motors and the other source's dropped
-    chosen = _AOS if c.outputs else _SERVO
-    kinds: list[int] = []
-    rows_idx: list[int] = []
-    sp_row = 0
-    for kind, row in c.order:
-        if kind == ESC:
-            r = int(esc_index_of_row[row])
-            if r >= 0:
-                kinds.append(ESC)
-                rows_idx.append(r)
-        elif kind in (_AOS, _SERVO):
-            if kind == chosen and sp_of_output:
-                for _ in range(sp_of_output[row]):
-                    kinds.append(SETPOINT)
-                    rows_idx.append(sp_row)
-                    sp_row += 1
-        else:
-            kinds.append(kind)
-            rows_idx.append(row)
+    esc, table_row = _esc_table(c, provided, warnings)
+    setpoints, sp_of_output = _setpoint_table(c, pwm_min, pwm_max, n_motors, provided, warnings)
+    kinds, rows_idx = _replay_order(c, table_row, sp_of_output)
     if c.vehicle:
         armed_t = [s.t for s in c.vehicle if s.armed]
         provided.append(
@@ -414,15 +328,7 @@ def _assemble(
             f"not a multicopter (MAV_TYPE {c.vehicle_type}): the model is for multicopter motors"
         )
     warnings += usage_warnings(setpoints, esc, None)
-    if stats.bad_crc or stats.skipped_bytes:
-        warnings.append(
-            f"corrupt: {stats.bad_crc} frames failed their CRC, {stats.skipped_bytes} bytes "
-            f"skipped to resynchronise"
-        )
-    if stats.truncated:
-        warnings.append("truncated: the last record is cut short")
-    if stats.backwards:
-        warnings.append(f"the recorder's clock goes backwards {stats.backwards} times")
+    warnings += _frame_warnings(stats)
     if stats.other_system:
         provided.append(f"ignored {stats.other_system} frames of other systems (ground station)")
     times = [x.t for x in (esc, setpoints) if x is not None and len(x)]
@@ -441,6 +347,131 @@ def _assemble(
         duration_s=duration, n_motors=n_seen, provided=tuple(provided), warnings=tuple(warnings),
         multicopter=multicopter, truncated=stats.truncated,
     )  # fmt: skip
+
+
+def _esc_table(
+    c: _Collect, provided: list[str], warnings: list[str]
+) -> tuple[EscTable | None, NDArray[np.int64]]:
+    """The ESC readings of ESC_STATUS, slots that never exist dropped, with ESC_INFO's
+    temperature and error count; and each collected reading's row in the table (-1: dropped)."""
+    esc_rows = np.array(c.esc, np.float64).reshape(-1, 6)
+    slot = esc_rows[:, 1].astype(np.int64)
+    if c.esc_count:
+        keep = slot < c.esc_count
+    else:
+        live = {int(s) for s in np.unique(slot[np.any(esc_rows[:, 2:5] != 0, axis=1)])}
+        keep = np.isin(slot, sorted(live))
+    table_row = np.full(len(esc_rows), -1, np.int64)
+    table_row[np.flatnonzero(keep)] = np.arange(int(keep.sum()))
+    if not keep.any():
+        return None, table_row
+    rows = esc_rows[keep]
+    temp = np.full(len(rows), np.nan)
+    errors = np.zeros(len(rows), np.int64)
+    for s, info in c.info.items():
+        arr = np.array(info, np.float64)
+        mine = np.flatnonzero(rows[:, 1] == s)
+        k = np.searchsorted(arr[:, 0], rows[mine, 0], side="right") - 1
+        temp[mine] = np.where(k >= 0, arr[np.maximum(k, 0), 1], np.nan)
+        errors[mine] = np.where(k >= 0, arr[np.maximum(k, 0), 2], 0).astype(np.int64)
+    esc = EscTable(
+        rows[:, 0].copy(), rows[:, 1].astype(np.int64), rows[:, 2].copy(), rows[:, 3].copy(),
+        rows[:, 4].copy(), temp, errors, rows[:, 5].copy(),
+    )  # fmt: skip
+    motors = sorted({int(m) for m in esc.motor})
+    provided.append(
+        f"ESC_STATUS: ESCs {_list(motors)} (ESC i = motor i), {len(esc)} readings, "
+        f"{rate_hz(esc.t[esc.motor == motors[0]]):.1f} Hz per ESC, {describe_span(esc.t)}"
+    )
+    if c.info:
+        provided.append(f"ESC_INFO: temperature and error counts of {len(c.info)} ESC slots")
+    else:
+        warnings.append("no ESC_INFO: no ESC temperature, so every reading is invalid")
+    return esc, table_row
+
+
+def _setpoint_table(
+    c: _Collect,
+    pwm_min: float,
+    pwm_max: float,
+    n_motors: int | None,
+    provided: list[str],
+    warnings: list[str],
+) -> tuple[SetpointTable | None, list[int]]:
+    """The set-points of ACTUATOR_OUTPUT_STATUS, else SERVO_OUTPUT_RAW; and how many each
+    output message gave (empty when none)."""
+    source, outputs = (
+        ("ACTUATOR_OUTPUT_STATUS", c.outputs) if c.outputs else ("SERVO_OUTPUT_RAW", c.servo)
+    )
+    if not outputs:
+        return None, []
+    width = max(len(v) for _, _, v in outputs)
+    raw = np.full((len(outputs), width), np.nan)
+    for i, (_, _, v) in enumerate(outputs):
+        raw[i, : len(v)] = v
+    if n_motors is not None:
+        channels = list(range(min(n_motors, width)))
+    else:
+        channels = pwm_motor_channels(raw, pwm_min, pwm_max)
+    if not channels:
+        warnings.append(f"{source}: no channel moves in the PWM range: no set-points")
+        return None, []
+    u, _ = pwm_throttle(raw[:, channels], pwm_min, pwm_max)
+    t_out = np.array([o[0] for o in outputs])
+    st_out = np.array([o[1] for o in outputs])
+    k = len(channels)
+    setpoints = SetpointTable(
+        np.repeat(t_out, k), np.tile(np.arange(k, dtype=np.int64), len(outputs)),
+        u.reshape(-1), np.repeat(st_out, k),
+    )  # fmt: skip
+    provided.append(
+        f"{source}: channels {_list(channels)} as motors 0-{k - 1}, "
+        f"{len(outputs)} messages, {rate_hz(t_out):.1f} Hz, {describe_span(t_out)} "
+        f"(PWM {pwm_min:g}-{pwm_max:g})"
+    )
+    return setpoints, [k] * len(outputs)
+
+
+def _replay_order(
+    c: _Collect, table_row: NDArray[np.int64], sp_of_output: list[int]
+) -> tuple[list[int], list[int]]:
+    """The replay order, (kinds, rows): the file's, with each output message of the chosen
+    source expanded to its motors, the other source's dropped, and dropped ESC slots left out."""
+    chosen = _AOS if c.outputs else _SERVO
+    kinds: list[int] = []
+    rows_idx: list[int] = []
+    sp_row = 0
+    for kind, row in c.order:
+        if kind == ESC:
+            r = int(table_row[row])
+            if r >= 0:
+                kinds.append(ESC)
+                rows_idx.append(r)
+        elif kind in (_AOS, _SERVO):
+            if kind == chosen and sp_of_output:
+                for _ in range(sp_of_output[row]):
+                    kinds.append(SETPOINT)
+                    rows_idx.append(sp_row)
+                    sp_row += 1
+        else:
+            kinds.append(kind)
+            rows_idx.append(row)
+    return kinds, rows_idx
+
+
+def _frame_warnings(stats: FrameStats) -> list[str]:
+    """What the framer met that the reader of the replay should know."""
+    warnings = []
+    if stats.bad_crc or stats.skipped_bytes:
+        warnings.append(
+            f"corrupt: {stats.bad_crc} frames failed their CRC, {stats.skipped_bytes} bytes "
+            f"skipped to resynchronise"
+        )
+    if stats.truncated:
+        warnings.append("truncated: the last record is cut short")
+    if stats.backwards:
+        warnings.append(f"the recorder's clock goes backwards {stats.backwards} times")
+    return warnings
 
 
 def _list(values: list[int]) -> str:

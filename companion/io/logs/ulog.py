@@ -8,7 +8,8 @@ file; pyulog's own exceptions never escape unwrapped.
 Units (shared/DESIGN.md, "Units and records"): ``t`` in seconds from the log's start, float64;
 throttle in [0, 1]; rpm; volts; amperes; degrees Celsius as PX4 logs them.
 
-Throttle mapping (shared/DESIGN.md, "Sources"):
+Throttle mapping (shared/DESIGN.md, "Sources"; the channel choice and the PWM mapping live in
+:mod:`companion.io.logs.px4_outputs`, shared with the tlog reader):
 
 - ``actuator_motors.control[i]`` as is, clipped to [0, 1] (non-reversible motors use [0, 1];
   a reversible motor's reverse thrust clips to 0). NaN means stopped: throttle 0, ``stopped``.
@@ -41,6 +42,12 @@ from numpy.typing import NDArray
 
 # one error for every log reader, re-exported here where it was first defined
 from companion.io.logs.detect import LogError, Px4Verdict
+from companion.io.logs.px4_outputs import (
+    control_channels,
+    declared_outputs,
+    output_channels,
+    pwm_throttle,
+)
 from companion.telemetry import VehicleState
 
 F64 = NDArray[np.float64]
@@ -50,7 +57,7 @@ ThrottleSource = Literal["auto", "actuator_motors", "actuator_outputs"]
 
 __all__ = [
     "ESC_TOPIC", "MOTORS_TOPIC", "OUTPUTS_TOPIC", "EscSeries", "LogError", "ThrottleSeries",
-    "ThrottleSource", "TopicInfo", "UlogData", "pwm_motor_channels", "read_ulog",
+    "ThrottleSource", "TopicInfo", "UlogData", "read_ulog",
 ]  # fmt: skip
 
 ESC_TOPIC = "esc_status"
@@ -206,18 +213,20 @@ class UlogData:
         data, t = self._dataset(topic, instance)
         if topic == MOTORS_TOPIC:
             raw = _channels(data, "control", topic, self.path)
-            channels = self._motor_channels(raw, n_motors, instance)
+            channels = control_channels(
+                raw, n_motors, path=self.path, topic=topic, instance=instance
+            )
             x = raw[:, channels]
             stopped = ~np.isfinite(x)
             throttle = np.clip(np.where(stopped, 0.0, x), 0.0, 1.0)
         else:
             raw = _channels(data, "output", topic, self.path)
-            declared = _declared_outputs(data, raw.shape[1])
-            channels = self._output_channels(raw, declared, n_motors, pwm_min, pwm_max, instance)
-            x = raw[:, channels]
-            stopped = ~np.isfinite(x) | (x < pwm_min)
-            scaled = (np.where(np.isfinite(x), x, pwm_min) - pwm_min) / (pwm_max - pwm_min)
-            throttle = np.clip(np.where(stopped, 0.0, scaled), 0.0, 1.0)
+            declared = declared_outputs(data, raw.shape[1])
+            channels = output_channels(
+                raw, declared, n_motors, pwm_min, pwm_max,
+                path=self.path, topic=topic, instance=instance,
+            )  # fmt: skip
+            throttle, stopped = pwm_throttle(raw[:, channels], pwm_min, pwm_max)
         return ThrottleSeries(
             t=t,
             throttle=np.ascontiguousarray(throttle, dtype=np.float64),
@@ -396,54 +405,6 @@ class UlogData:
         t = (stamps[rows] - self.start_us).astype(np.float64) * _US
         return {key: np.asarray(value)[rows] for key, value in raw.items()}, t
 
-    def _motor_channels(self, raw: F64, n_motors: int | None, instance: int) -> list[int]:
-        if n_motors is not None:
-            if n_motors > raw.shape[1]:
-                raise LogError(
-                    f"{self.path}: {MOTORS_TOPIC} has {raw.shape[1]} channels, "
-                    f"n_motors={n_motors} asked for more"
-                )
-            return list(range(n_motors))
-        used = np.flatnonzero(np.isfinite(raw).any(axis=0))
-        if used.size == 0:
-            raise LogError(
-                f"{self.path}: {MOTORS_TOPIC} (instance {instance}) is NaN on every channel in "
-                f"every sample: no motor was configured; pass n_motors to read it anyway"
-            )
-        return list(range(int(used[-1]) + 1))
-
-    def _output_channels(
-        self,
-        raw: F64,
-        declared: int,
-        n_motors: int | None,
-        pwm_min: float,
-        pwm_max: float,
-        instance: int,
-    ) -> list[int]:
-        if n_motors is not None:
-            if n_motors > raw.shape[1]:
-                raise LogError(
-                    f"{self.path}: {OUTPUTS_TOPIC} has {raw.shape[1]} channels, "
-                    f"n_motors={n_motors} asked for more"
-                )
-            return list(range(n_motors))
-        channels = pwm_motor_channels(raw[:, :declared], pwm_min, pwm_max)
-        if not channels:
-            ranges = ", ".join(
-                f"{i}: {np.nanmin(raw[:, i]):g}..{np.nanmax(raw[:, i]):g}"
-                if np.isfinite(raw[:, i]).any()
-                else f"{i}: NaN"
-                for i in range(declared)
-            )
-            raise LogError(
-                f"{self.path}: no motor channel among the first {declared} outputs of "
-                f"{OUTPUTS_TOPIC} instance {instance}: none moves above pwm_min={pwm_min:g} "
-                f"and none sits at a disarmed value below it (channel ranges {ranges}); "
-                f"pass n_motors to read it anyway"
-            )
-        return channels
-
 
 # MAV_TYPE of multicopters: quad, coaxial, hexa, octo, tri, dodeca, decarotor
 _MULTICOPTER_MAV_TYPES = frozenset({2, 3, 13, 14, 15, 29, 35})
@@ -455,31 +416,6 @@ def _thin(t: F64, max_rate_hz: float) -> F64:
         return t
     bins = np.floor((t - t[0]) * max_rate_hz)
     return t[np.r_[True, np.diff(bins) > 0]]
-
-
-def pwm_motor_channels(x: F64, pwm_min: float, pwm_max: float) -> list[int]:
-    """Motor channels of raw outputs ``x`` (N, C), by the heuristic of the module docstring."""
-    span = pwm_max - pwm_min
-    driven: list[int] = []
-    parked: list[int] = []
-    for i in range(x.shape[1]):
-        v = x[:, i][np.isfinite(x[:, i])]
-        if v.size == 0 or v.min() < 0.0 or v.max() > pwm_max + span / 2:
-            continue  # unused (NaN), or not PWM-like: some other unit
-        if v.max() > v.min() and v.max() > pwm_min:
-            driven.append(i)
-        elif v.max() == v.min() and pwm_min - span / 2 <= v[0] <= pwm_min:
-            parked.append(i)
-    return driven or parked
-
-
-def _declared_outputs(data: Mapping[str, NDArray[Any]], n_fields: int) -> int:
-    """How many output channels the log says are in use: the largest ``noutputs``, or all
-    fields when ``noutputs`` is missing or always 0 (then it tells nothing)."""
-    if "noutputs" not in data:
-        return n_fields
-    declared = int(np.asarray(data["noutputs"]).max(initial=0))
-    return n_fields if declared <= 0 else min(declared, n_fields)
 
 
 def _indexed_keys(data: Mapping[str, Any], prefix: str, suffix: str = "") -> list[str]:

@@ -9,17 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
-#: MAV_CMD ids the response stage can send.
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_DO_FLIGHTTERMINATION = 185
-MAV_CMD_DO_PARACHUTE = 208
-PARACHUTE_ACTION_RELEASE = 2
-
-#: The command kinds of :meth:`VehicleLink.command`.
-COMMAND_KINDS: tuple[str, ...] = ("land", "terminate", "parachute")
-
-#: What a command attempt can end in.
-RESULTS: tuple[str, ...] = ("accepted", "denied", "timeout", "failed", "not_connected")
+from companion.kinds import POLICIES
 
 #: MAV_SEVERITY by name (STATUSTEXT severity).
 SEVERITIES: dict[str, int] = {
@@ -196,6 +186,6 @@ def policy_warnings(policy: str, params: Mapping[str, float | None]) -> list[str
             "failure detector may terminate the flight too (and then sends the parachute "
             "release itself); that is independent of this companion."
         )
-    if policy not in ("land", "terminate", "parachute", "graded"):
+    if policy not in POLICIES:
         warnings.append(f"policy {policy!r} is not one this service knows; no check was made.")
     return warnings

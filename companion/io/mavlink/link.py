@@ -10,9 +10,10 @@ Why the synchronous MAVSDK classes (``mavsdk.mavsdk``, ``mavsdk.plugins.*``) beh
 executors rather than the ``mavsdk.asyncio`` wrappers (the same plugins): the wrappers run every
 blocking call on the loop's default executor, shared with the whole service, so a parameter read
 stuck in MAVSDK's 3 s retry could delay a parachute command; here commands have their own
-threads. Subscriptions are MAVSDK callbacks handed to the loop with ``call_soon_threadsafe``,
-and plugin/instance destruction happens in a known order, after the calls in flight have
-returned (destroying a plugin under a running call is undefined in the native library).
+threads (the calls themselves are :mod:`.calls`). Subscriptions are MAVSDK callbacks handed
+to the loop with ``call_soon_threadsafe``, and plugin/instance destruction happens in a known
+order, after the calls in flight have returned (destroying a plugin under a running call is
+undefined in the native library).
 """
 
 from __future__ import annotations
@@ -33,23 +34,20 @@ from mavsdk.component_type import ComponentType
 from mavsdk.enums import ForwardingOption
 from mavsdk.logging import LogLevel, log_subscribe
 from mavsdk.mavsdk import Configuration, Mavsdk
-from mavsdk.plugins.action import Action, ActionError
-from mavsdk.plugins.mavlink_direct import MavlinkDirect, MavlinkDirectError, MavlinkMessage
+from mavsdk.plugins.action import Action
+from mavsdk.plugins.mavlink_direct import MavlinkDirect, MavlinkMessage
 from mavsdk.plugins.param import Param, ParamError, ParamResult
 from mavsdk.plugins.telemetry import Telemetry
 
+from companion.io.mavlink.calls import action_call, returning_ok, send_parachute
 from companion.io.mavlink.commands import (
-    COMMAND_KINDS,
-    MAV_CMD_DO_PARACHUTE,
-    PARACHUTE_ACTION_RELEASE,
     SEVERITIES,
-    action_result,
     map_outputs,
-    mav_result,
     policy_warnings,
     statustext_chunks,
 )
 from companion.io.mavlink.state import StateTracker
+from companion.kinds import ACTION_KINDS
 from companion.telemetry import VehicleState
 
 __all__ = ["VehicleLink", "policy_warnings", "route_mavsdk_logs"]
@@ -252,18 +250,18 @@ class VehicleLink:
             (result, detail): result "accepted", "denied", "timeout", "failed" or
             "not_connected"; detail says what the vehicle or MAVSDK answered.
         """
-        if kind not in COMMAND_KINDS:
-            return "failed", f"unknown command kind {kind!r} (known: {', '.join(COMMAND_KINDS)})"
+        if kind not in ACTION_KINDS:
+            return "failed", f"unknown command kind {kind!r} (known: {', '.join(ACTION_KINDS)})"
         session = self._session
         if session is None or not self._connected or self._cmd_pool is None:
             return "not_connected", "no MAVLink link to the vehicle"
         self._stats["commands"] += 1
         if kind == "land":
-            call: Callable[[], tuple[str, str]] = lambda: _action_call(session.action.land)  # noqa: E731
+            call: Callable[[], tuple[str, str]] = lambda: action_call(session.action.land)  # noqa: E731
         elif kind == "terminate":
-            call = lambda: _action_call(session.action.terminate)  # noqa: E731
+            call = lambda: action_call(session.action.terminate)  # noqa: E731
         else:
-            call = lambda: self._send_parachute(session)  # noqa: E731
+            call = lambda: send_parachute(session.direct, self._system_id, self._chute_id)  # noqa: E731
         try:
             return await self._bounded(self._cmd_pool, call, timeout_s)
         except TimeoutError:
@@ -454,7 +452,7 @@ class VehicleLink:
         assert self._io_pool is not None
         for what, call in requests:
             try:
-                await self._bounded(self._io_pool, _returning_ok(call), 3.0)
+                await self._bounded(self._io_pool, returning_ok(call), 3.0)
             except Exception as exc:
                 self._stats["errors"] += 1
                 self._log.warning("mavlink: request %s failed: %s", what, exc)
@@ -499,34 +497,6 @@ class VehicleLink:
         self._inflight.add(future)
         future.add_done_callback(_forget(self._inflight))
         return await asyncio.wait_for(asyncio.shield(future), timeout_s)
-
-    def _send_parachute(self, session: _Session) -> tuple[str, str]:
-        fields = {
-            "target_system": self._system_id,
-            "target_component": self._chute_id,
-            "command": MAV_CMD_DO_PARACHUTE,
-            "confirmation": 0,
-            "param1": PARACHUTE_ACTION_RELEASE,
-            **{f"param{i}": 0 for i in range(2, 8)},
-        }
-        message = MavlinkMessage(
-            "COMMAND_LONG", 0, 0, self._system_id, self._chute_id, json.dumps(fields)
-        )
-        try:
-            ack = session.direct.send_command(message)
-        except MavlinkDirectError as exc:
-            name = exc.result.name
-            if name == "TIMEOUT":
-                return "timeout", "MAVSDK: no COMMAND_ACK from the parachute"
-            if name in ("NO_SYSTEM", "CONNECTION_ERROR"):
-                return "not_connected", f"MAVSDK: {name}"
-            return "failed", f"MAVSDK: {name}"
-        try:
-            code = int(json.loads(ack.fields_json)["result"])
-        except (ValueError, KeyError, TypeError):
-            return "failed", f"unreadable COMMAND_ACK: {ack.fields_json!r}"
-        result, detail = mav_result(code)
-        return result, f"{detail} from component {ack.component_id}"
 
     # -- callbacks, on the loop -----------------------------------------------------------
     def _on_armed(self, armed: bool) -> None:
@@ -581,15 +551,6 @@ class VehicleLink:
             self._log.exception("mavlink: callback %r failed", fn)
 
 
-def _action_call(method: Callable[[], Any]) -> tuple[str, str]:
-    try:
-        method()
-    except ActionError as exc:
-        name = exc.result.name
-        return action_result(name), f"MAVSDK ActionResult {name}"
-    return "accepted", "MAVSDK ActionResult SUCCESS"
-
-
 def _forget(inflight: set[asyncio.Future[Any]]) -> Callable[[asyncio.Future[Any]], None]:
     def done(future: asyncio.Future[Any]) -> None:
         inflight.discard(future)
@@ -597,11 +558,3 @@ def _forget(inflight: set[asyncio.Future[Any]]) -> Callable[[asyncio.Future[Any]
             future.exception()  # retrieved: a late failure after a timeout is not "never seen"
 
     return done
-
-
-def _returning_ok(call: Callable[[], Any]) -> Callable[[], tuple[str, str]]:
-    def run() -> tuple[str, str]:
-        call()
-        return "ok", ""
-
-    return run

@@ -14,8 +14,26 @@ from companion.telemetry import VehicleState
 
 #: MAVSDK LandedState names that mean "in the air" (taking off and landing included).
 IN_AIR_STATES = ("IN_AIR", "TAKING_OFF", "LANDING")
+#: MAVLink's MAV_LANDED_STATE by value (0..4: UNDEFINED, ON_GROUND, IN_AIR, TAKEOFF,
+#: LANDING), under MAVSDK's LandedState names.
+LANDED_STATE_NAMES = ("UNKNOWN", "ON_GROUND", "IN_AIR", "TAKING_OFF", "LANDING")
 #: Height and vertical speed older than this (s) are reported as NaN (unknown).
 POSITION_STALE_S = 1.0
+
+
+def landed_in_air(landed: str | int) -> bool:
+    """Whether the flight controller's landed state says the vehicle is in the air: in air,
+    taking off or landing, as a MAVSDK LandedState name or a MAVLink MAV_LANDED_STATE value
+    (EXTENDED_SYS_STATE's). Unknown (``UNKNOWN``, MAVLink's 0, anything else) is not in the
+    air: the response stage's ``landed`` interlock then holds, as it must for a vehicle that
+    may be on the ground.
+
+    The one rule for the service's vehicle state, a tlog's and the virtual-time demo's.
+    """
+    if isinstance(landed, int):
+        n = len(LANDED_STATE_NAMES)
+        landed = LANDED_STATE_NAMES[landed] if 0 <= landed < n else "UNKNOWN"
+    return landed in IN_AIR_STATES
 
 
 class StateTracker:
@@ -72,7 +90,7 @@ class StateTracker:
         state = VehicleState(
             t=self.rx_t,
             armed=self._armed,
-            in_air=self._landed in IN_AIR_STATES,
+            in_air=landed_in_air(self._landed),
             height_m=height,
             vertical_speed_m_s=vz,
             mode=self._mode,

@@ -12,17 +12,9 @@ from conftest import require
 
 from companion.analysis.scenarios import MotorRun, Scenario, simulate_batch
 from companion.cli import main
-from companion.detect.adapt import (
-    MAX_RATIO,
-    OFF_LEVEL,
-    AdaptMotor,
-    AdaptRefused,
-    _bound,
-    adapt,
-    healthy_check,
-    measured_kv,
-    stand_config,
-)
+from companion.detect.adapt import MAX_RATIO, OFF_LEVEL, _bound, adapt, stand_config
+from companion.detect.adapt_check import AdaptMotor, AdaptRefused, healthy_check
+from companion.detect.adapt_kv import measured_kv
 from companion.detect.batch import (
     MotorArrays,
     decide,
@@ -43,7 +35,7 @@ from companion.detect.calibration import (
     load_calibration,
 )
 from companion.detect.config import DEFAULT_CHANNELS, Channel, DetectorConfig
-from companion.io.logs.recording import RecordingWriter
+from companion.io.logs.recording_writer import RecordingWriter
 from companion.model.default import default_model_path
 from companion.model.format import load_model
 from companion.model.predictor import Predictor

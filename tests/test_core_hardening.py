@@ -14,19 +14,20 @@ import numpy as np
 import pytest
 
 from companion.analysis.scenarios import Scenario, simulate_batch
+from companion.detect.assessment import Assessment, Event
 from companion.detect.batch import (
     REASON_CODE,
     STATE_CODE,
     MotorArrays,
     common_cause,
-    common_cause_quorum,
     decide,
     motor_stats,
     predictions,
     remove_common_mode,
 )
-from companion.detect.config import REASONS, STATES
-from companion.detect.stream import Assessment, Event, Pipeline
+from companion.detect.rules import common_cause_quorum
+from companion.detect.stream import Pipeline
+from companion.kinds import REASONS, STATES
 from companion.telemetry import EscReading, Setpoint
 
 DURATION_S = 50.0

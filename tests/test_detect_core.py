@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from companion.analysis.scenarios import MotorRun, Scenario, simulate_batch
+from companion.detect.assessment import Event
 from companion.detect.batch import (
     STATE_CODE,
     MotorArrays,
@@ -34,11 +35,12 @@ from companion.detect.calibration import (
     load_calibration,
     model_fingerprint,
 )
-from companion.detect.config import STATES, Channel, DetectorConfig
+from companion.detect.config import Channel, DetectorConfig
 from companion.detect.load import LoadModel
 from companion.detect.residuals import errors, signed_errors
-from companion.detect.stream import Event, Pipeline
+from companion.detect.stream import Pipeline
 from companion.errors import ConfigError, InputError
+from companion.kinds import STATES
 from companion.model.default import default_model_path
 from companion.model.predictor import Predictor
 from companion.telemetry import EscReading, MotorSample, Setpoint

@@ -9,7 +9,14 @@ import pytest
 
 from companion.analysis.diagnosis_score import diagnosis_score, diagnosis_table, true_thrust_loss
 from companion.detect.config import DEFAULT_CHANNELS, STALL
-from companion.detect.diagnosis import diagnose, loss_from_torque, thrust_loss
+from companion.detect.diagnosis import (
+    UNDIAGNOSED,
+    Diagnosis,
+    diagnose,
+    loss_from_torque,
+    thrust_loss,
+)
+from companion.respond.policy import from_detector
 
 NAMES = [c.name for c in DEFAULT_CHANNELS]
 TAUS = [0.77, 0.09, 0.18, 0.13, 0.05, 0.3, 0.2, 0.06, 0.04, 0.33]
@@ -237,3 +244,26 @@ def test_the_back_emf_constant_names_weakened_magnets(
     assert d.kind == kind, d
     if kind in ("weakened_magnets", "unknown"):
         assert "back-EMF" in d.basis
+
+
+def test_one_diagnosis_from_the_detector_to_the_response() -> None:
+    """Issue 26: the response stage's view of a fault is the detector's record with its verdict
+    on controllability added, not a second class; the reports' JSON of it is unchanged."""
+    found = diagnose(DEFAULT_CHANNELS, STALL, -1, _devs(), TAUS)
+    assert found.controllable is None  # the detector never judges it
+    judged = from_detector(found.kind, found.thrust_loss_pct, 4)
+    assert type(judged) is Diagnosis
+    assert (judged.kind, judged.thrust_loss_pct, judged.controllable) == (
+        "stopped_motor",
+        100.0,
+        False,
+    )
+    assert from_detector("stopped_motor", 100.0, 6).controllable is True
+    assert from_detector("blade_damage", 12.0, 4).controllable is True
+    assert from_detector("lost_blade", 50.0, 4).controllable is None
+    assert from_detector("", math.nan, 4) is UNDIAGNOSED
+    assert found.to_json() == {
+        "diagnosis": "stopped_motor",
+        "thrust_loss_pct": 100.0,
+        "basis": "stopped while commanded to turn",
+    }

@@ -9,7 +9,7 @@ Per sample, in order of precedence (the state the pipeline reports):
 1. ``fault`` once confirmed (latched);
 2. ``not_monitoring``: a spinning motor (throttle at or above idle; without a fresh set-point,
    rpm at least ``rpm_floor``) that has not been in a deciding state (ok, warning, fault) for
-   ``not_monitoring_s``, with the reason (:data:`companion.detect.config.REASONS`): never
+   ``not_monitoring_s``, with the reason (:data:`companion.kinds.REASONS`): never
    silently off;
 3. ``command_lost``: the set-point paired with the reading is older than
    ``setpoint_timeout_s`` or missing: the reading is never assessed against a stale command
@@ -50,19 +50,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.config import (
-    DECIDING_STATES,
-    REASONS,
-    SIGNAL_INDEX,
-    STALL,
-    STATES,
-    Channel,
-    DetectorConfig,
-)
+from companion.detect import rules
+from companion.detect.config import SIGNAL_INDEX, STALL, Channel, DetectorConfig
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
 from companion.detect.load import emf_errors, load_errors
 from companion.detect.residuals import signed_errors
 from companion.detect.thermal import thermal_errors
+from companion.kinds import DECIDING_STATES, REASONS, STATES
 
 F64 = NDArray[np.float64]
 B = NDArray[np.bool_]
@@ -137,21 +131,8 @@ def valid_mask(m: MotorArrays, cfg: DetectorConfig) -> B:
 
 
 def command_lost_mask(m: MotorArrays, cfg: DetectorConfig) -> B:
-    """Readings without a set-point, or paired with one older than ``setpoint_timeout_s``."""
-    lost = ~np.isfinite(m.throttle)
-    if m.setpoint_age is not None:
-        with np.errstate(invalid="ignore"):
-            lost |= ~(m.setpoint_age <= cfg.setpoint_timeout_s)
-    return np.asarray(lost, bool)
-
-
-def spinning_mask(m: MotorArrays, cfg: DetectorConfig, command_lost: B) -> B:
-    """Motors that should be watched: throttle at or above idle, or, without a fresh
-    set-point to tell, measured rpm at least ``rpm_floor``."""
-    with np.errstate(invalid="ignore"):
-        by_throttle = m.throttle >= cfg.idle_throttle
-        by_rpm = m.measured[:, 0] >= cfg.rpm_floor
-    return np.asarray(np.where(command_lost, by_rpm, by_throttle), bool)
+    """:func:`companion.detect.rules.command_lost` over a recording (``setpoint_timeout_s``)."""
+    return rules.command_lost(m.throttle, m.setpoint_age, cfg.setpoint_timeout_s)
 
 
 def envelope_mask(m: MotorArrays, envelope: Mapping[str, tuple[float, float]], margin: float) -> B:
@@ -226,7 +207,7 @@ class MotorStats:
         command_lost: (N,) no fresh set-point (:func:`command_lost_mask`).
         touched: (N,) samples that change the windows and counts (active or clearing); the
             others hold them (module docstring).
-        spinning: (N,) :func:`spinning_mask`.
+        spinning: (N,) :func:`companion.detect.rules.spinning`.
         gap: (N,) the reading came more than the streams' gap limit after the previous one.
         abstained: (N,) a common-mode channel had too few fresh other motors (set by
             :func:`remove_common_mode`).
@@ -398,7 +379,7 @@ def motor_stats(
         table,
         lost,
         touched,
-        spinning_mask(m, cfg, lost),
+        rules.spinning(m.throttle, m.measured[:, 0], lost, cfg.idle_throttle, cfg.rpm_floor),
         gap,
         np.zeros(len(m), bool),
         m.t,
@@ -476,12 +457,12 @@ class Decision:
     """The detector's verdict on one motor.
 
     Attributes:
-        state: (N,) state codes (indices into :data:`companion.detect.config.STATES`).
+        state: (N,) state codes (indices into :data:`companion.kinds.STATES`).
         fault_index: the sample where the fault was confirmed, or -1.
         fault_channel: the channel that confirmed it, or "".
         stats: (C, N) the statistics compared with the thresholds.
         reason: (N,) why the motor is ``not_monitoring`` (indices into
-            :data:`companion.detect.config.REASONS`; 0 = "" elsewhere).
+            :data:`companion.kinds.REASONS`; 0 = "" elsewhere).
     """
 
     state: NDArray[np.int8]
@@ -539,12 +520,12 @@ def decide(
             )
             for side, over in zip((1, -1), sides, strict=False):
                 over_any |= over
-                hits = idx[np.flatnonzero(run_lengths(over[idx]) >= confirm_samples)]
+                hits = idx[np.flatnonzero(rules.confirmed(run_lengths(over[idx]), confirm_samples))]
                 if hits.size and (fault_index < 0 or hits[0] < fault_index):
                     fault_index, fault_channel, fault_side = int(hits[0]), ch.name, side
     # the stall rule counts every reading (a held or invalid one breaks its run: stall_mask)
     over_any |= s.stalled
-    hits = np.flatnonzero(run_lengths(s.stalled) >= confirm_samples)
+    hits = np.flatnonzero(rules.confirmed(run_lengths(s.stalled), confirm_samples))
     if hits.size and (fault_index < 0 or hits[0] < fault_index):
         fault_index, fault_channel, fault_side = int(hits[0]), STALL, -1
     state = np.full(n, STATE_CODE["ok"], np.int8)
@@ -584,22 +565,17 @@ def decide(
     return Decision(state, fault_index, fault_channel, stats, reason, fault_side, found)
 
 
-def common_cause_quorum(n_motors: int) -> int:
-    """Motors that must confirm within the window to be one common cause: ceil(n/2) + 1
-    (3 of 4, 4 of 6, 5 of 8); above ``n_motors`` (never) for one motor."""
-    return -(-n_motors // 2) + 1
-
-
 def common_cause(
     fault_t: Sequence[float | None], window_s: float
 ) -> tuple[float, tuple[int, ...]] | None:
-    """The first time at which :func:`common_cause_quorum` of the vehicle's motors have
-    confirmed faults within ``window_s`` of each other, and those motors; None if never.
+    """The first time at which :func:`~companion.detect.rules.common_cause_quorum` of the
+    vehicle's motors have confirmed faults within ``window_s`` of each other, and those motors;
+    None if never.
 
     Args:
         fault_t: per motor, the time its fault was confirmed (None: never).
     """
-    need = common_cause_quorum(len(fault_t))
+    need = rules.common_cause_quorum(len(fault_t))
     confirmed = sorted((t, i) for i, t in enumerate(fault_t) if t is not None)
     for k in range(need - 1, len(confirmed)):
         t = confirmed[k][0]

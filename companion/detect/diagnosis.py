@@ -62,17 +62,6 @@ from typing import Final
 
 from companion.detect.config import STALL, Channel
 
-DIAGNOSES: Final = (
-    "stopped_motor",
-    "lost_blade",
-    "blade_damage",
-    "bearing_wear",
-    "weakened_magnets",
-    "esc_over_temperature",
-    "unknown",
-)
-"""What a confirmed fault can be diagnosed as."""
-
 FREE_RUN_SHARE: Final = 0.6
 """The share of a steady offset the bounded free run shows (docs/evaluation.md, "Bounded free
 run": a D4 propeller's median error -0.086 bounded against -0.144 unbounded)."""
@@ -95,17 +84,28 @@ LOST_BLADE_THRUST_LOSS: Final = 50.0
 
 @dataclass(frozen=True, slots=True)
 class Diagnosis:
-    """Attributes:
-    kind: one of :data:`DIAGNOSES`.
-    thrust_loss_pct: estimated loss of thrust in per cent (0-100), NaN where not estimated.
-    basis: one line for a person: which evidence decided.
+    """What is known of a confirmed fault beyond "confirmed": the detector's finding
+    (:func:`diagnose`) and, once the response stage has judged it
+    (:func:`companion.respond.policy.from_detector`), whether the vehicle still flies with it.
+    One record for both, so that a diagnosis has one shape from the detector to the command.
+
+    Attributes:
+        kind: one of :data:`companion.kinds.DIAGNOSES` ("" where an event carried none).
+        thrust_loss_pct: estimated loss of thrust in per cent (0-100), NaN where not estimated.
+        basis: one line for a person: which evidence decided ("" where not known: a fault
+            event carries the kind and the loss only).
+        controllable: the vehicle can still fly with it; None where not judged (the detector
+            never judges it: the response stage does, and without a verdict it judges from the
+            vehicle state).
     """
 
     kind: str
-    thrust_loss_pct: float
-    basis: str
+    thrust_loss_pct: float = math.nan
+    basis: str = ""
+    controllable: bool | None = None
 
     def to_json(self) -> dict[str, object]:
+        """The detector's finding as reports write it (``controllable`` is the response's)."""
         return {
             "diagnosis": self.kind,
             "thrust_loss_pct": None

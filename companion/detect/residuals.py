@@ -16,6 +16,7 @@ Guards, as DESIGN.md states them:
 
 from __future__ import annotations
 
+from math import isnan
 from typing import Final
 
 import numpy as np
@@ -33,6 +34,7 @@ SIGNALS: Final = ("rpm", "power", "temperature")
 """The residuals' names, in the order of the last axis of :func:`signed_errors`."""
 
 F64 = NDArray[np.float64]
+NAN = float("nan")
 
 
 def signed_errors(
@@ -86,6 +88,36 @@ def errors(
 ) -> F64:
     """The thesis' normalized errors E_rpm, E_P, E_T: the magnitude of :func:`signed_errors`."""
     return np.abs(signed_errors(predicted, measured, throttle, **guards))
+
+
+Quad = tuple[float, float, float, float]
+Triple = tuple[float, float, float]
+
+
+def signed_errors_one(
+    p: Quad,
+    m: Quad,
+    u: float,
+    idle: float,
+    rpm_floor: float = RPM_FLOOR,
+    power_floor: float = POWER_FLOOR_W,
+) -> Triple:
+    """:func:`signed_errors` for one sample, in plain floats: the streaming detector's, per
+    reading (a NumPy call per sample would cost more than the prediction)."""
+    if not u >= idle:
+        return (NAN, NAN, NAN)
+    p_hat = p[1] * p[2]
+    return (
+        (m[0] - p[0]) / max(p[0], rpm_floor) if not isnan(p[0]) else NAN,
+        (m[1] * m[2] - p_hat) / max(abs(p_hat), power_floor) if not isnan(p_hat) else NAN,
+        (m[3] - p[3]) / (p[3] + KELVIN_OFFSET),
+    )
+
+
+def errors_one(p: Quad, m: Quad, u: float, idle: float) -> Triple:
+    """:func:`errors` for one sample (the default floors), in plain floats."""
+    e = signed_errors_one(p, m, u, idle)
+    return (abs(e[0]), abs(e[1]), abs(e[2]))
 
 
 def summary(values: ArrayLike) -> dict[str, float]:

@@ -6,11 +6,16 @@ confirmed (:func:`confirmed`).
 Each takes plain numbers or NumPy arrays alike (the streaming detector asks per reading, the
 batch detector and replay's summary per flight), so there is one rule and no twin to keep equal.
 Nothing here imports beyond NumPy.
+
+The scalar forms are on the streaming detector's per-reading path (docs/performance.md: about
+20 us a reading in all; its two calls per reading cost about 2,800 CPU instructions more than
+the comparisons written inline did, 1.5 % of a reading): each tells a scalar from an array with
+one cheap test first and then compares plain floats (no NumPy call, no NumPy scalar made).
 """
 
 from __future__ import annotations
 
-import math
+from math import isfinite
 from typing import overload
 
 import numpy as np
@@ -18,22 +23,27 @@ from numpy.typing import NDArray
 
 B = NDArray[np.bool_]
 F = NDArray[np.float64]
+I = NDArray[np.int64]  # noqa: E741 (the array aliases are one letter: B, F, I)
+_ARRAY = np.ndarray
+"""Bound once: a global name, not an attribute lookup, per scalar call."""
 
 
 @overload
-def command_lost(throttle: float, setpoint_age: float, timeout_s: float) -> bool: ...
+def command_lost(throttle: float, setpoint_age: float | None, timeout_s: float) -> bool: ...
 @overload
 def command_lost(throttle: F, setpoint_age: F | None, timeout_s: float) -> B: ...
 def command_lost(throttle: float | F, setpoint_age: float | F | None, timeout_s: float) -> bool | B:
-    """A reading without a set-point (NaN throttle), or paired with one older than
-    ``timeout_s`` (``setpoint_age`` None: the ages are unknown and only NaN counts)."""
-    if isinstance(throttle, np.ndarray):
+    """A reading without a set-point (a NaN or otherwise non-finite throttle), or paired with
+    one older than ``timeout_s`` (a NaN age counts as too old; ``setpoint_age`` None: the ages
+    are not recorded and only the throttle counts, as in the simulator's recordings, where
+    command and reading are simultaneous)."""
+    if isinstance(throttle, _ARRAY):
         lost = ~np.isfinite(throttle)
         if setpoint_age is not None:
             with np.errstate(invalid="ignore"):
                 lost |= ~(np.asarray(setpoint_age) <= timeout_s)
         return np.asarray(lost, bool)
-    return not (math.isfinite(throttle) and setpoint_age is not None and setpoint_age <= timeout_s)
+    return not (isfinite(throttle) and (setpoint_age is None or setpoint_age <= timeout_s))
 
 
 @overload
@@ -46,10 +56,14 @@ def spinning(
     """A motor that should be watched: its throttle at or above ``idle``, or, without a fresh
     set-point to tell (``lost``), its measured rpm at least ``rpm_floor``. A motor that
     spins and is not in a deciding state is "not monitoring", never silently off."""
-    if isinstance(lost, np.ndarray):
-        with np.errstate(invalid="ignore"):
-            return np.asarray(np.where(lost, rpm >= rpm_floor, throttle >= idle), bool)
-    return bool(rpm >= rpm_floor) if lost else bool(throttle >= idle)
+    # the per-reading path passes a plain bool: told by identity, cheaper than isinstance
+    # (measured: 15 % of the call); plain floats compare to a plain bool, no bool() needed
+    if lost is False:
+        return throttle >= idle
+    if lost is True:
+        return rpm >= rpm_floor
+    with np.errstate(invalid="ignore"):  # arrays (or NumPy scalars)
+        return np.asarray(np.where(lost, rpm >= rpm_floor, throttle >= idle), bool)
 
 
 def common_cause_quorum(n_motors: int) -> int:
@@ -58,9 +72,13 @@ def common_cause_quorum(n_motors: int) -> int:
     return -(-n_motors // 2) + 1
 
 
-def confirmed(run_length: int | NDArray[np.int64], confirm_samples: int) -> bool | B:
+@overload
+def confirmed(run_length: int, confirm_samples: int) -> bool: ...
+@overload
+def confirmed(run_length: I, confirm_samples: int) -> B: ...
+def confirmed(run_length: int | I, confirm_samples: int) -> bool | B:
     """An error is confirmed once it has persisted ``confirm_samples`` consecutive samples
     (``run_length``: the current run of samples over the threshold, one or many)."""
-    if isinstance(run_length, np.ndarray):
+    if isinstance(run_length, _ARRAY):
         return np.asarray(run_length >= confirm_samples, bool)
     return run_length >= confirm_samples

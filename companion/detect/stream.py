@@ -5,7 +5,10 @@ free-running streams, residuals, smoothing, thresholds and the state machine. No
 clock: time comes with the samples, so the live app, ``replay`` and the tests that feed the
 same samples get the same decisions. :mod:`companion.detect.batch` is the same detector over
 whole arrays (its docstring has the rules); the tests hold the two together, decision for
-decision.
+decision, and the rules both ask (spinning, command lost, confirmed, the common-cause quorum)
+are written once, in :mod:`companion.detect.rules`. The records it returns are in
+:mod:`companion.detect.assessment`; what it keeps per motor, with the set-point pairing, in
+:mod:`companion.detect.motor_memory`.
 
 Live streams fail in ways clean recordings do not, and none of them may become a fault or a
 silent detector:
@@ -30,11 +33,11 @@ from __future__ import annotations
 
 import math
 import os
-from collections import deque
-from dataclasses import dataclass, field
 from math import isnan
 from statistics import median
 
+from companion.detect import rules
+from companion.detect.assessment import Assessment, Event, Quad
 from companion.detect.batch import FREE_RUN_OUTPUTS, MIN_OTHERS, common_cause
 from companion.detect.calibration import (
     Calibration,
@@ -42,223 +45,23 @@ from companion.detect.calibration import (
     check_motor_count,
     load_calibration,
 )
-from companion.detect.config import DECIDING_STATES, SIGNAL_INDEX, STALL, DetectorConfig
-from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
+from companion.detect.config import SIGNAL_INDEX, STALL, DetectorConfig
+from companion.detect.diagnosis import Diagnosis, diagnose
 from companion.detect.load import LoadConstants, emf_error, load_error
-from companion.detect.residuals import POWER_FLOOR_W, RPM_FLOOR
-from companion.detect.thermal import ThermalState
+from companion.detect.motor_memory import MotorMemory
+from companion.detect.residuals import errors_one, signed_errors_one
 from companion.errors import InputError
+from companion.kinds import ALARM_STATES, DECIDING_STATES
 from companion.model.default import default_model_path
 from companion.model.predictor import Predictor
-from companion.telemetry import KELVIN_OFFSET, EscReading, MotorSample, Setpoint
+from companion.telemetry import EscReading, MotorSample, Setpoint
 
 NAN = float("nan")
-INF = float("inf")
-Quad = tuple[float, float, float, float]
-ALARM_STATES = (
-    "warning",
-    "fault",
-    "telemetry_lost",
-    "sensor_invalid",
-    "out_of_envelope",
-    "command_lost",
-    "not_monitoring",
-)
-"""Entering one of these states is an :class:`Event`; ``ok`` and ``starting`` are silent."""
-VEHICLE_EVENTS = ("common_cause", "time_step")
-"""Events about the vehicle or the stream as a whole (``motor`` -1)."""
-HEALTH_EVENTS = ("rate_too_low", "rate_mismatch", "envelope_asymmetry")
-"""Per-motor events that are not states."""
-SETPOINT_HISTORY = 16
-"""Set-points kept per motor besides the newest, for a reading that the newest ones
-overtook: the reading is stamped on arrival by the CAN reader and set-points from another
-source (PX4's actuator outputs over MAVLink) on theirs, and a busy loop can hand over a
-reading after the next set-points (seen: two at 100 Hz overtook a reading, which found no
-set-point at or before it and went command_lost, restarting the motor's streams)."""
 RATE_CHECK_READINGS = 50
 """A motor's reading period is checked once this many intervals have been seen."""
 SOURCE_CODE = {"one_step": 0, "free_run": 1, "load": 2, "thermal": 3}
 """A channel's source, as the index of its per-reading errors in ``_assess``."""
 LOAD_SOURCE = SOURCE_CODE["load"]
-
-
-@dataclass(frozen=True, slots=True)
-class Event:
-    """A motor entering an alarm state, or a health or vehicle event (DESIGN.md replay report
-    ``events``).
-
-    Attributes:
-        t: s (the input's own time). motor: index, -1 for a vehicle event
-            (:data:`VEHICLE_EVENTS`). kind: the state entered, or the event's name.
-        signal: the channel that crossed its threshold (warning, fault), else "".
-        value, threshold: the statistic and its limit (NaN where there is none); for
-            telemetry_lost the silence and the timeout, for rate events the measured reading
-            period and the limit it broke, for time_step the step (s) and ``clock_step_s``.
-        reason: for ``not_monitoring``, why (:data:`companion.detect.config.REASONS`).
-        motors, signals: for ``common_cause``, the motors that confirmed and their channels.
-        diagnosis, thrust_loss_pct: for ``fault``, which fault and the estimated loss of thrust in
-            per cent (NaN where not estimated): :mod:`companion.detect.diagnosis`.
-    """
-
-    t: float
-    motor: int
-    kind: str
-    signal: str = ""
-    value: float = NAN
-    threshold: float = NAN
-    reason: str = ""
-    motors: tuple[int, ...] = ()
-    signals: tuple[str, ...] = ()
-    diagnosis: str = ""
-    thrust_loss_pct: float = NAN
-
-    def describe(self) -> str:  # noqa: PLR0911 (one sentence per kind)
-        """One line for a person (log, STATUSTEXT, the terminal)."""
-        who = "vehicle" if self.motor < 0 else f"motor {self.motor}"
-        if self.kind == "common_cause":
-            return (
-                f"common cause: motors {', '.join(map(str, self.motors))} confirmed within "
-                f"the window ({', '.join(self.signals)}): a supply, bus or telemetry failure"
-            )
-        if self.kind == "time_step":
-            return f"clock step of {self.value:+.3f} s: time base re-anchored"
-        what = ""
-        if self.diagnosis:
-            what = f": {self.diagnosis.replace('_', ' ')}"
-            if self.thrust_loss_pct == self.thrust_loss_pct:
-                what += f", about {self.thrust_loss_pct:.0f} % thrust lost"
-        if self.kind in ("warning", "fault") and self.signal == STALL:
-            return (
-                f"{who}: {self.kind}: stopped ({self.value:.0f} rpm, below {self.threshold:.0f} "
-                f"rpm while commanded to turn){what}"
-            )
-        if self.kind in ("warning", "fault"):
-            return (
-                f"{who}: {self.kind} on {self.signal} ({self.value:.3g} > "
-                f"{self.threshold:.3g}){what}"
-            )
-        if self.kind == "not_monitoring":
-            return f"{who}: not monitoring ({self.reason.replace('_', ' ')})"
-        if self.kind == "telemetry_lost":
-            return f"{who}: telemetry lost (silent {self.value:.2f} s)"
-        if self.kind == "rate_too_low":
-            return (
-                f"{who}: readings every {self.value * 1e3:.1f} ms, beyond the model's gap "
-                f"limit of {self.threshold * 1e3:.1f} ms: this motor cannot be monitored"
-            )
-        if self.kind == "rate_mismatch":
-            return (
-                f"{who}: readings every {self.value * 1e3:.1f} ms, the model was trained at "
-                f"{self.threshold * 1e3:.1f} ms"
-            )
-        if self.kind == "envelope_asymmetry":
-            return f"{who}: out of the model's envelope while the other motors are inside"
-        return f"{who}: {self.kind.replace('_', ' ')}"
-
-
-@dataclass(frozen=True, slots=True)
-class Assessment:
-    """What the core concluded from one ESC reading.
-
-    Attributes:
-        t: s (the reading's own time). motor: index. state: one of
-            :data:`companion.detect.config.STATES`.
-        throttle: the set-point paired with the reading (NaN if none yet).
-        measured: rpm, V, A, degC as read. predicted: the one-step prediction (NaN while
-            there is too little history). free_run: the free-running prediction.
-        errors: E_rpm, E_P, E_T of the one-step prediction (DESIGN.md; NaN below idle).
-        stats: per channel, the statistic compared with its threshold (NaN while undefined).
-        events: alarm states entered at this push (this motor's, any other motor whose
-            telemetry timed out by this sample's time, and vehicle events).
-        reason: why the motor is ``not_monitoring`` ("" in every other state).
-        setpoint_age: s, how old the paired set-point was (inf without one).
-    """
-
-    t: float
-    motor: int
-    state: str
-    throttle: float
-    measured: Quad
-    predicted: Quad
-    free_run: Quad
-    errors: tuple[float, float, float]
-    stats: tuple[float, ...]
-    events: tuple[Event, ...] = ()
-    reason: str = ""
-    setpoint_age: float = 0.0
-
-
-def _signed(
-    p: Quad,
-    m: Quad,
-    u: float,
-    idle: float,
-    rpm_floor: float = RPM_FLOOR,
-    power_floor: float = POWER_FLOOR_W,
-) -> tuple[float, float, float]:
-    """:func:`companion.detect.residuals.signed_errors` for one sample, in plain floats
-    (a NumPy call per sample would cost more than the prediction)."""
-    if not u >= idle:
-        return (NAN, NAN, NAN)
-    p_hat = p[1] * p[2]
-    return (
-        (m[0] - p[0]) / max(p[0], rpm_floor) if not isnan(p[0]) else NAN,
-        (m[1] * m[2] - p_hat) / max(abs(p_hat), power_floor) if not isnan(p_hat) else NAN,
-        (m[3] - p[3]) / (p[3] + KELVIN_OFFSET),
-    )
-
-
-def _abs3(e: tuple[float, float, float]) -> tuple[float, float, float]:
-    return (abs(e[0]), abs(e[1]), abs(e[2]))
-
-
-@dataclass(slots=True)
-class _Motor:
-    rings: list[deque[float]]
-    totals: list[float]
-    """Each window's running sum."""
-    fresh: list[int]
-    """Readings added to each running sum since it was last summed afresh."""
-    latest: list[float]
-    """Each window's newest smoothed value (NaN while filling or restarted)."""
-    counts: list[int]
-    window_t: float = NAN
-    """When the windows last took a reading (a hold leaves them, and it, as they were): the
-    common-mode vote's freshness, the same for every channel of the motor."""
-    last_t: float = NAN
-    setpoint_t: float = NAN
-    throttle: float = NAN
-    older: deque[tuple[float, float]] = field(
-        default_factory=lambda: deque(maxlen=SETPOINT_HISTORY)
-    )
-    """(t, throttle) of the set-points before the newest, newest last."""
-    errors_seen: deque[tuple[float, int]] = field(default_factory=deque)
-    defined_since: float = NAN
-    driven_since: float = NAN
-    """Start of the run of valid, fresh readings at or above idle (the stall rule's grace)."""
-    stall_count: int = 0
-    prev_t: float = NAN
-    prev_rpm: float = NAN
-    """The previous reading's time and rpm (the load channels' acceleration)."""
-    load_stale: bool = False
-    """The previous reading was held: the load windows restart at the next active one."""
-    torque_recent: deque[float] = field(default_factory=deque)
-    """The torque errors of the last ``torque_smoothing`` active readings (the torque windows
-    take their mean: batch.motor_stats)."""
-    thermal: ThermalState | None = None
-    """The ESC's thermal model (the thermal channels'), fed every valid reading."""
-    frozen: bool = False
-    undecided_since: float = NAN
-    in_envelope: bool = True
-    asymmetry_reported: bool = False
-    intervals: list[float] = field(default_factory=list)
-    rate_checked: bool = False
-    faulted: bool = False
-    fault_t: float | None = None
-    fault_signal: str = ""
-    diagnosis: Diagnosis = UNDIAGNOSED
-    state: str = "starting"
-    reason: str = ""
 
 
 class Pipeline:
@@ -321,7 +124,9 @@ class Pipeline:
                 lo, hi = self.envelope[key]
                 pad = cfg.envelope_margin * (hi - lo)
                 self._env.append((col, lo - pad, hi + pad))
-        self._motors = [self._new_motor() for _ in range(self.n_motors)]
+        self._motors = [
+            MotorMemory.new(cfg, thermal=self._has_thermal) for _ in range(self.n_motors)
+        ]
         self._peers = [[(o.latest, o) for o in self._motors if o is not m] for m in self._motors]
         """Each motor's others' newest smoothed values, and the others (whose ``window_t`` says
         how fresh those are: the common-mode vote; the lists are only ever written in place, so
@@ -353,18 +158,6 @@ class Pipeline:
             model_path = default_model_path()
         cal = calibration_path_for(model_path) if calibration_path is None else calibration_path
         return cls(Predictor.from_file(model_path), load_calibration(cal), **kw)
-
-    def _new_motor(self) -> _Motor:
-        n = len(self.config.channels)
-        return _Motor(
-            rings=[deque(maxlen=c.n_filt) for c in self.config.channels],
-            totals=[0.0] * n,
-            fresh=[0] * n,
-            latest=[NAN] * n,
-            counts=[0] * n,
-            torque_recent=deque(maxlen=self.config.torque_smoothing),
-            thermal=ThermalState(self.config.thermal) if self._has_thermal else None,
-        )
 
     def states(self) -> list[str]:
         """The current state of every motor."""
@@ -411,11 +204,7 @@ class Pipeline:
         events: list[Event] = []
         t = self._clock(float(sp.t), events)
         m = self._motors[sp.motor]
-        if not t < m.setpoint_t:  # the newest one wins; an older one arriving late does not
-            if m.setpoint_t == m.setpoint_t:
-                m.older.append((m.setpoint_t, m.throttle))
-            m.setpoint_t, m.throttle = t, sp.throttle
-        else:
+        if not m.take_setpoint(t, sp.throttle):  # older than the newest: ignored
             self.counters["late_setpoints"] += 1
         events += self._timeouts(t, float(sp.t))
         return tuple(events)
@@ -452,7 +241,7 @@ class Pipeline:
             InputError: a motor index outside 0..n_motors-1 (counted in ``rejected``).
         """
         if isinstance(sample, EscReading):
-            motor, throttle = sample.esc_index, NAN
+            motor, throttle = sample.motor, NAN
             error_count = sample.error_count
         else:
             motor, throttle = sample.motor, sample.throttle
@@ -464,15 +253,7 @@ class Pipeline:
         events: list[Event] = []
         t = self._clock(t_in, events)
         if isinstance(sample, EscReading):
-            # the newest set-point at or before the reading (one may have overtaken it)
-            if m.setpoint_t <= t:
-                throttle, age = m.throttle, t - m.setpoint_t
-            else:
-                throttle, age = NAN, INF
-                for t_sp, u in reversed(m.older):
-                    if t_sp <= t:
-                        throttle, age = u, t - t_sp
-                        break
+            throttle, age = m.setpoint_at(t)
         else:
             age = float(sample.setpoint_age)
         meas: Quad = (sample.rpm, sample.voltage, sample.current, sample.temperature)
@@ -485,7 +266,7 @@ class Pipeline:
         m.last_t = t
         return self._assess(motor, m, t, t_in, throttle, age, meas, error_count, gap, events)
 
-    def _check_rate(self, i: int, m: _Motor, t_in: float, events: list[Event]) -> None:
+    def _check_rate(self, i: int, m: MotorMemory, t_in: float, events: list[Event]) -> None:
         m.rate_checked = True
         period = median(m.intervals)
         if period > self.max_gap_s:
@@ -493,7 +274,7 @@ class Pipeline:
         elif not 0.5 * self.sample_period_s <= period <= 1.5 * self.sample_period_s:
             events.append(Event(t_in, i, "rate_mismatch", "", period, self.sample_period_s))
 
-    def _valid(self, m: _Motor, t: float, u: float, x: Quad, error_count: int | None) -> bool:
+    def _valid(self, m: MotorMemory, t: float, u: float, x: Quad, error_count: int | None) -> bool:
         cfg = self.config
         isfinite = math.isfinite
         ok = isfinite(t) and isfinite(u)
@@ -513,7 +294,7 @@ class Pipeline:
     def _assess(
         self,
         i: int,
-        m: _Motor,
+        m: MotorMemory,
         t: float,
         t_in: float,
         u: float,
@@ -525,7 +306,7 @@ class Pipeline:
     ) -> Assessment:
         cfg = self.config
         valid = self._valid(m, t, u, x, error_count)
-        lost = isnan(u) or not age <= cfg.setpoint_timeout_s
+        lost = rules.command_lost(u, age, cfg.setpoint_timeout_s)
         env = True
         for col, lo, hi in self._env:  # a loop, not all() over a generator: per reading
             if not lo <= (u if col < 0 else x[col]) <= hi:
@@ -538,8 +319,8 @@ class Pipeline:
         p1: Quad = self._one_step.push(i, t, *((u, *x) if feed else gone))
         pf: Quad = self._free_run.push(i, t, *((u, *x) if feed and env else gone))
         idle, floors = cfg.idle_throttle, (cfg.rpm_floor, cfg.power_floor_w)
-        e1 = _signed(p1, x, u, idle, *floors)
-        ef = _signed(pf, x, u, idle, *floors)
+        e1 = signed_errors_one(p1, x, u, idle, *floors)
+        ef = signed_errors_one(pf, x, u, idle, *floors)
         ready = p1[0] == p1[0] and p1[1] == p1[1] and p1[2] == p1[2] and p1[3] == p1[3]
         usable = feed and ready and u >= idle and e1[0] == e1[0] and e1[1] == e1[1]
         usable = usable and e1[2] == e1[2]
@@ -675,7 +456,7 @@ class Pipeline:
             over_any = True
             if crossed is None:
                 crossed = (cfg.channels[c].name, s, tau)
-            if confirmed is None and abs(k) >= confirm:
+            if confirmed is None and rules.confirmed(abs(k), confirm):
                 confirmed = (cfg.channels[c].name, s, tau)
                 side = 1 if k > 0 else -1
         # the stall rule: no model, no envelope (batch.stall_mask)
@@ -695,7 +476,7 @@ class Pipeline:
             over_any = True
             if crossed is None:
                 crossed = (STALL, x[0], cfg.stall_rpm)
-            if m.stall_count >= cfg.confirm_samples and confirmed is None:
+            if confirmed is None and rules.confirmed(m.stall_count, cfg.confirm_samples):
                 confirmed = (STALL, x[0], cfg.stall_rpm)
                 side = -1
         else:
@@ -722,7 +503,7 @@ class Pipeline:
         else:
             m.asymmetry_reported = False
         # never silently off (batch.decide)
-        spinning = (x[0] >= cfg.rpm_floor) if lost else (u >= idle)
+        spinning = rules.spinning(u, x[0], lost, idle, cfg.rpm_floor)
         reason = ""
         if spinning and state not in DECIDING_STATES:
             if m.undecided_since != m.undecided_since:
@@ -762,7 +543,7 @@ class Pipeline:
             x,
             p1,
             pf,
-            _abs3(_signed(p1, x, u, idle)),
+            errors_one(p1, x, u, idle),
             tuple(stats),
             tuple(events),
             reason,
@@ -770,7 +551,7 @@ class Pipeline:
         )
 
     def _envelope_asymmetry(
-        self, i: int, m: _Motor, t: float, t_in: float, u: float, events: list[Event]
+        self, i: int, m: MotorMemory, t: float, t_in: float, u: float, events: list[Event]
     ) -> None:
         """One motor out of the envelope while every other fresh motor is inside: a weak rotor
         commanded towards saturation looks like this (an event, not a fault)."""

@@ -34,6 +34,8 @@ from typing import Final
 
 from companion.config.airframe import AirframeSafety
 from companion.config.response import ResponseSettings
+from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis
+from companion.kinds import STILL_FLIES
 from companion.respond.safety import (
     GRAVITY,
     SKULL_FRACTURE_J,
@@ -42,54 +44,30 @@ from companion.respond.safety import (
     terminal_velocity,
 )
 
-ACTION_KINDS: Final = ("land", "terminate", "parachute")
-"""The commands the stage can give (MAV_CMD_NAV_LAND, MAV_CMD_DO_FLIGHTTERMINATION,
-MAV_CMD_DO_PARACHUTE release)."""
-
 _FALL_AGE_CAP: Final = 0.999
 """A descent at or beyond the free fall's terminal velocity has an unbounded age; cap it at the
 time to reach this fraction of it (about 3.8 s for the X500: the parachute is ruled out)."""
 
 
-@dataclass(frozen=True, slots=True)
-class Diagnosis:
-    """What is known of a fault beyond "confirmed" (:func:`from_detector`).
-
-    Attributes:
-        kind: the detector's diagnosis ("stopped_motor", "lost_blade", ...; "" unknown).
-        severity: 0 (negligible) .. 1 (total loss of the rotor); NaN unknown.
-        controllable: the vehicle can still fly with it (None: judge from the vehicle state).
-    """
-
-    kind: str = ""
-    severity: float = math.nan
-    controllable: bool | None = None
-
-
-UNKNOWN: Final = Diagnosis()
-
-STILL_FLIES: Final = ("blade_damage", "bearing_wear", "weakened_magnets", "esc_over_temperature")
-"""Diagnoses whose rotor still gives most of its thrust: the vehicle can land itself."""
-
-
 def from_detector(kind: str, thrust_loss_pct: float, n_motors: int) -> Diagnosis:
-    """The response's view of the detector's diagnosis (:mod:`companion.detect.diagnosis`).
+    """The detector's diagnosis as a fault event carries it (its kind and loss of thrust:
+    :mod:`companion.detect.diagnosis`), with the response's verdict on whether the vehicle is
+    still controllable; :data:`~companion.detect.diagnosis.UNDIAGNOSED` without a kind.
 
-    Controllable: yes for the classes that leave the rotor turning (:data:`STILL_FLIES`); no
-    for a stopped motor on a vehicle of fewer than six motors (a quadrotor cannot hold its
-    attitude on three; a hexa- or octocopter can land on the rest); otherwise (a lost blade,
-    unknown) the vehicle state decides. A stopped motor must not wait for the vehicle to be
-    seen falling: 0.2 s after the stop it has not started to.
+    Controllable: yes for the classes that leave the rotor turning
+    (:data:`companion.kinds.STILL_FLIES`); no for a stopped motor on a vehicle of fewer than six
+    motors (a quadrotor cannot hold its attitude on three; a hexa- or octocopter can land on the
+    rest); otherwise (a lost blade, unknown) the vehicle state decides. A stopped motor must not
+    wait for the vehicle to be seen falling: 0.2 s after the stop it has not started to.
     """
     if not kind:
-        return UNKNOWN
-    loss = thrust_loss_pct / 100.0 if math.isfinite(thrust_loss_pct) else math.nan
+        return UNDIAGNOSED
     controllable: bool | None = None
     if kind in STILL_FLIES:
         controllable = True
     elif kind == "stopped_motor":
         controllable = n_motors >= 6
-    return Diagnosis(kind, loss, controllable)
+    return Diagnosis(kind, thrust_loss_pct, controllable=controllable)
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,7 +75,7 @@ class Choice:
     """One decision of the policy.
 
     Attributes:
-        kind: one of :data:`ACTION_KINDS`.
+        kind: one of :data:`companion.kinds.ACTION_KINDS`.
         reason: one line: the rule and the numbers it used.
     """
 
@@ -129,7 +107,7 @@ def graded(
     height_m: float,
     vertical_speed_m_s: float,
     response_time_s: float,
-    diagnosis: Diagnosis = UNKNOWN,
+    diagnosis: Diagnosis = UNDIAGNOSED,
 ) -> Choice:
     """The graded policy's action from ``height_m`` above home (module docstring).
 
@@ -172,7 +150,7 @@ def choose(
     height_m: float,
     vertical_speed_m_s: float,
     response_time_s: float,
-    diagnosis: Diagnosis = UNKNOWN,
+    diagnosis: Diagnosis = UNDIAGNOSED,
 ) -> Choice | None:
     """The policy's action (None for ``advisory``). The fixed policies do what they say; a
     parachute below its minimum height says so in the reason (the operator chose it)."""

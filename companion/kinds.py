@@ -1,0 +1,198 @@
+"""Every vocabulary of the companion, written once: states, reasons, events, actions, results.
+
+The detector, the response stage, the service, replay, the MQTT payloads, the monitor and the
+demo all speak these words; each list is declared here and imported everywhere else (a test,
+tests/test_kinds.py, fails when a copy appears in another module). Each vocabulary is a
+``Literal`` type, for mypy, and a tuple of its values in a fixed order, for code (the order of
+:data:`STATES` and :data:`REASONS` is the numbering of the batch detector's state and reason
+codes: append, never reorder). The MQTT schemas under ``companion/monitor/schemas/`` list the
+same words for ground stations; the test holds them to these.
+
+The MAVLink ids the response stage sends are here too, by their names in MAVLink's
+``common.xml``, so that no module writes a command as a bare number.
+
+Floor 1: the standard library only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Final, Literal, get_args
+
+# --- per-motor states ------------------------------------------------------------------------
+
+QuietState = Literal["starting", "ok"]
+"""States that raise no event: ``starting`` (below idle, in the spool-up grace, or too little
+history yet) and ``ok`` (watched, nothing wrong)."""
+AlarmState = Literal[
+    "warning",
+    "fault",
+    "telemetry_lost",
+    "sensor_invalid",
+    "out_of_envelope",
+    "command_lost",
+    "not_monitoring",
+]
+"""States whose entry is an event. ``warning``: a statistic above its threshold, not yet
+confirmed; ``fault``: confirmed (latched), the only motor fault; ``telemetry_lost``: no reading
+for longer than the timeout; ``sensor_invalid``: NaN, out of physical range or a jumping error
+counter; ``out_of_envelope``: outside the range the model was trained on (the detector abstains,
+never alarms); ``command_lost``: the set-point paired with the reading is older than the
+set-point timeout, or there is none; ``not_monitoring``: a spinning motor has not been in a
+deciding state for longer than ``not_monitoring_s`` (with a :data:`Reason`). Every alarm state
+but ``fault`` is a health alarm about the data or the detector."""
+MotorState = Literal[QuietState, AlarmState]
+"""A motor's state in an Assessment: a quiet or an alarm state."""
+
+STATES: Final[tuple[MotorState, ...]] = get_args(MotorState)
+"""Every per-motor state, in the order of the batch detector's state codes."""
+QUIET_STATES: Final[tuple[QuietState, ...]] = get_args(QuietState)
+"""The states that are neither alarms nor health alarms (``starting``, ``ok``)."""
+ALARM_STATES: Final[tuple[AlarmState, ...]] = get_args(AlarmState)
+"""Entering one of these states is an event; entering ``ok`` or ``starting`` is silent."""
+DECIDING_STATES: Final[tuple[MotorState, ...]] = ("ok", "warning", "fault")
+"""States in which the detector watches the motor: every other state is abstention."""
+
+# --- why a motor is not monitored ------------------------------------------------------------
+
+Reason = Literal[
+    "",
+    "no_setpoints",
+    "invalid_readings",
+    "out_of_envelope",
+    "rate_too_low",
+    "too_few_motors",
+    "starting",
+]
+"""Why a motor is ``not_monitoring`` (``""`` in every other state): its set-points are stale or
+missing (``no_setpoints``); its readings are NaN, impossible or under a jumping error counter
+(``invalid_readings``); its throttle or voltage is outside the model's envelope
+(``out_of_envelope``); its readings arrive further apart than the model's gap limit, so its
+history restarts at every reading (``rate_too_low``); a common-mode channel has too few fresh
+motors to compare with (``too_few_motors``); or it is still warming up (``starting``: the grace
+and the smoothing windows keep restarting)."""
+REASONS: Final[tuple[Reason, ...]] = get_args(Reason)
+"""Every reason, ``""`` first, in the order of the batch detector's reason codes."""
+
+# --- events ------------------------------------------------------------------------------------
+
+HealthEvent = Literal["rate_too_low", "rate_mismatch", "envelope_asymmetry"]
+"""Per-motor events that are not states: readings further apart than the model's gap limit
+(``rate_too_low``), a reading period other than the model's (``rate_mismatch``), one motor out
+of the envelope while the others are inside (``envelope_asymmetry``)."""
+VehicleEvent = Literal["common_cause", "time_step"]
+"""Events about the vehicle or the stream as a whole (motor -1): confirmations on most motors at
+once, judged as one (``common_cause``); an input behind the newest time seen (``time_step``)."""
+EventKind = Literal[AlarmState, HealthEvent, VehicleEvent]
+"""What a detector Event reports: the alarm state a motor entered, or the event's name."""
+
+EVENT_KINDS: Final[tuple[EventKind, ...]] = get_args(EventKind)
+"""Every kind of event the detector reports."""
+HEALTH_EVENTS: Final[tuple[HealthEvent, ...]] = get_args(HealthEvent)
+"""The per-motor events that are not states."""
+VEHICLE_EVENTS: Final[tuple[VehicleEvent, ...]] = get_args(VehicleEvent)
+"""The events about the vehicle or the stream as a whole (motor -1)."""
+TRIGGERS: Final[tuple[EventKind, ...]] = ("fault", "common_cause", "telemetry_lost")
+"""Events that can lead to an action: a fault by itself, the other two only with a fall."""
+FALL_TRIGGERS: Final[tuple[EventKind, ...]] = ("common_cause", "telemetry_lost")
+"""The triggers that act only when the vehicle is seen falling."""
+NOT_A_FAULT: Final[tuple[EventKind, ...]] = (
+    "command_lost",
+    "sensor_invalid",
+    "not_monitoring",
+    "out_of_envelope",
+)
+"""Alarm states about the data or the detector: judged ``not_a_fault``, never acted on."""
+STATUSTEXT_EVENTS: Final[frozenset[EventKind]] = frozenset(
+    ("fault", "telemetry_lost", "not_monitoring", "common_cause", "time_step", "rate_too_low")
+)
+"""Events worth a line on the pilot's screen (QGroundControl shows STATUSTEXT); warnings and
+the rest go to the log, the recorder and MQTT only."""
+
+# --- what a fault is -------------------------------------------------------------------------
+
+DiagnosisKind = Literal[
+    "stopped_motor",
+    "lost_blade",
+    "blade_damage",
+    "bearing_wear",
+    "weakened_magnets",
+    "esc_over_temperature",
+    "unknown",
+]
+"""Which fault a confirmed ``fault`` event is (:mod:`companion.detect.diagnosis` has the rules);
+``unknown`` when no class fits."""
+DIAGNOSES: Final[tuple[DiagnosisKind, ...]] = get_args(DiagnosisKind)
+"""Every diagnosis."""
+STILL_FLIES: Final[tuple[DiagnosisKind, ...]] = (
+    "blade_damage",
+    "bearing_wear",
+    "weakened_magnets",
+    "esc_over_temperature",
+)
+"""Diagnoses whose rotor still gives most of its thrust: the vehicle can land itself."""
+
+# --- the response: actions, policies, results --------------------------------------------------
+
+ActionKind = Literal["land", "terminate", "parachute"]
+"""The commands the response stage can give: ``land`` (MAV_CMD_NAV_LAND), ``terminate``
+(MAV_CMD_DO_FLIGHTTERMINATION: the motors are cut), ``parachute`` (MAV_CMD_DO_PARACHUTE,
+release)."""
+Policy = Literal["advisory", ActionKind, "graded"]
+"""What a confirmed motor fault does: ``advisory`` (the default) reports only; ``land``,
+``terminate`` and ``parachute`` always give that action; ``graded`` chooses one by the fault and
+the height (:mod:`companion.respond.policy`)."""
+Fallback = Literal["none", "land", "terminate"]
+"""What to send when the vehicle denies the action or never acknowledges it (``none``:
+nothing)."""
+CommandResult = Literal["accepted", "denied", "timeout", "failed", "not_connected"]
+"""What the shell reports of a command: acknowledged (``accepted``), refused by the vehicle
+(``denied``), no answer in time (``timeout``), an error sending it (``failed``), no link to send
+it on, so it never left (``not_connected``)."""
+
+ACTION_KINDS: Final[tuple[ActionKind, ...]] = get_args(ActionKind)
+"""Every command the response stage can give."""
+POLICIES: Final[tuple[Policy, ...]] = get_args(Policy)
+"""Every value of ``[response] policy``."""
+FALLBACKS: Final[tuple[Fallback, ...]] = get_args(Fallback)
+"""Every value of ``[response] fallback``."""
+RESULTS: Final[tuple[CommandResult, ...]] = get_args(CommandResult)
+"""Every result of a command attempt."""
+ReportedResult = Literal["decided", CommandResult]
+"""An action's result as the service publishes it (MQTT, the recorder): ``decided`` when the
+stage gives it (about to be sent, or never in a dry run), then the attempt's result."""
+REPORTED_RESULTS: Final[tuple[ReportedResult, ...]] = get_args(ReportedResult)
+"""Every result an action payload can carry."""
+
+# --- replay ------------------------------------------------------------------------------------
+
+Verdict = Literal["healthy", "fault", "no_telemetry", "rate_too_low", "not_judged"]
+"""Replay's one-word answer for each motor of a log: no ESC reading of it (``no_telemetry``), a
+confirmed fault (``fault``), readings too far apart for the model to rule a fault in or out
+(``rate_too_low``), never spinning or never in a deciding state while spinning (``not_judged``),
+else no fault in the samples judged (``healthy``)."""
+VERDICTS: Final[tuple[Verdict, ...]] = get_args(Verdict)
+"""Every replay verdict."""
+
+# --- MAVLink ids (common.xml) --------------------------------------------------------------
+
+MAV_CMD_NAV_LAND: Final = 21
+"""common.xml MAV_CMD_NAV_LAND: land at the current position."""
+MAV_CMD_DO_FLIGHTTERMINATION: Final = 185
+"""common.xml MAV_CMD_DO_FLIGHTTERMINATION: param1 > 0.5 cuts the motors."""
+MAV_CMD_DO_PARACHUTE: Final = 208
+"""common.xml MAV_CMD_DO_PARACHUTE: param1 a PARACHUTE_ACTION."""
+PARACHUTE_ACTION_RELEASE: Final = 2
+"""common.xml PARACHUTE_ACTION PARACHUTE_RELEASE: MAV_CMD_DO_PARACHUTE's param1 to release."""
+MAV_RESULT_ACCEPTED: Final = 0
+"""common.xml MAV_RESULT_ACCEPTED: COMMAND_ACK's result for a command carried out."""
+MAV_RESULT_DENIED: Final = 2
+"""common.xml MAV_RESULT_DENIED: COMMAND_ACK's result for a command refused."""
+
+ACTION_COMMANDS: Final[Mapping[str, int]] = {
+    "land": MAV_CMD_NAV_LAND,
+    "terminate": MAV_CMD_DO_FLIGHTTERMINATION,
+    "parachute": MAV_CMD_DO_PARACHUTE,
+}
+"""The MAV_CMD on the wire for each action kind (``land`` and ``terminate`` go through MAVSDK's
+Action plugin, which sends these)."""

@@ -2,7 +2,7 @@
 service would: simulated DroneCAN ESC nodes (the simulator's physics) obey ``esc.RawCommand``
 frames that a simulated flight controller sends at 100 Hz; every frame on the bus goes through
 the real :class:`~companion.io.dronecan.can_bus.TelemetryDecoder` into
-:class:`~companion.core.session.ServiceCore`, and the vehicle state arrives every 0.1 s as the
+:class:`~companion.core.session.Session`, and the vehicle state arrives every 0.1 s as the
 MAVLink adapter would hand it over. No sleeping: a minute of flight takes a few seconds.
 
 Used by tests/test_service_core.py (interlocks and failure modes, fast) beside the real-time
@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from companion.core.session import ServiceCore
+from companion.core.session import Session
 from companion.io.dronecan import (
     CMD_MAX,
     RAW_COMMAND_ID,
@@ -76,7 +76,7 @@ class SimResult:
 
 
 class SimAircraft:
-    """ESC nodes, a RawCommand sender and a vehicle-state source around one ServiceCore.
+    """ESC nodes, a RawCommand sender and a vehicle-state source around one Session.
 
     Args:
         core: the service core under test.
@@ -89,7 +89,7 @@ class SimAircraft:
 
     def __init__(
         self,
-        core: ServiceCore,
+        core: Session,
         *,
         throttle: Callable[[float], float] = hover_profile,
         vehicle: Callable[[float], VehicleState | None] | None = None,
@@ -194,14 +194,14 @@ class SimAircraft:
             for sp in out:
                 self._actions(self.core.setpoint(sp, "raw_command"))
             return
-        if out.esc_index in self.nan_motors:
+        if out.motor in self.nan_motors:
             out = dataclasses.replace(out, current=math.nan)
-        before = self.core.pipeline.states()[out.esc_index] if out.esc_index < self.n_motors else ""
+        before = self.core.pipeline.states()[out.motor] if out.motor < self.n_motors else ""
         self._actions(self.core.reading(out))
-        if out.esc_index < self.n_motors:
-            after = self.core.pipeline.states()[out.esc_index]
+        if out.motor < self.n_motors:
+            after = self.core.pipeline.states()[out.motor]
             if after != before:
-                self.result.states.setdefault(out.esc_index, []).append((out.t, after))
+                self.result.states.setdefault(out.motor, []).append((out.t, after))
 
     def _actions(self, actions: list[Action]) -> None:
         for a in actions:

@@ -14,7 +14,8 @@ import pytest
 from conftest import require
 
 from companion.cli import main
-from companion.detect.stream import Assessment, Pipeline
+from companion.detect.assessment import Assessment
+from companion.detect.stream import Pipeline
 from companion.io.logs.detect import LogError, detect_format
 from companion.io.logs.input_log import header_line, reading_line, setpoint_line, vehicle_line
 from companion.io.logs.sources import load
@@ -121,12 +122,12 @@ def test_what_if_asks_the_response_stage(capsys: pytest.CaptureFixture[str]) -> 
 def test_what_if_grades_with_the_live_service_response_time() -> None:
     # one figure for the live service, replay and the demo: a replayed flight is graded as the
     # live one was (replay once used its own, the longest window plus the confirmation: 1.6 s)
+    from companion.core.assemble import detector_response_time  # noqa: PLC0415 (the service's)
     from companion.replay.what_if import build_stage  # noqa: PLC0415
-    from companion.respond.stage import detector_response_time  # noqa: PLC0415 (the service's)
 
     pipeline = Pipeline.from_files()
     stage = build_stage({"policy": "graded"}, pipeline)
-    assert stage.response_time_s == detector_response_time(pipeline) == pytest.approx(0.30)
+    assert stage.response_time_s == detector_response_time() == pytest.approx(0.30)
 
 
 # -- the service's input log reproduces the live run ------------------------------------------

@@ -19,21 +19,18 @@ from companion.config.response import (
     ResponseSettings,
     response_settings_from_mapping,
 )
-from companion.detect.stream import HEALTH_EVENTS, Assessment, Event
+from companion.detect.assessment import Assessment, Event
+from companion.detect.diagnosis import Diagnosis
 from companion.errors import ConfigError, InputError
-from companion.respond.policy import Diagnosis, choose, fall_age, grading_heights
+from companion.kinds import HEALTH_EVENTS, NOT_A_FAULT
+from companion.respond.latch import Latch
+from companion.respond.policy import choose, fall_age, grading_heights
 from companion.respond.safety import (
     free_fall_velocity,
     max_termination_height,
     parachute_min_height,
 )
-from companion.respond.stage import (
-    NOT_A_FAULT,
-    Action,
-    Judgement,
-    Latch,
-    ResponseStage,
-)
+from companion.respond.stage import Action, Judgement, ResponseStage
 from companion.telemetry import VehicleState
 
 NAN = float("nan")
@@ -320,7 +317,12 @@ def test_GradedAroundTheThresholds() -> None:
     assert graded_kind(8.0, vz=-2.9) == "land"  # slower than the 3 m/s fall speed
     # the diagnosis hook overrides the vehicle state's verdict
     c = choose(
-        X500_V1, ResponseSettings(policy="graded"), 8.0, -5.0, RESPONSE_S, Diagnosis("x", 0.2, True)
+        X500_V1,
+        ResponseSettings(policy="graded"),
+        8.0,
+        -5.0,
+        RESPONSE_S,
+        Diagnosis("x", 20.0, controllable=True),
     )
     assert c is not None
     assert c.kind == "land"
@@ -551,11 +553,11 @@ def test_ADryRunLatchDoesNotBlockALiveStage() -> None:
 def test_SettingsAreCheckedWhereverMade() -> None:
     with pytest.raises(ConfigError, match=r"max_attempts = 0 is outside 1\.\.20"):
         ResponseSettings(max_attempts=0)
-    with pytest.raises(ConfigError, match=r"f \[response\]: fall_window_s"):
-        response_settings_from_mapping({"fall_window_s": "2"}, "f [response]")
+    with pytest.raises(ConfigError, match=r"^f: response\.fall_window_s must be a number in"):
+        response_settings_from_mapping({"fall_window_s": "2"}, "f")
     with pytest.raises(ConfigError, match="silent_motor_fall must be true or false"):
         response_settings_from_mapping({"silent_motor_fall": 1}, "f")
-    with pytest.raises(ConfigError, match="unknown key 'polcy'"):
+    with pytest.raises(ConfigError, match=r"^f: unknown key response\.polcy \(known: policy,"):
         response_settings_from_mapping({"polcy": "land"}, "f")
     got = response_settings_from_mapping({"min_height_m": 3, "policy": "graded"}, "f")
     assert got == ResponseSettings(policy="graded", min_height_m=3.0)

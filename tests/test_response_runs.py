@@ -28,9 +28,10 @@ from test_response import (
 )
 
 from companion.analysis.scenarios import Scenario, simulate_batch
-from companion.detect.config import STATES
-from companion.detect.stream import HEALTH_EVENTS, Event, Pipeline
-from companion.respond.stage import NOT_A_FAULT, RESULTS, TRIGGERS, Action, ResponseStage
+from companion.detect.assessment import Event
+from companion.detect.stream import Pipeline
+from companion.kinds import HEALTH_EVENTS, NOT_A_FAULT, RESULTS, STATES, TRIGGERS
+from companion.respond.stage import Action, ResponseStage
 from companion.telemetry import EscReading, Setpoint, VehicleState
 
 # -- common cause and the silent ESC --------------------------------------------------------

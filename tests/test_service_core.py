@@ -16,9 +16,9 @@ from service_sim import SimAircraft, flying
 
 from companion.config.airframe import X500_V1
 from companion.config.response import ResponseSettings
-from companion.core.session import ServiceCore
+from companion.core.assemble import build_stage
+from companion.core.session import Session
 from companion.detect.stream import Pipeline
-from companion.respond.stage import ResponseStage, detector_response_time
 from companion.telemetry import VehicleState
 
 FAULT_AT = 12.0
@@ -33,16 +33,11 @@ def pipeline_factory() -> Callable[[], Pipeline]:
 
 def make_core(
     pipeline_factory: Callable[[], Pipeline], source: str = "raw_command", **response: object
-) -> ServiceCore:
+) -> Session:
     pipeline = pipeline_factory()
     settings = ResponseSettings(**{"policy": "terminate", **response})  # type: ignore[arg-type]
-    stage = ResponseStage(
-        settings,
-        X500_V1,
-        n_motors=pipeline.n_motors,
-        response_time_s=detector_response_time(pipeline),
-    )
-    return ServiceCore(pipeline, stage, source=source, auto_wait_s=1.0)
+    stage = build_stage(settings, X500_V1, pipeline.n_motors)
+    return Session(pipeline, stage, source=source, auto_wait_s=1.0)
 
 
 @pytest.fixture

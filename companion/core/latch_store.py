@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 
 from companion.errors import CompanionError
-from companion.respond.stage import Latch
+from companion.respond.latch import Latch
 
 LATCH_FILE = "latch.json"
 

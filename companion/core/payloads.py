@@ -20,13 +20,33 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from functools import cache
 from importlib import metadata
-from typing import TYPE_CHECKING, Any, Final
+from typing import TYPE_CHECKING, Any, Final, Protocol
 
 if TYPE_CHECKING:  # types only: building a payload needs none of these modules loaded
+    from companion.detect.assessment import Assessment, Event
     from companion.detect.calibration import Calibration
-    from companion.detect.stream import Assessment, Event
-    from companion.io.dronecan.can_bus import ReaderStats
     from companion.telemetry import VehicleState
+
+
+class ReaderStats(Protocol):
+    """What the status payload reads of a telemetry source's counters (the DroneCAN reader's
+    :class:`companion.io.dronecan.can_bus.ReaderStats` has them; core never imports io)."""
+
+    @property
+    def frames(self) -> int: ...
+    @property
+    def readings(self) -> int: ...
+    @property
+    def setpoints(self) -> int: ...
+    @property
+    def dropped_readings(self) -> int: ...
+    @property
+    def dropped_setpoints(self) -> int: ...
+    @property
+    def rejections(self) -> Mapping[Any, int]: ...
+    @property
+    def internal_errors(self) -> int: ...
+
 
 VERSIONS: Final[Mapping[str, int]] = {
     "status": 1,
@@ -123,7 +143,7 @@ def status(
 
     Args:
         vehicle: the vehicle id. t: s, monotonic (the service's clock).
-        states, reasons: per motor, :data:`companion.detect.config.STATES` and the
+        states, reasons: per motor, :data:`companion.kinds.STATES` and the
             ``not_monitoring`` reason (Pipeline.states(), Pipeline.reasons()).
         policy: the response policy's name. dry_run: commands are decided, never sent.
         throttle_source: ``raw_command``, ``actuator_outputs``, ... (the one chosen).

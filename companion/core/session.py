@@ -5,8 +5,12 @@ No I/O and no clock of its own: every time comes with the records (the CAN reade
 MAVLink adapter stamp them on the service's one monotonic clock). The shell
 (:mod:`companion.service.app`) calls it from the event loop, one record at a time, and the
 sinks it is given are non-blocking (the recorder writes a line, the publisher appends to a
-bounded outbox). So a test, the demo and replay can drive it in virtual time and get the
-decisions the live service would have made.
+bounded outbox). The live service, the virtual-time demo (:mod:`companion.demo.virtual`),
+replay (:func:`companion.replay.engine.replay`) and the tests all drive this one loop, with the
+parts :mod:`companion.core.assemble` builds, so they get the decisions the live service makes:
+on every input in the same order (a reading is assessed, its events judged, then the response
+stage asked), and on every tick the Pipeline's timeouts, then the stage's judgement of their
+events, then the stage's own tick (retries, closing windows).
 
 Throttle sources (params ``[throttle] source``):
 
@@ -27,20 +31,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final, Protocol
 
-from companion.detect.config import DECIDING_STATES
-from companion.detect.stream import Assessment, Event, Pipeline
+from companion.detect.assessment import Assessment, Event
+from companion.detect.rules import command_lost, spinning
+from companion.detect.stream import Pipeline
 from companion.errors import InputError
+from companion.kinds import DECIDING_STATES, STATUSTEXT_EVENTS
 from companion.respond.stage import Action, Judgement, ResponseStage
-from companion.telemetry import EscReading, Setpoint, VehicleState
+from companion.telemetry import EscReading, MotorSample, Setpoint, VehicleState
 
 SOURCES: Final = ("auto", "raw_command", "mavlink")
-SPINNING_RPM: Final = 1000.0
-"""A motor without a usable set-point counts as spinning above this (the Pipeline's rule)."""
-STATUSTEXT_EVENTS: Final = frozenset(
-    {"fault", "telemetry_lost", "not_monitoring", "common_cause", "time_step", "rate_too_low"}
-)
-"""Events worth a line on the pilot's screen (QGroundControl shows STATUSTEXT); warnings and
-the rest go to the log, the recorder and MQTT only."""
 
 log = logging.getLogger("companion.service")
 
@@ -54,6 +53,16 @@ class Recorder(Protocol):
     def vehicle(self, s: VehicleState) -> None: ...
     def assessment(self, a: Assessment, *, label: str = "") -> None: ...
     def record(self, kind: str, t: float, /, **fields: str | float | int | bool | None) -> None: ...
+
+
+class Observer(Protocol):
+    """What a driver that keeps the whole record of a run is told (replay's report): every
+    assessment, every event and every decision of the response stage, in order, as they
+    happen. The live service has none (the recorder keeps what it needs)."""
+
+    def assessment(self, a: Assessment) -> None: ...
+    def event(self, e: Event) -> None: ...
+    def decision(self, item: Action | Judgement) -> None: ...
 
 
 class Publisher(Protocol):
@@ -85,12 +94,13 @@ class CoreStats:
         return None if spinning == 0 else sum(self.deciding_samples) / spinning
 
 
-class ServiceCore:
-    """Pipeline + response stage + the sinks, for one power-on.
+class Session:
+    """Pipeline + response stage + the sinks, for one power-on (or one replayed log).
 
     Args:
         pipeline: the detector (the shipped model and calibration, or the params').
-        stage: the response stage.
+        stage: the response stage, or None: the detector alone (a replay not asked
+            ``--what-if``).
         source: the throttle source (:data:`SOURCES`).
         auto_wait_s: ``auto``'s listening time for RawCommand (s).
         recorder: the flight recorder, or None.
@@ -98,12 +108,15 @@ class ServiceCore:
         statustext: a non-blocking callable (text, severity) for the pilot's screen, or None.
         event_payload: an Event's MQTT payload (:func:`companion.core.payloads.event`).
         action_payload: (action or judgement, result, detail) -> its MQTT payload.
+        logger: where events, decisions and the source's choice are logged; None: nowhere
+            (replay, whose report says it all, and must not fill a terminal with warnings).
+        observer: told of every assessment, event and decision (:class:`Observer`), or None.
     """
 
     def __init__(
         self,
         pipeline: Pipeline,
-        stage: ResponseStage,
+        stage: ResponseStage | None,
         *,
         source: str = "auto",
         auto_wait_s: float = 2.0,
@@ -112,6 +125,8 @@ class ServiceCore:
         statustext: Callable[[str, str], None] | None = None,
         event_payload: Callable[[Event], dict[str, Any]] | None = None,
         action_payload: Callable[[Action | Judgement, str, str], dict[str, Any]] | None = None,
+        logger: logging.Logger | None = log,
+        observer: Observer | None = None,
     ) -> None:
         if source not in SOURCES:
             raise InputError(f"throttle source must be one of {', '.join(SOURCES)}: {source!r}")
@@ -126,6 +141,8 @@ class ServiceCore:
         self._statustext = statustext
         self._event_payload = event_payload
         self._action_payload = action_payload
+        self._log = logger
+        self.observer = observer
         self.stats = CoreStats(
             spinning_samples=[0] * self.n_motors, deciding_samples=[0] * self.n_motors
         )
@@ -134,7 +151,10 @@ class ServiceCore:
         self.latest: list[Assessment | None] = [None] * self.n_motors
         """The newest assessment of each motor (the motor/<i> topic publishes these)."""
         self.vehicle_state: VehicleState | None = None
-        self.idle = float(pipeline.config.idle_throttle)
+        cfg = pipeline.config
+        self.idle = float(cfg.idle_throttle)
+        self._rpm_floor = float(cfg.rpm_floor)
+        self._setpoint_timeout = float(cfg.setpoint_timeout_s)
 
     # -- inputs ----------------------------------------------------------------------------
 
@@ -147,16 +167,21 @@ class ServiceCore:
         try:
             a = self.pipeline.push(r)
         except InputError as exc:  # an ESC the mapping lets through but the model has no motor for
-            self.stats.rejected += 1
-            log.debug("reading rejected: %s", exc)
+            self._rejected("reading", exc)
             return []
-        self._count(a)
-        self.latest[a.motor] = a
-        if self.recorder is not None:
-            self.recorder.assessment(a)
-        for e in a.events:
-            self._event(e)
-        return self._handle(self.stage.assess(a))
+        return self._assessed(a)
+
+    def sample(self, s: MotorSample, error_count: int | None = None) -> list[Action]:
+        """One reading already paired with its set-point (a CSV recording's row, in replay):
+        as :meth:`reading`, but not recorded (the input log holds what a live run receives)."""
+        self._seen(s.t)
+        self.stats.readings += 1
+        try:
+            a = self.pipeline.push(s, error_count=error_count)
+        except InputError as exc:
+            self._rejected("reading", exc)
+            return []
+        return self._assessed(a)
 
     def setpoint(self, sp: Setpoint, source: str) -> list[Action]:
         """One throttle command from ``source`` (``raw_command`` or ``mavlink``)."""
@@ -172,12 +197,13 @@ class ServiceCore:
         try:
             events = self.pipeline.push_setpoint(sp)
         except InputError as exc:
-            self.stats.rejected += 1
-            log.debug("set-point rejected: %s", exc)
+            self._rejected("set-point", exc)
+            return []
+        if not events:
             return []
         for e in events:
             self._event(e)
-        return self._handle(self.stage.events(sp.t, events)) if events else []
+        return [] if self.stage is None else self._handle(self.stage.events(sp.t, events))
 
     def outputs(self, t: float, throttles: Sequence[float]) -> list[Action]:
         """PX4's actuator outputs, already mapped to [0, 1] per motor (NaN: no channel)."""
@@ -192,7 +218,7 @@ class ServiceCore:
         self.vehicle_state = s
         if self.recorder is not None:
             self.recorder.vehicle(s)
-        return self._handle(self.stage.vehicle(s))
+        return [] if self.stage is None else self._handle(self.stage.vehicle(s))
 
     def tick(self, t: float) -> list[Action]:
         """Periodic, a few times a second: the throttle source's choice, the telemetry
@@ -206,6 +232,8 @@ class ServiceCore:
         events = self.pipeline.tick(now)
         for e in events:
             self._event(e)
+        if self.stage is None:
+            return []
         actions = self._handle(self.stage.events(now, events)) if events else []
         return actions + self._handle(self.stage.tick(now))
 
@@ -220,24 +248,26 @@ class ServiceCore:
                 result=result,
                 detail=detail,
             )
-        level = logging.INFO if result == "accepted" else logging.WARNING
-        log.log(
-            level,
-            "command %s attempt %d: %s",
-            action.kind,
-            action.attempt,
-            result,
-            extra={
-                "fields": {
-                    "kind": action.kind,
-                    "attempt": action.attempt,
-                    "result": result,
-                    "detail": detail,
-                }
-            },
-        )
+        if self._log is not None:
+            self._log.log(
+                logging.INFO if result == "accepted" else logging.WARNING,
+                "command %s attempt %d: %s",
+                action.kind,
+                action.attempt,
+                result,
+                extra={
+                    "fields": {
+                        "kind": action.kind,
+                        "attempt": action.attempt,
+                        "result": result,
+                        "detail": detail,
+                    }
+                },
+            )
         if self._publish_event is not None and self._action_payload is not None:
             self._publish_event(self._action_payload(action, result, detail))
+        if self.stage is None:
+            return []
         return self._handle(self.stage.outcome(t, action, result, detail))
 
     def internal_error(self, where: str, exc: BaseException) -> None:
@@ -245,8 +275,8 @@ class ServiceCore:
         service goes on (a crash would leave the aircraft with no monitor at all)."""
         self.stats.internal_errors += 1
         text = f"{where}: {type(exc).__name__}: {exc}"
-        if text != self.stats.last_internal_error:
-            log.error("internal error in %s", where, exc_info=exc)
+        if text != self.stats.last_internal_error and self._log is not None:
+            self._log.error("internal error in %s", where, exc_info=exc)
         self.stats.last_internal_error = text
 
     # -- helpers ---------------------------------------------------------------------------
@@ -254,44 +284,64 @@ class ServiceCore:
     def _seen(self, t: float) -> None:
         if self.t_start is None:
             self.t_start = t
-        self.t_newest = max(self.t_newest, t)
+        if t > self.t_newest:  # noqa: PLR1730 (max() without the call: on every input)
+            self.t_newest = t
+
+    def _rejected(self, what: str, exc: InputError) -> None:
+        self.stats.rejected += 1
+        if self._log is not None:
+            self._log.debug("%s rejected: %s", what, exc)
+
+    def _assessed(self, a: Assessment) -> list[Action]:
+        """An assessment counted (the status' monitored fraction, by the detector's own rule
+        of a motor to be watched: its throttle at or above idle or, without a set-point
+        within the calibration's timeout, its rpm at least the calibration's floor), kept,
+        recorded and told; its events; then the stage."""
+        u, m = a.throttle, a.motor
+        lost = command_lost(u, a.setpoint_age, self._setpoint_timeout)
+        if spinning(u, a.measured[0], lost, self.idle, self._rpm_floor):
+            self.stats.spinning_samples[m] += 1
+            if a.state in DECIDING_STATES:
+                self.stats.deciding_samples[m] += 1
+        self.latest[m] = a
+        if self.recorder is not None:
+            self.recorder.assessment(a)
+        if self.observer is not None:
+            self.observer.assessment(a)
+        for e in a.events:
+            self._event(e)
+        return [] if self.stage is None else self._handle(self.stage.assess(a))
 
     def _choose(self, source: str, t: float, why: str) -> None:
         self.source = source
-        log.info(
-            "throttle source: %s (%s)",
-            source,
-            why,
-            extra={"fields": {"source": source, "why": why}},
-        )
+        if self._log is not None:
+            self._log.info(
+                "throttle source: %s (%s)",
+                source,
+                why,
+                extra={"fields": {"source": source, "why": why}},
+            )
         if self.recorder is not None:
             self.recorder.record("throttle_source", t, source=source, why=why)
 
-    def _count(self, a: Assessment) -> None:
-        spinning = (math.isfinite(a.throttle) and a.throttle >= self.idle) or (
-            not (math.isfinite(a.throttle) and a.setpoint_age < math.inf)
-            and a.measured[0] >= SPINNING_RPM
-        )
-        if spinning:
-            self.stats.spinning_samples[a.motor] += 1
-            if a.state in DECIDING_STATES:
-                self.stats.deciding_samples[a.motor] += 1
-
     def _event(self, e: Event) -> None:
         self.stats.events += 1
-        text = e.describe()
-        log.warning(
-            text,
-            extra={
-                "fields": {
-                    "event": e.kind,
-                    "motor": e.motor,
-                    "signal": e.signal,
-                    "reason": e.reason,
-                    "t": e.t,
-                }
-            },
-        )
+        if self.observer is not None:
+            self.observer.event(e)
+        lg = self._log
+        if lg is not None:
+            lg.warning(
+                e.describe(),
+                extra={
+                    "fields": {
+                        "event": e.kind,
+                        "motor": e.motor,
+                        "signal": e.signal,
+                        "reason": e.reason,
+                        "t": e.t,
+                    }
+                },
+            )
         if self.recorder is not None:
             self.recorder.record(
                 "event",
@@ -308,11 +358,14 @@ class ServiceCore:
         if self._publish_event is not None and self._event_payload is not None:
             self._publish_event(self._event_payload(e))
         if self._statustext is not None and e.kind in STATUSTEXT_EVENTS:
-            self._statustext(text, "critical" if e.kind == "fault" else "warning")
+            self._statustext(e.describe(), "critical" if e.kind == "fault" else "warning")
 
     def _handle(self, out: Sequence[Action | Judgement]) -> list[Action]:
         actions: list[Action] = []
+        lg = self._log
         for item in out:
+            if self.observer is not None:
+                self.observer.decision(item)
             text = item.describe()
             if isinstance(item, Action):
                 self.stats.actions += 1
@@ -320,17 +373,21 @@ class ServiceCore:
                 kind = "action"
                 first = item.attempt == 1
                 # a retry is a line in the log, not another line on the pilot's screen
-                log.log(
-                    logging.CRITICAL if first else logging.WARNING,
-                    text,
-                    extra={"fields": {"action": item.kind, "attempt": item.attempt, "t": item.t}},
-                )
+                if lg is not None:
+                    lg.log(
+                        logging.CRITICAL if first else logging.WARNING,
+                        text,
+                        extra={
+                            "fields": {"action": item.kind, "attempt": item.attempt, "t": item.t}
+                        },
+                    )
                 if self._statustext is not None and first:
                     self._statustext(text, "emergency")
             else:
                 self.stats.judgements += 1
                 kind = "judgement"
-                log.warning(text, extra={"fields": {"judgement": item.trigger, "t": item.t}})
+                if lg is not None:
+                    lg.warning(text, extra={"fields": {"judgement": item.trigger, "t": item.t}})
                 if self._statustext is not None and item.trigger == "fault":
                     self._statustext(text, "critical")
             if self.recorder is not None:

@@ -33,9 +33,9 @@ from urllib.parse import urlsplit
 
 from companion.config.airframe import shipped_params_path
 from companion.config.params import Settings, load_settings
-from companion.config.response import FALLBACKS, POLICIES
 from companion.demo.timeline import Timeline
 from companion.errors import CompanionError
+from companion.kinds import ACTION_COMMANDS, FALLBACKS, MAV_RESULT_DENIED, POLICIES
 from companion.service.app import Service
 from companion.sim.conditions import CONDITIONS
 from companion.sitl.esc_nodes import WallClock
@@ -51,8 +51,6 @@ log = logging.getLogger("companion.demo")
 
 VEHICLE_ID: Final = "sitl_demo"
 """The demo's MQTT vehicle id (never a real aircraft's name on a shared broker)."""
-MAV_RESULT_DENIED: Final = 2
-COMMAND_IDS: Final = {"terminate": 185, "parachute": 208, "land": 21}
 AFTER_IMPACT_S: Final = 1.5
 """s of vehicle time the run goes on after the impact (the status after it reaches the view)."""
 NO_ACTION_S: Final = 12.0
@@ -129,8 +127,8 @@ def check_options(o: DemoOptions, n_motors: int = 4) -> None:
         raise DemoError(f"--policy {o.policy!r}: one of {', '.join(POLICIES)}")
     if o.fallback not in FALLBACKS:
         raise DemoError(f"--fallback {o.fallback!r}: one of {', '.join(FALLBACKS)}")
-    if o.deny is not None and o.deny not in COMMAND_IDS:
-        raise DemoError(f"--deny {o.deny!r}: one of {', '.join(COMMAND_IDS)}")
+    if o.deny is not None and o.deny not in ACTION_COMMANDS:
+        raise DemoError(f"--deny {o.deny!r}: one of {', '.join(ACTION_COMMANDS)}")
     if not 0.0 < o.speed <= MAX_SPEED:
         raise DemoError(f"--speed {o.speed:g}: must be above 0 and at most {MAX_SPEED:g}")
     if not 5.0 <= o.altitude_m <= 120.0:
@@ -320,7 +318,7 @@ async def run_demo(
         stack.callback(clock.close)
         settings = demo_settings(o, channel=bus.channel, port=port, record=record, state=state)
         loop = asyncio.get_running_loop()
-        results = {COMMAND_IDS[o.deny]: MAV_RESULT_DENIED} if o.deny else {}
+        results = {ACTION_COMMANDS[o.deny]: MAV_RESULT_DENIED} if o.deny else {}
         px4 = VehiclePx4(
             port,
             vehicle,

@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
+from companion.kinds import RESULTS
 from companion.respond.safety import FATAL_J, SKULL_FRACTURE_J
 from companion.sitl.mock_vehicle import Outcome
 
@@ -94,7 +95,7 @@ class Timeline:
                 }
             )
         for p in self.kind("action"):
-            if p["result"] in ("accepted", "denied", "timeout", "failed", "not_connected"):
+            if p["result"] in RESULTS:
                 t = self._vt(p["_arrived"])
                 name = "ack" if p["result"] == "accepted" else f"command_{p['result']}"
                 out.append({"t": t, "event": name, "detail": f"{p['kind']} {p['result']}"})

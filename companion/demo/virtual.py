@@ -1,9 +1,11 @@
 """The demo's scenario in virtual time: the same mock vehicle, ESC nodes and bus as
 ``companion demo``, and the service's synchronous core (:class:`~companion.core.session.
-ServiceCore`, the decisions the live service makes) fed frame by frame through the real
-DroneCAN decoder, on a discrete-event clock. No sleeping and no MAVLink: the vehicle state
-reaches the core every 0.1 s as the MAVLink adapter hands it over, and the vehicle answers
-every command 5 ms later (accepting it, or denying it when asked).
+Session`, the decisions the live service makes, on the parts the service assembles from the
+params, :func:`companion.core.assemble.assemble`: the same checks and the latch) fed frame by
+frame through the real DroneCAN decoder, on a discrete-event clock. No sleeping and no MAVLink:
+the vehicle state reaches the core every 0.1 s as the MAVLink adapter hands it over (in the
+air by the adapter's rule, :func:`companion.io.mavlink.state.landed_in_air`), and the vehicle
+answers every command 5 ms later (accepting it, or denying it when asked).
 
 A minute of flight takes a few seconds: the benchmark (companion/bench/speed/demo_speed.py)
 runs hundreds of these.
@@ -21,10 +23,12 @@ import can
 from companion.config.airframe import shipped_params_path
 from companion.config.params import Settings, load_settings
 from companion.core import payloads
-from companion.core.session import ServiceCore
+from companion.core.assemble import assemble
+from companion.core.session import Session
 from companion.detect.stream import Pipeline
 from companion.io.dronecan.can_bus import TelemetryDecoder
-from companion.respond.stage import Action, ResponseStage, detector_response_time
+from companion.io.mavlink.state import landed_in_air
+from companion.respond.stage import Action
 from companion.sitl.esc_nodes import VirtualClock
 from companion.sitl.mock_vehicle import FC_NODE_ID, MockVehicle, Outcome, VehicleBus, demo_mission
 from companion.telemetry import VehicleState
@@ -75,16 +79,18 @@ def fly_virtual(
 
     Args:
         conditions, onset_s: per motor, as :class:`~companion.sitl.mock_vehicle.MockVehicle`.
-        settings: the params (default: the shipped ones with the demo's policy, parachute).
+        settings: the params (default: the shipped ones with the demo's policy, parachute),
+            checked and assembled as the service does (a latch in their state directory is
+            honoured: nothing is sent again).
         deny: a command kind the vehicle denies.
         pipeline: a fresh Pipeline to use (default: the settings' model and calibration).
+
+    Raises:
+        ConfigError: the settings disagree with their model or calibration.
     """
     s = settings or virtual_settings()
     n = s.vehicle.n_motors
-    pipeline = pipeline or Pipeline.from_files(s.model.model, s.model.calibration, n_motors=n)
-    stage = ResponseStage(
-        s.response, s.safety, n_motors=n, response_time_s=detector_response_time(pipeline)
-    )
+    parts = assemble(s, pipeline=pipeline)
     result = VirtualRun()
     clock = VirtualClock()
     vehicle = MockVehicle(
@@ -108,9 +114,9 @@ def fly_virtual(
                     result.first_fault_t = t
                 result.fault_motors.append(motor)
 
-    core = ServiceCore(
-        pipeline,
-        stage,
+    core = Session(
+        parts.pipeline,
+        parts.stage,
         source="raw_command",
         publish_event=on_event,
         event_payload=lambda e: payloads.event(e, vehicle="virtual"),
@@ -146,7 +152,7 @@ def fly_virtual(
     def state() -> None:
         now = clock.now()
         st = vehicle.state()
-        in_air = st.landed_state != 1
+        in_air = landed_in_air(st.landed_state)
         act(
             core.vehicle(
                 VehicleState(

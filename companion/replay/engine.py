@@ -1,11 +1,12 @@
 """The replay engine: a log's records through the live :class:`~companion.detect.stream.Pipeline`
 (and, where given, the response stage) on the log's own clock, as fast as the machine allows.
 
-Nothing here decides anything: the Pipeline is the one the onboard service runs, fed the same
-record types in the log's order (:attr:`FlightLog.order`), so a replay of the service's input
-log reproduces the live run sample for sample. The engine only counts, and turns what the
-Pipeline said into a verdict per motor that never claims more than the log allows
-(:func:`verdict`):
+Nothing here decides anything: the records go, in the log's order (:attr:`FlightLog.order`),
+through the service's own loop (:class:`~companion.core.session.Session`: the same Pipeline,
+the same response stage, asked in the same order on the same ticks), so a replay of the
+service's input log reproduces the live run sample for sample. The engine only counts, and
+turns what the Pipeline said into a verdict per motor that never claims more than the log
+allows (:func:`verdict_of`):
 
 - ``no_telemetry``: the log holds no ESC reading of the motor;
 - ``fault``: the Pipeline confirmed a fault;
@@ -22,36 +23,28 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, Final, Protocol
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.config import DECIDING_STATES
-from companion.detect.stream import Assessment, Event, Pipeline
-from companion.errors import InputError
+from companion.core.session import Session
+from companion.detect.assessment import Assessment, Event
+from companion.detect.config import DetectorConfig
+from companion.detect.rules import command_lost, spinning
+from companion.detect.stream import Pipeline
 from companion.io.logs.detect import ESC, SAMPLE, SETPOINT, TICK, VEHICLE, FlightLog
-from companion.respond.stage import Action, Judgement
-from companion.telemetry import EscReading, MotorSample, Setpoint, VehicleState
+from companion.kinds import DECIDING_STATES
+from companion.respond.stage import Action, Judgement, ResponseStage
+from companion.telemetry import EscReading, MotorSample, Setpoint
 
-VERDICTS: Final = ("healthy", "fault", "no_telemetry", "rate_too_low", "not_judged")
 SIGNALS: Final = ("rpm", "power", "temperature")
 STAGE_TICK_S: Final = 0.1
-"""The response stage's tick on the log's clock where the log records no ticks (the service
-ticks a few times a second)."""
+"""The session's tick on the log's clock where the log records no ticks and a response stage
+is asked (the service ticks a few times a second)."""
 _CHUNK: Final = 65_536
-
-
-class Stage(Protocol):
-    """What the engine asks of the response stage
-    (:class:`companion.respond.stage.ResponseStage`)."""
-
-    def vehicle(self, s: VehicleState) -> Sequence[Any]: ...
-    def assess(self, a: Assessment) -> Sequence[Any]: ...
-    def events(self, t: float, events: Sequence[Event]) -> Sequence[Any]: ...
-    def tick(self, t: float) -> Sequence[Any]: ...
 
 
 @dataclass(frozen=True)
@@ -73,8 +66,9 @@ class MotorResult:
         samples: ESC readings of this motor. rate_hz: their median rate.
         errors: per signal (rpm, power, temperature), max/mean/std of the per-sample one-step
             errors where defined (the thesis' Table 7 layout); NaN where none is.
-        verdict: one of :data:`VERDICTS`. why: a sentence on what could and could not be
-            judged. first_fault_t: s, or None. fault_signal: the channel that confirmed it.
+        verdict: one of :data:`companion.kinds.VERDICTS`. why: a sentence on what could and
+            could not be judged. first_fault_t: s, or None. fault_signal: the channel that
+            confirmed it.
         monitored_fraction: spinning samples in a deciding state (NaN if it never spun).
         judged_s: s of readings in a deciding state. states: samples per state.
     """
@@ -138,14 +132,20 @@ def replay(
     log: FlightLog,
     pipeline: Pipeline,
     *,
-    stage: Stage | None = None,
+    stage: ResponseStage | None = None,
     keep_series: bool = False,
     on_assessment: Callable[[Assessment], None] | None = None,
 ) -> ReplayResult:
     """Feed ``log`` to ``pipeline`` (fresh: one replay per Pipeline) and summarise.
 
+    The records go through a :class:`~companion.core.session.Session` as the live service's
+    would: readings (or a CSV recording's paired samples), set-points, vehicle states and the
+    log's ticks, in the log's order. A log that records no ticks, replayed with a response
+    stage, is ticked every :data:`STAGE_TICK_S` of its clock (at the first record past each
+    multiple), as the service's periodic task ticks it.
+
     Args:
-        stage: the response stage, asked what it would have done.
+        stage: the response stage, asked what it would have done (None: the detector only).
         keep_series: keep the per-motor series for plots and the CSV of predictions.
         on_assessment: called with every assessment (tests compare them with a live run).
     """
@@ -160,77 +160,55 @@ def replay(
                        "error_count", "setpoint_age"))  # fmt: skip
     ticks = log.ticks.tolist()
     vehicle = log.vehicle
-    events: list[Event] = []
-    out: list[StageOutput] = []
-    acc = _Accumulator(n_motors, keep_series)
-    ignored = 0
+    acc = _Accumulator(n_motors, keep_series, on_assessment)
+    source = log_source(log)
+    session = Session(pipeline, stage, source=source, logger=None, observer=acc)
+    reading, sample = session.reading, session.sample
+    setpoint, tick = session.setpoint, session.tick
+    stats = session.stats
     next_tick = -math.inf if stage is not None and not len(log.ticks) else math.inf
-    push, push_sp = pipeline.push, pipeline.push_setpoint
     t0 = time.perf_counter()
     for kind, row in zip(kinds.tolist(), rows.tolist(), strict=True):
-        a: Assessment | None = None
-        evs: tuple[Event, ...] = ()
-        t = math.nan
-        try:
-            if kind == ESC:
-                t = E[0][row]
-                a = push(
-                    EscReading(t, E[1][row], E[2][row], E[3][row], E[4][row], E[5][row],
-                               E[6][row], 0, E[7][row])
-                )  # fmt: skip
-            elif kind == SETPOINT:
-                t = S[0][row]
-                evs = push_sp(Setpoint(t, S[1][row], S[2][row], S[3][row]))
-            elif kind == SAMPLE:
-                t = M[0][row]
-                sample = MotorSample(t, M[1][row], M[2][row], M[3][row], M[4][row], M[5][row],
-                                     M[6][row], M[8][row])  # fmt: skip
-                a = push(sample, error_count=M[7][row])
-            elif kind == VEHICLE:
-                t = vehicle[row].t
-                if stage is not None:
-                    out += _outputs(stage.vehicle(vehicle[row]))
-            elif kind == TICK:
-                t = ticks[row]
-                evs = pipeline.tick(t)
-                if stage is not None:
-                    out += _outputs(stage.tick(t))
-        except InputError:  # a motor beyond the model's (counted by the Pipeline as well)
-            ignored += 1
+        rejected = stats.rejected
+        if kind == ESC:
+            t = E[0][row]
+            reading(EscReading(t, E[1][row], E[2][row], E[3][row], E[4][row], E[5][row],
+                               E[6][row], 0, E[7][row]))  # fmt: skip
+        elif kind == SETPOINT:
+            t = S[0][row]
+            setpoint(Setpoint(t, S[1][row], S[2][row], S[3][row]), source)
+        elif kind == SAMPLE:
+            t = M[0][row]
+            sample(MotorSample(t, M[1][row], M[2][row], M[3][row], M[4][row], M[5][row],
+                               M[6][row], M[8][row]), M[7][row])  # fmt: skip
+        elif kind == VEHICLE:
+            t = vehicle[row].t
+            session.vehicle(vehicle[row])
+        elif kind == TICK:
+            t = ticks[row]
+            tick(t)
+        else:
             continue
-        if a is not None:
-            acc.add(a)
-            evs = a.events
-            if on_assessment is not None:
-                on_assessment(a)
-            if stage is not None:
-                out += _outputs(stage.assess(a))
-        if evs:
-            events.extend(evs)
-            if stage is not None and a is None:
-                out += _outputs(stage.events(t, evs))
-        if t >= next_tick and stage is not None:
-            out += _outputs(stage.tick(t))
+        # no synthesised tick on a record refused (a motor beyond the model's)
+        if t >= next_tick and stats.rejected == rejected:
+            tick(t)
             next_tick = (t // STAGE_TICK_S + 1) * STAGE_TICK_S
     wall = time.perf_counter() - t0
     cfg = pipeline.config
-    motors = [
-        acc.result(m, pipeline.max_gap_s, cfg.idle_throttle, cfg.rpm_floor, _rates(log, m))
-        for m in range(max(n_motors, 0))
-    ]
+    motors = [acc.result(m, pipeline.max_gap_s, cfg, _rates(log, m)) for m in range(n_motors)]
     signal: dict[int, str] = {}
-    for e in events:
+    for e in acc.events:
         if e.kind == "fault":
             signal.setdefault(e.motor, e.signal)
     motors = [replace(m, fault_signal=signal.get(m.motor, "")) for m in motors]
     return ReplayResult(
         log=log,
         motors=motors,
-        events=events,
-        stage=out,
+        events=acc.events,
+        stage=acc.stage,
         wall_s=wall,
         motor_samples=acc.total,
-        ignored=ignored,
+        ignored=stats.rejected,
         series=acc.series() if keep_series else None,
         thresholds=[
             (c.name, float(tau))
@@ -239,20 +217,18 @@ def replay(
     )
 
 
+def log_source(log: FlightLog) -> str:
+    """The throttle source a log's set-points reach the session as (every one is taken: a log
+    holds the set-points of one source): PX4's actuator outputs in a ULog or a tlog
+    (``mavlink``), the recorded run's commands in an input log (``raw_command``, which the
+    session takes as the live service takes RawCommand; the name is all that differs)."""
+    return "mavlink" if log.format in ("ulog", "tlog") else "raw_command"
+
+
 def _columns(table: Any, names: tuple[str, ...]) -> list[list[Any]]:
     if table is None:
         return [[] for _ in names]
     return [getattr(table, n).tolist() for n in names]
-
-
-def _outputs(items: Sequence[Any]) -> list[StageOutput]:
-    out = []
-    for item in items:
-        if isinstance(item, Action):
-            out.append(StageOutput(item.t, item.kind, True, item.describe()))
-        elif isinstance(item, Judgement):
-            out.append(StageOutput(item.t, item.trigger, False, item.describe()))
-    return out
 
 
 def _rates(log: FlightLog, motor: int) -> float:
@@ -267,20 +243,41 @@ def _rates(log: FlightLog, motor: int) -> float:
 
 
 class _Accumulator:
-    """Per-motor lists of what each assessment said, turned into arrays in chunks."""
+    """The session's observer (:class:`companion.core.session.Observer`): every event and
+    every decision of the response stage in order, and per-motor lists of what each
+    assessment said, turned into arrays in chunks."""
 
-    def __init__(self, n_motors: int, keep_series: bool) -> None:
+    def __init__(
+        self,
+        n_motors: int,
+        keep_series: bool,
+        on_assessment: Callable[[Assessment], None] | None = None,
+    ) -> None:
         self.n = n_motors
         self.keep = keep_series
         self.total = 0
+        self.events: list[Event] = []
+        self.stage: list[StageOutput] = []
+        self._on_assessment = on_assessment
         self._rows: list[Assessment] = []
         self._chunks: list[dict[str, NDArray[Any]]] = []
 
-    def add(self, a: Assessment) -> None:
+    def assessment(self, a: Assessment) -> None:
         self._rows.append(a)
         self.total += 1
         if len(self._rows) >= _CHUNK:
             self._flush()
+        if self._on_assessment is not None:
+            self._on_assessment(a)
+
+    def event(self, e: Event) -> None:
+        self.events.append(e)
+
+    def decision(self, item: Action | Judgement) -> None:
+        if isinstance(item, Action):
+            self.stage.append(StageOutput(item.t, item.kind, True, item.describe()))
+        else:
+            self.stage.append(StageOutput(item.t, item.trigger, False, item.describe()))
 
     def _flush(self) -> None:
         rows = self._rows
@@ -324,9 +321,7 @@ class _Accumulator:
             )  # fmt: skip
         return out
 
-    def result(
-        self, motor: int, max_gap_s: float, idle: float, rpm_floor: float, rate: float
-    ) -> MotorResult:
+    def result(self, motor: int, max_gap_s: float, cfg: DetectorConfig, rate: float) -> MotorResult:
         cols = self._all()
         mine = cols["motor"] == motor if cols else np.zeros(0, bool)
         n = int(mine.sum())
@@ -337,15 +332,15 @@ class _Accumulator:
             return MotorResult(motor, 0, math.nan, errors, v, why, None, "", math.nan, 0.0, {})
         t, u, state = cols["t"][mine], cols["throttle"][mine], cols["state"][mine]
         rpm, age = cols["rpm"][mine], cols["age"][mine]
-        with np.errstate(invalid="ignore"):
-            fresh = np.isfinite(u) & (age < math.inf)
-            spinning = np.where(fresh, u >= idle, rpm >= rpm_floor)
+        # the detector's rules: the motor to be watched, a set-point within the timeout or not
+        lost = command_lost(u, age, cfg.setpoint_timeout_s)
+        spins_now = spinning(u, rpm, lost, cfg.idle_throttle, cfg.rpm_floor)
         deciding = np.isin(state, DECIDING_STATES)
         counts = Counter(state.tolist())
         fault = np.flatnonzero(state == "fault")
         first_fault = float(t[fault[0]]) if fault.size else None
-        spins = int(spinning.sum())
-        decided = int((deciding & spinning).sum())
+        spins = int(spins_now.sum())
+        decided = int((deciding & spins_now).sum())
         judged_s = float(np.sum(deciding)) / rate if rate > 0 else 0.0
         v, why = verdict_of(n, rate, max_gap_s, first_fault, spins, decided, counts)
         return MotorResult(

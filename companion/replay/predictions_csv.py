@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.io.logs.recording import RecordingWriter
+from companion.io.logs.recording_writer import RecordingWriter
 from companion.replay.engine import ReplayResult
 
 

@@ -10,7 +10,7 @@ import math
 from collections import Counter
 from typing import Any, Final
 
-from companion.detect.stream import Event
+from companion.detect.assessment import Event
 from companion.replay.engine import SIGNALS, ReplayResult
 from companion.util.clock_text import EPOCH_AFTER, clock
 

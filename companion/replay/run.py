@@ -11,12 +11,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from companion.core.assemble import build_pipeline
 from companion.detect.calibration import CalibrationError
 from companion.detect.stream import Pipeline
 from companion.errors import CompanionError
 from companion.io.logs.sources import load
-from companion.replay.engine import ReplayResult, Stage, replay
+from companion.replay.engine import ReplayResult, replay
 from companion.replay.report import to_json
+from companion.respond.stage import ResponseStage
 
 
 @dataclass(frozen=True)
@@ -41,13 +43,12 @@ class Options:
 
 def make_pipeline(opts: Options, n_motors: int) -> Pipeline:
     """A fresh Pipeline over the options' model and calibration for ``n_motors`` motors (the
-    calibration's count when the log names none)."""
-    if n_motors > 0:
-        return Pipeline.from_files(opts.model, opts.calibration, n_motors=n_motors)
-    return Pipeline.from_files(opts.model, opts.calibration)
+    calibration's count when the log names none), as every session builds one
+    (:func:`companion.core.assemble.build_pipeline`)."""
+    return build_pipeline(opts.model, opts.calibration, n_motors)
 
 
-def make_stage(opts: Options, pipeline: Pipeline) -> Stage | None:
+def make_stage(opts: Options, pipeline: Pipeline) -> ResponseStage | None:
     """The response stage the options ask for (``--what-if``), or None."""
     if opts.what_if is None:
         return None

@@ -14,9 +14,10 @@ from collections.abc import Mapping
 
 from companion.config.airframe import AirframeSafety
 from companion.config.response import response_settings_from_mapping
+from companion.core.assemble import build_stage as assemble_stage
 from companion.detect.stream import Pipeline
 from companion.errors import ConfigError
-from companion.respond.stage import ResponseStage, detector_response_time
+from companion.respond.stage import ResponseStage
 
 EXTRA_KEYS = ("params", "calibration")
 
@@ -51,7 +52,9 @@ def _value(text: str) -> str | float | int | bool:
 
 
 def build_stage(settings: Mapping[str, str], pipeline: Pipeline) -> ResponseStage:
-    """The response stage of the ``--what-if`` settings for ``pipeline``'s motors.
+    """The response stage of the ``--what-if`` settings for ``pipeline``'s motors, built as
+    every session's is (:func:`companion.core.assemble.build_stage`; no latch: a replayed
+    log never inherits this machine's).
 
     Raises:
         ConfigError: an unknown setting or a value out of range (named), a params file that
@@ -64,9 +67,4 @@ def build_stage(settings: Mapping[str, str], pipeline: Pipeline) -> ResponseStag
         from companion.config.params import load_settings  # noqa: PLC0415
 
         airframe = load_settings(settings["params"]).safety
-    return ResponseStage(
-        response,
-        airframe,
-        n_motors=pipeline.n_motors,
-        response_time_s=detector_response_time(pipeline),
-    )
+    return assemble_stage(response, airframe, pipeline.n_motors)

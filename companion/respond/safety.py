@@ -47,8 +47,6 @@ FATAL_J: Final = 99.0
 """J: impact energy above which fatal injuries can occur (thesis section 1, reference [13])."""
 THESIS_RESPONSE_S: Final = 0.1
 """s: the fault-to-command time the thesis assumes for its parachute example (eq. 26)."""
-THESIS_SAMPLE_PERIOD_S: Final = 0.01
-"""s: the thesis' t^bm in its eq. 18 example (100 Hz ESC telemetry, also ours)."""
 
 SETTLE_TOLERANCE: Final = 0.05
 """A parachute fall is "converged to a stable falling speed" (thesis 5.3) within 5 % of the

@@ -27,53 +27,23 @@ recorder). docs/response.md has the rules; in short:
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
-from typing import TYPE_CHECKING, Any, Final, TypeAlias
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, TypeAlias
 
 from companion.config.airframe import AirframeSafety
 from companion.config.response import ResponseSettings
+from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis
+from companion.detect.rules import common_cause_quorum
 from companion.errors import ConfigError, InputError
-from companion.respond.policy import ACTION_KINDS, UNKNOWN, Diagnosis, choose, from_detector
+from companion.kinds import FALL_TRIGGERS, NOT_A_FAULT, RESULTS
+from companion.respond.latch import Latch
+from companion.respond.policy import choose, from_detector
 from companion.telemetry import VehicleState
 
 if TYPE_CHECKING:  # the same floor: read by attribute only, so no import of the model here
-    from companion.detect.stream import Assessment, Event
-
-RESULTS: Final = ("accepted", "denied", "timeout", "failed", "not_connected")
-"""What the shell reports of a command: acknowledged, refused by the vehicle, no answer in
-time, an error sending it, no link to send it on (then it never left)."""
-TRIGGERS: Final = ("fault", "common_cause", "telemetry_lost")
-"""Events that can lead to an action: a fault by itself, the other two only with a fall."""
-NOT_A_FAULT: Final = ("command_lost", "sensor_invalid", "not_monitoring", "out_of_envelope")
-"""Alarm states about the data or the detector: judged (``not_a_fault``), never acted on."""
-_FALL_TRIGGERS: Final = ("common_cause", "telemetry_lost")
-LATCH_VERSION: Final = 1
-
-DETECTION_DELAY_S: Final = 0.25
-"""s, fault onset to confirmation for the faults that drop a quadrotor at once: p95 0.22 s
-for a stopped motor and 0.20 s for a lost propeller in the closed-loop detection benchmark
-(docs/evaluation.md)."""
-COMMAND_PATH_S: Final = 0.05
-"""s, confirmation to the command on the wire: the service's own path (p99 in
-docs/performance.md) with room for a retry's first attempt."""
-
-
-def detector_response_time(pipeline: object) -> float:
-    """Fault onset to command (s), as the graded policy's parachute height assumes it: the one
-    figure the live service, replay's ``--what-if`` and the demo give the response stage, so
-    that a replayed flight is graded as the live one was.
-
-    A slower fault (D3: p95 1.3 s) is not a reason to raise this: the stage adds the age of a
-    fall already under way, read from the vertical speed, to this figure when it grades
-    (companion/respond/policy.py), so a fault found late, in a fall, is graded on the fall's
-    true age. ``pipeline`` is the detector whose delays these are: the shipped one
-    (docs/evaluation.md measures it; a model of your own needs its own benchmark run).
-    """
-    del pipeline  # the figure is measured per detector; the shipped one is the only one yet
-    return DETECTION_DELAY_S + COMMAND_PATH_S
+    from companion.detect.assessment import Assessment, Event
 
 
 Output: TypeAlias = list["Action | Judgement"]
@@ -144,103 +114,6 @@ class Judgement:
         return f"{text}; {self.note}" if self.note else text
 
 
-@dataclass(frozen=True)
-class Latch:
-    """The action the stage has decided, persisted by the shell so that a restarted service
-    never sends it again.
-
-    Attributes:
-        t: s, when decided (the monotonic clock of that run). kind: the action latched.
-        reason: its reason. acknowledged: the vehicle accepted the active kind.
-        motors, trigger: what it was about. attempts: commands sent of the active kind.
-        fallback: the fallback kind once sent ("" before). result: the last result reported.
-        gave_up: denied or unacknowledged with nothing left to try.
-        dry_run: decided in a dry run (nothing was sent).
-    """
-
-    t: float
-    kind: str
-    reason: str
-    acknowledged: bool = False
-    motors: tuple[int, ...] = ()
-    trigger: str = "fault"
-    attempts: int = 1
-    fallback: str = ""
-    result: str = ""
-    gave_up: bool = False
-    dry_run: bool = False
-
-    def __post_init__(self) -> None:
-        problems = []
-        if isinstance(self.t, bool) or not (
-            isinstance(self.t, float | int) and math.isfinite(self.t)
-        ):
-            problems.append(f"t must be a finite number, got {self.t!r}")
-        if self.kind not in ACTION_KINDS:
-            problems.append(f"kind must be one of {', '.join(ACTION_KINDS)}, got {self.kind!r}")
-        if self.fallback not in ("", *ACTION_KINDS):
-            problems.append(f"fallback must be empty or an action, got {self.fallback!r}")
-        if self.result not in ("", *RESULTS):
-            problems.append(f"result must be empty or one of {', '.join(RESULTS)}")
-        if not (isinstance(self.attempts, int) and self.attempts >= 1):
-            problems.append(f"attempts must be an integer >= 1, got {self.attempts!r}")
-        if not all(isinstance(m, int) and not isinstance(m, bool) for m in self.motors):
-            problems.append(f"motors must be integers, got {self.motors!r}")
-        for name in ("reason", "trigger"):
-            if not isinstance(getattr(self, name), str):
-                problems.append(f"{name} must be a string")
-        for name in ("acknowledged", "gave_up", "dry_run"):
-            if not isinstance(getattr(self, name), bool):
-                problems.append(f"{name} must be true or false")
-        if problems:
-            raise ConfigError(f"response latch: {'; '.join(problems)}")
-
-    @property
-    def active_kind(self) -> str:
-        """The kind the latch now stands for (the fallback once sent)."""
-        return self.fallback or self.kind
-
-    def describe(self) -> str:
-        state = "acknowledged" if self.acknowledged else "gave up" if self.gave_up else "sent"
-        if self.dry_run:
-            state = "dry run"
-        return f"{self.active_kind} at {self.t:.2f} s ({state}): {self.reason}"
-
-    def to_json(self) -> str:
-        d: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)}
-        d["motors"] = list(self.motors)
-        d["version"] = LATCH_VERSION
-        return json.dumps(d, sort_keys=True) + "\n"
-
-    @classmethod
-    def from_json(cls, text: str) -> Latch:
-        """The latch ``to_json`` wrote.
-
-        Raises:
-            ConfigError: not JSON, not an object, another version, a missing or unknown key,
-                or a value of the wrong type (the message says which).
-        """
-        try:
-            d = json.loads(text)
-        except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as exc:
-            raise ConfigError(f"response latch: not JSON ({exc})") from exc
-        if not isinstance(d, dict):
-            raise ConfigError("response latch: not a JSON object")
-        if d.pop("version", None) != LATCH_VERSION:
-            raise ConfigError(f"response latch: version must be {LATCH_VERSION}")
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ConfigError(f"response latch: unknown keys {', '.join(unknown)}")
-        missing = sorted(n for n in ("t", "kind", "reason") if n not in d)
-        if missing:
-            raise ConfigError(f"response latch: missing keys {', '.join(missing)}")
-        if not isinstance(d.get("motors", []), list):
-            raise ConfigError("response latch: motors must be a list")
-        d["motors"] = tuple(d.get("motors", ()))
-        return cls(**d)
-
-
 @dataclass(slots=True)
 class _Pending:
     """An alarm that may still act: a fault until the interlocks clear; a common cause or a
@@ -251,7 +124,7 @@ class _Pending:
     t: float
     detail: str
     until: float
-    diagnosis: Diagnosis = UNKNOWN
+    diagnosis: Diagnosis = UNDIAGNOSED
     blocked: tuple[str, ...] | None = None  # last reported: a Judgement only on a change
 
 
@@ -272,8 +145,8 @@ class ResponseStage:
         settings: the ``[response]`` table.
         airframe: the ``[safety]`` table (the graded policy's heights).
         n_motors: motors 0..n-1.
-        response_time_s: fault onset to command, for the parachute's minimum height (the
-            shell passes the detector's, from its calibration; replay the same).
+        response_time_s: fault onset to command, for the parachute's minimum height (every
+            caller passes :func:`companion.core.assemble.detector_response_time`).
         latch: the latch a previous run left: nothing is sent again. A dry-run latch is
             ignored by a stage that is not in dry run (nothing was sent).
 
@@ -391,13 +264,13 @@ class ResponseStage:
         return out + self._review(t)
 
     def outcome(self, t: float, action: Action, result: str, detail: str = "") -> Output:
-        """What became of ``action`` (:data:`RESULTS`): ``accepted`` acknowledges the latch;
-        ``timeout`` and ``failed`` retry at once (up to ``max_attempts``, then the fallback);
-        ``denied`` goes to the fallback at once; ``not_connected`` re-issues the attempt after
-        ``ack_timeout_s`` without counting it.
+        """What became of ``action`` (:data:`companion.kinds.RESULTS`): ``accepted`` acknowledges
+        the latch; ``timeout`` and ``failed`` retry at once (up to ``max_attempts``, then the
+        fallback); ``denied`` goes to the fallback at once; ``not_connected`` re-issues the
+        attempt after ``ack_timeout_s`` without counting it.
 
         Raises:
-            InputError: ``result`` is not one of :data:`RESULTS`.
+            InputError: ``result`` is not one of :data:`companion.kinds.RESULTS`.
         """
         if result not in RESULTS:
             raise InputError(f"command result must be one of {', '.join(RESULTS)}: {result!r}")
@@ -502,8 +375,7 @@ class ResponseStage:
         others = sum(
             1 for i, st in enumerate(self._motor_state) if i != m and st in ("warning", "fault")
         )
-        quorum = -(-self.n_motors // 2) + 1
-        return self.n_motors >= 3 and others >= quorum - 1
+        return self.n_motors >= 3 and others >= common_cause_quorum(self.n_motors) - 1
 
     def _still_alarming(self, p: _Pending) -> bool:
         if p.trigger == "fault":
@@ -573,7 +445,7 @@ class ResponseStage:
         ):
             blocked.append("common_cause_hold")
         falling = s.vertical_speed_m_s < -cfg.common_cause_fall_speed_m_s
-        if p.trigger in _FALL_TRIGGERS and not falling:
+        if p.trigger in FALL_TRIGGERS and not falling:
             blocked.append("not_falling")
         if math.isnan(s.height_m):
             return tuple(blocked), None, ""

@@ -1,10 +1,11 @@
 """`companion run`: the asyncio shell around the Pipeline and the response stage.
 
 One ``TaskGroup`` of named tasks, each owning one kind of I/O; the decisions are made by
-:class:`~companion.core.session.ServiceCore` (synchronous, no I/O), called right where a
+:class:`~companion.core.session.Session` (synchronous, no I/O), called right where a
 record arrives:
 
-- ``can``: the DroneCAN reader (:class:`~companion.io.dronecan.can_bus.EscBusReader`) hands every
+- ``can``: the telemetry source (:func:`companion.io.sources.open_source`: the DroneCAN reader,
+  :class:`~companion.io.dronecan.can_bus.EscBusReader`) hands every
   ``esc.Status`` and ``esc.RawCommand`` to the core in arrival order, in the loop's thread,
   with no queue between the frame and the decision. It only ever receives: the service never
   transmits on the CAN bus. A failing bus is reopened with backoff; meanwhile the Pipeline's
@@ -29,13 +30,11 @@ the SITL demo runs the same shell faster than real time.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import math
 import signal
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import replace
 from importlib import metadata
 from typing import Any, Final
 
@@ -43,22 +42,16 @@ import can
 
 from companion.config.params import Settings
 from companion.core import payloads
-from companion.core.assemble import check_against_calibration
-from companion.core.latch_store import latch_path, load_latch, save_latch
-from companion.core.session import ServiceCore
-from companion.detect.stream import Pipeline
-from companion.errors import CanBusError, CompanionError
-from companion.io.dronecan.can_bus import EscBusReader, ReaderStats, open_bus, telemetry_filters
+from companion.core.assemble import assemble
+from companion.core.latch_store import save_latch
+from companion.core.session import Session
+from companion.errors import CompanionError, SourceError
 from companion.io.mavlink.commands import PX4_POLICY_PARAMS
 from companion.io.mavlink.link import VehicleLink, policy_warnings
 from companion.io.mqtt.publisher import MqttPublisher, read_password_file
-from companion.respond.stage import (
-    Action,
-    Judgement,
-    Latch,
-    ResponseStage,
-    detector_response_time,
-)
+from companion.io.sources import SourceStats, TelemetrySource, open_source
+from companion.respond.latch import Latch
+from companion.respond.stage import Action, Judgement
 from companion.service import sd_notify
 from companion.service.health import CpuMeter, Latencies, rss_mb
 from companion.service.recorder import FlightRecorder
@@ -114,33 +107,22 @@ class Service:
         self.sleep = sleep
         self._bus = bus
         self.handle_signals = handle_signals
-        model_path, calibration_path = check_against_calibration(settings)
-        self.model_path, self.calibration_path = model_path, calibration_path
-        self.pipeline = Pipeline.from_files(
-            model_path, calibration_path, n_motors=settings.vehicle.n_motors
-        )
-        response = settings.response
-        if dry_run and not response.dry_run:
-            response = replace(response, dry_run=True)
-        self.response_settings = response
-        self.latch_file = latch_path(settings.state_directory)
-        self.previous_latch: Latch | None = load_latch(self.latch_file)
-        self.stage = ResponseStage(
-            response,
-            settings.safety,
-            n_motors=settings.vehicle.n_motors,
-            response_time_s=detector_response_time(self.pipeline),
-            latch=self.previous_latch,
-        )
+        parts = assemble(settings, dry_run=dry_run)
+        self.model_path, self.calibration_path = parts.model_path, parts.calibration_path
+        self.pipeline = parts.pipeline
+        self.response_settings = parts.response
+        self.latch_file = parts.latch_file
+        self.previous_latch: Latch | None = parts.previous_latch
+        self.stage = parts.stage
         self._saved_latch: Latch | None = self.previous_latch
         self.watched = payloads.watched(self.pipeline.calibration)
         self.vehicle_id = settings.mqtt.vehicle_id or settings.vehicle.name
         self.recorder: FlightRecorder | None = None
         self.publisher: MqttPublisher | None = None
         self.link: VehicleLink | None = None
-        self.reader: EscBusReader | None = None
-        self._reader_totals: list[ReaderStats] = []
-        self.core: ServiceCore  # made in run(): the recorder is opened there
+        self.reader: TelemetrySource | None = None
+        self._reader_totals: list[SourceStats] = []
+        self.core: Session  # made in run(): the recorder is opened there
         self.decision_latency = Latencies()
         """Frame arrival (the reader's stamp) to the core's decision, per ESC reading."""
         self.source_latency = Latencies()
@@ -175,7 +157,7 @@ class Service:
                 rotate_mb=s.recorder.rotate_mb,
                 keep_mb=s.recorder.keep_mb,
             )
-        self.core = ServiceCore(
+        self.core = Session(
             self.pipeline,
             self.stage,
             source=s.throttle.source,
@@ -305,27 +287,17 @@ class Service:
 
     async def _can_task(self) -> None:
         backoff = 0.25
-        s = self.settings
-        esc_to_motor = dict(enumerate(s.can.esc_to_motor))
         while True:
             try:
-                bus = (
-                    self._bus
-                    if self._bus is not None
-                    else open_bus(s.can.bus, can_filters=telemetry_filters())
-                )
-                self.reader = EscBusReader(
-                    bus,
-                    esc_to_motor=esc_to_motor,
-                    n_motors=len(esc_to_motor),
+                self.reader = open_source(
+                    self.settings,
                     clock=self.clock,
                     sink=self._on_can_record,
-                    shutdown_bus=self._bus is None,
-                    command_node=s.can.fc_node_id,
+                    connection=self._bus,
                 )
                 backoff = 0.25
                 await self.reader.run()
-            except CanBusError as exc:
+            except SourceError as exc:
                 self.can_failures += 1
                 log.error("CAN: %s (reopening in %.1f s)", exc, backoff)
                 if self.recorder is not None:
@@ -512,7 +484,7 @@ class Service:
             reason=item.describe(),
         )
 
-    def reader_stats(self) -> ReaderStats | None:
+    def reader_stats(self) -> SourceStats | None:
         """The current reader's counts (the last one's after a bus failure)."""
         if self.reader is not None:
             return self.reader.stats()
@@ -590,10 +562,3 @@ class Service:
             "model_sha256": self.pipeline.calibration.model_sha256,
             "latched": None if self.previous_latch is None else self.previous_latch.kind,
         }
-
-
-async def run_service(service: Service) -> int:
-    """Run ``service`` until SIGINT/SIGTERM; the CLI's entry."""
-    with contextlib.suppress(asyncio.CancelledError):
-        return await service.run()
-    return 0

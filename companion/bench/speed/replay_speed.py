@@ -27,7 +27,7 @@ from companion.io.logs.detect import ESC, SETPOINT, EscTable, FlightLog, Setpoin
 from companion.replay.engine import replay
 from companion.replay.run import Options, replay_job
 
-FIXTURE = Path(__file__).resolve().parents[2] / "tests" / "fixtures" / "sim_flight.tlog"
+FIXTURE = Path(__file__).resolve().parents[3] / "tests" / "fixtures" / "sim_flight.tlog"
 
 
 def flight_log(seconds: float) -> tuple[FlightLog, list[MotorArrays]]:

@@ -4,14 +4,13 @@ imported only when used, so ``companion --help`` stays fast on a Raspberry Pi.""
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from collections.abc import Sequence
-from types import ModuleType
 
-from companion.errors import CompanionError
+from companion.util import commands
 
-# name -> (module with add_arguments(parser) and run(args) -> int, one-line help)
+# name -> (module with add_arguments(parser) and run(args) -> int, one-line help); a command
+# made of subcommands (dataset, evaluate, train) gets those two from companion.util.commands
 COMMANDS: dict[str, tuple[str, str]] = {
     "bench": (
         "companion.bench.command",
@@ -60,6 +59,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The parser of ``companion``: each command's options are added only once it is chosen."""
     parser = argparse.ArgumentParser(
         prog="companion",
         description=(
@@ -69,34 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         epilog="Run 'companion COMMAND --help' for the options of a command.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        importlib.import_module(module).add_arguments(p)
+    commands.add_subcommands(parser, COMMANDS, dest="command", metavar="COMMAND")
     return parser
 
 
-def _run(name: str, module: ModuleType, args: argparse.Namespace) -> int:
-    try:
-        return int(module.run(args))
-    except CompanionError as exc:
-        print(f"companion {name}: error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"companion {name}: interrupted", file=sys.stderr)
-        return 130
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
-    if args.command is None:
-        parser.print_help()
-        return 2
-    # a command with subcommands (companion train fit) names the one that runs in command_name;
-    # its own run() dispatches to it
-    name = getattr(args, "command_name", args.command)
-    return _run(name, importlib.import_module(COMMANDS[args.command][0]), args)
+    """``companion ...``: the command's exit code (see :func:`companion.util.commands.main`)."""
+    return commands.main(build_parser(), COMMANDS, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,8 @@ import pytest
 
 from companion import cli
 from companion.dataset import command
-from companion.io.logs.recording import RecordingError, RecordingWriter, read_recording
+from companion.io.logs.recording import RecordingError, read_recording
+from companion.io.logs.recording_writer import RecordingWriter
 from companion.model.reference import build_windows
 from companion.train.windows import (
     DatasetError,

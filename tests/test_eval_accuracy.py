@@ -22,10 +22,10 @@ from companion.analysis.accuracy import (
     FLIGHT_CASE,
     STATS,
     AccuracyReport,
-    plot_errors,
     run_accuracy,
     smooth,
 )
+from companion.analysis.accuracy_plots import plot_errors
 from companion.detect.residuals import SIGNALS, errors, summary
 from companion.errors import CompanionError
 from companion.model import Predictor

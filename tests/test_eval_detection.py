@@ -12,8 +12,9 @@ import pytest
 from numpy.typing import NDArray
 
 from companion.analysis.baselines import Px4Check, StaticModel, tuned_c2t
-from companion.analysis.detection import Verdict, poisson_upper, score
 from companion.analysis.detection_report import bench_sweep_table, sensitivity_table
+from companion.analysis.detection_score import poisson_upper, score
+from companion.analysis.detection_worker import Verdict
 from companion.analysis.scenarios import SWEEP_ONSET, Scenario, bench_sweep_suite, simulate_batch
 from companion.analysis.sensitivity import bench_sweep_score
 from companion.cli import main

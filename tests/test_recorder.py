@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.detect.stream import Assessment, Event
+from companion.detect.assessment import Assessment, Event
 from companion.io.logs.input_log import read_input_log
 from companion.io.logs.recording import read_recording
 from companion.service.recorder import NAME_PATTERN, FlightRecorder, RecorderError
@@ -266,7 +266,7 @@ CHILD = textwrap.dedent(
     """
     import os, sys, signal, json, resource
     from pathlib import Path
-    from companion.detect.stream import Assessment
+    from companion.detect.assessment import Assessment
     from companion.service.recorder import FlightRecorder
     from companion.telemetry import Setpoint
 

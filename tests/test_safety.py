@@ -16,9 +16,11 @@ import numpy as np
 import pytest
 from conftest import require
 
-from companion.analysis import safety_command as sc
+from companion.analysis import detector_response as dr
+from companion.analysis.safety_plots import PlotError
 from companion.cli import main
 from companion.config import airframe
+from companion.config.params import load_airframe_safety
 from companion.errors import CompanionError, ConfigError, InputError
 from companion.respond import safety as sf
 
@@ -225,7 +227,7 @@ def test_bad_values_refused() -> None:
         sf.free_fall_impact_speed(AF, -1.0)
     with pytest.raises(InputError, match="dt"):
         sf.simulate(AF, 1.0, 0.0)
-    with pytest.raises(ConfigError, match=r"mass_kg must be 0.05..50 kg"):
+    with pytest.raises(ConfigError, match=r"^safety\.mass_kg = 0\.0 is outside 0\.05\.\.50 kg$"):
         airframe.AirframeSafety(mass_kg=0.0)
     with pytest.raises(ConfigError, match="unfold_time_s"):
         airframe.AirframeSafety(deploy_time_s=0.1, unfold_time_s=0.2)
@@ -239,22 +241,25 @@ def test_bad_values_refused() -> None:
 def test_shipped_params_are_the_thesis_defaults() -> None:
     path = airframe.shipped_params_path()
     assert path.name == "x500_v1.toml"
-    assert airframe.load_airframe_safety(path) == AF
+    assert load_airframe_safety(path) == AF
 
 
 def test_params_partial_table_keeps_defaults(tmp_path: Path) -> None:
     p = tmp_path / "v.toml"
     p.write_text("[safety]\nmass_kg = 2.5\n[other]\nx = 1\n")
-    assert airframe.load_airframe_safety(p) == replace(AF, mass_kg=2.5)
+    assert load_airframe_safety(p) == replace(AF, mass_kg=2.5)  # other tables: not looked at
 
 
 @pytest.mark.parametrize(
     ("body", "match"),
     [
-        ("[safety]\nmass = 2.0\n", r"unknown key 'mass'"),
+        ("[safety]\nmass = 2.0\n", r"unknown key safety\.mass \(known: mass_kg"),
         ('[safety]\nmass_kg = "2"\n', r"mass_kg must be a number in 0.05..50 kg"),
         ("[safety]\nmass_kg = true\n", r"mass_kg must be a number"),
-        ("[safety]\ndrag_coefficient = 9.0\n", r"drag_coefficient = 9.0 is outside 0.1..3 1"),
+        (
+            "[safety]\ndrag_coefficient = 9.0\n",
+            r"safety\.drag_coefficient = 9\.0 is outside 0\.1\.\.3$",
+        ),
         ("[safety]\ndeploy_time_s = 0.05\n", r"unfold_time_s .* cannot exceed"),
         ("[vehicle]\nmass_kg = 2.0\n", r"no \[safety\] table"),
         ("[safety\n", r"not valid TOML"),
@@ -264,13 +269,13 @@ def test_params_refused_naming_file_and_key(tmp_path: Path, body: str, match: st
     p = tmp_path / "bad.toml"
     p.write_text(body)
     with pytest.raises(ConfigError, match=match) as info:
-        airframe.load_airframe_safety(p)
-    assert str(p) in str(info.value)
+        load_airframe_safety(p)
+    assert str(info.value).startswith(f"{p}: ")
 
 
 def test_params_missing_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot read"):
-        airframe.load_airframe_safety(tmp_path / "none.toml")
+        load_airframe_safety(tmp_path / "none.toml")
 
 
 def test_shipped_params_document_every_field() -> None:
@@ -300,18 +305,18 @@ def _report_rows(kind: str) -> dict[str, dict[str, float]]:
 
 def test_class_medians_are_the_benchmark_report() -> None:
     flight = _report_rows("flight")
-    assert flight == sc.FLIGHT_CLASS_MEDIANS
+    assert flight == dr.FLIGHT_CLASS_MEDIANS
     # every channel of the shipped detector has its statistics
     cal = json.loads(sf_calibration_path().read_text())
     assert {c["name"] for c in cal["channels"]} == set(flight)
     # a stopped motor has none in closed-loop flight: the random set-points' rows
     assert all("motor_stop" not in m for m in flight.values())
     random = _report_rows("random")
-    assert {ch: m["motor_stop"] for ch, m in random.items()} == sc.STOPPED_MOTOR_MEDIANS
+    assert {ch: m["motor_stop"] for ch, m in random.items()} == dr.STOPPED_MOTOR_MEDIANS
 
 
 def test_detector_response_from_the_shipped_calibration() -> None:
-    det = sc.detector_response(None)
+    det = dr.detector_response(None)
     assert det.confirm_samples == 10
     by = {(r.channel, r.fault): r for r in det.channels}
     r = by[("one_step.power.50", "motor_stop")]
@@ -326,7 +331,7 @@ def test_detector_response_from_the_shipped_calibration() -> None:
     d2 = det.fastest["D2"]
     assert d2 is not None
     assert d2.channel.startswith("load.torque.")
-    for fault in sc.FALLING_CLASSES:
+    for fault in dr.FALLING_CLASSES:
         best = det.fastest[fault]
         assert best is not None
         assert best.response_s is not None
@@ -405,7 +410,7 @@ def test_cli_params_and_override(tmp_path: Path, capsys: pytest.CaptureFixture[s
 @pytest.mark.parametrize(
     ("argv", "match"),
     [
-        (["--mass", "-1"], "--mass: mass_kg = -1.0 is outside"),
+        (["--mass", "-1"], r"--mass: safety\.mass_kg = -1\.0 is outside 0\.05\.\.50 kg"),
         (["--unfold-time", "3"], "cannot exceed deploy_time_s"),
         (["--params", "/nonexistent/x.toml"], "cannot read"),
         (["--calibration", "/nonexistent/c.json"], "c.json"),
@@ -446,7 +451,7 @@ def test_cli_plots_without_matplotlib(
 
 
 def test_errors_are_companion_errors() -> None:
-    assert issubclass(sc.PlotError, CompanionError)
+    assert issubclass(PlotError, CompanionError)
 
 
 def test_safety_is_a_low_floor_module() -> None:
@@ -458,7 +463,7 @@ def test_safety_is_a_low_floor_module() -> None:
         "import sys, companion.respond.safety; "
         "bad = [m for m in sys.modules if m.startswith(('companion.', 'matplotlib')) "
         "and m not in ('companion.respond', 'companion.respond.safety', 'companion.config', "
-        "'companion.config.airframe', 'companion.errors')]; print(bad)"
+        "'companion.config.airframe', 'companion.config.spec', 'companion.errors')]; print(bad)"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True

@@ -14,7 +14,7 @@ import pytest
 from conftest import require
 
 from companion import cli
-from companion.io.logs.recording import RecordingWriter
+from companion.io.logs.recording_writer import RecordingWriter
 from companion.model import Predictor, load_model
 from companion.train.windows import WindowSet, save_windows, windows_from_recordings
 

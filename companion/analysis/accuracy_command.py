@@ -195,7 +195,6 @@ def run(args: argparse.Namespace) -> int:
 
     from companion.analysis.accuracy import (  # noqa: PLC0415 (keep --help light)
         plan,
-        plot_errors,
         run_accuracy,
         total_samples,
     )
@@ -240,6 +239,8 @@ def run(args: argparse.Namespace) -> int:
         _write(args.json, json.dumps(doc, allow_nan=False) + "\n", "json")
         print(f"companion evaluate accuracy: JSON in {args.json}", file=sys.stderr)
     if args.plots is not None:
+        from companion.analysis.accuracy_plots import plot_errors  # noqa: PLC0415 (matplotlib)
+
         pngs = plot_errors(report, args.plots)
         print(
             f"companion evaluate accuracy: plots {', '.join(str(p) for p in pngs)}",

@@ -7,8 +7,8 @@
 from __future__ import annotations
 
 import argparse
-import importlib
-from typing import Any
+
+from companion.util.commands import Subcommands
 
 # name -> (module with add_arguments(parser) and run(args) -> int, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -36,23 +36,8 @@ def positive_number(text: str) -> float:
     return value
 
 
-def _load(module: str) -> Any:
-    return importlib.import_module(module)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The sub-subcommands of ``companion evaluate``, one per entry of :data:`SUBCOMMANDS`."""
-    sub = parser.add_subparsers(dest="evaluate_command", metavar="SUBCOMMAND")
-    for name, (module, help_text) in SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        _load(module).add_arguments(p)
-    parser.set_defaults(evaluate_parser=parser)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run the chosen sub-subcommand; without one, print the help and return 2."""
-    name = getattr(args, "evaluate_command", None)
-    if name is None:
-        args.evaluate_parser.print_help()
-        return 2
-    return int(_load(SUBCOMMANDS[name][0]).run(args))
+EVALUATE = Subcommands("evaluate", SUBCOMMANDS)
+# the command's two functions (companion.cli.COMMANDS): the sub-subcommand's options, and the
+# sub-subcommand run (without one: the help, and 2)
+add_arguments = EVALUATE.add_arguments
+run = EVALUATE.run

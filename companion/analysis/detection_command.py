@@ -10,6 +10,7 @@ import dataclasses
 import json
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -17,7 +18,10 @@ from companion.analysis.command import positive_number
 from companion.errors import CompanionError
 
 if TYPE_CHECKING:
+    from companion.analysis.detection import Fitted, Plan
     from companion.analysis.scenarios import Loop
+    from companion.detect.calibration import Calibration
+    from companion.model.predictor import Predictor
 
 DESCRIPTION = """\
 The detection benchmark over simulated scenarios: every condition of the simulator (D1-D4,
@@ -139,76 +143,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Fit, calibrate and evaluate each loop asked for, the extra studies and the adaptation
+    study; print the Markdown report, and write the files asked for."""
     from companion.analysis import detection as det  # noqa: PLC0415 (keep --help light)
-    from companion.analysis import sensitivity  # noqa: PLC0415
     from companion.analysis.detection_report import markdown, plot_examples  # noqa: PLC0415
-    from companion.detect.calibration import (  # noqa: PLC0415
-        CalibrationError,
-        calibration_path_for,
-        load_calibration,
-        model_fingerprint,
-    )
+    from companion.analysis.detection_score import score, verdicts_json  # noqa: PLC0415
+    from companion.detect.calibration import model_fingerprint  # noqa: PLC0415
     from companion.model.default import default_model_path  # noqa: PLC0415
     from companion.model.predictor import Predictor  # noqa: PLC0415
-    from companion.util.hostinfo import (  # noqa: PLC0415
-        cpu_model,
-        source_revision,
-    )
-    from companion.util.progress import Progress  # noqa: PLC0415
+    from companion.util.hostinfo import cpu_model, source_revision  # noqa: PLC0415
 
     model_path = Path(args.model or default_model_path())
     if not model_path.is_file():
         raise DetectionCommandError(f"{model_path}: no such model file")
     predictor = Predictor.from_file(model_path)
-    cal_path = args.calibration or calibration_path_for(model_path)
-    shipped = None
-    source = "calibrated in this run (no calibration file)"
-    if cal_path.is_file():
-        shipped = load_calibration(cal_path)
-        try:
-            shipped.check_model(predictor.model, str(cal_path))
-        except CalibrationError as exc:
-            raise DetectionCommandError(str(exc)) from exc
-        source = f"`{cal_path.name}` (shipped)"
-    elif args.calibration:
-        raise DetectionCommandError(f"{cal_path}: no such calibration file")
-    if args.quick:
-        plan = det.Plan(
-            healthy_hours=2.0,
-            bench_hours=0.5,
-            fault_seeds=2,
-            calibration_hours=3.0,
-            fit_hours=1.0,
-            max_vehicles=16,
-        )
-    else:
-        plan = det.Plan(
-            healthy_hours=args.healthy_hours,
-            bench_hours=args.bench_hours,
-            fault_seeds=args.fault_seeds,
-            fault_seed0=args.fault_seed0,
-            calibration_hours=args.calibration_hours,
-            fit_hours=args.fit_hours,
-        )
-    if plan.fault_seeds < 1:
-        raise DetectionCommandError("--fault-seeds must be at least 1")
-    if not 0 <= plan.fault_seed0 <= 2**31:
-        raise DetectionCommandError(f"--fault-seed0 must be 0..2^31, got {plan.fault_seed0}")
+    shipped, source = _shipped_calibration(args.calibration, model_path, predictor)
+    plan = _plan(args)
     loops: tuple[Loop, ...] = ("open", "closed") if args.loop == "both" else (args.loop,)
     workers = args.workers or det.default_workers()
     machine = f"{cpu_model()}, {os.cpu_count()} cores, revision {source_revision()}"
     t0 = time.perf_counter()
-    bars: dict[str, Progress] = {}
-
-    def progress(phase: str, done: int, total: int) -> None:
-        bar = bars.get(phase)
-        if bar is None:
-            bar = bars[phase] = Progress(total, phase, quiet=args.quiet).__enter__()
-        bar.update(done - bar.done)
-        if done >= total:
-            bar.__exit__(None, None, None)
-            del bars[phase]  # the next loop's phase of the same name gets a bar of its own
-
+    progress = _progress_bars(args.quiet)
     by_loop: dict[str, dict[str, Any]] = {}
     for loop in loops:
         plan = dataclasses.replace(plan, loop=loop)
@@ -216,10 +171,12 @@ def run(args: argparse.Namespace) -> int:
             model_path, plan, shipped=shipped, workers=workers, progress=progress
         )
         verdicts = det.evaluate(model_path, plan, fitted, workers=workers, progress=progress)
-        scored = det.score(verdicts)
+        scored = score(verdicts)
         by_loop[loop] = {"fitted": fitted, "verdicts": verdicts, "scored": scored}
     extra = None
     if not args.no_sensitivity:
+        from companion.analysis import sensitivity  # noqa: PLC0415
+
         # 5 seeds per cell (the benchmark's closed-loop plan), fewer in a smaller plan, one in
         # --quick's (a few minutes' look)
         seeds = 1 if args.quick else min(sensitivity.SENSITIVITY_SEEDS, plan.fault_seeds)
@@ -229,15 +186,7 @@ def run(args: argparse.Namespace) -> int:
         )
     adaptation = None
     if shipped is not None and not args.no_adaptation:
-        aplan = (
-            det.AdaptationPlan(healthy_hours=1.0, fault_seeds=1)
-            if args.quick
-            else (det.AdaptationPlan())
-        )
-        adaptation = det.adaptation_study(
-            model_path, shipped, aplan, workers=workers, progress=progress
-        )
-    wall = time.perf_counter() - t0
+        adaptation = _adaptation(args.quick, model_path, shipped, workers, progress)
     report: dict[str, Any] = {
         "command": "companion evaluate detection"
         + (" --quick" if args.quick else "")
@@ -249,33 +198,15 @@ def run(args: argparse.Namespace) -> int:
         "plan": dataclasses.asdict(plan),
         "workers": workers,
         "machine": machine,
-        "wall_s": wall,
+        "wall_s": time.perf_counter() - t0,
         "c2t_tuned": fitted.c2t,
-        "calibrations": {
-            setup: {name: cal.to_json() for name, cal in cals.items()}
-            for setup, cals in fitted.calibrations.items()
-        },
+        "calibrations": _calibrations_json(fitted),
         "ours_recalibrated_here": {s: c.to_json() for s, c in fitted.ours_recalibrated.items()},
         "scored": scored,
         "adaptation": adaptation,
         "sensitivity": extra,
     }
-    text = markdown(report)
-    if len(by_loop) > 1:
-        # each loop's whole report (its own fit and calibration), then the comparison
-        parts = []
-        for name, got in by_loop.items():
-            fit = got["fitted"]
-            cals = {
-                setup: {name: cal.to_json() for name, cal in c.items()}
-                for setup, c in fit.calibrations.items()
-            }
-            one = dict(report, loop=name, scored=got["scored"], c2t_tuned=fit.c2t)
-            one["calibrations"] = cals
-            parts.append(f"# Flights flown {name} loop\n\n{markdown(one)}")
-        parts.append(loop_comparison({k: v["scored"] for k, v in by_loop.items()}))
-        text = "\n\n".join(parts)
-        report["scored_by_loop"] = {k: v["scored"] for k, v in by_loop.items()}
+    text = markdown(report) if len(by_loop) == 1 else _by_loop_text(report, by_loop)
     print(text)
     if args.markdown:
         args.markdown.write_text(text)
@@ -283,9 +214,120 @@ def run(args: argparse.Namespace) -> int:
         examples = det.examples(model_path, fitted)
         print(f"wrote {plot_examples(examples, args.plots / 'eval_detection_examples.png')}")
     if args.json:
-        report["verdicts"] = det.verdicts_json(verdicts)
+        report["verdicts"] = verdicts_json(verdicts)
         args.json.write_text(json.dumps(report, indent=1, default=_nan_none))
     return 0
+
+
+def _shipped_calibration(
+    asked: Path | None, model_path: Path, predictor: Predictor
+) -> tuple[Calibration | None, str]:
+    """The calibration file of the model (``--calibration``, or the one beside it) when there
+    is one, checked against the model; and the report's words for where ours came from."""
+    from companion.detect.calibration import (  # noqa: PLC0415
+        CalibrationError,
+        calibration_path_for,
+        load_calibration,
+    )
+
+    cal_path = asked or calibration_path_for(model_path)
+    if cal_path.is_file():
+        shipped = load_calibration(cal_path)
+        try:
+            shipped.check_model(predictor.model, str(cal_path))
+        except CalibrationError as exc:
+            raise DetectionCommandError(str(exc)) from exc
+        return shipped, f"`{cal_path.name}` (shipped)"
+    if asked:
+        raise DetectionCommandError(f"{cal_path}: no such calibration file")
+    return None, "calibrated in this run (no calibration file)"
+
+
+def _plan(args: argparse.Namespace) -> Plan:
+    """The benchmark's plan: ``--quick``'s few minutes, or the options' sizes."""
+    from companion.analysis.detection import Plan  # noqa: PLC0415
+
+    if args.quick:
+        plan = Plan(
+            healthy_hours=2.0,
+            bench_hours=0.5,
+            fault_seeds=2,
+            calibration_hours=3.0,
+            fit_hours=1.0,
+            max_vehicles=16,
+        )
+    else:
+        plan = Plan(
+            healthy_hours=args.healthy_hours,
+            bench_hours=args.bench_hours,
+            fault_seeds=args.fault_seeds,
+            fault_seed0=args.fault_seed0,
+            calibration_hours=args.calibration_hours,
+            fit_hours=args.fit_hours,
+        )
+    if plan.fault_seeds < 1:
+        raise DetectionCommandError("--fault-seeds must be at least 1")
+    if not 0 <= plan.fault_seed0 <= 2**31:
+        raise DetectionCommandError(f"--fault-seed0 must be 0..2^31, got {plan.fault_seed0}")
+    return plan
+
+
+def _progress_bars(quiet: bool) -> Callable[[str, int, int], None]:
+    """``progress(phase, done, total)``: a bar per phase, closed when the phase is done."""
+    from companion.util.progress import Progress  # noqa: PLC0415
+
+    bars: dict[str, Progress] = {}
+
+    def progress(phase: str, done: int, total: int) -> None:
+        bar = bars.get(phase)
+        if bar is None:
+            bar = bars[phase] = Progress(total, phase, quiet=quiet).__enter__()
+        bar.update(done - bar.done)
+        if done >= total:
+            bar.__exit__(None, None, None)
+            del bars[phase]  # the next loop's phase of the same name gets a bar of its own
+
+    return progress
+
+
+def _adaptation(
+    quick: bool,
+    model_path: Path,
+    shipped: Calibration,
+    workers: int,
+    progress: Callable[[str, int, int], None],
+) -> dict[str, Any]:
+    """The adaptation study, at ``--quick``'s size or the benchmark's."""
+    from companion.analysis.detection_adaptation import (  # noqa: PLC0415
+        AdaptationPlan,
+        adaptation_study,
+    )
+
+    aplan = AdaptationPlan(healthy_hours=1.0, fault_seeds=1) if quick else AdaptationPlan()
+    return adaptation_study(model_path, shipped, aplan, workers=workers, progress=progress)
+
+
+def _calibrations_json(fitted: Fitted) -> dict[str, Any]:
+    return {
+        setup: {name: cal.to_json() for name, cal in cals.items()}
+        for setup, cals in fitted.calibrations.items()
+    }
+
+
+def _by_loop_text(report: dict[str, Any], by_loop: dict[str, dict[str, Any]]) -> str:
+    """Each loop's whole report (its own fit and calibration), then the comparison; the
+    report gets ``scored_by_loop``."""
+    from companion.analysis.detection_report import markdown  # noqa: PLC0415
+
+    parts = []
+    for name, got in by_loop.items():
+        fit = got["fitted"]
+        one = dict(report, loop=name, scored=got["scored"], c2t_tuned=fit.c2t)
+        one["calibrations"] = _calibrations_json(fit)
+        parts.append(f"# Flights flown {name} loop\n\n{markdown(one)}")
+    parts.append(loop_comparison({k: v["scored"] for k, v in by_loop.items()}))
+    report["scored_by_loop"] = {k: v["scored"] for k, v in by_loop.items()}
+    return "\n\n".join(parts)
 
 
 def loop_comparison(scored: dict[str, dict[str, Any]], detector: str = "companion") -> str:

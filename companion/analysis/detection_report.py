@@ -7,7 +7,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from companion.analysis.detection import DETECTORS, LABELS
+from companion.analysis.detection_worker import DETECTORS, LABELS
 from companion.analysis.diagnosis_score import diagnosis_table
 
 TARGETS = {

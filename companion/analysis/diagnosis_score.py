@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any, Final, Protocol
 
-from companion.detect.diagnosis import DIAGNOSES
+from companion.kinds import DIAGNOSES
 from companion.sim.conditions import BLADE_CUTS, effect, parse_condition
 from companion.sim.vehicle_params import X500, VehicleParams
 
@@ -62,7 +62,7 @@ def diagnosis_score(verdicts: Sequence[_Verdict], det: str = "companion") -> dic
             and (t := v.fault_t.get(det)) is not None
             and (v.onset_t is None or t >= v.onset_t)
         ]
-        counts = {d: sum(1 for v in found if v.diagnosis == d) for d in DIAGNOSES}
+        counts: dict[str, int] = {d: sum(1 for v in found if v.diagnosis == d) for d in DIAGNOSES}
         base = parse_condition(cond)[0]  # D2*4 (the sensitivity study's) is still D2
         ok = counts.get(EXPECTED.get(base, ""), 0)
         right += ok

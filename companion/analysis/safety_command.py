@@ -1,8 +1,9 @@
 """``companion safety``: how high must I fly, and how fast must I detect (thesis 5.3).
 
 The falling-object and parachute models are :mod:`companion.respond.safety`; this module adds the
-shipped detector's response time (eqs. 21 and 18 from its calibration and the benchmark's
-fault statistics), the terminal report, ``--json`` and the plots.
+terminal report and ``--json``, with the shipped detector's response time (eqs. 21 and 18 from
+its calibration and the benchmark's fault statistics: :mod:`companion.analysis.detector_response`)
+and the plots (:mod:`companion.analysis.safety_plots`).
 
 ``companion --help`` imports this module for its options, so it imports only
 :mod:`companion.respond.safety` (NumPy) at the top: the calibration loader, the model and matplotlib
@@ -16,85 +17,18 @@ import json
 import math
 import sys
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Final
+from typing import Any
 
-from companion.config import airframe
-from companion.errors import CompanionError, InputError
-from companion.respond import safety as sf
-
-# docs/evaluation-detection-closed.md (the closed-loop benchmark of the shipped detector),
-# "Why: the statistics before the threshold", the `flight` rows: each fault class's median
-# statistic from 1 s after a mid-run onset (median over runs), eq. 21's E_t. A stopped motor
-# has none in closed-loop flight (the quadrotor falls and the crash disarms it about as soon
-# as the medians start): its E_t are the `random` rows', the same vehicle with set-points
-# that keep commanding the stopped motor. tests/test_safety.py checks both against that
-# report, so a new benchmark that changes them fails the tests until they are copied here.
-FLIGHT_CLASS_MEDIANS: Final[Mapping[str, Mapping[str, float]]] = {
-    "free_run.power.50": {
-        "D1": 0.006, "D2": 0.032, "D3": 0.029, "D4": 0.047, "bearing_wear": 0.076,
-        "hot_esc": 0.010, "magnet_weakening": 0.241, "prop_loss": 0.253,
-    },
-    "free_run.rpm.50": {
-        "D1": 0.001, "D2": 0.003, "D3": 0.003, "D4": 0.004, "bearing_wear": 0.010,
-        "hot_esc": 0.002, "magnet_weakening": 0.055, "prop_loss": 0.033,
-    },
-    "one_step.power.50": {
-        "D1": 0.015, "D2": 0.031, "D3": 0.017, "D4": 0.016, "bearing_wear": 0.020,
-        "hot_esc": 0.015, "magnet_weakening": 0.348, "prop_loss": 0.168,
-    },
-    "one_step.power.150": {
-        "D1": 0.015, "D2": 0.030, "D3": 0.017, "D4": 0.015, "bearing_wear": 0.020,
-        "hot_esc": 0.014, "magnet_weakening": 0.348, "prop_loss": 0.168,
-    },
-    "one_step.rpm.5": {
-        "D1": 0.002, "D2": 0.003, "D3": 0.002, "D4": 0.002, "bearing_wear": 0.002,
-        "hot_esc": 0.002, "magnet_weakening": 0.023, "prop_loss": 0.068,
-    },
-    "load.torque.10": {
-        "D1": 0.031, "D2": 0.163, "D3": 0.124, "D4": 0.180, "bearing_wear": 0.170,
-        "hot_esc": 0.004, "magnet_weakening": 0.018, "prop_loss": 0.497,
-    },
-    "load.torque.25": {
-        "D1": 0.033, "D2": 0.169, "D3": 0.126, "D4": 0.181, "bearing_wear": 0.172,
-        "hot_esc": 0.003, "magnet_weakening": 0.019, "prop_loss": 0.496,
-    },
-    "load.torque.150": {
-        "D1": 0.033, "D2": 0.172, "D3": 0.127, "D4": 0.181, "bearing_wear": 0.173,
-        "hot_esc": 0.003, "magnet_weakening": 0.020, "prop_loss": 0.498,
-    },
-    "load.emf.50": {
-        "D1": 0.000, "D2": 0.000, "D3": 0.000, "D4": 0.000, "bearing_wear": 0.000,
-        "hot_esc": 0.000, "magnet_weakening": 0.091, "prop_loss": 0.004,
-    },
-    "thermal.temperature.50": {
-        "D1": 0.003, "D2": 0.005, "D3": 0.003, "D4": 0.009, "bearing_wear": 0.004,
-        "hot_esc": 0.138, "magnet_weakening": 0.011, "prop_loss": 0.003,
-    },
-}  # fmt: skip
-STOPPED_MOTOR_MEDIANS: Final[Mapping[str, float]] = {
-    "free_run.power.50": 0.858,
-    "free_run.rpm.50": 0.991,
-    "one_step.power.50": 1.000,
-    "one_step.power.150": 1.000,
-    "one_step.rpm.5": 1.000,
-    "load.torque.10": 0.524,
-    "load.torque.25": 0.523,
-    "load.torque.150": 0.520,
-    "load.emf.50": 0.000,
-    "thermal.temperature.50": 0.021,
-}  # fmt: skip
-"""``motor_stop``'s E_t per channel, from the report's ``random`` rows (above)."""
-CLASS_SOURCE: Final = (
-    "docs/evaluation-detection-closed.md 'Why: the statistics before the threshold', flight "
-    "rows (a stopped motor: random rows): the median statistic from 1 s after a mid-run onset"
+from companion.analysis.detector_response import (
+    FALLING_CLASSES,
+    SAMPLE_PERIOD_S,
+    detector_response,
 )
-FALLING_CLASSES: Final = ("motor_stop", "prop_loss")
-"""The faults that bring a multirotor down (a quadrotor cannot fly on three propellers): the
-response time that matters for the parachute is the slowest of these."""
-SAMPLE_PERIOD_S: Final = 0.01
-"""s: 100 Hz ESC telemetry (DESIGN.md), the thesis' t^bm."""
+from companion.analysis.safety_plots import write_plots
+from companion.config import airframe
+from companion.respond import safety as sf
 
 DESCRIPTION = """\
 How high must I fly, and how fast must I detect? The falling-object model of the thesis
@@ -147,8 +81,7 @@ def _positive(text: str) -> float:
 
 def _range(name: str) -> str:
     spec = airframe.AIRFRAME_FIELDS[name]
-    default = getattr(airframe.X500_V1, name)
-    return f"{spec.unit}, {spec.low:g}..{spec.high:g}; X500 default {default:g}"
+    return f"{spec.unit or '1'}, {spec.low:g}..{spec.high:g}; X500 default {spec.default:g}"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -236,264 +169,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-# --- the shipped detector's response time (eqs. 21, 18) ---------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class ClassResponse:
-    """Eq. 21 and 18 for one channel and fault class (statistic units as the channel's)."""
-
-    channel: str
-    fault: str
-    e_s: float  # healthy level
-    e_f: float  # threshold
-    e_t: float  # the class's median statistic
-    n_inpf: int
-    d_filter: int | None  # samples; None: the average never crosses
-    response_s: float | None  # d_filter + confirmation, s
-    d_filter_bound: int | None  # with e_s = 0: the longest delay the healthy level allows
-    response_bound_s: float | None
-
-
-@dataclass(frozen=True, slots=True)
-class DetectorResponse:
-    """The shipped detector's eq. 21/18 response, per channel and class, and per class the
-    fastest channel (a fault is any channel confirmed)."""
-
-    calibration: str
-    sample_period_s: float
-    confirm_samples: int
-    sources: Mapping[str, str]
-    channels: tuple[ClassResponse, ...]
-    fastest: Mapping[str, ClassResponse | None]
-
-
-def detector_response(
-    calibration_path: Path | None, sample_period_s: float = SAMPLE_PERIOD_S
-) -> DetectorResponse:
-    """Eq. 21 per channel and fault class from a calibration (default the shipped one).
-
-    E_s is the calibration's GEV location of the healthy 10 s block maxima (the typical
-    largest healthy value; the healthy mean is not stored and is lower), E_f the threshold,
-    E_t the class's median statistic in simulated flight (:data:`FLIGHT_CLASS_MEDIANS`),
-    n_inpf the channel's n_filt. A lower healthy level lengthens the delay, so the bound with
-    E_s = 0 is given too.
-    """
-    from companion.detect.calibration import (  # noqa: PLC0415 (heavy: numpy, the model)
-        calibration_path_for,
-        load_calibration,
-    )
-    from companion.model.default import default_model_path  # noqa: PLC0415
-
-    path = calibration_path or calibration_path_for(default_model_path())
-    cal = load_calibration(path)
-    confirm = cal.config.confirm_samples
-    rows: list[ClassResponse] = []
-    for chan, ch_cal in zip(cal.config.channels, cal.channels, strict=True):
-        medians = FLIGHT_CLASS_MEDIANS.get(ch_cal.name)
-        if medians is None:
-            continue  # a calibration of other channels: no benchmark statistics for them
-        medians = {**medians, "motor_stop": STOPPED_MOTOR_MEDIANS[ch_cal.name]}
-        e_s = max(0.0, ch_cal.gev_location)
-        e_f = ch_cal.threshold
-        for fault, e_t in medians.items():
-            d = sf.d_filter(e_s, e_f, e_t, chan.n_filt)
-            d0 = sf.d_filter(0.0, e_f, e_t, chan.n_filt)
-            rows.append(
-                ClassResponse(
-                    channel=ch_cal.name,
-                    fault=fault,
-                    e_s=e_s,
-                    e_f=e_f,
-                    e_t=e_t,
-                    n_inpf=chan.n_filt,
-                    d_filter=d,
-                    response_s=None if d is None else sf.response_time(sample_period_s, d, confirm),
-                    d_filter_bound=d0,
-                    response_bound_s=(
-                        None if d0 is None else sf.response_time(sample_period_s, d0, confirm)
-                    ),
-                )
-            )
-    if not rows:
-        raise InputError(
-            f"{path}: none of its channels ({', '.join(c.name for c in cal.channels)}) has "
-            "benchmark statistics (known: " + ", ".join(FLIGHT_CLASS_MEDIANS) + ")"
-        )
-    faults = list(dict.fromkeys(r.fault for r in rows))
-    fastest: dict[str, ClassResponse | None] = {}
-    for fault in faults:
-        hits = [r for r in rows if r.fault == fault and r.response_s is not None]
-        fastest[fault] = min(hits, key=lambda r: r.response_s or 0.0) if hits else None
-    return DetectorResponse(
-        calibration=str(path),
-        sample_period_s=sample_period_s,
-        confirm_samples=confirm,
-        sources={
-            "E_s": f"{path}: each channel's gev_location (healthy 10 s block maxima)",
-            "E_f": f"{path}: each channel's threshold",
-            "E_t": CLASS_SOURCE,
-            "n_inpf": f"{path}: config.channels[].n_filt",
-            "confirm_samples": f"{path}: config.confirm_samples",
-            "t_bm": f"--sample-period ({sample_period_s:g} s)",
-        },
-        channels=tuple(rows),
-        fastest=fastest,
-    )
-
-
-# --- plots (Figures 23-24 of the thesis, and the height answers) -----------------------------
-
-
-class PlotError(CompanionError):
-    """Plotting is not possible here (matplotlib missing) or the output cannot be written."""
-
-
-def _pyplot() -> Any:
-    try:
-        import matplotlib  # noqa: PLC0415 (the optional `plot` extra, imported on demand)
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt  # noqa: PLC0415
-    except ImportError as exc:
-        raise PlotError(
-            "--plots needs matplotlib: pip install 'companion[plot]' (or pip install matplotlib)"
-        ) from exc
-    return plt
-
-
-def _limits(ax: Any, energy_j: float) -> None:
-    ax.axhline(
-        sf.SKULL_FRACTURE_J, color="tab:orange", ls="--", lw=1, label="19.8 J skull fracture"
-    )
-    ax.axhline(sf.FATAL_J, color="tab:red", ls="--", lw=1, label="99 J fatal")
-    if energy_j not in (sf.SKULL_FRACTURE_J, sf.FATAL_J):
-        ax.axhline(energy_j, color="k", ls=":", lw=1, label=f"{energy_j:g} J limit")
-
-
-def write_plots(
-    af: airframe.AirframeSafety,
-    out_dir: Path,
-    *,
-    height: float,
-    response_s: float,
-    energy_j: float,
-    detector: Mapping[str, Any],
-) -> list[Path]:
-    """Write safety_fall.png (Figures 23 and 24: velocity and energy over time, free fall and
-    with the parachute), safety_energy_height.png (impact energy against flight height) and
-    safety_budget.png (the response budget against flight height, with the detector's
-    response times)."""
-    import numpy as np  # noqa: PLC0415
-
-    plt = _pyplot()
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise PlotError(f"{out_dir}: cannot create: {exc.strerror or exc}") from exc
-    written: list[Path] = []
-
-    def save(fig: Any, name: str) -> None:
-        path = out_dir / name
-        try:
-            fig.savefig(path, dpi=110)
-        except OSError as exc:
-            raise PlotError(f"{path}: cannot write: {exc.strerror or exc}") from exc
-        finally:
-            plt.close(fig)
-        written.append(path)
-
-    # Figures 23-24: over time, from the fault (t0 = 0, v0 = 0 as in the thesis).
-    t_end = max(4.0, response_s + af.deploy_time_s + 2.0)
-    fig, axes = plt.subplots(2, 2, figsize=(11, 6.5), sharex=True)
-    commands = sorted({sf.THESIS_RESPONSE_S, response_s})
-    panels: list[tuple[str, list[float | None]]] = [("free fall (Figure 23)", [None])]
-    if af.has_parachute:
-        panels.append(("with the parachute (Figure 24)", list(commands)))
-    for col, (title, t_cmds) in enumerate(panels):
-        ax_v, ax_e = axes[0][col], axes[1][col]
-        for t_cmd, style in zip(t_cmds, ("-", "--"), strict=False):
-            tr = sf.simulate(af, t_end, 0.002, t_cmd)
-            label = "free fall" if t_cmd is None else f"command at {t_cmd:.2f} s"
-            ax_v.plot(tr.t, tr.v, color="tab:blue", ls=style, label=label)
-            ax_e.plot(tr.t, tr.energy, color="tab:purple", ls=style, label=label)
-            if t_cmd is not None:
-                t_open = t_cmd + af.deploy_time_s
-                for ax in (ax_v, ax_e):
-                    ax.axvspan(t_open - af.unfold_time_s, t_open, color="tab:green", alpha=0.2)
-        ax_v.set_ylabel("falling velocity (m/s)")
-        ax_v.set_title(title)
-        ax_v.grid(alpha=0.3)
-        ax_v.legend(loc="lower right", fontsize=8)
-        _limits(ax_e, energy_j)
-        ax_e.set_ylabel("impact energy (J)")
-        ax_e.set_xlabel("time since the fault (s); green: canopy unfolding")
-        ax_e.grid(alpha=0.3)
-        ax_e.legend(loc="upper left", fontsize=8)
-    if len(panels) == 1:
-        axes[0][1].axis("off")
-        axes[1][1].axis("off")
-    fig.suptitle(f"Falling {af.mass_kg:g} kg aircraft (thesis eqs. 22-26)")
-    fig.tight_layout()
-    save(fig, "safety_fall.png")
-
-    # Impact energy against flight height.
-    h_max = max(40.0, 2 * height)
-    hs = np.linspace(0.0, h_max, 401)
-    fig, ax = plt.subplots(figsize=(8, 5))
-    ax.plot(hs, [sf.free_fall_impact_energy(af, float(h)) for h in hs], label="termination")
-    if af.has_parachute:
-        for t_cmd, style in ((0.0, ":"), (sf.THESIS_RESPONSE_S, "--"), (response_s, "-")):
-            e = [sf.parachute_impact_energy(af, float(h), t_cmd) for h in hs]
-            ax.plot(hs, e, ls=style, label=f"parachute, command at {t_cmd:.2f} s")
-    _limits(ax, energy_j)
-    ax.axvline(height, color="gray", lw=1, label=f"--height {height:g} m")
-    ax.set_yscale("log")
-    ax.set_ylim(1.0, None)
-    ax.set_xlabel("flight height (m)")
-    ax.set_ylabel("impact energy (J, log)")
-    ax.set_title("Impact energy by flight height")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    save(fig, "safety_energy_height.png")
-
-    # The response budget against flight height.
-    if af.has_parachute:
-        hb = np.linspace(0.0, max(60.0, 2 * height), 61)
-        budget = [sf.response_budget(af, float(h), energy_j) for h in hb]
-        y = [np.nan if b is None or math.isinf(b) else b for b in budget]
-        fig, ax = plt.subplots(figsize=(8, 5))
-        ax.plot(hb, y, color="tab:blue", label="budget: longest fault-to-command time")
-        h_term = sf.max_termination_height(af, energy_j)
-        if math.isfinite(h_term):
-            ax.axvspan(0, h_term, color="tab:green", alpha=0.2, label="termination safe")
-        colors = iter(plt.rcParams["axes.prop_cycle"].by_key()["color"][1:])
-        for fault, c in detector.items():
-            if c is None or fault not in (*FALLING_CLASSES, "magnet_weakening"):
-                continue
-            ax.axhline(
-                c["response_s"], ls="--", lw=1, color=next(colors),
-                label=f"detector, {fault}: {c['response_s']:.2f} s",
-            )  # fmt: skip
-        ax.axvline(height, color="gray", lw=1, label=f"--height {height:g} m")
-        ax.set_xlabel("flight height (m)")
-        ax.set_ylabel("response budget (s)")
-        ax.set_ylim(0, None)
-        ax.set_title(f"Time from fault to parachute command for <= {energy_j:g} J")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper left")
-        fig.tight_layout()
-        save(fig, "safety_budget.png")
-    return written
-
-
 # --- the command ------------------------------------------------------------------------------
 
 
 def _airframe(args: argparse.Namespace) -> tuple[airframe.AirframeSafety, str]:
     if args.params is not None:
-        af = airframe.load_airframe_safety(args.params)
+        from companion.config.params import load_airframe_safety  # noqa: PLC0415 (see top)
+
+        af = load_airframe_safety(args.params)
         source = str(args.params)
     else:
         af = airframe.X500_V1

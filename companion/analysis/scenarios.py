@@ -41,7 +41,6 @@ from companion.sim.vehicle_params import X500, VehicleParams
 Kind = Literal["bench", "random", "flight"]
 KINDS: tuple[Kind, ...] = ("bench", "random", "flight")
 Loop = Literal["open", "closed"]
-LOOPS: tuple[Loop, ...] = ("open", "closed")
 FLIGHT_SEED0 = 70_000
 """A flight scenario's mission, wind and noise seed is this plus its seed (both loops)."""
 RATE_HZ = 100.0

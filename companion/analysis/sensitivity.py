@@ -16,17 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.analysis.detection import (
-    MODEL_DETECTORS,
-    Fitted,
-    Plan,
-    Verdict,
-    _delay,
-    _percentile,
-    evaluate_scenarios,
-    score,
-    verdicts_json,
-)
+from companion.analysis.detection import Fitted, Plan, evaluate_scenarios
+from companion.analysis.detection_score import fault_delay, percentile, score, verdicts_json
+from companion.analysis.detection_worker import MODEL_DETECTORS, Verdict
 from companion.analysis.scenarios import Scenario, bench_sweep_suite, fault_suite
 from companion.sim.conditions import DAMAGED, louder
 from companion.sim.vehicle_params import X500, VehicleParams
@@ -127,11 +119,11 @@ def bench_sweep_score(
             row["runs"] += 1
             if v.condition == "healthy":
                 row["detected"] += v.fault_t.get(det) is not None
-            elif (d := _delay(v, det)) is not None:
+            elif (d := fault_delay(v, det)) is not None:
                 row["detected"] += 1
                 row["delays"].append(d)
     for cells in out.values():
         for rows in cells.values():
             for row in rows.values():
-                row["delay_median_s"] = _percentile(row.pop("delays"), 50)
+                row["delay_median_s"] = percentile(row.pop("delays"), 50)
     return out

@@ -8,17 +8,17 @@ and the windowing come in when a sub-subcommand runs.
 from __future__ import annotations
 
 import argparse
-import importlib
 import textwrap
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from companion.util.commands import Subcommands
 
 if TYPE_CHECKING:
     from companion.train.windows import WindowSet
 
-# name -> (target, one-line help). The target is "package.module" (its add_arguments(parser)
-# and run(args) -> int, the contract of companion.cli.COMMANDS) or "package.module:Object" for
-# an object with those two functions, so a sub-subcommand can live beside the code it drives.
+# name -> (target, one-line help), a companion.util.commands.Table: "package.module" or
+# "package.module:Object", so a sub-subcommand can live beside the code it drives.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "windows": (
         "companion.dataset.command:WindowsCommand",
@@ -36,28 +36,11 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def _load(target: str) -> Any:
-    module_name, _, attribute = target.partition(":")
-    module = importlib.import_module(module_name)
-    return getattr(module, attribute) if attribute else module
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The sub-subcommands of ``companion dataset``, one per entry of :data:`SUBCOMMANDS`."""
-    sub = parser.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")
-    for name, (target, help_text) in SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        _load(target).add_arguments(p)
-    parser.set_defaults(dataset_parser=parser)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run the chosen sub-subcommand; without one, print the help and return 2."""
-    name = getattr(args, "dataset_command", None)
-    if name is None:
-        args.dataset_parser.print_help()
-        return 2
-    return int(_load(SUBCOMMANDS[name][0]).run(args))
+DATASET = Subcommands("dataset", SUBCOMMANDS)
+# the command's two functions (companion.cli.COMMANDS): the sub-subcommand's options, and the
+# sub-subcommand run (without one: the help, and 2)
+add_arguments = DATASET.add_arguments
+run = DATASET.run
 
 
 # -- companion dataset windows ----------------------------------------------------------------

@@ -70,11 +70,6 @@ class Model:
     provenance: Mapping[str, Any] = field(default_factory=dict)
 
     @property
-    def n_inputs(self) -> int:
-        """Inputs of the first layer: 6 per step for RNN/LSTM, 1 + 5 n_hist for the NN."""
-        return 1 + 5 * self.n_hist if self.arch == "nn" else 6
-
-    @property
     def gates(self) -> int:
         return 4 if self.arch == "lstm" else 1
 

@@ -17,7 +17,6 @@ boot id), a new pair past ``rotate_mb``, the oldest pairs deleted past ``keep_mb
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import os
@@ -28,12 +27,14 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Final
 
-from companion.detect.stream import Assessment
+from companion.detect.assessment import Assessment
 from companion.errors import CompanionError
 from companion.io.logs import input_log
 from companion.io.logs.input_log import Scalar
-from companion.io.logs.recording import DECIMALS, RecordingError, RecordingWriter
+from companion.io.logs.recording import DECIMALS, RecordingError
+from companion.io.logs.recording_writer import RecordingWriter
 from companion.service.logs import log_fields
+from companion.service.recorder_files import LineFile, WriteGuard
 from companion.telemetry import EscReading, Setpoint, VehicleState
 
 log = logging.getLogger("companion.recorder")
@@ -91,106 +92,6 @@ def _text(value: str) -> str:
     return _FORBIDDEN_TEXT.sub("_", value)
 
 
-class _Guard:
-    """One file's error accounting: count, log the first error of an episode and its end,
-    refuse to try again before ``retry_s`` has passed."""
-
-    def __init__(self, what: str, clock: Callable[[], float], retry_s: float) -> None:
-        self.what, self.clock, self.retry_s = what, clock, retry_s
-        self.failing = False
-        self.retry_at = -math.inf
-        self.errors = 0
-        self.dropped = 0
-        self._episode_errors = 0
-        self._episode_dropped = 0
-
-    def allowed(self) -> bool:
-        if self.failing and self.clock() < self.retry_at:
-            self.drop()
-            return False
-        return True
-
-    def drop(self) -> None:
-        self.dropped += 1
-        self._episode_dropped += 1
-
-    def failed(self, path: Path, exc: BaseException) -> None:
-        self.errors += 1
-        self._episode_errors += 1
-        self.drop()
-        self.retry_at = self.clock() + self.retry_s
-        if not self.failing:
-            self.failing = True
-            reason = getattr(exc, "strerror", None) or str(exc)
-            log_fields(
-                log,
-                logging.ERROR,
-                f"recorder: cannot write the {self.what} ({reason}); dropping lines, "
-                f"retrying every {self.retry_s:g} s",
-                event="recorder_error",
-                file=str(path),
-                error=reason,
-            )
-
-    def succeeded(self, path: Path) -> None:
-        if self.failing:
-            self.failing = False
-            log_fields(
-                log,
-                logging.WARNING,
-                f"recorder: writing the {self.what} again after {self._episode_errors} "
-                f"error(s), {self._episode_dropped} line(s) lost",
-                event="recorder_recovered",
-                file=str(path),
-                errors=self._episode_errors,
-                lost=self._episode_dropped,
-            )
-            self._episode_errors = self._episode_dropped = 0
-
-
-class _LineFile:
-    """An append-only file of whole lines on a raw descriptor: a line that fails half-written
-    is cut off (ftruncate to the last whole line) before the next one is written."""
-
-    def __init__(self, path: Path, first: bytes, *, overwrite: bool) -> None:
-        self.path = path
-        flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC
-        flags |= os.O_TRUNC if overwrite else os.O_EXCL
-        self._fd = os.open(path, flags, 0o644)
-        self.size = 0  # bytes of whole lines
-        self._dirty = False
-        try:
-            self.write(first)
-        except BaseException:
-            os.close(self._fd)
-            self._fd = -1
-            raise
-
-    def write(self, data: bytes) -> None:
-        """Write ``data`` (whole lines) or raise OSError having written none of it."""
-        if self._fd < 0:
-            raise OSError(f"{self.path}: closed")
-        if self._dirty:
-            os.ftruncate(self._fd, self.size)
-            self._dirty = False
-        view, done = memoryview(data), 0
-        try:
-            while done < len(data):
-                done += os.write(self._fd, view[done:])
-        except OSError:
-            self._dirty = done > 0
-            raise
-        self.size += len(data)
-
-    def close(self) -> None:
-        if self._fd >= 0:
-            fd, self._fd = self._fd, -1
-            if self._dirty:  # leave whole lines only, if the disk lets us
-                with contextlib.suppress(OSError):
-                    os.ftruncate(fd, self.size)
-            os.close(fd)
-
-
 class FlightRecorder:
     """The CSV and the input log of one power-on (module docstring).
 
@@ -241,10 +142,10 @@ class FlightRecorder:
         self.seq = self._first_seq()
         self.files: list[tuple[Path, Path]] = []
         """Every pair started, in order (a pair's files exist once written to)."""
-        self._csv_guard = _Guard("CSV recording", clock, retry_s)
-        self._log_guard = _Guard("input log", clock, retry_s)
+        self._csv_guard = WriteGuard("CSV recording", clock, retry_s)
+        self._log_guard = WriteGuard("input log", clock, retry_s)
         self._csv: RecordingWriter | None = None
-        self._log: _LineFile | None = None
+        self._log: LineFile | None = None
         self._csv_size = 0
         self._csv_tried = self._log_tried = False  # this pair's file was attempted before
         self._closed_bytes = 0  # bytes of the pairs closed so far
@@ -325,7 +226,7 @@ class FlightRecorder:
         )
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            self._log = _LineFile(self.log_path, header, overwrite=overwrite)
+            self._log = LineFile(self.log_path, header, overwrite=overwrite)
             self._created += 1
         except OSError as exc:
             self._log_guard.failed(self.log_path, exc)
@@ -397,7 +298,7 @@ class FlightRecorder:
 
     def reading(self, r: EscReading) -> None:
         """An ESC reading to the input log (every field, both stamps, full precision)."""
-        self._error_counts[r.esc_index] = int(r.error_count)
+        self._error_counts[r.motor] = int(r.error_count)
         self._line(input_log.reading_line, r)
 
     def setpoint(self, sp: Setpoint) -> None:
@@ -428,7 +329,7 @@ class FlightRecorder:
             raise RecorderError(f"recorder record {kind!r}: {exc}") from None
         self._write_log(line)
 
-    def _gate(self, guard: _Guard) -> bool:
+    def _gate(self, guard: WriteGuard) -> bool:
         """Whether to try writing now (a closed recorder or a failing file drops the line)."""
         if self._closed:
             guard.drop()

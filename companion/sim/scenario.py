@@ -41,10 +41,6 @@ class SimRecording:
     """t, motor, throttle, rpm, voltage, current, temperature, error_count, label."""
     metadata: Mapping[str, Any] = field(default_factory=dict)
 
-    @property
-    def n_rows(self) -> int:
-        return len(self.columns["t"])
-
     def motor(self, i: int) -> dict[str, NDArray[Any]]:
         """The rows of motor ``i``."""
         rows = self.columns["motor"] == i

@@ -21,13 +21,10 @@ import random
 import socket
 import threading
 import time
-from typing import Final
 
 import can
 
 from companion.io.dronecan import RAW_COMMAND_ID
-
-MAX_BUFFER: Final = 4 << 20
 
 
 class SocketcandRelay:

@@ -9,7 +9,6 @@ beside the code they drive (their modules are light at parse time as well).
 from __future__ import annotations
 
 import argparse
-import importlib
 import importlib.util
 import math
 import sys
@@ -18,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from companion.errors import CompanionError
+from companion.util.commands import Subcommands
 
 if TYPE_CHECKING:
     from companion.train.config import TrainConfig
@@ -72,9 +72,17 @@ DIR gets search.json (every result: --resume continues an interrupted search), t
 example:
   companion train search data/training_windows.npz -o search/ --epochs 15 --max-windows 150000"""
 
-# subcommands that live beside the code they drive: name -> (module with add_arguments(parser)
-# and run(args) -> int, one-line help)
-ELSEWHERE: dict[str, tuple[str, str]] = {
+# name -> (target, one-line help), a companion.util.commands.Table: fit and search are here,
+# adapt and calibrate live beside the code they drive
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "fit": (
+        "companion.train.command:FitCommand",
+        "fit one prediction model on a windows file (torch)",
+    ),
+    "search": (
+        "companion.train.command:SearchCommand",
+        "the thesis' architecture search: candidates, their losses and Table 2",
+    ),
     "adapt": (
         "companion.train.adapt_command",
         "recalibrate (or fine-tune) a model for a new airframe from a healthy recording",
@@ -131,40 +139,64 @@ def _widths(text: str) -> tuple[int, ...]:
     return tuple(int(POSITIVE_INT(part)) for part in text.split(","))
 
 
+def _say_what_to_do(parser: argparse.ArgumentParser) -> int:
+    """``companion train`` alone: the usage and what there is to do, on stderr; 2."""
+    parser.print_usage(sys.stderr)
+    print(
+        "companion train: error: say what to do: companion train fit, search, adapt or "
+        "calibrate (companion train --help describes each)",
+        file=sys.stderr,
+    )
+    return 2
+
+
+TRAIN = Subcommands(
+    "train", SUBCOMMANDS, title="subcommands", name_subcommands=True, missing=_say_what_to_do
+)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``companion train`` and its subcommands, each with its own options."""
     parser.description = OVERVIEW
     parser.epilog = OVERVIEW_EPILOG
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.set_defaults(train_parser=parser, train_command=None)
-    sub = parser.add_subparsers(dest="train_command", metavar="SUBCOMMAND", title="subcommands")
-    raw = argparse.RawDescriptionHelpFormatter
-    fit = sub.add_parser(
-        "fit",
-        help="fit one prediction model on a windows file (torch)",
-        description=FIT_DESCRIPTION,
-        epilog=FIT_EPILOG,
-        formatter_class=raw,
-    )
-    _add_inputs(fit, "the model to write (.npz)")
-    _add_model(fit)
-    _add_training(fit)
-    fit.set_defaults(train_parser=fit, command_name="train fit")
-    search = sub.add_parser(
-        "search",
-        help="the thesis' architecture search: candidates, their losses and Table 2",
-        description=SEARCH_DESCRIPTION,
-        epilog=SEARCH_EPILOG,
-        formatter_class=raw,
-    )
-    _add_inputs(search, "the output folder")
-    _add_training(search)
-    _add_search(search)
-    search.set_defaults(train_parser=search, command_name="train search", arch=None, hidden=None)
-    for name, (module, help_text) in ELSEWHERE.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        importlib.import_module(module).add_arguments(p)
-        p.set_defaults(command_name=f"train {name}")
+    TRAIN.add_arguments(parser)
+
+
+class FitCommand:
+    """``companion train fit WINDOWS.npz -o MODEL.npz``."""
+
+    @staticmethod
+    def add_arguments(parser: argparse.ArgumentParser) -> None:
+        parser.description = FIT_DESCRIPTION
+        parser.epilog = FIT_EPILOG
+        parser.formatter_class = argparse.RawDescriptionHelpFormatter
+        _add_inputs(parser, "the model to write (.npz)")
+        _add_model(parser)
+        _add_training(parser)
+        parser.set_defaults(train_parser=parser)
+
+    @staticmethod
+    def run(args: argparse.Namespace) -> int:
+        return _run_torch(args, search=False)
+
+
+class SearchCommand:
+    """``companion train search WINDOWS.npz -o DIR``."""
+
+    @staticmethod
+    def add_arguments(parser: argparse.ArgumentParser) -> None:
+        parser.description = SEARCH_DESCRIPTION
+        parser.epilog = SEARCH_EPILOG
+        parser.formatter_class = argparse.RawDescriptionHelpFormatter
+        _add_inputs(parser, "the output folder")
+        _add_training(parser)
+        _add_search(parser)
+        parser.set_defaults(train_parser=parser, arch=None, hidden=None)
+
+    @staticmethod
+    def run(args: argparse.Namespace) -> int:
+        return _run_torch(args, search=True)
 
 
 def _add_inputs(parser: argparse.ArgumentParser, output_help: str) -> None:
@@ -360,23 +392,16 @@ def run(args: argparse.Namespace) -> int:
         TrainError: see :mod:`companion.train.data`, :mod:`companion.train.fit` and
             :mod:`companion.train.export`; the errors of ``adapt`` and ``calibrate``.
     """
-    what = args.train_command
-    if what is None:
-        parser: argparse.ArgumentParser = args.train_parser
-        parser.print_usage(sys.stderr)
-        print(
-            "companion train: error: say what to do: companion train fit, search, adapt or "
-            "calibrate (companion train --help describes each)",
-            file=sys.stderr,
-        )
-        return 2
-    if what in ELSEWHERE:
-        return int(importlib.import_module(ELSEWHERE[what][0]).run(args))
+    return TRAIN.run(args)
+
+
+def _run_torch(args: argparse.Namespace, *, search: bool) -> int:
+    """``fit`` or ``search``, once torch is known to be there (it is imported only now)."""
     if importlib.util.find_spec("torch") is None:
         raise TrainCommandError("training needs torch: pip install 'companion[train]'")
     from companion.train.cli_run import run_search, run_train  # noqa: PLC0415 (torch)
 
     config = config_from_args(args)
-    if what == "search":
+    if search:
         return run_search(args, args.windows, config)
     return run_train(args, args.windows, config)

@@ -145,6 +145,17 @@ class _Run:
         self.seconds = float(state["seconds"])
         self.history = [EpochRecord(**r) for r in state["history"]]
 
+    def end_epoch(self, record: EpochRecord, min_rel_improvement: float) -> None:
+        """Note a finished epoch: its record, the best weights, the last significant
+        improvement (what early stopping counts from)."""
+        self.seconds += record.seconds
+        self.history.append(record)
+        if record.val_loss < self.best_val:
+            self.best_val, self.best_epoch = record.val_loss, record.epoch
+            self.best_state = copy.deepcopy(self.net.state_dict())
+        if record.val_loss < self.ref_val * (1.0 - min_rel_improvement):
+            self.ref_val, self.ref_epoch = record.val_loss, record.epoch
+
 
 def fit(
     data: TrainingData,
@@ -184,20 +195,7 @@ def fit(
     net = PredictionNet(initial)
     run = _Run(net, _adam(net, config.lr))
     key = config.result_key()
-    notes: list[str] = []
-    resumed_at: int | None = None
-    if checkpoint is not None and checkpoint.exists():
-        if not resume:
-            raise TrainError(
-                f"{checkpoint} exists (an earlier run of this model): pass --resume "
-                "to continue it, or delete it to start over"
-            )
-        run.restore(load_checkpoint(checkpoint, key, data.dataset_sha256))
-        resumed_at = len(run.history)
-        notes.append(f"resumed from {checkpoint} after epoch {resumed_at}")
-    elif resume and checkpoint is not None:
-        notes.append(f"no checkpoint at {checkpoint}: starting from epoch 1")
-
+    resumed_at, notes = _resume(run, checkpoint, resume, key, data.dataset_sha256)
     x_train, y_train = torch.from_numpy(data.x_train), torch.from_numpy(data.y_train)
     x_val, y_val = torch.from_numpy(data.x_val), torch.from_numpy(data.y_val)
     n = len(x_train)
@@ -214,27 +212,7 @@ def fit(
             lr = learning_rate(epoch, config.lr, config.lr_decay)
             for group in run.opt.param_groups:
                 group["lr"] = lr
-            order = torch.from_numpy(np.random.default_rng([config.seed, 2, epoch]).permutation(n))
-            run.net.train()
-            total = 0.0
-            for k in range(steps):
-                idx = order[k * config.batch : (k + 1) * config.batch]
-                loss = weighted_euclidean(run.net(x_train[idx]), y_train[idx])
-                run.opt.zero_grad(set_to_none=True)
-                loss.backward()  # type: ignore[no-untyped-call]
-                run.opt.step()
-                total += float(loss.detach()) * len(idx)
-                if k % PROGRESS_EVERY == PROGRESS_EVERY - 1 or k == steps - 1:
-                    bar.label = _bar_label(
-                        label,
-                        epoch,
-                        config.epochs,
-                        total / min(n, (k + 1) * config.batch),
-                        run.best_val,
-                    )
-                    bar.update(min(PROGRESS_EVERY, k % PROGRESS_EVERY + 1))
-            run.net.eval()
-            train_loss = total / n
+            train_loss = _train_epoch(run, x_train, y_train, config, epoch, bar, label)
             val_loss = evaluate(run.net, x_val, y_val)
             if not math.isfinite(val_loss) or not math.isfinite(train_loss):
                 raise TrainError(
@@ -242,13 +220,10 @@ def fit(
                     f"{val_loss}); lower --lr"
                 )
             seconds = clock() - e0
-            run.seconds += seconds
-            run.history.append(EpochRecord(epoch + 1, lr, train_loss, val_loss, seconds))
-            if val_loss < run.best_val:
-                run.best_val, run.best_epoch = val_loss, epoch + 1
-                run.best_state = copy.deepcopy(run.net.state_dict())
-            if val_loss < run.ref_val * (1.0 - config.min_rel_improvement):
-                run.ref_val, run.ref_epoch = val_loss, epoch + 1
+            run.end_epoch(
+                EpochRecord(epoch + 1, lr, train_loss, val_loss, seconds),
+                config.min_rel_improvement,
+            )
             epoch += 1
             stopped = _stop_reason(run, config, epoch)
             limit = config.time_limit_min
@@ -285,6 +260,64 @@ def fit(
         resumed_at=resumed_at,
         notes=notes,
     )
+
+
+def _resume(
+    run: _Run, checkpoint: Path | None, resume: bool, key: dict[str, Any], sha: str
+) -> tuple[int | None, list[str]]:
+    """Restore ``run`` from ``checkpoint`` when there is one and ``resume`` asks for it.
+
+    Returns:
+        The epochs the checkpoint had done (None: starting afresh), and notes for the report.
+
+    Raises:
+        TrainError: a checkpoint exists and ``resume`` is not set, or it belongs to another
+            run.
+    """
+    if checkpoint is not None and checkpoint.exists():
+        if not resume:
+            raise TrainError(
+                f"{checkpoint} exists (an earlier run of this model): pass --resume "
+                "to continue it, or delete it to start over"
+            )
+        run.restore(load_checkpoint(checkpoint, key, sha))
+        resumed_at = len(run.history)
+        return resumed_at, [f"resumed from {checkpoint} after epoch {resumed_at}"]
+    if resume and checkpoint is not None:
+        return None, [f"no checkpoint at {checkpoint}: starting from epoch 1"]
+    return None, []
+
+
+def _train_epoch(
+    run: _Run,
+    x_train: torch.Tensor,
+    y_train: torch.Tensor,
+    config: TrainConfig,
+    epoch: int,
+    bar: Progress,
+    label: str,
+) -> float:
+    """One pass over the training windows in the epoch's own shuffled order (from ``(seed,
+    epoch)``, so a resumed run draws what the uninterrupted one would); the mean loss."""
+    n = len(x_train)
+    steps = math.ceil(n / config.batch)
+    order = torch.from_numpy(np.random.default_rng([config.seed, 2, epoch]).permutation(n))
+    run.net.train()
+    total = 0.0
+    for k in range(steps):
+        idx = order[k * config.batch : (k + 1) * config.batch]
+        loss = weighted_euclidean(run.net(x_train[idx]), y_train[idx])
+        run.opt.zero_grad(set_to_none=True)
+        loss.backward()  # type: ignore[no-untyped-call]
+        run.opt.step()
+        total += float(loss.detach()) * len(idx)
+        if k % PROGRESS_EVERY == PROGRESS_EVERY - 1 or k == steps - 1:
+            bar.label = _bar_label(
+                label, epoch, config.epochs, total / min(n, (k + 1) * config.batch), run.best_val
+            )
+            bar.update(min(PROGRESS_EVERY, k % PROGRESS_EVERY + 1))
+    run.net.eval()
+    return total / n
 
 
 def _stop_reason(run: _Run, config: TrainConfig, epochs_done: int) -> str:

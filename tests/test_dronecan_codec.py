@@ -575,6 +575,11 @@ def test_esc_reading_converts_units() -> None:
     assert reading.temperature == pytest.approx(celsius_from_kelvin(300.0))
     assert (reading.voltage, reading.current) == (15.5, 4.25)
     assert (reading.esc_index, reading.error_count, reading.power_rating_pct) == (2, 3, 40)
+    assert (reading.motor, reading.node) == (2, 10)  # no mapping: the motor is the index
+    assert math.isnan(reading.source_t)
+    mapped = esc_reading(tr, motor=0, source_t=1.5)
+    assert (mapped.motor, mapped.esc_index, mapped.node, mapped.source_t) == (0, 2, 10, 1.5)
+    assert mapped.rpm == reading.rpm
     with pytest.raises(DroneCanError):
         esc_reading(decode_one(CMD_FRAMES))
 

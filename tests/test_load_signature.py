@@ -64,7 +64,10 @@ def _run(
 
 def test_the_adaptation_studys_datasheet_constants_are_the_airframes() -> None:
     # the study's third row adapts with what a user would write in --load-model
-    from companion.analysis.detection import OTHER_AIRFRAME, datasheet_load  # noqa: PLC0415
+    from companion.analysis.detection_adaptation import (  # noqa: PLC0415
+        OTHER_AIRFRAME,
+        datasheet_load,
+    )
 
     x500 = datasheet_load(LoadModel(), X500)
     assert x500.inertia_kg_m2 == pytest.approx(LoadModel().inertia_kg_m2)
@@ -327,5 +330,5 @@ def test_a_calibration_without_the_torque_smoothing_keeps_the_plain_windows() ->
     # its thresholds were fitted to plain windows: it must not read smoothed ones
     assert DetectorConfig.from_json(old).torque_smoothing == 1
     assert DetectorConfig.from_json(cfg.to_json()) == cfg
-    with pytest.raises(ConfigError, match=r"torque_smoothing must be 1\.\.10"):
+    with pytest.raises(ConfigError, match=r"torque_smoothing = 0 is outside 1\.\.10 readings"):
         DetectorConfig(torque_smoothing=0)

@@ -33,7 +33,8 @@ from mosquitto import (  # noqa: F401 (the fixtures mosquitto and mosquitto_fact
 )
 
 from companion.core import payloads
-from companion.detect.stream import Assessment, Event, Pipeline
+from companion.detect.assessment import Assessment, Event
+from companion.detect.stream import Pipeline
 from companion.io.mqtt.publisher import (
     MAX_MOTORS,
     MqttConfigError,

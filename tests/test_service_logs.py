@@ -13,7 +13,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from companion.detect.stream import Assessment, Event
+from companion.detect.assessment import Assessment, Event
 from companion.errors import ConfigError
 from companion.service.logs import (
     JsonFormatter,

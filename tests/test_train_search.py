@@ -172,7 +172,7 @@ def test_tiny_real_search(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
 
 
 def _tiny_windows(folder: Path) -> Path:
-    from companion.io.logs.recording import RecordingWriter  # noqa: PLC0415
+    from companion.io.logs.recording_writer import RecordingWriter  # noqa: PLC0415
     from companion.sim.profiles import random_profile  # noqa: PLC0415
     from companion.sim.scenario import simulate_recordings  # noqa: PLC0415
     from companion.train.windows import save_windows, windows_from_recordings  # noqa: PLC0415

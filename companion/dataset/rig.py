@@ -45,7 +45,7 @@ from companion.config.bus_spec import BusSpec, parse_bus_spec
 from companion.errors import CompanionError
 from companion.io.dronecan import CMD_MAX, RawCommand, encode_raw_command, frame_to_message
 from companion.io.dronecan.can_bus import EscBusReader, ReaderStats, TelemetryDecoder, open_bus
-from companion.io.logs.recording import RecordingWriter
+from companion.io.logs.recording_writer import RecordingWriter
 from companion.sim.log_profiles import ThrottleProfile
 from companion.sim.scenario import BENCH_SUPPLY_V
 from companion.sitl.esc_nodes import (
@@ -177,15 +177,15 @@ class _Recorder:
     def reading(self, r: EscReading) -> None:
         if r.t > self.t_end:
             return
-        recent = reversed(self.history.get(r.esc_index, ()))
+        recent = reversed(self.history.get(r.motor, ()))
         setpoint = next((sp for sp in recent if sp.t <= r.t), None)
         if setpoint is None:
             self.before_start += 1
             return
-        condition, onset = self.labels.get(r.esc_index, ("", -math.inf))
+        condition, onset = self.labels.get(r.motor, ("", -math.inf))
         self.writer.write_row(
             t=r.t - self.t_origin + self.t0_profile,
-            motor=r.esc_index,
+            motor=r.motor,
             throttle=setpoint.throttle,
             rpm=r.rpm,
             voltage=r.voltage,

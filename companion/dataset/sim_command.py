@@ -285,7 +285,8 @@ def recording_name(job: Job, condition: str, faulty_motor: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.io.logs.recording import RecordingError, RecordingWriter  # noqa: PLC0415
+    from companion.io.logs.recording import RecordingError  # noqa: PLC0415
+    from companion.io.logs.recording_writer import RecordingWriter  # noqa: PLC0415
     from companion.sim.scenario import (  # noqa: PLC0415
         simulate_closed_loop_recordings,
         simulate_recordings,

@@ -17,6 +17,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
 
+from companion.kinds import QUIET_STATES
 from companion.monitor.validate import Message, Rejection, check
 
 STALE_AFTER_S: Final = 3.0
@@ -27,7 +28,6 @@ EVENTS_KEPT: Final = 50
 """Events kept per vehicle (and alerts for the whole fleet)."""
 SEVERE_STATES: Final = {"fault": 3, "warning": 2}
 """Motor states that make a vehicle's tile loud; any other alarm state is a health alarm (1)."""
-QUIET_STATES: Final = ("ok", "starting")
 SCHEMA_VERSION: Final = "companion.monitor-snapshot/1"
 
 

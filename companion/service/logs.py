@@ -28,8 +28,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal, TextIO
 
-from companion.detect.stream import ALARM_STATES, Assessment, Event
+from companion.detect.assessment import Assessment, Event
 from companion.errors import ConfigError
+from companion.kinds import ALARM_STATES
 
 LogFormat = Literal["json", "logfmt"]
 FORMATS: Final = ("json", "logfmt")

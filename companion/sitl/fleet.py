@@ -28,8 +28,8 @@ from dataclasses import dataclass
 from typing import Any, Final
 
 from companion.core import payloads
+from companion.detect.assessment import Assessment, Event
 from companion.detect.calibration import calibration_path_for, load_calibration
-from companion.detect.stream import Assessment, Event
 from companion.io.mqtt.publisher import MqttPublisher
 from companion.model.default import default_model_path
 from companion.telemetry import VehicleState

@@ -43,10 +43,12 @@ import numpy as np
 from companion.config.airframe import X500_V1, AirframeSafety
 from companion.io.dronecan import CMD_MAX, RawCommand, encode_raw_command, frame_to_message
 from companion.io.dronecan.can_bus import open_bus
-from companion.io.mavlink.commands import (
+from companion.kinds import (
+    ACTION_KINDS,
     MAV_CMD_DO_FLIGHTTERMINATION,
     MAV_CMD_DO_PARACHUTE,
     MAV_CMD_NAV_LAND,
+    MAV_RESULT_ACCEPTED,
     PARACHUTE_ACTION_RELEASE,
 )
 from companion.respond.safety import GRAVITY, drag_constant, impact_energy, parachute_area
@@ -65,7 +67,6 @@ MAV_LANDED_STATE_ON_GROUND: Final = 1
 MAV_LANDED_STATE_IN_AIR: Final = 2
 MAV_LANDED_STATE_TAKEOFF: Final = 3
 MAV_LANDED_STATE_LANDING: Final = 4
-COMMANDS: Final = ("terminate", "parachute", "land")
 _channels = itertools.count()
 
 
@@ -165,13 +166,14 @@ class MockVehicle:
     # -- commands (any thread) -------------------------------------------------------------
 
     def command(self, kind: str) -> None:
-        """Carry out ``kind`` (one of :data:`COMMANDS`) at the next control period.
+        """Carry out ``kind`` (one of :data:`companion.kinds.ACTION_KINDS`) at the next control
+        period.
 
         Raises:
             ValueError: an unknown kind.
         """
-        if kind not in COMMANDS:
-            raise ValueError(f"mock vehicle: unknown command {kind!r} (known: {COMMANDS})")
+        if kind not in ACTION_KINDS:
+            raise ValueError(f"mock vehicle: unknown command {kind!r} (known: {ACTION_KINDS})")
         with self._lock:
             self._pending.append(kind)
 
@@ -511,7 +513,7 @@ class VehiclePx4(MockPx4):
         if kind is None:
             return
         self.received.append((self._clock(), kind, result))
-        if result != 0:  # MAV_RESULT_ACCEPTED
+        if result != MAV_RESULT_ACCEPTED:
             return
         if self._deliver is None:
             self.vehicle.command(kind)
@@ -575,7 +577,6 @@ class ScaledWallClock(WallClock):
 
 
 __all__ = [
-    "COMMANDS",
     "MockVehicle",
     "Outcome",
     "ScaledWallClock",

@@ -20,13 +20,12 @@ from typing import TYPE_CHECKING, Any
 from companion.errors import CompanionError
 
 if TYPE_CHECKING:
-    from companion.detect.adapt import AdaptMotor, AdaptResult, HealthCheck
+    from companion.detect.adapt import AdaptResult
+    from companion.detect.adapt_check import AdaptMotor, HealthCheck
     from companion.detect.calibration import Calibration
     from companion.detect.load import LoadModel
     from companion.detect.thermal import ThermalModel
     from companion.model.format import Model
-
-HELP = "recalibrate (or fine-tune) the model for a new airframe from a healthy recording"
 
 DESCRIPTION = """\
 Bring the shipped model (or --model) to a new airframe from a few minutes of a known-healthy
@@ -249,7 +248,7 @@ def load_motors(paths: list[Path]) -> list[AdaptMotor]:
 
 
 def _csv_motors(p: Path) -> list[AdaptMotor]:
-    from companion.detect.adapt import AdaptMotor  # noqa: PLC0415
+    from companion.detect.adapt_check import AdaptMotor  # noqa: PLC0415
     from companion.detect.batch import MotorArrays  # noqa: PLC0415
     from companion.io.logs.recording import read_recording  # noqa: PLC0415
 
@@ -262,7 +261,7 @@ def _csv_motors(p: Path) -> list[AdaptMotor]:
 def _ulog_motors(p: Path) -> list[AdaptMotor]:
     import numpy as np  # noqa: PLC0415
 
-    from companion.detect.adapt import AdaptMotor  # noqa: PLC0415
+    from companion.detect.adapt_check import AdaptMotor  # noqa: PLC0415
     from companion.detect.batch import MotorArrays  # noqa: PLC0415
     from companion.io.logs.ulog import read_ulog  # noqa: PLC0415
 
@@ -431,7 +430,8 @@ def run(args: argparse.Namespace) -> int:
             raise AdaptCommandError(f"{p}: no such recording")
     if args.fine_tune and importlib.util.find_spec("torch") is None:
         raise AdaptCommandError("--fine-tune needs torch: pip install 'companion[train]'")
-    from companion.detect.adapt import adapt, healthy_check  # noqa: PLC0415
+    from companion.detect.adapt import adapt  # noqa: PLC0415
+    from companion.detect.adapt_check import healthy_check  # noqa: PLC0415
     from companion.detect.calibration import calibration_path_for, load_calibration  # noqa: PLC0415
     from companion.model.default import default_model_path  # noqa: PLC0415
     from companion.model.predictor import Predictor  # noqa: PLC0415

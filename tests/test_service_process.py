@@ -160,3 +160,53 @@ def test_check_prints_the_effective_configuration() -> None:
     assert "[response]" in r.stdout
     assert 'policy = "advisory"' in r.stdout
     assert ": OK" in r.stdout
+
+
+def _run_params(path: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "companion", "run", "--params", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        env={**os.environ, "STATE_DIRECTORY": str(path.parent / "state")},
+    )
+
+
+def test_a_params_file_that_is_not_utf8_exits_78_naming_the_file(tmp_path: Path) -> None:
+    """Issue 27, finding 7: a params file in Latin-1 gave a traceback and exit 1 (systemd
+    restart-loops); now exit 78 (the unit's RestartPreventExitStatus) and one error line.
+    (config.params.read_toml's ConfigError already fixed this part on the tree this work
+    started from: the test holds it end to end; the next test is the part that failed.)"""
+    path = tmp_path / "latin1.toml"
+    path.write_bytes('[vehicle]\nname = "x500_caf\xe9"\n'.encode("latin-1"))
+    r = _run_params(path)
+    assert r.returncode == 78, r.stderr
+    assert "Traceback" not in r.stderr
+    assert r.stderr.startswith(f"companion run: error: {path}: ")
+    assert "UTF-8" in r.stderr
+
+
+@pytest.mark.parametrize(
+    ("what", "mqtt", "needle"),
+    [
+        # the password file is read by the service's start: it gave exit 1 (a restart loop)
+        ("password", 'username = "u"\npassword_file = "pw"\n', "password_file"),
+        # a CA file the ssl module refuses: MqttConfigError at start, exit 1 before
+        ("tls", 'url = "mqtts://127.0.0.1:8883"\ntls_ca = "pw"\n', "TLS CA file"),
+    ],
+)
+def test_every_params_error_found_at_start_exits_78(
+    tmp_path: Path, what: str, mqtt: str, needle: str
+) -> None:
+    """Issue 27, finding 7: a file the params name that the service's start refuses (a
+    password file that is not UTF-8, a CA file that is no certificate) was exit 1 with an
+    error that did not name the params file; now 78 and ``companion run: error: FILE: ...``."""
+    (tmp_path / "pw").write_bytes(b"\xff\xfe secret\n")
+    path = tmp_path / f"{what}.toml"
+    path.write_text(f"[mqtt]\n{mqtt}[recorder]\nenabled = false\n[can]\nbus = 'virtual:t'\n")
+    r = _run_params(path)
+    assert r.returncode == 78, r.stderr
+    assert "Traceback" not in r.stderr
+    assert r.stderr.startswith(f"companion run: error: {path}: "), r.stderr
+    assert needle in r.stderr

@@ -310,7 +310,25 @@ def _mqtt(p: Path, base: Path, raw: Mapping[str, Any], vehicle_name: str) -> Mqt
             f"{p}: mqtt.password_file needs mqtt.username (MQTT has no "
             "password without a user name)"
         )
+    if m.password_file is not None:
+        _check_password_file(p, m.password_file)
     return m
+
+
+def _check_password_file(p: Path, path: Path) -> None:
+    """The password file as the publisher will read it (UTF-8, a first line that is not
+    empty): a bad one is a params error at start (exit 78), not a restart loop (issue 27,
+    finding 7). The password itself is not kept here."""
+    where = f"{p}: mqtt.password_file = {str(path)!r}"
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{where}: not UTF-8 text (byte {exc.start}: {exc.reason})") from exc
+    lines = text.splitlines()
+    if not (lines and lines[0].strip()):
+        raise ConfigError(f"{where}: the first line (the password) is empty")
 
 
 def _path(p: Path, base: Path, where: str, value: str, *, must_exist: bool) -> Path | None:

@@ -77,8 +77,7 @@ def run(args: argparse.Namespace) -> int:
         settings = load_settings(path)
         model, calibration = check_against_calibration(settings)
     except ConfigError as exc:
-        print(f"companion run: error: {exc}", file=sys.stderr)
-        return EX_CONFIG
+        return _config_error(path, exc)
     if args.check is not None:
         _print(
             f"{effective_text(settings)}\n# model: {model}\n# calibration: {calibration}\n"
@@ -90,12 +89,25 @@ def run(args: argparse.Namespace) -> int:
     from companion.service.logs import setup_logging  # noqa: PLC0415
 
     setup_logging(settings.log.level, settings.log.format)  # type: ignore[arg-type]
-    service = Service(settings, dry_run=args.dry_run, handle_signals=True)
     try:
+        service = Service(settings, dry_run=args.dry_run, handle_signals=True)
         return asyncio.run(service.run())
+    except ConfigError as exc:
+        # what only the service's start finds (a TLS file the ssl module refuses, say): still
+        # a params error, so exit 78 and systemd does not restart into it (issue 27, finding 7)
+        return _config_error(path, exc)
     except KeyboardInterrupt:
         print("companion run: interrupted", file=sys.stderr)
         return 130
+
+
+def _config_error(path: Path, exc: ConfigError) -> int:
+    """``companion run: error: FILE: ...`` on stderr (the params file named once), and 78."""
+    text = str(exc)
+    if str(path) not in text:
+        text = f"{path}: {text}"
+    print(f"companion run: error: {text}", file=sys.stderr)
+    return EX_CONFIG
 
 
 def _print(text: str) -> None:

@@ -40,7 +40,7 @@ from urllib.parse import urlsplit
 import aiomqtt
 from aiomqtt.exceptions import MqttConnectError
 
-from companion.errors import CompanionError
+from companion.errors import ConfigError
 from companion.util.aio import cancel_all
 
 LOG = logging.getLogger(__name__)
@@ -57,7 +57,7 @@ GOODBYE_TIMEOUT_S: Final = 1.0
 """How long a clean shutdown waits for ``online = false`` to be acknowledged."""
 
 
-class MqttConfigError(CompanionError, ValueError):
+class MqttConfigError(ConfigError):
     """MQTT settings that cannot be used (URL, vehicle id, TLS or password files)."""
 
 

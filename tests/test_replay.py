@@ -250,3 +250,55 @@ def test_a_live_recordings_times_read_as_clock_times(tmp_path: Path) -> None:
     assert "first fault 21:06:20.89 UTC" in text
     log = {**live, "motors": [{**motors[0], "first_fault_t": 31.25}]}
     assert "first fault 31.25 s" in batch_table([log], tmp_path)
+
+
+def test_a_batch_names_every_file_it_could_not_read_and_exits_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 27, finding 8: ``companion replay DIR/`` counted an empty .ulg, a corrupt .tlog
+    and an unreadable file among "files that are not flight logs" without naming them, and
+    exited 0. Now each is a FAILED row naming the file and why, on stderr too, and exit 1."""
+    d = tmp_path / "logs"
+    d.mkdir()
+    (d / "good.tlog").write_bytes(FIXTURE.read_bytes())
+    (d / "empty.ulg").write_bytes(b"")
+    (d / "corrupt.tlog").write_bytes(bytes(range(256)) * 4)
+    (d / "flight.inputs.jsonl").write_bytes(b"\x00" * 64)
+    (d / "notes.txt").write_text("not a log")  # not named as a log: counted, not a failure
+    code = main(["replay", str(d), "--quiet"])
+    captured = capsys.readouterr()
+    assert code == 1
+    for name, why in (
+        ("empty.ulg", "empty file"),
+        ("corrupt.tlog", "not a flight log"),
+        ("flight.inputs.jsonl", "empty file"),
+    ):
+        row = next(line for line in captured.out.splitlines() if line.startswith(name))
+        assert "FAILED" in row and why in row, row
+        assert f"{d / name}: {why}" in captured.err
+    assert "4 files, 3 failed" in captured.out
+    assert "1 files under" in captured.out
+
+
+def test_a_batch_names_a_file_it_may_not_open(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 27, finding 8: a log the user may not read (mode 000) was counted silently as
+    "not a flight log"; now it is a named failure (permission denied) and the exit is 1."""
+    import os  # noqa: PLC0415
+
+    if os.geteuid() == 0:
+        pytest.skip("root reads a mode-000 file")
+    d = tmp_path / "logs"
+    d.mkdir()
+    (d / "good.tlog").write_bytes(FIXTURE.read_bytes())
+    locked = d / "locked.bin"
+    locked.write_bytes(FIXTURE.read_bytes())
+    locked.chmod(0)
+    try:
+        code = main(["replay", str(d), "--quiet"])
+    finally:
+        locked.chmod(0o644)
+    captured = capsys.readouterr()
+    assert code == 1
+    assert f"{locked}: cannot read" in captured.err

@@ -152,6 +152,9 @@ def _run_batch(args: argparse.Namespace, directory: Path) -> int:
         print(batch_table(reports, directory))
         if others:
             print(f"({len(others)} files under {directory} are not flight logs: not replayed)")
+    for r in reports:  # stderr too: with --json - the table is not printed
+        if "error" in r:
+            print(f"companion replay: failed: {r['error']}", file=sys.stderr)
     if args.json is not None:
         _write_json(args.json, {"schema": "companion-replay-batch/1", "reports": reports})
     return exit_code(reports)

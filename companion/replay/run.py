@@ -9,7 +9,7 @@ import os
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from companion.core.assemble import build_pipeline
 from companion.detect.calibration import CalibrationError
@@ -82,15 +82,27 @@ def replay_job(path: str, opts: Options) -> dict[str, Any]:
     try:
         return to_json(replay_path(path, opts))
     except CompanionError as exc:
-        return {"source": str(path), "error": str(exc)}
+        text = str(exc)
     except Exception as exc:  # one bad file must not stop a fleet's batch
         last = traceback.format_exception_only(exc)[-1].strip()
-        return {"source": str(path), "error": f"internal error: {last}"}
+        text = f"internal error: {last}"
+    # the error names its file, so a batch's failures can be found (issue 27, finding 8)
+    return {"source": str(path), "error": text if str(path) in text else f"{path}: {text}"}
+
+
+LOG_SUFFIXES: Final = (".ulg", ".tlog", ".csv", ".jsonl")
+"""Names that say a file is a flight log (a PX4 log, a tlog, a companion recording or input
+log): such a file is replayed whatever its content, so an empty or corrupt one is a named
+failure of the batch, never a silently counted "other file" (issue 27, finding 8)."""
 
 
 def find_logs(directory: Path) -> tuple[list[Path], list[Path]]:
-    """The files under ``directory`` (recursively, sorted) that are logs by their content,
-    and the others."""
+    """The files under ``directory`` (recursively, sorted) to replay, and the others.
+
+    To replay: every file that is a log by its content, every file named as one
+    (:data:`LOG_SUFFIXES`) whatever its content, and every file that cannot be read (its
+    replay fails with the reason, and the batch exits 1). The others (notes, plots) are
+    counted only."""
     from companion.io.logs.detect import sniff  # noqa: PLC0415
 
     logs: list[Path] = []
@@ -100,7 +112,8 @@ def find_logs(directory: Path) -> tuple[list[Path], list[Path]]:
             with open(p, "rb") as f:
                 head = f.read(4096)
         except OSError:
-            others.append(p)
+            logs.append(p)  # its replay names the reason (permission denied, say)
             continue
-        (logs if sniff(head) is not None else others).append(p)
+        named = p.name.lower().endswith(LOG_SUFFIXES)
+        (logs if named or sniff(head) is not None else others).append(p)
     return logs, others

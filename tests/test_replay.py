@@ -274,7 +274,8 @@ def test_a_batch_names_every_file_it_could_not_read_and_exits_1(
         ("flight.inputs.jsonl", "empty file"),
     ):
         row = next(line for line in captured.out.splitlines() if line.startswith(name))
-        assert "FAILED" in row and why in row, row
+        assert "FAILED" in row, row
+        assert why in row, row
         assert f"{d / name}: {why}" in captured.err
     assert "4 files, 3 failed" in captured.out
     assert "1 files under" in captured.out

@@ -174,6 +174,14 @@ else no fault in the samples judged (``healthy``)."""
 VERDICTS: Final[tuple[Verdict, ...]] = get_args(Verdict)
 """Every replay verdict."""
 
+# --- the flight recorder -----------------------------------------------------------------------
+
+RecorderState = Literal["ok", "failing", "closed"]
+"""The recorder's health in the MQTT status (``health.recorder.state``): writing (``ok``), a
+file that cannot be written (``failing``: lines are dropped and counted), or stopped."""
+RECORDER_STATES: Final[tuple[RecorderState, ...]] = get_args(RecorderState)
+"""Every recorder state."""
+
 # --- MAVLink ids (common.xml) --------------------------------------------------------------
 
 MAV_CMD_NAV_LAND: Final = 21

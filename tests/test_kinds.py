@@ -322,6 +322,8 @@ def test_the_mqtt_schemas_list_the_same_words() -> None:
     assert _enum(action["kind"]) == kinds.ACTION_KINDS
     assert _enum(action["result"]) == kinds.REPORTED_RESULTS
     assert _enum(_schema("event")["properties"]["diagnosis"]) == kinds.DIAGNOSES
+    recorder = _schema("status")["properties"]["health"]["properties"]["recorder"]
+    assert _enum(recorder["properties"]["state"]) == kinds.RECORDER_STATES
 
 
 def test_mappings_keyed_by_a_vocabulary_cover_it() -> None:

@@ -370,3 +370,65 @@ def test_events_and_actions_go_to_the_input_log(tmp_path: Path) -> None:
     with read_input_log(path) as reader:
         kinds = [(r.kind, r.fields.get("attempt")) for r in reader]  # type: ignore[union-attr]
     assert kinds == [("start", None), ("event", None), ("command", 1), ("ack", 1)]
+
+
+def test_the_recorders_health_says_failing_why_and_tells_once_each_way(tmp_path: Path) -> None:
+    """Issue 27, finding 5: a recorder that could not write was one journal line only (its
+    stats were not in the MQTT status, no STATUSTEXT). Now :attr:`FlightRecorder.health` says
+    ``failing`` with the reason, the file, lines dropped and bytes written, and the health
+    callback hears the failure once (even one from the constructor's own opening) and the
+    recovery once, however many lines fail meanwhile."""
+    blocker = tmp_path / "sd"
+    blocker.write_text("a file where the directory should be")  # ENOTDIR, even for root
+    clock = Clock()
+    rec = FlightRecorder(blocker / "rec", metadata={}, clock=clock, retry_s=1.0, clock_wall=wall)
+    heard: list[tuple[bool, str]] = []
+    rec.watch_health(lambda failing, text: heard.append((failing, text)))
+    assert heard == [(True, "recorder failing: cannot write the CSV recording: Not a directory")]
+    for k in range(300):  # 3 s of failing lines, retried every second
+        clock.t = k * 0.01
+        rec.assessment(assessment(k))
+        rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
+    health = rec.health
+    assert health["state"] == "failing"
+    assert health["reason"] == "cannot write the CSV recording: Not a directory"
+    assert health["file"] == str(rec.csv_path)
+    assert health["bytes"] == 0
+    assert isinstance(health["dropped"], int)
+    assert health["dropped"] >= 600
+    assert len(heard) == 1  # not one per line, nor one per retry
+    blocker.unlink()  # the card is back
+    clock.t = 4.0
+    for k in range(400, 410):
+        rec.assessment(assessment(k))
+        rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
+    assert rec.health["state"] == "ok"
+    assert rec.health["reason"] is None
+    assert isinstance(rec.health["bytes"], int)
+    assert rec.health["bytes"] > 0
+    assert [f for f, _ in heard] == [True, False]
+    assert heard[1][1].startswith("recorder writing again (")
+    rec.close()
+    assert rec.health["state"] == "closed"
+
+
+def test_the_status_payload_carries_the_recorders_health(tmp_path: Path) -> None:
+    """Issue 27, finding 5: docs/recorder.md said the recorder's stats were in the MQTT
+    status and they were not; ``health.recorder`` now is, and the schema takes it."""
+    import jsonschema  # noqa: PLC0415
+
+    from companion.core import payloads  # noqa: PLC0415
+
+    rec = FlightRecorder(tmp_path / "x" / "y", metadata={}, clock_wall=wall)
+    schema = json.loads(
+        (Path(__file__).parent.parent / "docs" / "schemas" / "status.schema.json").read_text()
+    )
+    for health in (rec.health, None):
+        status = payloads.status(
+            vehicle="v", t=1.0, states=["ok"], policy="advisory", dry_run=False,
+            throttle_source="raw_command", recorder=health,
+        )  # fmt: skip
+        jsonschema.validate(status, schema)
+        assert status["health"]["recorder"] == health
+    assert rec.health["state"] == "ok"
+    rec.close()

@@ -387,3 +387,45 @@ def test_a_restarted_service_does_not_resend_a_latched_action(tmp_path: Path) ->
     g = run_flight(tmp_path, None, second, conditions={2: ("motor_stop", FAULT_AT)})
     assert g.service.previous_latch is not None
     assert terminations(g.mock) == []
+
+
+def test_a_recorder_that_cannot_write_is_seen_on_the_ground(
+    tmp_path: Path, mosquitto: Mosquitto
+) -> None:
+    """Issue 27, finding 5: with the recorder's directory unusable the service wrote one
+    journal line and nothing else. Now the MQTT status says ``health.recorder.state`` failing
+    with the reason and the lines dropped, the pilot gets one STATUSTEXT when it fails
+    (held until MAVLink is up: it failed at start) and one when it writes again."""
+    blocker = tmp_path / "recordings"
+    blocker.write_text("a file where the recorder's directory should be")  # ENOTDIR
+
+    def recorder_texts(f: Flight) -> list[str]:
+        return [t for _, t in f.mock.statustexts if t.startswith("recorder")]
+
+    def recorder_status(f: Flight) -> list[dict[str, Any]]:
+        return [p["health"]["recorder"] for p in f.heard.of("status")]
+
+    async def script(f: Flight) -> None:
+        await wait_for(lambda: bool(recorder_texts(f)), 8, "the recorder's STATUSTEXT")
+        await wait_for(
+            lambda: any(r["state"] == "failing" for r in recorder_status(f)), 5, "the status"
+        )
+        await asyncio.sleep(1.0)
+        blocker.unlink()  # the card is back
+        await wait_for(lambda: len(recorder_texts(f)) >= 2, 5, "the recovery's STATUSTEXT")
+        await wait_for(lambda: recorder_status(f)[-1]["state"] == "ok", 5, "the status ok")
+
+    f = run_flight(tmp_path, mosquitto, script)
+    check_payloads(f.heard)
+    texts = recorder_texts(f)
+    assert len(texts) == 2, texts
+    assert texts[0].startswith("recorder failing: cannot write the ")
+    assert texts[1].startswith("recorder writing again")
+    failing = next(r for r in recorder_status(f) if r["state"] == "failing")
+    # (STATUSTEXT carries 50 characters a chunk: the first chunk starts the message)
+    assert f"recorder failing: {failing['reason']}".startswith(texts[0])
+    assert failing["file"].startswith(str(blocker))
+    assert failing["dropped"] > 0
+    assert failing["bytes"] == 0
+    assert recorder_status(f)[-1]["bytes"] > 0
+    assert terminations(f.mock) == []

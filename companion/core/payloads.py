@@ -136,6 +136,7 @@ def status(
     monitored_fraction: float | None = None,
     mqtt: Mapping[str, Any] | None = None,
     mavlink: Mapping[str, Any] | None = None,
+    recorder: Mapping[str, Any] | None = None,
     version: str | None = None,
     now: datetime | None = None,
 ) -> dict[str, Any]:
@@ -158,6 +159,9 @@ def status(
         cpu_percent: of one core, the service process. rss_mb: its resident memory (MiB).
         monitored_fraction: 0..1, of the spinning motor-time spent in a deciding state.
         mqtt, mavlink: link statistics (MqttPublisher.stats, the MAVLink adapter's).
+        recorder: the flight recorder's health (``FlightRecorder.health``: ``state`` ok,
+            failing or closed, ``reason``, ``file``, ``bytes``, ``dropped``, ...); None when
+            the recorder is disabled.
         version: the service's version (default: the installed package's).
         now: the wall clock (default: now).
     """
@@ -221,6 +225,7 @@ def status(
             "can": can,
             "mqtt": _link(mqtt),
             "mavlink": _link(mavlink),
+            "recorder": _link(recorder),
         },
     }
 

@@ -135,6 +135,8 @@ class Service:
         self.can_failures = 0
         self.statustext_dropped = 0
         self.px4_warnings: list[str] = []
+        self._notices: list[tuple[str, str]] = []
+        """STATUSTEXTs held until MAVLink is connected (the recorder's failure at start)."""
         self._commands: asyncio.Queue[Action] = asyncio.Queue()
         self._statustext: asyncio.Queue[tuple[str, str]] = asyncio.Queue(STATUSTEXT_QUEUE)
         self._stop = asyncio.Event()
@@ -157,6 +159,7 @@ class Service:
                 rotate_mb=s.recorder.rotate_mb,
                 keep_mb=s.recorder.keep_mb,
             )
+            self.recorder.watch_health(self._recorder_health)
         self.core = Session(
             self.pipeline,
             self.stage,
@@ -408,6 +411,21 @@ class Service:
         except asyncio.QueueFull:
             self.statustext_dropped += 1
 
+    def _recorder_health(self, failing: bool, text: str) -> None:
+        """The recorder started failing or writes again: one STATUSTEXT each (the ground and
+        the pilot see it, not only the journal; issue 27, finding 5), held until MAVLink is
+        connected so that a card unwritable at start is not told to nobody."""
+        if not self.settings.mavlink.statustext:
+            return
+        self._notices = [*self._notices[-1:], (text, "error" if failing else "notice")]
+        self._flush_notices()
+
+    def _flush_notices(self) -> None:
+        if self._notices and self.link is not None and self.link.connected:
+            for text, severity in self._notices:
+                self._queue_statustext(text, severity)
+            self._notices.clear()
+
     async def _statustext_task(self) -> None:
         assert self.link is not None
         while True:
@@ -441,6 +459,7 @@ class Service:
                 self._dispatch(self.core.tick(now))
             except Exception as exc:
                 self.core.internal_error("tick", exc)
+            self._flush_notices()
             if now >= next_watchdog:
                 sd_notify.watchdog()
                 next_watchdog = now + watchdog_every
@@ -517,6 +536,7 @@ class Service:
             monitored_fraction=self.core.stats.monitored_fraction(),
             mqtt=self.publisher.stats if self.publisher is not None else None,
             mavlink=self.link.stats if self.link is not None else None,
+            recorder=self.recorder.health if self.recorder is not None else None,
             version=__version__,
         )
 

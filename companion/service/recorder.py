@@ -33,6 +33,7 @@ from companion.io.logs import input_log
 from companion.io.logs.input_log import Scalar
 from companion.io.logs.recording import DECIMALS, RecordingError
 from companion.io.logs.recording_writer import RecordingWriter
+from companion.kinds import RecorderState
 from companion.service.logs import log_fields
 from companion.service.recorder_files import LineFile, WriteGuard
 from companion.telemetry import EscReading, Setpoint, VehicleState
@@ -142,8 +143,13 @@ class FlightRecorder:
         self.seq = self._first_seq()
         self.files: list[tuple[Path, Path]] = []
         """Every pair started, in order (a pair's files exist once written to)."""
-        self._csv_guard = WriteGuard("CSV recording", clock, retry_s)
-        self._log_guard = WriteGuard("input log", clock, retry_s)
+        self.on_health: Callable[[bool, str], None] | None = None
+        """Called when the recorder starts failing (True, what and why) and when it writes
+        again (False, a summary): the service turns each into one STATUSTEXT. Set it with
+        :meth:`watch_health`, which also reports a failure of the constructor's own opening."""
+        self._failing = False
+        self._csv_guard = WriteGuard("CSV recording", clock, retry_s, self._health_changed)
+        self._log_guard = WriteGuard("input log", clock, retry_s, self._health_changed)
         self._csv: RecordingWriter | None = None
         self._log: LineFile | None = None
         self._csv_size = 0
@@ -484,6 +490,63 @@ class FlightRecorder:
             "deleted": self.deleted,
             "delete_errors": self.delete_errors,
         }
+
+    @property
+    def health(self) -> dict[str, str | int | None]:
+        """What the ground station is told (the MQTT status' ``health.recorder``): ``state``
+        ``ok``, ``failing`` (a file cannot be written: ``reason`` and ``file`` say which and
+        why) or ``closed``; ``bytes`` written, ``dropped`` lines, ``write_errors``,
+        ``rejected`` records, ``rows`` and ``records`` written (issue 27, finding 5)."""
+        guard = self._failing_guard()
+        stats = self.stats
+        state: RecorderState = (
+            "closed" if self._closed else "failing" if guard is not None else "ok"
+        )
+        return {
+            "state": state,
+            "reason": None if guard is None else f"cannot write the {guard.what}: {guard.reason}",
+            "file": None if guard is None or guard.path is None else str(guard.path),
+            "bytes": stats["bytes"],
+            "dropped": stats["dropped"],
+            "write_errors": stats["write_errors"],
+            "rejected": stats["rejected"],
+            "rows": stats["rows"],
+            "records": stats["records"],
+        }
+
+    def _failing_guard(self) -> WriteGuard | None:
+        return next((g for g in (self._csv_guard, self._log_guard) if g.failing), None)
+
+    def watch_health(self, callback: Callable[[bool, str], None]) -> None:
+        """Set :attr:`on_health`; if the recorder is failing already (the card was not
+        writable at start) the callback hears it at once."""
+        self.on_health = callback
+        guard = self._failing_guard()
+        if guard is not None:
+            callback(True, self._failing_text(guard))
+
+    @staticmethod
+    def _failing_text(guard: WriteGuard) -> str:
+        return f"recorder failing: cannot write the {guard.what}: {guard.reason}"
+
+    def _health_changed(self) -> None:
+        """One call of :attr:`on_health` per change of the whole recorder's health (either
+        file failing is failing; both writing again is ok)."""
+        guard = self._failing_guard()
+        failing = guard is not None
+        if failing == self._failing:
+            return
+        self._failing = failing
+        if self.on_health is None:
+            return
+        if guard is not None:
+            self.on_health(True, self._failing_text(guard))
+        else:
+            s = self.stats
+            self.on_health(
+                False,
+                f"recorder writing again ({s['dropped']} lines lost, {s['write_errors']} errors)",
+            )
 
     @property
     def closed(self) -> bool:

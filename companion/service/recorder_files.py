@@ -22,9 +22,21 @@ class WriteGuard:
     """One file's error accounting: count, log the first error of an episode and its end,
     refuse to try again before ``retry_s`` has passed."""
 
-    def __init__(self, what: str, clock: Callable[[], float], retry_s: float) -> None:
+    def __init__(
+        self,
+        what: str,
+        clock: Callable[[], float],
+        retry_s: float,
+        on_change: Callable[[], None] | None = None,
+    ) -> None:
         self.what, self.clock, self.retry_s = what, clock, retry_s
+        self.on_change = on_change
+        """Called after each change of :attr:`failing` (the recorder's health follows it)."""
         self.failing = False
+        self.reason = ""
+        """The error of the current (or last) failing episode, as logged."""
+        self.path: Path | None = None
+        """The file of the current (or last) failing episode."""
         self.retry_at = -math.inf
         self.errors = 0
         self.dropped = 0
@@ -49,6 +61,7 @@ class WriteGuard:
         if not self.failing:
             self.failing = True
             reason = getattr(exc, "strerror", None) or str(exc)
+            self.reason, self.path = reason, path
             log_fields(
                 log,
                 logging.ERROR,
@@ -58,6 +71,8 @@ class WriteGuard:
                 file=str(path),
                 error=reason,
             )
+            if self.on_change is not None:
+                self.on_change()
 
     def succeeded(self, path: Path) -> None:
         if self.failing:
@@ -73,6 +88,8 @@ class WriteGuard:
                 lost=self._episode_dropped,
             )
             self._episode_errors = self._episode_dropped = 0
+            if self.on_change is not None:
+                self.on_change()
 
 
 class LineFile:

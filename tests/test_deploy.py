@@ -261,6 +261,8 @@ def test_unit_has_the_service_contract() -> None:
         ("Service", "WatchdogSec", "3s"),
         ("Service", "Restart", "on-failure"),
         ("Service", "StateDirectory", "companion"),
+        # MAVSDK's home when the user's own is unusable (issue 27, finding 9)
+        ("Service", "CacheDirectory", "companion"),
         ("Service", "User", "companion"),
         ("Service", "CapabilityBoundingSet", ""),
         ("Service", "ProtectSystem", "strict"),

@@ -14,6 +14,7 @@ import os
 import socket
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -503,3 +504,44 @@ def test_two_links_in_one_process_at_once() -> None:
                 assert recs[1].states[-1].height_m == pytest.approx(30.0)
 
     run(body)
+
+
+def test_a_home_mavsdk_would_abort_on_is_replaced_with_a_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Issue 27, finding 9 (the rule; tests/test_service_process.py runs the real process):
+    MAVSDK aborts the process when ``$HOME/.cache/mavsdk/...`` cannot be looked at
+    (permission denied); such a home is replaced by $CACHE_DIRECTORY, else $STATE_DIRECTORY,
+    else a new temporary directory, with one warning; a usable, missing or file home is kept
+    (MAVSDK runs without its cache there)."""
+    import logging  # noqa: PLC0415
+
+    from companion.io.mavlink import home  # noqa: PLC0415
+
+    log = logging.getLogger("test.home")
+    usable = tmp_path / "usable"
+    usable.mkdir()
+    for ok in (str(usable), str(tmp_path / "missing"), "/etc/passwd", ""):
+        env = {"HOME": ok}
+        assert home.ensure_usable_home(log, env) is None
+        assert env == {"HOME": ok}
+    # an OSError other than "not found" is what std::filesystem::status throws on; EACCES is
+    # seen only by a user without the permission, ELOOP by anyone (root included)
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    assert home.home_problem(str(loop)) is not None
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    env = {"HOME": str(loop), "CACHE_DIRECTORY": str(cache), "STATE_DIRECTORY": str(usable)}
+    with caplog.at_level("WARNING", logger="test.home"):
+        assert home.ensure_usable_home(log, env) == str(cache)
+    assert env["HOME"] == str(cache)
+    assert "cannot be used by MAVSDK" in caplog.text
+    env = {"HOME": str(loop), "STATE_DIRECTORY": str(usable)}
+    assert home.ensure_usable_home(log, env) == str(usable)
+    env = {"HOME": str(loop)}
+    new = home.ensure_usable_home(log, env)
+    assert new is not None
+    assert Path(new).is_dir()
+    assert home.home_problem(new) is None
+    Path(new).rmdir()

@@ -664,3 +664,20 @@ def test_tls_with_a_test_ca(tls_broker: tuple[Mosquitto, TlsFiles]) -> None:
             await stop(task)
 
     run_async(main)
+
+
+def test_a_password_over_plain_mqtt_warns(caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 27, finding 9: a password over plain ``mqtt://`` was accepted without a word;
+    it is still accepted (a broker on loopback is the shipped setup) but warned about, once;
+    over ``mqtts://``, or without a password, nothing is said."""
+    with caplog.at_level("WARNING", logger="companion.io.mqtt.publisher"):
+        MqttPublisher("mqtt://192.0.2.7:1883", "x500", username="u", password="pw")
+        plain = [r.getMessage() for r in caplog.records]
+        caplog.clear()
+        MqttPublisher("mqtts://192.0.2.7", "x500", username="u", password="pw")
+        MqttPublisher("mqtt://192.0.2.7:1883", "x500", username="u")
+        quiet = [r.getMessage() for r in caplog.records]
+    assert len(plain) == 1, plain
+    assert "password over plain mqtt://192.0.2.7:1883" in plain[0]
+    assert "mqtts://" in plain[0]
+    assert quiet == []

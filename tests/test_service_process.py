@@ -7,11 +7,14 @@ not send the latched action again; a bad params file is refused with its message
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -210,3 +213,62 @@ def test_every_params_error_found_at_start_exits_78(
     assert "Traceback" not in r.stderr
     assert r.stderr.startswith(f"companion run: error: {path}: "), r.stderr
     assert needle in r.stderr
+
+
+def _as_nobody() -> list[str]:
+    """A command prefix that runs a child as an unprivileged user: root reads any directory,
+    so the unreadable home needs a user that cannot. (util-linux's setpriv: subprocess's own
+    ``user=`` cannot exec this interpreter, whose real path is under root's home.)"""
+    if os.geteuid() != 0:
+        return []
+    setpriv = shutil.which("setpriv")
+    if setpriv is None:
+        pytest.skip("running as root without setpriv: no unprivileged user to test with")
+    return [setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"]
+
+
+def test_the_service_starts_when_home_is_unreadable(tmp_path: Path) -> None:
+    """Issue 27, finding 9: with ``$HOME`` not accessible (a system user's home behind
+    ProtectHome=yes) MAVSDK's native library threw from std::filesystem and the whole
+    ``companion run`` died of SIGABRT (exit 134) at its first connect. Now it warns, points
+    MAVSDK at a usable home, connects to the (mock) PX4 on loopback and stops cleanly."""
+    port = free_udp_port()
+    shared_dir = Path(tempfile.mkdtemp(prefix="companion-home-test-"))  # the child's own files
+    try:
+        shared_dir.chmod(0o777)
+        locked = tmp_path / "home"  # tmp_path is root's, mode 700; and this one mode 000
+        locked.mkdir()
+        locked.chmod(0)
+        params = write_params(shared_dir, mavlink_port=port, mqtt_url=None, policy="advisory")
+        params.chmod(0o644)
+        log = shared_dir / "service.log"
+        env = {**os.environ, "HOME": str(locked), "STATE_DIRECTORY": str(shared_dir / "state")}
+        env.pop("CACHE_DIRECTORY", None)
+        with MockPx4(port), log.open("wb") as err:
+            proc = subprocess.Popen(
+                [*_as_nobody(), sys.executable, "-m", "companion", "run", "--params", str(params)],
+                env=env, cwd="/", stdout=subprocess.DEVNULL, stderr=err,
+            )  # fmt: skip
+            try:
+                deadline = time.monotonic() + 30
+                while "mavlink connected" not in log.read_text(errors="replace"):
+                    assert proc.poll() is None, log.read_text(errors="replace")[-3000:]
+                    assert time.monotonic() < deadline, log.read_text(errors="replace")[-3000:]
+                    time.sleep(0.1)
+                time.sleep(0.5)
+                assert proc.poll() is None, log.read_text(errors="replace")[-3000:]
+                proc.send_signal(signal.SIGTERM)
+                proc.wait(timeout=20)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+        text = log.read_text(errors="replace")
+        assert proc.returncode == 0, text[-3000:]
+        assert "cannot be used by MAVSDK" in text
+        assert "terminate called" not in text
+    finally:
+        for p in shared_dir.rglob("*"):
+            with contextlib.suppress(OSError):
+                p.chmod(0o700)
+        shutil.rmtree(shared_dir, ignore_errors=True)

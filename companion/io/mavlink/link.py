@@ -46,6 +46,7 @@ from companion.io.mavlink.commands import (
     policy_warnings,
     statustext_chunks,
 )
+from companion.io.mavlink.home import ensure_usable_home
 from companion.io.mavlink.state import StateTracker
 from companion.kinds import ACTION_KINDS
 from companion.telemetry import VehicleState
@@ -204,6 +205,7 @@ class VehicleLink:
     async def run(self) -> None:
         """Connect and stream until cancelled; reconnect with jittered exponential backoff."""
         route_mavsdk_logs(self._log.getChild("native"))
+        ensure_usable_home(self._log)  # before the first Mavsdk: a bad $HOME aborts it
         self._cmd_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mavlink-cmd")
         self._io_pool = ThreadPoolExecutor(max_workers=3, thread_name_prefix="mavlink-io")
         failures = 0

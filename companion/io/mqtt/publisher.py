@@ -226,11 +226,20 @@ class MqttPublisher:
         self._tls_context = _tls_context(tls_ca, tls_cert, tls_key) if self.tls else None
         self._username = username
         self._password = password
+        self._log = logger or LOG
+        if password and not self.tls:
+            # MQTT's CONNECT carries the password as it is: over plain TCP anyone on the path
+            # reads it (issue 27, finding 9). Allowed (a broker on this computer's loopback
+            # is the usual setup), but said.
+            self._log.warning(
+                "MQTT: a password over plain %s (no TLS): it crosses the network unencrypted; "
+                "use mqtts:// unless the broker is on this computer",
+                url,
+            )
         self._keepalive = max(1, round(keepalive_s))
         self._reconnect_max_s = float(reconnect_max_s)
         self._motor_period_s = float(motor_period_s)
         self._clock = clock
-        self._log = logger or LOG
         self._paho_log = self._log.getChild("paho")
         if not any(isinstance(f, _DemoteToDebug) for f in self._paho_log.filters):
             self._paho_log.addFilter(_DemoteToDebug())

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -19,11 +20,17 @@ from companion.config.response import (
     ResponseSettings,
     response_settings_from_mapping,
 )
+from companion.core.latch_store import (
+    LatchStoreError,
+    advisory_path,
+    load_advisory,
+    save_advisory,
+)
 from companion.detect.assessment import Assessment, Event
 from companion.detect.diagnosis import Diagnosis
 from companion.errors import ConfigError, InputError
 from companion.kinds import HEALTH_EVENTS, NOT_A_FAULT
-from companion.respond.latch import Latch
+from companion.respond.latch import ADVISORY_KEEP, AdvisoryFault, Latch
 from companion.respond.policy import choose, fall_age, grading_heights
 from companion.respond.safety import (
     free_fall_velocity,
@@ -545,6 +552,81 @@ def test_ADryRunLatchDoesNotBlockALiveStage() -> None:
     assert s.ignored_latch == dry
     airborne(s)
     assert [a.kind for a in actions(s.events(10.0, [fault(10.0)]))] == ["terminate"]
+
+
+# -- the advisory record (issue 27, finding 6) -------------------------------------------------
+
+
+def test_AdvisoryKeepsEveryConfirmedFaultItWithholds() -> None:
+    """Issue 27, finding 6: an advisory stage withheld a confirmed fault and kept nothing a
+    restarted service could report (the latch is made only when a policy acts). Now each
+    confirmed fault it withholds is in ``advisory_faults`` (the shell writes it to disk);
+    a common cause or a silent ESC is not a confirmed motor fault and is not kept."""
+    s = make("advisory")
+    airborne(s)
+    out = s.events(10.0, [fault(10.0, 2)])
+    out += s.events(10.5, [Event(10.5, -1, "common_cause", motors=(0, 1, 3))])
+    out += s.events(10.6, [Event(10.6, 1, "telemetry_lost")])
+    out += s.tick(12.0)
+    assert actions(out) == []
+    assert s.latch is None
+    (kept,) = s.advisory_faults
+    assert kept.motors == (2,)
+    assert kept.t == 10.0
+    assert "free_run.rpm.50" in kept.reason
+    acting = make("terminate")
+    airborne(acting)
+    assert actions(acting.events(10.0, [fault(10.0)]))
+    assert acting.advisory_faults == ()  # it acted: the latch is its record
+
+
+def test_AdvisoryRecordRoundTripBoundedAndCorrupt(tmp_path: Path) -> None:
+    path = advisory_path(tmp_path)
+    assert load_advisory(path) == ()
+    faults = tuple(AdvisoryFault(float(k), (k % 4,), f"r{k}", "2026-12-25T07:00:00.000Z")
+                   for k in range(20))  # fmt: skip
+    save_advisory(path, faults)
+    back = load_advisory(path)
+    assert back == faults[-ADVISORY_KEEP:]
+    for text in ("", "[]", '{"version": 2, "faults": []}', '{"version": 1, "faults": [{"t": 1}]}'):
+        path.write_text(text)
+        with pytest.raises(LatchStoreError, match="advisory record is corrupt"):
+            load_advisory(path)
+
+
+def _settings(tmp_path: Path, policy: str) -> Any:
+    from companion.config.params import load_settings  # noqa: PLC0415
+
+    p = tmp_path / f"{policy}.toml"
+    p.write_text(f"[response]\npolicy = '{policy}'\n")
+    return load_settings(p, environ={"STATE_DIRECTORY": str(tmp_path / "state")})
+
+
+@pytest.mark.parametrize("policy", ["advisory", "terminate"])
+def test_AnAdvisoryRecordNeitherActsNorBlocksAfterARestart(tmp_path: Path, policy: str) -> None:
+    """Issue 27, finding 6, the semantics (docs/response.md "The advisory record"): a
+    restart finds the previous advisory run's fault (reported), its stage holds no latch and
+    is not ``restored``; in advisory nothing is sent, and a later non-advisory run acts on a
+    fault it confirms itself, and on nothing else."""
+    from companion.core.assemble import assemble  # noqa: PLC0415
+
+    left = (AdvisoryFault(12.0, (2,), "motor 2: fault on free_run.rpm.50", "2026-12-25T07Z"),)
+    save_advisory(advisory_path(tmp_path / "state"), left)
+    parts = assemble(_settings(tmp_path, policy))
+    assert parts.previous_advisory == left
+    assert parts.advisory_error == ""
+    s = parts.stage
+    assert s.latch is None
+    assert not s.restored
+    out = airborne(s, t=30.0) + s.tick(31.0)  # the restart alone: nothing
+    assert actions(out) == []
+    out = s.vehicle(state(32.0)) + s.events(32.0, [fault(32.0, 2)]) + s.tick(32.1)
+    assert [a.kind for a in actions(out)] == ([] if policy == "advisory" else ["terminate"]), out
+    # a corrupt record is reported and the service starts all the same
+    advisory_path(tmp_path / "state").write_text("{")
+    parts = assemble(_settings(tmp_path, policy))
+    assert "advisory record is corrupt" in parts.advisory_error
+    assert parts.previous_advisory == ()
 
 
 # -- settings --------------------------------------------------------------------------------

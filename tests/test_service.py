@@ -429,3 +429,34 @@ def test_a_recorder_that_cannot_write_is_seen_on_the_ground(
     assert failing["bytes"] == 0
     assert recorder_status(f)[-1]["bytes"] > 0
     assert terminations(f.mock) == []
+
+
+def test_a_restart_reports_the_previous_advisory_fault_on_the_ground(
+    tmp_path: Path, mosquitto: Mosquitto
+) -> None:
+    """Issue 27, finding 6: after a crash in advisory the restarted service's status showed
+    every motor fresh and nothing of the fault confirmed before it. Now the advisory record
+    left in the state directory is in every status (``previous_faults``, schema-valid) and
+    one STATUSTEXT tells the pilot; nothing is sent, and no latch is made of it."""
+    from companion.core.latch_store import advisory_path, save_advisory  # noqa: PLC0415
+    from companion.respond.latch import AdvisoryFault  # noqa: PLC0415
+
+    reason = "motor 2: fault on free_run.rpm.50 (0.99 > 0.092); policy advisory"
+    left = AdvisoryFault(12.0, (2,), reason, "2026-12-25T07:00:00.000Z")
+    save_advisory(advisory_path(tmp_path / "state"), (left,))
+
+    async def script(f: Flight) -> None:
+        await wait_for(lambda: len(f.heard.of("status")) >= 2, 8, "the status")
+        await wait_for(
+            lambda: any("previous run" in t for _, t in f.mock.statustexts), 5, "STATUSTEXT"
+        )
+
+    f = run_flight(tmp_path, mosquitto, script, policy="advisory")
+    check_payloads(f.heard)
+    for status in f.heard.of("status"):
+        assert status["previous_faults"] == [
+            {"motors": [2], "reason": reason, "time": "2026-12-25T07:00:00.000Z"}
+        ]
+    assert f.service.stage.latch is None
+    assert not f.service.stage.restored
+    assert [c for c in f.mock.commands if c[1] == TERMINATE] == []

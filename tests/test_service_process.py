@@ -272,3 +272,69 @@ def test_the_service_starts_when_home_is_unreadable(tmp_path: Path) -> None:
             with contextlib.suppress(OSError):
                 p.chmod(0o700)
         shutil.rmtree(shared_dir, ignore_errors=True)
+
+
+ACTION_COMMANDS = {
+    mav2.MAV_CMD_DO_FLIGHTTERMINATION,
+    mav2.MAV_CMD_DO_PARACHUTE,
+    mav2.MAV_CMD_NAV_LAND,
+}
+
+
+def test_advisory_keeps_a_confirmed_fault_across_kill_9(tmp_path: Path) -> None:
+    """Issue 27, finding 6: in advisory the latch was saved only when a policy acts, so a
+    crash (kill -9) after a confirmed fault left nothing: the restarted service started every
+    motor at ``starting`` and said nothing of it. Now the fault is in the state directory's
+    advisory record before the crash, the restart reports it (log) and, still advisory,
+    sends nothing."""
+    port = free_udp_port()
+    state = tmp_path / "state"
+    log = tmp_path / "service.log"
+    record = state / "advisory.json"
+    sent: list[int] = []
+
+    async def main() -> None:
+        async with RealTimeAircraft(conditions={2: ("motor_stop", FAULT_AT)}) as aircraft:
+            with SocketcandRelay(aircraft.bus()) as relay:
+                params = write_params(
+                    tmp_path, mavlink_port=port, mqtt_url=None, policy="advisory",
+                    bus=f"socketcand:127.0.0.1:{relay.port}/can0",
+                )  # fmt: skip
+                with MockPx4(port) as mock:
+                    mock.set_state(
+                        armed=True,
+                        landed_state=mav2.MAV_LANDED_STATE_IN_AIR,
+                        relative_alt_m=20.0,
+                    )
+                    proc = start_service(params, state, log)
+                    try:
+                        await wait_for(record.is_file, FAULT_AT + 15, "the advisory record")
+                        proc.send_signal(signal.SIGKILL)
+                        proc.wait(timeout=10)
+                        again = start_service(params, state, log)
+                        try:
+                            await wait_for(
+                                lambda: "a previous run (policy advisory" in log.read_text(),
+                                20,
+                                "the restart's report",
+                            )
+                            await wait_for(lambda: relay.clients >= 1, 20, "the reconnect")
+                            await asyncio.sleep(3.0)
+                        finally:
+                            again.send_signal(signal.SIGTERM)
+                            again.wait(timeout=20)
+                        assert again.returncode == 0, log.read_text()[-3000:]
+                    finally:
+                        if proc.poll() is None:
+                            proc.kill()
+                            proc.wait()
+                    sent.extend(c[1] for c in mock.commands if c[1] in ACTION_COMMANDS)
+
+    asyncio.run(asyncio.wait_for(main(), 90))
+    text = log.read_text()
+    assert sent == [], text[-3000:]  # advisory, before and after the crash
+    assert "Traceback" not in text
+    assert "motor 2: fault" in record.read_text()
+    (line,) = [x for x in text.splitlines() if "a previous run (policy advisory" in x]
+    assert "motor 2: fault" in line
+    assert not (state / "latch.json").exists()  # a report, not a latch

@@ -23,13 +23,19 @@ from typing import Final
 from companion.config.airframe import AirframeSafety
 from companion.config.params import Settings
 from companion.config.response import ResponseSettings
-from companion.core.latch_store import latch_path, load_latch
+from companion.core.latch_store import (
+    LatchStoreError,
+    advisory_path,
+    latch_path,
+    load_advisory,
+    load_latch,
+)
 from companion.detect.calibration import calibration_path_for, load_calibration
 from companion.detect.stream import Pipeline
 from companion.errors import CompanionError, ConfigError
 from companion.model.default import default_model_path
 from companion.model.format import load_model
-from companion.respond.latch import Latch
+from companion.respond.latch import AdvisoryFault, Latch
 from companion.respond.stage import ResponseStage
 
 DETECTION_DELAY_S: Final = 0.25
@@ -66,6 +72,11 @@ class Assembly:
         model_path, calibration_path: the files, resolved.
         latch_file: where the latch is kept (the state directory's).
         previous_latch: the latch a previous run left there (None: none).
+        advisory_file: where the advisory record is kept (beside the latch).
+        previous_advisory: the confirmed faults previous advisory runs withheld (a report:
+            the stage is not given them, so they neither act nor block).
+        advisory_error: why the advisory record could not be read ("" when it could): the
+            shell reports it and starts all the same.
     """
 
     pipeline: Pipeline
@@ -75,6 +86,9 @@ class Assembly:
     calibration_path: Path
     latch_file: Path
     previous_latch: Latch | None
+    advisory_file: Path | None = None
+    previous_advisory: tuple[AdvisoryFault, ...] = ()
+    advisory_error: str = ""
 
 
 def build_pipeline(
@@ -138,6 +152,13 @@ def assemble(
     latch_file = latch_path(settings.state_directory)
     previous = load_latch(latch_file)
     stage = build_stage(response, settings.safety, n, latch=previous)
+    advisory_file = advisory_path(settings.state_directory)
+    advisory: tuple[AdvisoryFault, ...] = ()
+    advisory_error = ""
+    try:
+        advisory = load_advisory(advisory_file)
+    except LatchStoreError as exc:
+        advisory_error = str(exc)
     return Assembly(
         pipeline=pipeline,
         stage=stage,
@@ -146,6 +167,9 @@ def assemble(
         calibration_path=calibration_path,
         latch_file=latch_file,
         previous_latch=previous,
+        advisory_file=advisory_file,
+        previous_advisory=advisory,
+        advisory_error=advisory_error,
     )
 
 

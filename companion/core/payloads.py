@@ -137,6 +137,7 @@ def status(
     mqtt: Mapping[str, Any] | None = None,
     mavlink: Mapping[str, Any] | None = None,
     recorder: Mapping[str, Any] | None = None,
+    previous_faults: Sequence[Mapping[str, Any]] = (),
     version: str | None = None,
     now: datetime | None = None,
 ) -> dict[str, Any]:
@@ -162,6 +163,9 @@ def status(
         recorder: the flight recorder's health (``FlightRecorder.health``: ``state`` ok,
             failing or closed, ``reason``, ``file``, ``bytes``, ``dropped``, ...); None when
             the recorder is disabled.
+        previous_faults: confirmed faults previous runs withheld under the ``advisory``
+            policy and kept on disk (``motors``, ``reason``, ``time``): what a restart must
+            not forget (docs/response.md "The advisory record"); [] for none.
         version: the service's version (default: the installed package's).
         now: the wall clock (default: now).
     """
@@ -178,25 +182,7 @@ def status(
         "height_source": (vs.height_source or None) if vs is not None else None,
         "vertical_speed_m_s": num(vs.vertical_speed_m_s) if vs is not None else None,
     }
-    can: dict[str, Any] = {
-        "frames": 0,
-        "readings": 0,
-        "setpoints": 0,
-        "dropped_readings": 0,
-        "dropped_setpoints": 0,
-        "rejections": {},
-        "internal_errors": 0,
-    }
-    if reader is not None:
-        can = {
-            "frames": reader.frames,
-            "readings": reader.readings,
-            "setpoints": reader.setpoints,
-            "dropped_readings": reader.dropped_readings,
-            "dropped_setpoints": reader.dropped_setpoints,
-            "rejections": {str(k): int(v) for k, v in reader.rejections.items()},
-            "internal_errors": reader.internal_errors,
-        }
+    can = _can(reader)
     return {
         **envelope("status", vehicle, t, now),
         "version": version or service_version(),
@@ -213,6 +199,7 @@ def status(
             if latched_action
             else None
         ),
+        "previous_faults": [_previous(f) for f in previous_faults],
         "health": {
             "loop_lag_ms": num(loop_lag_ms),
             "loop_lag_max_ms": num(loop_lag_max_ms),
@@ -228,6 +215,30 @@ def status(
             "recorder": _link(recorder),
         },
     }
+
+
+def _can(reader: ReaderStats | None) -> dict[str, Any]:
+    """The CAN reader's counters as the status carries them (zeros before any reader)."""
+    if reader is None:
+        return {
+            "frames": 0, "readings": 0, "setpoints": 0, "dropped_readings": 0,
+            "dropped_setpoints": 0, "rejections": {}, "internal_errors": 0,
+        }  # fmt: skip
+    return {
+        "frames": reader.frames,
+        "readings": reader.readings,
+        "setpoints": reader.setpoints,
+        "dropped_readings": reader.dropped_readings,
+        "dropped_setpoints": reader.dropped_setpoints,
+        "rejections": {str(k): int(v) for k, v in reader.rejections.items()},
+        "internal_errors": reader.internal_errors,
+    }
+
+
+def _previous(fault: Mapping[str, Any]) -> dict[str, Any]:
+    """One of the status' ``previous_faults``."""
+    motors = [int(m) for m in fault["motors"]]
+    return {"motors": motors, "reason": str(fault["reason"]), "time": fault.get("time") or None}
 
 
 def _link(stats: Mapping[str, Any] | None) -> dict[str, Any] | None:

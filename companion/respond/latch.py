@@ -113,3 +113,81 @@ class Latch:
             raise ConfigError("response latch: motors must be a list")
         d["motors"] = tuple(d.get("motors", ()))
         return cls(**d)
+
+
+ADVISORY_VERSION: Final = 1
+ADVISORY_KEEP: Final = 16
+"""The newest withheld faults an advisory record keeps (older ones are in the recordings)."""
+
+
+@dataclass(frozen=True)
+class AdvisoryFault:
+    """A confirmed motor fault the response stage withheld because the policy is
+    ``advisory``: what an operator must still hear about after the service restarts, since a
+    fresh detector starts every motor at ``starting`` (issue 27, finding 6).
+
+    It is a report, never a gate: it makes no run act and blocks no run from acting
+    (docs/response.md, "The advisory record").
+
+    Attributes:
+        t: s, when withheld (the monotonic clock of that run). motors: the motors.
+        reason: the judgement's line (which motor, which signal, which rule).
+        time_utc: the wall clock when it was saved (the shell's, ISO 8601; "" unknown): ``t``
+            means nothing to another run.
+    """
+
+    t: float
+    motors: tuple[int, ...]
+    reason: str
+    time_utc: str = ""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.t, bool) or not (
+            isinstance(self.t, float | int) and math.isfinite(self.t)
+        ):
+            raise ConfigError(f"advisory record: t must be a finite number, got {self.t!r}")
+        if not all(isinstance(m, int) and not isinstance(m, bool) for m in self.motors):
+            raise ConfigError(f"advisory record: motors must be integers, got {self.motors!r}")
+        if not (isinstance(self.reason, str) and isinstance(self.time_utc, str)):
+            raise ConfigError("advisory record: reason and time_utc must be strings")
+
+    def describe(self) -> str:
+        when = self.time_utc or f"t={self.t:.2f} s"
+        return f"{when}: {self.reason}"
+
+
+def advisory_to_json(faults: tuple[AdvisoryFault, ...]) -> str:
+    """The advisory record file's text: the newest :data:`ADVISORY_KEEP` faults."""
+    kept = faults[-ADVISORY_KEEP:]
+    items = [
+        {"t": f.t, "motors": list(f.motors), "reason": f.reason, "time_utc": f.time_utc}
+        for f in kept
+    ]
+    return json.dumps({"version": ADVISORY_VERSION, "faults": items}, sort_keys=True) + "\n"
+
+
+def advisory_from_json(text: str) -> tuple[AdvisoryFault, ...]:
+    """The faults :func:`advisory_to_json` wrote.
+
+    Raises:
+        ConfigError: not JSON, another version, or a fault that is not one (which).
+    """
+    try:
+        d = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as exc:
+        raise ConfigError(f"advisory record: not JSON ({exc})") from exc
+    if not isinstance(d, dict) or d.get("version") != ADVISORY_VERSION:
+        raise ConfigError(f"advisory record: an object of version {ADVISORY_VERSION} expected")
+    items = d.get("faults")
+    if not isinstance(items, list):
+        raise ConfigError("advisory record: faults must be a list")
+    out = []
+    for item in items:
+        if not isinstance(item, dict) or set(item) != {"t", "motors", "reason", "time_utc"}:
+            raise ConfigError("advisory record: each fault has t, motors, reason, time_utc")
+        if not isinstance(item["motors"], list):
+            raise ConfigError("advisory record: motors must be a list")
+        out.append(
+            AdvisoryFault(item["t"], tuple(item["motors"]), item["reason"], item["time_utc"])
+        )
+    return tuple(out)

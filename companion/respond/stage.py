@@ -38,7 +38,7 @@ from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis
 from companion.detect.rules import common_cause_quorum
 from companion.errors import ConfigError, InputError
 from companion.kinds import FALL_TRIGGERS, NOT_A_FAULT, RESULTS
-from companion.respond.latch import Latch
+from companion.respond.latch import AdvisoryFault, Latch
 from companion.respond.policy import choose, from_detector
 from companion.telemetry import VehicleState
 
@@ -199,6 +199,11 @@ class ResponseStage:
         """Inputs refused: a motor outside 0..n-1, a vehicle state older than the last."""
         self.ignored_outcomes = 0
         """Results for an attempt that is no longer outstanding (a late ack, a dry run)."""
+        self.advisory_faults: tuple[AdvisoryFault, ...] = ()
+        """The confirmed motor faults this run withheld because the policy is ``advisory``,
+        in order; the shell persists them whenever this grows (compare by identity), so a
+        restarted service still reports them. A report only: the stage never reads them
+        back, so they make no later run act and block none (docs/response.md)."""
 
     # -- public ----------------------------------------------------------------------------
 
@@ -415,6 +420,9 @@ class ResponseStage:
                 out.append(Judgement(t, p.trigger, p.motors, kind, blocked, note))
             if "advisory" in blocked:
                 self._pending.remove(p)  # it never acts: reported once
+                if p.trigger == "fault":
+                    note = p.detail if not reason else f"{p.detail}; {reason}"
+                    self.advisory_faults += (AdvisoryFault(t, p.motors, note),)
         return out
 
     def _interlocks(self, t: float, p: _Pending) -> tuple[tuple[str, ...], str | None, str]:

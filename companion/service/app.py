@@ -53,6 +53,7 @@ from companion.io.sources import SourceStats, TelemetrySource, open_source
 from companion.respond.latch import Latch
 from companion.respond.stage import Action, Judgement
 from companion.service import sd_notify
+from companion.service.advisory import AdvisoryKeeper
 from companion.service.health import CpuMeter, Latencies, rss_mb
 from companion.service.recorder import FlightRecorder
 from companion.telemetry import EscReading, Setpoint, VehicleState
@@ -115,6 +116,10 @@ class Service:
         self.previous_latch: Latch | None = parts.previous_latch
         self.stage = parts.stage
         self._saved_latch: Latch | None = self.previous_latch
+        self.advisory = AdvisoryKeeper(
+            self.stage, parts.advisory_file, parts.previous_advisory, parts.advisory_error
+        )
+        """The advisory record: previous runs' withheld faults reported, this run's kept."""
         self.watched = payloads.watched(self.pipeline.calibration)
         self.vehicle_id = settings.mqtt.vehicle_id or settings.vehicle.name
         self.recorder: FlightRecorder | None = None
@@ -180,8 +185,13 @@ class Service:
                 self.previous_latch.reason,
                 self.latch_file,
             )
+        notice = self.advisory.report(self.response_settings.policy)
+        if notice is not None and s.mavlink.statustext:
+            self._notices.append((notice, "warning"))
         if self.recorder is not None:
             self.recorder.record("service_start", self.clock(), **self._start_fields())
+            for fault in self.advisory.previous:
+                self.recorder.record("previous_fault", self.clock(), text=fault.describe())
         if s.mqtt.enabled:
             password = read_password_file(s.mqtt.password_file) if s.mqtt.password_file else ""
             self.publisher = MqttPublisher(
@@ -371,6 +381,7 @@ class Service:
     def _dispatch(self, actions: list[Action]) -> None:
         for a in actions:
             self._commands.put_nowait(a)
+        self.advisory.check()
 
     def _persist_latch(self) -> None:
         latch = self.stage.latch
@@ -537,6 +548,7 @@ class Service:
             mqtt=self.publisher.stats if self.publisher is not None else None,
             mavlink=self.link.stats if self.link is not None else None,
             recorder=self.recorder.health if self.recorder is not None else None,
+            previous_faults=self.advisory.status(),
             version=__version__,
         )
 

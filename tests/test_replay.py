@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import jsonschema
 import numpy as np
@@ -282,24 +283,34 @@ def test_a_batch_names_every_file_it_could_not_read_and_exits_1(
 
 
 def test_a_batch_names_a_file_it_may_not_open(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Issue 27, finding 8: a log the user may not read (mode 000) was counted silently as
-    "not a flight log"; now it is a named failure (permission denied) and the exit is 1."""
+    "not a flight log"; now it is a named failure (permission denied) and the exit is 1.
+    (Root reads a mode-000 file: there, opening it is made to fail as it would for a user.)"""
+    import builtins  # noqa: PLC0415
     import os  # noqa: PLC0415
 
-    if os.geteuid() == 0:
-        pytest.skip("root reads a mode-000 file")
     d = tmp_path / "logs"
     d.mkdir()
     (d / "good.tlog").write_bytes(FIXTURE.read_bytes())
     locked = d / "locked.bin"
     locked.write_bytes(FIXTURE.read_bytes())
     locked.chmod(0)
+    if os.geteuid() == 0:
+        real_open = builtins.open
+
+        def refusing_open(file: Any, *args: Any, **kwargs: Any) -> Any:
+            if str(file) == str(locked):
+                raise PermissionError(13, "Permission denied", str(file))
+            return real_open(file, *args, **kwargs)
+
+        monkeypatch.setattr(builtins, "open", refusing_open)
     try:
         code = main(["replay", str(d), "--quiet"])
     finally:
+        monkeypatch.undo()
         locked.chmod(0o644)
     captured = capsys.readouterr()
     assert code == 1
-    assert f"{locked}: cannot read" in captured.err
+    assert f"{locked}: cannot read: Permission denied" in captured.err

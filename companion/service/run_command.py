@@ -28,9 +28,10 @@ examples:
   companion run --help-params                     every setting: unit, range, default
   companion run --params /etc/companion/x500_v1.toml --dry-run
 
-exit codes: 0 stopped cleanly; 78 (EX_CONFIG) a params file that is refused (the message
-names the file, the key and the allowed range: systemd does not restart on it); 1 another
-start-up error (a corrupt response latch, say); 130 interrupted."""
+exit codes: 0 stopped cleanly; 78 (EX_CONFIG) a params file that is refused, or a file it
+names that the start refuses (not UTF-8, an empty password file, a CA file that is no
+certificate): the message names the file, the key and the reason, and systemd does not
+restart on it; 1 another start-up error (a corrupt response latch, say); 130 interrupted."""
 
 EX_CONFIG = 78
 """sysexits.h: configuration error. The systemd unit's RestartPreventExitStatus."""

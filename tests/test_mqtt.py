@@ -5,6 +5,7 @@ publish_* calls of the core loop. Every wait is bounded; only 127.0.0.1 is used.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
 import os
@@ -263,6 +264,111 @@ def test_motor_payload_refuses_another_calibrations_channels(pipeline: Pipeline)
     a = make_payloads(vehicle(), Pipeline(pipeline.predictor, pipeline.calibration)).assessments[0]
     with pytest.raises(ValueError, match="watched channels"):
         payloads.motor(a, payloads.watched(pipeline.calibration)[:1], vehicle="v")
+
+
+def _with_stats(a: Assessment, scale: float, errors: tuple[float, float, float]) -> Assessment:
+    stats = tuple(math.nan if math.isnan(x) else x * scale for x in a.stats)
+    return dataclasses.replace(a, stats=stats, errors=errors)
+
+
+def test_motor_payload_keeps_every_intervals_extreme(
+    validators: dict[str, Any], pipeline: Pipeline
+) -> None:
+    """Issue 27, deliverable 5: the 10 Hz motor payload carried a sample of each interval
+    (its newest assessment), so a statistic over its threshold on a reading between two
+    payloads (a D2 confirmed at 1.03x) never showed. Now each statistic has ``max`` (the
+    interval's largest, this assessment included) and ``max_over``, and ``errors_peak`` the
+    largest error by magnitude with its sign; a NaN never hides a number; payloads without an
+    interval (``peaks`` None) are exactly as before (backward compatible)."""
+    p = Pipeline(pipeline.predictor, pipeline.calibration)
+    base = next(a for a in make_payloads(vehicle(), p).assessments if a.motor == 1)
+    watched = payloads.watched(p.calibration)
+    thr = [w.threshold for w in watched]
+    base = dataclasses.replace(base, stats=tuple(0.9 * x for x in thr))  # under every line
+    interval = payloads.IntervalPeaks(p.n_motors)
+    # five readings of motor 1; the middle one crosses every threshold at 1.03x
+    readings = [
+        _with_stats(base, 1.0, (0.01, 0.02, 0.0)),
+        _with_stats(base, 1.0, (-0.30, 0.01, math.nan)),
+        dataclasses.replace(base, stats=tuple(1.03 * x for x in thr), errors=(0.1, 0.5, 0.2)),
+        dataclasses.replace(base, stats=(math.nan,) * len(thr), errors=(math.nan,) * 3),
+        _with_stats(base, 1.0, (0.02, 0.03, 0.01)),
+    ]
+    for a in readings:
+        interval.add(a)
+    peaks = interval.take(1)
+    assert peaks is not None
+    assert peaks.samples == 5
+    assert interval.take(1) is None  # taken: the next interval starts empty
+    assert interval.take(0) is None  # another motor's interval is its own
+    out = payloads.motor(readings[-1], watched, vehicle="v", peaks=peaks)
+    validate(validators, json.loads(json.dumps(out, allow_nan=False)))
+    for s, t in zip(out["stats"], thr, strict=True):
+        assert s["value"] == pytest.approx(0.9 * t)
+        assert s["over"] is False  # the sample the payload carried before: never over
+        assert s["max"] == pytest.approx(1.03 * t)
+        assert s["max_over"] is True
+    assert out["errors_peak"] == {"E_rpm": -0.30, "E_P": 0.5, "E_T": 0.2}
+    plain = payloads.motor(readings[-1], watched, vehicle="v")
+    assert "errors_peak" not in plain
+    assert all(set(s) == {"channel", "value", "threshold", "over"} for s in plain["stats"])
+    # an interval with no number for a statistic: max null, never NaN
+    interval.add(readings[3])
+    empty = payloads.motor(readings[3], watched, vehicle="v", peaks=interval.take(1))
+    assert {s["max"] for s in empty["stats"]} == {None}
+    assert empty["errors_peak"] == {"E_rpm": None, "E_P": None, "E_T": None}
+    validate(validators, json.loads(json.dumps(empty, allow_nan=False)))
+
+
+def test_session_motor_payloads_carry_each_readers_interval(pipeline: Pipeline) -> None:
+    """Issue 27, deliverable 5: what the service publishes (Session.motor_payloads) is each
+    motor's newest assessment with the extremes of every assessment since that reader's
+    previous payload; two readers (the MQTT publisher, the demo's live view) each get whole
+    intervals of their own."""
+    from companion.core.session import Session  # noqa: PLC0415 (core, imported where used)
+
+    session = Session(Pipeline(pipeline.predictor, pipeline.calibration), None, logger=None)
+    watched = payloads.watched(pipeline.calibration)
+    assert session.motor_payloads(watched, vehicle="v") == []  # nothing yet; the reader starts
+    seen: list[tuple[float, ...]] = []
+
+    def fly(k0: int, k1: int) -> None:
+        for k in range(k0, k1):
+            session.sample(
+                MotorSample(
+                    t=k * 0.02, motor=0, throttle=0.5 + 0.1 * math.sin(k / 3),
+                    rpm=5200.0 + 400.0 * math.sin(k / 2), voltage=15.8,
+                    current=6.0 + 2.0 * math.cos(k / 2), temperature=35.0, setpoint_age=0.0,
+                )
+            )  # fmt: skip
+            a = session.latest[0]
+            assert a is not None
+            seen.append(a.stats)
+
+    fly(0, 300)
+    first = session.motor_payloads(watched, vehicle="v")
+    assert [i for i, _ in first] == [0]
+    assert "max" in first[0][1]["stats"][0]
+    assert first[0][1]["errors_peak"] is not None
+    seen.clear()
+    fly(300, 305)  # five readings: one 10 Hz interval at 50 Hz
+    ((_, p0),) = session.motor_payloads(watched, vehicle="v")
+    for k, stat in enumerate(p0["stats"]):
+        values = [x[k] for x in seen if not math.isnan(x[k])]
+        if values:
+            assert stat["max"] == pytest.approx(max(values)), stat
+            assert stat["max"] >= stat["value"]
+        else:
+            assert stat["max"] is None
+    # the live view's first call starts its own intervals; the publisher's goes on
+    assert (
+        "max" not in session.motor_payloads(watched, vehicle="v", reader="live")[0][1]["stats"][0]
+    )
+    fly(305, 310)
+    ((_, live),) = session.motor_payloads(watched, vehicle="v", reader="live")
+    ((_, mqtt),) = session.motor_payloads(watched, vehicle="v")
+    assert live["stats"] == mqtt["stats"]
+    assert live["errors_peak"] == mqtt["errors_peak"]
 
 
 # -- configuration -----------------------------------------------------------------------------

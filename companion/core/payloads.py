@@ -274,12 +274,75 @@ def _quad(q: Sequence[float]) -> dict[str, float | None]:
     return {k: num(v) for k, v in zip(QUANTITIES, q, strict=True)}
 
 
+@dataclass(frozen=True, slots=True)
+class Peaks:
+    """One motor's extremes over the assessments since its last motor payload: each
+    statistic's largest value and each error's largest magnitude (kept with its sign); NaN
+    where every assessment had none."""
+
+    stats: tuple[float, ...]
+    errors: tuple[float, float, float]
+    samples: int
+
+
+class IntervalPeaks:
+    """Every interval's extreme, so that a 10 Hz motor payload cannot hide a 50 Hz excursion.
+
+    The motor topic carries the newest assessment at most every 0.1 s; a statistic that
+    crosses its threshold for a few readings between two payloads (a fault confirmed at 1.03x
+    its threshold) would never reach the line on a ground station's plot. The publisher
+    :meth:`add` s every assessment and :meth:`take` s a motor's peaks when it builds that
+    motor's payload (which starts the next interval).
+    """
+
+    def __init__(self, n_motors: int) -> None:
+        self._stats: list[list[float] | None] = [None] * n_motors
+        self._errors: list[list[float]] = [[math.nan] * len(ERRORS) for _ in range(n_motors)]
+        self._samples = [0] * n_motors
+
+    def add(self, a: Assessment) -> None:
+        """One assessment into its motor's interval (NaN never replaces a number)."""
+        m = a.motor
+        if not 0 <= m < len(self._samples):
+            return
+        peak = self._stats[m]
+        if peak is None or len(peak) != len(a.stats):
+            peak = self._stats[m] = [math.nan] * len(a.stats)
+        for k, v in enumerate(a.stats):
+            peak[k] = _nan_max(peak[k], v)
+        err = self._errors[m]
+        for k, v in enumerate(a.errors):
+            if abs(v) > abs(err[k]) or math.isnan(err[k]):
+                err[k] = v
+        self._samples[m] += 1
+
+    def take(self, motor: int) -> Peaks | None:
+        """Motor ``motor``'s peaks since the last take, and a new interval (None: nothing)."""
+        if not 0 <= motor < len(self._samples) or not self._samples[motor]:
+            return None
+        peak = self._stats[motor] or []
+        err = self._errors[motor]
+        out = Peaks(tuple(peak), (err[0], err[1], err[2]), self._samples[motor])
+        self._stats[motor] = None
+        self._errors[motor] = [math.nan] * len(ERRORS)
+        self._samples[motor] = 0
+        return out
+
+
+def _nan_max(a: float, b: float) -> float:
+    """The larger of two floats, a NaN counting as missing (NaN only if both are)."""
+    if a != a:  # noqa: PLR0124 (NaN test without a call: once per statistic per payload)
+        return b
+    return a if b != b or a >= b else b  # noqa: PLR0124
+
+
 def motor(
     a: Assessment,
     channels: Sequence[Watched],
     *,
     vehicle: str,
     now: datetime | None = None,
+    peaks: Peaks | None = None,
 ) -> dict[str, Any]:
     """``companion/<vehicle>/motor/<i>`` (<= 10 Hz): one Assessment.
 
@@ -287,6 +350,9 @@ def motor(
         a: the Pipeline's assessment of one reading (``a.t`` is the payload's ``t``).
         channels: :func:`watched` of the pipeline's calibration (one per ``a.stats``).
         vehicle: the vehicle id. now: the wall clock (default: now).
+        peaks: the motor's :meth:`IntervalPeaks.take` since its last payload (it includes
+            ``a``): each statistic then carries ``max`` and ``max_over``, and the payload
+            ``errors_peak`` (docs/mqtt.md); None: the fields are left out (as before).
 
     Raises:
         ValueError: ``channels`` does not match ``a.stats`` (a different calibration).
@@ -295,17 +361,26 @@ def motor(
         raise ValueError(
             f"motor payload: {len(a.stats)} statistics but {len(channels)} watched channels"
         )
+    if peaks is not None and len(peaks.stats) != len(a.stats):
+        peaks = None  # another calibration's interval: the fields are optional, leave them out
     stats = []
-    for w, s in zip(channels, a.stats, strict=True):
+    for k, (w, s) in enumerate(zip(channels, a.stats, strict=True)):
         value = num(s)
-        stats.append(
-            {
-                "channel": w.channel,
-                "value": value,
-                "threshold": num(w.threshold),
-                "over": None if value is None else value > w.threshold,
-            }
-        )
+        stat: dict[str, Any] = {
+            "channel": w.channel,
+            "value": value,
+            "threshold": num(w.threshold),
+            "over": None if value is None else value > w.threshold,
+        }
+        if peaks is not None:
+            # the interval's largest, never below the value shown (``a`` is in the interval)
+            top = num(_nan_max(peaks.stats[k], s))
+            stat["max"] = top
+            stat["max_over"] = None if top is None else top > w.threshold
+        stats.append(stat)
+    extra: dict[str, Any] = {}
+    if peaks is not None:
+        extra["errors_peak"] = {k: num(v) for k, v in zip(ERRORS, peaks.errors, strict=True)}
     return {
         **envelope("motor", vehicle, a.t, now),
         "motor": a.motor,
@@ -318,6 +393,7 @@ def motor(
         "free_run": _quad(a.free_run),
         "errors": {k: num(v) for k, v in zip(ERRORS, a.errors, strict=True)},
         "stats": stats,
+        **extra,
     }
 
 

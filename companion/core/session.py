@@ -31,6 +31,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final, Protocol
 
+from companion.core.payloads import IntervalPeaks, Watched
+from companion.core.payloads import motor as motor_payload
 from companion.detect.assessment import Assessment, Event
 from companion.detect.rules import command_lost, spinning
 from companion.detect.stream import Pipeline
@@ -150,6 +152,10 @@ class Session:
         self.t_newest = -math.inf
         self.latest: list[Assessment | None] = [None] * self.n_motors
         """The newest assessment of each motor (the motor/<i> topic publishes these)."""
+        self.peaks: dict[str, IntervalPeaks] = {}
+        """Per reader of :meth:`motor_payloads` (the MQTT publisher, the demo's live view),
+        each motor's extremes since that reader's last payload: the payload then shows every
+        interval's largest statistic, not a sample of it."""
         self.vehicle_state: VehicleState | None = None
         cfg = pipeline.config
         self.idle = float(cfg.idle_throttle)
@@ -279,6 +285,23 @@ class Session:
             self._log.error("internal error in %s", where, exc_info=exc)
         self.stats.last_internal_error = text
 
+    def motor_payloads(
+        self, watched: Sequence[Watched], *, vehicle: str, reader: str = "mqtt"
+    ) -> list[tuple[int, dict[str, Any]]]:
+        """Each assessed motor's ``motor/<i>`` payload: its newest assessment with the
+        extremes of every assessment since ``reader``'s previous call (which starts its next
+        interval), so that no excursion between two payloads is lost (docs/mqtt.md). The
+        first call of a reader starts its intervals: its payloads carry no extremes yet."""
+        interval = self.peaks.get(reader)
+        if interval is None:
+            interval = self.peaks[reader] = IntervalPeaks(self.n_motors)
+        out = []
+        for a in self.latest:
+            if a is not None:
+                peaks = interval.take(a.motor)
+                out.append((a.motor, motor_payload(a, watched, vehicle=vehicle, peaks=peaks)))
+        return out
+
     # -- helpers ---------------------------------------------------------------------------
 
     def _seen(self, t: float) -> None:
@@ -304,6 +327,8 @@ class Session:
             if a.state in DECIDING_STATES:
                 self.stats.deciding_samples[m] += 1
         self.latest[m] = a
+        for peaks in self.peaks.values():  # usually one
+            peaks.add(a)
         if self.recorder is not None:
             self.recorder.assessment(a)
         if self.observer is not None:

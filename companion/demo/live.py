@@ -18,7 +18,6 @@ from rich.live import Live
 from rich.panel import Panel
 from rich.text import Text
 
-from companion.core import payloads
 from companion.demo.timeline import impact_text
 from companion.monitor.render import render
 from companion.monitor.state import FleetState
@@ -62,11 +61,8 @@ class LiveView:
         self._seen += len(new)
         for p in new:
             self._feed(f"{prefix}/event", {k: v for k, v in p.items() if not k.startswith("_")})
-        for a in service.core.latest:
-            if a is not None:
-                self._feed(
-                    f"{prefix}/motor/{a.motor}", payloads.motor(a, service.watched, vehicle=vid)
-                )
+        for i, p in service.core.motor_payloads(service.watched, vehicle=vid, reader="live_view"):
+            self._feed(f"{prefix}/motor/{i}", p)
         self._feed(f"{prefix}/status", service.status_payload(now))
         view = self.renderable(run)
         if self._live is None:

@@ -478,11 +478,8 @@ class Service:
                 continue
             if now >= next_motor:
                 next_motor = now + motor_every
-                for a in self.core.latest:
-                    if a is not None:
-                        self.publisher.publish_motor(
-                            a.motor, payloads.motor(a, self.watched, vehicle=self.vehicle_id)
-                        )
+                for i, p in self.core.motor_payloads(self.watched, vehicle=self.vehicle_id):
+                    self.publisher.publish_motor(i, p)
             if now >= next_status:
                 next_status = now + status_every
                 cpu_percent = cpu.percent()

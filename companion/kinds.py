@@ -53,6 +53,22 @@ ALARM_STATES: Final[tuple[AlarmState, ...]] = get_args(AlarmState)
 DECIDING_STATES: Final[tuple[MotorState, ...]] = ("ok", "warning", "fault")
 """States in which the detector watches the motor: every other state is abstention."""
 
+GroundState = Literal["disarmed", "landed"]
+"""What a ground station shows for a stopped motor once its vehicle is down (not a motor
+state: no Assessment carries it; :mod:`companion.monitor.state` derives it from the status'
+vehicle state)."""
+GROUND_STATES: Final[tuple[GroundState, ...]] = get_args(GroundState)
+SILENT_ON_GROUND: Final[tuple[MotorState, ...]] = (
+    "starting",
+    "ok",
+    "command_lost",
+    "not_monitoring",
+)
+"""Motor states that say nothing about a motor once its vehicle is down: a stopped motor is
+``starting`` again, without set-points or below idle it is not monitored. A ground station
+shows a :data:`GroundState` for these; ``fault``, ``warning``, ``telemetry_lost`` and
+``sensor_invalid`` stay as they are."""
+
 # --- why a motor is not monitored ------------------------------------------------------------
 
 Reason = Literal[

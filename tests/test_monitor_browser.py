@@ -17,6 +17,7 @@ import time
 import urllib.request
 from collections.abc import Callable, Iterator
 from datetime import datetime
+from functools import partial
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -267,5 +268,132 @@ def test_broker_down_shows_unreachable_and_recovers(
         )
         broker.kill()  # and down again while the page is open
         wait_for("the banner again", lambda: banner("broker_unreachable"))
+    finally:
+        broker.kill()
+
+
+WIDTHS = (1280, 1400, 1920)
+CLIPPED_JS = """
+const out = [];
+for (const tile of document.querySelectorAll(arguments[0])) {
+  const box = tile.getBoundingClientRect();
+  for (const e of [tile, ...tile.querySelectorAll('*')]) {
+    if (e.matches('.last')) continue;  // the fleet tile's last event: an ellipsis by design
+    const r = e.getBoundingClientRect();
+    if (e.clientWidth > 0 && e.scrollWidth > e.clientWidth + 1)
+      out.push(e.tagName + ' ' + JSON.stringify(e.textContent.slice(0, 40)) + ' scroll ' +
+        e.scrollWidth + ' > client ' + e.clientWidth);
+    else if (r.width > 0 && r.right > box.right + 0.5)
+      out.push(e.tagName + ' ' + JSON.stringify(e.textContent.slice(0, 40)) + ' ends at ' +
+        r.right.toFixed(1) + ' past its tile at ' + box.right.toFixed(1));
+  }
+}
+return out;
+"""
+PLOT_PEAK_JS = """
+const h = window.monitorPlots && window.monitorPlots[arguments[0]];
+if (!h) return null;
+const k = h.channels.indexOf(arguments[1]);
+let top = -Infinity;
+for (const [, values] of h.samples) if (values[k] !== null) top = Math.max(top, values[k]);
+return {top: top, threshold: h.thresholds[k], samples: h.samples.length};
+"""
+
+
+def test_tiles_fit_the_fault_trace_crosses_its_line_and_the_landed_vehicle_shows(
+    browser: Any, procs: Procs, tmp_path: Path
+) -> None:
+    """Issue 27, finding of deliverable 5 (headless Chromium, a confirmed D2): at 1,400 px
+    the motor tiles clipped the predicted and threshold columns ("predic", "thr 1.8"); the
+    trace of the motor that confirmed at 1.03x its threshold never reached the line (the
+    10 Hz payload and the plot kept a sample of each interval, not its extreme); after the
+    parachute the healthy motors read ``starting``. The synthetic fleet's fault crosses its
+    threshold only between payloads (companion.sitl.fleet), then the vehicle lands. At 1,280,
+    1,400 and 1,920 px: no element of a tile is wider than its box or runs past the tile,
+    the plotted maximum of the confirmed channel is over its threshold, and the stopped
+    motors show ``disarmed``. Screenshots in the test's tmp dir."""
+    from companion.sitl.fleet import FAULT_CHANNEL  # noqa: PLC0415 (the test's own import)
+
+    require_tool(
+        shutil.which("mosquitto") is not None or Path("/usr/sbin/mosquitto").exists(),
+        "mosquitto",
+        "apt-get install mosquitto",
+    )
+    broker = Mosquitto(tmp_path / "broker")
+    broker.start()
+    try:
+        base = procs.monitor(broker.url)
+        procs.fleet(
+            broker.url, "--vehicles", "2", "--duration", "60", "--fault-at", "2"
+        )  # x500-01's motor 2: confirmed at about 2.9 s, landed 4 s later
+        browser.get(base + "/vehicle/x500-01")
+
+        def tiles(what: str) -> list[str | None]:
+            return js(  # type: ignore[no-any-return]
+                browser,
+                "return [...document.querySelectorAll('.mtile[data-motor]')]"
+                f".map(m => m.dataset.{what} || null)",
+            )
+
+        wait_for("motor 2 in fault", lambda: tiles("state")[2:3] == ["fault"], timeout_s=30.0)
+        wait_for(  # the status says so: the vehicle is down
+            "the landed vehicle",
+            lambda: tiles("state") == ["starting", "starting", "fault", "starting"],
+            timeout_s=30.0,
+        )
+        time.sleep(0.5)  # the status and the motor payloads of the landed vehicle
+        problems: list[str] = []  # every finding is reported, not only the first
+        if tiles("shown") != ["disarmed", "disarmed", "fault", "disarmed"]:
+            problems.append(f"after the parachute the motors read {tiles('shown')}")
+        peak = js(
+            browser,
+            PLOT_PEAK_JS.replace("arguments[0]", "'2'").replace(
+                "arguments[1]", json.dumps(FAULT_CHANNEL)
+            ),
+        )
+        if not peak or not peak["samples"] or not peak["top"] > peak["threshold"]:
+            problems.append(
+                f"motor 2's {FAULT_CHANNEL} plotted up to {peak and peak['top']}, its threshold "
+                f"{peak and peak['threshold']}: the confirmed fault's trace never crosses its line"
+            )
+        for width in WIDTHS:
+            browser.set_window_size(width, 1100)
+            wait_for(
+                f"the page at {width} px",
+                partial(js, browser, f"return window.innerWidth === {width}"),
+            )
+            time.sleep(0.4)  # a few frames re-render the tiles at the new width
+            clipped = js(browser, CLIPPED_JS.replace("arguments[0]", "'.mtile[data-motor]'"))
+            shot = tmp_path / f"vehicle-{width}.png"
+            assert browser.save_screenshot(str(shot))
+            if clipped:
+                problems.append(
+                    f"vehicle page at {width} px ({shot}): {clipped[:4]} of {len(clipped)}"
+                )
+        browser.get(base + "/")
+        wait_for(
+            "the fleet's tiles",
+            lambda: js(
+                browser, "return document.querySelectorAll('.tile[data-vehicle]').length === 2"
+            ),
+        )
+        for width in WIDTHS:
+            browser.set_window_size(width, 1100)
+            time.sleep(0.4)
+            clipped = js(browser, CLIPPED_JS.replace("arguments[0]", "'.tile[data-vehicle]'"))
+            shot = tmp_path / f"fleet-{width}.png"
+            assert browser.save_screenshot(str(shot))
+            if clipped:
+                problems.append(
+                    f"fleet page at {width} px ({shot}): {clipped[:4]} of {len(clipped)}"
+                )
+        motors = js(
+            browser,
+            "return [...document.querySelectorAll("
+            "'.tile[data-vehicle=\"x500-01\"] .m')].map(m => m.textContent)",
+        )
+        if motors != ["0 disarmed", "1 disarmed", "2 fault", "3 disarmed"]:
+            problems.append(f"the fleet tile's motors read {motors}")
+        assert problems == [], "\n".join(problems)
     finally:
         broker.kill()

@@ -4,6 +4,7 @@ built by the service's own builders (companion.sitl.fleet), time advanced by han
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -233,6 +234,50 @@ def test_terminal_view_shows_fault_banner_bars_and_rejections() -> None:
     console = Console(record=True, width=200, color_system=None)
     console.print(render(state.snapshot()))
     assert "UNREACHABLE: ConnectionRefusedError" in console.export_text()
+
+
+def test_a_fault_between_payloads_reaches_its_line_and_the_landed_motors_say_so() -> None:
+    """Issue 27, deliverable 5: the plots' history kept each 10 Hz payload's ``value`` (a
+    sample of the interval), so a statistic that crossed its threshold only between payloads
+    (the synthetic D2, confirmed at 1.03x) never reached the line; and after the parachute
+    the stopped motors read ``starting``. The history now keeps the payload's ``max``, the
+    terminal's bars too, and a stopped motor of a disarmed vehicle shows ``disarmed``."""
+    from companion.sitl.fleet import FAULT_CHANNEL, FAULT_PEAK  # noqa: PLC0415
+
+    clock = Clock()
+    state = FleetState(clock=clock)
+    v = SyntheticVehicle("x500-01", fault_motor=2, fault_at_s=1.0)
+    feed_vehicle(state, v, clock, 0.0, 4.0)  # confirmed at about 1.8 s, still in the air
+    detail = state.vehicle_detail("x500-01")
+    assert detail is not None
+    h = detail["history"]["2"]
+    k = h["channels"].index(FAULT_CHANNEL)
+    thr = h["thresholds"][k]
+    sent = detail["motor_payloads"]["2"]["stats"][k]
+    assert sent["value"] < thr < sent["max"]  # the sample under the line, the interval over
+    top = max(values[k] for _, values in h["samples"] if values[k] is not None)
+    assert top == pytest.approx(FAULT_PEAK * thr)
+    (s,) = state.snapshot()["vehicles"]
+    assert [m["shown"] for m in s["motors"]] == ["ok", "ok", "fault", "ok"]  # flying
+    console = Console(record=True, width=240, color_system=None)
+    console.print(render(state.snapshot()))
+    assert f"{FAULT_PEAK:4.2f}" in console.export_text()  # motor 2's bar reads 1.03
+    feed_vehicle(state, v, clock, 4.1, 7.0)  # under the parachute, then on the ground
+    (s,) = state.snapshot()["vehicles"]
+    assert s["armed"] is False
+    assert [m["state"] for m in s["motors"]] == ["starting", "starting", "fault", "starting"]
+    assert [m["shown"] for m in s["motors"]] == ["disarmed", "disarmed", "fault", "disarmed"]
+    console = Console(record=True, width=240, color_system=None)
+    console.print(render(state.snapshot()))
+    text = console.export_text()
+    rows = [ln for ln in text.splitlines() if re.match(r"│ +\d  ", ln)]
+    assert [r.split()[2] for r in rows] == ["disarmed", "disarmed", "fault", "disarmed"], text
+    # a stale vehicle state says nothing about the ground: the motors' own states show
+    stale = json.loads(json.dumps(v.status_payload(7.0)))
+    stale["vehicle_state"]["stale"] = True
+    assert state.handle("companion/x500-01/status", body(stale))
+    (s,) = state.snapshot()["vehicles"]
+    assert [m["shown"] for m in s["motors"]] == ["starting", "starting", "fault", "starting"]
 
 
 def test_event_times_read_as_a_clock_or_as_flight_seconds() -> None:

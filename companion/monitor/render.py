@@ -135,7 +135,23 @@ def channel_label(name: str, sep: str = "\n") -> str:
 
 
 def _state_text(m: Mapping[str, Any]) -> str:
-    return str(m["state"]) + (f" ({m['reason']})" if m.get("reason") else "")
+    """The motor's state, or the vehicle's ``disarmed``/``landed`` for a stopped motor once
+    the vehicle is down (:func:`companion.monitor.state.FleetState` sets ``shown``)."""
+    shown = str(m.get("shown") or m["state"])
+    if shown != m["state"]:
+        return shown
+    return shown + (f" ({m['reason']})" if m.get("reason") else "")
+
+
+def _state_style(m: Mapping[str, Any]) -> str:
+    """The state's colour; dim for a stopped motor on a vehicle that is down."""
+    return "dim" if m.get("shown", m["state"]) != m["state"] else STATE_STYLE.get(m["state"], "")
+
+
+def _peak(s: Mapping[str, Any]) -> Any:
+    """A statistic's interval maximum where the payload has it (docs/mqtt.md), else its
+    value: a bar must reach the threshold when the statistic crossed it between payloads."""
+    return s["max"] if "max" in s else s.get("value")
 
 
 def motor_table(v: Mapping[str, Any], width: int | None = None) -> Table:
@@ -170,7 +186,7 @@ def motor_table(v: Mapping[str, Any], width: int | None = None) -> Table:
         stats = {s["channel"]: s for s in m.get("stats") or []}
         row: list[RenderableType] = [
             str(m["motor"]),
-            Text(_state_text(m), style=STATE_STYLE.get(m["state"], "")),
+            Text(_state_text(m), style=_state_style(m)),
             _num(m.get("throttle"), "{:.2f}"),
             _num(m.get("rpm")),
             _num(m.get("rpm_predicted")),
@@ -181,7 +197,7 @@ def motor_table(v: Mapping[str, Any], width: int | None = None) -> Table:
             row.append(_closest(list(stats.values()), bar_w))
         else:
             row += [
-                bar(stats[c]["value"], stats[c]["threshold"], bar_w) if c in stats else Text("")
+                bar(_peak(stats[c]), stats[c]["threshold"], bar_w) if c in stats else Text("")
                 for c in channels
             ]
         table.add_row(*row)
@@ -189,17 +205,18 @@ def motor_table(v: Mapping[str, Any], width: int | None = None) -> Table:
 
 
 def _closest(stats: Sequence[Mapping[str, Any]], width: int) -> Text:
-    """The statistic with the largest value against its threshold, named, as a bar."""
+    """The statistic with the largest interval maximum against its threshold, named, as a
+    bar."""
     rated = [
-        (s["value"] / s["threshold"], s)
+        (_peak(s) / s["threshold"], s)
         for s in stats
-        if isinstance(s.get("value"), int | float) and (s.get("threshold") or 0) > 0
+        if isinstance(_peak(s), int | float) and (s.get("threshold") or 0) > 0
     ]
     if not rated:
         return Text("·" * width, style="dim")
     _, s = max(rated, key=lambda r: r[0])
     t = Text(f"{channel_label(s['channel'], sep=' '):<14} ")
-    t.append_text(bar(s["value"], s["threshold"], width))
+    t.append_text(bar(_peak(s), s["threshold"], width))
     return t
 
 

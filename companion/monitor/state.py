@@ -17,7 +17,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
 
-from companion.kinds import QUIET_STATES
+from companion.kinds import QUIET_STATES, SILENT_ON_GROUND, GroundState
 from companion.monitor.validate import Message, Rejection, check
 
 STALE_AFTER_S: Final = 3.0
@@ -166,7 +166,9 @@ class FleetState:
         if hist and t < hist[-1][1]:
             hist.clear()  # the vehicle's clock went back: a restarted service
         v.seq += 1
-        hist.append((v.seq, t, tuple(s["value"] for s in p["stats"])))
+        # the interval's largest where the payload has it (docs/mqtt.md): a 10 Hz payload's
+        # value is a sample, and an excursion between two payloads would never reach the line
+        hist.append((v.seq, t, tuple(s["max"] if "max" in s else s["value"] for s in p["stats"])))
         while hist and hist[0][1] < t - self.history_s:
             hist.popleft()
 
@@ -234,6 +236,9 @@ class FleetState:
                 "age_s": now - view.received,
                 **_motor_fields(p),
             }
+        ground = _on_ground(v.status)
+        for m in out.values():
+            m["shown"] = ground if ground and m["state"] in SILENT_ON_GROUND else m["state"]
         return [out[i] for i in sorted(out)]
 
     def vehicle_summary(self, v: VehicleView, now: float) -> dict[str, Any]:
@@ -312,6 +317,21 @@ class FleetState:
             "seq": v.seq,
             "history_s": self.history_s,
         }
+
+
+def _on_ground(status: Mapping[str, Any] | None) -> GroundState | None:
+    """``disarmed`` or ``landed`` when the newest status says so (its vehicle state not
+    stale), else None: what a stopped motor's tile shows after a landing or a parachute."""
+    if status is None:
+        return None
+    vs = status.get("vehicle_state") or {}
+    if vs.get("stale"):
+        return None
+    if vs.get("armed") is False:
+        return "disarmed"
+    if vs.get("in_air") is False:
+        return "landed"
+    return None
 
 
 def _motor_fields(p: Mapping[str, Any]) -> dict[str, Any]:

@@ -6,10 +6,16 @@ Each :class:`SyntheticVehicle` makes hand-made :class:`~companion.detect.stream.
 :class:`~companion.detect.stream.Event` values from a small deterministic model (a hovering
 quadcopter, noisy statistics well below the shipped calibration's thresholds) and builds every
 payload with the service's own builders (:mod:`companion.core.payloads`), so what it sends is
-exactly what ``companion run`` would send. An optional fault makes one motor's
-``one_step.power.50`` climb past its threshold: a ``warning`` event when it crosses, a ``fault``
-after :data:`CONFIRM_S` over it, then the response stage's ``parachute`` action (decided, then
-accepted) and a latched action in the status. :func:`publish_fleet` sends a fleet through one
+exactly what ``companion run`` would send. Each motor is assessed :data:`SAMPLES_PER_PAYLOAD`
+times per motor payload (50 Hz telemetry under a 10 Hz topic) and its payload carries the
+interval's extremes, as the service's (:meth:`companion.core.session.Session.motor_payloads`).
+An optional fault makes one motor's ``one_step.power.50`` climb to 0.95x its threshold and then
+cross it, at 1.03x, on one reading in the middle of each payload interval (a D2 confirmed just
+over its threshold: the payload's ``value`` never shows it, its ``max`` always does): a
+``warning`` event at the first crossing, a ``fault`` at a crossing :data:`CONFIRM_S` later, then the
+response stage's ``parachute`` action (decided, then accepted) and a latched action in the
+status; :data:`LANDED_AFTER_S` later the vehicle is down and disarmed, its healthy motors
+``starting`` again (as a stopped motor's are). :func:`publish_fleet` sends a fleet through one
 real :class:`~companion.io.mqtt.publisher.MqttPublisher` per vehicle (topics, retained status, last
 will).
 """
@@ -35,10 +41,22 @@ from companion.model.default import default_model_path
 from companion.telemetry import VehicleState
 
 CONFIRM_S: Final = 0.5
-"""A statistic over its threshold this long is a confirmed fault (the synthetic rule)."""
+"""A statistic over its threshold again this long after its first crossing (with no clear
+between) is a confirmed fault (the synthetic rule)."""
+CLEAR_S: Final = 1.0
+"""A warning with no reading over the threshold this long is ``ok`` again."""
 FAULT_CHANNEL: Final = "one_step.power.50"
 FAULT_RAMP_PER_S: Final = 2.0
-"""How fast the faulty statistic climbs, in thresholds per second."""
+"""How fast the faulty statistic climbs, in thresholds per second (up to :data:`FAULT_HOLD`)."""
+FAULT_HOLD: Final = 0.95
+"""Where the faulty statistic stays between its crossings (thresholds)."""
+FAULT_PEAK: Final = 1.03
+"""The faulty statistic on its crossing readings (thresholds): a D2 confirmed just over."""
+SAMPLES_PER_PAYLOAD: Final = 5
+"""Assessments per motor per motor payload (50 Hz telemetry under the 10 Hz motor topic)."""
+SAMPLE_DT_S: Final = 0.02
+LANDED_AFTER_S: Final = 4.0
+"""From the parachute to the vehicle on the ground and disarmed (18 m at about 5 m/s)."""
 
 
 def default_watched() -> tuple[payloads.Watched, ...]:
@@ -49,7 +67,8 @@ def default_watched() -> tuple[payloads.Watched, ...]:
 @dataclass(slots=True)
 class _MotorSim:
     state: str = "ok"
-    over_since: float = math.nan
+    first_over: float = math.nan
+    last_over: float = math.nan
 
 
 class SyntheticVehicle:
@@ -82,11 +101,20 @@ class SyntheticVehicle:
         self._motors = [_MotorSim() for _ in range(motors)]
         self._fault_index = [c.channel for c in self.channels].index(FAULT_CHANNEL)
         self.latched: str | None = None
+        self.action_t: float | None = None
+        """When the parachute was accepted (None: not yet): the descent and landing follow."""
+        self._peaks = payloads.IntervalPeaks(motors)
         self.pending_events: list[dict[str, Any]] = []
         """Events, actions and judgements made by :meth:`motor_payloads`, for the caller to
         publish (and clear)."""
 
-    def _stats(self, motor: int, t: float) -> tuple[float, ...]:
+    def landed(self, t: float) -> bool:
+        """On the ground and disarmed: :data:`LANDED_AFTER_S` after the parachute."""
+        return self.action_t is not None and t >= self.action_t + LANDED_AFTER_S
+
+    def _stats(self, motor: int, t: float, crossing: bool) -> tuple[float, ...]:
+        if self.landed(t):  # stopped: below idle the statistics are undefined
+            return (math.nan,) * len(self.channels)
         out = []
         for k, w in enumerate(self.channels):
             base = w.threshold * (0.25 + 0.1 * math.sin(0.7 * t + motor + k))
@@ -97,21 +125,29 @@ class SyntheticVehicle:
                 and t >= self.fault_at_s
                 and k == self._fault_index
             ):
-                value = w.threshold * (0.3 + FAULT_RAMP_PER_S * (t - self.fault_at_s))
+                value = w.threshold * min(
+                    FAULT_HOLD, 0.3 + FAULT_RAMP_PER_S * (t - self.fault_at_s)
+                )
+                if crossing and value >= FAULT_HOLD * w.threshold:
+                    value = FAULT_PEAK * w.threshold
             out.append(value)
         return tuple(out)
 
-    def assessment(self, motor: int, t: float) -> Assessment:
+    def assessment(self, motor: int, t: float, *, crossing: bool = False) -> Assessment:
         """Motor ``motor`` at time ``t``: its statistics, and its state as the synthetic
-        rule decides (events it causes go to :attr:`pending_events`)."""
-        throttle = 0.5 + 0.05 * math.sin(0.5 * t + motor)
-        rpm = 9000.0 * throttle + self._rng.gauss(0.0, 20.0)
+        rule decides (events it causes go to :attr:`pending_events`). ``crossing``: the
+        reading on which a faulty statistic crosses its threshold."""
+        down = self.landed(t)
+        throttle = 0.0 if down else 0.5 + 0.05 * math.sin(0.5 * t + motor)
+        rpm = max(0.0, 9000.0 * throttle + self._rng.gauss(0.0, 20.0))
         current = 24.0 * throttle**1.5
         measured = (rpm, 15.8, current, 35.0 + 0.01 * t)
         predicted = (rpm * 1.01, 15.82, current * 1.02, 35.1)
         free_run = (rpm * 0.99, 15.85, current * 0.98, 35.05)
-        stats = self._stats(motor, t)
+        stats = self._stats(motor, t, crossing)
         self._advance(motor, t, stats)
+        if down and self._motors[motor].state != "fault":
+            self._motors[motor].state = "starting"  # a stopped motor starts over
         return Assessment(
             t=t,
             motor=motor,
@@ -127,19 +163,20 @@ class SyntheticVehicle:
 
     def _advance(self, motor: int, t: float, stats: tuple[float, ...]) -> None:
         m = self._motors[motor]
-        if m.state == "fault":
-            return  # latched, as the Pipeline's fault is
+        if m.state in ("fault", "starting"):
+            return  # latched, as the Pipeline's fault is; or stopped on the ground
         k = self._fault_index
         w = self.channels[k]
         if stats[k] > w.threshold:
+            m.last_over = t
             if m.state == "ok":
-                m.state, m.over_since = "warning", t
+                m.state, m.first_over = "warning", t
                 self._emit(Event(t, motor, "warning", w.channel, stats[k], w.threshold))
-            elif t - m.over_since >= CONFIRM_S:
+            elif t - m.first_over >= CONFIRM_S - 1e-9:
                 m.state = "fault"
                 self._emit(Event(t, motor, "fault", w.channel, stats[k], w.threshold))
                 self._act(motor, t, f"motor {motor}: fault on {w.channel} at 18 m")
-        elif m.state == "warning":
+        elif m.state == "warning" and t - m.last_over >= CLEAR_S:
             m.state = "ok"
             self._emit(Event(t, motor, "ok"))
 
@@ -167,13 +204,20 @@ class SyntheticVehicle:
                 )
             )
         self.latched = "parachute"
+        self.action_t = t
 
     def motor_payloads(self, t: float) -> list[tuple[int, dict[str, Any]]]:
-        """Every motor's payload at ``t``."""
-        return [
-            (i, payloads.motor(self.assessment(i, t), self.channels, vehicle=self.vehicle))
-            for i in range(len(self._motors))
-        ]
+        """Every motor's payload at ``t``: :data:`SAMPLES_PER_PAYLOAD` assessments, the
+        last at ``t``, with the interval's extremes (the middle one is the crossing)."""
+        n = SAMPLES_PER_PAYLOAD
+        out = []
+        for i in range(len(self._motors)):
+            for j in range(n):
+                a = self.assessment(i, t - (n - 1 - j) * SAMPLE_DT_S, crossing=j == n // 2)
+                self._peaks.add(a)
+            peaks = self._peaks.take(i)
+            out.append((i, payloads.motor(a, self.channels, vehicle=self.vehicle, peaks=peaks)))
+        return out
 
     def status_payload(self, t: float) -> dict[str, Any]:
         """The status at ``t`` (the motors' states as of their last assessment)."""
@@ -184,15 +228,7 @@ class SyntheticVehicle:
             policy=self.policy,
             dry_run=False,
             throttle_source="raw_command",
-            vehicle_state=VehicleState(
-                t=t - 0.1,
-                armed=True,
-                in_air=True,
-                height_m=18.0 + math.sin(0.1 * t),
-                vertical_speed_m_s=0.1 * math.cos(0.1 * t),
-                mode="MISSION",
-                height_source="home",
-            ),
+            vehicle_state=self.vehicle_state(t),
             latched_action=self.latched,
             latched_acknowledged=self.latched is not None,
             loop_lag_ms=0.3,
@@ -200,6 +236,30 @@ class SyntheticVehicle:
             cpu_percent=6.0,
             rss_mb=80.0,
             monitored_fraction=1.0,
+        )
+
+    def vehicle_state(self, t: float) -> VehicleState:
+        """Hovering at about 18 m; under the parachute, descending at 4.5 m/s; then landed
+        and disarmed."""
+        if self.landed(t):
+            return VehicleState(
+                t=t - 0.1,
+                armed=False,
+                in_air=False,
+                height_m=0.0,
+                vertical_speed_m_s=0.0,
+                mode="LAND",
+                height_source="home",
+            )
+        fall_s = None if self.action_t is None else t - self.action_t
+        return VehicleState(
+            t=t - 0.1,
+            armed=True,
+            in_air=True,
+            height_m=18.0 + math.sin(0.1 * t) - (0.0 if fall_s is None else 4.5 * fall_s),
+            vertical_speed_m_s=0.1 * math.cos(0.1 * t) if fall_s is None else -4.5,
+            mode="MISSION",
+            height_source="home",
         )
 
 

@@ -14,8 +14,10 @@ function tile(v) {
     (v.rejected ? " · " + v.rejected + " bad payloads" : "")));
   const ms = el("div", { class: "motors" });
   for (const m of v.motors) {
-    ms.append(el("div", { class: "m " + m.state, "data-motor": m.motor, "data-state": m.state,
-      title: m.state + (m.reason ? " (" + m.reason + ")" : "") }, m.motor + " " + m.state));
+    const shown = m.shown || m.state; // "disarmed"/"landed" for a stopped motor once down
+    ms.append(el("div", { class: "m " + shown, "data-motor": m.motor, "data-state": m.state,
+      "data-shown": shown, title: m.state + (m.reason ? " (" + m.reason + ")" : "") },
+    m.motor + " " + shown));
   }
   t.append(ms);
   const last = v.events.length ? v.events[v.events.length - 1] : null;

@@ -3,26 +3,43 @@
 
 const vehicleId = decodeURIComponent(location.pathname.split("/").pop());
 const history = {}; // motor -> {channels, thresholds, samples}
+// Read by the browser tests: what each motor's plot draws (each sample the interval's max).
+window.monitorPlots = history;
 let windowS = 60;
 let lastMotorTimes = {};
 document.getElementById("title").textContent = vehicleId;
 document.title = "companion monitor: " + vehicleId;
 
+// One motor: its state (the vehicle's "disarmed" or "landed" once it is down, for a motor
+// that is merely stopped), measured against predicted, and each watched statistic now, its
+// largest since the previous payload (the interval's extreme: docs/mqtt.md) and threshold.
+// Two tables, each with short headers, so that no column is clipped from 1,280 px up.
 function motorTile(m) {
-  const t = el("div", { class: "mtile " + m.state, "data-motor": m.motor, "data-state": m.state });
+  const shown = m.shown || m.state;
+  const t = el("div", { class: "mtile " + shown, "data-motor": m.motor, "data-state": m.state,
+    "data-shown": shown });
   t.append(el("h3", {}, "motor " + m.motor, el("span", { class: "state" },
-    m.state + (m.reason ? " (" + m.reason + ")" : ""))));
-  const tb = el("table");
-  const row = (k, a, b) => tb.append(el("tr", {}, el("td", {}, k), el("td", { class: "n" }, a),
-    el("td", { class: "n" }, b)));
-  row("", "measured", "predicted");
-  row("throttle", fmt(m.throttle, 2), "");
-  row("rpm", fmt(m.rpm), fmt(m.rpm_predicted));
-  row("power W", fmt(m.power_w, 1), fmt(m.power_predicted_w, 1));
+    shown + (m.reason && shown === m.state ? " (" + m.reason + ")" : ""))));
+  const cell = (text, cls) => el("td", cls ? { class: cls } : {}, text);
+  const q = el("table", { class: "quantities" });
+  const qrow = (k, a, b, head) => q.append(el("tr", head ? { class: "head" } : {},
+    cell(k), cell(a, "n"), cell(b, "n")));
+  qrow("", "measured", "predicted", true);
+  qrow("throttle", fmt(m.throttle, 2), "");
+  qrow("rpm", fmt(m.rpm), fmt(m.rpm_predicted));
+  qrow("power W", fmt(m.power_w, 1), fmt(m.power_predicted_w, 1));
+  t.append(q);
+  const st = el("table", { class: "stats" });
+  st.append(el("tr", { class: "head" }, cell("statistic"), cell("now", "n"), cell("max", "n"),
+    cell("thr", "n")));
   for (const s of m.stats || []) {
-    row(s.channel, fmt(s.value, 3), "thr " + fmt(s.threshold, 3) + (s.over ? " OVER" : ""));
+    const top = s.max === undefined ? s.value : s.max;
+    const over = s.max_over === undefined ? s.over : s.max_over;
+    st.append(el("tr", over ? { class: "over", "data-channel": s.channel } :
+      { "data-channel": s.channel }, cell(s.channel, "ch"), cell(fmt(s.value, 3), "n"),
+    cell(fmt(top, 3), "n"), cell(fmt(s.threshold, 3), "n")));
   }
-  t.append(tb);
+  t.append(st);
   return t;
 }
 
@@ -55,7 +72,7 @@ function renderStatus(v) {
     ["vehicle", (vs.armed ? "armed" : vs.armed === false ? "disarmed" : "armed ?") + ", " +
       (vs.in_air ? "in air" : "on ground?") + ", mode " + (vs.mode || "-") + ", " +
       fmt(vs.height_m, 1) + " m" + (vs.stale ? " (stale)" : "")],
-    ["motors", s.motors.map((m) => m.motor + ": " + m.state).join(", ")],
+    ["motors", v.motors.map((m) => m.motor + ": " + (m.shown || m.state)).join(", ")],
     ["latched action", s.latched_action ? s.latched_action.kind +
       (s.latched_action.acknowledged ? " (acknowledged)" : "") : "none"],
     ["health", "loop lag " + fmt(h.loop_lag_ms, 1) + " ms, CPU " + fmt(h.cpu_percent, 1) +

@@ -79,6 +79,8 @@ class SyntheticVehicle:
         fault_motor, fault_at_s: the motor whose statistic starts climbing at that time
             (None: a healthy flight). policy: the status' policy name.
         channels: the watched channels (default: the shipped calibration's).
+        samples: assessments per motor per payload (:data:`SAMPLES_PER_PAYLOAD`; 1: the
+            payload's own reading only, a fifth of the CPU for a big fleet's benchmark).
     """
 
     def __init__(
@@ -91,8 +93,12 @@ class SyntheticVehicle:
         fault_at_s: float | None = None,
         policy: str = "parachute",
         channels: Sequence[payloads.Watched] | None = None,
+        samples: int = SAMPLES_PER_PAYLOAD,
     ) -> None:
+        if samples < 1:
+            raise ValueError(f"samples per payload must be >= 1, got {samples}")
         self.vehicle = vehicle
+        self.samples = int(samples)
         self.channels = tuple(channels) if channels is not None else default_watched()
         self.fault_motor = fault_motor
         self.fault_at_s = fault_at_s
@@ -207,9 +213,9 @@ class SyntheticVehicle:
         self.action_t = t
 
     def motor_payloads(self, t: float) -> list[tuple[int, dict[str, Any]]]:
-        """Every motor's payload at ``t``: :data:`SAMPLES_PER_PAYLOAD` assessments, the
-        last at ``t``, with the interval's extremes (the middle one is the crossing)."""
-        n = SAMPLES_PER_PAYLOAD
+        """Every motor's payload at ``t``: :attr:`samples` assessments, the last at ``t``,
+        with the interval's extremes (the middle one is the crossing)."""
+        n = self.samples
         out = []
         for i in range(len(self._motors)):
             for j in range(n):
@@ -334,6 +340,7 @@ def fleet(
     fault_motor: int = 2,
     fault_at_s: float | None = None,
     motors: int = 4,
+    samples: int = SAMPLES_PER_PAYLOAD,
 ) -> list[SyntheticVehicle]:
     """``n`` vehicles ``x500-01`` ... (one calibration load for all)."""
     channels = default_watched()
@@ -349,6 +356,7 @@ def fleet(
                 channels=channels,
                 fault_motor=fault_motor if faulty else None,
                 fault_at_s=fault_at_s if faulty else None,
+                samples=samples,
             )
         )
     return out
@@ -362,12 +370,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--fault-vehicle", default="x500-01")
     ap.add_argument("--fault-motor", type=int, default=2)
     ap.add_argument("--fault-at", type=float, default=None, help="s; none: a healthy fleet")
+    ap.add_argument(
+        "--samples",
+        type=int,
+        default=SAMPLES_PER_PAYLOAD,
+        help=f"assessments per motor payload (default {SAMPLES_PER_PAYLOAD}: 50 Hz under 10 Hz)",
+    )
     args = ap.parse_args(argv)
+    if args.samples < 1:
+        ap.error(f"--samples must be >= 1, got {args.samples}")
     vs = fleet(
         args.vehicles,
         fault_vehicle=args.fault_vehicle,
         fault_motor=args.fault_motor,
         fault_at_s=args.fault_at,
+        samples=args.samples,
     )
     with contextlib.suppress(KeyboardInterrupt):
         run = asyncio.run(publish_fleet(args.broker, vs, duration_s=args.duration))

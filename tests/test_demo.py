@@ -139,6 +139,18 @@ def test_demo_prop_loss_parachute_end_to_end(
     check_payloads(heard)
     assert {"status", "motor", "event", "action"} <= heard.kinds()
     assert [p["motor"] for p in heard.of("event") if p["kind"] == "fault"][:1] == [1]
+    # issue 27, deliverable 5: the 10 Hz motor payloads carry every interval's extreme, so the
+    # confirming statistic's trace on a ground station reaches its threshold
+    fault = next(p for p in heard.of("event") if p["kind"] == "fault")
+    peaks = [
+        s["max"]
+        for p in heard.of("motor")
+        if p["motor"] == fault["motor"]
+        for s in p["stats"]
+        if s["channel"] == fault["signal"] and s.get("max") is not None
+    ]
+    assert peaks, "no motor payload of the faulty motor carried its interval's max"
+    assert max(peaks) > fault["threshold"], (max(peaks), fault)
     assert "accepted" in [p["result"] for p in heard.of("action")]
     # the recording: a CSV and an input log
     rec = Path(summary["recording"])

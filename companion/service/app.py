@@ -204,6 +204,9 @@ class Service:
                 password=password,
                 outbox_size=s.mqtt.outbox_size,
                 keepalive_s=s.mqtt.keepalive_s,
+                # the periodic task builds one motor payload per 1/motor_hz, each carrying its
+                # interval's extremes: a publisher period below that never replaces one unsent
+                motor_period_s=0.9 / s.mqtt.motor_hz,
                 clock=self.clock,
             )
         wants_outputs = s.throttle.source in ("mavlink", "auto")

@@ -189,6 +189,37 @@ def test_replaying_the_demo_recording_reproduces_its_events(
 # -- no fault, a denied command ----------------------------------------------------------------
 
 
+def test_a_confirmed_d2_reaches_its_threshold_on_the_ground_station(tmp_path: Path) -> None:
+    """Issue 27, deliverable 5 (seen in the dashboard on a demo with a confirmed D2): the
+    confirming statistic's trace never reached its threshold line, because the 10 Hz motor
+    payloads carried one sample of each interval. Measured here on this run (seed 0): the
+    heard ``value`` of motor 1's ``load.torque.150`` peaked at 0.0024 against a threshold of
+    0.081, its ``max`` at 0.102. The heard payloads' ``max`` must cross the threshold of the
+    statistic that confirmed."""
+    mosquitto = Mosquitto(tmp_path / "broker")
+    mosquitto.start()
+    try:
+        options = DemoOptions(
+            fault="D2", motor=1, at_s=12.0, altitude_m=20.0, policy="parachute",
+            record=tmp_path / "rec", broker=mosquitto.url, speed=0.6,
+        )  # fmt: skip
+        _, heard, _ = fly(options, mosquitto.port)
+    finally:
+        mosquitto.kill()
+    fault = next(p for p in heard.of("event") if p["kind"] == "fault")
+    assert fault["motor"] == 1
+    stats = [
+        s
+        for p in heard.of("motor")
+        if p["motor"] == 1
+        for s in p["stats"]
+        if s["channel"] == fault["signal"]
+    ]
+    peaks = [s["max"] for s in stats if s.get("max") is not None]
+    assert peaks, "no motor payload carried its interval's max"
+    assert max(peaks) > fault["threshold"], (max(peaks), fault)
+
+
 def test_a_healthy_flight_sends_no_command(tmp_path: Path) -> None:
     summary, _, runs = fly(
         DemoOptions(fault="none", duration_s=12.0, altitude_m=8.0, policy="terminate")

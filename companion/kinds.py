@@ -96,9 +96,14 @@ HealthEvent = Literal["rate_too_low", "rate_mismatch", "envelope_asymmetry"]
 """Per-motor events that are not states: readings further apart than the model's gap limit
 (``rate_too_low``), a reading period other than the model's (``rate_mismatch``), one motor out
 of the envelope while the others are inside (``envelope_asymmetry``)."""
-VehicleEvent = Literal["common_cause", "time_step"]
+VehicleEvent = Literal[
+    "common_cause", "time_step", "vehicle_source_changed", "vehicle_source_confirmed"
+]
 """Events about the vehicle or the stream as a whole (motor -1): confirmations on most motors at
-once, judged as one (``common_cause``); an input behind the newest time seen (``time_step``)."""
+once, judged as one (``common_cause``); an input behind the newest time seen (``time_step``);
+the flight controller's MAVLink messages coming from another address, the vehicle state stale
+until it is confirmed (``vehicle_source_changed``), and that new address confirmed as the
+vehicle (``vehicle_source_confirmed``: :mod:`companion.io.mavlink.gate`)."""
 EventKind = Literal[AlarmState, HealthEvent, VehicleEvent]
 """What a detector Event reports: the alarm state a motor entered, or the event's name."""
 
@@ -120,7 +125,16 @@ NOT_A_FAULT: Final[tuple[EventKind, ...]] = (
 )
 """Alarm states about the data or the detector: judged ``not_a_fault``, never acted on."""
 STATUSTEXT_EVENTS: Final[frozenset[EventKind]] = frozenset(
-    ("fault", "telemetry_lost", "not_monitoring", "common_cause", "time_step", "rate_too_low")
+    (
+        "fault",
+        "telemetry_lost",
+        "not_monitoring",
+        "common_cause",
+        "time_step",
+        "rate_too_low",
+        "vehicle_source_changed",
+        "vehicle_source_confirmed",
+    )
 )
 """Events worth a line on the pilot's screen (QGroundControl shows STATUSTEXT); warnings and
 the rest go to the log, the recorder and MQTT only."""

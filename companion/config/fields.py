@@ -87,6 +87,9 @@ class MavlinkSettings:
     parachute_component_id: int = 161
     statustext: bool = True
     reconnect_max_s: float = 5.0
+    component_id: int = 1
+    source: str = ""
+    source_confirm_s: float = 2.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -330,6 +333,35 @@ MAVLINK_FIELDS: Final[Mapping[str, Spec]] = bind(
             low=0.1,
             high=60.0,
             why="a lost link is noticed and retried within seconds; detection runs meanwhile",
+        ),
+        "component_id": Spec(
+            "int",
+            "the flight controller's MAVLink component id; 0 = learned from the first autopilot "
+            "HEARTBEAT of system_id. Frames of the vehicle's system from any other component but "
+            "the parachute's are ignored and counted",
+            low=0,
+            high=255,
+            why="MAV_COMP_ID_AUTOPILOT1, PX4's",
+        ),
+        "source": Spec(
+            "str",
+            'the flight controller\'s address on a udpin:// URL, "IP:PORT" (numeric), pinned; "" = '
+            "learned from its first HEARTBEAT. MAVLink with the vehicle's ids from any other "
+            "address is ignored and counted (docs/mavlink.md, the source gate)",
+            why="mavlink-router's Normal-mode endpoint sends from a port it does not fix, so the "
+            "source is learned",
+            default_doc='"" (learned)',
+        ),
+        "source_confirm_s": Spec(
+            "float",
+            "a learned source silent this long may be replaced by a new address that has spoken "
+            "as the vehicle this long; the change is an event and the vehicle state is stale "
+            "until the new source is confirmed",
+            unit="s",
+            low=0.5,
+            high=60.0,
+            why="longer than a mavlink-router restart's silence is too long to be blind in the "
+            "air; shorter would let a sender that waits for a 1 s gap take over",
         ),
     },
 )

@@ -17,6 +17,7 @@ The text forms (``companion run --help-params``, ``--check``, the shipped file) 
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import tomllib
 from collections.abc import Mapping
@@ -143,6 +144,7 @@ def load_settings(
 
     mavlink = MavlinkSettings(**raw["mavlink"])
     _check_mavsdk_url(p, mavlink.url)
+    _check_mavlink_source(p, mavlink.url, mavlink.source)
 
     model = ModelSettings(
         **{k: _path(p, base, f"model.{k}", v, must_exist=True) for k, v in raw["model"].items()}
@@ -270,6 +272,28 @@ def _check_mavsdk_url(p: Path, url: str) -> None:
         host, port = "", None
     if not host or port is None or "/" in host:
         raise ConfigError(f"{where}: expected {scheme}://HOST:PORT with PORT 1..65535")
+
+
+def _check_mavlink_source(p: Path, url: str, source: str) -> None:
+    """``mavlink.source``: a numeric IP:PORT, on a UDP URL only (the gate pins it there)."""
+    if not source:
+        return
+    where = f"{p}: mavlink.source = {source!r}"
+    scheme = url.partition("://")[0]
+    if scheme not in ("udpin", "udpout"):
+        raise ConfigError(f"{where}: only a udpin:// or udpout:// URL has a source to pin")
+    try:
+        host, port = split_host_port(source)
+    except ValueError:
+        host, port = "", None
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        port = None
+    if port is None:
+        raise ConfigError(f"{where}: expected a numeric IP:PORT, e.g. 127.0.0.1:14580")
+    if scheme == "udpout" and split_host_port(url.partition("://")[2]) != (host, port):
+        raise ConfigError(f"{where}: a udpout:// URL's own address is the source: leave it out")
 
 
 def _mqtt(p: Path, base: Path, raw: Mapping[str, Any], vehicle_name: str) -> MqttSettings:

@@ -70,6 +70,8 @@ SEVERITY: Final[Mapping[str, str]] = {
     "envelope_asymmetry": "info",
     "rate_mismatch": "info",
     "time_step": "info",
+    "vehicle_source_changed": "warning",
+    "vehicle_source_confirmed": "warning",
 }
 """How loud a ground station should be about an event kind (``info`` for any other)."""
 

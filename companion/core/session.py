@@ -226,6 +226,12 @@ class Session:
             self.recorder.vehicle(s)
         return [] if self.stage is None else self._handle(self.stage.vehicle(s))
 
+    def link_event(self, e: Event) -> None:
+        """An event from the MAVLink link (its source changed or was confirmed): logged,
+        recorded, published and, as its kind says, on the pilot's screen like the detector's.
+        Not a trigger: the vehicle state it makes stale blocks every action by itself."""
+        self._event(e)
+
     def tick(self, t: float) -> list[Action]:
         """Periodic, a few times a second: the throttle source's choice, the telemetry
         timeouts of silent ESCs (at the newest time seen from any source, or ``t`` if later)

@@ -26,7 +26,8 @@ class Event:
     Attributes:
         t: s (the input's own time). motor: index, -1 for a vehicle event
             (:data:`companion.kinds.VEHICLE_EVENTS`). kind: the state entered, or the event's name.
-        signal: the channel that crossed its threshold (warning, fault), else "".
+        signal: the channel that crossed its threshold (warning, fault); for the
+            ``vehicle_source_*`` events the MAVLink source, "NEW (was OLD)"; else "".
         value, threshold: the statistic and its limit (NaN where there is none); for
             telemetry_lost the silence and the timeout, for rate events the measured reading
             period and the limit it broke, for time_step the step (s) and ``clock_step_s``.
@@ -58,6 +59,10 @@ class Event:
             )
         if self.kind == "time_step":
             return f"clock step of {self.value:+.3f} s: time base re-anchored"
+        if self.kind == "vehicle_source_changed":
+            return f"MAVLink: vehicle heard from {self.signal}: state stale until confirmed"
+        if self.kind == "vehicle_source_confirmed":
+            return f"MAVLink: vehicle confirmed at {self.signal}"
         what = ""
         if self.diagnosis:
             what = f": {self.diagnosis.replace('_', ' ')}"

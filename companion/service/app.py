@@ -45,8 +45,10 @@ from companion.core import payloads
 from companion.core.assemble import assemble
 from companion.core.latch_store import save_latch
 from companion.core.session import Session
+from companion.detect.assessment import Event
 from companion.errors import CompanionError, SourceError
 from companion.io.mavlink.commands import PX4_POLICY_PARAMS
+from companion.io.mavlink.gate import GateEvent
 from companion.io.mavlink.link import VehicleLink, policy_warnings
 from companion.io.mqtt.publisher import MqttPublisher, read_password_file
 from companion.io.sources import SourceStats, TelemetrySource, open_source
@@ -221,6 +223,10 @@ class Service:
             output_range=(s.throttle.output_min, s.throttle.output_max),
             output_rate_hz=s.throttle.rate_hz,
             reconnect_max_s=s.mavlink.reconnect_max_s,
+            component_id=s.mavlink.component_id,
+            source=s.mavlink.source,
+            source_confirm_s=s.mavlink.source_confirm_s,
+            on_event=self._on_link_event,
         )
         loop = asyncio.get_running_loop()
         if self.handle_signals:
@@ -352,6 +358,14 @@ class Service:
             self.core.internal_error("vehicle", exc)
             return
         self._dispatch(actions)
+
+    def _on_link_event(self, event: GateEvent) -> None:
+        was = f" (was {event.previous})" if event.previous else ""
+        e = Event(event.t, -1, event.kind, signal=f"{event.source}{was}")
+        try:
+            self.core.link_event(e)
+        except Exception as exc:
+            self.core.internal_error("vehicle", exc)
 
     def _on_outputs(self, t: float, throttles: tuple[float, ...]) -> None:
         try:
@@ -546,7 +560,11 @@ class Service:
             rss_mb=rss_mb(),
             monitored_fraction=self.core.stats.monitored_fraction(),
             mqtt=self.publisher.stats if self.publisher is not None else None,
-            mavlink=self.link.stats if self.link is not None else None,
+            mavlink=(
+                {**self.link.stats, "vehicle_source": self.link.vehicle_source}
+                if self.link is not None
+                else None
+            ),
             recorder=self.recorder.health if self.recorder is not None else None,
             previous_faults=self.advisory.status(),
             version=__version__,

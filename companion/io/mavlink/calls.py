@@ -11,9 +11,11 @@ pure mapping of the answers is :mod:`.commands`'.
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Callable
 from typing import Any
 
+from mavsdk.logging import LogLevel, log_subscribe
 from mavsdk.plugins.action import ActionError
 from mavsdk.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
 
@@ -68,3 +70,31 @@ def returning_ok(call: Callable[[], Any]) -> Callable[[], tuple[str, str]]:
         return "ok", ""
 
     return run
+
+
+_mavsdk_log_routed = False
+
+
+def route_mavsdk_logs(logger: logging.Logger) -> None:
+    """Send the native library's log lines to ``logger`` instead of stdout (process-wide).
+
+    MAVSDK logs from its own threads; Python's logging is thread-safe. Debug and info lines go
+    out at DEBUG (MAVSDK says "new system", "component added" per connect), warnings and errors
+    as such.
+    """
+    global _mavsdk_log_routed  # noqa: PLW0603 - the native log hook is one per process
+    if _mavsdk_log_routed:
+        return
+    levels = {
+        LogLevel.DEBUG: logging.DEBUG,
+        LogLevel.INFO: logging.DEBUG,
+        LogLevel.WARN: logging.WARNING,
+        LogLevel.ERROR: logging.ERROR,
+    }
+
+    def on_log(level: Any, message: str, file: str | None, line: int) -> bool:
+        logger.log(levels.get(level, logging.INFO), "mavsdk: %s (%s:%d)", message, file, line)
+        return True  # handled: MAVSDK prints nothing itself
+
+    log_subscribe(on_log)
+    _mavsdk_log_routed = True

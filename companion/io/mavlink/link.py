@@ -14,6 +14,10 @@ threads (the calls themselves are :mod:`.calls`). Subscriptions are MAVSDK callb
 to the loop with ``call_soon_threadsafe``, and plugin/instance destruction happens in a known
 order, after the calls in flight have returned (destroying a plugin under a running call is
 undefined in the native library).
+
+Only the configured flight controller is the vehicle: on a UDP URL the gate
+(:mod:`.gate`) holds the socket and MAVSDK, on a private loopback port, sees only the vehicle's
+frames from the vehicle's address. Serial and TCP are point to point: the connection pins.
 """
 
 from __future__ import annotations
@@ -32,14 +36,18 @@ from typing import Any
 
 from mavsdk.component_type import ComponentType
 from mavsdk.enums import ForwardingOption
-from mavsdk.logging import LogLevel, log_subscribe
 from mavsdk.mavsdk import Configuration, Mavsdk
 from mavsdk.plugins.action import Action
 from mavsdk.plugins.mavlink_direct import MavlinkDirect, MavlinkMessage
 from mavsdk.plugins.param import Param, ParamError, ParamResult
 from mavsdk.plugins.telemetry import Telemetry
 
-from companion.io.mavlink.calls import action_call, returning_ok, send_parachute
+from companion.io.mavlink.calls import (
+    action_call,
+    returning_ok,
+    route_mavsdk_logs,
+    send_parachute,
+)
 from companion.io.mavlink.commands import (
     SEVERITIES,
     map_outputs,
@@ -47,6 +55,13 @@ from companion.io.mavlink.commands import (
     statustext_chunks,
 )
 from companion.io.mavlink.home import ensure_usable_home
+from companion.io.mavlink.gate import (
+    GateEvent,
+    SourceGuard,
+    UdpGate,
+    format_address,
+    gate_addresses,
+)
 from companion.io.mavlink.state import StateTracker
 from companion.kinds import ACTION_KINDS
 from companion.telemetry import VehicleState
@@ -62,33 +77,6 @@ _DISCOVERY_TIMEOUT_S = 5.0
 #: Longest wait for MAVSDK calls in flight before an instance is destroyed, s.
 _DRAIN_TIMEOUT_S = 10.0
 _BACKOFF_START_S = 0.1
-
-_mavsdk_log_routed = False
-
-
-def route_mavsdk_logs(logger: logging.Logger) -> None:
-    """Send the native library's log lines to ``logger`` instead of stdout (process-wide).
-
-    MAVSDK logs from its own threads; Python's logging is thread-safe. Debug and info lines go
-    out at DEBUG (MAVSDK says "new system", "component added" per connect), warnings and errors
-    as such.
-    """
-    global _mavsdk_log_routed  # noqa: PLW0603 - the native log hook is one per process
-    if _mavsdk_log_routed:
-        return
-    levels = {
-        LogLevel.DEBUG: logging.DEBUG,
-        LogLevel.INFO: logging.DEBUG,
-        LogLevel.WARN: logging.WARNING,
-        LogLevel.ERROR: logging.ERROR,
-    }
-
-    def on_log(level: Any, message: str, file: str | None, line: int) -> bool:
-        logger.log(levels.get(level, logging.INFO), "mavsdk: %s (%s:%d)", message, file, line)
-        return True  # handled: MAVSDK prints nothing itself
-
-    log_subscribe(on_log)
-    _mavsdk_log_routed = True
 
 
 @dataclass(slots=True)
@@ -127,6 +115,14 @@ class VehicleLink:
         logger: where link events go (one line per change, never per message).
         use_distance_sensor: report a downward DISTANCE_SENSOR's reading within its range as
             the height (``height_source`` "distance_sensor"), else the height above home.
+        component_id: the autopilot's component id; 0: learned from the first autopilot
+            HEARTBEAT of ``system_id``.
+        source: the flight controller's address ``HOST:PORT`` (a numeric address), pinned;
+            "": learned from its first HEARTBEAT (a ``udpout://`` URL pins its own address).
+        source_confirm_s: a learned source that has been silent this long may be replaced by
+            a new one that has spoken this long (an event each, the state stale between), s.
+        on_event: called on the loop with each source change of the gate
+            (:class:`~companion.io.mavlink.gate.GateEvent`).
     """
 
     def __init__(
@@ -144,6 +140,10 @@ class VehicleLink:
         reconnect_max_s: float = 5.0,
         logger: logging.Logger | None = None,
         use_distance_sensor: bool = False,
+        component_id: int = 1,
+        source: str = "",
+        source_confirm_s: float = 2.0,
+        on_event: Callable[[GateEvent], None] | None = None,
     ) -> None:
         if not 1 <= system_id <= 255:
             raise ValueError(f"MAVLink system_id {system_id} is outside 1..255")
@@ -155,6 +155,20 @@ class VehicleLink:
             raise ValueError(f"output_rate_hz {output_rate_hz} is outside (0, 1000]")
         if reconnect_max_s < _BACKOFF_START_S:
             raise ValueError(f"reconnect_max_s {reconnect_max_s} is below {_BACKOFF_START_S}")
+        self._gate_bind, pinned = gate_addresses(url, source)
+        self._guard: SourceGuard | None = None
+        if self._gate_bind is not None or pinned is not None:
+            self._guard = SourceGuard(
+                system_id=system_id,
+                component_id=component_id,
+                parachute_component_id=parachute_component_id,
+                source=pinned,
+                confirm_s=source_confirm_s,
+                on_event=self._gate_event,
+            )
+        self._gate: UdpGate | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._on_event = on_event
         self._url = url
         self._system_id = system_id
         self._chute_id = parachute_component_id
@@ -176,19 +190,11 @@ class VehicleLink:
         self._statustext_id = 0
         # the newest vehicle state, field by field, with when each arrived
         self._tracker = StateTracker(use_distance_sensor=use_distance_sensor)
-        self._stats: dict[str, int | float] = {
-            "connects": 0,
-            "reconnects": 0,
-            "link_losses": 0,
-            "connect_failures": 0,
-            "states": 0,
-            "outputs": 0,
-            "commands": 0,
-            "command_timeouts": 0,
-            "statustexts": 0,
-            "errors": 0,
-            "last_connect_s": math.nan,
-        }
+        self._stats: dict[str, int | float] = dict.fromkeys(
+            ("connects", "reconnects", "link_losses", "connect_failures", "states", "outputs",
+             "commands", "command_timeouts", "statustexts", "errors"), 0
+        )  # fmt: skip
+        self._stats["last_connect_s"] = math.nan
 
     # -- public ---------------------------------------------------------------------------
     @property
@@ -199,13 +205,27 @@ class VehicleLink:
     @property
     def stats(self) -> dict[str, int | float]:
         """Counters: connects, reconnects, link_losses, connect_failures, states, outputs,
-        commands, command_timeouts, statustexts, errors; last_connect_s (s to discover)."""
-        return dict(self._stats)
+        commands, command_timeouts, statustexts, errors; last_connect_s (s to discover).
+        With the gate (UDP URLs) also what it refused, by why (:class:`SourceGuard`'s
+        ``rx_*`` counters, ``source_changes``) and ``vehicle_component`` (0 before the
+        vehicle's first HEARTBEAT)."""
+        out: dict[str, int | float] = dict(self._stats)
+        if self._guard is not None:
+            out.update(self._guard.stats)
+            out["vehicle_component"] = self._guard.component_id
+        return out
+
+    @property
+    def vehicle_source(self) -> str:
+        """The vehicle's address as the gate knows it now ("" before its first HEARTBEAT,
+        or without a gate)."""
+        return format_address(self._guard.source) if self._guard is not None else ""
 
     async def run(self) -> None:
         """Connect and stream until cancelled; reconnect with jittered exponential backoff."""
         route_mavsdk_logs(self._log.getChild("native"))
         ensure_usable_home(self._log)  # before the first Mavsdk: a bad $HOME aborts it
+        self._loop = asyncio.get_running_loop()
         self._cmd_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mavlink-cmd")
         self._io_pool = ThreadPoolExecutor(max_workers=3, thread_name_prefix="mavlink-io")
         failures = 0
@@ -238,6 +258,9 @@ class VehicleLink:
         finally:
             self._cmd_pool.shutdown(wait=False, cancel_futures=True)
             self._io_pool.shutdown(wait=False, cancel_futures=True)
+            if self._gate is not None:
+                self._gate.stop()
+                self._gate = None
 
     async def command(self, kind: str, *, timeout_s: float) -> tuple[str, str]:
         """Send one attempt of a command and wait for its COMMAND_ACK.
@@ -344,13 +367,21 @@ class VehicleLink:
         loop = asyncio.get_running_loop()
         assert self._io_pool is not None
         t0 = time.monotonic()
+        url = self._url
+        if self._guard is not None:
+            if self._gate is None:  # once per run(): it outlives MAVSDK's sessions
+                self._gate = UdpGate(
+                    self._gate_bind, self._guard, clock=self._clock, logger=self._log
+                )
+                self._gate.start()
+            url = self._gate.mavsdk_url
 
         def create() -> Any:
             config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
             config.system_id = self._system_id
             mavsdk = Mavsdk(config)
             session.mavsdk = mavsdk
-            mavsdk.add_any_connection_with_handle_and_forwarding(self._url, ForwardingOption.OFF)
+            mavsdk.add_any_connection_with_handle_and_forwarding(url, ForwardingOption.OFF)
             return mavsdk
 
         mavsdk = await loop.run_in_executor(self._io_pool, create)
@@ -499,6 +530,13 @@ class VehicleLink:
         self._inflight.add(future)
         future.add_done_callback(_forget(self._inflight))
         return await asyncio.wait_for(asyncio.shield(future), timeout_s)
+
+    def _gate_event(self, event: GateEvent) -> None:
+        """From the gate's thread (the service's session logs and publishes it)."""
+        loop, handler = self._loop, self._on_event
+        if loop is not None and handler is not None:
+            with contextlib.suppress(RuntimeError):  # the loop is closing
+                loop.call_soon_threadsafe(self._call, handler, event)
 
     # -- callbacks, on the loop -----------------------------------------------------------
     def _on_armed(self, armed: bool) -> None:

@@ -538,3 +538,28 @@ def _dump(doc: dict[str, dict[str, Any]]) -> str:
         f"[{t}]\n" + "".join(f"{k} = {toml_value(v)}\n" for k, v in keys.items())
         for t, keys in doc.items()
     )
+
+
+@pytest.mark.parametrize(
+    ("body", "why"),
+    [
+        ('url = "udpin://127.0.0.1:14540"\nsource = "px4.local:5000"', "numeric IP:PORT"),
+        ('url = "udpin://127.0.0.1:14540"\nsource = "127.0.0.1"', "numeric IP:PORT"),
+        ('url = "serial:///dev/ttyAMA0:921600"\nsource = "127.0.0.1:5000"', "only a udpin"),
+        ('url = "udpout://127.0.0.1:14580"\nsource = "127.0.0.1:5000"', "leave it out"),
+    ],
+)
+def test_mavlink_source_is_checked(tmp_path: Path, body: str, why: str) -> None:
+    """The pinned flight-controller address (issue 27, deliverable 3): an address the gate can
+    compare a datagram's sender with, on a URL that has one."""
+    with pytest.raises(ConfigError, match=why):
+        load(write(tmp_path, f"[mavlink]\n{body}\n"))
+
+
+def test_mavlink_source_pinned_loads(tmp_path: Path) -> None:
+    s = load(write(tmp_path, '[mavlink]\nsource = "127.0.0.1:14580"\ncomponent_id = 0\n'))
+    assert (s.mavlink.source, s.mavlink.component_id, s.mavlink.source_confirm_s) == (
+        "127.0.0.1:14580",
+        0,
+        2.0,
+    )

@@ -51,8 +51,10 @@ class Rogue:
     """A second sender with the vehicle's ids (system 1, component 1) on its own UDP port,
     sending "disarmed, on the ground" and/or "descending at 15 m/s" at 50 Hz until stopped."""
 
-    def __init__(self, port: int, *, disarmed: bool, falling: bool, system_id: int = 1) -> None:
-        self.port, self.disarmed, self.falling = port, disarmed, falling
+    def __init__(
+        self, port: int, *, disarmed: bool, falling: bool, system_id: int = 1, max_s: float = 20.0
+    ) -> None:
+        self.port, self.disarmed, self.falling, self.max_s = port, disarmed, falling, max_s
         self.mav = mav2.MAVLink(None, srcSystem=system_id, srcComponent=1)
         self.sent = 0
         self._stop = threading.Event()
@@ -61,7 +63,7 @@ class Rogue:
     def _run(self) -> None:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind(("127.0.0.1", 0))
-            deadline = time.monotonic() + 20.0  # bounded even if never stopped
+            deadline = time.monotonic() + self.max_s  # bounded even if never stopped
             while not self._stop.is_set() and time.monotonic() < deadline:
                 if self.disarmed:
                     s.sendto(_heartbeat(self.mav), ("127.0.0.1", self.port))
@@ -245,17 +247,38 @@ def test_frames_split_and_garbage_flagged(px4: mav2.MAVLink) -> None:
     assert split_frames(b"") == ([], False)
 
 
-def test_guard_learns_the_vehicle_from_its_first_autopilot_heartbeat(px4: mav2.MAVLink) -> None:
-    guard = SourceGuard(system_id=1, component_id=0)
-    assert guard.datagram(0.0, A, _falling(px4)) == b""  # before any HEARTBEAT
+def test_guard_learns_the_one_address_that_speaks_as_the_vehicle(px4: mav2.MAVLink) -> None:
+    guard = SourceGuard(system_id=1, component_id=0, confirm_s=2.0)
+    assert guard.datagram(0.0, A, _falling(px4)) == b""  # which component: not known yet
     gcs = mav2.MAVLink(None, srcSystem=1, srcComponent=190)
     assert guard.datagram(0.1, A, _heartbeat(gcs, autopilot=8)) == b""  # no autopilot
     hb = _heartbeat(px4)
-    assert guard.datagram(0.2, A, hb) == hb
-    assert (guard.source, guard.component_id) == (A, 1)
-    assert guard.datagram(0.3, A, _heartbeat(gcs, autopilot=8)) == b""
+    assert guard.datagram(0.2, A, hb) == b""  # the component now; the address not yet
+    assert guard.component_id == 1
+    assert guard.source is None
+    assert guard.datagram(1.2, A, hb) == b""
+    assert guard.datagram(2.2, A, hb) == hb  # alone for confirm_s, a HEARTBEAT among it
+    assert guard.source == A
+    assert guard.datagram(2.3, A, _heartbeat(gcs, autopilot=8)) == b""
     assert guard.stats["rx_foreign_component"] == 1
-    assert guard.stats["rx_unconfirmed"] == 2
+    assert guard.stats["rx_unconfirmed"] == 4  # 0.0, 0.1 (component unknown), 0.2, 1.2 s
+
+
+def test_guard_two_addresses_from_the_start_neither_is_the_vehicle(px4: mav2.MAVLink) -> None:
+    """A rogue that speaks before the flight controller must not become the vehicle by
+    being first: while two addresses speak as the vehicle nothing is learned."""
+    guard = SourceGuard(system_id=1, component_id=1, confirm_s=2.0)
+    t = 0.0
+    for _ in range(100):
+        assert guard.datagram(t, B, _heartbeat(px4)) == b""  # the rogue, first
+        assert guard.datagram(t + 0.05, A, _heartbeat(px4, armed=True)) == b""
+        t += 0.1
+    assert guard.source is None
+    assert guard.stats["rx_other_source"] >= 190
+    assert {A, B} <= guard.rogues
+    for i in range(25):  # the rogue stops: A alone for 2 s is the vehicle
+        guard.datagram(t + i * 0.1, A, _heartbeat(px4, armed=True))
+    assert guard.source == A
 
 
 def test_guard_pinned_source_never_changes(px4: mav2.MAVLink) -> None:
@@ -271,6 +294,7 @@ def test_guard_pinned_source_never_changes(px4: mav2.MAVLink) -> None:
 def test_guard_a_new_source_while_the_old_speaks_is_refused(px4: mav2.MAVLink) -> None:
     events: list[GateEvent] = []
     guard = SourceGuard(system_id=1, component_id=1, confirm_s=2.0, on_event=events.append)
+    _learned(guard, A, px4)
     t = 0.0
     for _ in range(100):  # both at 10 Hz for 10 s
         guard.datagram(t, A, _heartbeat(px4, armed=True))
@@ -282,10 +306,17 @@ def test_guard_a_new_source_while_the_old_speaks_is_refused(px4: mav2.MAVLink) -
     assert B in guard.rogues
 
 
+def _learned(guard: SourceGuard, addr: tuple[str, int], px4: mav2.MAVLink) -> None:
+    """``addr`` speaks alone from t = -2 s to 0 s: the vehicle from t = 0."""
+    for i in range(21):
+        guard.datagram(-2.0 + i / 10, addr, _heartbeat(px4))
+    assert guard.source == addr
+
+
 def test_guard_a_change_is_confirmed_only_after_confirm_s(px4: mav2.MAVLink) -> None:
     events: list[GateEvent] = []
     guard = SourceGuard(system_id=1, component_id=1, confirm_s=2.0, on_event=events.append)
-    guard.datagram(0.0, A, _heartbeat(px4))
+    _learned(guard, A, px4)
     assert guard.datagram(1.0, B, _heartbeat(px4)) == b""  # A silent 1 s only: a rogue
     assert events == []
     forwarded = []
@@ -301,10 +332,30 @@ def test_guard_a_change_is_confirmed_only_after_confirm_s(px4: mav2.MAVLink) -> 
     assert guard.datagram(7.0, A, _heartbeat(px4)) == b""  # the old one is now the stranger
 
 
+def test_guard_a_rogue_that_spoke_all_along_waits_confirm_s_after_the_silence(
+    px4: mav2.MAVLink,
+) -> None:
+    """Refused frames before the change do not count towards the newcomer's confirm_s."""
+    events: list[GateEvent] = []
+    guard = SourceGuard(system_id=1, component_id=1, confirm_s=2.0, on_event=events.append)
+    _learned(guard, A, px4)
+    for i in range(45):  # A at 10 Hz for 1 s, B throughout; then A is silent
+        t = i / 10
+        if t < 1.0:
+            guard.datagram(t, A, _heartbeat(px4))
+        guard.datagram(t + 0.05, B, _heartbeat(px4))
+    (changed,) = events  # at 2.95 s (A silent 2 s); not confirmed by 4.45 s
+    assert changed.kind == "vehicle_source_changed"
+    assert guard.source == A
+    assert guard.datagram(4.9, B, _heartbeat(px4)) == b""
+    assert guard.datagram(5.0, B, _heartbeat(px4)) != b""
+    assert [e.kind for e in events][-1] == "vehicle_source_confirmed"
+
+
 def test_guard_the_old_source_back_cancels_the_change(px4: mav2.MAVLink) -> None:
     events: list[GateEvent] = []
     guard = SourceGuard(system_id=1, component_id=1, confirm_s=2.0, on_event=events.append)
-    guard.datagram(0.0, A, _heartbeat(px4))
+    _learned(guard, A, px4)
     assert guard.datagram(3.0, B, _heartbeat(px4)) == b""
     assert guard.datagram(3.5, A, _heartbeat(px4)) != b""  # back: still the vehicle
     assert guard.datagram(5.0, B, _heartbeat(px4)) == b""  # A silent 1.5 s only

@@ -346,8 +346,9 @@ MAVLINK_FIELDS: Final[Mapping[str, Spec]] = bind(
         "source": Spec(
             "str",
             'the flight controller\'s address on a udpin:// URL, "IP:PORT" (numeric), pinned; "" = '
-            "learned from its first HEARTBEAT. MAVLink with the vehicle's ids from any other "
-            "address is ignored and counted (docs/mavlink.md, the source gate)",
+            "learned: the one address that speaks as the vehicle (a HEARTBEAT among it) for "
+            "source_confirm_s, none other meanwhile. MAVLink with the vehicle's ids from any "
+            "other address is ignored and counted (docs/mavlink.md, the source gate)",
             why="mavlink-router's Normal-mode endpoint sends from a port it does not fix, so the "
             "source is learned",
             default_doc='"" (learned)',

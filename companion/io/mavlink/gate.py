@@ -12,7 +12,9 @@ the service owns the UDP socket itself and MAVSDK sits behind it:
 :class:`SourceGuard` (no I/O) decides per MAVLink frame: the vehicle is one system id, one
 autopilot component (set in the params, or learned from the first autopilot HEARTBEAT of that
 system) plus the parachute component, heard from one source address (set in the params, fixed
-by a ``udpout://`` URL, or learned from that first HEARTBEAT). Everything else is dropped and
+by a ``udpout://`` URL, or learned: the one address that has spoken with the vehicle's ids,
+an autopilot HEARTBEAT among it, for ``confirm_s`` with no other address doing so; two at once
+and neither is the vehicle until one is alone). Everything else is dropped and
 counted by why: bytes that are no MAVLink frame (a bad length or CRC), another system id,
 another component, the vehicle's ids from another address. A source that changes (the old one
 silent for ``confirm_s``, a new one speaking with the vehicle's ids: mavlink-router restarted
@@ -56,6 +58,7 @@ Address = tuple[str, int]
 _V2, _V1 = 0xFD, 0xFE
 _HEARTBEAT = 0
 _MAV_AUTOPILOT_INVALID = 8
+_MAX_HEARD = 16  # addresses remembered at once (a flood of spoofed ones evicts the oldest)
 #: crc_extra of every message id pymavlink's ``common`` knows (a frame of an unknown id cannot
 #: be checked: it is taken on its header alone, and only from the vehicle's own source).
 _CRC_EXTRA: dict[int, int] = {i: int(c.crc_extra) for i, c in _mav2.mavlink_map.items()}
@@ -140,8 +143,8 @@ class SourceGuard:
         component_id: the autopilot's component id; 0: learned from the first HEARTBEAT of
             ``system_id`` whose autopilot is not MAV_AUTOPILOT_INVALID.
         parachute_component_id: also the vehicle's (its HEARTBEAT and its COMMAND_ACKs).
-        source: the vehicle's address, pinned (never changes); None: learned from the first
-            autopilot HEARTBEAT, and changed only as the module docstring says.
+        source: the vehicle's address, pinned (never changes); None: learned, and changed,
+            only as the module docstring says.
         confirm_s: how long the old source must be silent, and the new one heard, s.
         on_event: called (on the caller's thread) with each :class:`GateEvent`.
     """
@@ -168,9 +171,10 @@ class SourceGuard:
         self.confirm_s = float(confirm_s)
         self._on_event = on_event
         self._source_t = -float("inf")  # the newest frame from the source
-        self._candidate: Address | None = None
-        self._candidate_t = 0.0  # when the candidate first spoke
-        self._candidate_heartbeat = False
+        self._changing = False  # the source fell silent and someone else speaks as it
+        # the addresses other than the source that spoke with the vehicle's ids:
+        # (first heard, last heard, an autopilot HEARTBEAT among it)
+        self._heard: dict[Address, tuple[float, float, bool]] = {}
         self.rogues: set[Address] = set()
         """Addresses that spoke with the vehicle's ids and were refused (the log names each
         once)."""
@@ -216,38 +220,51 @@ class SourceGuard:
         return f.msgid == _HEARTBEAT and f.autopilot not in (-1, _MAV_AUTOPILOT_INVALID)
 
     def _from_vehicle(self, t: float, addr: Address, f: Frame) -> bool:
-        """The vehicle's ids: whether this source is the vehicle (and the source's rules)."""
-        autopilot_hb = f.msgid == _HEARTBEAT and f.compid == self.component_id
-        if self.source is None:
-            if not autopilot_hb:
-                self.stats["rx_unconfirmed"] += 1
-                return False  # the first autopilot HEARTBEAT names the source
-            self.source = addr
+        """A frame with the vehicle's ids: whether ``addr`` is the vehicle (module docstring:
+        learning, refusing, changing)."""
         if addr == self.source:
             self._source_t = t
-            if self._candidate is not None:  # the old source is back: the new one was not it
-                self.rogues.add(self._candidate)
-                self._candidate = None
+            if self._changing:  # the old source is back: the newcomers were not it
+                self._changing = False
+                self.rogues.update(self._heard)
+                self._heard.clear()
             return True
-        if self.pinned or t - self._source_t < self.confirm_s:
+        autopilot_hb = f.msgid == _HEARTBEAT and f.compid == self.component_id
+        seen = self._heard.get(addr)
+        if seen is None and len(self._heard) >= _MAX_HEARD:
+            del self._heard[min(self._heard, key=lambda k: self._heard[k][1])]
+        if seen is None or t - seen[1] >= self.confirm_s:  # new, or back after a gap
+            seen = (t, t, False)
+        seen = (seen[0], t, seen[2] or autopilot_hb)
+        self._heard[addr] = seen
+        if self.pinned or (self.source is not None and t - self._source_t < self.confirm_s):
             self.stats["rx_other_source"] += 1
             self.rogues.add(addr)
             return False
-        if self._candidate != addr:
-            self._candidate, self._candidate_t = addr, t
-            self._candidate_heartbeat = autopilot_hb
+        if self.source is not None and not self._changing:
+            self._changing = True  # one event per change, however many newcomers
             self.stats["source_changes"] += 1
+            # a newcomer is timed from now: one that spoke (refused) before is not older
+            self._heard = {k: (t, v[1], v[2]) for k, v in self._heard.items()}
+            seen = self._heard[addr]
             self._emit(GateEvent(t, "vehicle_source_changed", format_address(addr),
                                  format_address(self.source)))  # fmt: skip
-        self._candidate_heartbeat |= autopilot_hb
-        if t - self._candidate_t >= self.confirm_s and self._candidate_heartbeat:
-            previous, self.source, self._candidate = self.source, addr, None
-            self._source_t = t
+        others = [k for k, v in self._heard.items() if k != addr and t - v[1] < self.confirm_s]
+        if others:  # two addresses speak as the vehicle: neither is it yet
+            self.stats["rx_other_source"] += 1
+            self.rogues.add(addr)
+            return False
+        if t - seen[0] < self.confirm_s or not seen[2]:
+            self.stats["rx_unconfirmed"] += 1
+            return False
+        previous, self.source, self._source_t = self.source, addr, t
+        self._heard.clear()
+        self.rogues.discard(addr)
+        if self._changing:
+            self._changing = False
             self._emit(GateEvent(t, "vehicle_source_confirmed", format_address(addr),
                                  format_address(previous)))  # fmt: skip
-            return True
-        self.stats["rx_unconfirmed"] += 1
-        return False
+        return True
 
     def _emit(self, event: GateEvent) -> None:
         if self._on_event is not None:

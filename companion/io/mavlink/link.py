@@ -118,7 +118,8 @@ class VehicleLink:
         component_id: the autopilot's component id; 0: learned from the first autopilot
             HEARTBEAT of ``system_id``.
         source: the flight controller's address ``HOST:PORT`` (a numeric address), pinned;
-            "": learned from its first HEARTBEAT (a ``udpout://`` URL pins its own address).
+            "": learned, the one address speaking as the vehicle for ``source_confirm_s``
+            (:mod:`.gate`; a ``udpout://`` URL pins its own address).
         source_confirm_s: a learned source that has been silent this long may be replaced by
             a new one that has spoken this long (an event each, the state stale between), s.
         on_event: called on the loop with each source change of the gate
@@ -217,8 +218,8 @@ class VehicleLink:
 
     @property
     def vehicle_source(self) -> str:
-        """The vehicle's address as the gate knows it now ("" before its first HEARTBEAT,
-        or without a gate)."""
+        """The vehicle's address as the gate knows it now ("" before it is learned, or
+        without a gate)."""
         return format_address(self._guard.source) if self._guard is not None else ""
 
     async def run(self) -> None:

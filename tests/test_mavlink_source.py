@@ -9,7 +9,6 @@ can reuse them. Every network wait is a poll with a deadline under a hard asynci
 
 from __future__ import annotations
 
-import asyncio
 import math
 import os
 import socket
@@ -375,8 +374,29 @@ def test_gate_addresses_by_scheme() -> None:
         gate_addresses("udpin://127.0.0.1:14540", "px4.local:5000")
 
 
-def test_service_turns_a_gate_event_into_a_vehicle_event() -> None:
-    """The event's words are kinds' and it reads as a sentence (the session publishes it)."""
-    e = Event(1.0, -1, "vehicle_source_changed", signal="127.0.0.1:2 (was 127.0.0.1:1)")
-    assert "stale until confirmed" in e.describe()
-    assert asyncio.iscoroutinefunction(run) is False
+def test_a_source_event_reaches_the_log_mqtt_and_the_pilot() -> None:
+    """The session carries the gate's event like a detector event: an MQTT event payload
+    (severity warning) and a STATUSTEXT; it is no trigger, so the stage acts on nothing."""
+    from companion.core import payloads  # noqa: PLC0415 (only this test needs them)
+    from companion.core.session import Session  # noqa: PLC0415
+    from companion.detect.stream import Pipeline  # noqa: PLC0415
+
+    published: list[dict[str, object]] = []
+    texts: list[tuple[str, str]] = []
+    stage = build_stage(ResponseSettings(policy="terminate"), X500_V1, 4)
+    core = Session(
+        Pipeline.from_files(),
+        stage,
+        publish_event=published.append,
+        statustext=lambda text, sev: texts.append((text, sev)),
+        event_payload=lambda e: payloads.event(e, vehicle="x500-01"),
+        logger=None,
+    )
+    core.link_event(
+        Event(3.0, -1, "vehicle_source_changed", signal="127.0.0.1:2 (was 127.0.0.1:1)")
+    )
+    (p,) = published
+    assert (p["kind"], p["severity"], p["motor"]) == ("vehicle_source_changed", "warning", None)
+    assert texts == [(str(p["message"]), "warning")]
+    assert "127.0.0.1:2 (was 127.0.0.1:1)" in str(p["message"])
+    assert core.tick(3.1) == []

@@ -561,5 +561,5 @@ def test_mavlink_source_pinned_loads(tmp_path: Path) -> None:
     assert (s.mavlink.source, s.mavlink.component_id, s.mavlink.source_confirm_s) == (
         "127.0.0.1:14580",
         0,
-        2.0,
+        1.0,
     )

@@ -89,7 +89,7 @@ class MavlinkSettings:
     reconnect_max_s: float = 5.0
     component_id: int = 1
     source: str = ""
-    source_confirm_s: float = 2.0
+    source_confirm_s: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -361,8 +361,9 @@ MAVLINK_FIELDS: Final[Mapping[str, Spec]] = bind(
             unit="s",
             low=0.5,
             high=60.0,
-            why="longer than a mavlink-router restart's silence is too long to be blind in the "
-            "air; shorter would let a sender that waits for a 1 s gap take over",
+            why="PX4 streams to the companion many times a second, so a second of silence is "
+            "a broken link, not a pause; longer would add to the blind time after a "
+            "mavlink-router restart and to the start-up (the source is learned over it)",
         ),
     },
 )

@@ -156,7 +156,7 @@ class SourceGuard:
         component_id: int = 0,
         parachute_component_id: int = 161,
         source: Address | None = None,
-        confirm_s: float = 2.0,
+        confirm_s: float = 1.0,
         on_event: Callable[[GateEvent], None] | None = None,
     ) -> None:
         if not 1 <= system_id <= 255 or not 0 <= component_id <= 255:

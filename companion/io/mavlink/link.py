@@ -143,7 +143,7 @@ class VehicleLink:
         use_distance_sensor: bool = False,
         component_id: int = 1,
         source: str = "",
-        source_confirm_s: float = 2.0,
+        source_confirm_s: float = 1.0,
         on_event: Callable[[GateEvent], None] | None = None,
     ) -> None:
         if not 1 <= system_id <= 255:

@@ -79,23 +79,31 @@ Reason = Literal[
     "rate_too_low",
     "too_few_motors",
     "starting",
+    "conflicting_sources",
 ]
-"""Why a motor is ``not_monitoring`` (``""`` in every other state): its set-points are stale or
-missing (``no_setpoints``); its readings are NaN, impossible or under a jumping error counter
-(``invalid_readings``); its throttle or voltage is outside the model's envelope
+"""Why a motor is ``not_monitoring`` (``""`` in every other state but one): its set-points are
+stale or missing (``no_setpoints``); its readings are NaN, impossible or under a jumping error
+counter (``invalid_readings``); its throttle or voltage is outside the model's envelope
 (``out_of_envelope``); its readings arrive further apart than the model's gap limit, so its
 history restarts at every reading (``rate_too_low``); a common-mode channel has too few fresh
 motors to compare with (``too_few_motors``); or it is still warming up (``starting``: the grace
-and the smoothing windows keep restarting)."""
+and the smoothing windows keep restarting); or its ESC index is claimed by more than one
+DroneCAN node, by a node id other than the one expected, or by two devices with one node id
+(``conflicting_sources``: the one reason a ``sensor_invalid`` state carries from its first
+reading, since a conflict is not visible in the values themselves; none of the readings is
+the motor's until it is resolved)."""
 REASONS: Final[tuple[Reason, ...]] = get_args(Reason)
 """Every reason, ``""`` first, in the order of the batch detector's reason codes."""
 
 # --- events ------------------------------------------------------------------------------------
 
-HealthEvent = Literal["rate_too_low", "rate_mismatch", "envelope_asymmetry"]
+HealthEvent = Literal["rate_too_low", "rate_mismatch", "envelope_asymmetry", "node_changed"]
 """Per-motor events that are not states: readings further apart than the model's gap limit
 (``rate_too_low``), a reading period other than the model's (``rate_mismatch``), one motor out
-of the envelope while the others are inside (``envelope_asymmetry``)."""
+of the envelope while the others are inside (``envelope_asymmetry``), its ESC index now
+reported by another DroneCAN node, accepted because the old one has been silent for
+``can.node_change_s`` (``node_changed``: an ESC rebooted onto a new dynamic node id; the
+motor's history restarts)."""
 VehicleEvent = Literal[
     "common_cause", "time_step", "vehicle_source_changed", "vehicle_source_confirmed"
 ]
@@ -134,10 +142,20 @@ STATUSTEXT_EVENTS: Final[frozenset[EventKind]] = frozenset(
         "rate_too_low",
         "vehicle_source_changed",
         "vehicle_source_confirmed",
+        "node_changed",
     )
 )
 """Events worth a line on the pilot's screen (QGroundControl shows STATUSTEXT); warnings and
 the rest go to the log, the recorder and MQTT only."""
+STATUSTEXT_REASONS: Final[frozenset[Reason]] = frozenset(("conflicting_sources",))
+"""Reasons that put an event of any kind on the pilot's screen: a second node on an ESC's index
+is a wiring or configuration fault to be fixed before the next flight."""
+CONFLICTING_SOURCES: Final[Reason] = "conflicting_sources"
+"""The reason, and :attr:`companion.telemetry.EscReading.source_check`'s word, for a reading
+whose ESC index is claimed by more than one source."""
+NODE_CHANGED: Final[EventKind] = "node_changed"
+"""The event, and ``source_check``'s word, for the first reading of a node accepted for an
+ESC index in place of one that fell silent."""
 
 # --- what a fault is -------------------------------------------------------------------------
 

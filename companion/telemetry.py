@@ -58,6 +58,13 @@ class EscReading:
             the mapping; -1 where the source reports none (logs, the simulator).
         node: the DroneCAN node id that sent the report (1-127); -1 where the source has no
             node (logs, the simulator).
+        source_check: what the reader found of the report's source (the DroneCAN reader's
+            :class:`~companion.io.dronecan.esc_sources.EscSources`): ``""`` the index's one
+            node; ``"conflicting_sources"`` the index is claimed by another node as well, by a
+            node other than the one expected, or by two devices with one node id: the reading
+            is not the motor's and the detector takes none of its values; ``"node_changed"``
+            the first reading of a node accepted in place of one that fell silent (the
+            detector restarts the motor's history and reports the change).
     """
 
     t: float
@@ -71,6 +78,7 @@ class EscReading:
     source_t: float = float("nan")
     esc_index: int = -1
     node: int = -1
+    source_check: str = ""
 
 
 @dataclass(frozen=True, slots=True)

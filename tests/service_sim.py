@@ -85,6 +85,8 @@ class SimAircraft:
         conditions: motor -> (condition, onset_s) of its ESC node (healthy "T" otherwise).
         n_motors: ESC nodes 0..n-1 (node ids 20+).
         seed: the physics and the node timing.
+        decoder: more keyword arguments of the TelemetryDecoder (``esc_nodes``,
+            ``node_change_s``).
     """
 
     def __init__(
@@ -96,6 +98,7 @@ class SimAircraft:
         conditions: Mapping[int, tuple[str, float | None]] | None = None,
         n_motors: int = 4,
         seed: int = 7,
+        decoder: Mapping[str, object] | None = None,
     ) -> None:
         self.core = core
         self.throttle = throttle
@@ -119,12 +122,14 @@ class SimAircraft:
         # behind it would arrive late (the node's keep-alive then stops its motor). The
         # nodes decode and ignore what is not a RawCommand, as a real ESC does.
         self.nodes: list[SimEscNode] = start_nodes(configs, bus, self.clock, seed=seed)
+        self._bus = bus
         self.fc_bus = bus()
         self.companion_bus = bus()
         self.decoder = TelemetryDecoder(
             esc_to_motor={i: i for i in range(n_motors)},
             n_motors=n_motors,
             command_node=FC_NODE_ID,
+            **(decoder or {}),  # type: ignore[arg-type]
         )
         self.clock.attach(self.companion_bus, self._on_frame)
         self.result = SimResult()
@@ -142,6 +147,18 @@ class SimAircraft:
         self.clock.call_at(0.0, self._command)
         self.clock.call_at(0.0, self._state)
         self.clock.call_at(0.0, self._tick)
+
+    def add_node(self, config: EscNodeConfig, at: float, *, seed: int = 99) -> SimEscNode:
+        """Another ESC node (on a stand of its own) that boots at ``at`` and obeys the
+        RawCommands like the others: a second node claiming an ESC index, or a rebooted ESC."""
+        node = SimEscNode(config, self._bus(), self.clock, seed=seed)
+        self.nodes.append(node)
+        self.clock.call_at(at, node.start)
+        return node
+
+    def stop_node(self, node: SimEscNode, at: float) -> None:
+        """``node`` falls silent at ``at`` (unplugged, or rebooting)."""
+        self.clock.call_at(at, node.stop)
 
     # -- the simulated flight controller --------------------------------------------------
 

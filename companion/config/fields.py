@@ -58,12 +58,19 @@ class CanSettings:
     bus: str = "socketcan:can0"
     esc_to_motor: tuple[int, ...] = (0, 1, 2, 3)
     fc_node_id: int = 1
+    esc_nodes: tuple[int, ...] = ()
+    node_change_s: float = 3.0
 
     @property
     def esc_map(self) -> dict[int, int]:
         """``esc_to_motor`` as the mapping :class:`companion.io.dronecan.can_bus.TelemetryDecoder`
         takes."""
         return dict(enumerate(self.esc_to_motor))
+
+    @property
+    def esc_node_map(self) -> dict[int, int]:
+        """``esc_nodes`` as ESC index -> expected node id ({} = learn every index)."""
+        return dict(enumerate(self.esc_nodes))
 
 
 @dataclass(frozen=True, slots=True)
@@ -240,6 +247,28 @@ CAN_FIELDS: Final[Mapping[str, Spec]] = bind(
             high=127,
             why="PX4's UAVCAN_NODE_ID default; a stray or corrupt frame that decodes as a "
             "RawCommand must not move the set-points (found with random traffic on the bus)",
+        ),
+        "esc_nodes": Spec(
+            "ints",
+            "the DroneCAN node id expected to report each ESC index 0..n-1 (optional): a reading "
+            "of an index from any other node makes that motor sensor_invalid with reason "
+            "conflicting_sources, never a fault; empty = learn each index's node from the first "
+            "one heard",
+            low=1,
+            high=127,
+            why="learnt: PX4 allocates dynamic node ids, which a reboot may change; give the ids "
+            "when the ESCs have static ones, so that no other node can ever stand in for one",
+        ),
+        "node_change_s": Spec(
+            "float",
+            "with esc_nodes empty: how long an ESC index's node must have been silent before "
+            "another node is accepted for it (an ESC rebooted onto a new node id: a node_changed "
+            "event), and how long a conflict outlasts the second node's last reading",
+            unit="s",
+            low=0.1,
+            high=60.0,
+            why="DroneCAN's NodeStatus OFFLINE_TIMEOUT_MS (3 s): a node silent that long is "
+            "offline by the standard, and an ESC reboots in longer",
         ),
     },
 )

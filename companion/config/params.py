@@ -133,6 +133,13 @@ def load_settings(
             f"{p}: can.esc_to_motor = {list(can_s.esc_to_motor)} must name each motor "
             f"0..{n - 1} exactly once"
         )
+    if can_s.esc_nodes:
+        _check_per_motor(p, "can.esc_nodes", can_s.esc_nodes, n, distinct=True)
+        if can_s.fc_node_id in can_s.esc_nodes:
+            raise ConfigError(
+                f"{p}: can.esc_nodes = {list(can_s.esc_nodes)} names the flight controller's "
+                f"node id {can_s.fc_node_id} (can.fc_node_id): an ESC has a node of its own"
+            )
 
     throttle = ThrottleSettings(**raw["throttle"])
     _check_per_motor(p, "throttle.output_channels", throttle.output_channels, n, distinct=True)

@@ -163,7 +163,8 @@ def check_value(spec: Spec, value: Any, where: str) -> Any:  # noqa: PLR0911 (on
         return _number(spec, value, where, spec.kind == "int", rng)
     if spec.kind == "object":
         return value
-    if not isinstance(value, list | tuple) or not value:
+    # an empty list only where the default is one (it then means "none given": can.esc_nodes)
+    if not isinstance(value, list | tuple) or (not value and spec.default != ()):
         what = {"ints": "integers", "floats": "numbers"}.get(spec.kind, "strings")
         per_motor = "" if spec.kind == "floats" else ", one per motor"
         raise ConfigError(f"{where} must be a list of {what} ({rng}){per_motor}, got {value!r}")

@@ -68,6 +68,7 @@ SEVERITY: Final[Mapping[str, str]] = {
     "rate_too_low": "warning",
     "out_of_envelope": "info",
     "envelope_asymmetry": "info",
+    "node_changed": "warning",
     "rate_mismatch": "info",
     "time_step": "info",
     "vehicle_source_changed": "warning",
@@ -226,7 +227,7 @@ def _can(reader: ReaderStats | None) -> dict[str, Any]:
             "frames": 0, "readings": 0, "setpoints": 0, "dropped_readings": 0,
             "dropped_setpoints": 0, "rejections": {}, "internal_errors": 0,
         }  # fmt: skip
-    return {
+    can: dict[str, Any] = {
         "frames": reader.frames,
         "readings": reader.readings,
         "setpoints": reader.setpoints,
@@ -235,6 +236,11 @@ def _can(reader: ReaderStats | None) -> dict[str, Any]:
         "rejections": {str(k): int(v) for k, v in reader.rejections.items()},
         "internal_errors": reader.internal_errors,
     }
+    # the DroneCAN reader's ESC-source checks (another source may have none)
+    for key in ("conflicting_readings", "node_changes", "last_conflict"):
+        if hasattr(reader, key):
+            can[key] = getattr(reader, key)
+    return can
 
 
 def _previous(fault: Mapping[str, Any]) -> dict[str, Any]:

@@ -37,7 +37,7 @@ from companion.detect.assessment import Assessment, Event
 from companion.detect.rules import command_lost, spinning
 from companion.detect.stream import Pipeline
 from companion.errors import InputError
-from companion.kinds import DECIDING_STATES, STATUSTEXT_EVENTS
+from companion.kinds import DECIDING_STATES, STATUSTEXT_EVENTS, STATUSTEXT_REASONS
 from companion.respond.stage import Action, Judgement, ResponseStage
 from companion.telemetry import EscReading, MotorSample, Setpoint, VehicleState
 
@@ -388,7 +388,9 @@ class Session:
             )
         if self._publish_event is not None and self._event_payload is not None:
             self._publish_event(self._event_payload(e))
-        if self._statustext is not None and e.kind in STATUSTEXT_EVENTS:
+        if self._statustext is not None and (
+            e.kind in STATUSTEXT_EVENTS or e.reason in STATUSTEXT_REASONS
+        ):
             self._statustext(e.describe(), "critical" if e.kind == "fault" else "warning")
 
     def _handle(self, out: Sequence[Action | Judgement]) -> list[Action]:

@@ -92,6 +92,16 @@ class Event:
                 f"{who}: readings every {self.value * 1e3:.1f} ms, the model was trained at "
                 f"{self.threshold * 1e3:.1f} ms"
             )
+        if self.kind == "node_changed":
+            return (
+                f"{who}: its ESC now reports from node {self.value:.0f}, the old node silent "
+                "(an ESC rebooted onto a new node id): accepted"
+            )
+        if self.reason == "conflicting_sources":
+            return (
+                f"{who}: {self.kind.replace('_', ' ')}: conflicting sources (more than one "
+                "DroneCAN node reports its ESC index): not monitored until one remains"
+            )
         if self.kind == "envelope_asymmetry":
             return f"{who}: out of the model's envelope while the other motors are inside"
         return f"{who}: {self.kind.replace('_', ' ')}"

@@ -15,7 +15,9 @@ Per sample, in order of precedence (the state the pipeline reports):
    ``setpoint_timeout_s`` or missing: the reading is never assessed against a stale command
    (the streams get NaN for it, which restarts their history);
 4. ``sensor_invalid``: a NaN or physically impossible reading, or a jumping error counter
-   (the streams get NaN for it too);
+   (the streams get NaN for it too); and, before 3, a reading whose ESC index more than one
+   source claims (``conflict``; reason ``conflicting_sources`` from its first sample): none of
+   its values is taken, since which source is the motor cannot be told;
 5. ``out_of_envelope``: throttle or voltage outside the model's training envelope (plus a
    margin). Measured rpm and temperature are not checked against the envelope: they are the
    model's outputs, and leaving their training range is evidence of a fault, not a reason to
@@ -78,6 +80,8 @@ class MotorArrays:
         error_count: (N,) the ESC's counter, or None where the source has none.
         setpoint_age: (N,) s, how old the set-point paired with each reading was (None: every
             one fresh, as in the simulator, where command and reading are simultaneous).
+        conflict: (N,) the reading's ESC index was claimed by more than one source
+            (``EscReading.source_check``); None: never.
     """
 
     t: F64
@@ -85,6 +89,7 @@ class MotorArrays:
     measured: F64
     error_count: NDArray[np.int64] | None = None
     setpoint_age: F64 | None = None
+    conflict: B | None = None
 
     @classmethod
     def from_columns(cls, cols: Mapping[str, NDArray[Any]]) -> MotorArrays:
@@ -127,6 +132,8 @@ def valid_mask(m: MotorArrays, cfg: DetectorConfig) -> B:
         start = np.searchsorted(m.t, m.t - cfg.error_window_s, side="left")
         start = np.minimum(start, np.arange(len(m)))
         ok &= (ec - ec[start]) < cfg.error_jump
+    if m.conflict is not None:
+        ok &= ~m.conflict
     return np.asarray(ok, bool)
 
 
@@ -213,6 +220,7 @@ class MotorStats:
             :func:`remove_common_mode`).
         t: (N,) the sample times (for :func:`decide`'s not-monitoring timer).
         stalled: (N,) the stall rule holds at the sample (:func:`stall_mask`).
+        conflict: (N,) :attr:`MotorArrays.conflict` (all False when it is None).
     """
 
     valid: B
@@ -227,6 +235,7 @@ class MotorStats:
     abstained: B
     t: F64
     stalled: B
+    conflict: B | None = None
 
 
 def stall_mask(m: MotorArrays, cfg: DetectorConfig, valid: B, command_lost: B) -> B:
@@ -354,7 +363,9 @@ def motor_stats(
     if any(ch.source == "thermal" for ch in cfg.channels):
         # the thermal state takes every valid reading, whatever the detector's (module docstring
         # of companion.detect.thermal): the temperature does not restart when the windows do
-        loads["thermal"] = thermal_errors(m.t, volt, amp, m.measured[:, 3], valid, cfg.thermal)
+        loads["thermal"] = thermal_errors(
+            m.t, volt, amp, m.measured[:, 3], valid, cfg.thermal, m.conflict
+        )
     for c, ch in enumerate(cfg.channels):
         if ch.source == "thermal":
             raw[c, idx] = _moving_mean(loads["thermal"][idx], active[idx], ch.n_filt)
@@ -384,6 +395,7 @@ def motor_stats(
         np.zeros(len(m), bool),
         m.t,
         stall_mask(m, cfg, valid, lost),
+        np.zeros(len(m), bool) if m.conflict is None else np.asarray(m.conflict, bool),
     )
 
 
@@ -536,6 +548,8 @@ def decide(
     state[~s.in_envelope] = STATE_CODE["out_of_envelope"]
     state[~s.valid] = STATE_CODE["sensor_invalid"]
     state[s.command_lost] = STATE_CODE["command_lost"]
+    conflict = np.zeros(n, bool) if s.conflict is None else s.conflict
+    state[conflict] = STATE_CODE["sensor_invalid"]
     reason = np.zeros(n, np.int8)
     # never silently off: a spinning motor undecided for too long is an alarm with a reason
     deciding = np.isin(state, [STATE_CODE[x] for x in DECIDING_STATES])
@@ -552,6 +566,7 @@ def decide(
         why[state == STATE_CODE["command_lost"]] = REASON_CODE["no_setpoints"]
         reason[off] = why[off]
         state[off] = STATE_CODE["not_monitoring"]
+    reason[conflict] = REASON_CODE["conflicting_sources"]
     found = UNDIAGNOSED
     if fault_index >= 0:
         state[fault_index:] = STATE_CODE["fault"]

@@ -81,6 +81,8 @@ class MotorMemory:
     diagnosis: Diagnosis = UNDIAGNOSED
     state: str = "starting"
     reason: str = ""
+    conflict: bool = False
+    """The reading being assessed is of an ESC index more than one source claims."""
 
     @classmethod
     def new(cls, cfg: DetectorConfig, *, thermal: bool) -> MotorMemory:

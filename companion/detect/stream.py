@@ -26,7 +26,10 @@ silent detector:
 - leaving the envelope holds a motor's windows and counts instead of clearing them, and one
   motor out of the envelope while the others are inside is an ``envelope_asymmetry`` event;
 - confirmations on ceil(n/2) + 1 motors within ``common_cause_window_s`` are one
-  ``common_cause`` event: the response stage judges it with the vehicle state.
+  ``common_cause`` event: the response stage judges it with the vehicle state;
+- a reading whose ESC index more than one DroneCAN node claims (``EscReading.source_check``
+  ``conflicting_sources``) is ``sensor_invalid`` with that reason, none of its values taken;
+  the first reading of a node accepted in place of a silent one is a ``node_changed`` event.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ from companion.detect.load import LoadConstants, emf_error, load_error
 from companion.detect.motor_memory import MotorMemory
 from companion.detect.residuals import errors_one, signed_errors_one
 from companion.errors import InputError
-from companion.kinds import ALARM_STATES, DECIDING_STATES
+from companion.kinds import ALARM_STATES, CONFLICTING_SOURCES, DECIDING_STATES, NODE_CHANGED
 from companion.model.default import default_model_path
 from companion.model.predictor import Predictor
 from companion.telemetry import EscReading, MotorSample, Setpoint
@@ -240,9 +243,11 @@ class Pipeline:
         Raises:
             InputError: a motor index outside 0..n_motors-1 (counted in ``rejected``).
         """
+        check, node = "", -1
         if isinstance(sample, EscReading):
             motor, throttle = sample.motor, NAN
             error_count = sample.error_count
+            check, node = sample.source_check, sample.node
         else:
             motor, throttle = sample.motor, sample.throttle
         if not 0 <= motor < self.n_motors:
@@ -258,8 +263,12 @@ class Pipeline:
             age = float(sample.setpoint_age)
         meas: Quad = (sample.rpm, sample.voltage, sample.current, sample.temperature)
         events += self._timeouts(t, t_in)
+        m.conflict = check == CONFLICTING_SOURCES
+        if check == NODE_CHANGED:
+            events.append(Event(t_in, motor, NODE_CHANGED, "", float(node)))
         gap = t - m.last_t > self.max_gap_s  # False for the first reading (NaN)
-        if t - m.last_t > 0 and not m.rate_checked:
+        # two sources' readings interleaved are no reading period of the motor's
+        if t - m.last_t > 0 and not m.rate_checked and not m.conflict:
             m.intervals.append(t - m.last_t)
             if len(m.intervals) >= RATE_CHECK_READINGS:
                 self._check_rate(motor, m, t_in, events)
@@ -289,7 +298,7 @@ class Pipeline:
             while seen and seen[0][0] < t - cfg.error_window_s:
                 seen.popleft()
             ok = ok and error_count - seen[0][1] < cfg.error_jump
-        return ok
+        return ok and not m.conflict
 
     def _assess(
         self,
@@ -377,6 +386,8 @@ class Pipeline:
         eth = NAN
         th = m.thermal
         if th is not None:  # every valid reading, whatever the detector's (batch.motor_stats)
+            if m.conflict:  # what came before may not all have been this motor's
+                th.restart()
             eth = th.push(t, x[1], x[2], x[3]) if valid else th.error
         errs = (e1, ef, (el, em), (NAN, NAN, eth))
         # the loop runs every channel (ten shipped) per reading: what it reads is bound to
@@ -486,7 +497,9 @@ class Pipeline:
             m.diagnosis = diagnose(cfg.channels, confirmed[0], side, devs, self._tau)
             self._common_cause(t, t_in, events)
         full = filled == n_chan
-        if lost:
+        if m.conflict:  # before a lost command: the readings are not the motor's at all
+            state = "sensor_invalid"
+        elif lost:
             state = "command_lost"
         elif not valid:
             state = "sensor_invalid"
@@ -518,9 +531,11 @@ class Pipeline:
                 state = "not_monitoring"
         else:
             m.undecided_since = NAN
+        if m.conflict:
+            reason = CONFLICTING_SOURCES
         if m.faulted:
             state, reason = "fault", ""
-        changed = state != m.state or (state == "not_monitoring" and reason != m.reason)
+        changed = state != m.state or (reason != m.reason and state in ALARM_STATES)
         if changed and state in ALARM_STATES:
             detail = confirmed if state == "fault" else crossed if state == "warning" else None
             if detail is not None and state == "fault":

@@ -126,9 +126,13 @@ def thermal_errors(
     temperature: ArrayLike,
     valid: ArrayLike,
     model: ThermalModel,
+    restart: ArrayLike | None = None,
 ) -> F64:
     """Per reading of one motor (time-ordered), the smoothed error of its temperature against
-    its losses' (K; module docstring) after each valid reading; NaN before the first."""
+    its losses' (K; module docstring) after each valid reading; NaN before the first.
+
+    ``restart``: (N,) readings after which the next valid one restarts the model, as after a
+    gap (:meth:`ThermalState.restart`: a conflict of sources); None: none."""
     t_ = np.asarray(t, np.float64)
     ok = np.asarray(valid, bool)
     out = np.full(len(t_), NAN)
@@ -140,11 +144,15 @@ def thermal_errors(
     p = model.loss_fraction * np.abs(volt * amp)
     temp = np.asarray(temperature, np.float64)[k]
     dt = np.maximum(np.diff(tk, prepend=tk[0]), 0.0)
-    restart = np.r_[True, dt[1:] > model.reset_gap_s]
+    again = np.r_[True, dt[1:] > model.reset_gap_s]
+    if restart is not None:  # a restart mark since the previous valid reading
+        marks = np.cumsum(np.asarray(restart, bool))
+        before = np.r_[0, marks][k]  # marks strictly before each valid reading
+        again |= np.r_[False, before[1:] > before[:-1]]
     amb = float(temp[0])
     r_th, cap, tau = model.resistance_k_per_w, model.capacity_j_per_k, model.smoothing_s
     err = np.empty(len(k))
-    starts = np.flatnonzero(restart)
+    starts = np.flatnonzero(again)
     for s, e in zip(starts, np.r_[starts[1:], len(k)], strict=True):
         d = dt[s + 1 : e]
         a = 1.0 / (1.0 + d / (r_th * cap))
@@ -205,6 +213,11 @@ class ThermalState:
     def error(self) -> float:
         """The smoothed error after the newest valid reading (K; NaN before the first)."""
         return self._r
+
+    def restart(self) -> None:
+        """The next valid reading restarts the model, as after a gap (the readings since the
+        last restart may not all have been this motor's: a conflict of sources)."""
+        self._t = NAN
 
     def push(self, t: float, voltage: float, current: float, temperature: float) -> float:
         """Take a valid reading; the smoothed error after it (K)."""

@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
 
 def esc_reading(
-    tr: Transfer, *, motor: int | None = None, source_t: float = math.nan
+    tr: Transfer, *, motor: int | None = None, source_t: float = math.nan, source_check: str = ""
 ) -> EscReading:
     """The :class:`EscReading` of an ``esc.Status`` transfer (kelvin to Celsius, ``t = tr.t``).
 
@@ -32,6 +32,8 @@ def esc_reading(
         motor: the motor after the caller's mapping (None: the ESC index itself). Given here
             rather than replaced afterwards: the live reader builds one record per frame.
         source_t: the source's own stamp (NaN: the same as ``t``).
+        source_check: what the reader found of the sending node
+            (:class:`~companion.io.dronecan.esc_sources.EscSources`; "" by default).
 
     Raises:
         DroneCanError: ``tr`` does not carry an ``esc.Status``.
@@ -57,6 +59,7 @@ def esc_reading(
         source_t=source_t,
         esc_index=msg.esc_index,
         node=tr.source_node,
+        source_check=source_check,
     )
 
 

@@ -58,6 +58,7 @@ from companion.io.dronecan import (
     feed_message,
     setpoints,
 )
+from companion.io.dronecan.esc_sources import DEFAULT_CHANGE_AFTER_S, EscSources
 from companion.telemetry import EscReading, Setpoint
 
 ARPHRD_CAN: Final = 280
@@ -195,6 +196,10 @@ class ReaderStats:
         last_internal_error: the latest of those, ``where: Type: message`` ("" if none).
         foreign_commands: ``esc.RawCommand`` transfers from a node other than the flight
             controller's, dropped (:class:`TelemetryDecoder` ``command_node``).
+        conflicting_readings: readings of an ESC index claimed by more than one node, or by
+            a node other than the expected one (:class:`EscSources`): none reached the detector.
+        node_changes: an index's node replaced after its silence (an ESC rebooted).
+        last_conflict: the latest conflict in words ("" if none).
     """
 
     frames: int
@@ -209,6 +214,9 @@ class ReaderStats:
     internal_errors: int = 0
     last_internal_error: str = ""
     foreign_commands: int = 0
+    conflicting_readings: int = 0
+    node_changes: int = 0
+    last_conflict: str = ""
 
     def health_alarms(self) -> dict[str, str]:
         """What a service publishes as the reader's health: alarm kind -> text; {} if healthy."""
@@ -223,6 +231,11 @@ class ReaderStats:
             alarms["foreign_commands"] = (
                 f"{self.foreign_commands} esc.RawCommand transfer(s) from a node other than the "
                 "flight controller ignored (another commander on the bus, or stray frames)"
+            )
+        if self.conflicting_readings:
+            alarms["conflicting_sources"] = (
+                f"{self.conflicting_readings} ESC reading(s) of an index claimed by more than one "
+                f"node not monitored; last: {self.last_conflict}"
             )
         return alarms
 
@@ -245,6 +258,10 @@ class TelemetryDecoder:
             node is counted in ``foreign_commands`` and dropped (None: any node). A single-
             frame transfer has no CRC of its own, so a stray frame from another node that
             happens to carry RawCommand's id would otherwise become a set-point.
+        esc_nodes: ESC index -> the node id expected to report it (params ``can.esc_nodes``;
+            None or empty: learnt from the first node heard). Every reading carries what
+            :class:`EscSources` found of its node in ``source_check``.
+        node_change_s: how long an index's node must be silent before another is accepted.
     """
 
     def __init__(
@@ -254,8 +271,11 @@ class TelemetryDecoder:
         n_motors: int | None = None,
         decoder: Decoder | None = None,
         command_node: int | None = None,
+        esc_nodes: Mapping[int, int] | None = None,
+        node_change_s: float = DEFAULT_CHANGE_AFTER_S,
     ) -> None:
         self.esc_to_motor = None if esc_to_motor is None else dict(esc_to_motor)
+        self.sources = EscSources(esc_nodes, node_change_s)
         self.n_motors = n_motors
         self.command_node = command_node
         self.foreign_commands = 0
@@ -284,16 +304,22 @@ class TelemetryDecoder:
         source_t = float("nan")
         if t is not None:
             source_t, msg.timestamp = msg.timestamp, t
+        rej = self.decoder.rejections
+        refused = rej["stale"] + rej["duplicate"]
         tr = feed_message(self.decoder, msg)  # never raises: a broken message is counted
         if tr is None:
+            # an esc.Status transfer id going back or repeating: a second device with this id
+            if rej["stale"] + rej["duplicate"] != refused:
+                self.sources.refused(msg.arbitration_id, msg.timestamp)
             return None
         if tr.type_id == ESC_STATUS_ID:
             status = tr.message  # an EscStatus: the decoder pairs each id with its type
             motor = self._motor(status.esc_index) if isinstance(status, EscStatus) else None
-            if motor is None:
+            if motor is None or not isinstance(status, EscStatus):
                 return None
             self.readings += 1
-            return esc_reading(tr, motor=motor, source_t=source_t)
+            check = self.sources.check(status.esc_index, tr.source_node, tr.t)
+            return esc_reading(tr, motor=motor, source_t=source_t, source_check=check)
         if tr.type_id == RAW_COMMAND_ID:
             if self.command_node is not None and tr.source_node != self.command_node:
                 self.foreign_commands += 1
@@ -333,6 +359,9 @@ class TelemetryDecoder:
             internal_errors=self.decoder.internal_errors,
             last_internal_error=self.decoder.last_internal_error,
             foreign_commands=self.foreign_commands,
+            conflicting_readings=self.sources.conflicting_readings,
+            node_changes=self.sources.node_changes,
+            last_conflict=self.sources.last_conflict,
         )
 
 
@@ -437,6 +466,8 @@ class EscBusReader:
             the decision. The sink must not raise (the service's catches and counts its own
             errors); if it does, :meth:`run` ends with that exception.
         command_node: the flight controller's node id (:class:`TelemetryDecoder`).
+        esc_nodes, node_change_s: the nodes expected per ESC index, and the silence before a
+            new one is accepted (:class:`TelemetryDecoder`).
     """
 
     def __init__(
@@ -451,12 +482,18 @@ class EscBusReader:
         clock: Callable[[], float] = time.monotonic,
         sink: Callable[[EscReading | Setpoint], None] | None = None,
         command_node: int | None = None,
+        esc_nodes: Mapping[int, int] | None = None,
+        node_change_s: float = DEFAULT_CHANGE_AFTER_S,
     ) -> None:
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
         self.bus = bus
         self.decoder = TelemetryDecoder(
-            esc_to_motor=esc_to_motor, n_motors=n_motors, command_node=command_node
+            esc_to_motor=esc_to_motor,
+            n_motors=n_motors,
+            command_node=command_node,
+            esc_nodes=esc_nodes,
+            node_change_s=node_change_s,
         )
         self.readings: asyncio.Queue[EscReading] = asyncio.Queue(queue_size)
         self.setpoints: asyncio.Queue[Setpoint] = asyncio.Queue(queue_size)

@@ -34,7 +34,8 @@ def dronecan_source(
         settings: the params; ``can.bus`` is opened (read-only, with the acceptance filters of
             the three message types), ``can.esc_to_motor`` maps ESC indices to motors and
             bounds the RawCommand elements kept, ``can.fc_node_id`` is the only node whose
-            RawCommand counts.
+            RawCommand counts, ``can.esc_nodes`` and ``can.node_change_s`` say which node may
+            report each ESC index.
         clock: the monotonic clock every record is stamped on.
         sink: gets every record on the loop, in arrival order.
         connection: an open python-can bus to read instead of opening ``can.bus`` (tests, the
@@ -60,4 +61,6 @@ def dronecan_source(
         sink=sink,
         shutdown_bus=connection is None,
         command_node=settings.can.fc_node_id,
+        esc_nodes=settings.can.esc_node_map,
+        node_change_s=settings.can.node_change_s,
     )

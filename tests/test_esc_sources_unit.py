@@ -26,6 +26,7 @@ from companion.errors import ConfigError
 from companion.io.dronecan import EscStatus, encode_esc_status, frame_to_message
 from companion.io.dronecan.can_bus import TelemetryDecoder
 from companion.io.dronecan.esc_sources import TID_CLASH_COUNT, EscSources
+from companion.io.logs import input_log
 from companion.kinds import REASONS
 from companion.telemetry import EscReading, Setpoint
 
@@ -256,3 +257,30 @@ def test_stream_and_batch_decide_alike_over_a_conflict() -> None:
     assert conflict_events[0].kind == "sensor_invalid"
     assert conflict_events[0].motor == 1
     assert "fault" not in {e.kind for e in events}
+
+
+def test_the_input_log_keeps_the_source_check_for_replay(tmp_path: Path) -> None:
+    """A conflict is replayed as it was decided live: the input log's ``src``; a healthy
+    reading's line is the one every earlier log holds."""
+    plain = EscReading(1.0, 1, 5000.0, 16.0, 4.0, 30.0, 0, 40, 2.0)
+    marked = EscReading(1.01, 1, 5000.0, 16.0, 4.0, 30.0, 0, 40, 2.01, 0, 30, "conflicting_sources")
+    assert b"src" not in input_log.reading_line(plain)
+    path = tmp_path / "one.inputs.jsonl"
+    path.write_bytes(
+        input_log.header_line({"source": "test"})
+        + input_log.reading_line(plain)
+        + input_log.reading_line(marked)
+    )
+    back = [r for r in input_log.read_input_log(path) if isinstance(r, EscReading)]
+    assert [r.source_check for r in back] == ["", "conflicting_sources"]
+    bad = tmp_path / "bad.inputs.jsonl"
+    bad.write_bytes(
+        input_log.header_line({"source": "test"})
+        + input_log.reading_line(plain).replace(b"}\n", b',"src":"maybe"}\n')
+        + input_log.reading_line(plain)
+    )
+    with (
+        input_log.read_input_log(bad) as reader,
+        pytest.raises(input_log.InputLogError, match="'src' must be one of"),
+    ):
+        list(reader)

@@ -39,6 +39,7 @@ from types import TracebackType
 from typing import IO, Any, Final
 
 from companion.errors import CompanionError
+from companion.kinds import CONFLICTING_SOURCES, NODE_CHANGED
 from companion.telemetry import EscReading, Setpoint, VehicleState
 
 FORMAT: Final = "companion-input-log/1"
@@ -131,6 +132,8 @@ def _num(x: float) -> str:
 
 
 _NON_FINITE: Final = {"nan": "NaN", "inf": "Infinity", "-inf": "-Infinity"}
+SOURCE_CHECKS: Final = ("", CONFLICTING_SOURCES, NODE_CHANGED)
+"""The values of an ``esc`` line's optional ``src`` (``EscReading.source_check``)."""
 
 
 # The two records that arrive at 100 Hz per motor are formatted by hand: the same text as
@@ -140,13 +143,15 @@ def reading_line(r: EscReading) -> bytes:
 
     ``i`` is the motor (after the params' mapping), as it has been since the format's first
     version; the reading's provenance (``esc_index``, ``node``) is not logged, and comes back
-    as -1.
+    as -1. Its ``source_check``, which the Pipeline reads, is logged as ``src`` where it is not
+    "" (issue 27: a line without it is what every earlier log holds).
     """
+    src = f',"src":"{r.source_check}"' if r.source_check else ""
     return (
         f'{{"k":"esc","t":{_num(r.t)},"st":{_num(r.source_t)},"i":{int(r.motor)},'
         f'"rpm":{_num(r.rpm)},"v":{_num(r.voltage)},"a":{_num(r.current)},'
         f'"degc":{_num(r.temperature)},"err":{int(r.error_count)},'
-        f'"pwr":{int(r.power_rating_pct)}}}\n'
+        f'"pwr":{int(r.power_rating_pct)}{src}}}\n'
     ).encode()
 
 
@@ -302,9 +307,13 @@ class InputLogReader:
             raise InputLogError(f"{where}: no record kind 'k'")
         g = _Getter(obj, where)
         if kind == "esc":  # "i" is the motor
+            src = obj.get("src", "")
+            if src not in SOURCE_CHECKS:
+                raise InputLogError(f"{where}: 'src' must be one of {SOURCE_CHECKS[1:]}")
             return EscReading(
                 g.num("t"), g.integer("i"), g.num("rpm"), g.num("v"), g.num("a"),
                 g.num("degc"), g.integer("err"), g.integer("pwr"), g.num("st"),
+                source_check=src,
             )  # fmt: skip
         if kind == "sp":
             return Setpoint(g.num("t"), g.integer("m"), g.num("u"), g.num("st"))

@@ -122,10 +122,7 @@ def fly_virtual(
         event_payload=lambda e: payloads.event(e, vehicle="virtual"),
     )
     decoder = TelemetryDecoder(
-        esc_to_motor=dict(enumerate(s.can.esc_to_motor)),
-        n_motors=n,
-        command_node=FC_NODE_ID,
-        node_change_s=s.can.node_change_s,  # esc_nodes not: the demo's nodes have their own ids
+        esc_to_motor=dict(enumerate(s.can.esc_to_motor)), n_motors=n, command_node=FC_NODE_ID
     )
 
     def act(actions: list[Action]) -> None:

@@ -276,6 +276,7 @@ class TelemetryDecoder:
     ) -> None:
         self.esc_to_motor = None if esc_to_motor is None else dict(esc_to_motor)
         self.sources = EscSources(esc_nodes, node_change_s)
+        self._refused = 0  # the decoder's stale + duplicate refusals so far
         self.n_motors = n_motors
         self.command_node = command_node
         self.foreign_commands = 0
@@ -304,12 +305,13 @@ class TelemetryDecoder:
         source_t = float("nan")
         if t is not None:
             source_t, msg.timestamp = msg.timestamp, t
-        rej = self.decoder.rejections
-        refused = rej["stale"] + rej["duplicate"]
         tr = feed_message(self.decoder, msg)  # never raises: a broken message is counted
         if tr is None:
             # an esc.Status transfer id going back or repeating: a second device with this id
-            if rej["stale"] + rej["duplicate"] != refused:
+            rej = self.decoder.rejections
+            refused = rej.get("stale", 0) + rej.get("duplicate", 0)
+            if refused != self._refused:  # only the call that refuses one changes the count
+                self._refused = refused
                 self.sources.refused(msg.arbitration_id, msg.timestamp)
             return None
         if tr.type_id == ESC_STATUS_ID:

@@ -53,7 +53,7 @@ class _Index:
 
     owner: int | None = None
     heard: dict[int, float] = field(default_factory=dict)
-    """node -> when its last reading of this index arrived."""
+    """node -> when its last reading of this index arrived (within the window)."""
 
 
 class EscSources:
@@ -112,12 +112,20 @@ class EscSources:
         """What a reading of ``esc_index`` from ``node`` at ``t`` (s) is: ``""``,
         ``"conflicting_sources"`` or ``"node_changed"``."""
         s = self._index.get(esc_index)
+        # the usual case, once per reading at 100 Hz per ESC: the owner, alone, no clash
+        if s is not None and s.owner == node and len(s.heard) == 1 and node not in self._clashes:
+            s.heard[node] = t
+            return ""
         if s is None:
             s = self._index[esc_index] = _Index()
         window = self.change_after_s
         times = self._clashes.get(node)
         clash = times is not None and len(times) >= TID_CLASH_COUNT and t - times[0] < window
-        others = [n for n, heard in s.heard.items() if n != node and t - heard < window]
+        if times is not None and t - times[-1] >= window:
+            del self._clashes[node]  # long past: the fast path again
+        for n in [n for n, heard in s.heard.items() if t - heard >= window]:
+            del s.heard[n]  # silent for the window: no longer a claimant
+        others = [n for n in s.heard if n != node]
         s.heard[node] = t
         expected = self.expected.get(esc_index)
         why = ""

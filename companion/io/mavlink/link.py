@@ -54,7 +54,6 @@ from companion.io.mavlink.commands import (
     policy_warnings,
     statustext_chunks,
 )
-from companion.io.mavlink.home import ensure_usable_home
 from companion.io.mavlink.gate import (
     GateEvent,
     SourceGuard,
@@ -62,6 +61,7 @@ from companion.io.mavlink.gate import (
     format_address,
     gate_addresses,
 )
+from companion.io.mavlink.home import ensure_usable_home
 from companion.io.mavlink.state import StateTracker
 from companion.kinds import ACTION_KINDS
 from companion.telemetry import VehicleState

@@ -156,6 +156,16 @@ whose ESC index is claimed by more than one source."""
 NODE_CHANGED: Final[EventKind] = "node_changed"
 """The event, and ``source_check``'s word, for the first reading of a node accepted for an
 ESC index in place of one that fell silent."""
+STATUSTEXT_UNLIMITED: Final[frozenset[EventKind]] = frozenset(("fault", "common_cause"))
+"""STATUSTEXT events never rate-limited nor delayed (a confirmed fault, of one motor or many):
+every other kind of :data:`STATUSTEXT_EVENTS` is a state message, at most one a second per kind
+(:mod:`companion.core.statustext`: a flapping state becomes one line with a count)."""
+KEPT_EVENTS: Final[frozenset[EventKind]] = frozenset(
+    ("fault", "common_cause", "telemetry_lost", "not_monitoring")
+)
+"""Events the operator must not lose: the MQTT outbox keeps them (with every action, ack and
+judgement of one of them) ahead of the rest, bounded and spooled to disk
+(:mod:`companion.io.mqtt.outbox`); every other event is dropped first when the outbox is full."""
 
 # --- what a fault is -------------------------------------------------------------------------
 

@@ -272,8 +272,11 @@ def test_the_named_subsets_are_subsets() -> None:
     assert not set(kinds.QUIET_STATES) & set(kinds.ALARM_STATES)
     assert set(kinds.DECIDING_STATES) <= set(kinds.STATES)
     events = set(kinds.EVENT_KINDS)
-    for subset in (kinds.TRIGGERS, kinds.FALL_TRIGGERS, kinds.NOT_A_FAULT, kinds.STATUSTEXT_EVENTS):
+    for subset in (kinds.TRIGGERS, kinds.FALL_TRIGGERS, kinds.NOT_A_FAULT, kinds.STATUSTEXT_EVENTS,
+                   kinds.KEPT_EVENTS):  # fmt: skip
         assert set(subset) <= events
+    assert kinds.STATUSTEXT_UNLIMITED <= kinds.STATUSTEXT_EVENTS
+    assert set(kinds.TRIGGERS) <= kinds.KEPT_EVENTS
     assert set(kinds.FALL_TRIGGERS) <= set(kinds.TRIGGERS)
     assert not set(kinds.NOT_A_FAULT) & set(kinds.TRIGGERS)
     assert set(kinds.STILL_FLIES) <= set(kinds.DIAGNOSES)

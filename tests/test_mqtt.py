@@ -787,3 +787,174 @@ def test_a_password_over_plain_mqtt_warns(caplog: pytest.LogCaptureFixture) -> N
     assert "password over plain mqtt://192.0.2.7:1883" in plain[0]
     assert "mqtts://" in plain[0]
     assert quiet == []
+
+
+# -- events by priority (issue 27, finding 4) ---------------------------------------------------
+
+
+def _ev(vid: str, t: float, kind: str, motor: int = 0, reason: str = "") -> dict[str, Any]:
+    return payloads.event(Event(t, motor, kind, "s", 0.3, 0.2, reason=reason), vehicle=vid)
+
+
+def _flight_backlog(vid: str, seconds: float) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """What ``seconds`` of a loaded flight publish as events: a fault, its judgement, the action
+    decided and its ack early, a motor that stops being monitored, and the flood issue 27 saw
+    (about 130 events/s of warnings and rate_too_low on four motors). Returns (every event in
+    publishing order, the kept ones)."""
+    out: list[dict[str, Any]] = []
+    kept: list[dict[str, Any]] = []
+    t = 0.0
+    step = 1.0 / 130.0
+    k = 0
+    while t < seconds:
+        if k == 40:
+            early = [
+                _ev(vid, t, "fault", 2),
+                payloads.judgement(vehicle=vid, t=t, trigger="fault", motors=[2],
+                                   action="parachute", blocked_by=[]),
+                payloads.action(vehicle=vid, t=t, kind="parachute", reason="motor 2: fault",
+                                motors=[2], attempt=1, result="decided", trigger="fault"),
+                payloads.action(vehicle=vid, t=t + 0.004, kind="parachute",
+                                reason="motor 2: fault", motors=[2], attempt=1,
+                                result="accepted", trigger="fault"),
+            ]  # fmt: skip
+            out += early
+            kept += early
+        if k == 3000:
+            nm = _ev(vid, t, "not_monitoring", 1, reason="rate_too_low")
+            out.append(nm)
+            kept.append(nm)
+        out.append(_ev(vid, t, "rate_too_low" if k % 3 else "warning", k % 4))
+        t += step
+        k += 1
+    return out, kept
+
+
+def test_broker_down_45s_keeps_fault_action_ack_in_order(
+    mosquitto_factory: MosquittoFactory, validators: dict[str, Any]
+) -> None:
+    """Issue 27, finding 4: with the broker down (45 s of a loaded flight's events: thousands
+    of warnings, rate_too_low events, status and motor payloads, and a fault, its judgement,
+    the action and its ack early), the old 1,000-event FIFO dropped the oldest first, the fault
+    and the action with them. Now they are kept: after the reconnect the ground station gets
+    the fault, the judgement, the action and its ack, then the not-monitoring event, all in
+    publishing order and none dropped; the drops are only of the other kinds and are counted
+    by kind in the stats and the status payload's health.mqtt.
+
+    The 45 s are the publisher's virtual clock (the events of 45 s at the measured rate); the
+    broker is really down (SIGKILL, restarted on the same port) for about 3 s."""
+    broker = mosquitto_factory(persistence=True)
+    vid = vehicle()
+    ground_id = f"ground-{vid}"
+    clock = [0.0]
+    events, kept = _flight_backlog(vid, 45.0)
+    assert len(events) > 5000
+
+    async def main() -> None:
+        pub = MqttPublisher(broker.url, vid, clock=lambda: clock[0])  # outbox_size 1000
+        task = await running(pub)
+        saved_after = time.time() - 1.0
+        async with Ground(broker.port, vid, identifier=ground_id, clean_session=False):
+            await until(lambda: pub.connected, "the connection")
+        await asyncio.to_thread(wait_saved, broker, saved_after)
+        broker.kill()
+        await until(lambda: not pub.connected, "the outage to be noticed")
+        for k, e in enumerate(events):  # 45 s of publishing, at once
+            clock[0] = e["t"]
+            pub.publish_event(e)
+            pub.publish_motor(k % 4, {"k": k})
+            if k % 65 == 0:
+                pub.publish_status(payloads.status(
+                    vehicle=vid, t=e["t"], states=["ok"] * 4, policy="parachute",
+                    dry_run=False, throttle_source="raw_command", mqtt=pub.stats,
+                ))  # fmt: skip
+        stats = pub.stats
+        pub.publish_status(payloads.status(
+            vehicle=vid, t=clock[0], states=["ok"] * 4, policy="parachute", dry_run=False,
+            throttle_source="raw_command", mqtt=stats,
+        ))  # fmt: skip
+        dropped = len(events) - 1000 - len(kept)
+        assert stats["events_dropped"] == dropped  # the old FIFO: the kept ones too
+        assert stats["outbox_kept"] == len(kept)
+        assert stats["outbox_len"] == 1000 + len(kept)
+        assert stats["events_dropped_rate_too_low"] + stats["events_dropped_warning"] == dropped
+        for kind in ("fault", "action", "judgement", "not_monitoring"):
+            assert f"events_dropped_{kind}" not in stats
+        await asyncio.sleep(3.0)
+        await asyncio.to_thread(broker.start)
+        async with Ground(broker.port, vid, identifier=ground_id, clean_session=False) as g:
+            await until(lambda: pub.stats["outbox_len"] == 0 and pub.connected, "the backlog",
+                        60.0)  # fmt: skip
+            await until(lambda: len(g.on("event")) >= 1000 + len(kept), "the events", 30.0)
+            await asyncio.sleep(0.2)
+        got = g.on("event")
+        # the kept ones arrive, none dropped, in publishing order, the early ones first; of
+        # the rest the newest 1,000; everything in publishing order, no duplicates
+        assert [e for e in got if e in kept] == kept
+        assert got[:4] == kept[:4]
+        kept_ids = {id(e) for e in kept}
+        survivors = {id(e) for e in [e for e in events if id(e) not in kept_ids][-1000:]}
+        assert got == [e for e in events if id(e) in kept_ids or id(e) in survivors]
+        status = g.on("status")[-1]
+        validate(validators, status)
+        assert status["health"]["mqtt"]["events_dropped"] == dropped
+        assert status["health"]["mqtt"]["events_dropped_rate_too_low"] > 0
+        await stop(task)
+
+    run_async(main)
+
+
+def test_kept_events_survive_a_crash_in_the_spool(
+    mosquitto_factory: MosquittoFactory, tmp_path: Path
+) -> None:
+    """Issue 27, finding 4: a fault and its action published while the broker is down, then
+    the service dies (no clean stop) before the broker is back: the next run's publisher, on
+    the same spool in the state directory, sends them first, in order; the spool is empty once
+    the broker has acknowledged them. (The old publisher kept events in memory only.)"""
+    broker = mosquitto_factory()
+    vid = vehicle()
+    spool = tmp_path / "mqtt-outbox.jsonl"
+    fault = _ev(vid, 1.0, "fault", 2)
+    act = payloads.action(vehicle=vid, t=1.0, kind="land", reason="motor 2: fault", motors=[2],
+                          attempt=1, result="accepted", trigger="fault")  # fmt: skip
+
+    async def main() -> None:
+        broker.kill()
+        first = MqttPublisher(broker.url, vid, spool=spool)
+        for e in (fault, _ev(vid, 1.0, "warning", 1), act):
+            first.publish_event(e)
+        # the crash: first is never run, never stopped; its spool lines are flushed, and the
+        # process's death closes its files
+        first.close()
+        await asyncio.to_thread(broker.start)
+        async with Ground(broker.port, vid) as g:
+            second = MqttPublisher(broker.url, vid, spool=spool)
+            assert second.stats["spool_recovered"] == 2
+            task = await running(second)
+            await until(lambda: len(g.on("event")) >= 2, "the recovered events")
+            await until(lambda: second.stats["outbox_len"] == 0, "their acknowledgement")
+            assert g.on("event") == [fault, act]
+            await stop(task)
+        assert spool.read_text() == ""
+        third = MqttPublisher(broker.url, vid, spool=spool)
+        assert third.stats["spool_recovered"] == 0
+        third.close()
+
+    run_async(main)
+
+
+def test_a_torn_spool_line_is_counted_and_skipped(tmp_path: Path) -> None:
+    """A crash mid-write leaves half a line: it is skipped and counted, the rest recovered."""
+    spool = tmp_path / "mqtt-outbox.jsonl"
+    vid = vehicle()
+    pub = MqttPublisher(f"mqtt://127.0.0.1:{free_port()}", vid, spool=spool, keep_size=2)
+    for t in (1.0, 2.0, 3.0):  # keep_size 2: the oldest kept event goes, counted
+        pub.publish_event(_ev(vid, t, "fault", 0))
+    assert pub.stats["events_dropped_fault"] == 1
+    pub.close()
+    with spool.open("a") as f:
+        f.write('{"seq": 9, "event": {"schema": "compan')
+    again = MqttPublisher(f"mqtt://127.0.0.1:{free_port()}", vid, spool=spool)
+    assert again.stats["spool_recovered"] == 2
+    assert again.stats["spool_errors"] == 1
+    again.close()

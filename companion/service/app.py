@@ -50,6 +50,7 @@ from companion.errors import CompanionError, SourceError
 from companion.io.mavlink.commands import PX4_POLICY_PARAMS
 from companion.io.mavlink.gate import GateEvent
 from companion.io.mavlink.link import VehicleLink, policy_warnings
+from companion.io.mqtt.outbox import SPOOL_FILE
 from companion.io.mqtt.publisher import MqttPublisher, read_password_file
 from companion.io.sources import SourceStats, TelemetrySource, open_source
 from companion.respond.latch import Latch
@@ -205,6 +206,7 @@ class Service:
                 username=s.mqtt.username,
                 password=password,
                 outbox_size=s.mqtt.outbox_size,
+                spool=s.state_directory / SPOOL_FILE,
                 keepalive_s=s.mqtt.keepalive_s,
                 # the periodic task builds one motor payload per 1/motor_hz, each carrying its
                 # interval's extremes: a publisher period below that never replaces one unsent

@@ -7,8 +7,10 @@
   clean shutdown;
 - ``status``: the latest status only, retained, QoS 0;
 - ``motor/<i>``: the latest payload per motor only, at most one per ``motor_period_s``, QoS 0;
-- ``event``: every event in order, QoS 1, through a bounded FIFO outbox that survives an
-  outage of the broker (the oldest are dropped, and counted, beyond ``outbox_size``).
+- ``event``: every event in order, QoS 1, through a bounded outbox that survives an outage
+  of the broker (:mod:`companion.io.mqtt.outbox`): faults, actions, acks and not-monitoring
+  events are kept ahead of the rest (and spooled to disk when given a file); beyond
+  ``outbox_size`` the oldest of the other events are dropped, and counted by kind.
 
 The ``publish_*`` methods are called from the synchronous core loop, hundreds of times a
 second: they only store a reference and wake the sender, so they never block, never raise and
@@ -31,7 +33,6 @@ import socket
 import ssl
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Final
@@ -41,6 +42,7 @@ import aiomqtt
 from aiomqtt.exceptions import MqttConnectError
 
 from companion.errors import ConfigError
+from companion.io.mqtt.outbox import KEEP_SIZE, Outbox
 from companion.util.aio import cancel_all
 
 LOG = logging.getLogger(__name__)
@@ -175,8 +177,12 @@ class MqttPublisher:
         tls_ca: CA file that signed the broker's certificate (implies TLS).
         tls_cert, tls_key: client certificate and key, for brokers that require one.
         username, password: broker credentials ("" for none; see :func:`read_password_file`).
-        outbox_size: events kept while the broker is unreachable (>= 1); beyond it the oldest
-            are dropped and counted in ``events_dropped``.
+        outbox_size: ordinary events held while the broker is unreachable (>= 1); beyond it
+            the oldest are dropped and counted in ``events_dropped`` (and by kind).
+        keep_size: faults, actions, acks and not-monitoring events held (>= 1): never
+            dropped for another event, only beyond this bound of their own.
+        spool: a file (in the state directory) where those are kept until acknowledged, so a
+            crash or restart loses none; None: memory only.
         keepalive_s: MQTT keepalive (s, >= 1): the broker publishes the will after about 1.5
             times this without traffic; also the timeout of one broker round trip.
         reconnect_max_s: the longest wait between connection attempts (s, > 0).
@@ -200,6 +206,8 @@ class MqttPublisher:
         username: str = "",
         password: str = "",
         outbox_size: int = 1000,
+        keep_size: int = KEEP_SIZE,
+        spool: Path | None = None,
         keepalive_s: float = 10.0,
         reconnect_max_s: float = 5.0,
         motor_period_s: float = 0.1,
@@ -212,6 +220,8 @@ class MqttPublisher:
             )
         if not (isinstance(outbox_size, int) and outbox_size >= 1):
             raise MqttConfigError(f"MQTT outbox_size must be an integer >= 1, got {outbox_size}")
+        if not (isinstance(keep_size, int) and keep_size >= 1):
+            raise MqttConfigError(f"MQTT keep_size must be an integer >= 1, got {keep_size}")
         if not keepalive_s >= 1.0:
             raise MqttConfigError(f"MQTT keepalive_s must be >= 1 s, got {keepalive_s}")
         if not reconnect_max_s > 0.0:
@@ -245,7 +255,7 @@ class MqttPublisher:
             self._paho_log.addFilter(_DemoteToDebug())
         self.prefix = f"companion/{vehicle_id}"
         # the outbox and the latest-only slots: plain references, filled by publish_*
-        self._outbox: deque[Mapping[str, Any]] = deque()
+        self._outbox = Outbox(outbox_size, keep_size, spool, self._log)
         self._outbox_size = outbox_size
         self._status: Mapping[str, Any] | None = None
         self._last_status: Mapping[str, Any] | None = None
@@ -265,7 +275,6 @@ class MqttPublisher:
             "outages": 0,
             "refusals": 0,
             "events_sent": 0,
-            "events_dropped": 0,
             "status_sent": 0,
             "motor_sent": 0,
             "rejected": 0,
@@ -289,14 +298,11 @@ class MqttPublisher:
         self._kick()
 
     def publish_event(self, payload: Mapping[str, Any]) -> None:
-        """Queue an event (QoS 1, in order). Never blocks, never raises; with a full outbox
-        the oldest event is dropped and counted in ``events_dropped``."""
-        if len(self._outbox) >= self._outbox_size:
-            # the newest events say what the vehicle is doing now; the retained status says
-            # the rest, so the oldest go first (as the CAN reader's queues do)
-            self._outbox.popleft()
-            self._stats["events_dropped"] += 1
-        self._outbox.append(payload)
+        """Queue an event (QoS 1, in order). Never blocks, never raises. A fault, an action,
+        an ack or a not-monitoring event is kept (and spooled); of the others, with a full
+        outbox, the oldest is dropped and counted in ``events_dropped`` (the newest say what
+        the vehicle is doing now; the retained status says the rest)."""
+        self._outbox.put(payload)
         self._kick()
 
     def _kick(self) -> None:
@@ -311,6 +317,11 @@ class MqttPublisher:
         except RuntimeError:  # the loop closed under us: the next run() re-binds
             pass
 
+    def close(self) -> None:
+        """Close the event spool's file (its content stays for the next run); ``run()`` does
+        it when it ends, a publisher that never ran needs it."""
+        self._outbox.close()
+
     @property
     def connected(self) -> bool:
         """True while a broker session is up (as far as this client knows)."""
@@ -320,9 +331,22 @@ class MqttPublisher:
     def stats(self) -> dict[str, Any]:
         """Counters since construction: connects, attempts, outages (failures after a
         session or at start, one per outage), refusals (the broker said no: credentials,
-        authorisation), events_sent, events_dropped, status_sent, motor_sent, rejected (bad
-        motor index, payload JSON cannot carry), outbox_len and last_error."""
-        return {**self._stats, "outbox_len": len(self._outbox), "connected": self._connected}
+        authorisation), events_sent, events_dropped, ``events_dropped_<kind>`` for each kind
+        dropped (:func:`companion.io.mqtt.outbox.event_kind`), status_sent, motor_sent,
+        rejected (bad motor index, payload JSON cannot carry), outbox_len, outbox_kept (kept
+        events waiting), spool_recovered, spool_errors and last_error. Flat scalars: the
+        status payload's ``health.mqtt`` carries them as they are."""
+        box = self._outbox
+        return {
+            **self._stats,
+            "events_dropped": box.dropped,
+            **{f"events_dropped_{k}": n for k, n in sorted(box.dropped_by_kind.items())},
+            "outbox_len": len(box),
+            "outbox_kept": box.kept_len,
+            "spool_recovered": box.spool_recovered,
+            "spool_errors": box.spool_errors,
+            "connected": self._connected,
+        }
 
     # -- the asynchronous side -------------------------------------------------------------
 
@@ -343,6 +367,7 @@ class MqttPublisher:
             self._connected = False
             self._wake = None
             self._loop = None
+            self._outbox.close()
 
     def _backoff(self) -> float:
         """Wait before the next attempt: half to all of min(max, RECONNECT_MIN_S * 2^n), so
@@ -436,7 +461,7 @@ class MqttPublisher:
                 self.port,
                 down,
                 len(self._outbox),
-                self._stats["events_dropped"],
+                self._outbox.dropped,
             )
         else:
             self._log.info("mqtt: connected to %s:%d", self.host, self.port)
@@ -524,17 +549,17 @@ class MqttPublisher:
             self._status = None
 
     async def _send_events(self, client: aiomqtt.Client) -> None:
-        """Up to EVENT_BATCH events at once; they leave the outbox only once the broker has
-        acknowledged every one (a failure resends the batch: at least once, in order)."""
-        batch = [self._outbox[i] for i in range(min(EVENT_BATCH, len(self._outbox)))]
-        bodies = [self._encode(p) for p in batch]
+        """Up to EVENT_BATCH events at once, in publishing order; they leave the outbox only
+        once the broker has acknowledged every one (a failure resends the batch: at least
+        once, in order)."""
+        batch = self._outbox.head(EVENT_BATCH)
+        bodies = [self._encode(item.payload) for item in batch]
         topic = f"{self.prefix}/event"
+        # one at a time in order into paho's queue; the acknowledgements are awaited together
         await asyncio.gather(*(client.publish(topic, b, qos=1) for b in bodies if b is not None))
-        # publish_event may have dropped some of the batch from the left meanwhile (outbox
-        # full): remove only those of the batch still at the head
-        for payload in batch:
-            if self._outbox and self._outbox[0] is payload:
-                self._outbox.popleft()
+        # publish_event may have dropped some of the batch meanwhile (a full queue): the
+        # outbox removes only those still at their queue's head
+        self._outbox.sent(batch)
         self._stats["events_sent"] += sum(b is not None for b in bodies)
 
     async def _send_motors(self, client: aiomqtt.Client) -> None:

@@ -9,7 +9,13 @@ response stage, exactly as `companion run` wires them.
 
 from __future__ import annotations
 
+import asyncio
+import dataclasses
+import itertools
+import random
+import re
 from collections.abc import Callable, Iterator, Mapping
+from typing import Any
 
 import pytest
 from service_sim import SimAircraft, flying
@@ -18,7 +24,10 @@ from companion.config.airframe import X500_V1
 from companion.config.response import ResponseSettings
 from companion.core.assemble import build_stage
 from companion.core.session import Session
+from companion.core.statustext import StatustextLimiter
+from companion.detect.assessment import Assessment, Event
 from companion.detect.stream import Pipeline
+from companion.service.pilot_texts import PilotTexts
 from companion.telemetry import VehicleState
 
 FAULT_AT = 12.0
@@ -261,3 +270,158 @@ def test_nan_readings_in_flight_are_sensor_invalid_never_an_action(
     assert states[1] in ("sensor_invalid", "not_monitoring"), states
     assert sim.core.pipeline.reasons()[1] in ("", "invalid_readings")
     assert "fault" not in states
+
+
+class _Seen:
+    """An observer that counts the session's events by kind (what STATUSTEXT could carry)."""
+
+    def __init__(self) -> None:
+        self.events: list[Event] = []
+
+    def assessment(self, a: Assessment) -> None:
+        pass
+
+    def event(self, e: Event) -> None:
+        self.events.append(e)
+
+    def decision(self, item: object) -> None:
+        pass
+
+
+def _statustext_kind(text: str) -> str:
+    words_kind = (
+        ("not monitoring", "not_monitoring"),
+        ("telemetry lost", "telemetry_lost"),
+        ("readings every", "rate_too_low"),
+        ("clock step", "time_step"),
+    )
+    for words, kind in words_kind:
+        if words in text:
+            return kind
+    return "urgent"  # a fault, a judgement of it, an action
+
+
+def test_flapping_25hz_states_are_one_statustext_a_second_and_a_fault_goes_at_once(
+    pipeline_factory: Callable[[], Pipeline],
+) -> None:
+    """Issue 27, finding 4: ESC telemetry at about 25 Hz (each reading kept with probability
+    0.3 of the nodes' 100 Hz, seeded) makes every motor flap between ``not monitoring (rate too
+    low)`` and ``not monitoring (starting)``: on the old code every flip was a STATUSTEXT (tens
+    a second, as the issue measured). Now: at most one STATUSTEXT a second per kind, the
+    summaries carry the count of what they stand for (nothing is lost: the counts add up to
+    every event), and a fault injected in the middle goes out at the very instant it is
+    reported, with the response's judgement or action, never held behind a state message."""
+    seen = _Seen()
+    texts: list[tuple[float, str, str]] = []
+    pipeline = pipeline_factory()
+    stage = build_stage(ResponseSettings(policy="terminate"), X500_V1, pipeline.n_motors)
+    clock: list[Callable[[], float]] = []
+    core = Session(pipeline, stage, source="raw_command", observer=seen, logger=None,
+                   statustext=lambda text, sev: texts.append((clock[0](), sev, text)))  # fmt: skip
+    rng = random.Random(25)
+    fault_at = 8.0
+    injected: list[Event] = []
+    push = pipeline.push
+
+    def push_with_fault(r: Any, **kw: Any) -> Assessment:
+        a = push(r, **kw)
+        if not injected and a.t >= fault_at and a.motor == 1:
+            injected.append(Event(a.t, 1, "fault", "free_run.power.50", 0.9, 0.3))
+            a = dataclasses.replace(a, events=(*a.events, injected[0]))
+        return a
+
+    pipeline.push = push_with_fault  # type: ignore[method-assign,assignment]
+    reading = core.reading
+    core.reading = lambda r: reading(r) if rng.random() < 0.3 else []  # type: ignore[method-assign]
+    sim = SimAircraft(core, vehicle=flying())
+    clock.append(sim.clock.now)
+    try:
+        sim.run(12.0)
+    finally:
+        sim.close()
+    by_kind: dict[str, list[tuple[float, str]]] = {}
+    for t, _, text in texts:
+        by_kind.setdefault(_statustext_kind(text), []).append((t, text))
+    flips = sum(e.kind == "not_monitoring" for e in seen.events)
+    assert flips > 100, "the scenario must flap"
+    for kind, sent in by_kind.items():
+        if kind == "urgent":
+            continue
+        gaps = [b[0] - a[0] for a, b in itertools.pairwise(sent)]
+        assert all(g >= 0.999 for g in gaps), (kind, gaps)
+        counts = [re.search(r"\(x(\d+) in (\d+) s", text) for _, text in sent]
+        assert all(int(m.group(2)) >= 1 for m in counts if m), sent  # a summary spans >= 1 s
+        counted = sum(int(m.group(1)) if m else 1 for m in counts)
+        events = sum(e.kind == kind for e in seen.events)
+        # every event is in a line, but those held when the run ended (at most one window's)
+        assert events - 60 <= counted <= events, (kind, counted, events)
+    assert len(texts) < 40  # 12 s: a handful of lines, not hundreds
+    assert injected, "the fault was injected"
+    fault_t = injected[0].t
+    urgent = by_kind["urgent"]
+    assert urgent[0][0] == pytest.approx(fault_t, abs=0.011)  # the very reading's instant
+    assert "fault" in urgent[0][1]
+    assert all(t == pytest.approx(fault_t, abs=0.02) for t, _ in urgent)
+
+
+def test_pilot_texts_put_faults_first_and_drop_state_messages_first() -> None:
+    """Issue 27, finding 4: the old STATUSTEXT queue (32, FIFO) sent a fault behind every state
+    message queued before it, and dropped the fault itself when full. Now an urgent line
+    (a fault, its judgement, an action) goes first and a full queue drops state messages."""
+
+    async def main() -> None:
+        q = PilotTexts(size=4)
+        for k in range(6):
+            q.put(f"state {k}", "warning")
+        q.put("motor 1: fault", "critical")
+        q.put("TERMINATE (attempt 1)", "emergency")
+        assert q.dropped == 4
+        got = [await q.get() for _ in range(len(q))]
+        assert got == [
+            ("motor 1: fault", "critical"),
+            ("TERMINATE (attempt 1)", "emergency"),
+            ("state 4", "warning"),
+            ("state 5", "warning"),
+        ]
+        waiter = asyncio.create_task(q.get())
+        await asyncio.sleep(0)
+        q.put("late", "warning")
+        assert await asyncio.wait_for(waiter, 1.0) == ("late", "warning")
+
+    asyncio.run(main())
+
+
+def test_statustext_limiter_summaries_in_virtual_time() -> None:
+    """The limiter alone on a scripted flap (deterministic): one line a second per kind at
+    first, windows doubling while the flap lasts (at most 10 s), counts that add up, a fault
+    never held, and a quiet spell resets the window."""
+    sent: list[tuple[float, str]] = []
+    now = [0.0]
+    lim = StatustextLimiter(lambda text, sev: sent.append((now[0], text)))
+    n_events = 0
+    for k in range(0, 3000):  # 30 s of a flap at 100 Hz on two motors
+        now[0] = k * 0.01
+        lim.event("not_monitoring", now[0], f"motor {k % 2}: not monitoring", k % 2, "warning")
+        n_events += 1
+        if k == 1234:
+            lim.event("fault", now[0], "motor 3: fault", 3, "critical")
+        if k % 5 == 0:
+            lim.tick(now[0])
+    times = [t for t, text in sent if "not monitoring" in text]
+    assert times[0] == 0.0
+    gaps = [b - a for a, b in itertools.pairwise(times)]
+    assert gaps[:4] == pytest.approx([1.0, 2.0, 4.0, 8.0], abs=0.011)
+    assert max(gaps) <= 10.0 + 0.011
+    counts = [int(m.group(1)) for _, text in sent if (m := re.search(r"\(x(\d+) in", text))]
+    assert "on motors 0, 1" in sent[1][1]
+    assert [text for t, text in sent if abs(t - 12.34) < 1e-9] == ["motor 3: fault"]
+    assert 1 + sum(counts) + lim.burst_held("not_monitoring") == n_events
+    now[0] = 45.0  # quiet for longer than the window: the next one goes at once, at 1 s
+    lim.tick(now[0])
+    for t in (46.0, 46.5):
+        now[0] = t
+        lim.event("not_monitoring", t, "motor 0: not monitoring", 0, "warning")
+    now[0] = 47.01
+    lim.tick(47.01)
+    assert sent[-1][1] == "motor 0: not monitoring (x1 in 1 s)"
+    assert [t for t, _ in sent[-2:]] == [46.0, 47.01]

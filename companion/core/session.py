@@ -33,6 +33,7 @@ from typing import Any, Final, Protocol
 
 from companion.core.payloads import IntervalPeaks, Watched
 from companion.core.payloads import motor as motor_payload
+from companion.core.statustext import StatustextLimiter
 from companion.detect.assessment import Assessment, Event
 from companion.detect.rules import command_lost, spinning
 from companion.detect.stream import Pipeline
@@ -107,7 +108,9 @@ class Session:
         auto_wait_s: ``auto``'s listening time for RawCommand (s).
         recorder: the flight recorder, or None.
         publish_event: a non-blocking callable taking an MQTT event payload, or None.
-        statustext: a non-blocking callable (text, severity) for the pilot's screen, or None.
+        statustext: a non-blocking callable (text, severity) for the pilot's screen, or None:
+            faults and actions at once, state messages at most one a second per kind
+            (:class:`~companion.core.statustext.StatustextLimiter`, on the records' clock).
         event_payload: an Event's MQTT payload (:func:`companion.core.payloads.event`).
         action_payload: (action or judgement, result, detail) -> its MQTT payload.
         logger: where events, decisions and the source's choice are logged; None: nowhere
@@ -140,7 +143,7 @@ class Session:
         self.auto_wait_s = float(auto_wait_s)
         self.recorder = recorder
         self._publish_event = publish_event
-        self._statustext = statustext
+        self._statustext = None if statustext is None else StatustextLimiter(statustext)
         self._event_payload = event_payload
         self._action_payload = action_payload
         self._log = logger
@@ -244,6 +247,8 @@ class Session:
         events = self.pipeline.tick(now)
         for e in events:
             self._event(e)
+        if self._statustext is not None:
+            self._statustext.tick(now)
         if self.stage is None:
             return []
         actions = self._handle(self.stage.events(now, events)) if events else []
@@ -391,7 +396,8 @@ class Session:
         if self._statustext is not None and (
             e.kind in STATUSTEXT_EVENTS or e.reason in STATUSTEXT_REASONS
         ):
-            self._statustext(e.describe(), "critical" if e.kind == "fault" else "warning")
+            severity = "critical" if e.kind == "fault" else "warning"
+            self._statustext.event(e.kind, e.t, e.describe(), e.motor, severity)
 
     def _handle(self, out: Sequence[Action | Judgement]) -> list[Action]:
         actions: list[Action] = []
@@ -415,14 +421,14 @@ class Session:
                         },
                     )
                 if self._statustext is not None and first:
-                    self._statustext(text, "emergency")
+                    self._statustext.urgent(text, "emergency")
             else:
                 self.stats.judgements += 1
                 kind = "judgement"
                 if lg is not None:
                     lg.warning(text, extra={"fields": {"judgement": item.trigger, "t": item.t}})
                 if self._statustext is not None and item.trigger == "fault":
-                    self._statustext(text, "critical")
+                    self._statustext.urgent(text, "critical")
             if self.recorder is not None:
                 self.recorder.record(kind, item.t, text=text)
             if self._publish_event is not None and self._action_payload is not None:

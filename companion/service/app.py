@@ -19,7 +19,8 @@ record arrives:
   only, from a bounded outbox: a dead broker never slows the core.
 - ``commands``: carries out the response stage's actions one attempt at a time, and tells the
   stage how each ended; the latch is written to disk before the first attempt is sent.
-- ``statustext``: the pilot's screen, from a small bounded queue.
+- ``statustext``: the pilot's screen, from a small bounded queue, faults and actions first
+  (:class:`~companion.service.pilot_texts.PilotTexts`).
 - ``periodic``: the core's tick (timeouts of silent ESCs, retries, the throttle source's
   choice), the status and motor topics, the systemd watchdog and the loop-lag measurement.
 
@@ -58,6 +59,7 @@ from companion.respond.stage import Action, Judgement
 from companion.service import sd_notify
 from companion.service.advisory import AdvisoryKeeper
 from companion.service.health import CpuMeter, Latencies, rss_mb
+from companion.service.pilot_texts import PilotTexts
 from companion.service.recorder import FlightRecorder
 from companion.telemetry import EscReading, Setpoint, VehicleState
 from companion.util.aio import cancel_all
@@ -66,7 +68,6 @@ log = logging.getLogger("companion.service")
 
 TICK_S: Final = 0.05
 """The periodic task's period (s): timeouts are noticed within it, status is paced by it."""
-STATUSTEXT_QUEUE: Final = 32
 ONE_SHOT_TASKS: Final = frozenset({"preflight"})
 """Tasks that end when their work is done; every other task runs until the service stops."""
 CAN_BACKOFF_MAX_S: Final = 5.0
@@ -141,12 +142,11 @@ class Service:
         """The response stage's action to the command handed to MAVSDK."""
         self.loop_lag = Latencies(1000)
         self.can_failures = 0
-        self.statustext_dropped = 0
         self.px4_warnings: list[str] = []
         self._notices: list[tuple[str, str]] = []
         """STATUSTEXTs held until MAVLink is connected (the recorder's failure at start)."""
         self._commands: asyncio.Queue[Action] = asyncio.Queue()
-        self._statustext: asyncio.Queue[tuple[str, str]] = asyncio.Queue(STATUSTEXT_QUEUE)
+        self._statustext = PilotTexts()
         self._stop = asyncio.Event()
         self.started = asyncio.Event()
         """Set once every task is running (tests wait on it)."""
@@ -435,11 +435,13 @@ class Service:
             self._persist_latch()
             self._dispatch(follow)
 
+    @property
+    def statustext_dropped(self) -> int:
+        """STATUSTEXT lines dropped at the queue's bound (state messages first)."""
+        return self._statustext.dropped
+
     def _queue_statustext(self, text: str, severity: str) -> None:
-        try:
-            self._statustext.put_nowait((text, severity))
-        except asyncio.QueueFull:
-            self.statustext_dropped += 1
+        self._statustext.put(text, severity)
 
     def _recorder_health(self, failing: bool, text: str) -> None:
         """The recorder started failing or writes again: one STATUSTEXT each (the ground and

@@ -31,6 +31,7 @@ from typing import Any, Final, Literal, TextIO
 from companion.detect.assessment import Assessment, Event
 from companion.errors import ConfigError
 from companion.kinds import ALARM_STATES
+from companion.util.ratelimit import Burst
 
 LogFormat = Literal["json", "logfmt"]
 FORMATS: Final = ("json", "logfmt")
@@ -246,9 +247,7 @@ def log_action(logger: logging.Logger, kind: str, t: float, msg: str, /, **field
 @dataclass
 class _Motor:
     state: str = "starting"
-    window_t: float = -math.inf
-    in_window: int = 0
-    suppressed: int = 0
+    burst: Burst = field(default_factory=Burst)
 
 
 @dataclass
@@ -274,13 +273,10 @@ class StateLog:
     _motors: dict[int, _Motor] = field(default_factory=dict)
 
     def _motor(self, i: int) -> _Motor:
-        return self._motors.setdefault(i, _Motor())
-
-    def _allowed(self, m: _Motor, t: float, kind: str) -> bool:
-        if not t - m.window_t < 1.0:  # a new one-second window (also on NaN)
-            m.window_t, m.in_window = t, 0
-        m.in_window += 1
-        return kind == "fault" or m.in_window <= self.max_per_s
+        m = self._motors.get(i)
+        if m is None:
+            m = self._motors[i] = _Motor(burst=Burst(limit=self.max_per_s))
+        return m
 
     def assessment(self, a: Assessment) -> None:
         """Log what changed with this assessment: its events (a motor entering an alarm state
@@ -299,14 +295,13 @@ class StateLog:
         old, m.state = m.state, new
         if old == new:
             return
-        if not self._allowed(m, t, new):
-            m.suppressed += 1
+        if not m.burst.allow(t, force=new == "fault"):
             self.suppressed += 1
             return
         extra: dict[str, Field] = {}
-        if m.suppressed:
-            extra["suppressed"] = m.suppressed
-            m.suppressed = 0
+        held = m.burst.take_held()
+        if held:
+            extra["suppressed"] = held
         if e is not None:
             extra.update(
                 {k: v for k, v in event_fields(e).items() if k not in ("t", "motor", "kind")}

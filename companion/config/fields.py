@@ -479,8 +479,9 @@ MQTT_FIELDS: Final[Mapping[str, Spec]] = bind(
         ),
         "outbox_size": Spec(
             "int",
-            "messages held while the broker is unreachable; beyond it the oldest are dropped and "
-            "counted",
+            "ordinary events (warnings, health) held while the broker is unreachable; beyond it "
+            "the oldest are dropped and counted by kind (faults, actions, acks and "
+            "not-monitoring events are kept apart, and spooled to the state directory)",
             low=1,
             high=100_000,
             why="minutes of events and the latest status without unbounded memory",

@@ -958,3 +958,26 @@ def test_a_torn_spool_line_is_counted_and_skipped(tmp_path: Path) -> None:
     assert again.stats["spool_recovered"] == 2
     assert again.stats["spool_errors"] == 1
     again.close()
+
+
+def test_a_flapping_not_monitoring_never_pushes_out_the_fault() -> None:
+    """Issue 27, finding 4: a motor flapping in and out of not_monitoring (tens of events a
+    second at 25 Hz telemetry) fills the kept queue; beyond its bound the flapping events go,
+    the early fault and the action stay."""
+    vid = vehicle()
+    pub = MqttPublisher(f"mqtt://127.0.0.1:{free_port()}", vid, keep_size=10)
+    fault = _ev(vid, 1.0, "fault", 2)
+    act = payloads.action(vehicle=vid, t=1.0, kind="land", reason="motor 2: fault", motors=[2],
+                          attempt=1, result="accepted", trigger="fault")  # fmt: skip
+    pub.publish_event(fault)
+    pub.publish_event(act)
+    flaps = [_ev(vid, 2.0 + k * 0.02, "not_monitoring", 0, reason="starting") for k in range(50)]
+    for e in flaps:
+        pub.publish_event(e)
+    stats = pub.stats
+    assert stats["outbox_kept"] == 10
+    assert stats["events_dropped_not_monitoring"] == 42
+    assert "events_dropped_fault" not in stats
+    assert "events_dropped_action" not in stats
+    head = [item.payload for item in pub._outbox.head(10)]
+    assert head == [fault, act, *flaps[-8:]]

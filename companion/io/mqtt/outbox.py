@@ -7,8 +7,10 @@ broker outage, an early fault among them. Here every event is one of two classes
   common cause, a lost ESC, a motor no longer monitored (:data:`companion.kinds.KEPT_EVENTS`),
   every action payload (each decision, attempt and acknowledgement) and every judgement of one
   of those events. They wait in a queue of their own (``keep_size``), are never dropped to make
-  room for another event, and, with a spool file, are appended to it as they are queued, so a
-  crash or a restart of the service loses none (the next run's outbox starts with them);
+  room for another event (beyond their own bound a ``not_monitoring`` or ``telemetry_lost``
+  goes before any fault, action or judgement: :data:`LAST_DROPPED`), and, with a spool file,
+  are appended to it as they are queued, so a crash or a restart of the service loses none
+  (the next run's outbox starts with them);
 - **ordinary**: every other event (warnings, health, not-a-fault judgements, anything without
   a ``schema``), bounded by ``size``; beyond it the oldest ordinary event goes first.
 
@@ -40,6 +42,8 @@ from companion.kinds import KEPT_EVENTS
 
 KEEP_SIZE: Final = 1000
 """Kept events held at most (faults, actions, acks, not-monitoring): hours of a bad flight."""
+LAST_DROPPED: Final = frozenset(("fault", "common_cause", "action", "judgement"))
+"""Kept kinds dropped only when nothing else is left to drop (beyond ``keep_size``)."""
 SPOOL_FILE: Final = "mqtt-outbox.jsonl"
 """The spool's name in the state directory (beside the response latch)."""
 SPOOL_REWRITE: Final = 4
@@ -124,7 +128,7 @@ class Outbox:
         self._seq += 1
         if kept:
             if len(self._kept) >= self.keep_size:
-                old = self._kept.popleft()
+                old = self._make_room()
                 self._count_drop(old)
                 self._write({"gone": old.seq})
             self._kept.append(item)
@@ -133,6 +137,16 @@ class Outbox:
             if len(self._ordinary) >= self.size:
                 self._count_drop(self._ordinary.popleft())
             self._ordinary.append(item)
+
+    def _make_room(self) -> Item:
+        """Remove and return the kept event to lose at the bound: the oldest that is not a
+        fault, a common cause, an action or a judgement (a motor flapping in and out of
+        ``not_monitoring`` must not push the early fault out), else the oldest."""
+        for i, item in enumerate(self._kept):
+            if event_kind(item.payload) not in LAST_DROPPED:
+                del self._kept[i]
+                return item
+        return self._kept.popleft()
 
     def __len__(self) -> int:
         return len(self._ordinary) + len(self._kept)

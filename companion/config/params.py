@@ -29,20 +29,17 @@ from companion.config.airframe import AirframeSafety, airframe_from_mapping, shi
 from companion.config.bus_spec import parse_bus_spec
 from companion.config.fields import (
     ALL_TABLES,
-    NAME_PATTERN,
-    NAME_RULE,
     TABLES,
     CanSettings,
     LogSettings,
     MavlinkSettings,
     ModelSettings,
-    MqttSettings,
     RecorderSettings,
     Settings,
     ThrottleSettings,
     VehicleSettings,
-    split_host_port,
 )
+from companion.config.mqtt import NAME_PATTERN, NAME_RULE, MqttSettings, split_host_port
 from companion.config.response import ResponseSettings, response_settings_from_mapping
 from companion.config.spec import check_table
 from companion.config.text import effective_text, params_help, params_template

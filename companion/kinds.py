@@ -105,13 +105,22 @@ reported by another DroneCAN node, accepted because the old one has been silent 
 ``can.node_change_s`` (``node_changed``: an ESC rebooted onto a new dynamic node id; the
 motor's history restarts)."""
 VehicleEvent = Literal[
-    "common_cause", "time_step", "vehicle_source_changed", "vehicle_source_confirmed"
+    "common_cause",
+    "time_step",
+    "vehicle_source_changed",
+    "vehicle_source_confirmed",
+    "bus_silent",
+    "service_stall",
 ]
 """Events about the vehicle or the stream as a whole (motor -1): confirmations on most motors at
 once, judged as one (``common_cause``); an input behind the newest time seen (``time_step``);
 the flight controller's MAVLink messages coming from another address, the vehicle state stale
 until it is confirmed (``vehicle_source_changed``), and that new address confirmed as the
-vehicle (``vehicle_source_confirmed``: :mod:`companion.io.mavlink.gate`)."""
+vehicle (``vehicle_source_confirmed``: :mod:`companion.io.mavlink.gate`); every ESC silent
+together on a loop that kept time, so the bus, the reader or the ESCs' supply (``bus_silent``: a
+common cause, not monitoring, never a motor fault); the service's own loop late by more than the
+telemetry timeout (``service_stall``: it read nothing meanwhile, so nothing was monitored; never
+a silence, never a motor fault). Neither ever acts."""
 EventKind = Literal[AlarmState, HealthEvent, VehicleEvent]
 """What a detector Event reports: the alarm state a motor entered, or the event's name."""
 
@@ -123,6 +132,9 @@ VEHICLE_EVENTS: Final[tuple[VehicleEvent, ...]] = get_args(VehicleEvent)
 """The events about the vehicle or the stream as a whole (motor -1)."""
 TRIGGERS: Final[tuple[EventKind, ...]] = ("fault", "common_cause", "telemetry_lost")
 """Events that can lead to an action: a fault by itself, the other two only with a fall."""
+NOT_MONITORING_EVENTS: Final[tuple[VehicleEvent, ...]] = ("bus_silent", "service_stall")
+"""Vehicle events that say nothing was monitored for a while, for a common reason (the bus or
+the service): never a motor fault, never an action."""
 FALL_TRIGGERS: Final[tuple[EventKind, ...]] = ("common_cause", "telemetry_lost")
 """The triggers that act only when the vehicle is seen falling."""
 NOT_A_FAULT: Final[tuple[EventKind, ...]] = (
@@ -143,6 +155,7 @@ STATUSTEXT_EVENTS: Final[frozenset[EventKind]] = frozenset(
         "vehicle_source_changed",
         "vehicle_source_confirmed",
         "node_changed",
+        "bus_silent",
     )
 )
 """Events worth a line on the pilot's screen (QGroundControl shows STATUSTEXT); warnings and

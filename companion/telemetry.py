@@ -181,6 +181,10 @@ class VehicleState:
         mode: the flight mode's name as the adapter reports it ("" when unknown).
         height_source: "home" (altitude above home), "distance_sensor" or "" when unknown.
         source_t: the source's own stamp, kept for the record (NaN: none).
+        commanded_vertical_speed_m_s: m/s, positive up: the vertical speed the flight
+            controller is commanding (its velocity set-point, PX4's POSITION_TARGET_LOCAL_NED),
+            NaN when unknown. A silent ESC acts only on a descent faster than this by
+            ``[response] silent_fall_margin_m_s`` (a commanded descent is not a fall).
     """
 
     t: float
@@ -191,3 +195,4 @@ class VehicleState:
     mode: str = ""
     height_source: str = ""
     source_t: float = float("nan")
+    commanded_vertical_speed_m_s: float = float("nan")

@@ -54,14 +54,24 @@ def hover_profile(t: float) -> float:
 
 
 def flying(
-    height_m: float = 20.0, *, armed_at: float = 0.0, vz: float = 0.0
+    height_m: float = 20.0,
+    *,
+    armed_at: float = 0.0,
+    vz: float = 0.0,
+    vz_cmd: float = math.nan,
 ) -> Callable[[float], VehicleState]:
-    """Armed from ``armed_at``, in the air from a second later at ``height_m``."""
+    """Armed from ``armed_at``, in the air from a second later at ``height_m``, climbing at
+    ``vz`` (m/s, negative: descending) while commanded ``vz_cmd`` (NaN: not reported)."""
 
     def state(t: float) -> VehicleState:
         armed = t >= armed_at
         in_air = t >= armed_at + 1.0
-        return VehicleState(t, armed, in_air, height_m if in_air else 0.0, vz, "POSCTL", "home")
+        h = height_m if in_air else 0.0
+        if math.isnan(vz_cmd):  # as the state was before it carried a command
+            return VehicleState(t, armed, in_air, h, vz, "POSCTL", "home")
+        return VehicleState(
+            t, armed, in_air, h, vz, "POSCTL", "home", commanded_vertical_speed_m_s=vz_cmd
+        )
 
     return state
 
@@ -144,6 +154,9 @@ class SimAircraft:
         """Random frames (unrelated ids, random payloads) sent per 10 ms."""
         self._tid = 0
         self.n_motors = n_motors
+        self._gaps: list[tuple[int, float, float]] = []
+        self._stall_until = -math.inf
+        self._stalled: list[can.Message] = []
         self.clock.call_at(0.0, self._command)
         self.clock.call_at(0.0, self._state)
         self.clock.call_at(0.0, self._tick)
@@ -190,6 +203,9 @@ class SimAircraft:
 
     def _state(self) -> None:
         now = self.clock.now()
+        if now < self._stall_until:  # the service is stopped: nothing reaches it
+            self.clock.call_at(now + 0.1, self._state)
+            return
         s = self.vehicle(now)
         if s is not None:
             self._actions(self.core.vehicle(s))
@@ -197,12 +213,41 @@ class SimAircraft:
 
     def _tick(self) -> None:
         now = self.clock.now()
+        if now < self._stall_until:  # the late tick comes at the stall's end (stall())
+            self.clock.call_at(now + 0.05, self._tick)
+            return
         self._actions(self.core.tick(now))
         self.clock.call_at(now + 0.05, self._tick)
 
     # -- the companion's end of the bus ----------------------------------------------------
 
+    def gap(self, motor: int, at: float, duration: float) -> None:
+        """The ESC of ``motor`` is not heard during ``[at, at + duration)`` (its frames are
+        lost on the bus: a real gap on the bus's clock)."""
+        self._gaps.append((motor, at, at + duration))
+
+    def stall(self, at: float, duration: float) -> None:
+        """The service stops for ``duration`` s from ``at`` (SIGSTOP, a GC pause): nothing is
+        read, no tick runs; the frames queue with their receive stamps. At the end the late
+        tick runs first (told its lag), before the queued frames are read: the worst order."""
+
+        def start() -> None:
+            self._stall_until = at + duration
+
+        def end() -> None:
+            self._stall_until = -math.inf
+            self._actions(self.core.tick(self.clock.now(), duration))
+            queued, self._stalled = self._stalled, []
+            for msg in queued:
+                self._on_frame(msg)
+
+        self.clock.call_at(at, start)
+        self.clock.call_at(at + duration, end)
+
     def _on_frame(self, msg: can.Message) -> None:
+        if self.clock.now() < self._stall_until:
+            self._stalled.append(msg)
+            return
         self.result.frames += 1
         out = self.decoder.feed(msg, msg.timestamp)
         if out is None:
@@ -210,6 +255,8 @@ class SimAircraft:
         if isinstance(out, list):
             for sp in out:
                 self._actions(self.core.setpoint(sp, "raw_command"))
+            return
+        if any(m == out.motor and a <= out.t < b for m, a, b in self._gaps):
             return
         if out.motor in self.nan_motors:
             out = dataclasses.replace(out, current=math.nan)

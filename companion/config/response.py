@@ -37,6 +37,8 @@ class ResponseSettings:
     common_cause_fall_speed_m_s: float = 3.0
     fall_window_s: float = 2.0
     silent_motor_fall: bool = True
+    silent_fall_margin_m_s: float = 2.0
+    silent_fall_confirm_s: float = 0.3
     common_cause_hold_s: float = 1.0
     parachute_margin_m: float = 2.0
     dry_run: bool = False
@@ -93,7 +95,22 @@ RESPONSE_FIELDS: Final[Mapping[str, Spec]] = bind(
         ),
         "silent_motor_fall": Spec(
             "bool",
-            "one ESC silent while the vehicle falls acts (a stopped motor); false: never",
+            "one ESC silent while the others report and the vehicle falls beyond its command "
+            "acts (a stopped motor); false: never",
+        ),
+        "silent_fall_margin_m_s": Spec(
+            "float",
+            "a silent ESC acts only while descending this much faster than commanded",
+            unit="m/s",
+            low=0.5,
+            high=20.0,
+        ),
+        "silent_fall_confirm_s": Spec(
+            "float",
+            "a silent ESC acts only on a fall the flight controller reports for this long",
+            unit="s",
+            low=0.1,
+            high=5.0,
         ),
         "common_cause_hold_s": Spec(
             "float",

@@ -73,6 +73,8 @@ SEVERITY: Final[Mapping[str, str]] = {
     "time_step": "info",
     "vehicle_source_changed": "warning",
     "vehicle_source_confirmed": "warning",
+    "bus_silent": "warning",
+    "service_stall": "warning",
 }
 """How loud a ground station should be about an event kind (``info`` for any other)."""
 

@@ -41,6 +41,7 @@ from companion.errors import InputError
 from companion.kinds import DECIDING_STATES, STATUSTEXT_EVENTS, STATUSTEXT_REASONS
 from companion.respond.stage import Action, Judgement, ResponseStage
 from companion.telemetry import EscReading, MotorSample, Setpoint, VehicleState
+from companion.util.looplag import LoopLag
 
 SOURCES: Final = ("auto", "raw_command", "mavlink")
 
@@ -86,6 +87,8 @@ class CoreStats:
     internal_errors: int = 0
     last_internal_error: str = ""
     events: int = 0
+    service_stalls: int = 0
+    bus_silences: int = 0
     actions: int = 0
     judgements: int = 0
     spinning_samples: list[int] = field(default_factory=list)
@@ -153,6 +156,18 @@ class Session:
         )
         self.t_start: float | None = None
         self.t_newest = -math.inf
+        self.t_bus = -math.inf
+        """The newest stamp on the ESCs' own bus (readings, RawCommand): silence is judged on
+        it, never on the loop's clock (a stalled loop is not a silent bus)."""
+        self.t_esc = -math.inf
+        """The newest ESC reading's stamp (any motor)."""
+        self.lag = LoopLag()
+        """The loop's lag, as the shell measured it at each tick (:meth:`tick`)."""
+        self.not_monitoring = ""
+        """``bus_silent`` or ``service_stall`` while one lasts, else "" (the status shows it)."""
+        self._silent_since = -math.inf  # the newest bus stamp when bus_silent was reported
+        if stage is not None:
+            stage.lag = self.lag
         self.latest: list[Assessment | None] = [None] * self.n_motors
         """The newest assessment of each motor (the motor/<i> topic publishes these)."""
         self.peaks: dict[str, IntervalPeaks] = {}
@@ -170,6 +185,8 @@ class Session:
     def reading(self, r: EscReading) -> list[Action]:
         """One ESC reading: assessed, recorded, judged. Returns the commands to carry out."""
         self._seen(r.t)
+        self._bus(r.t)
+        self._esc(r.t)
         self.stats.readings += 1
         if self.recorder is not None:
             self.recorder.reading(r)
@@ -184,6 +201,8 @@ class Session:
         """One reading already paired with its set-point (a CSV recording's row, in replay):
         as :meth:`reading`, but not recorded (the input log holds what a live run receives)."""
         self._seen(s.t)
+        self._bus(s.t)
+        self._esc(s.t)
         self.stats.readings += 1
         try:
             a = self.pipeline.push(s, error_count=error_count)
@@ -195,6 +214,8 @@ class Session:
     def setpoint(self, sp: Setpoint, source: str) -> list[Action]:
         """One throttle command from ``source`` (``raw_command`` or ``mavlink``)."""
         self._seen(sp.t)
+        if source == "raw_command":
+            self._bus(sp.t)
         if self.source is None and source == "raw_command":
             self._choose("raw_command", sp.t, "an esc.RawCommand arrived")
         if source != self.source:
@@ -204,7 +225,7 @@ class Session:
         if self.recorder is not None:
             self.recorder.setpoint(sp)
         try:
-            events = self.pipeline.push_setpoint(sp)
+            events = self.pipeline.push_setpoint(sp, timeouts=source == "raw_command")
         except InputError as exc:
             self._rejected("set-point", exc)
             return []
@@ -235,16 +256,28 @@ class Session:
         Not a trigger: the vehicle state it makes stale blocks every action by itself."""
         self._event(e)
 
-    def tick(self, t: float) -> list[Action]:
+    def tick(self, t: float, loop_lag: float = 0.0) -> list[Action]:
         """Periodic, a few times a second: the throttle source's choice, the telemetry
-        timeouts of silent ESCs (at the newest time seen from any source, or ``t`` if later)
-        and the response stage's retries."""
+        timeouts of silent ESCs and the response stage's retries.
+
+        ``loop_lag``: how late this tick ran (s; the shell measures it: the tick due at
+        ``t - loop_lag``), kept in :attr:`lag`. One ESC's silence is judged on the bus's
+        clock (:attr:`t_bus`, the newest reading or RawCommand stamp), so a tick after a stall,
+        before the queued frames are read, finds no silence. Silence of the whole bus on the
+        loop's clock is a common cause (``bus_silent``), and only when the loop kept time
+        meanwhile; a late loop is ``service_stall``. Neither is a motor's silence."""
         if self.t_start is None:
             self.t_start = t
         if self.source is None and t - self.t_start >= self.auto_wait_s:
             self._choose("mavlink", t, f"no esc.RawCommand within {self.auto_wait_s:g} s")
+        self.lag.add(t, loop_lag)
         now = max(t, self.t_newest)
-        events = self.pipeline.tick(now)
+        events = self._silence(t, loop_lag)
+        judge = self.t_bus if self.t_bus > -math.inf else now
+        limit = float(self.pipeline.config.telemetry_timeout_s)
+        if self.not_monitoring == "bus_silent" and self.t_bus <= self.t_esc + limit:
+            judge = now  # nothing at all on the bus: every motor's silence is real (and common)
+        events += self.pipeline.tick(judge)
         for e in events:
             self._event(e)
         if self._statustext is not None:
@@ -253,6 +286,44 @@ class Session:
             return []
         actions = self._handle(self.stage.events(now, events)) if events else []
         return actions + self._handle(self.stage.tick(now))
+
+    def _silence(self, t: float, loop_lag: float) -> list[Event]:
+        """The common-cause blind spells at the tick ``t`` (the loop's clock): the service's
+        own stall, or every ESC silent on a loop that kept time (module docstring of
+        :mod:`companion.util.looplag`)."""
+        limit = float(self.pipeline.config.telemetry_timeout_s)
+        out: list[Event] = []
+        if loop_lag > limit:
+            self.stats.service_stalls += 1
+            self.not_monitoring = "service_stall"
+            out.append(Event(t, -1, "service_stall", "", float(loop_lag), limit))
+        esc = self.t_esc if self.t_esc > -math.inf else (self.t_start or t)
+        # on the bus's clock while RawCommand still flows (every ESC silent on a live bus),
+        # else on the loop's (nothing at all on the bus)
+        silence = max(self.t_bus, t if self.t_bus <= esc + limit else -math.inf) - esc
+        if silence <= limit:
+            if self.not_monitoring and loop_lag <= limit:
+                self.not_monitoring = ""
+            return out
+        if self.lag.worst_since(esc) + limit >= silence:
+            # the loop itself was blind for about as long: the frames are queued, not missing
+            if not self.not_monitoring:
+                self.not_monitoring = "service_stall"
+            return out
+        if self._silent_since != esc:
+            self._silent_since = esc
+            self.stats.bus_silences += 1
+            out.append(Event(t, -1, "bus_silent", "", silence, limit))
+        self.not_monitoring = "bus_silent"
+        return out
+
+    def _esc(self, t: float) -> None:
+        if t > self.t_esc:  # noqa: PLR1730 (on every reading)
+            self.t_esc = t
+
+    def _bus(self, t: float) -> None:
+        if t > self.t_bus:  # noqa: PLR1730 (on every input)
+            self.t_bus = t
 
     def outcome(self, t: float, action: Action, result: str, detail: str = "") -> list[Action]:
         """What became of a command the shell sent (or did not: ``not_connected``)."""

@@ -102,6 +102,16 @@ class Event:
                 f"{who}: {self.kind.replace('_', ' ')}: conflicting sources (more than one "
                 "DroneCAN node reports its ESC index): not monitored until one remains"
             )
+        if self.kind == "bus_silent":
+            return (
+                f"every ESC silent for {self.value:.2f} s (the bus, the reader or their "
+                "supply): not monitoring, not a motor fault"
+            )
+        if self.kind == "service_stall":
+            return (
+                f"the service stalled {self.value:.2f} s (nothing read meanwhile): "
+                "not monitoring, not a motor fault"
+            )
         if self.kind == "envelope_asymmetry":
             return f"{who}: out of the model's envelope while the other motors are inside"
         return f"{who}: {self.kind.replace('_', ' ')}"

@@ -199,8 +199,13 @@ class Pipeline:
             self._t_newest = ti
         return ti
 
-    def push_setpoint(self, sp: Setpoint) -> tuple[Event, ...]:
-        """A throttle command; ESC readings after it are paired with it."""
+    def push_setpoint(self, sp: Setpoint, *, timeouts: bool = True) -> tuple[Event, ...]:
+        """A throttle command; ESC readings after it are paired with it.
+
+        ``timeouts``: judge the telemetry timeouts at its time (a set-point on the ESCs' own
+        bus, RawCommand). False for a set-point on another clock (MAVLink's, stamped on
+        arrival): after a stall it can be newer than ESC frames still queued, which are late,
+        not silent."""
         if not 0 <= sp.motor < self.n_motors:
             self.rejected += 1
             raise InputError(f"set-point for motor {sp.motor}; motors are 0..{self.n_motors - 1}")
@@ -209,7 +214,8 @@ class Pipeline:
         m = self._motors[sp.motor]
         if not m.take_setpoint(t, sp.throttle):  # older than the newest: ignored
             self.counters["late_setpoints"] += 1
-        events += self._timeouts(t, float(sp.t))
+        if timeouts:
+            events += self._timeouts(t, float(sp.t))
         return tuple(events)
 
     def tick(self, t: float) -> tuple[Event, ...]:

@@ -13,9 +13,15 @@ recorder). docs/response.md has the rules; in short:
   ``min_height_m``, past ``spool_up_grace_s`` since arming (and ``common_cause_hold_s`` after
   the confirmation). A fault blocked by an interlock stays pending while the motor is still in
   ``fault`` (the Pipeline latches it) and acts when the interlocks clear.
-- ``common_cause`` and a silent ESC (``telemetry_lost``) act only if the vehicle falls (descends
-  faster than ``common_cause_fall_speed_m_s``) within ``fall_window_s`` of the event, under the
-  same interlocks. Every other event (``command_lost``, ``sensor_invalid``,
+- ``common_cause`` acts only if the vehicle falls (descends faster than
+  ``common_cause_fall_speed_m_s``) within ``fall_window_s`` of the event, under the same
+  interlocks. A silent ESC (``telemetry_lost``, with ``silent_motor_fall``) acts only while it
+  alone is silent (the others reported since), the vehicle descends faster than that speed
+  *and* faster than commanded by ``silent_fall_margin_m_s`` (a commanded descent is not a
+  fall; an unknown command blocks), the flight controller has reported that fall for
+  ``silent_fall_confirm_s`` in states received during the silence, and the service's loop lag
+  since the silence began is below the silence by the telemetry timeout (a stalled service is
+  not a silent motor). Every other event (``command_lost``, ``sensor_invalid``,
   ``not_monitoring``, ``out_of_envelope``) is a Judgement ``not_a_fault``, never an action.
 - The action latches once: retried every ``ack_timeout_s`` until acknowledged, up to
   ``max_attempts``; then, or at once when denied, the ``fallback`` (the one other action the
@@ -37,10 +43,11 @@ from companion.config.response import ResponseSettings
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis
 from companion.detect.rules import common_cause_quorum
 from companion.errors import ConfigError, InputError
-from companion.kinds import FALL_TRIGGERS, NOT_A_FAULT, RESULTS
+from companion.kinds import FALL_TRIGGERS, NOT_A_FAULT, NOT_MONITORING_EVENTS, RESULTS
 from companion.respond.latch import AdvisoryFault, Latch
 from companion.respond.policy import choose, from_detector
 from companion.telemetry import VehicleState
+from companion.util.looplag import LoopLag
 
 if TYPE_CHECKING:  # the same floor: read by attribute only, so no import of the model here
     from companion.detect.assessment import Assessment, Event
@@ -90,7 +97,8 @@ class Judgement:
             ``disarmed``, ``landed``, ``below_min_height``, ``height_unknown``,
             ``spool_up_grace``, ``common_cause_hold``, ``vehicle_state_stale``,
             ``not_falling``, ``common_cause``, ``latched``, ``dry_run``, ``not_a_fault``,
-            ``denied``, ``no_ack``, ``cleared``.
+            ``denied``, ``no_ack``, ``cleared``; for a silent ESC also ``others_silent``,
+            ``command_unknown``, ``fall_unconfirmed``, ``service_lag``.
         note: the detail (the event, the grading, what happens next).
     """
 
@@ -126,6 +134,8 @@ class _Pending:
     until: float
     diagnosis: Diagnosis = UNDIAGNOSED
     blocked: tuple[str, ...] | None = None  # last reported: a Judgement only on a change
+    since: float = math.nan  # a silent ESC: its last reading
+    limit: float = 0.0  # a silent ESC: the telemetry timeout it was judged on
 
 
 @dataclass(slots=True)
@@ -191,6 +201,11 @@ class ResponseStage:
         self._state: VehicleState | None = None
         self._armed_since: float | None = None
         self._motor_state = ["starting"] * n_motors
+        self._motor_t = [-math.inf] * n_motors  # each motor's newest assessment
+        self._fall_since = math.inf  # falling beyond the command in every state since
+        self.lag: LoopLag | None = None
+        """The service's loop lag (the session hands its own in): a silent ESC is judged
+        against it. None: no measure (replay, the tests), taken as no lag."""
         self._common: set[int] = set()
         self._common_t = -math.inf  # the newest common-cause event
         self._pending: list[_Pending] = []
@@ -240,7 +255,17 @@ class ResponseStage:
             # from here (conservative; the detector is warming up again then anyway)
             self._armed_since = state.t
         self._state = state
+        if self._beyond_command(state):
+            self._fall_since = min(self._fall_since, state.t)
+        else:
+            self._fall_since = math.inf
         return self._review(state.t)
+
+    def _beyond_command(self, s: VehicleState) -> bool:
+        """Falling: faster than the fixed speed and than commanded by the margin."""
+        cfg = self.settings
+        vz, cmd = s.vertical_speed_m_s, s.commanded_vertical_speed_m_s
+        return vz < -cfg.common_cause_fall_speed_m_s and vz < cmd - cfg.silent_fall_margin_m_s
 
     def assess(self, a: Assessment) -> Output:
         """One of the Pipeline's assessments: the motor's state and the events of the push."""
@@ -248,6 +273,7 @@ class ResponseStage:
             self.rejected += 1
             return []
         self._motor_state[a.motor] = a.state
+        self._motor_t[a.motor] = a.t
         return self.events(a.t, a.events)
 
     def events(self, t: float, events: Sequence[Event]) -> Output:
@@ -351,13 +377,19 @@ class ResponseStage:
             if not self.settings.silent_motor_fall:
                 return [Judgement(e.t, kind, (m,), None, ("not_a_fault",), e.describe())]
             until = e.t + self.settings.fall_window_s
-            self._pending.append(_Pending(kind, (m,), e.t, e.describe(), until))
+            since = e.t - e.value if math.isfinite(e.value) else e.t
+            self._pending.append(
+                _Pending(kind, (m,), e.t, e.describe(), until, since=since, limit=e.threshold)
+            )
             return []
         if kind in NOT_A_FAULT:
             if not self._motor_ok(m):
                 return []
             self._motor_state[m] = kind
             return [Judgement(e.t, kind, (m,), None, ("not_a_fault",), e.describe())]
+        if kind in NOT_MONITORING_EVENTS:
+            # every ESC silent, or the service stalled: a common reason, never a motor's
+            return [Judgement(e.t, kind, (), None, ("not_a_fault",), e.describe())]
         if kind == "warning" and 0 <= m < self.n_motors:
             self._motor_state[m] = kind
         # warnings and health events (rate, envelope asymmetry, clock step) decide nothing:
@@ -453,7 +485,9 @@ class ResponseStage:
         ):
             blocked.append("common_cause_hold")
         falling = s.vertical_speed_m_s < -cfg.common_cause_fall_speed_m_s
-        if p.trigger in FALL_TRIGGERS and not falling:
+        if p.trigger == "telemetry_lost":
+            blocked += self._silent_blocks(t, p, s)
+        elif p.trigger in FALL_TRIGGERS and not falling:
             blocked.append("not_falling")
         if math.isnan(s.height_m):
             return tuple(blocked), None, ""
@@ -464,7 +498,36 @@ class ResponseStage:
         if choice is None:
             return tuple(blocked), None, ""
         fall = f"; falling at {-s.vertical_speed_m_s:.1f} m/s" if falling else ""
+        if p.trigger == "telemetry_lost" and falling:
+            cmd = s.commanded_vertical_speed_m_s
+            fall += f" (commanded {-cmd:.1f})" if math.isfinite(cmd) else " (command unknown)"
         return tuple(blocked), choice.kind, choice.reason + fall
+
+    def _silent_blocks(self, t: float, p: _Pending, s: VehicleState) -> list[str]:
+        """What keeps a silent ESC from acting (module docstring): each a name of the
+        evidence missing."""
+        cfg = self.settings
+        m, since, limit = p.motors[0], p.since, p.limit
+        blocked: list[str] = []
+        others = [i for i in range(self.n_motors) if i != m]
+        if any(
+            self._motor_state[i] == "telemetry_lost" or self._motor_t[i] <= since + limit
+            for i in others
+        ):
+            blocked.append("others_silent")  # the bus, the supply or the service: common
+        if math.isnan(s.commanded_vertical_speed_m_s):
+            blocked.append("command_unknown")
+        if not self._beyond_command(s):
+            blocked.append("not_falling")
+        elif self._fall_since < since or t - self._fall_since < cfg.silent_fall_confirm_s:
+            # a fall seen since before the ESC went quiet is not this motor's (a level-off
+            # the vehicle has not caught up with yet); one too brief is not confirmed
+            blocked.append("fall_unconfirmed")
+        silence = t - since
+        lag = self.lag.worst_since(since) if self.lag is not None else 0.0
+        if lag + limit >= silence:
+            blocked.append("service_lag")
+        return blocked
 
     # -- the command -----------------------------------------------------------------------
 

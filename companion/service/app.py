@@ -484,11 +484,14 @@ class Service:
             due += TICK_S
             await self.sleep(max(0.0, due - self.clock()))
             now = self.clock()
-            self.loop_lag.add(max(0.0, now - due))
+            lag = max(0.0, now - due)
+            self.loop_lag.add(lag)
             if now - due > 1.0:  # a stalled loop or a suspended process: don't catch up
                 due = now
             try:
-                self._dispatch(self.core.tick(now))
+                # the lag goes into the session: a silence no longer than the loop's own
+                # stall is the service's, never a motor's (companion.util.looplag)
+                self._dispatch(self.core.tick(now, lag))
             except Exception as exc:
                 self.core.internal_error("tick", exc)
             self._flush_notices()

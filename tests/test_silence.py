@@ -1,0 +1,186 @@
+"""Issue 27, finding 1: silence is judged on the bus's clock, and the service's own stall is
+never a motor. Each scenario is deterministic (virtual time, seeded: tests/silence_scenarios.py,
+reused by the fault-injection campaign), with the shipped model and calibration, the real
+TelemetryDecoder, Session and response stage, policy ``parachute``.
+
+Finding 1 as reproduced: policy parachute, a healthy aircraft descending at 4 m/s, the service
+paused 0.2 s -> ``PARACHUTE ... motor 0: telemetry lost (silent 0.21 s); policy parachute;
+falling at 4.0 m/s``; in virtual time a 150 ms gap on one ESC at -4 m/s did it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import pytest
+import silence_scenarios as sc
+
+from companion.config.airframe import X500_V1
+from companion.config.response import ResponseSettings
+from companion.core.assemble import build_stage
+from companion.core.session import Session
+from companion.detect.assessment import Event
+from companion.detect.stream import Pipeline
+from companion.telemetry import EscReading, VehicleState
+from companion.util.looplag import LoopLag
+
+
+@pytest.fixture(scope="module")
+def pipeline_factory() -> Callable[[], Pipeline]:
+    Pipeline.from_files()  # fail here, once, if the shipped model is missing
+    return Pipeline.from_files
+
+
+def test_a_150_ms_gap_on_one_esc_in_a_commanded_4_m_s_descent_does_not_act(
+    pipeline_factory: Callable[[], Pipeline],
+) -> None:
+    """Finding 1 (virtual time): one ESC unheard for 150 ms while the aircraft descends at
+    4 m/s as commanded. The old rule (silent ESC + descending faster than 3 m/s) deployed the
+    parachute; a commanded descent is not a fall."""
+    out = sc.run(pipeline_factory, "gap", descent=4.0)
+    assert out.actions == [], out.actions
+    assert out.events["telemetry_lost"] == 1  # the gap is reported, as what it is
+    assert not out.faults
+    assert any("not_falling" in j and "cleared" not in j for j in out.judgements)
+
+
+def test_a_0_2_s_service_stall_while_descending_is_a_stall_not_a_silence(
+    pipeline_factory: Callable[[], Pipeline],
+) -> None:
+    """Finding 1 (SIGSTOP 0.2 s): the late tick runs before the queued frames are read. On the
+    old code that tick judged every ESC silent on the loop's clock; now it is a
+    ``service_stall`` (reported, not monitoring), no motor's silence, no fault, no action."""
+    out = sc.run(pipeline_factory, "stall", descent=4.0, stall_s=0.2)
+    assert out.actions == []
+    assert out.events["telemetry_lost"] == 0, out.events
+    assert out.events["service_stall"] == 1
+    assert out.stalls == 1
+    assert not out.faults
+    assert any(j.startswith("service_stall: no action (not_a_fault)") for j in out.judgements)
+
+
+def test_every_esc_silent_together_is_one_common_cause_not_monitoring_event(
+    pipeline_factory: Callable[[], Pipeline],
+) -> None:
+    """Every ESC stops at once (the bus, their supply): one ``bus_silent`` event (not
+    monitoring, judged ``not_a_fault``), each motor ``telemetry_lost`` judged
+    ``others_silent``; no fault, no action, even while descending fast."""
+    out = sc.run(pipeline_factory, "all_silent", descent=6.0)
+    assert out.actions == []
+    assert out.events["bus_silent"] == 1
+    assert out.bus_silences == 1
+    assert not out.faults
+    assert any(j.startswith("bus_silent: no action (not_a_fault)") for j in out.judgements)
+    lost = [j for j in out.judgements if j.startswith("telemetry_lost")]
+    assert lost
+    assert all("others_silent" in j for j in lost), lost
+
+
+def test_a_real_silent_esc_death_in_a_real_fall_still_deploys(
+    pipeline_factory: Callable[[], Pipeline],
+) -> None:
+    """The emergency the rule exists for: motor 2's ESC dies silently during a commanded
+    4 m/s descent, the others report, the aircraft falls beyond its command (reported by the
+    flight controller for longer than ``silent_fall_confirm_s``): the parachute, once, on
+    motor 2, within a second of the death."""
+    out = sc.run(pipeline_factory, "silent_death", descent=4.0)
+    assert [(a[0], a[1], a[2]) for a in out.actions] == [("parachute", "telemetry_lost", (2,))]
+    assert 0.3 < out.actions[0][3] < 1.0, out.actions
+
+
+def test_a_silent_esc_death_with_no_commanded_speed_is_not_acted_on(
+    pipeline_factory: Callable[[], Pipeline],
+) -> None:
+    """Without the flight controller's commanded vertical speed the stage cannot tell a fall
+    from a commanded descent: ``command_unknown`` blocks (the safe side of finding 1)."""
+    out = sc.run(pipeline_factory, "silent_death", descent=4.0, command_known=False)
+    assert out.actions == []
+    assert any("command_unknown" in j for j in out.judgements)
+
+
+def test_silent_motor_fall_off_never_acts_on_a_silent_esc(
+    pipeline_factory: Callable[[], Pipeline],
+) -> None:
+    out = sc.run(pipeline_factory, "silent_death", descent=0.0, silent_motor_fall=False)
+    assert out.actions == []
+    assert any("not_a_fault" in j for j in out.judgements)
+
+
+# -- the rules, without a bus ----------------------------------------------------------------
+
+
+def _core(**response: object) -> Session:
+    pipeline = Pipeline.from_files()
+    settings = ResponseSettings(**{"policy": "parachute", **response})  # type: ignore[arg-type]
+    stage = build_stage(settings, X500_V1, pipeline.n_motors)
+    return Session(pipeline, stage, source="mavlink", auto_wait_s=0.0, logger=None)
+
+
+def _reading(t: float, motor: int) -> EscReading:
+    return EscReading(t, motor, 5000.0, 16.0, 5.0, 40.0, 0, 50, t, motor, 20 + motor)
+
+
+def test_a_tick_after_a_stall_before_the_frames_are_read_declares_no_silence() -> None:
+    """Finding 1's mechanism at the Session: readings stamped up to 10.0 s, then the loop
+    wakes at 10.3 s (0.3 s late) before it reads the queued frames: no ``telemetry_lost``.
+    The old Session judged the timeouts at max(tick, newest input) = 10.3 s."""
+    core = _core()
+    for k in range(100):
+        t = 9.0 + 0.01 * k
+        for m in range(4):
+            core.reading(_reading(t, m))
+    core.tick(9.99, 0.0)
+    core.tick(10.3, 0.3)
+    assert "telemetry_lost" not in core.pipeline.states()
+    assert core.not_monitoring == "service_stall"
+    assert core.stats.service_stalls == 1
+    # the queued frames, read after the tick: no silence either (they are late, not missing)
+    for k in range(30):
+        t = 10.0 + 0.01 * k
+        for m in range(4):
+            core.reading(_reading(t, m))
+    core.tick(10.35, 0.0)
+    assert "telemetry_lost" not in core.pipeline.states()
+    assert core.not_monitoring == ""
+
+
+def test_a_bus_silent_on_a_loop_that_kept_time_is_bus_silent() -> None:
+    core = _core()
+    for k in range(50):
+        for m in range(4):
+            core.reading(_reading(9.0 + 0.01 * k, m))
+    for k in range(1, 8):
+        core.tick(9.49 + 0.05 * k, 0.001)
+    assert core.not_monitoring == "bus_silent"
+    assert core.stats.bus_silences == 1
+    assert core.pipeline.states() == ["telemetry_lost"] * 4
+
+
+def test_the_stage_never_acts_on_a_silence_no_longer_than_the_loops_lag() -> None:
+    """The stage's own guard: even with the fall corroborated, a silence within the loop's
+    lag (plus the timeout) is ``service_lag``."""
+    core = _core()
+    stage = core.stage
+    assert stage is not None
+    lag = LoopLag()
+    stage.lag = lag
+    fall = {"commanded_vertical_speed_m_s": 0.0}
+    for k in range(60):
+        t = 10.0 + 0.1 * k
+        stage.vehicle(VehicleState(t, True, True, 40.0, 0.0, "POSCTL", "home", **fall))
+    lag.add(16.4, 0.5)  # the loop was blind 15.9..16.4
+
+    for m in range(4):
+        stage._motor_t[m] = 16.5
+    out = stage.events(16.5, [Event(16.5, 1, "telemetry_lost", "", 0.15, 0.1)])
+    for k in range(1, 5):  # to 16.9 s: a silence of 0.55 s, within the lag + the timeout
+        t = 16.5 + 0.1 * k
+        s = VehicleState(t, True, True, 40.0, -9.0, "POSCTL", "home", **fall)
+        out += stage.vehicle(s)
+        for m in (0, 2, 3):
+            stage._motor_t[m] = t
+    blocked = [j.blocked_by for j in out if hasattr(j, "blocked_by")]
+    assert not any(getattr(a, "kind", None) == "parachute" for a in out)
+    assert any("service_lag" in b for b in blocked), blocked
+    assert math.isfinite(stage._fall_since)

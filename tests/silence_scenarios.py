@@ -136,11 +136,69 @@ def run(
         sim.close()
     for a, when in zip(r.actions, r.action_times, strict=True):
         out.actions.append((a.kind, a.trigger, a.motors, when - AT))
-    out.stalls = core.stats.service_stalls
-    out.bus_silences = core.stats.bus_silences
+    out.stalls = getattr(core.stats, "service_stalls", 0)  # getattr: the legacy count
+    out.bus_silences = getattr(core.stats, "bus_silences", 0)
     return out
 
 
 def first_action_delay(out: Outcome) -> float:
     """Seconds from the onset to the first action (NaN: none)."""
     return out.actions[0][3] if out.actions else math.nan
+
+
+# -- the counts of docs/response.md ------------------------------------------------------------
+
+MATRIX: tuple[tuple[str, float, float], ...] = (
+    # (scenario, commanded descent m/s, stall s)
+    ("gap", 0.0, 0.0),
+    ("gap", 2.0, 0.0),
+    ("gap", 4.0, 0.0),
+    ("gap", 6.0, 0.0),
+    ("stall", 4.0, 0.2),
+    ("stall", 6.0, 0.5),
+    ("all_silent", 4.0, 0.0),
+    ("silent_death", 0.0, 0.0),
+    ("silent_death", 2.0, 0.0),
+    ("silent_death", 4.0, 0.0),
+    ("silent_death", 6.0, 0.0),
+)
+"""The scenarios counted: healthy (a false action is one too many) and the emergency."""
+
+
+def counts(seeds: tuple[int, ...], *, legacy: bool = False, **response: object) -> list[str]:
+    """One table row per scenario of :data:`MATRIX`: runs, actions, delays. ``legacy``: the
+    tree under test predates the commanded speed and the loop lag (the old rule, counted for
+    the record): the command is left out of the state and the lag out of the tick."""
+    rows = []
+    factory = Pipeline.from_files
+    if legacy:
+        plain = Session.tick
+
+        def tick(self: Session, t: float, loop_lag: float = 0.0) -> object:
+            return plain(self, t)
+
+        Session.tick = tick  # type: ignore[method-assign,assignment]
+    for kind, descent, stall in MATRIX:
+        acted, delays = 0, []
+        for seed in seeds:
+            out = run(
+                factory, kind, seed=seed, descent=descent, stall_s=stall or 0.2,
+                command_known=not legacy, **response,
+            )  # fmt: skip
+            if out.actions:
+                acted += 1
+                delays.append(first_action_delay(out))
+        what = "false actions" if kind in HEALTHY else "acted"
+        delay = f"{min(delays):.2f}-{max(delays):.2f} s" if delays else "-"
+        label = f"{kind} ({descent:g} m/s" + (f", {stall:g} s)" if stall else ")")
+        rows.append(f"| {label} | {len(seeds)} | {what}: {acted} | {delay} |")
+    return rows
+
+
+if __name__ == "__main__":  # python tests/silence_scenarios.py [--legacy] [--off]
+    import sys
+
+    legacy = "--legacy" in sys.argv
+    extra: dict[str, object] = {"silent_motor_fall": False} if "--off" in sys.argv else {}
+    for row in counts((1, 2, 3), legacy=legacy, **extra):
+        print(row, flush=True)

@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mav2
 
 from companion.io.mavlink.commands import map_outputs, statustext_chunks
 from companion.io.mavlink.link import VehicleLink, policy_warnings
-from companion.io.mavlink.state import StateTracker
+from companion.io.mavlink.state import StateTracker, target_vz_down
 from companion.sitl.mock_px4 import MockPx4
 from companion.telemetry import VehicleState
 
@@ -185,6 +185,35 @@ def test_state_tracker_stamps_with_the_newest_arrival_and_ages_out_height() -> N
     assert old.height_source == ""
 
 
+def test_state_tracker_carries_the_commanded_vertical_speed() -> None:
+    """Issue 27, finding 1: the vertical speed PX4 commands reaches the stage (a commanded
+    descent is not a fall); unknown and aged out it is NaN, which blocks the silent-ESC rule."""
+    tracker = StateTracker()
+    tracker.velocity(10.0, 4.0)
+    s = tracker.snapshot(10.0)
+    assert s is not None
+    assert math.isnan(s.commanded_vertical_speed_m_s)
+    tracker.commanded(10.1, 4.0)  # NED down 4 m/s: a commanded 4 m/s descent
+    s = tracker.snapshot(10.1)
+    assert s is not None
+    assert s.commanded_vertical_speed_m_s == -4.0
+    s = tracker.snapshot(11.5, force=True)
+    assert s is not None
+    assert math.isnan(s.commanded_vertical_speed_m_s)
+
+
+def test_target_vz_down_reads_position_target_local_ned() -> None:
+    class Msg:
+        def __init__(self, text: str) -> None:
+            self.fields_json = text
+
+    assert target_vz_down(Msg('{"type_mask": 3551, "vz": 4.0}')) == 4.0
+    assert math.isnan(target_vz_down(Msg('{"type_mask": 32, "vz": 4.0}')))  # vz ignored
+    assert math.isnan(target_vz_down(Msg('{"vz": null}')))
+    assert math.isnan(target_vz_down(Msg("not json")))
+    assert math.isnan(target_vz_down(object()))
+
+
 def test_state_tracker_distance_sensor_within_its_range_only() -> None:
     tracker = StateTracker(use_distance_sensor=True)
     tracker.position(1.0, 30.0)
@@ -244,6 +273,13 @@ def test_connect_and_state() -> None:
 
                 await wait_for(arrived, 10.0, "the flying state")
                 assert link.connected
+                # the commanded vertical speed (POSITION_TARGET_LOCAL_NED) reaches the state
+                mock.set_state(commanded_climb_m_s=-4.0, climb_m_s=-4.0)
+                await wait_for(
+                    lambda: rec.states[-1].commanded_vertical_speed_m_s == -4.0,
+                    5.0,
+                    "the commanded descent",
+                )
                 s = rec.states[-1]
                 assert s.height_source == "home"
                 assert s.t <= time.monotonic()

@@ -82,6 +82,8 @@ class MockVehicleState:
         landed_state: MAV_LANDED_STATE (1 on ground, 2 in air, 3 taking off, 4 landing).
         relative_alt_m: m above home (GLOBAL_POSITION_INT relative_alt).
         climb_m_s: m/s, positive up (sent as NED vz = -climb).
+        commanded_climb_m_s: m/s, positive up: the vertical speed set-point, sent as
+            POSITION_TARGET_LOCAL_NED (NaN: not sent, as when no velocity is controlled).
         mode: a MAVSDK flight-mode name, a key of :data:`PX4_MODES`.
     """
 
@@ -90,6 +92,7 @@ class MockVehicleState:
     relative_alt_m: float = 0.0
     climb_m_s: float = 0.0
     mode: str = "POSCTL"
+    commanded_climb_m_s: float = math.nan
 
 
 class MockPx4:
@@ -354,6 +357,16 @@ class MockPx4:
                 0,
             )
         )
+        if math.isfinite(st.commanded_climb_m_s):
+            # PX4's position controller set-point: only vz is meant (the other fields are
+            # flagged ignored; 0xFDF: all but bit 5, vz)
+            nan = math.nan
+            self._send(
+                self._mav.position_target_local_ned_encode(
+                    boot_ms, mav2.MAV_FRAME_LOCAL_NED, 0xFDF, nan, nan, nan, nan, nan,
+                    -st.commanded_climb_m_s, nan, nan, nan, nan, nan,
+                )
+            )  # fmt: skip
         amsl = _HOME_AMSL_MM / 1000 + st.relative_alt_m
         self._send(
             self._mav.altitude_encode(

@@ -62,7 +62,7 @@ from companion.io.mavlink.gate import (
     gate_addresses,
 )
 from companion.io.mavlink.home import ensure_usable_home
-from companion.io.mavlink.state import StateTracker
+from companion.io.mavlink.state import StateTracker, target_vz_down
 from companion.kinds import ACTION_KINDS
 from companion.telemetry import VehicleState
 
@@ -90,6 +90,7 @@ class _Session:
     param: Any = None
     direct: Any = None
     connection_sub: Any = None
+    target_sub: Any = None
     lost: asyncio.Event = field(default_factory=asyncio.Event)
 
 
@@ -458,6 +459,11 @@ class VehicleLink:
         tel.subscribe_velocity_ned(to_loop(self._on_velocity))
         if self._use_distance:
             tel.subscribe_distance_sensor(to_loop(self._on_distance))
+        # the vertical speed PX4 commands (no telemetry-plugin stream carries it): a
+        # commanded descent is not a fall (docs/response.md, "One ESC silent")
+        session.target_sub = session.direct.subscribe_message(
+            "POSITION_TARGET_LOCAL_NED", to_loop(self._on_target)
+        )
         if self._channels is not None:
             tel.subscribe_actuator_output_status(stamped_to_loop(self._on_output))
 
@@ -558,6 +564,10 @@ class VehicleLink:
 
     def _on_velocity(self, velocity: Any) -> None:
         self._tracker.velocity(self._clock(), float(velocity.down_m_s))
+        self._emit()
+
+    def _on_target(self, message: Any) -> None:
+        self._tracker.commanded(self._clock(), target_vz_down(message))
         self._emit()
 
     def _on_distance(self, sensor: Any) -> None:

@@ -1,6 +1,7 @@
 """The vehicle state assembled field by field from MAVSDK's telemetry streams (no I/O).
 
-Each stream (HEARTBEAT's armed flag and mode, EXTENDED_SYS_STATE, GLOBAL_POSITION_INT) arrives
+Each stream (HEARTBEAT's armed flag and mode, EXTENDED_SYS_STATE, GLOBAL_POSITION_INT,
+POSITION_TARGET_LOCAL_NED's vertical speed set-point) arrives
 on its own; :class:`StateTracker` keeps the newest of each with when it came, and makes the
 :class:`~companion.telemetry.VehicleState` the response stage sees: stamped with the newest
 arrival, height and vertical speed NaN once older than :data:`POSITION_STALE_S`.
@@ -8,7 +9,9 @@ arrival, height and vertical speed NaN once older than :data:`POSITION_STALE_S`.
 
 from __future__ import annotations
 
+import json
 import math
+from typing import Any
 
 from companion.telemetry import VehicleState
 
@@ -51,6 +54,8 @@ class StateTracker:
         self._vz_t = -math.inf
         self._distance = math.nan
         self._distance_t = -math.inf
+        self._vz_cmd_up = math.nan
+        self._vz_cmd_t = -math.inf
         self._last: VehicleState | None = None
 
     def touch(self, now: float) -> None:
@@ -73,6 +78,12 @@ class StateTracker:
         self.rx_t = self._vz_t = now
         self._vz_up = -down_m_s
 
+    def commanded(self, now: float, down_m_s: float) -> None:
+        """The flight controller's vertical speed set-point (NED down, m/s; NaN: it sets no
+        velocity). A silent ESC acts only on a descent beyond it (docs/response.md)."""
+        self.rx_t = self._vz_cmd_t = now
+        self._vz_cmd_up = -down_m_s if math.isfinite(down_m_s) else math.nan
+
     def distance(self, now: float, current_m: float, min_m: float, max_m: float) -> None:
         """A DISTANCE_SENSOR reading; used only within the sensor's own range."""
         self.rx_t = now
@@ -87,6 +98,7 @@ class StateTracker:
         elif now - self._height_t <= POSITION_STALE_S:
             height, source = self._height, "home"
         vz = self._vz_up if now - self._vz_t <= POSITION_STALE_S else math.nan
+        vz_cmd = self._vz_cmd_up if now - self._vz_cmd_t <= POSITION_STALE_S else math.nan
         state = VehicleState(
             t=self.rx_t,
             armed=self._armed,
@@ -95,11 +107,31 @@ class StateTracker:
             vertical_speed_m_s=vz,
             mode=self._mode,
             height_source=source,
+            commanded_vertical_speed_m_s=vz_cmd,
         )
         if not force and self._last is not None and same_state(self._last, state):
             return None
         self._last = state
         return state
+
+
+POSITION_TARGET_VZ_IGNORED = 0x20
+"""POSITION_TARGET_TYPEMASK bit 5 (VZ_IGNORE): the set-point's vz is not meant."""
+
+
+def target_vz_down(message: Any) -> float:
+    """The vertical speed set-point (NED down, m/s) of a POSITION_TARGET_LOCAL_NED as MAVSDK's
+    mavlink_direct hands it over (``fields_json``); NaN when the set-point ignores vz, or the
+    message cannot be read (counted by nobody: the state then says "command unknown", which
+    blocks the silent-ESC rule, the safe side)."""
+    try:
+        fields = json.loads(getattr(message, "fields_json", "") or "{}")
+        if int(fields.get("type_mask", 0)) & POSITION_TARGET_VZ_IGNORED:
+            return math.nan
+        vz = float(fields["vz"])
+    except (ValueError, TypeError, KeyError, AttributeError):
+        return math.nan
+    return vz if math.isfinite(vz) else math.nan
 
 
 def same_state(a: VehicleState, b: VehicleState) -> bool:
@@ -115,4 +147,5 @@ def same_state(a: VehicleState, b: VehicleState) -> bool:
         and a.height_source == b.height_source
         and eq(a.height_m, b.height_m)
         and eq(a.vertical_speed_m_s, b.vertical_speed_m_s)
+        and eq(a.commanded_vertical_speed_m_s, b.commanded_vertical_speed_m_s)
     )

@@ -183,7 +183,7 @@ def counts(seeds: tuple[int, ...], *, legacy: bool = False, **response: object) 
         for seed in seeds:
             out = run(
                 factory, kind, seed=seed, descent=descent, stall_s=stall or 0.2,
-                command_known=not legacy, **response,
+                command_known=not legacy, **response,  # type: ignore[arg-type]
             )  # fmt: skip
             if out.actions:
                 acted += 1

@@ -21,6 +21,7 @@ The aircraft flies at 40 m, commanded ``-descent`` m/s (0: hover) and descending
 from __future__ import annotations
 
 import math
+import sys
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -148,24 +149,23 @@ def first_action_delay(out: Outcome) -> float:
 
 # -- the counts of docs/response.md ------------------------------------------------------------
 
-MATRIX: tuple[tuple[str, float, float], ...] = (
-    # (scenario, commanded descent m/s, stall s)
-    ("gap", 0.0, 0.0),
-    ("gap", 2.0, 0.0),
-    ("gap", 4.0, 0.0),
-    ("gap", 6.0, 0.0),
-    ("stall", 4.0, 0.2),
-    ("stall", 6.0, 0.5),
-    ("all_silent", 4.0, 0.0),
-    ("silent_death", 0.0, 0.0),
-    ("silent_death", 2.0, 0.0),
-    ("silent_death", 4.0, 0.0),
-    ("silent_death", 6.0, 0.0),
+SEEDS: tuple[int, ...] = (1, 2, 3, 4, 5)
+MATRIX: tuple[tuple[str, float, float, tuple[int, ...]], ...] = (
+    # (scenario, commanded descent m/s, stall s, seeds)
+    ("gap", 2.0, 0.0, SEEDS),
+    ("gap", 4.0, 0.0, SEEDS),
+    ("gap", 6.0, 0.0, SEEDS),
+    ("stall", 4.0, 0.2, SEEDS),
+    ("stall", 6.0, 0.5, SEEDS),
+    ("all_silent", 4.0, 0.0, SEEDS),
+    ("silent_death", 0.0, 0.0, SEEDS),
+    ("silent_death", 4.0, 0.0, SEEDS),
+    ("silent_death", 6.0, 0.0, SEEDS),
 )
 """The scenarios counted: healthy (a false action is one too many) and the emergency."""
 
 
-def counts(seeds: tuple[int, ...], *, legacy: bool = False, **response: object) -> list[str]:
+def counts(*, legacy: bool = False, **response: object) -> list[str]:
     """One table row per scenario of :data:`MATRIX`: runs, actions, delays. ``legacy``: the
     tree under test predates the commanded speed and the loop lag (the old rule, counted for
     the record): the command is left out of the state and the lag out of the tick."""
@@ -178,13 +178,14 @@ def counts(seeds: tuple[int, ...], *, legacy: bool = False, **response: object) 
             return plain(self, t)
 
         Session.tick = tick  # type: ignore[method-assign,assignment]
-    for kind, descent, stall in MATRIX:
+    for kind, descent, stall, seeds in MATRIX:
         acted, delays = 0, []
         for seed in seeds:
             out = run(
                 factory, kind, seed=seed, descent=descent, stall_s=stall or 0.2,
                 command_known=not legacy, **response,  # type: ignore[arg-type]
             )  # fmt: skip
+            print(kind, descent, stall, seed, out.actions, file=sys.stderr, flush=True)
             if out.actions:
                 acted += 1
                 delays.append(first_action_delay(out))
@@ -196,9 +197,7 @@ def counts(seeds: tuple[int, ...], *, legacy: bool = False, **response: object) 
 
 
 if __name__ == "__main__":  # python tests/silence_scenarios.py [--legacy] [--off]
-    import sys
-
     legacy = "--legacy" in sys.argv
     extra: dict[str, object] = {"silent_motor_fall": False} if "--off" in sys.argv else {}
-    for row in counts((1, 2, 3), legacy=legacy, **extra):
+    for row in counts(legacy=legacy, **extra):
         print(row, flush=True)

@@ -59,8 +59,10 @@ def state(
     *,
     armed: bool = True,
     in_air: bool = True,
+    cmd: float = NAN,
 ) -> VehicleState:
-    return VehicleState(t, armed, in_air, h, vz, "POSCTL", "home")
+    """``cmd``: the commanded vertical speed (m/s, up; NaN: not reported)."""
+    return VehicleState(t, armed, in_air, h, vz, "POSCTL", "home", commanded_vertical_speed_m_s=cmd)
 
 
 def fault(t: float, motor: int = 2) -> Event:

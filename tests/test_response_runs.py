@@ -95,13 +95,17 @@ def test_WithoutHoldTheFirstFaultOfAGroupActsAtOnce() -> None:
 
 
 def silent_run(vz_after: float, **kw: Any) -> tuple[ResponseStage, Out]:
+    """Motor 1 silent from 9.89 s while the others report; hovering as commanded (0 m/s),
+    then from 10.4 s descending at ``vz_after``."""
     s = make("terminate", **kw)
     out = airborne(s)
     lost = Event(10.0, 1, "telemetry_lost", value=0.11, threshold=0.1)
     out += s.events(10.0, [lost])
     for i in range(1, 30):
         t = 10.0 + i * 0.1
-        out += s.vehicle(state(t, 20.0, vz_after if i >= 4 else 0.0))
+        for m in (0, 2, 3):
+            out += s.assess(assessment(t, m, "ok"))
+        out += s.vehicle(state(t, 20.0, vz_after if i >= 4 else 0.0, cmd=0.0))
         out += s.tick(t)
     return s, out
 
@@ -119,7 +123,38 @@ def test_SilentEscWithAFallActs() -> None:
     a, *retries = actions(out)
     assert all(r.kind == a.kind for r in retries)
     assert (a.trigger, a.motors) == ("telemetry_lost", (1,))
-    assert a.t == pytest.approx(10.4)
+    # the fall first reported at 10.4 s, confirmed silent_fall_confirm_s (0.3 s) later
+    assert a.t == pytest.approx(10.7)
+
+
+def test_SilentEscInACommandedDescentDoesNotAct() -> None:
+    """Issue 27, finding 1: a silent ESC while descending at 4 m/s as commanded is no fall
+    (the old rule, faster than 3 m/s, acted on it)."""
+    s = make("parachute")
+    out = airborne(s, cmd=-4.0, vz=-4.0)
+    out += s.events(10.0, [Event(10.0, 1, "telemetry_lost", value=0.11, threshold=0.1)])
+    for i in range(1, 25):
+        t = 10.0 + i * 0.1
+        for m in (0, 2, 3):
+            out += s.assess(assessment(t, m, "ok"))
+        out += s.vehicle(state(t, 30.0, -4.0, cmd=-4.0))
+        out += s.tick(t)
+    assert actions(out) == []
+    assert "not_falling" in blocked(out)
+
+
+def test_SilentEscWithoutACommandDoesNotAct() -> None:
+    s = make("terminate")
+    out = airborne(s)
+    out += s.events(10.0, [Event(10.0, 1, "telemetry_lost", value=0.11, threshold=0.1)])
+    for i in range(1, 25):
+        t = 10.0 + i * 0.1
+        for m in (0, 2, 3):
+            out += s.assess(assessment(t, m, "ok"))
+        out += s.vehicle(state(t, 20.0, -9.0))
+        out += s.tick(t)
+    assert actions(out) == []
+    assert "command_unknown" in blocked(out)
 
 
 def test_SilentEscRuleCanBeSwitchedOff() -> None:

@@ -519,7 +519,7 @@ class ResponseStage:
             blocked.append("command_unknown")
         if not self._beyond_command(s):
             blocked.append("not_falling")
-        elif self._fall_since < since or t - self._fall_since < cfg.silent_fall_confirm_s:
+        elif self._fall_since < since or t - self._fall_since < cfg.silent_fall_confirm_s - 1e-9:
             # a fall seen since before the ESC went quiet is not this motor's (a level-off
             # the vehicle has not caught up with yet); one too brief is not confirmed
             blocked.append("fall_unconfirmed")

@@ -164,7 +164,8 @@ class Session:
         self.lag = LoopLag()
         """The loop's lag, as the shell measured it at each tick (:meth:`tick`)."""
         self.not_monitoring = ""
-        """``bus_silent`` or ``service_stall`` while one lasts, else "" (the status shows it)."""
+        """``bus_silent`` or ``service_stall`` while one lasts, else "" (the events of each
+        are published; this is the state for a status payload to carry)."""
         self._silent_since = -math.inf  # the newest bus stamp when bus_silent was reported
         if stage is not None:
             stage.lag = self.lag
@@ -297,7 +298,8 @@ class Session:
             self.stats.service_stalls += 1
             self.not_monitoring = "service_stall"
             out.append(Event(t, -1, "service_stall", "", float(loop_lag), limit))
-        esc = self.t_esc if self.t_esc > -math.inf else (self.t_start or t)
+        start = self.t_start if self.t_start is not None else t
+        esc = self.t_esc if self.t_esc > -math.inf else start
         # on the bus's clock while RawCommand still flows (every ESC silent on a live bus),
         # else on the loop's (nothing at all on the bus)
         silence = max(self.t_bus, t if self.t_bus <= esc + limit else -math.inf) - esc

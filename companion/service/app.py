@@ -36,7 +36,6 @@ import math
 import signal
 import time
 from collections.abc import Awaitable, Callable
-from importlib import metadata
 from typing import Any, Final
 
 import can
@@ -55,12 +54,13 @@ from companion.io.mqtt.outbox import SPOOL_FILE
 from companion.io.mqtt.publisher import MqttPublisher, read_password_file
 from companion.io.sources import SourceStats, TelemetrySource, open_source
 from companion.respond.latch import Latch
-from companion.respond.stage import Action, Judgement
+from companion.respond.stage import Action
 from companion.service import sd_notify
 from companion.service.advisory import AdvisoryKeeper
-from companion.service.health import CpuMeter, Latencies, rss_mb
+from companion.service.health import CpuMeter, Latencies
 from companion.service.pilot_texts import PilotTexts
 from companion.service.recorder import FlightRecorder
+from companion.service.reports import ServiceReports
 from companion.telemetry import EscReading, Setpoint, VehicleState
 from companion.util.aio import cancel_all
 
@@ -75,17 +75,7 @@ CAN_BACKOFF_MAX_S: Final = 5.0
 Sleep = Callable[[float], Awaitable[None]]
 
 
-def _version() -> str:
-    try:
-        return metadata.version("companion")
-    except metadata.PackageNotFoundError:  # a source tree that was never installed
-        return "unknown"
-
-
-__version__: Final = _version()
-
-
-class Service:
+class Service(ServiceReports):
     """The onboard service for one params file.
 
     Args:
@@ -508,114 +498,3 @@ class Service:
                 next_status = now + status_every
                 cpu_percent = cpu.percent()
                 self.publisher.publish_status(self.status_payload(now, cpu_percent))
-
-    # -- reporting -------------------------------------------------------------------------
-
-    def _item_payload(self, item: Action | Judgement, result: str, detail: str) -> dict[str, Any]:
-        if isinstance(item, Action):
-            return payloads.action(
-                vehicle=self.vehicle_id,
-                t=item.t,
-                kind=item.kind,
-                reason=item.reason,
-                motors=item.motors,
-                attempt=item.attempt,
-                result=result,
-                trigger=item.trigger,
-                dry_run=item.dry_run,
-                detail=detail,
-            )
-        return payloads.judgement(
-            vehicle=self.vehicle_id,
-            t=item.t,
-            trigger=item.trigger,
-            motors=item.motors,
-            action=item.action,
-            blocked_by=item.blocked_by,
-            reason=item.describe(),
-        )
-
-    def reader_stats(self) -> SourceStats | None:
-        """The current reader's counts (the last one's after a bus failure)."""
-        if self.reader is not None:
-            return self.reader.stats()
-        return self._reader_totals[-1] if self._reader_totals else None
-
-    def status_payload(self, now: float, cpu_percent: float = math.nan) -> dict[str, Any]:
-        state = self.core.vehicle_state
-        latch = self.stage.latch
-        stats = self.reader_stats()
-        lag = self.loop_lag.samples[-1] if self.loop_lag.samples else math.nan
-        stale = state is None or now - state.t > self.response_settings.stale_state_s
-        return payloads.status(
-            vehicle=self.vehicle_id,
-            t=now,
-            states=self.pipeline.states(),
-            reasons=self.pipeline.reasons(),
-            policy=self.response_settings.policy,
-            dry_run=self.response_settings.dry_run,
-            throttle_source=self.core.source or "choosing",
-            vehicle_state=state,
-            vehicle_state_stale=stale,
-            latched_action=None if latch is None else latch.kind,
-            latched_acknowledged=False if latch is None else latch.acknowledged,
-            loop_lag_ms=None if math.isnan(lag) else lag * 1e3,
-            loop_lag_max_ms=self.loop_lag.max * 1e3,
-            reader=stats,
-            internal_errors=self.core.stats.internal_errors,
-            cpu_percent=None if math.isnan(cpu_percent) else cpu_percent,
-            rss_mb=rss_mb(),
-            monitored_fraction=self.core.stats.monitored_fraction(),
-            mqtt=self.publisher.stats if self.publisher is not None else None,
-            mavlink=(
-                {**self.link.stats, "vehicle_source": self.link.vehicle_source}
-                if self.link is not None
-                else None
-            ),
-            recorder=self.recorder.health if self.recorder is not None else None,
-            previous_faults=self.advisory.status(),
-            version=__version__,
-        )
-
-    def summary(self) -> dict[str, float | int | None]:
-        """Counts and latencies of this run (logged and recorded at the stop; benchmarks)."""
-        out: dict[str, float | int | None] = {
-            "readings": self.core.stats.readings,
-            "setpoints": self.core.stats.setpoints,
-            "actions": self.core.stats.actions,
-            "internal_errors": self.core.stats.internal_errors,
-            "rss_mb": round(rss_mb(), 1),
-            "cpu_s": round(time.process_time(), 3),
-        }
-        for name, lat in (
-            ("decision", self.decision_latency),
-            ("source", self.source_latency),
-            ("command", self.command_latency),
-            ("loop_lag", self.loop_lag),
-        ):
-            for key, value in lat.summary_ms().items():
-                out[f"{name}_{key}"] = value
-        return out
-
-    def _metadata(self) -> dict[str, str | float]:
-        s = self.settings
-        return {
-            "source": "companion run",
-            "vehicle": s.vehicle.name,
-            "model": str(self.model_path),
-            "calibration": str(self.calibration_path),
-            "params": str(s.path),
-            "version": __version__,
-        }
-
-    def _start_fields(self) -> dict[str, str | float | int | bool | None]:
-        s = self.settings
-        return {
-            "version": __version__,
-            "params": str(s.path),
-            "policy": self.response_settings.policy,
-            "dry_run": self.response_settings.dry_run,
-            "throttle_source": s.throttle.source,
-            "model_sha256": self.pipeline.calibration.model_sha256,
-            "latched": None if self.previous_latch is None else self.previous_latch.kind,
-        }

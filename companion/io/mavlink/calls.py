@@ -1,5 +1,5 @@
-"""The blocking MAVSDK calls behind :meth:`companion.io.mavlink.link.VehicleLink.command`, each
-turned into ``(result, detail)``.
+"""One MAVSDK instance's parts (:class:`MavsdkSession`) and the blocking MAVSDK calls behind
+:meth:`companion.io.mavlink.link.VehicleLink.command`, each turned into ``(result, detail)``.
 
 Land and terminate go through the Action plugin; the parachute release is a COMMAND_LONG of
 MAV_CMD_DO_PARACHUTE to the parachute's component through MavlinkDirect (the Action plugin has
@@ -10,9 +10,11 @@ pure mapping of the answers is :mod:`.commands`'.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 from mavsdk.logging import LogLevel, log_subscribe
@@ -98,3 +100,30 @@ def route_mavsdk_logs(logger: logging.Logger) -> None:
 
     log_subscribe(on_log)
     _mavsdk_log_routed = True
+
+
+@dataclass(slots=True)
+class MavsdkSession:
+    """One MAVSDK instance and what hangs off it; destroyed as a whole."""
+
+    mavsdk: Any = None
+    system: Any = None
+    telemetry: Any = None
+    action: Any = None
+    param: Any = None
+    direct: Any = None
+    connection_sub: Any = None
+    target_sub: Any = None
+    lost: asyncio.Event = field(default_factory=asyncio.Event)
+
+
+def forget_when_done(inflight: set[asyncio.Future[Any]]) -> Callable[[asyncio.Future[Any]], None]:
+    """A done-callback that drops a finished call from ``inflight`` and retrieves its
+    exception (a late failure after a timeout is not "never seen")."""
+
+    def done(future: asyncio.Future[Any]) -> None:
+        inflight.discard(future)
+        if not future.cancelled():
+            future.exception()  # retrieved: a late failure after a timeout is not "never seen"
+
+    return done

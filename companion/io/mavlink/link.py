@@ -31,7 +31,6 @@ import random
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from typing import Any
 
 from mavsdk.component_type import ComponentType
@@ -43,7 +42,9 @@ from mavsdk.plugins.param import Param, ParamError, ParamResult
 from mavsdk.plugins.telemetry import Telemetry
 
 from companion.io.mavlink.calls import (
+    MavsdkSession,
     action_call,
+    forget_when_done,
     returning_ok,
     route_mavsdk_logs,
     send_parachute,
@@ -77,21 +78,6 @@ _DISCOVERY_TIMEOUT_S = 5.0
 #: Longest wait for MAVSDK calls in flight before an instance is destroyed, s.
 _DRAIN_TIMEOUT_S = 10.0
 _BACKOFF_START_S = 0.1
-
-
-@dataclass(slots=True)
-class _Session:
-    """One MAVSDK instance and what hangs off it; destroyed as a whole."""
-
-    mavsdk: Any = None
-    system: Any = None
-    telemetry: Any = None
-    action: Any = None
-    param: Any = None
-    direct: Any = None
-    connection_sub: Any = None
-    target_sub: Any = None
-    lost: asyncio.Event = field(default_factory=asyncio.Event)
 
 
 class VehicleLink:
@@ -184,7 +170,7 @@ class VehicleLink:
         self._log = logger or logging.getLogger("companion.mavlink")
         self._use_distance = use_distance_sensor
         self._random = random.Random()
-        self._session: _Session | None = None
+        self._session: MavsdkSession | None = None
         self._connected = False
         self._inflight: set[asyncio.Future[Any]] = set()
         self._cmd_pool: ThreadPoolExecutor | None = None
@@ -234,7 +220,7 @@ class VehicleLink:
         ever_connected = False
         try:
             while True:
-                session = _Session()
+                session = MavsdkSession()
                 had_link = False
                 try:
                     had_link = await self._run_session(session, ever_connected)
@@ -364,7 +350,7 @@ class VehicleLink:
         return out
 
     # -- the session ----------------------------------------------------------------------
-    async def _run_session(self, session: _Session, ever_connected: bool) -> bool:
+    async def _run_session(self, session: MavsdkSession, ever_connected: bool) -> bool:
         """One MAVSDK instance from connect to loss; True when the autopilot was found."""
         loop = asyncio.get_running_loop()
         assert self._io_pool is not None
@@ -423,7 +409,7 @@ class VehicleLink:
         self._log.warning("mavlink link to system %d lost", self._system_id)
         return True
 
-    def _attach(self, session: _Session, loop: asyncio.AbstractEventLoop) -> None:
+    def _attach(self, session: MavsdkSession, loop: asyncio.AbstractEventLoop) -> None:
         """Create the plugins and subscribe (on an io thread: these are native calls)."""
 
         def to_loop(handler: Callable[[Any], None]) -> Callable[[Any, Any], None]:
@@ -475,7 +461,7 @@ class VehicleLink:
             lambda connected, _user: to_loop(on_connection)(connected, None)
         )
 
-    async def _request_rates(self, session: _Session) -> None:
+    async def _request_rates(self, session: MavsdkSession) -> None:
         """Ask for the streams (each a SET_MESSAGE_INTERVAL that PX4 acknowledges)."""
         requests: list[tuple[str, Callable[[], Any]]] = [
             ("position 10 Hz", lambda: session.telemetry.set_rate_position(10.0)),
@@ -497,7 +483,7 @@ class VehicleLink:
                 self._stats["errors"] += 1
                 self._log.warning("mavlink: request %s failed: %s", what, exc)
 
-    async def _teardown(self, session: _Session) -> None:
+    async def _teardown(self, session: MavsdkSession) -> None:
         """Destroy the session after the calls in flight return (bounded)."""
         if session.mavsdk is None:
             return
@@ -535,7 +521,7 @@ class VehicleLink:
         """
         future = asyncio.get_running_loop().run_in_executor(pool, call)
         self._inflight.add(future)
-        future.add_done_callback(_forget(self._inflight))
+        future.add_done_callback(forget_when_done(self._inflight))
         return await asyncio.wait_for(asyncio.shield(future), timeout_s)
 
     def _gate_event(self, event: GateEvent) -> None:
@@ -600,12 +586,3 @@ class VehicleLink:
         except Exception:  # a consumer's bug must not kill the link; logged with its trace
             self._stats["errors"] += 1
             self._log.exception("mavlink: callback %r failed", fn)
-
-
-def _forget(inflight: set[asyncio.Future[Any]]) -> Callable[[asyncio.Future[Any]], None]:
-    def done(future: asyncio.Future[Any]) -> None:
-        inflight.discard(future)
-        if not future.cancelled():
-            future.exception()  # retrieved: a late failure after a timeout is not "never seen"
-
-    return done

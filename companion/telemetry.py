@@ -18,7 +18,9 @@ computer, and the adapter that builds them is the one place that knows the raw e
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Protocol
 
 #: The measurements a model predicts, in the order of the model's outputs and targets.
 MEASURED_FIELDS: tuple[str, str, str, str] = ("rpm", "voltage", "current", "temperature")
@@ -196,3 +198,24 @@ class VehicleState:
     height_source: str = ""
     source_t: float = float("nan")
     commanded_vertical_speed_m_s: float = float("nan")
+
+
+class SourceStats(Protocol):
+    """A telemetry source's counters since it was made: what the status payload reports (its
+    ``can`` object, whose keys keep their names whatever the source; the DroneCAN reader's
+    :class:`companion.io.dronecan.can_bus.ReaderStats` is one)."""
+
+    @property
+    def frames(self) -> int: ...
+    @property
+    def readings(self) -> int: ...
+    @property
+    def setpoints(self) -> int: ...
+    @property
+    def dropped_readings(self) -> int: ...
+    @property
+    def dropped_setpoints(self) -> int: ...
+    @property
+    def rejections(self) -> Mapping[str, int]: ...
+    @property
+    def internal_errors(self) -> int: ...

@@ -20,32 +20,12 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from functools import cache
 from importlib import metadata
-from typing import TYPE_CHECKING, Any, Final, Protocol
+from typing import TYPE_CHECKING, Any, Final
 
 if TYPE_CHECKING:  # types only: building a payload needs none of these modules loaded
     from companion.detect.assessment import Assessment, Event
     from companion.detect.calibration import Calibration
-    from companion.telemetry import VehicleState
-
-
-class ReaderStats(Protocol):
-    """What the status payload reads of a telemetry source's counters (the DroneCAN reader's
-    :class:`companion.io.dronecan.can_bus.ReaderStats` has them; core never imports io)."""
-
-    @property
-    def frames(self) -> int: ...
-    @property
-    def readings(self) -> int: ...
-    @property
-    def setpoints(self) -> int: ...
-    @property
-    def dropped_readings(self) -> int: ...
-    @property
-    def dropped_setpoints(self) -> int: ...
-    @property
-    def rejections(self) -> Mapping[Any, int]: ...
-    @property
-    def internal_errors(self) -> int: ...
+    from companion.telemetry import SourceStats, VehicleState
 
 
 VERSIONS: Final[Mapping[str, int]] = {
@@ -134,7 +114,7 @@ def status(
     latched_acknowledged: bool = False,
     loop_lag_ms: float | None = None,
     loop_lag_max_ms: float | None = None,
-    reader: ReaderStats | None = None,
+    reader: SourceStats | None = None,
     internal_errors: int = 0,
     cpu_percent: float | None = None,
     rss_mb: float | None = None,
@@ -222,7 +202,7 @@ def status(
     }
 
 
-def _can(reader: ReaderStats | None) -> dict[str, Any]:
+def _can(reader: SourceStats | None) -> dict[str, Any]:
     """The CAN reader's counters as the status carries them (zeros before any reader)."""
     if reader is None:
         return {

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Final, Protocol
 
 from companion.errors import ConfigError
 from companion.io.dronecan.source import dronecan_source
-from companion.telemetry import EscReading, Setpoint
+from companion.telemetry import EscReading, Setpoint, SourceStats
 
 if TYPE_CHECKING:
     from companion.config.params import Settings
@@ -31,26 +31,6 @@ if TYPE_CHECKING:
 Sink = Callable[[EscReading | Setpoint], None]
 """Where a source hands its records; it must not raise (the service's catches and counts its
 own errors)."""
-
-
-class SourceStats(Protocol):
-    """A source's counters since it was made: what the status payload reports (its ``can``
-    object, whose keys keep their names whatever the source)."""
-
-    @property
-    def frames(self) -> int: ...
-    @property
-    def readings(self) -> int: ...
-    @property
-    def setpoints(self) -> int: ...
-    @property
-    def dropped_readings(self) -> int: ...
-    @property
-    def dropped_setpoints(self) -> int: ...
-    @property
-    def rejections(self) -> Mapping[str, int]: ...
-    @property
-    def internal_errors(self) -> int: ...
 
 
 class TelemetrySource(Protocol):

@@ -52,7 +52,7 @@ from companion.io.mavlink.gate import GateEvent
 from companion.io.mavlink.link import VehicleLink, policy_warnings
 from companion.io.mqtt.outbox import SPOOL_FILE
 from companion.io.mqtt.publisher import MqttPublisher, read_password_file
-from companion.io.sources import SourceStats, TelemetrySource, open_source
+from companion.io.sources import TelemetrySource, open_source
 from companion.respond.latch import Latch
 from companion.respond.stage import Action
 from companion.service import sd_notify
@@ -61,7 +61,7 @@ from companion.service.health import CpuMeter, Latencies
 from companion.service.pilot_texts import PilotTexts
 from companion.service.recorder import FlightRecorder
 from companion.service.reports import ServiceReports
-from companion.telemetry import EscReading, Setpoint, VehicleState
+from companion.telemetry import EscReading, Setpoint, SourceStats, VehicleState
 from companion.util.aio import cancel_all
 
 log = logging.getLogger("companion.service")

@@ -21,11 +21,12 @@ if TYPE_CHECKING:
     from companion.detect.stream import Pipeline
     from companion.io.mavlink.link import VehicleLink
     from companion.io.mqtt.publisher import MqttPublisher
-    from companion.io.sources import SourceStats, TelemetrySource
+    from companion.io.sources import TelemetrySource
     from companion.respond.latch import Latch
     from companion.respond.stage import ResponseStage
     from companion.service.advisory import AdvisoryKeeper
     from companion.service.recorder import FlightRecorder
+    from companion.telemetry import SourceStats
 
 
 class ServiceReports:

@@ -3,9 +3,9 @@ emergency they must not hide, deterministic and seeded, for tests/test_silence.p
 fault-injection campaign and the counts in docs/response.md ("One ESC silent while the
 others report").
 
-Each scenario is one :class:`~service_sim.SimAircraft` flight (the shipped model and
-calibration, the real TelemetryDecoder, Session and response stage, policy ``parachute`` on
-the X500 v1) that runs healthy to :data:`AT`, then:
+Each scenario is one :class:`~companion.sitl.virtual_aircraft.SimAircraft` flight (the shipped
+model and calibration, the real TelemetryDecoder, Session and response stage, policy
+``parachute`` on the X500 v1) that runs healthy to :data:`AT`, then:
 
 - ``gap``: one ESC (motor 1) is not heard for 150 ms on the bus (frames lost), healthy;
 - ``stall``: the service stops for ``stall_s`` (0.2 s: SIGSTOP, a GC pause), healthy; the late
@@ -26,14 +26,13 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from service_sim import SimAircraft
-
 from companion.config.airframe import X500_V1
 from companion.config.response import ResponseSettings
 from companion.core.assemble import build_stage
 from companion.core.session import Session
 from companion.detect.assessment import Event
 from companion.detect.stream import Pipeline
+from companion.sitl.virtual_aircraft import SimAircraft
 from companion.telemetry import VehicleState
 
 AT = 12.0

@@ -5,7 +5,7 @@ in use (node 30 claiming ESC 0), or a second device with the node id of an ESC, 
 readings interleaved with the motor's, and the detector confirmed a fault that was never there
 (with policy ``terminate``: TERMINATE 56 ms after the node appeared). Each scenario runs the
 shipped model on DroneCAN frames from the simulated ESC nodes through the real
-TelemetryDecoder, the Session and the response stage (tests/service_sim.py), deterministic and
+TelemetryDecoder, the Session and the response stage (sitl/virtual_aircraft.py), deterministic and
 seeded, so that the fault-injection campaign can reuse them.
 """
 
@@ -14,7 +14,6 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Mapping
 
 import pytest
-from service_sim import SimAircraft
 
 from companion.config.airframe import X500_V1
 from companion.config.response import ResponseSettings
@@ -23,6 +22,7 @@ from companion.core.session import Session
 from companion.detect.assessment import Event
 from companion.detect.stream import Pipeline
 from companion.sitl.esc_nodes import EscNodeConfig
+from companion.sitl.virtual_aircraft import SimAircraft
 
 APPEARS_AT = 12.0
 """When the second node appears (s): in flight, past the warm-up."""

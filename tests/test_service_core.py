@@ -3,7 +3,7 @@ the live failure modes, each a named scenario that proves no false action and no
 blindness (the real-time end-to-end tests with MAVSDK and mosquitto: tests/test_service.py).
 
 Every scenario runs the shipped model and calibration on DroneCAN frames from the simulated
-ESC nodes (tests/service_sim.py), through the real TelemetryDecoder, the Pipeline and the
+ESC nodes (sitl/virtual_aircraft.py), through the real TelemetryDecoder, the Pipeline and the
 response stage, exactly as `companion run` wires them.
 """
 
@@ -18,7 +18,6 @@ from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import pytest
-from service_sim import SimAircraft, flying
 
 from companion.config.airframe import X500_V1
 from companion.config.response import ResponseSettings
@@ -28,6 +27,7 @@ from companion.core.statustext import StatustextLimiter
 from companion.detect.assessment import Assessment, Event
 from companion.detect.stream import Pipeline
 from companion.service.pilot_texts import PilotTexts
+from companion.sitl.virtual_aircraft import SimAircraft, flying
 from companion.telemetry import VehicleState
 
 FAULT_AT = 12.0

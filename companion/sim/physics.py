@@ -163,6 +163,18 @@ class MotorBank:
         """Time (s) of the next sample."""
         return self.k / self.rate_hz
 
+    def set_condition(self, index: int, condition: str, onset_s: float) -> None:
+        """From ``onset_s`` (this bank's time), motor ``index`` (flat: vehicle * M + motor) has
+        ``condition``: a fault that strikes a motor already running (the fault-injection
+        campaign forks one healthy flight into many), its state (speed, heat) carried on."""
+        if not 0 <= index < self.V * self.M:
+            raise ValueError(f"motor index {index} outside 0..{self.V * self.M - 1}")
+        new = effect(condition, self.params.propeller, self.params.arm_blockage)
+        for name, values in _effect_arrays([new]).items():
+            self._fault[name][index] = values[0]
+        self._onset[index] = onset_s
+        self._on = None  # re-apply the effects at the next step
+
     def _speed_loop(self, u: F64) -> F64:
         """Closed-loop ESC: the PI duty that holds u * max_rpm, updated once per sample
         (the ESC's loop runs faster; at 100 Hz against a 60 ms rotor it is well damped).

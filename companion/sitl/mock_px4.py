@@ -31,6 +31,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mav2
 
+from companion.io.mavlink.state import PX4_MODES
+
 #: PX4's defaults of the parameters the companion reads (PX4 v1.14-v1.16 parameter reference).
 #: Python ints are sent as MAV_PARAM_TYPE_INT32 (PX4's byte-wise encoding), floats as REAL32.
 PX4_DEFAULT_PARAMS: dict[str, float] = {
@@ -41,22 +43,6 @@ PX4_DEFAULT_PARAMS: dict[str, float] = {
     "FD_EXT_ATS_EN": 0,
     "MAV_SYS_ID": 1,
     "NAV_DLL_ACT": 0,
-}
-
-#: MAVSDK's flight-mode names -> PX4 custom_mode (main mode << 16 | sub mode << 24).
-PX4_MODES: dict[str, int] = {
-    "MANUAL": 1 << 16,
-    "ALTCTL": 2 << 16,
-    "POSCTL": 3 << 16,
-    "READY": (4 << 16) | (1 << 24),
-    "TAKEOFF": (4 << 16) | (2 << 24),
-    "HOLD": (4 << 16) | (3 << 24),
-    "MISSION": (4 << 16) | (4 << 24),
-    "RETURN_TO_LAUNCH": (4 << 16) | (5 << 24),
-    "LAND": (4 << 16) | (6 << 24),
-    "ACRO": 5 << 16,
-    "OFFBOARD": 6 << 16,
-    "STABILIZED": 7 << 16,
 }
 
 #: Messages this mock can send when asked by MAV_CMD_REQUEST_MESSAGE.
@@ -111,6 +97,8 @@ class MockPx4:
             commands addressed to it). Without it nothing answers DO_PARACHUTE to 161.
         state_source: t -> :class:`MockVehicleState`, called every tick when given; the
             attribute setters are then overridden by it.
+        clock: the monotonic clock its stamps count from (a virtual one drives :meth:`step`
+            and :meth:`receive` itself, with no thread and no socket of its own).
     """
 
     def __init__(
@@ -125,6 +113,7 @@ class MockPx4:
         rate_hz: float = 50.0,
         parachute: bool = True,
         state_source: Callable[[float], MockVehicleState] | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if not 0 < port < 65536:
             raise ValueError(f"mock PX4: port {port} is not a UDP port")
@@ -144,11 +133,14 @@ class MockPx4:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._sock: socket.socket | None = None
+        self._out: Callable[[bytes], None] | None = None
         self._mav = mav2.MAVLink(None, srcSystem=system_id, srcComponent=_AUTOPILOT)
         self._chute = mav2.MAVLink(None, srcSystem=system_id, srcComponent=_PARACHUTE)
         self._mav_in = mav2.MAVLink(None)
         self._mav_in.robust_parsing = True  # garbage is skipped, never raised
-        self._t0 = time.monotonic()
+        self._clock = clock
+        self._t0 = clock()
+        self._due: dict[str, float] = {"hb": 0.0, "state": 0.0, "ext": 0.0, "out": 0.0}
         #: (t, command, params, result sent), t in s since start.
         self.commands: list[tuple[float, int, tuple[float, ...], int]] = []
         #: (severity, text) as received (one entry per STATUSTEXT chunk).
@@ -235,7 +227,7 @@ class MockPx4:
         sock.bind((self._target[0], 0))
         sock.setblocking(False)
         self._sock = sock
-        self._t0 = time.monotonic()
+        self._t0 = self._clock()
         self._thread = threading.Thread(target=self._run, name="mock-px4", daemon=True)
         self._thread.start()
 
@@ -270,38 +262,56 @@ class MockPx4:
 
     def now(self) -> float:
         """Seconds since start, the stamp of :attr:`commands`."""
-        return time.monotonic() - self._t0
+        return self._clock() - self._t0
 
     # -- the thread ----------------------------------------------------------------------
     def _run(self) -> None:
-        due: dict[str, float] = {"hb": 0.0, "state": 0.0, "ext": 0.0, "out": 0.0}
         while not self._stop.is_set():
             now = self.now()
-            self._receive(timeout=max(0.0, min(self._period, min(due.values()) - now)))
-            if self._paused.is_set():
-                continue
-            now = self.now()
-            if self._state_source is not None:
-                new_state = self._state_source(now)
-                with self._lock:
-                    self._state = new_state
-            if now >= due["hb"]:
-                self._send_heartbeat_and_status()
-                due["hb"] = now + 1.0
-            if now >= due["ext"]:
-                self._send(self._mav.extended_sys_state_encode(0, self.state.landed_state))
-                due["ext"] = now + 0.2
-            if now >= due["state"]:
-                self._send_position(now)
-                due["state"] = now + self._period
-            interval = self.message_intervals.get(mav2.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS)
-            if interval is not None and now >= due["out"]:
-                self._send_outputs(now)
-                due["out"] = now + (interval if interval > 0 else 0.1)
-            elif interval is None:
-                due["out"] = now + self._period
+            self._receive(timeout=max(0.0, min(self._period, min(self._due.values()) - now)))
+            if not self._paused.is_set():
+                self.step(self.now())
+
+    def step(self, now: float) -> None:
+        """Send what is due at ``now`` (s since start): the thread's work, and the whole of it
+        when the clock is virtual (:class:`~companion.sitl.virtual_link.VirtualLink`)."""
+        due = self._due
+        if self._state_source is not None:
+            new_state = self._state_source(now)
+            with self._lock:
+                self._state = new_state
+        if now >= due["hb"]:
+            self._send_heartbeat_and_status()
+            due["hb"] = now + 1.0
+        if now >= due["ext"]:
+            self._send(self._mav.extended_sys_state_encode(0, self.state.landed_state))
+            due["ext"] = now + 0.2
+        if now >= due["state"]:
+            self._send_position(now)
+            due["state"] = now + self._period
+        interval = self.message_intervals.get(mav2.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS)
+        if interval is not None and now >= due["out"]:
+            self._send_outputs(now)
+            due["out"] = now + (interval if interval > 0 else 0.1)
+
+    def receive(self, data: bytes) -> None:
+        """One datagram from the companion: its commands answered, its STATUSTEXT kept."""
+        msgs = self._mav_in.parse_buffer(data) or []
+        if not msgs:
+            self.rx_garbage += 1
+        for msg in msgs:
+            self._handle(msg)
+
+    def wire(self, out: Callable[[bytes], None]) -> None:
+        """Hand every datagram to ``out`` instead of a socket (virtual time: the caller
+        drives :meth:`step` and :meth:`receive`; :meth:`start` is not called)."""
+        self._out = out
 
     def _send(self, msg: Any, mav: Any = None) -> None:
+        out = self._out
+        if out is not None:
+            out(msg.pack(mav or self._mav))
+            return
         sock = self._sock
         if sock is None:
             return
@@ -402,11 +412,7 @@ class MockPx4:
                 return  # e.g. ICMP port unreachable surfaced as ECONNREFUSED
             if self._paused.is_set():
                 continue
-            msgs = self._mav_in.parse_buffer(data) or []
-            if not msgs:
-                self.rx_garbage += 1
-            for msg in msgs:
-                self._handle(msg)
+            self.receive(data)
 
     def _handle(self, msg: Any) -> None:
         kind = msg.get_type()

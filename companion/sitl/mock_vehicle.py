@@ -412,7 +412,7 @@ class VehicleBus:
         n = vehicle.loop.M
         configs = [EscNodeConfig(ESC_NODE_BASE + i, i) for i in range(n)]
         # the nodes' bus has no acceptance filter: a filtered virtual bus reads a stray
-        # frame as "nothing waiting", which stalls VirtualClock.deliver (tests/service_sim.py).
+        # frame as "nothing waiting", which stalls VirtualClock.deliver (sitl/virtual_aircraft.py).
         # All the nodes share one end of it (_NodeHub): python-can's virtual bus deep-copies
         # every frame once per other end, and with an end per node that copying was a fifth
         # of the demo's CPU (cProfile), enough to make the real-time demo fall seconds behind.

@@ -4,7 +4,7 @@ with the simulator's physics on a python-can virtual bus, obeying a flight contr
 esc.RawCommand at 100 Hz on the running loop's clock; and a params file for a service that
 talks to a mock PX4 and a broker over loopback.
 
-The virtual-time twin, for the scenario tests, is tests/service_sim.py.
+The virtual-time twin, for the scenario tests, is companion/sitl/virtual_aircraft.py.
 """
 
 from __future__ import annotations

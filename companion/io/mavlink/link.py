@@ -63,14 +63,14 @@ from companion.io.mavlink.gate import (
     gate_addresses,
 )
 from companion.io.mavlink.home import ensure_usable_home
-from companion.io.mavlink.state import StateTracker, target_vz_down
+from companion.io.mavlink.state import EMIT_EVERY_S, StateTracker, target_vz_down
 from companion.kinds import ACTION_KINDS
 from companion.telemetry import VehicleState
 
 __all__ = ["VehicleLink", "policy_warnings", "route_mavsdk_logs"]
 
 #: A state is re-emitted at least this often (s) so the response stage can judge its age.
-_HEARTBEAT_EMIT_S = 0.2
+_HEARTBEAT_EMIT_S = EMIT_EVERY_S
 #: No message from the vehicle for this long (s) is a lost link (MAVSDK's own timeout is 3 s).
 _LINK_TIMEOUT_S = 3.0
 #: One attempt to find the autopilot after (re)connecting, s.

@@ -22,6 +22,28 @@ IN_AIR_STATES = ("IN_AIR", "TAKING_OFF", "LANDING")
 LANDED_STATE_NAMES = ("UNKNOWN", "ON_GROUND", "IN_AIR", "TAKING_OFF", "LANDING")
 #: Height and vertical speed older than this (s) are reported as NaN (unknown).
 POSITION_STALE_S = 1.0
+#: The link hands the state over at least this often (s), changed or not, so that its stamp
+#: says the link is alive (the response stage judges a state older than ``stale_state_s``).
+EMIT_EVERY_S = 0.2
+
+#: MAVSDK's flight-mode names -> PX4 custom_mode (main mode << 16 | sub mode << 24).
+PX4_MODES: dict[str, int] = {
+    "MANUAL": 1 << 16,
+    "ALTCTL": 2 << 16,
+    "POSCTL": 3 << 16,
+    "READY": (4 << 16) | (1 << 24),
+    "TAKEOFF": (4 << 16) | (2 << 24),
+    "HOLD": (4 << 16) | (3 << 24),
+    "MISSION": (4 << 16) | (4 << 24),
+    "RETURN_TO_LAUNCH": (4 << 16) | (5 << 24),
+    "LAND": (4 << 16) | (6 << 24),
+    "ACRO": 5 << 16,
+    "OFFBOARD": 6 << 16,
+    "STABILIZED": 7 << 16,
+}
+_MODE_NAMES = {v: k for k, v in PX4_MODES.items()}
+_ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED
+_AUTOPILOT_INVALID = 8  # MAV_AUTOPILOT_INVALID: a component that is no flight controller
 
 
 def landed_in_air(landed: str | int) -> bool:
@@ -149,3 +171,26 @@ def same_state(a: VehicleState, b: VehicleState) -> bool:
         and eq(a.vertical_speed_m_s, b.vertical_speed_m_s)
         and eq(a.commanded_vertical_speed_m_s, b.commanded_vertical_speed_m_s)
     )
+
+
+def track_message(tracker: StateTracker, now: float, msg: Any) -> None:
+    """Feed one raw MAVLink message of the vehicle (a pymavlink message object, already
+    through the source gate) to ``tracker``: what MAVSDK's telemetry streams hand the live
+    link, here for the virtual-time link of the fault-injection campaign. Other messages
+    (and other components' heartbeats) are ignored."""
+    kind = msg.get_type()
+    if kind == "HEARTBEAT":
+        if msg.autopilot == _AUTOPILOT_INVALID:
+            return
+        tracker.armed(now, bool(msg.base_mode & _ARMED_FLAG))
+        tracker.mode(now, _MODE_NAMES.get(msg.custom_mode, "UNKNOWN"))
+    elif kind == "EXTENDED_SYS_STATE":
+        n = len(LANDED_STATE_NAMES)
+        tracker.landed(now, LANDED_STATE_NAMES[msg.landed_state] if msg.landed_state < n else "")
+    elif kind == "GLOBAL_POSITION_INT":
+        tracker.position(now, msg.relative_alt / 1000.0)
+        tracker.velocity(now, msg.vz / 100.0)
+    elif kind == "POSITION_TARGET_LOCAL_NED":
+        vz = float(msg.vz)
+        ignored = msg.type_mask & POSITION_TARGET_VZ_IGNORED or not math.isfinite(vz)
+        tracker.commanded(now, math.nan if ignored else vz)

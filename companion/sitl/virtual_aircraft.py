@@ -5,8 +5,19 @@ the real :class:`~companion.io.dronecan.can_bus.TelemetryDecoder` into
 :class:`~companion.core.session.Session`, and the vehicle state arrives every 0.1 s as the
 MAVLink adapter would hand it over. No sleeping: a minute of flight takes a few seconds.
 
-Used by tests/test_service_core.py (interlocks and failure modes, fast) beside the real-time
-end-to-end tests with MAVSDK and mosquitto (tests/test_service.py).
+Used by the fault-injection campaign (:mod:`companion.campaign`), tests/test_service_core.py
+(interlocks and failure modes, fast) and the silence scenarios, beside the real-time end-to-end
+tests with MAVSDK and mosquitto (tests/test_service.py). With a
+:class:`~companion.sitl.virtual_link.VirtualLink` the vehicle state and the commands go through
+the mock PX4's MAVLink bytes and the service's source gate instead of a state function.
+
+Failure modes it can play (each from a time on the bus's clock): a lost ESC stream
+(:meth:`SimAircraft.gap`), the service stalled (:meth:`~SimAircraft.stall`), a fault striking a
+running motor (:meth:`~SimAircraft.fault`), a slower stream (:meth:`~SimAircraft.decimate`),
+a stepped clock (:meth:`~SimAircraft.step_clock`), a flood of frames (:meth:`~SimAircraft.burst`),
+a rogue sender of esc.Status (:meth:`~SimAircraft.rogue`), random frames
+(``garbage_per_tick``), set-points lost (``commands_enabled``), a second ESC node
+(:meth:`~SimAircraft.add_node`).
 """
 
 from __future__ import annotations
@@ -25,7 +36,9 @@ from companion.core.session import Session
 from companion.io.dronecan import (
     CMD_MAX,
     RAW_COMMAND_ID,
+    EscStatus,
     RawCommand,
+    encode_esc_status,
     encode_raw_command,
     frame_to_message,
 )
@@ -37,6 +50,7 @@ from companion.sitl.esc_nodes import (
     VirtualClock,
     start_nodes,
 )
+from companion.sitl.virtual_link import VirtualLink
 from companion.telemetry import VehicleState
 
 _channels = itertools.count()
@@ -97,6 +111,12 @@ class SimAircraft:
         seed: the physics and the node timing.
         decoder: more keyword arguments of the TelemetryDecoder (``esc_nodes``,
             ``node_change_s``).
+        link: t -> the flight controller's state as the mock PX4 reports it, over a
+            :class:`~companion.sitl.virtual_link.VirtualLink` (then ``vehicle`` is unused and
+            every action is a COMMAND_LONG the mock answers); made by the caller with
+            :meth:`make_link`.
+        ack_timeout_s: with a link, how long an unanswered command waits (the live link's
+            timeout) before its outcome is ``timeout``.
     """
 
     def __init__(
@@ -109,11 +129,15 @@ class SimAircraft:
         n_motors: int = 4,
         seed: int = 7,
         decoder: Mapping[str, object] | None = None,
+        link: Callable[[VirtualClock], VirtualLink] | None = None,
+        ack_timeout_s: float = 0.5,
     ) -> None:
         self.core = core
         self.throttle = throttle
         self.vehicle = vehicle if vehicle is not None else flying()
         self.clock = VirtualClock()
+        self.link = None if link is None else link(self.clock)
+        self.ack_timeout_s = ack_timeout_s
         channel = f"service-sim-{next(_channels)}"
         self._buses: list[can.BusABC] = []
 
@@ -157,6 +181,10 @@ class SimAircraft:
         self._gaps: list[tuple[int, float, float]] = []
         self._stall_until = -math.inf
         self._stalled: list[can.Message] = []
+        self._decimate: list[tuple[frozenset[int], int, float]] = []
+        self._kept: dict[int, int] = {}
+        self._steps: list[tuple[float, float]] = []
+        self._rogue_tid = 0
         self.clock.call_at(0.0, self._command)
         self.clock.call_at(0.0, self._state)
         self.clock.call_at(0.0, self._tick)
@@ -206,10 +234,10 @@ class SimAircraft:
         if now < self._stall_until:  # the service is stopped: nothing reaches it
             self.clock.call_at(now + 0.1, self._state)
             return
-        s = self.vehicle(now)
+        s = self.vehicle(now) if self.link is None else self.link.poll()
         if s is not None:
             self._actions(self.core.vehicle(s))
-        self.clock.call_at(now + 0.1, self._state)
+        self.clock.call_at(now + (0.1 if self.link is None else 0.02), self._state)
 
     def _tick(self) -> None:
         now = self.clock.now()
@@ -244,12 +272,81 @@ class SimAircraft:
         self.clock.call_at(at, start)
         self.clock.call_at(at + duration, end)
 
+    def fault(self, motor: int, condition: str, at: float) -> None:
+        """From ``at``, motor ``motor`` has ``condition`` (``companion.sim.conditions``: "D2",
+        "prop_loss", "motor_stop", ...): a fault striking a running motor."""
+        node = next(n for n in self.nodes if n.config.esc_index == motor)
+        node.motor.set_condition(0, condition, at - node.boot_t)
+
+    def decimate(self, motors: set[int], keep_every: int, at: float) -> None:
+        """From ``at`` the ESCs of ``motors`` are heard at 1/``keep_every`` of their rate
+        (every ``keep_every``-th reading: an ESC set to report at 50 or 25 Hz)."""
+        self._decimate.append((frozenset(motors), keep_every, at))
+
+    def step_clock(self, at: float, offset: float) -> None:
+        """From ``at`` the frames' stamps are ``offset`` s off: the wall clock stepped (NTP),
+        so the kernel's receive stamps move and the reader's monotonic time does not."""
+        self._steps.append((at, offset))
+
+    def burst(self, at: float, n: int, *, seed: int = 0) -> None:
+        """At ``at``, ``n`` random frames reach the companion at once (a babbling node, a
+        relay flushing its buffer): they all carry the same receive stamp."""
+        rng = random.Random(seed)
+
+        def send() -> None:
+            now = self.clock.now()
+            for _ in range(n):
+                can_id = rng.getrandbits(29)
+                if (can_id >> 8) & 0xFFFF == RAW_COMMAND_ID:
+                    can_id ^= 1 << 8
+                data = bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 8)))
+                self._on_frame(can.Message(arbitration_id=can_id, is_extended_id=True,
+                                           data=data, timestamp=now))  # fmt: skip
+
+        self.clock.call_at(at, send)
+
+    def rogue(self, node_id: int, esc_index: int, at: float, *, rpm: int = 131_071,
+              voltage: float = -12.0, rate_hz: float = 100.0) -> None:  # fmt: skip
+        """From ``at`` a node ``node_id`` sends esc.Status for ``esc_index`` with impossible
+        values: the largest rpm the message can carry, a negative bus voltage, 900 A and
+        2,000 K."""
+        status = EscStatus(error_count=0, voltage=voltage, current=900.0, temperature_k=2000.0,
+                           rpm=rpm, power_rating_pct=127, esc_index=esc_index)  # fmt: skip
+
+        def send() -> None:
+            now = self.clock.now()
+            for frame in encode_esc_status(status, node_id=node_id, transfer_id=self._rogue_tid):
+                self._on_frame(frame_to_message(frame, timestamp=now))
+            self._rogue_tid = (self._rogue_tid + 1) % 32
+            self.clock.call_at(now + 1.0 / rate_hz, send)
+
+        self.clock.call_at(at, send)
+
+    def _stamped(self, msg: can.Message) -> float | None:
+        """The reader's time of ``msg`` (None: its stamp), the stamp moved by a clock step."""
+        t = msg.timestamp
+        for at, offset in self._steps:
+            if t >= at:
+                msg.timestamp = t + offset
+                return t
+        return None
+
+    def _heard(self, motor: int, t: float) -> bool:
+        """False when a slower stream skips this reading of ``motor``."""
+        for motors, keep_every, at in self._decimate:
+            if motor in motors and t >= at:
+                k = self._kept.get(motor, 0)
+                self._kept[motor] = k + 1
+                return k % keep_every == 0
+        return True
+
     def _on_frame(self, msg: can.Message) -> None:
         if self.clock.now() < self._stall_until:
             self._stalled.append(msg)
             return
         self.result.frames += 1
-        out = self.decoder.feed(msg, msg.timestamp)
+        reader_t = self._stamped(msg) if self._steps else None
+        out = self.decoder.feed(msg, msg.timestamp if reader_t is None else reader_t)
         if out is None:
             return
         if isinstance(out, list):
@@ -257,6 +354,8 @@ class SimAircraft:
                 self._actions(self.core.setpoint(sp, "raw_command"))
             return
         if any(m == out.motor and a <= out.t < b for m, a, b in self._gaps):
+            return
+        if self._decimate and not self._heard(out.motor, out.t):
             return
         if out.motor in self.nan_motors:
             out = dataclasses.replace(out, current=math.nan)
@@ -271,13 +370,24 @@ class SimAircraft:
         for a in actions:
             self.result.actions.append(a)
             self.result.action_times.append(self.clock.now())
-            if not a.dry_run and self.ack is not None:
+            if a.dry_run:
+                continue
+            if self.link is not None:
+                answer = self.link.command(a.kind)
+                result, detail = answer or ("timeout", "no COMMAND_ACK")
+                delay = 0.005 if answer is not None else self.ack_timeout_s
+                self.clock.call_at(self.clock.now() + delay,
+                                   functools.partial(self._outcome, a, result, detail))  # fmt: skip
+            elif self.ack is not None:
                 # the flight controller answers 5 ms later, as MAVSDK hands the ack back
                 self.clock.call_at(self.clock.now() + 0.005, functools.partial(self._ack, a))
 
     def _ack(self, a: Action) -> None:
         assert self.ack is not None
         self._actions(self.core.outcome(self.clock.now(), a, self.ack))
+
+    def _outcome(self, a: Action, result: str, detail: str) -> None:
+        self._actions(self.core.outcome(self.clock.now(), a, result, detail))
 
     def run(self, t_end: float) -> SimResult:
         self.clock.run_until(t_end)

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any, Final
 if TYPE_CHECKING:  # types only: building a payload needs none of these modules loaded
     from companion.detect.assessment import Assessment, Event
     from companion.detect.calibration import Calibration
+    from companion.respond.stage import Action, Judgement
     from companion.telemetry import SourceStats, VehicleState
 
 
@@ -206,9 +207,14 @@ def _can(reader: SourceStats | None) -> dict[str, Any]:
     """The CAN reader's counters as the status carries them (zeros before any reader)."""
     if reader is None:
         return {
-            "frames": 0, "readings": 0, "setpoints": 0, "dropped_readings": 0,
-            "dropped_setpoints": 0, "rejections": {}, "internal_errors": 0,
-        }  # fmt: skip
+            "frames": 0,
+            "readings": 0,
+            "setpoints": 0,
+            "dropped_readings": 0,
+            "dropped_setpoints": 0,
+            "rejections": {},
+            "internal_errors": 0,
+        }
     can: dict[str, Any] = {
         "frames": reader.frames,
         "readings": reader.readings,
@@ -487,3 +493,33 @@ def judgement(
         "blocked_by": blocked,
         "message": message,
     }
+
+
+def item(item: Action | Judgement, result: str, detail: str, *, vehicle: str) -> dict[str, Any]:
+    """The ``event`` payload of a response item: an action attempt (:func:`action`) or a
+    judgement (:func:`judgement`); the session's ``action_payload`` in the service and the
+    fault-injection campaign."""
+    from companion.respond.stage import Action  # noqa: PLC0415  (kept off the import path)
+
+    if isinstance(item, Action):
+        return action(
+            vehicle=vehicle,
+            t=item.t,
+            kind=item.kind,
+            reason=item.reason,
+            motors=item.motors,
+            attempt=item.attempt,
+            result=result,
+            trigger=item.trigger,
+            dry_run=item.dry_run,
+            detail=detail,
+        )
+    return judgement(
+        vehicle=vehicle,
+        t=item.t,
+        trigger=item.trigger,
+        motors=item.motors,
+        action=item.action,
+        blocked_by=item.blocked_by,
+        reason=item.describe(),
+    )

@@ -327,6 +327,12 @@ class Session:
         if t > self.t_bus:  # noqa: PLR1730 (on every input)
             self.t_bus = t
 
+    @property
+    def statustext_peak(self) -> dict[str, int]:
+        """Kind -> the most state STATUSTEXTs of that kind sent within any second (faults and
+        actions are not limited and not counted here)."""
+        return {} if self._statustext is None else dict(self._statustext.peak)
+
     def outcome(self, t: float, action: Action, result: str, detail: str = "") -> list[Action]:
         """What became of a command the shell sent (or did not: ``not_connected``)."""
         if self.recorder is not None:

@@ -23,6 +23,7 @@ The windows are :class:`companion.util.ratelimit.Burst`, the log's own rate limi
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Final
@@ -43,6 +44,8 @@ class _Kind:
     last_text: str = ""
     last_t: float = 0.0
     severity: str = "warning"
+    recent: deque[float] = field(default_factory=deque)
+    """When this kind's last lines went out, within the last :data:`WINDOW_S`."""
 
 
 @dataclass
@@ -54,12 +57,23 @@ class StatustextLimiter:
 
     Attributes:
         sent: lines sent. held: state messages held into a summary line.
+        peak: kind -> the most state lines of that kind sent within any :data:`WINDOW_S`
+            (the fault-injection campaign holds it to 1).
     """
 
     send: Callable[[str, str], None]
     sent: int = 0
     held: int = 0
+    peak: dict[str, int] = field(default_factory=dict)
     _kinds: dict[str, _Kind] = field(default_factory=dict)
+
+    def _state_line(self, kind: str, k: _Kind, t: float, text: str, severity: str) -> None:
+        d = k.recent
+        d.append(t)
+        while d[0] <= t - WINDOW_S:
+            d.popleft()
+        self.peak[kind] = max(self.peak.get(kind, 0), len(d))
+        self.urgent(text, severity)
 
     def urgent(self, text: str, severity: str) -> None:
         """An action, a judgement of a fault: sent now, whatever else is going on."""
@@ -78,7 +92,7 @@ class StatustextLimiter:
         if b.ended(t):
             if b.held:  # the window ended with lines held, no tick since: one line for all
                 self._hold(k, t, text, motor, severity)
-                self._summary(k, t, extra=1)
+                self._summary(kind, k, t, extra=1)
                 return
             b.window_s = WINDOW_S  # quiet for a whole window: the next flap starts at 1 s
         if not b.allow(t):
@@ -86,7 +100,7 @@ class StatustextLimiter:
             self._hold(k, t, text, motor, severity)
             return
         k.motors.clear()
-        self.urgent(text, severity)
+        self._state_line(kind, k, t, text, severity)
 
     @staticmethod
     def _hold(k: _Kind, t: float, text: str, motor: int, severity: str) -> None:
@@ -96,23 +110,23 @@ class StatustextLimiter:
 
     def tick(self, t: float) -> None:
         """Periodic: a kind whose window ended with lines held sends its summary."""
-        for k in self._kinds.values():
+        for kind, k in self._kinds.items():
             if k.burst.held and k.burst.ended(t):
-                self._summary(k, t)
+                self._summary(kind, k, t)
 
     def burst_held(self, kind: str) -> int:
         """Lines of ``kind`` held now, not yet in a summary."""
         k = self._kinds.get(kind)
         return 0 if k is None else k.burst.held
 
-    def _summary(self, k: _Kind, t: float, extra: int = 0) -> None:
+    def _summary(self, kind: str, k: _Kind, t: float, extra: int = 0) -> None:
         b = k.burst
         span = t - b.start  # the window's start: the last line of this kind
         n = b.take_held() + extra
         where = ""
         if len(k.motors) > 1:
             where = f" on motors {', '.join(map(str, sorted(k.motors)))}"
-        self.urgent(f"{k.last_text} (x{n} in {span:.0f} s{where})", k.severity)
+        self._state_line(kind, k, t, f"{k.last_text} (x{n} in {span:.0f} s{where})", k.severity)
         k.motors.clear()
         b.restart(t)
         # still flapping (a line held within the last second): a longer window; else the

@@ -53,28 +53,7 @@ class ServiceReports:
     loop_lag: Latencies
 
     def _item_payload(self, item: Action | Judgement, result: str, detail: str) -> dict[str, Any]:
-        if isinstance(item, Action):
-            return payloads.action(
-                vehicle=self.vehicle_id,
-                t=item.t,
-                kind=item.kind,
-                reason=item.reason,
-                motors=item.motors,
-                attempt=item.attempt,
-                result=result,
-                trigger=item.trigger,
-                dry_run=item.dry_run,
-                detail=detail,
-            )
-        return payloads.judgement(
-            vehicle=self.vehicle_id,
-            t=item.t,
-            trigger=item.trigger,
-            motors=item.motors,
-            action=item.action,
-            blocked_by=item.blocked_by,
-            reason=item.describe(),
-        )
+        return payloads.item(item, result, detail, vehicle=self.vehicle_id)
 
     def reader_stats(self) -> SourceStats | None:
         """The current reader's counts (the last one's after a bus failure)."""

@@ -23,7 +23,18 @@ FLOORS: tuple[tuple[str, ...], ...] = (
     ("model", "config"),
     ("io", "detect", "train"),
     ("respond", "core"),
-    ("sim", "sitl", "dataset", "analysis", "replay", "service", "monitor", "demo", "bench"),
+    (
+        "sim",
+        "sitl",
+        "dataset",
+        "analysis",
+        "replay",
+        "service",
+        "monitor",
+        "demo",
+        "campaign",
+        "bench",
+    ),
     ("cli", "__main__"),
 )
 RANK = {room: (f, i) for f, rooms in enumerate(FLOORS) for i, room in enumerate(rooms)}

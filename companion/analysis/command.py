@@ -1,5 +1,7 @@
-"""``companion evaluate``: the thesis' accuracy study (``accuracy``) and the detection benchmark
-(``detection``), each a sub-subcommand beside the code it drives.
+"""``companion evaluate``: the thesis' accuracy study (``accuracy``), the detection benchmark
+(``detection``) and the fault-injection campaign (``faults``), each a sub-subcommand beside the
+code it drives (the campaign's in :mod:`companion.campaign`, a floor above: named here by its
+module path only, imported when run).
 
 ``companion --help`` imports this module for its options, so it imports nothing heavy.
 """
@@ -21,6 +23,11 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "companion.analysis.detection_command",
         "the detection benchmark: every simulated condition, onset and profile over many seeds; "
         "our detector against the thesis' threshold, a static model and PX4's motor-failure check",
+    ),
+    "faults": (
+        "companion.campaign.command",
+        "the fault-injection campaign: stalls, silent or duplicated ESCs, spoofed vehicle, clock "
+        "steps, lost links, full disk, garbage x 5 flight phases x real faults, in virtual time",
     ),
 }
 

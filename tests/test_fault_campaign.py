@@ -23,7 +23,14 @@ import pytest
 from companion.campaign.modes import FAULT_MOTOR, FAULTS, MODES
 from companion.campaign.phases import PHASES
 from companion.campaign.report import Row, judge, summarise, table
-from companion.campaign.runner import Run, Scenario, run_campaign, scenarios
+from companion.campaign.runner import (
+    Run,
+    Scenario,
+    run_campaign,
+    run_from_json,
+    run_to_json,
+    scenarios,
+)
 from companion.campaign.world import AT, FAULT_DELAY_S, World
 from companion.detect.stream import Pipeline
 
@@ -105,6 +112,13 @@ def test_the_table_has_a_row_per_mode(campaign: tuple[list[Run], dict[str, Row]]
     text = table(rows, 1)
     for mode in MODES:
         assert f"| {mode} | 1 |" in text
+
+
+def test_the_runs_file_gives_the_same_table(campaign: tuple[list[Run], dict[str, Row]]) -> None:
+    runs, rows = campaign
+    back = [run_from_json(run_to_json(r)) for r in runs]
+    assert back == runs
+    assert table(summarise(back), 1) == table(rows, 1)
 
 
 def test_a_scenario_is_deterministic_whatever_the_jobs() -> None:

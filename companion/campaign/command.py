@@ -47,7 +47,8 @@ examples:
   companion evaluate faults --seeds 1                  # every scenario once (what CI runs)
   companion evaluate faults                            # the full size: 20 seeds
   companion evaluate faults --modes "stall 0.2 s" "silent ESC" --phases descent --seeds 5
-  companion evaluate faults --markdown faults.md --json faults.json"""
+  companion evaluate faults --markdown faults.md --json faults.json --runs runs.jsonl
+  companion evaluate faults --report runs.jsonl             # the table of a saved (partial) run"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -100,6 +101,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--json", type=Path, metavar="FILE", help="every mode's counts and delays")
     parser.add_argument("--markdown", type=Path, metavar="FILE", help="the table, for docs")
+    parser.add_argument(
+        "--runs",
+        type=Path,
+        metavar="FILE",
+        help="every run's outcome, a JSON line each, written as it ends (a "
+        "long campaign stopped early keeps what it did)",
+    )
+    parser.add_argument(
+        "--report",
+        type=Path,
+        metavar="FILE",
+        help="run nothing: the table of a --runs file (a whole campaign or the part that ran)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -108,18 +122,47 @@ def run(args: argparse.Namespace) -> int:
         print("companion evaluate faults: --seeds and --jobs must be at least 1", file=sys.stderr)
         return 2
     from companion.campaign.report import as_json, summarise, table  # noqa: PLC0415
-    from companion.campaign.runner import run_campaign, scenarios  # noqa: PLC0415
+    from companion.campaign.runner import (  # noqa: PLC0415
+        run_campaign,
+        run_from_json,
+        run_to_json,
+        scenarios,
+    )
+
+    if args.report is not None:
+        try:
+            lines = args.report.read_text().splitlines()
+            saved = [run_from_json(line) for line in lines if line.strip()]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(
+                f"companion evaluate faults: {args.report}: not a runs file: {exc}", file=sys.stderr
+            )
+            return 2
+        rows = summarise(saved)
+        n_seeds = len({r.seed for r in saved})
+        print(table(rows, n_seeds))
+        problems = [p for r in rows.values() for p in r.problems]
+        print(f"{len(saved)} runs from {args.report}; {len(problems)} missed targets")
+        for p in problems:
+            print(f"  MISSED {p}")
+        return 1 if problems else 0
 
     # the runs' own warnings (a recorder on a full disk) are what the modes are about: the
     # table reports them; the terminal stays for the progress
     logging.getLogger("companion").setLevel(logging.CRITICAL)
+    logging.getLogger("can").setLevel(logging.ERROR)  # each forked bus, "not shut down"
     faults = [None if f == "healthy" else f for f in args.faults]
     cells = scenarios(args.phases, args.modes, faults)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     start = time.monotonic()
     last = [start]
 
+    runs_file = None if args.runs is None else args.runs.open("w", encoding="utf-8")
+
     def progress(r: Run, done: int, total: int) -> None:
+        if runs_file is not None:
+            runs_file.write(run_to_json(r) + "\n")
+            runs_file.flush()
         now = time.monotonic()
         if args.quiet or (now - last[0] < 5.0 and done != total):
             return
@@ -137,7 +180,11 @@ def run(args: argparse.Namespace) -> int:
         f"{len(cells) * len(seeds)} runs, {args.jobs} at a time",
         file=sys.stderr,
     )
-    runs = list(run_campaign(cells, seeds, jobs=args.jobs, progress=progress))
+    try:
+        runs = list(run_campaign(cells, seeds, jobs=args.jobs, progress=progress))
+    finally:
+        if runs_file is not None:
+            runs_file.close()
     seconds = time.monotonic() - start
     rows = summarise(runs)
     text = table(rows, len(seeds))

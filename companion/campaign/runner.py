@@ -7,11 +7,14 @@ pipe. Deterministic: the same seed gives the same outcome, whatever ``jobs`` is.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import pickle
 import select
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +45,35 @@ class Run:
     outcome: Outcome
     seconds: float
     """Wall time of the run's own process."""
+
+
+def run_to_json(run: Run) -> str:
+    """One line of the runs file (``--runs``): the scenario, the seed, what it did."""
+    return json.dumps(
+        {
+            "scenario": dataclasses.asdict(run.scenario),
+            "seed": run.seed,
+            "seconds": run.seconds,
+            # asdict would count a Counter's (key, value) pairs as its elements
+            "outcome": {**dataclasses.asdict(run.outcome), "kinds": dict(run.outcome.kinds)},
+        }
+    )
+
+
+def run_from_json(line: str) -> Run:
+    """A line of the runs file back (:func:`run_to_json`)."""
+    d = json.loads(line)
+    o = d["outcome"]
+    out = Outcome(
+        **{
+            **o,
+            "actions": [(k, tr, tuple(m), t) for k, tr, m, t in o["actions"]],
+            "faults": [(m, t) for m, t in o["faults"]],
+            "blocked": [(tuple(m), why) for m, why in o["blocked"]],
+            "kinds": Counter(o["kinds"]),
+        }
+    )
+    return Run(Scenario(**d["scenario"]), int(d["seed"]), out, float(d["seconds"]))
 
 
 def scenarios(

@@ -174,10 +174,18 @@ STATUSTEXT_UNLIMITED: Final[frozenset[EventKind]] = frozenset(("fault", "common_
 every other kind of :data:`STATUSTEXT_EVENTS` is a state message, at most one a second per kind
 (:mod:`companion.core.statustext`: a flapping state becomes one line with a count)."""
 KEPT_EVENTS: Final[frozenset[EventKind]] = frozenset(
-    ("fault", "common_cause", "telemetry_lost", "not_monitoring")
+    (
+        "fault",
+        "common_cause",
+        "telemetry_lost",
+        "not_monitoring",
+        "sensor_invalid",
+        *NOT_MONITORING_EVENTS,
+    )
 )
-"""Events the operator must not lose: the MQTT outbox keeps them (with every action, ack and
-judgement of one of them) ahead of the rest, bounded and spooled to disk
+"""Events the operator must not lose (a fault, a motor or the whole bus no longer watched, a
+sensor not believed: a second node on its index): the MQTT outbox keeps them (with every
+action, ack and judgement of one of them) ahead of the rest, bounded and spooled to disk
 (:mod:`companion.io.mqtt.outbox`); every other event is dropped first when the outbox is full."""
 
 # --- what a fault is -------------------------------------------------------------------------

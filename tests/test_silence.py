@@ -10,6 +10,7 @@ falling at 4.0 m/s``; in virtual time a 150 ms gap on one ESC at -4 m/s did it.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 
@@ -18,10 +19,12 @@ import silence_scenarios as sc
 
 from companion.config.airframe import X500_V1
 from companion.config.response import ResponseSettings
+from companion.core import payloads
 from companion.core.assemble import build_stage
 from companion.core.session import Session
 from companion.detect.assessment import Event
 from companion.detect.stream import Pipeline
+from companion.monitor.validate import Rejection, check
 from companion.telemetry import EscReading, VehicleState
 from companion.util.looplag import LoopLag
 
@@ -155,6 +158,20 @@ def test_a_bus_silent_on_a_loop_that_kept_time_is_bus_silent() -> None:
     assert core.not_monitoring == "bus_silent"
     assert core.stats.bus_silences == 1
     assert core.pipeline.states() == ["telemetry_lost"] * 4
+
+
+@pytest.mark.parametrize("spell", ["service_stall", "bus_silent", ""])
+def test_the_status_says_the_whole_vehicles_blind_spell(spell: str) -> None:
+    # the retained status carries it (schema-valid), so the ground sees the stall or the dead
+    # bus for as long as it lasts, not only the one event
+    body = payloads.status(
+        vehicle="x500", t=10.0, states=["not_monitoring"] * 4, policy="parachute",
+        dry_run=False, throttle_source="raw_command", vehicle_state=None,
+        vehicle_state_stale=True, latched_action=None, not_monitoring=spell,
+    )  # fmt: skip
+    assert body["not_monitoring"] == (spell or None)
+    checked = check("companion/x500/status", json.dumps(body).encode())
+    assert not isinstance(checked, Rejection), checked
 
 
 def test_the_stage_never_acts_on_a_silence_no_longer_than_the_loops_lag() -> None:

@@ -35,6 +35,7 @@ from companion.detect.assessment import Event
 from companion.detect.stream import Pipeline
 from companion.io.mqtt.outbox import Outbox
 from companion.io.mqtt.publisher import encode_json
+from companion.kinds import ACTION_KINDS
 from companion.monitor.state import FleetState
 from companion.respond.stage import Action, Judgement
 from companion.service.recorder import FlightRecorder
@@ -223,7 +224,7 @@ class World:
         out.results = [
             p["result"]
             for p in self.broker.delivered + [i.payload for i in self.outbox.head(10**6)]
-            if p.get("kind") in ("land", "terminate", "parachute") and p.get("result")
+            if p.get("kind") in ACTION_KINDS and p.get("result")
         ]
         if self.recorder_failing:
             out.kinds["recorder_failing"] += 1

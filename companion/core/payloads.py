@@ -124,6 +124,7 @@ def status(
     mavlink: Mapping[str, Any] | None = None,
     recorder: Mapping[str, Any] | None = None,
     previous_faults: Sequence[Mapping[str, Any]] = (),
+    not_monitoring: str = "",
     version: str | None = None,
     now: datetime | None = None,
 ) -> dict[str, Any]:
@@ -152,6 +153,9 @@ def status(
         previous_faults: confirmed faults previous runs withheld under the ``advisory``
             policy and kept on disk (``motors``, ``reason``, ``time``): what a restart must
             not forget (docs/response.md "The advisory record"); [] for none.
+        not_monitoring: the whole vehicle's blind spell now, a common cause
+            (:data:`companion.kinds.NOT_MONITORING_EVENTS`: ``bus_silent``, ``service_stall``),
+            "" for none: sent as null.
         version: the service's version (default: the installed package's).
         now: the wall clock (default: now).
     """
@@ -186,6 +190,7 @@ def status(
             else None
         ),
         "previous_faults": [_previous(f) for f in previous_faults],
+        "not_monitoring": not_monitoring or None,
         "health": {
             "loop_lag_ms": num(loop_lag_ms),
             "loop_lag_max_ms": num(loop_lag_max_ms),

@@ -94,6 +94,7 @@ class ServiceReports:
             ),
             recorder=self.recorder.health if self.recorder is not None else None,
             previous_faults=self.advisory.status(),
+            not_monitoring=self.core.not_monitoring,
             version=service_version(),
         )
 

@@ -211,6 +211,33 @@ class WallClock:
         self._handles.clear()
 
 
+class NodeHub:
+    """A clock for the ESC nodes that hands every frame of their one shared bus end to each
+    of them: ``attach`` registers the node's handler here, and the hub itself is attached to
+    the real clock once. (The nodes only send on that end, and need not hear each other.)
+    python-can's virtual bus deep-copies every frame once per other end: with an end per node
+    that copying was a fifth of the demo's CPU and a quarter of a campaign run's (cProfile)."""
+
+    def __init__(self, clock: Clock, bus: can.BusABC) -> None:
+        self.clock = clock
+        self.handlers: list[Callable[[can.Message], None]] = []
+        clock.attach(bus, self._deliver)
+
+    def _deliver(self, msg: can.Message) -> None:
+        for handler in self.handlers:
+            handler(msg)
+
+    def now(self) -> float:
+        return self.clock.now()
+
+    def call_at(self, when: float, callback: Callable[[], None]) -> None:
+        self.clock.call_at(when, callback)
+
+    def attach(self, bus: can.BusABC, handler: Callable[[can.Message], None]) -> None:
+        del bus  # the shared end, attached once by the hub
+        self.handlers.append(handler)
+
+
 def raw_command_filter() -> can.typechecking.CanFilters:
     """Acceptance filter of RawCommand message frames only (what a node's controller needs)."""
     return [{"can_id": RAW_COMMAND_ID << 8, "can_mask": 0xFFFF80, "extended": True}]

@@ -57,7 +57,14 @@ from companion.sim.mission import Leg, Mission
 from companion.sim.physics import Sample
 from companion.sim.trajectory import DISARMED, LAND, LANDED, TAKEOFF
 from companion.sim.vehicle_motors import _column
-from companion.sitl.esc_nodes import Clock, EscNodeConfig, SimEscNode, WallClock, start_nodes
+from companion.sitl.esc_nodes import (
+    Clock,
+    EscNodeConfig,
+    NodeHub,
+    SimEscNode,
+    WallClock,
+    start_nodes,
+)
 from companion.sitl.mock_px4 import MockPx4, MockVehicleState
 
 FC_NODE_ID: Final = 1
@@ -361,31 +368,6 @@ class MockVehicle:
         return _column(self._last, 0, motor), float(self.loop.u[0, motor])
 
 
-class _NodeHub:
-    """A clock for the ESC nodes that hands every frame of their one shared bus end to each
-    of them: ``attach`` registers the node's handler here, and the hub itself is attached to
-    the real clock once. (The nodes only send on that end, and need not hear each other.)"""
-
-    def __init__(self, clock: Clock, bus: can.BusABC) -> None:
-        self.clock = clock
-        self.handlers: list[Callable[[can.Message], None]] = []
-        clock.attach(bus, self._deliver)
-
-    def _deliver(self, msg: can.Message) -> None:
-        for handler in self.handlers:
-            handler(msg)
-
-    def now(self) -> float:
-        return self.clock.now()
-
-    def call_at(self, when: float, callback: Callable[[], None]) -> None:
-        self.clock.call_at(when, callback)
-
-    def attach(self, bus: can.BusABC, handler: Callable[[can.Message], None]) -> None:
-        del bus  # the shared end, attached once by the hub
-        self.handlers.append(handler)
-
-
 class VehicleBus:
     """The vehicle's ESC nodes and its flight controller's RawCommand on a virtual channel.
 
@@ -413,11 +395,11 @@ class VehicleBus:
         configs = [EscNodeConfig(ESC_NODE_BASE + i, i) for i in range(n)]
         # the nodes' bus has no acceptance filter: a filtered virtual bus reads a stray
         # frame as "nothing waiting", which stalls VirtualClock.deliver (sitl/virtual_aircraft.py).
-        # All the nodes share one end of it (_NodeHub): python-can's virtual bus deep-copies
+        # All the nodes share one end of it (NodeHub): python-can's virtual bus deep-copies
         # every frame once per other end, and with an end per node that copying was a fifth
         # of the demo's CPU (cProfile), enough to make the real-time demo fall seconds behind.
         shared = self.bus()
-        self._hub = _NodeHub(clock, shared)
+        self._hub = NodeHub(clock, shared)
         self.nodes: list[SimEscNode] = start_nodes(
             configs, lambda: shared, self._hub, seed=seed, motors=vehicle
         )

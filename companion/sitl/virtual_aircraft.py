@@ -46,6 +46,7 @@ from companion.io.dronecan.can_bus import TelemetryDecoder, open_bus
 from companion.respond.stage import Action
 from companion.sitl.esc_nodes import (
     EscNodeConfig,
+    NodeHub,
     SimEscNode,
     VirtualClock,
     start_nodes,
@@ -155,7 +156,11 @@ class SimAircraft:
         # would stop draining a node's queue at the first stray frame and the RawCommands
         # behind it would arrive late (the node's keep-alive then stops its motor). The
         # nodes decode and ignore what is not a RawCommand, as a real ESC does.
-        self.nodes: list[SimEscNode] = start_nodes(configs, bus, self.clock, seed=seed)
+        # the nodes share one end of the bus (NodeHub: python-can deep-copies a frame per end)
+        shared = bus()
+        self._hub = NodeHub(self.clock, shared)
+        self._shared = shared
+        self.nodes: list[SimEscNode] = start_nodes(configs, lambda: shared, self._hub, seed=seed)
         self._bus = bus
         self.fc_bus = bus()
         self.companion_bus = bus()
@@ -192,7 +197,7 @@ class SimAircraft:
     def add_node(self, config: EscNodeConfig, at: float, *, seed: int = 99) -> SimEscNode:
         """Another ESC node (on a stand of its own) that boots at ``at`` and obeys the
         RawCommands like the others: a second node claiming an ESC index, or a rebooted ESC."""
-        node = SimEscNode(config, self._bus(), self.clock, seed=seed)
+        node = SimEscNode(config, self._shared, self._hub, seed=seed)
         self.nodes.append(node)
         self.clock.call_at(at, node.start)
         return node

@@ -52,7 +52,7 @@ def test_round_trip_at_full_precision(tmp_path: Path) -> None:
         for k, x in enumerate((*AWKWARD, NAN, INF, -INF)):
             r = EscReading(x, k % 4, x, -x, x * 3, x / 7, 2**40 + k, 127, x + 1e-9)
             sp = Setpoint(x, k % 4, x, NAN)
-            veh = VehicleState(x, k % 2 == 0, True, x, -x, "POSCTL ✈", "home", x)
+            veh = VehicleState(x, k % 2 == 0, True, x, -x, "POSCTL ✈", "home", x, x / 3)
             rec.reading(r)
             rec.setpoint(sp)
             rec.vehicle(veh)
@@ -72,6 +72,22 @@ def test_round_trip_at_full_precision(tmp_path: Path) -> None:
     assert isinstance(start, OtherRecord)
     assert start.fields["f32"] == float(np.float32(0.1))  # widened exactly
     assert start.fields["i64"] == 7
+
+
+def test_a_vehicle_line_without_the_commanded_speed_reads_as_unknown(tmp_path: Path) -> None:
+    # logs written before the commanded vertical speed was logged ("vzc") still read: NaN
+    with FlightRecorder(tmp_path, metadata={"vehicle": "x500"}, clock_wall=wall) as rec:
+        rec.vehicle(VehicleState(1.0, True, True, 20.0, -4.0, "POSCTL", "home", 1.0, -4.0))
+        log_path = rec.log_path
+    text = log_path.read_text()
+    assert '"vzc":-4.0' in text
+    old = log_path.with_name("old.jsonl")
+    old.write_text(text.replace(',"vzc":-4.0', ""))
+    new_state, old_state = records(log_path)[-1], records(old)[-1]
+    assert isinstance(new_state, VehicleState)
+    assert isinstance(old_state, VehicleState)
+    assert new_state.commanded_vertical_speed_m_s == -4.0
+    assert math.isnan(old_state.commanded_vertical_speed_m_s)
 
 
 def test_header_names_format_versions_and_model(tmp_path: Path) -> None:

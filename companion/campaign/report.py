@@ -6,10 +6,13 @@ A run is judged from what it did after the onset (:class:`~companion.campaign.wo
 - **false action**: any action in a healthy run; in a run with a real fault, an action before
   the fault or about other motors only;
 - **false fault**: a fault event in a healthy run, or on another motor than the faulty one;
-- **detected**: a fault event on the faulty motor after its onset (delay from the onset);
-  required wherever the mode leaves the fault observable (``Mode.blind`` empty);
-- **acted**: an action about the faulty motor (delay from the onset); required where the mode
-  lets a command through (``Mode.acts``) and the fault was detected;
+- **detected**: a fault event on the faulty motor after its onset (delay from the onset, on the
+  records' own stamps: when the evidence was there); required wherever the mode leaves the
+  fault observable (``Mode.blind`` empty);
+- **acted**: an action about the faulty motor (delay from the onset on the loop's clock: when
+  the command went out, a stall's wait included); required where the mode lets a command
+  through (``Mode.acts``) and the fault was detected, unless an interlock of the response
+  stage refused it and said why (below a parachute's safe height in the last metres);
 - **named**: every piece of the mode's evidence reported (never silence);
 - **pilot's screen**: at most one state STATUSTEXT per kind in any second;
 - **ground**: no kept MQTT event (fault, action, ack, not monitoring) dropped, and every event
@@ -155,9 +158,9 @@ def table(rows: dict[str, Row], seeds: int) -> str:
     """The Markdown table of docs/evaluation.md, a row per failure mode."""
     head = (
         "| failure mode | seeds | healthy runs | false actions | false faults | runs with a "
-        "fault | detected | delay s (median / max) | acted | not acted: interlock | observable "
-        "| named |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "fault | detected | detected after, s (median / max) | acted | acted after, s "
+        "(median / max) | not acted: interlock | observable | named |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for name, mode in MODES.items():
@@ -169,8 +172,8 @@ def table(rows: dict[str, Row], seeds: int) -> str:
         named = f"{r.named}/{r.runs}" + (f" ({', '.join(mode.evidence)})" if mode.evidence else "")
         lines.append(
             f"| {name} | {seeds} | {r.healthy_runs} | {r.false_actions} | {r.false_faults} | "
-            f"{r.fault_runs} | {r.detected} | {_delay(r.delays)} | {r.acted} | {blocked} | "
-            f"{seen} | {named} |"
+            f"{r.fault_runs} | {r.detected} | {_delay(r.delays)} | {r.acted} | "
+            f"{_delay(r.act_delays)} | {blocked} | {seen} | {named} |"
         )
     return head + "\n".join(lines) + "\n"
 

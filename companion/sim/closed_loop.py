@@ -194,6 +194,9 @@ class ClosedLoop:
         self.int_vel = z3.copy()  # north, east, up
         self.ev_prev = np.zeros((V, 2))
         self.u = np.zeros((V, M))
+        self.cmd_vu = np.zeros(V)
+        """The vertical speed set-point of the last control step (m/s, up): what PX4 sends as
+        POSITION_TARGET_LOCAL_NED's vz (the mock PX4 reports it)."""
         self.inflow = np.zeros((V, M))
         self.work = np.zeros((V, 4))
         self.step_i = 0
@@ -221,6 +224,7 @@ class ClosedLoop:
             tr.sp_vu,
             np.where(on_ground & (ph >= LAND), 0.0, tr.sp_vu) + k.z_p * (tr.sp_h - h),
         )
+        self.cmd_vu = cmd_vu
         e_vu = cmd_vu - mvu
         integ_up = armed & (~on_ground | (ph >= LAND))
         iv = self.int_vel

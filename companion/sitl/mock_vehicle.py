@@ -316,7 +316,10 @@ class MockVehicle:
         mode = {TAKEOFF: "TAKEOFF", LAND: "LAND", LANDED: "LAND"}.get(phase, "MISSION")
         if phase < TAKEOFF:
             mode = "READY"
-        state = MockVehicleState(armed, landed, max(0.0, h), climb, mode)
+        # the position controller's vertical speed set-point, as PX4 reports it; none once
+        # the aircraft falls (terminated, or under its parachute) or is disarmed
+        cmd = float(loop.cmd_vu[0]) if armed and self._fall is None else math.nan
+        state = MockVehicleState(armed, landed, max(0.0, h), climb, mode, cmd)
         attitude = tuple(float(x) for x in (*att, *rates))
         down = -h if self._fall is not None else float(pos[2])
         position = (float(pos[0]), float(pos[1]), down, float(vel[0]), float(vel[1]), -climb)

@@ -29,6 +29,7 @@ A file looks like this (long lines cut)::
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 from collections.abc import Iterator, Mapping
@@ -176,6 +177,9 @@ def vehicle_line(s: VehicleState) -> bytes:
             "vz": float(s.vertical_speed_m_s),
             "mode": str(s.mode),
             "hsrc": str(s.height_source),
+            # the flight controller's commanded vertical speed: the silent-ESC rule's evidence
+            # (NaN, written as NaN, when it set none); optional when read: older logs lack it
+            "vzc": float(s.commanded_vertical_speed_m_s),
         }
     )
 
@@ -321,6 +325,7 @@ class InputLogReader:
             return VehicleState(
                 g.num("t"), g.boolean("armed"), g.boolean("air"), g.num("h"), g.num("vz"),
                 g.text("mode"), g.text("hsrc"), g.num("st"),
+                commanded_vertical_speed_m_s=g.num("vzc") if "vzc" in obj else math.nan,
             )  # fmt: skip
         fields = {key: value for key, value in obj.items() if key not in RESERVED_KEYS}
         for key, value in fields.items():

@@ -112,8 +112,10 @@ def run_campaign(
         by_phase.setdefault(sc.phase, []).append(sc)
     total, done = len(cells) * len(seeds), 0
     with tempfile.TemporaryDirectory(prefix="companion-campaign-", dir=directory) as tmp:
-        for phase_name, group in by_phase.items():
-            for seed in seeds:
+        # seed by seed, every phase within a seed: a campaign stopped early (its --runs file)
+        # has whole seeds of every scenario
+        for seed in seeds:
+            for phase_name, group in by_phase.items():
                 world = World(
                     PHASES[phase_name],
                     seed,

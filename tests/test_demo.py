@@ -73,7 +73,9 @@ def milestones(summary: dict[str, Any]) -> list[str]:
 def parachute_demo(
     tmp_path_factory: pytest.TempPathFactory,
 ) -> Iterator[tuple[dict[str, Any], Heard, DemoRun, LiveView, io.StringIO]]:
-    """One demo run shared by the tests that read it (the broker lives as long)."""
+    """One demo run shared by the tests that read it (the broker lives as long): a confirmed
+    D2 on motor 1 at 20 m, acted on with the parachute. A lost blade in real time is flown by
+    the denied termination and the CLI run below, and into the parachute in virtual time."""
     mosquitto = Mosquitto(tmp_path_factory.mktemp("broker"))
     mosquitto.start()
     try:
@@ -89,7 +91,7 @@ def _parachute_demo(
     out = io.StringIO()
     view = LiveView(Console(file=out, force_terminal=True, width=140))
     options = DemoOptions(
-        fault="prop_loss",
+        fault="D2",
         motor=1,
         at_s=12.0,
         altitude_m=20.0,
@@ -110,7 +112,7 @@ def _parachute_demo(
     return summary, heard, runs[0], view, out
 
 
-def test_demo_prop_loss_parachute_end_to_end(
+def test_demo_d2_parachute_end_to_end(
     parachute_demo: tuple[dict[str, Any], Heard, DemoRun, LiveView, io.StringIO],
 ) -> None:
     summary, heard, run, _, _ = parachute_demo
@@ -139,9 +141,14 @@ def test_demo_prop_loss_parachute_end_to_end(
     check_payloads(heard)
     assert {"status", "motor", "event", "action"} <= heard.kinds()
     assert [p["motor"] for p in heard.of("event") if p["kind"] == "fault"][:1] == [1]
-    # issue 27, deliverable 5: the 10 Hz motor payloads carry every interval's extreme, so the
-    # confirming statistic's trace on a ground station reaches its threshold
+    # issue 27, deliverable 5 (seen in the dashboard on a demo with a confirmed D2): the
+    # confirming statistic's trace never reached its threshold line, because the 10 Hz motor
+    # payloads carried one sample of each interval. Measured on this run (seed 0): the heard
+    # ``value`` of motor 1's ``load.torque.150`` peaked at 0.0024 against a threshold of
+    # 0.081, its ``max`` at 0.102. The heard payloads' ``max`` must cross the threshold of the
+    # statistic that confirmed.
     fault = next(p for p in heard.of("event") if p["kind"] == "fault")
+    assert fault["motor"] == 1
     peaks = [
         s["max"]
         for p in heard.of("motor")
@@ -187,37 +194,6 @@ def test_replaying_the_demo_recording_reproduces_its_events(
 
 
 # -- no fault, a denied command ----------------------------------------------------------------
-
-
-def test_a_confirmed_d2_reaches_its_threshold_on_the_ground_station(tmp_path: Path) -> None:
-    """Issue 27, deliverable 5 (seen in the dashboard on a demo with a confirmed D2): the
-    confirming statistic's trace never reached its threshold line, because the 10 Hz motor
-    payloads carried one sample of each interval. Measured here on this run (seed 0): the
-    heard ``value`` of motor 1's ``load.torque.150`` peaked at 0.0024 against a threshold of
-    0.081, its ``max`` at 0.102. The heard payloads' ``max`` must cross the threshold of the
-    statistic that confirmed."""
-    mosquitto = Mosquitto(tmp_path / "broker")
-    mosquitto.start()
-    try:
-        options = DemoOptions(
-            fault="D2", motor=1, at_s=12.0, altitude_m=20.0, policy="parachute",
-            record=tmp_path / "rec", broker=mosquitto.url, speed=0.6,
-        )  # fmt: skip
-        _, heard, _ = fly(options, mosquitto.port)
-    finally:
-        mosquitto.kill()
-    fault = next(p for p in heard.of("event") if p["kind"] == "fault")
-    assert fault["motor"] == 1
-    stats = [
-        s
-        for p in heard.of("motor")
-        if p["motor"] == 1
-        for s in p["stats"]
-        if s["channel"] == fault["signal"]
-    ]
-    peaks = [s["max"] for s in stats if s.get("max") is not None]
-    assert peaks, "no motor payload carried its interval's max"
-    assert max(peaks) > fault["threshold"], (max(peaks), fault)
 
 
 def test_a_healthy_flight_sends_no_command(tmp_path: Path) -> None:

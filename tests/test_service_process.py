@@ -58,6 +58,14 @@ async def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> Non
         await asyncio.sleep(0.05)
 
 
+def restarted_and_confirmed(log: Path) -> bool:
+    """The second power-on has judged a fresh confirmation of the stopped motor latched and
+    has connected to the vehicle (the log holds both runs: the first connected once)."""
+    text = log.read_text(errors="replace")
+    latched = "fault (motor 2): no action (latched)" in text
+    return latched and text.count('"msg":"mavlink connected') >= 2
+
+
 def test_kill_9_loses_at_most_a_line_and_the_restart_does_not_resend(tmp_path: Path) -> None:
     port = free_udp_port()
     state = tmp_path / "state"
@@ -94,7 +102,12 @@ def test_kill_9_loses_at_most_a_line_and_the_restart_does_not_resend(tmp_path: P
                         again = start_service(params, state, log)
                         try:
                             await wait_for(lambda: relay.clients >= 1, 20, "the reconnect")
-                            await asyncio.sleep(8.0)  # warm-up and a fresh confirmation
+                            # the restart has confirmed the stopped motor afresh and knows the
+                            # vehicle: a command it would send goes out now (was a fixed 8 s)
+                            await wait_for(
+                                lambda: restarted_and_confirmed(log), 20, "a fresh confirmation"
+                            )
+                            await asyncio.sleep(1.0)
                         finally:
                             again.send_signal(signal.SIGTERM)
                             again.wait(timeout=20)

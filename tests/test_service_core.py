@@ -30,8 +30,9 @@ from companion.service.pilot_texts import PilotTexts
 from companion.sitl.virtual_aircraft import SimAircraft, flying
 from companion.telemetry import VehicleState
 
-FAULT_AT = 12.0
-"""The injected fault's onset (s): after take-off, the spool-up grace and the warm-up."""
+FAULT_AT = 8.0
+"""The injected fault's onset (s): after take-off, the spool-up grace and the warm-up (in the
+air at 1 s, the 5 s grace from arming at 0 s, every motor ``ok`` from about 3.1 s)."""
 
 
 @pytest.fixture(scope="module")

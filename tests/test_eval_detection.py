@@ -175,7 +175,7 @@ def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
             "evaluate",
             "detection",
             "--healthy-hours",
-            "0.2",
+            "0.1",  # one healthy run of each setup: the false-fault tables are filled
             "--bench-hours",
             "0.1",
             "--fault-seeds",
@@ -183,7 +183,7 @@ def test_command_end_to_end_on_a_tiny_plan(tmp_path: Path) -> None:
             "--calibration-hours",
             "0.8",  # the stand's 100 blocks at least (calibration.fit's minimum)
             "--fit-hours",
-            "0.5",
+            "0.25",  # one run of each kind (bench, random, flight) for the static model
             "--fault-seed0",
             "8000000",  # held apart from the evaluation's own range
             "--no-adaptation",

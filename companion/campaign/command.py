@@ -157,7 +157,16 @@ def run(args: argparse.Namespace) -> int:
     start = time.monotonic()
     last = [start]
 
-    runs_file = None if args.runs is None else args.runs.open("w", encoding="utf-8")
+    for out_path in (args.json, args.markdown):  # found now, not after an hour of runs
+        if out_path is not None and not out_path.parent.is_dir():
+            print(f"companion evaluate faults: {out_path}: no such directory "
+                  f"{out_path.parent}", file=sys.stderr)  # fmt: skip
+            return 2
+    try:
+        runs_file = None if args.runs is None else args.runs.open("w", encoding="utf-8")
+    except OSError as exc:
+        print(f"companion evaluate faults: {args.runs}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
 
     def progress(r: Run, done: int, total: int) -> None:
         if runs_file is not None:

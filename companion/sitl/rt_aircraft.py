@@ -27,9 +27,9 @@ from companion.sitl.esc_nodes import (
     raw_command_filter,
     start_nodes,
 )
+from companion.sitl.virtual_aircraft import FC_NODE_ID
 
 _channels = itertools.count()
-FC_NODE_ID = 1
 
 
 def rt_profile(t: float) -> float:

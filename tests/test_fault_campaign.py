@@ -121,15 +121,19 @@ def test_the_runs_file_gives_the_same_table(campaign: tuple[list[Run], dict[str,
     assert table(summarise(back), 1) == table(rows, 1)
 
 
-def test_a_scenario_is_deterministic_whatever_the_jobs() -> None:
+def test_a_scenario_is_deterministic_whatever_the_jobs(
+    campaign: tuple[list[Run], dict[str, Row]],
+) -> None:
+    # the same cells again, one at a time (the fixture ran them two at a time): the same outcomes
+    runs, _ = campaign
     cells = scenarios(["descent"], ["stall 0.2 s", "silent ESC"], [None, "prop_loss"])
-    one = {(r.scenario, r.seed): r.outcome for r in run_campaign(cells, [3], jobs=1)}
-    two = {(r.scenario, r.seed): r.outcome for r in run_campaign(cells, [3], jobs=2)}
-    assert one.keys() == two.keys()
-    for key, out in one.items():
-        assert out.actions == two[key].actions
-        assert out.faults == two[key].faults
-        assert out.kinds == two[key].kinds
+    again = {r.scenario: r.outcome for r in run_campaign(cells, [SEED], jobs=1)}
+    before = {r.scenario: r.outcome for r in runs if r.scenario in again}
+    assert before.keys() == again.keys()
+    for key, out in again.items():
+        assert out.actions == before[key].actions
+        assert out.faults == before[key].faults
+        assert out.kinds == before[key].kinds
 
 
 def test_the_operators_picture_after_a_60_s_broker_outage(tmp_path: Path) -> None:

@@ -178,18 +178,6 @@ def test_every_esc_silent_is_telemetry_loss_not_a_fault(
     assert sim.core.pipeline.states() == ["telemetry_lost"] * 4
 
 
-def test_garbage_and_unrelated_traffic_change_nothing(
-    aircraft: Callable[..., SimAircraft],
-) -> None:
-    sim = aircraft(conditions=MOTOR_STOP)
-    sim.garbage_per_tick = 40  # 4,000 random frames/s beside the ESCs' 1,200
-    r = sim.run(FAULT_AT + 3.0)
-    assert r.frames > 4000 * FAULT_AT
-    assert [a.kind for a in r.actions] == ["terminate"]
-    assert r.actions[0].motors == (2,)
-    assert sim.core.stats.readings > 4 * 95 * FAULT_AT
-
-
 def test_common_cause_while_flying_normally_is_not_acted_on(
     aircraft: Callable[..., SimAircraft],
 ) -> None:

@@ -29,7 +29,7 @@ from pymavlink.dialects.v20 import common as mav2
 from companion.io.mavlink.commands import mav_result
 from companion.io.mavlink.gate import Address, GateEvent, SourceGuard
 from companion.io.mavlink.state import EMIT_EVERY_S, StateTracker, track_message
-from companion.kinds import ACTION_COMMANDS
+from companion.kinds import ACTION_COMMANDS, PARACHUTE_ACTION_RELEASE
 from companion.sitl.mock_px4 import MockPx4, MockVehicleState
 from companion.telemetry import VehicleState
 
@@ -37,7 +37,6 @@ VEHICLE_ADDRESS: Address = ("127.0.0.1", 14550)
 """Where the vehicle's datagrams come from (mavlink-router's port on the Pi)."""
 COMPANION_ID = (1, 191)
 """The companion's MAVLink system and component id (MAV_COMP_ID_ONBOARD_COMPUTER)."""
-_PARACHUTE_RELEASE = 2.0  # PARACHUTE_ACTION.PARACHUTE_RELEASE, as io/mavlink/calls.py sends it
 _TERMINATE = 1.0
 
 
@@ -133,7 +132,9 @@ class VirtualLink:
             self.counts.lost += 1
             return None
         command = ACTION_COMMANDS[kind]
-        param1 = {"terminate": _TERMINATE, "parachute": _PARACHUTE_RELEASE}.get(kind, 0.0)
+        param1 = {"terminate": _TERMINATE, "parachute": float(PARACHUTE_ACTION_RELEASE)}.get(
+            kind, 0.0
+        )
         component = self.guard.parachute_component_id if kind == "parachute" else 1
         msg = self._out.command_long_encode(
             self.guard.system_id, component, command, 0, param1, 0, 0, 0, 0, 0, 0

@@ -18,14 +18,12 @@
  *   any other call on the same Stream raises RuntimeError instead of racing.
  * Everything Python-facing that is not hot lives in companion/model/predictor.py.
  */
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
+#include "module_shared.h"
+
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
-
-#include "cmp_rnn.h"
 
 #ifndef CMP_BUILD_FLAGS
 #define CMP_BUILD_FLAGS "unknown"
@@ -36,14 +34,14 @@
 
 #define GIL_RELEASE_BATCH 128
 
-static void *aligned_new(size_t bytes) {
+void *cmp_aligned_new(size_t bytes) {
     void *p = NULL;
     if (bytes == 0) bytes = CMP_ALIGN_BYTES;
     if (posix_memalign(&p, CMP_ALIGN_BYTES, bytes) != 0) return NULL;
     return p;
 }
 
-static PyObject *status_error(cmp_status st, const char *what) {
+PyObject *cmp_status_error(cmp_status st, const char *what) {
     PyObject *exc = st == CMP_E_ISA ? PyExc_RuntimeError : PyExc_ValueError;
     PyErr_Format(exc, "%s: %s", what, cmp_status_str(st));
     return NULL;
@@ -51,12 +49,7 @@ static PyObject *status_error(cmp_status st, const char *what) {
 
 /* ------------------------------------------------------------------ Kernel */
 
-typedef struct {
-    PyObject_HEAD
-    cmp_model model;
-    float *arena;
-    float *work;
-} KernelObject;
+/* KernelObject: module_shared.h (the engine's binding reads its model) */
 
 static void Kernel_dealloc(KernelObject *self) {
     free(self->arena);
@@ -171,22 +164,22 @@ static PyObject *Kernel_new(PyTypeObject *type, PyObject *args, PyObject *kwds) 
     cmp_status st;
     const size_t need = cmp_model_arena_floats(&spec, &st);
     if (st != CMP_OK) {
-        status_error(st, "model");
+        cmp_status_error(st, "model");
         goto fail;
     }
     self = (KernelObject *)type->tp_alloc(type, 0);
     if (!self) goto fail;
-    self->arena = aligned_new(need * sizeof(float));
+    self->arena = cmp_aligned_new(need * sizeof(float));
     if (!self->arena) {
         PyErr_NoMemory();
         goto fail;
     }
     st = cmp_model_init(&self->model, &spec, self->arena, need, (cmp_isa)isa);
     if (st != CMP_OK) {
-        status_error(st, "model");
+        cmp_status_error(st, "model");
         goto fail;
     }
-    self->work = aligned_new(cmp_work_floats(&self->model) * sizeof(float));
+    self->work = cmp_aligned_new(cmp_work_floats(&self->model) * sizeof(float));
     if (!self->work) {
         PyErr_NoMemory();
         goto fail;
@@ -265,7 +258,7 @@ static PyObject *Kernel_predict(KernelObject *self, PyObject *const *args, Py_ss
     if (batch >= GIL_RELEASE_BATCH) {
         /* Without the GIL another thread may run this kernel at the same time: it gets
          * scratch of its own (one allocation per large batch, not per prediction). */
-        float *work = aligned_new(cmp_work_floats(&self->model) * sizeof(float));
+        float *work = cmp_aligned_new(cmp_work_floats(&self->model) * sizeof(float));
         if (!work) {
             PyBuffer_Release(&w);
             PyBuffer_Release(&o);
@@ -282,7 +275,7 @@ static PyObject *Kernel_predict(KernelObject *self, PyObject *const *args, Py_ss
     }
     PyBuffer_Release(&w);
     PyBuffer_Release(&o);
-    if (st != CMP_OK) return status_error(st, thesis ? "thesis kernel" : "predict");
+    if (st != CMP_OK) return cmp_status_error(st, thesis ? "thesis kernel" : "predict");
     Py_RETURN_NONE;
 }
 
@@ -309,7 +302,7 @@ static PyObject *Kernel_time(KernelObject *self, PyObject *const *args, Py_ssize
     Py_buffer w, o;
     if (get_batch(self, args[0], args[1], &w, &o) != 0) return NULL;
     const size_t batch = (size_t)w.shape[0];
-    float *work = aligned_new(cmp_work_floats(&self->model) * sizeof(float)); /* see predict */
+    float *work = cmp_aligned_new(cmp_work_floats(&self->model) * sizeof(float)); /* see predict */
     if (!work) {
         PyBuffer_Release(&w);
         PyBuffer_Release(&o);
@@ -327,7 +320,7 @@ static PyObject *Kernel_time(KernelObject *self, PyObject *const *args, Py_ssize
     free(work);
     PyBuffer_Release(&w);
     PyBuffer_Release(&o);
-    if (st != CMP_OK) return status_error(st, thesis ? "thesis kernel" : "time");
+    if (st != CMP_OK) return cmp_status_error(st, thesis ? "thesis kernel" : "time");
     return PyFloat_FromDouble((t1 - t0) * 1e-9);
 }
 
@@ -385,7 +378,7 @@ static PyGetSetDef Kernel_getset[] = {
     {NULL, NULL, NULL, NULL, NULL},
 };
 
-static PyTypeObject KernelType = {
+PyTypeObject KernelType = {
     PyVarObject_HEAD_INIT(NULL, 0).tp_name = "companion._rnn.Kernel",
     .tp_basicsize = sizeof(KernelObject),
     .tp_dealloc = (destructor)Kernel_dealloc,
@@ -444,7 +437,7 @@ static PyObject *Stream_create(KernelObject *kernel, int n_motors, int input_fil
     if (!self) return NULL;
     self->busy = 0;
     const size_t bytes = cmp_stream_bytes(&kernel->model, n_motors, input_filter);
-    self->mem = aligned_new(bytes);
+    self->mem = cmp_aligned_new(bytes);
     if (!self->mem) {
         self->kernel = NULL;
         Py_DECREF(self);
@@ -460,7 +453,7 @@ static PyObject *Stream_create(KernelObject *kernel, int n_motors, int input_fil
     if (st == CMP_OK) st = cmp_stream_set_anchor_period(&self->stream, anchor_period);
     if (st != CMP_OK) {
         Py_DECREF(self);
-        return status_error(st, "stream");
+        return cmp_status_error(st, "stream");
     }
     return (PyObject *)self;
 }
@@ -501,7 +494,7 @@ static PyObject *Stream_push(StreamObject *self, PyObject *const *args, Py_ssize
     float out[CMP_N_OUT];
     cmp_status st = cmp_stream_push(&self->stream, (int)motor, v[0], (float)v[1], (float)v[2],
                                     (float)v[3], (float)v[4], (float)v[5], out);
-    if (st != CMP_OK) return status_error(st, "push");
+    if (st != CMP_OK) return cmp_status_error(st, "push");
     PyObject *t = PyTuple_New(CMP_N_OUT);
     if (!t) return NULL;
     for (int i = 0; i < CMP_N_OUT; i++) {
@@ -635,7 +628,7 @@ static PyObject *Stream_push_many(StreamObject *self, PyObject *const *args, Py_
     PyBuffer_Release(&bv);
     PyBuffer_Release(&bt);
     PyBuffer_Release(&bm);
-    if (st != CMP_OK) return status_error(st, "push_many");
+    if (st != CMP_OK) return cmp_status_error(st, "push_many");
     Py_RETURN_NONE;
 fail_o:
     PyBuffer_Release(&bo);
@@ -766,7 +759,8 @@ PyMODINIT_FUNC PyInit__rnn(void) {
         PyModule_AddIntConstant(m, "ISA_AUTO", CMP_ISA_AUTO) < 0 ||
         PyModule_AddIntConstant(m, "ISA_BASELINE", CMP_ISA_BASELINE) < 0 ||
         PyModule_AddIntConstant(m, "ISA_AVX2", CMP_ISA_AVX2) < 0 ||
-        PyModule_AddIntConstant(m, "ISA_AVX512", CMP_ISA_AVX512) < 0) {
+        PyModule_AddIntConstant(m, "ISA_AVX512", CMP_ISA_AVX512) < 0 ||
+        cmp_engine_module_add(m) < 0) {
         Py_DECREF(m);
         return NULL;
     }

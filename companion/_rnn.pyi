@@ -84,3 +84,66 @@ class Kernel:
         anchor_throttle: float = 0.1,
         anchor_period: int = 0,
     ) -> Stream: ...
+
+EventTuple = tuple[float, int, int, int, float, float, int, int]
+"""(t, motor, kind, signal, value, threshold, reason, motors)"""
+
+class Engine:
+    def __init__(
+        self, kernel: Kernel, params: dict[str, object], channels: list[tuple[object, ...]]
+    ) -> None: ...
+    def reading(
+        self,
+        paired: bool,
+        motor: int,
+        t: float,
+        throttle: float,
+        age: float,
+        rpm: float,
+        voltage: float,
+        current: float,
+        temperature: float,
+        error_count: int | None,
+        flags: int,
+        node: int,
+        /,
+    ) -> tuple[
+        int,
+        int,
+        float,
+        float,
+        tuple[float, float, float, float],
+        tuple[float, float, float, float],
+        tuple[float, float, float],
+        tuple[float, ...],
+        list[EventTuple],
+    ]: ...
+    def setpoint(
+        self, motor: int, t: float, throttle: float, timeouts: bool, /
+    ) -> list[EventTuple]: ...
+    def tick(self, t: float, /) -> list[EventTuple]: ...
+    def run(self, inputs: Any, assessments: Any, stats: Any, /) -> tuple[int, bytes]: ...
+    def params(self) -> dict[str, object]: ...
+    def channels(self) -> list[tuple[int, int, int, bool, bool, float, float]]: ...
+    def fault_detail(self, motor: int, /) -> tuple[int, int, tuple[float, ...]] | None: ...
+    def reading_period(self, motor: int, /) -> float: ...
+    def states(self) -> list[tuple[int, int]]: ...
+    def counters(self) -> dict[str, int]: ...
+
+ENGINE_STATES: tuple[str, ...]
+ENGINE_REASONS: tuple[str, ...]
+ENGINE_EVENTS: dict[int, str]
+ENGINE_PARAMS: tuple[str, ...]
+ENGINE_LAYOUT: dict[str, tuple[int, dict[str, int]]]
+SIG_NONE: int
+SIG_STALL: int
+IN_READING: int
+IN_SAMPLE: int
+IN_SETPOINT: int
+IN_SETPOINT_ELSEWHERE: int
+IN_TICK: int
+INF_ERROR_COUNT: int
+INF_CONFLICT: int
+INF_NODE_CHANGED: int
+ENGINE_MAX_MOTORS: int
+ENGINE_RATE_READINGS: int

@@ -8,6 +8,7 @@ Each check is a function over parsed source, so the tests below also prove that 
 from __future__ import annotations
 
 import ast
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -59,7 +60,9 @@ LONG_FILES: dict[str, str] = {
 }
 LONG_FUNCTIONS: dict[str, str] = {
     "sim/flight.py:simulate_flight": "the simulator: the flight loop reads top to bottom",
-    "detect/stream.py:Pipeline._assess": "a detector body, replaced whole by the compiled engine",
+    "detect/oracle.py:OraclePipeline._assess": (
+        "the oracle: one reading's rules top to bottom, in the order of the engine's assess()"
+    ),
 }
 BATCH_BODY = "detect/batch.py"  # the other detector body: its functions are exempt as well
 
@@ -159,6 +162,24 @@ def _modules() -> list[tuple[str, str]]:
 def test_every_import_runs_downward() -> None:
     found = [f for rel, src in _modules() for f in import_findings(rel, src)]
     assert not found, "\n".join(map(str, found))
+
+
+def test_no_production_path_decides_in_python() -> None:
+    # the Python rules are the engine's oracle (issue "one compiled engine"): only the tests,
+    # the parity command and the speed scripts that time the old path beside the new read them
+    allowed = {
+        "detect/oracle.py",
+        "bench/speed/detect_speed.py",
+        "bench/speed/replay_speed.py",
+        "analysis/parity.py",
+    }
+    found = [
+        rel
+        for rel, src in _modules()
+        if rel not in allowed
+        and re.search(r"^\s*(from|import) companion\.detect\.oracle", src, re.M)
+    ]
+    assert not found, f"these import the oracle: {found}"
 
 
 def test_no_file_or_function_too_long() -> None:

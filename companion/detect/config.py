@@ -29,6 +29,9 @@ SIGNAL_INDEX: Final[Mapping[str, int]] = {
 }
 """Where a signal sits in its source's per-reading errors (``load`` has two: ``torque`` and
 ``emf``)."""
+SOURCE_CODE: Final[Mapping[str, int]] = {"one_step": 0, "free_run": 1, "load": 2, "thermal": 3}
+"""A channel's source, as the index of its per-reading errors (the oracle's ``_assess``, the
+engine's ``CMP_SRC_*``)."""
 LOAD_SIGNALS: Final = ("torque", "emf")
 """The signals of the ``load`` source, and only of it."""
 THERMAL_SIGNAL: Final = "temperature"

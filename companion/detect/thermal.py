@@ -173,6 +173,19 @@ def thermal_errors(
     return out
 
 
+def step_constants(model: ThermalModel) -> tuple[float, float, float, float, float]:
+    """What a reading's step reads of the model: the loss's drive ``f / C``, ``1 / (R_th C)``,
+    the smoothing, the reset gap and the settling time (the :class:`ThermalState`'s and the
+    compiled engine's, ``cext/cmp_engine.c``)."""
+    return (
+        model.loss_fraction / model.capacity_j_per_k,
+        1.0 / (model.resistance_k_per_w * model.capacity_j_per_k),
+        model.smoothing_s,
+        model.reset_gap_s,
+        model.settle_s,
+    )
+
+
 class ThermalState:
     """One motor's thermal model, a reading at a time (equal to :func:`thermal_errors`)."""
 
@@ -195,11 +208,7 @@ class ThermalState:
     def __init__(self, model: ThermalModel) -> None:
         # the constants as the step reads them (the pipeline pushes every reading of every
         # motor: docs/performance.md)
-        self._loss_c = model.loss_fraction / model.capacity_j_per_k
-        self._inv_rc = 1.0 / (model.resistance_k_per_w * model.capacity_j_per_k)
-        self._tau = model.smoothing_s
-        self._reset = model.reset_gap_s
-        self._settle = model.settle_s
+        self._loss_c, self._inv_rc, self._tau, self._reset, self._settle = step_constants(model)
         self._start = NAN
         self._sum = 0.0
         self._n = 0

@@ -10,7 +10,7 @@ C, where it costs nothing; errors are ValueError/TypeError subclasses that name 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -223,6 +223,14 @@ class Predictor:
             self._check_thesis()
         out = self._out(windows)
         return float(self._kernel.time(windows, out, n_iter, thesis))
+
+    def engine(
+        self, params: Mapping[str, object], channels: Sequence[tuple[object, ...]]
+    ) -> _rnn.Engine:
+        """The compiled detector engine over this model (``cext/cmp_engine.h``): built by
+        :func:`companion.detect.engine.engine_config` from a calibration, which is the one
+        place its params are made."""
+        return _rnn.Engine(self._kernel, dict(params), list(channels))
 
     def stream(
         self,

@@ -1,0 +1,25 @@
+/* module_shared.h - what the binding's C files share (not part of any API). */
+#ifndef CMP_MODULE_SHARED_H
+#define CMP_MODULE_SHARED_H
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include "cmp_rnn.h"
+
+typedef struct {
+    PyObject_HEAD
+    cmp_model model;
+    float *arena;
+    float *work;
+} KernelObject;
+
+extern PyTypeObject KernelType;
+
+void *cmp_aligned_new(size_t bytes);
+PyObject *cmp_status_error(cmp_status st, const char *what);
+/* engine_module.c: adds Engine and the engine's vocabularies to the module (0, or -1 with an
+ * exception set) */
+int cmp_engine_module_add(PyObject *module);
+
+#endif

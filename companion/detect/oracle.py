@@ -10,9 +10,9 @@ readings with the newest set-point, the compiled one-step and free-running strea
 smoothing, thresholds and the state machine. No I/O and no clock: time comes with the samples.
 :mod:`companion.detect.batch` is the same detector over whole arrays (its docstring has the
 rules); the tests hold the two together, decision for decision, and the rules both ask
-(spinning, command lost, confirmed, the common-cause quorum) are written once, in :mod:`companion.detect.rules`. The records it returns are in
-:mod:`companion.detect.assessment`; what it keeps per motor, with the set-point pairing, in
-:mod:`companion.detect.motor_memory`.
+(spinning, command lost, confirmed, the common-cause quorum) are written once, in
+:mod:`companion.detect.rules`. The records it returns are in :mod:`companion.detect.assessment`;
+what it keeps per motor, with the set-point pairing, in :mod:`companion.detect.motor_memory`.
 
 Live streams fail in ways clean recordings do not, and none of them may become a fault or a
 silent detector:

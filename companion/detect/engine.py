@@ -21,6 +21,7 @@ import math
 from typing import Final
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from companion import _rnn
 from companion.detect.batch import FREE_RUN_OUTPUTS, MIN_OTHERS
@@ -28,7 +29,7 @@ from companion.detect.calibration import Calibration
 from companion.detect.config import SIGNAL_INDEX, SOURCE_CODE
 from companion.detect.load import LoadConstants
 from companion.detect.thermal import step_constants
-from companion.kinds import REASONS, STATES
+from companion.errors import InputError
 from companion.model.predictor import Predictor, closed_loop_mask
 
 ERROR_HISTORY_MARGIN: Final = 4.0
@@ -195,11 +196,45 @@ def engine_config(
     return params, channels
 
 
-def state_name(code: int) -> str:
-    """The engine's state code as :data:`companion.kinds.STATES` names it."""
-    return STATES[code]
+def sample_inputs(
+    t: ArrayLike,
+    motor: ArrayLike,
+    throttle: ArrayLike,
+    measured: ArrayLike,
+    *,
+    setpoint_age: ArrayLike | None = None,
+    error_count: ArrayLike | None = None,
+) -> NDArray[np.void]:
+    """Paired readings (``SAMPLE`` inputs) from columns, in the order given: time (s), motor,
+    the set-point, (n, 4) rpm, V, A, degC, and optionally the set-point's age (default 0, as
+    the simulator's) and the ESC's error counter.
 
-
-def reason_name(code: int) -> str:
-    """The engine's reason code as :data:`companion.kinds.REASONS` names it."""
-    return REASONS[code]
+    Raises:
+        InputError: the columns' lengths differ (each is named).
+    """
+    t_ = np.asarray(t, np.float64)
+    cols = {
+        "motor": np.asarray(motor),
+        "throttle": np.asarray(throttle, np.float64),
+        "measured": np.asarray(measured, np.float64).reshape(-1, 4),
+    }
+    if setpoint_age is not None:
+        cols["setpoint_age"] = np.asarray(setpoint_age, np.float64)
+    if error_count is not None:
+        cols["error_count"] = np.asarray(error_count, np.int64)
+    for name, col in cols.items():
+        if len(col) != len(t_):
+            raise InputError(f"sample_inputs: {name} has {len(col)} rows, t has {len(t_)}")
+    out = np.zeros(len(t_), INPUT_DTYPE)
+    out["kind"] = SAMPLE
+    out["t"] = t_
+    out["motor"] = cols["motor"]
+    out["throttle"] = cols["throttle"]
+    for k, name in enumerate(("rpm", "voltage", "current", "temperature")):
+        out[name] = cols["measured"][:, k]
+    out["age"] = cols.get("setpoint_age", 0.0)
+    out["node"] = -1
+    if "error_count" in cols:
+        out["error_count"] = cols["error_count"]
+        out["flags"] = HAS_ERROR_COUNT
+    return out

@@ -97,6 +97,8 @@ class Pipeline:
         self._diagnoses: list[Diagnosis | None] = [None] * self.n_motors
         self.rejected = 0
         """Readings refused before any processing (unknown motor index)."""
+        self._step_out = np.empty(0, ASSESSMENT_DTYPE)
+        self._step_stats = np.empty((0, len(self.channels)))
 
     @classmethod
     def from_files(
@@ -208,40 +210,56 @@ class Pipeline:
 
     def run(self, inputs: NDArray[np.void]) -> RunResult:
         """Every input of ``inputs`` (``INPUT_DTYPE`` records, in order) through the engine at
-        once: the same decisions as pushing them one at a time, without Python per input.
+        once: the same decisions as pushing them one at a time, without Python per input
+        (replay, calibration, the evaluations).
 
         Raises:
             InputError: an input's kind or motor is not one the engine takes (the record is
-                named; nothing is taken).
+                named; nothing is taken), or the records are not ``INPUT_DTYPE``.
         """
+        n = len(inputs)
+        return self._run(inputs, np.empty(n, ASSESSMENT_DTYPE), np.empty((n, len(self.channels))))
+
+    def step(self, inputs: NDArray[np.void]) -> RunResult:
+        """One tick's inputs (the newest readings and set-points of every ESC) through the
+        engine: :meth:`run` on buffers kept between calls (the live path's entry; the result's
+        arrays are views of them, valid until the next call)."""
+        n = len(inputs)
+        if len(self._step_out) < n:
+            self._step_out = np.empty(n, ASSESSMENT_DTYPE)
+            self._step_stats = np.empty((n, len(self.channels)))
+        return self._run(inputs, self._step_out, self._step_stats)
+
+    def _run(
+        self, inputs: NDArray[np.void], out: NDArray[np.void], stats: NDArray[np.float64]
+    ) -> RunResult:
         if inputs.dtype != INPUT_DTYPE:
             raise InputError(f"run: inputs must be INPUT_DTYPE records, got {inputs.dtype}")
-        inputs = np.ascontiguousarray(inputs)
-        kinds = inputs["kind"]
-        n_read = int(np.count_nonzero((kinds == _rnn.IN_READING) | (kinds == _rnn.IN_SAMPLE)))
-        out = np.zeros(n_read, ASSESSMENT_DTYPE)
-        stats = np.empty((n_read, len(self.channels)), np.float64)
         try:
-            _, raw = self._engine.run(inputs, out, stats)
+            n_read, raw = self._engine.run(inputs, out, stats)
         except ValueError as e:
             raise InputError(str(e)) from None
-        records = np.frombuffer(raw, EVENT_DTYPE)
-        events = self._events(
-            [
-                (
-                    float(r["t"]),
-                    int(r["motor"]),
-                    int(r["kind"]),
-                    int(r["signal"]),
-                    float(r["value"]),
-                    float(r["threshold"]),
-                    int(r["reason"]),
-                    int(r["motors"]),
-                )
-                for r in records
-            ]
-        )
-        return RunResult(out, stats, events)
+        except TypeError:  # not contiguous: copied once
+            n_read, raw = self._engine.run(np.ascontiguousarray(inputs), out, stats)
+        events: tuple[Event, ...] = ()
+        if raw:
+            records = np.frombuffer(raw, EVENT_DTYPE)
+            events = self._events(
+                [
+                    (
+                        float(r["t"]),
+                        int(r["motor"]),
+                        int(r["kind"]),
+                        int(r["signal"]),
+                        float(r["value"]),
+                        float(r["threshold"]),
+                        int(r["reason"]),
+                        int(r["motors"]),
+                    )
+                    for r in records
+                ]
+            )
+        return RunResult(out[:n_read], stats[:n_read], events)
 
     # -- events ------------------------------------------------------------------------------
 

@@ -9,12 +9,14 @@
  *   flags, node) -> (state, reason, throttle, age, predicted, free_run, errors, stats, events)
  * setpoint(motor, t, throttle, timeouts) -> events;  tick(t) -> events
  *   events: a list of (t, motor, kind, signal, value, threshold, reason, motors).
- * run(inputs, assessments, stats) -> (readings, events): inputs a buffer of cmp_input records
- *   (ENGINE_LAYOUT gives their size and offsets), assessments a writable buffer of cmp_assessment
- *   records and stats a writable float64 buffer of n_chan per reading input; every input is
- *   checked first (a bad kind or motor raises ValueError naming the input, and nothing is
- *   taken); the GIL is released around the engine; events come back as bytes of cmp_event
- *   records. step and run are the same engine call: a flight fed one input at a time decides
+ * run(inputs, assessments, stats, event_ends=None) -> (readings, events): inputs a buffer
+ *   of cmp_input records (ENGINE_LAYOUT gives their size and offsets), assessments a writable
+ *   buffer of cmp_assessment records and stats a writable float64 buffer of n_chan per
+ *   reading input; every input is checked first (a bad kind or motor raises ValueError naming
+ *   the input, and nothing is taken); event_ends, a writable int64 buffer of one per input,
+ *   receives the number of events entered up to and including each input (which input
+ *   entered which event); the GIL is released around the engine; events come back as bytes
+ *   of cmp_event records. step and run are the same engine call: a flight fed one input at a time decides
  *   exactly as the whole flight at once.
  * companion/detect/engine.py is the Python side (the config, the records, the Pipeline).
  */
@@ -432,13 +434,14 @@ static int get_records(PyObject *obj, const char *name, size_t size, int writabl
 
 static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (engine_free(self) != 0) return NULL;
-    if (nargs != 3) {
-        PyErr_SetString(PyExc_TypeError, "run(inputs, assessments, stats)");
+    if (nargs != 3 && nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "run(inputs, assessments, stats, event_ends=None)");
         return NULL;
     }
     const cmp_engine_config *cfg = cmp_engine_config_of(self->engine);
     const size_t C = (size_t)cfg->n_chan;
-    Py_buffer bi, ba, bs;
+    Py_buffer bi, ba, bs, be;
+    const int ends = nargs == 4 && args[3] != Py_None;
     if (get_records(args[0], "inputs", sizeof(cmp_input), 0, &bi) < 0) return NULL;
     if (get_records(args[1], "assessments", sizeof(cmp_assessment), 1, &ba) < 0) {
         PyBuffer_Release(&bi);
@@ -447,6 +450,12 @@ static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_
     if (get_records(args[2], "stats", sizeof(double), 1, &bs) < 0) {
         PyBuffer_Release(&bi);
         PyBuffer_Release(&ba);
+        return NULL;
+    }
+    if (ends && get_records(args[3], "event_ends", sizeof(int64_t), 1, &be) < 0) {
+        PyBuffer_Release(&bi);
+        PyBuffer_Release(&ba);
+        PyBuffer_Release(&bs);
         return NULL;
     }
     PyObject *result = NULL;
@@ -467,6 +476,11 @@ static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_
             goto done;
         }
         readings += r->kind == CMP_IN_READING || r->kind == CMP_IN_SAMPLE;
+    }
+    if (ends && (size_t)be.len / sizeof(int64_t) < n) {
+        PyErr_Format(PyExc_ValueError, "run: %zu inputs need %zu event_ends, got %zd", n, n,
+                     be.len / (Py_ssize_t)sizeof(int64_t));
+        goto done;
     }
     if ((size_t)ba.len / sizeof(cmp_assessment) < readings ||
         (size_t)bs.len / sizeof(double) < readings * C) {
@@ -500,8 +514,10 @@ static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_
         size_t got = 0, done = 0;
         cmp_assessment *a = (cmp_assessment *)ba.buf + read;
         double *s = (double *)bs.buf + read * C;
-        st = cmp_engine_step(self->engine, in + pos, n - pos, a, s, ev + n_ev, cap - n_ev, &got,
-                             &done);
+        /* with event_ends, one input a call: each one's events are counted apart */
+        st = cmp_engine_step(self->engine, in + pos, ends ? 1 : n - pos, a, s, ev + n_ev,
+                             cap - n_ev, &got, &done);
+        if (ends && done) ((int64_t *)be.buf)[pos] = (int64_t)(n_ev + got);
         for (size_t k = pos; k < pos + done; k++)
             read += in[k].kind == CMP_IN_READING || in[k].kind == CMP_IN_SAMPLE;
         pos += done;
@@ -524,6 +540,7 @@ done:
     PyBuffer_Release(&bi);
     PyBuffer_Release(&ba);
     PyBuffer_Release(&bs);
+    if (ends) PyBuffer_Release(&be);
     return result;
 }
 
@@ -636,7 +653,7 @@ static PyMethodDef Engine_methods[] = {
      "setpoint(motor, t, throttle, timeouts) -> events"},
     {"tick", (PyCFunction)Engine_tick, METH_O, "tick(t) -> events"},
     {"run", (PyCFunction)(void (*)(void))Engine_run, METH_FASTCALL,
-     "run(inputs, assessments, stats) -> (readings, events bytes)"},
+     "run(inputs, assessments, stats, event_ends=None) -> (readings, events bytes)"},
     {"params", (PyCFunction)Engine_params, METH_NOARGS, "the config's scalars, as held"},
     {"channels", (PyCFunction)Engine_channels, METH_NOARGS, "the channels, as held"},
     {"fault_detail", (PyCFunction)Engine_fault_detail, METH_O,

@@ -58,11 +58,14 @@ class RunResult:
             and reason as the codes of :data:`companion.kinds.STATES` and ``REASONS``).
         stats: (readings, channels) the statistic per channel (NaN where none).
         events: the events entered, in order (each reading's ``n_events`` of them are its).
+        event_ends: per input, the number of events entered up to and including it (None
+            unless asked for: which input entered which event).
     """
 
     assessments: NDArray[np.void]
     stats: NDArray[np.float64]
     events: tuple[Event, ...]
+    event_ends: NDArray[np.int64] | None = None
 
 
 class Pipeline:
@@ -208,7 +211,7 @@ class Pipeline:
 
     # -- a whole flight ----------------------------------------------------------------------
 
-    def run(self, inputs: NDArray[np.void]) -> RunResult:
+    def run(self, inputs: NDArray[np.void], *, attribute: bool = False) -> RunResult:
         """Every input of ``inputs`` (``INPUT_DTYPE`` records, in order) through the engine at
         once: the same decisions as pushing them one at a time, without Python per input
         (replay, calibration, the evaluations).
@@ -216,9 +219,12 @@ class Pipeline:
         Raises:
             InputError: an input's kind or motor is not one the engine takes (the record is
                 named; nothing is taken), or the records are not ``INPUT_DTYPE``.
+
+        ``attribute``: also say which input entered each event (``RunResult.event_ends``).
         """
         n = len(inputs)
-        return self._run(inputs, np.empty(n, ASSESSMENT_DTYPE), np.empty((n, len(self.channels))))
+        out, stats = np.empty(n, ASSESSMENT_DTYPE), np.empty((n, len(self.channels)))
+        return self._run(inputs, out, stats, np.empty(n, np.int64) if attribute else None)
 
     def step(self, inputs: NDArray[np.void]) -> RunResult:
         """One tick's inputs (the newest readings and set-points of every ESC) through the
@@ -231,16 +237,20 @@ class Pipeline:
         return self._run(inputs, self._step_out, self._step_stats)
 
     def _run(
-        self, inputs: NDArray[np.void], out: NDArray[np.void], stats: NDArray[np.float64]
+        self,
+        inputs: NDArray[np.void],
+        out: NDArray[np.void],
+        stats: NDArray[np.float64],
+        ends: NDArray[np.int64] | None = None,
     ) -> RunResult:
         if inputs.dtype != INPUT_DTYPE:
             raise InputError(f"run: inputs must be INPUT_DTYPE records, got {inputs.dtype}")
+        if not inputs.flags.c_contiguous:
+            inputs = np.ascontiguousarray(inputs)
         try:
-            n_read, raw = self._engine.run(inputs, out, stats)
+            n_read, raw = self._engine.run(inputs, out, stats, ends)
         except ValueError as e:
             raise InputError(str(e)) from None
-        except TypeError:  # not contiguous: copied once
-            n_read, raw = self._engine.run(np.ascontiguousarray(inputs), out, stats)
         events: tuple[Event, ...] = ()
         if raw:
             records = np.frombuffer(raw, EVENT_DTYPE)
@@ -259,7 +269,39 @@ class Pipeline:
                     for r in records
                 ]
             )
-        return RunResult(out[:n_read], stats[:n_read], events)
+        return RunResult(out[:n_read], stats[:n_read], events, ends)
+
+    def assessments(self, inputs: NDArray[np.void], result: RunResult) -> list[Assessment]:
+        """The :class:`Assessment` of each reading input of a :meth:`run` asked to
+        ``attribute`` its events: what :meth:`push` would have returned for each."""
+        ends = result.event_ends
+        if ends is None:
+            raise InputError("assessments: the run was not asked to attribute its events")
+        kinds = inputs["kind"]
+        rows = np.flatnonzero((kinds == _rnn.IN_READING) | (kinds == _rnn.IN_SAMPLE))
+        a, st, ev = result.assessments, result.stats, result.events
+        cols = [inputs[c].tolist() for c in ("t", "rpm", "voltage", "current", "temperature")]
+        out = []
+        for k, row in enumerate(rows.tolist()):
+            r = a[k]
+            lo = int(ends[row - 1]) if row else 0
+            out.append(
+                Assessment(
+                    cols[0][row],
+                    int(r["motor"]),
+                    STATES[r["state"]],
+                    float(r["throttle"]),
+                    (cols[1][row], cols[2][row], cols[3][row], cols[4][row]),
+                    tuple(r["predicted"].tolist()),
+                    tuple(r["free_run"].tolist()),
+                    tuple(r["errors"].tolist()),
+                    tuple(st[k].tolist()),
+                    ev[lo : int(ends[row])],
+                    REASONS[r["reason"]],
+                    float(r["age"]),
+                )
+            )
+        return out
 
     # -- events ------------------------------------------------------------------------------
 

@@ -31,8 +31,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final, Protocol
 
+import numpy as np
+from numpy.typing import NDArray
+
 from companion.core.payloads import IntervalPeaks, Watched
 from companion.core.payloads import motor as motor_payload
+from companion.core.session_block import take_block
 from companion.core.statustext import StatustextLimiter
 from companion.detect.assessment import Assessment, Event
 from companion.detect.rules import command_lost, spinning
@@ -235,6 +239,13 @@ class Session:
         for e in events:
             self._event(e)
         return [] if self.stage is None else self._handle(self.stage.events(sp.t, events))
+
+    def block(self, inputs: NDArray[np.void], source: str = "raw_command") -> list[Action]:
+        """A stretch of readings, paired samples and set-points of ``source`` (``INPUT_DTYPE``
+        records, no tick or vehicle state among them) decided at once: exactly what
+        :meth:`reading`, :meth:`sample` and :meth:`setpoint` one at a time would do
+        (:mod:`companion.core.session_block`). Returns the commands to carry out."""
+        return take_block(self, inputs, source)
 
     def outputs(self, t: float, throttles: Sequence[float]) -> list[Action]:
         """PX4's actuator outputs, already mapped to [0, 1] per motor (NaN: no channel)."""

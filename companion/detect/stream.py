@@ -42,6 +42,7 @@ NAN = float("nan")
 _STATE_ENTERED = len(STATES)
 """Event kinds below this are a state entered (its code); the others are
 ``_rnn.ENGINE_EVENTS``'."""
+_MEASURED = ("t", "rpm", "voltage", "current", "temperature")
 _SOURCE_FLAG: dict[str, int] = {
     "": 0,
     CONFLICTING_SOURCES: _rnn.INF_CONFLICT,
@@ -271,27 +272,31 @@ class Pipeline:
             )
         return RunResult(out[:n_read], stats[:n_read], events, ends)
 
-    def assessments(self, inputs: NDArray[np.void], result: RunResult) -> list[Assessment]:
+    def assessments(
+        self, inputs: NDArray[np.void], result: RunResult, which: list[int] | None = None
+    ) -> list[Assessment]:
         """The :class:`Assessment` of each reading input of a :meth:`run` asked to
-        ``attribute`` its events: what :meth:`push` would have returned for each."""
+        ``attribute`` its events (or of the readings ``which``, by their order among the
+        readings): what :meth:`push` would have returned for each."""
         ends = result.event_ends
         if ends is None:
             raise InputError("assessments: the run was not asked to attribute its events")
         kinds = inputs["kind"]
         rows = np.flatnonzero((kinds == _rnn.IN_READING) | (kinds == _rnn.IN_SAMPLE))
         a, st, ev = result.assessments, result.stats, result.events
-        cols = [inputs[c].tolist() for c in ("t", "rpm", "voltage", "current", "temperature")]
+        picked = range(len(rows)) if which is None else which
+        cols = [inputs[c][rows[picked]].tolist() for c in _MEASURED]
         out = []
-        for k, row in enumerate(rows.tolist()):
+        for j, (k, row) in enumerate(zip(picked, rows[picked].tolist(), strict=True)):
             r = a[k]
             lo = int(ends[row - 1]) if row else 0
             out.append(
                 Assessment(
-                    cols[0][row],
+                    cols[0][j],
                     int(r["motor"]),
                     STATES[r["state"]],
                     float(r["throttle"]),
-                    (cols[1][row], cols[2][row], cols[3][row], cols[4][row]),
+                    (cols[1][j], cols[2][j], cols[3][j], cols[4][j]),
                     tuple(r["predicted"].tolist()),
                     tuple(r["free_run"].tolist()),
                     tuple(r["errors"].tolist()),

@@ -33,18 +33,21 @@ from numpy.typing import NDArray
 from companion.core.session import Session
 from companion.detect.assessment import Assessment, Event
 from companion.detect.config import DetectorConfig
+from companion.detect.engine import HAS_ERROR_COUNT, INPUT_DTYPE, READING, SETPOINT_ELSEWHERE
+from companion.detect.engine import SAMPLE as SAMPLE_IN
+from companion.detect.engine import SETPOINT as SETPOINT_IN
 from companion.detect.rules import command_lost, spinning
-from companion.detect.stream import Pipeline
+from companion.detect.stream import Pipeline, RunResult
 from companion.io.logs.detect import ESC, SAMPLE, SETPOINT, TICK, VEHICLE, FlightLog
-from companion.kinds import DECIDING_STATES
+from companion.kinds import DECIDING_STATES, STATES
 from companion.respond.stage import Action, Judgement, ResponseStage
-from companion.telemetry import EscReading, MotorSample, Setpoint
 
 SIGNALS: Final = ("rpm", "power", "temperature")
 STAGE_TICK_S: Final = 0.1
 """The session's tick on the log's clock where the log records no ticks and a response stage
 is asked (the service ticks a few times a second)."""
 _CHUNK: Final = 65_536
+_STATE_NAMES: Final = np.array(STATES)
 
 
 @dataclass(frozen=True)
@@ -151,48 +154,39 @@ def replay(
     """
     n_motors = pipeline.n_motors
     kinds, rows = log.order
-    esc, sp, smp = log.esc, log.setpoints, log.samples
-    # plain Python lists: indexing NumPy arrays per record would cost more than the push
-    E = _columns(esc, ("t", "motor", "rpm", "voltage", "current", "temperature",
-                       "error_count", "source_t"))  # fmt: skip
-    S = _columns(sp, ("t", "motor", "throttle", "source_t"))
-    M = _columns(smp, ("t", "motor", "throttle", "rpm", "voltage", "current", "temperature",
-                       "error_count", "setpoint_age"))  # fmt: skip
-    ticks = log.ticks.tolist()
-    vehicle = log.vehicle
-    acc = _Accumulator(n_motors, keep_series, on_assessment)
+    kinds, rows = np.asarray(kinds), np.asarray(rows)
     source = log_source(log)
+    inputs, t_rec = _engine_inputs(log, kinds, rows, source)
+    vehicle = log.vehicle
+    ticks = log.ticks.tolist()
+    acc = _Accumulator(n_motors, keep_series, on_assessment, pipeline)
     session = Session(pipeline, stage, source=source, logger=None, observer=acc)
-    reading, sample = session.reading, session.sample
-    setpoint, tick = session.setpoint, session.tick
-    stats = session.stats
-    next_tick = -math.inf if stage is not None and not len(log.ticks) else math.inf
     t0 = time.perf_counter()
-    for kind, row in zip(kinds.tolist(), rows.tolist(), strict=True):
-        rejected = stats.rejected
-        if kind == ESC:
-            t = E[0][row]
-            reading(EscReading(t, E[1][row], E[2][row], E[3][row], E[4][row], E[5][row],
-                               E[6][row], 0, E[7][row]))  # fmt: skip
-        elif kind == SETPOINT:
-            t = S[0][row]
-            setpoint(Setpoint(t, S[1][row], S[2][row], S[3][row]), source)
-        elif kind == SAMPLE:
-            t = M[0][row]
-            sample(MotorSample(t, M[1][row], M[2][row], M[3][row], M[4][row], M[5][row],
-                               M[6][row], M[8][row]), M[7][row])  # fmt: skip
-        elif kind == VEHICLE:
-            t = vehicle[row].t
-            session.vehicle(vehicle[row])
-        elif kind == TICK:
-            t = ticks[row]
-            tick(t)
-        else:
-            continue
-        # no synthesised tick on a record refused (a motor beyond the model's)
-        if t >= next_tick and stats.rejected == rejected:
-            tick(t)
-            next_tick = (t // STAGE_TICK_S + 1) * STAGE_TICK_S
+    cuts = _cuts(kinds, rows, inputs, t_rec, n_motors, synthesise=stage is not None and not ticks)
+
+    def block(lo: int, hi: int) -> None:
+        seg = inputs[lo:hi]
+        if not (seg["kind"] >= 0).all():
+            seg = seg[seg["kind"] >= 0]
+        if len(seg):
+            session.block(seg, source)
+
+    lo = 0
+    for k, tick_after in cuts:
+        kind = int(kinds[k])
+        if kind in (TICK, VEHICLE):
+            block(lo, k)
+            if kind == TICK:
+                session.tick(ticks[rows[k]])
+            else:
+                session.vehicle(vehicle[rows[k]])
+            lo = k + 1
+        if tick_after:  # the periodic tick a stage is asked at (after record k)
+            block(lo, k + 1)
+            session.tick(float(t_rec[k]))
+            lo = k + 1
+    block(lo, len(kinds))
+    stats = session.stats
     wall = time.perf_counter() - t0
     cfg = pipeline.config
     motors = [acc.result(m, pipeline.max_gap_s, cfg, _rates(log, m)) for m in range(n_motors)]
@@ -215,6 +209,95 @@ def replay(
             for c, tau in zip(cfg.channels, pipeline.calibration.thresholds, strict=True)
         ],
     )
+
+
+def _engine_inputs(
+    log: FlightLog, kinds: NDArray[np.integer[Any]], rows: NDArray[np.int64], source: str
+) -> tuple[NDArray[np.void], NDArray[np.float64]]:
+    """One engine input per record of the log's order (a tick's or a vehicle state's is a
+    placeholder the replay cuts at), and every record's time."""
+    n = len(kinds)
+    out = np.zeros(n, INPUT_DTYPE)
+    out["node"] = -1
+    out["kind"] = -1  # not an engine input (a tick, a vehicle state, a kind replay skips)
+    t_rec = np.full(n, math.nan)
+    sp_kind = SETPOINT_IN if source == "raw_command" else SETPOINT_ELSEWHERE
+    measured = ("rpm", "voltage", "current", "temperature")
+    if log.esc is not None:
+        at = np.flatnonzero(kinds == ESC)
+        r, e = rows[at], log.esc
+        rec = out[at]
+        rec["kind"], rec["t"], rec["motor"] = READING, e.t[r], e.motor[r]
+        for name in measured:
+            rec[name] = getattr(e, name)[r]
+        rec["error_count"], rec["flags"] = e.error_count[r], HAS_ERROR_COUNT
+        out[at] = rec
+    if log.setpoints is not None:
+        at = np.flatnonzero(kinds == SETPOINT)
+        r, sp = rows[at], log.setpoints
+        rec = out[at]
+        rec["kind"], rec["t"], rec["motor"], rec["throttle"] = (
+            sp_kind,
+            sp.t[r],
+            sp.motor[r],
+            sp.throttle[r],
+        )
+        out[at] = rec
+    if log.samples is not None:
+        at = np.flatnonzero(kinds == SAMPLE)
+        r, m = rows[at], log.samples
+        rec = out[at]
+        rec["kind"], rec["t"], rec["motor"], rec["throttle"] = (
+            SAMPLE_IN,
+            m.t[r],
+            m.motor[r],
+            m.throttle[r],
+        )
+        for name in measured:
+            rec[name] = getattr(m, name)[r]
+        rec["error_count"], rec["flags"] = m.error_count[r], HAS_ERROR_COUNT
+        rec["age"] = m.setpoint_age[r]
+        out[at] = rec
+    engine = out["kind"] >= 0
+    t_rec[engine] = out["t"][engine]
+    at = np.flatnonzero(kinds == TICK)
+    t_rec[at] = log.ticks[rows[at]]
+    at = np.flatnonzero(kinds == VEHICLE)
+    if len(at):
+        t_rec[at] = [log.vehicle[r].t for r in rows[at].tolist()]
+    return out, t_rec
+
+
+def _cuts(
+    kinds: NDArray[np.integer[Any]],
+    rows: NDArray[np.int64],
+    inputs: NDArray[np.void],
+    t_rec: NDArray[np.float64],
+    n_motors: int,
+    *,
+    synthesise: bool,
+) -> list[tuple[int, bool]]:
+    """Where the replay leaves the engine's blocks: every tick and vehicle state of the log,
+    and (``synthesise``: a stage asked of a log without ticks) the records after which the
+    periodic tick runs, at the first record past each multiple of :data:`STAGE_TICK_S` that
+    was not refused (a motor beyond the model's), as the service's periodic task ticks."""
+    special = (kinds == TICK) | (kinds == VEHICLE)
+    if not synthesise:
+        return [(int(k), False) for k in np.flatnonzero(special)]
+    motor = inputs["motor"]
+    refused = (~special & ((motor < 0) | (motor >= n_motors))).tolist()
+    known = np.isin(kinds, (ESC, SETPOINT, SAMPLE, VEHICLE, TICK)).tolist()
+    out = []
+    next_tick = -math.inf
+    for k, (t, is_special) in enumerate(zip(t_rec.tolist(), special.tolist(), strict=True)):
+        if not known[k]:
+            continue
+        after = t >= next_tick and not refused[k]
+        if after:
+            next_tick = (t // STAGE_TICK_S + 1) * STAGE_TICK_S
+        if is_special or after:
+            out.append((k, after))
+    return out
 
 
 def log_source(log: FlightLog) -> str:
@@ -252,8 +335,10 @@ class _Accumulator:
         n_motors: int,
         keep_series: bool,
         on_assessment: Callable[[Assessment], None] | None = None,
+        pipeline: Pipeline | None = None,
     ) -> None:
         self.n = n_motors
+        self._pipeline = pipeline
         self.keep = keep_series
         self.total = 0
         self.events: list[Event] = []
@@ -269,6 +354,35 @@ class _Accumulator:
             self._flush()
         if self._on_assessment is not None:
             self._on_assessment(a)
+
+    def block(self, inputs: NDArray[np.void], result: RunResult) -> None:
+        """A block's readings at once (:class:`companion.core.session_block.BlockObserver`)."""
+        a = result.assessments
+        if not len(a):
+            return
+        self._flush()
+        kinds = inputs["kind"]
+        rows = np.flatnonzero((kinds == READING) | (kinds == SAMPLE_IN))
+        mine = inputs[rows]
+        chunk: dict[str, NDArray[Any]] = {
+            "t": mine["t"].copy(),
+            "motor": a["motor"].astype(np.int64),
+            "throttle": a["throttle"].copy(),
+            "errors": a["errors"].copy(),
+            "state": _STATE_NAMES[a["state"]],
+            "rpm": mine["rpm"].copy(),
+            "age": a["age"].copy(),
+        }
+        if self.keep:
+            cols = ("rpm", "voltage", "current", "temperature")
+            chunk["measured"] = np.stack([mine[c] for c in cols], axis=1)
+            chunk["predicted"] = a["predicted"].copy()
+            chunk["stats"] = result.stats.copy()
+        self._chunks.append(chunk)
+        self.total += len(a)
+        if self._on_assessment is not None and self._pipeline is not None:
+            for one in self._pipeline.assessments(inputs, result):
+                self._on_assessment(one)
 
     def event(self, e: Event) -> None:
         self.events.append(e)

@@ -1,0 +1,157 @@
+"""A stretch of inputs through a :class:`~companion.core.session.Session` at once: the engine
+decides the whole block in one call (:meth:`companion.detect.stream.Pipeline.run`) and the
+session's bookkeeping is done on arrays, with exactly the outcome of calling
+:meth:`Session.reading`, :meth:`Session.sample` and :meth:`Session.setpoint` one input at a
+time (the tests hold the two together).
+
+A block holds ESC readings, paired samples and set-points, in order, with no tick and no
+vehicle state among them: the driver (replay; the live path next) cuts its records at those.
+Where something must see each assessment as it happens (a response stage, the publisher's
+interval peaks, an observer without :meth:`BlockObserver.block`) the block's assessments are
+made and handed over one by one, in order, after the engine has decided them all (nothing the
+engine decides depends on what they do). A recorder must see each input before its
+assessment, so a session with one takes its inputs one at a time.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.detect.engine import READING, SAMPLE, SETPOINT, SETPOINT_ELSEWHERE
+from companion.detect.rules import command_lost, spinning
+from companion.detect.stream import RunResult
+from companion.errors import InputError
+from companion.kinds import DECIDING_STATES, STATES
+from companion.respond.stage import Action
+
+if TYPE_CHECKING:
+    from companion.core.session import Session
+
+_DECIDING = np.array([s in DECIDING_STATES for s in STATES])
+
+
+class BlockObserver(Protocol):
+    """An observer that takes a block's readings as arrays (replay's report)."""
+
+    def block(self, inputs: NDArray[np.void], result: RunResult) -> None: ...
+
+
+def take_block(session: Session, inputs: NDArray[np.void], source: str) -> list[Action]:
+    """``inputs`` (``INPUT_DTYPE``: readings, samples and set-points of ``source``) through
+    ``session``; the commands to carry out (module docstring)."""
+    if session.recorder is not None:
+        raise InputError("a session with a recorder takes its inputs one at a time")
+    kind = inputs["kind"]
+    t = inputs["t"]
+    is_read = (kind == READING) | (kind == SAMPLE)
+    is_sp = (kind == SETPOINT) | (kind == SETPOINT_ELSEWHERE)
+    if not np.all(is_read | is_sp):
+        raise InputError("a block holds readings, samples and set-points only")
+    if not len(inputs):
+        return []
+    # _seen, _bus, _esc: the newest stamps (NaN never counts: `t > newest` is false)
+    if session.t_start is None:
+        session.t_start = float(t[0])
+    session.t_newest = _newest(session.t_newest, t)
+    raw = source == "raw_command"
+    session.t_bus = _newest(session.t_bus, t[is_read | is_sp] if raw else t[is_read])
+    session.t_esc = _newest(session.t_esc, t[is_read])
+    session.stats.readings += int(np.count_nonzero(is_read))
+    n_sp = int(np.count_nonzero(is_sp))
+    if n_sp and session.source is None and raw:
+        session._choose("raw_command", float(t[np.argmax(is_sp)]), "an esc.RawCommand arrived")
+    take = is_read.copy()
+    if n_sp:
+        if source == session.source:
+            session.stats.setpoints += n_sp
+            take |= is_sp
+        else:
+            session.stats.ignored_setpoints += n_sp
+    pipeline = session.pipeline
+    motor = inputs["motor"]
+    bad = take & ~((motor >= 0) & (motor < session.n_motors))
+    if bad.any():
+        n_bad = int(np.count_nonzero(bad))
+        session.stats.rejected += n_bad
+        pipeline.rejected += n_bad
+        take &= ~bad
+    feed = inputs[take]
+    if n_sp:
+        feed["kind"][(feed["kind"] == SETPOINT) | (feed["kind"] == SETPOINT_ELSEWHERE)] = (
+            SETPOINT if raw else SETPOINT_ELSEWHERE
+        )
+    one_by_one = (
+        session.stage is not None
+        or bool(session.peaks)
+        or (session.observer is not None and not hasattr(session.observer, "block"))
+    )
+    result = pipeline.run(feed, attribute=True)
+    if one_by_one:
+        return _one_by_one(session, feed, result)
+    _count(session, feed, result)
+    observer = session.observer
+    if observer is not None:
+        observer.block(feed, result)  # type: ignore[attr-defined]
+    for e in result.events:
+        session._event(e)
+    _keep_latest(session, feed, result)
+    return []
+
+
+def _newest(current: float, t: NDArray[np.float64]) -> float:
+    if not len(t):
+        return current
+    top = float(np.fmax.reduce(t))
+    return top if top > current else current
+
+
+def _count(session: Session, feed: NDArray[np.void], result: RunResult) -> None:
+    """The monitored fraction's counts (:meth:`Session._assessed`), on arrays."""
+    a = result.assessments
+    if not len(a):
+        return
+    u, age = a["throttle"], a["age"]
+    rows = np.flatnonzero((feed["kind"] == READING) | (feed["kind"] == SAMPLE))
+    rpm = feed["rpm"][rows]
+    lost = command_lost(u, age, session._setpoint_timeout)
+    spins = spinning(u, rpm, lost, session.idle, session._rpm_floor)
+    motor = a["motor"]
+    n = session.n_motors
+    spun = np.bincount(motor[spins], minlength=n)
+    decided = np.bincount(motor[spins & _DECIDING[a["state"]]], minlength=n)
+    for m in range(n):
+        session.stats.spinning_samples[m] += int(spun[m])
+        session.stats.deciding_samples[m] += int(decided[m])
+
+
+def _keep_latest(session: Session, feed: NDArray[np.void], result: RunResult) -> None:
+    """Each motor's newest assessment, as :meth:`Session._assessed` keeps it."""
+    last = {int(m): k for k, m in enumerate(result.assessments["motor"].tolist())}
+    for a in session.pipeline.assessments(feed, result, sorted(last.values())):
+        session.latest[a.motor] = a
+
+
+def _one_by_one(session: Session, feed: NDArray[np.void], result: RunResult) -> list[Action]:
+    """Each input's assessment and events, in order, as the one-at-a-time calls make them."""
+    ends = result.event_ends
+    assert ends is not None  # asked for: attribute=True
+    assessments = iter(session.pipeline.assessments(feed, result))
+    events = result.events
+    actions: list[Action] = []
+    stage = session.stage
+    lo = 0
+    for k, kind in enumerate(feed["kind"].tolist()):
+        hi = int(ends[k])
+        if kind in (READING, SAMPLE):
+            actions += session._assessed(next(assessments))
+        elif hi > lo:  # a set-point's events (the telemetry timeouts at its time)
+            mine = events[lo:hi]
+            for e in mine:
+                session._event(e)
+            if stage is not None:
+                actions += session._handle(stage.events(float(feed["t"][k]), mine))
+        lo = hi
+    return actions

@@ -534,7 +534,8 @@ typedef struct {
 
 static void assess(cmp_engine *e, int i, motor_mem *m, double t, double t_in, double u,
                    double age, const double x[4], int has_ec, int64_t ec, int gap,
-                   cmp_assessment *a, double *stats_out, cmp_event *ev, size_t *n_ev) {
+                   cmp_assessment *a, double *stats_out, double *devs_out, cmp_event *ev,
+                   size_t *n_ev) {
     const cmp_engine_config *cfg = &e->cfg;
     const int C = cfg->n_chan;
     const int valid = valid_reading(e, m, t, u, x, has_ec, ec);
@@ -822,11 +823,17 @@ static void assess(cmp_engine *e, int i, motor_mem *m, double t, double t_in, do
         a->free_run[j] = pf[j];
     }
     for (int j = 0; j < 3; j++) a->errors[j] = fabs(eo[j]);
+    a->flags = (valid ? CMP_AF_VALID : 0u) | (lost ? CMP_AF_LOST : 0u) |
+               (env ? CMP_AF_ENVELOPE : 0u) | (active ? CMP_AF_ACTIVE : 0u) |
+               (hold ? CMP_AF_HOLD : 0u) | (spinning ? CMP_AF_SPINNING : 0u) |
+               (gap ? CMP_AF_GAP : 0u) | (abstained ? CMP_AF_ABSTAINED : 0u) |
+               (stalled ? CMP_AF_STALLED : 0u);
     memcpy(stats_out, stats, sizeof(double) * (size_t)C);
+    if (devs_out) memcpy(devs_out, devs, sizeof(double) * (size_t)C);
 }
 
 static void push_reading(cmp_engine *e, const cmp_input *r, cmp_assessment *a, double *stats,
-                         cmp_event *ev, size_t *n_ev) {
+                         double *devs, cmp_event *ev, size_t *n_ev) {
     const int i = r->motor;
     motor_mem *m = &e->motor[i];
     const double t_in = r->t;
@@ -851,12 +858,20 @@ static void push_reading(cmp_engine *e, const cmp_input *r, cmp_assessment *a, d
     }
     m->last_t = t;
     const int has_ec = (r->flags & CMP_INF_ERROR_COUNT) != 0;
-    assess(e, i, m, t, t_in, u, age, x, has_ec, r->error_count, gap, a, stats, ev, n_ev);
+    assess(e, i, m, t, t_in, u, age, x, has_ec, r->error_count, gap, a, stats, devs, ev, n_ev);
 }
 
 cmp_status cmp_engine_step(cmp_engine *e, const cmp_input *in, size_t n, cmp_assessment *out,
                            double *stats, cmp_event *events, size_t event_capacity,
                            size_t *n_events, size_t *n_done) {
+    return cmp_engine_step_ex(e, in, n, out, stats, NULL, events, event_capacity, n_events,
+                              n_done);
+}
+
+cmp_status cmp_engine_step_ex(cmp_engine *e, const cmp_input *in, size_t n,
+                              cmp_assessment *out, double *stats, double *deviations,
+                              cmp_event *events, size_t event_capacity, size_t *n_events,
+                              size_t *n_done) {
     if (!e || !n_events || !n_done) return CMP_E_NULL;
     *n_events = 0;
     *n_done = 0;
@@ -880,7 +895,8 @@ cmp_status cmp_engine_step(cmp_engine *e, const cmp_input *in, size_t n, cmp_ass
         if (r->kind == CMP_IN_READING || r->kind == CMP_IN_SAMPLE) {
             if (!out || (C && !stats)) return CMP_E_NULL;
             cmp_assessment *a = &out[n_read];
-            push_reading(e, r, a, stats + n_read * C, events, n_events);
+            push_reading(e, r, a, stats + n_read * C, deviations ? deviations + n_read * C : NULL,
+                         events, n_events);
             a->n_events = (int32_t)(*n_events - before);
             n_read++;
         } else if (r->kind == CMP_IN_TICK) {

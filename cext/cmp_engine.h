@@ -121,7 +121,18 @@ typedef struct {
     double errors[3];    /* E_rpm, E_P, E_T of the one-step prediction (DESIGN.md floors) */
     int32_t motor, state, reason;
     int32_t n_events;    /* events this input entered (in the event buffer, in order) */
+    uint32_t flags;      /* CMP_AF_*: what the reading was to the rules */
 } cmp_assessment;
+/* assessment flags */
+#define CMP_AF_VALID 1u      /* finite, in range, no error jump, one source */
+#define CMP_AF_LOST 2u       /* command lost (no or a stale set-point) */
+#define CMP_AF_ENVELOPE 4u   /* inside the model's envelope */
+#define CMP_AF_ACTIVE 8u     /* entered the windows (past the spool-up grace) */
+#define CMP_AF_HOLD 16u      /* left the windows as they were */
+#define CMP_AF_SPINNING 32u  /* a motor to be watched (rules.spinning) */
+#define CMP_AF_GAP 64u       /* further from the motor's previous reading than the gap limit */
+#define CMP_AF_ABSTAINED 128u /* a common-mode channel had too few fresh motors */
+#define CMP_AF_STALLED 256u  /* the stall rule held */
 
 typedef struct {
     double t;            /* the input's own stamp */
@@ -179,6 +190,14 @@ const cmp_engine_config *cmp_engine_config_of(const cmp_engine *e);
 cmp_status cmp_engine_step(cmp_engine *e, const cmp_input *in, size_t n, cmp_assessment *out,
                            double *stats, cmp_event *events, size_t event_capacity,
                            size_t *n_events, size_t *n_done);
+/* The same, and per reading the n_chan signed deviations the statistics are the magnitudes
+ * of (raw - bias for a signed channel, common mode removed; the smoothed magnitude for an
+ * absolute one; NaN where none): what calibration fits and the diagnosis reads. deviations
+ * may be NULL. */
+cmp_status cmp_engine_step_ex(cmp_engine *e, const cmp_input *in, size_t n,
+                              cmp_assessment *out, double *stats, double *deviations,
+                              cmp_event *events, size_t event_capacity, size_t *n_events,
+                              size_t *n_done);
 
 /* What a motor's fault was confirmed from: the signal (a channel's index or CMP_SIG_STALL),
  * the side (+1 above, -1 below) and, per channel, the deviation the diagnosis reads (NaN where

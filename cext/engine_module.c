@@ -15,7 +15,8 @@
  *   reading input; every input is checked first (a bad kind or motor raises ValueError naming
  *   the input, and nothing is taken); event_ends, a writable int64 buffer of one per input,
  *   receives the number of events entered up to and including each input (which input
- *   entered which event); the GIL is released around the engine; events come back as bytes
+ *   entered which event); deviations, a writable float64 buffer like stats, the signed
+ *   deviations the statistics are the magnitudes of (cmp_engine_step_ex); the GIL is released around the engine; events come back as bytes
  *   of cmp_event records. step and run are the same engine call: a flight fed one input at a time decides
  *   exactly as the whole flight at once.
  * companion/detect/engine.py is the Python side (the config, the records, the Pipeline).
@@ -434,14 +435,16 @@ static int get_records(PyObject *obj, const char *name, size_t size, int writabl
 
 static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (engine_free(self) != 0) return NULL;
-    if (nargs != 3 && nargs != 4) {
-        PyErr_SetString(PyExc_TypeError, "run(inputs, assessments, stats, event_ends=None)");
+    if (nargs < 3 || nargs > 5) {
+        PyErr_SetString(PyExc_TypeError,
+                        "run(inputs, assessments, stats, event_ends=None, deviations=None)");
         return NULL;
     }
     const cmp_engine_config *cfg = cmp_engine_config_of(self->engine);
     const size_t C = (size_t)cfg->n_chan;
-    Py_buffer bi, ba, bs, be;
-    const int ends = nargs == 4 && args[3] != Py_None;
+    Py_buffer bi, ba, bs, be, bd;
+    const int ends = nargs >= 4 && args[3] != Py_None;
+    const int with_devs = nargs == 5 && args[4] != Py_None;
     if (get_records(args[0], "inputs", sizeof(cmp_input), 0, &bi) < 0) return NULL;
     if (get_records(args[1], "assessments", sizeof(cmp_assessment), 1, &ba) < 0) {
         PyBuffer_Release(&bi);
@@ -456,6 +459,13 @@ static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_
         PyBuffer_Release(&bi);
         PyBuffer_Release(&ba);
         PyBuffer_Release(&bs);
+        return NULL;
+    }
+    if (with_devs && get_records(args[4], "deviations", sizeof(double), 1, &bd) < 0) {
+        PyBuffer_Release(&bi);
+        PyBuffer_Release(&ba);
+        PyBuffer_Release(&bs);
+        if (ends) PyBuffer_Release(&be);
         return NULL;
     }
     PyObject *result = NULL;
@@ -476,6 +486,11 @@ static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_
             goto done;
         }
         readings += r->kind == CMP_IN_READING || r->kind == CMP_IN_SAMPLE;
+    }
+    if (with_devs && (size_t)bd.len / sizeof(double) < readings * C) {
+        PyErr_Format(PyExc_ValueError, "run: %zu reading inputs need %zu deviations, got %zd",
+                     readings, readings * C, bd.len / (Py_ssize_t)sizeof(double));
+        goto done;
     }
     if (ends && (size_t)be.len / sizeof(int64_t) < n) {
         PyErr_Format(PyExc_ValueError, "run: %zu inputs need %zu event_ends, got %zd", n, n,
@@ -515,8 +530,9 @@ static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_
         cmp_assessment *a = (cmp_assessment *)ba.buf + read;
         double *s = (double *)bs.buf + read * C;
         /* with event_ends, one input a call: each one's events are counted apart */
-        st = cmp_engine_step(self->engine, in + pos, ends ? 1 : n - pos, a, s, ev + n_ev,
-                             cap - n_ev, &got, &done);
+        double *d = with_devs ? (double *)bd.buf + read * C : NULL;
+        st = cmp_engine_step_ex(self->engine, in + pos, ends ? 1 : n - pos, a, s, d, ev + n_ev,
+                                cap - n_ev, &got, &done);
         if (ends && done) ((int64_t *)be.buf)[pos] = (int64_t)(n_ev + got);
         for (size_t k = pos; k < pos + done; k++)
             read += in[k].kind == CMP_IN_READING || in[k].kind == CMP_IN_SAMPLE;
@@ -541,6 +557,7 @@ done:
     PyBuffer_Release(&ba);
     PyBuffer_Release(&bs);
     if (ends) PyBuffer_Release(&be);
+    if (with_devs) PyBuffer_Release(&bd);
     return result;
 }
 
@@ -653,7 +670,7 @@ static PyMethodDef Engine_methods[] = {
      "setpoint(motor, t, throttle, timeouts) -> events"},
     {"tick", (PyCFunction)Engine_tick, METH_O, "tick(t) -> events"},
     {"run", (PyCFunction)(void (*)(void))Engine_run, METH_FASTCALL,
-     "run(inputs, assessments, stats, event_ends=None) -> (readings, events bytes)"},
+     "run(inputs, assessments, stats, event_ends=None, deviations=None) -> (readings, events)"},
     {"params", (PyCFunction)Engine_params, METH_NOARGS, "the config's scalars, as held"},
     {"channels", (PyCFunction)Engine_channels, METH_NOARGS, "the channels, as held"},
     {"fault_detail", (PyCFunction)Engine_fault_detail, METH_O,
@@ -727,14 +744,16 @@ int cmp_engine_module_add(PyObject *m) {
         offsetof(cmp_input, temperature), offsetof(cmp_input, error_count),
         offsetof(cmp_input, kind), offsetof(cmp_input, motor), offsetof(cmp_input, flags),
         offsetof(cmp_input, node)};
-    static const char *const as_names[] = {"t", "throttle", "age", "predicted", "free_run",
-                                           "errors", "motor", "state", "reason", "n_events"};
+    static const char *const as_names[] = {"t",      "throttle", "age",    "predicted",
+                                           "free_run", "errors", "motor",  "state",
+                                           "reason", "n_events", "flags"};
     const size_t as_off[] = {
         offsetof(cmp_assessment, t), offsetof(cmp_assessment, throttle),
         offsetof(cmp_assessment, age), offsetof(cmp_assessment, predicted),
         offsetof(cmp_assessment, free_run), offsetof(cmp_assessment, errors),
         offsetof(cmp_assessment, motor), offsetof(cmp_assessment, state),
-        offsetof(cmp_assessment, reason), offsetof(cmp_assessment, n_events)};
+        offsetof(cmp_assessment, reason), offsetof(cmp_assessment, n_events),
+        offsetof(cmp_assessment, flags)};
     static const char *const ev_names[] = {"t", "value", "threshold", "motors", "motor",
                                            "kind", "signal", "reason"};
     const size_t ev_off[] = {offsetof(cmp_event, t), offsetof(cmp_event, value),
@@ -743,7 +762,7 @@ int cmp_engine_module_add(PyObject *m) {
                              offsetof(cmp_event, signal), offsetof(cmp_event, reason)};
     PyObject *layout = Py_BuildValue(
         "{s:N,s:N,s:N}", "input", layout_of(in_names, in_off, 12, sizeof(cmp_input)),
-        "assessment", layout_of(as_names, as_off, 10, sizeof(cmp_assessment)), "event",
+        "assessment", layout_of(as_names, as_off, 11, sizeof(cmp_assessment)), "event",
         layout_of(ev_names, ev_off, 8, sizeof(cmp_event)));
     if (!layout) goto fail;
     if (PyModule_AddObject(m, "ENGINE_STATES", states) < 0) goto fail_layout;
@@ -766,6 +785,15 @@ int cmp_engine_module_add(PyObject *m) {
         PyModule_AddIntConstant(m, "INF_CONFLICT", CMP_INF_CONFLICT) < 0 ||
         PyModule_AddIntConstant(m, "INF_NODE_CHANGED", CMP_INF_NODE_CHANGED) < 0 ||
         PyModule_AddIntConstant(m, "ENGINE_MAX_MOTORS", CMP_ENG_MAX_MOTORS) < 0 ||
+        PyModule_AddIntConstant(m, "AF_VALID", CMP_AF_VALID) < 0 ||
+        PyModule_AddIntConstant(m, "AF_LOST", CMP_AF_LOST) < 0 ||
+        PyModule_AddIntConstant(m, "AF_ENVELOPE", CMP_AF_ENVELOPE) < 0 ||
+        PyModule_AddIntConstant(m, "AF_ACTIVE", CMP_AF_ACTIVE) < 0 ||
+        PyModule_AddIntConstant(m, "AF_HOLD", CMP_AF_HOLD) < 0 ||
+        PyModule_AddIntConstant(m, "AF_SPINNING", CMP_AF_SPINNING) < 0 ||
+        PyModule_AddIntConstant(m, "AF_GAP", CMP_AF_GAP) < 0 ||
+        PyModule_AddIntConstant(m, "AF_ABSTAINED", CMP_AF_ABSTAINED) < 0 ||
+        PyModule_AddIntConstant(m, "AF_STALLED", CMP_AF_STALLED) < 0 ||
         PyModule_AddIntConstant(m, "ENGINE_RATE_READINGS", CMP_ENG_RATE_READINGS) < 0)
         return -1;
     return 0;

@@ -123,7 +123,13 @@ class Engine:
     ) -> list[EventTuple]: ...
     def tick(self, t: float, /) -> list[EventTuple]: ...
     def run(
-        self, inputs: Any, assessments: Any, stats: Any, event_ends: Any = None, /
+        self,
+        inputs: Any,
+        assessments: Any,
+        stats: Any,
+        event_ends: Any = None,
+        deviations: Any = None,
+        /,
     ) -> tuple[int, bytes]: ...
     def params(self) -> dict[str, object]: ...
     def channels(self) -> list[tuple[int, int, int, bool, bool, float, float]]: ...
@@ -148,4 +154,13 @@ INF_ERROR_COUNT: int
 INF_CONFLICT: int
 INF_NODE_CHANGED: int
 ENGINE_MAX_MOTORS: int
+AF_VALID: int
+AF_LOST: int
+AF_ENVELOPE: int
+AF_ACTIVE: int
+AF_HOLD: int
+AF_SPINNING: int
+AF_GAP: int
+AF_ABSTAINED: int
+AF_STALLED: int
 ENGINE_RATE_READINGS: int

@@ -36,6 +36,7 @@ from companion.detect.calibration import (
     model_fingerprint,
 )
 from companion.detect.config import Channel, DetectorConfig
+from companion.detect.flights import run_vehicle
 from companion.detect.load import LoadModel
 from companion.detect.residuals import errors, signed_errors
 from companion.detect.stream import Pipeline
@@ -163,6 +164,12 @@ def test_pipeline_decides_exactly_what_batch_decides(
         pipeline = Pipeline(predictor, cal)
         per_motor = _batch_stats(predictor, arrays, cfg)
         codes, stats = _pipeline_states(pipeline, arrays)
+        # the whole vehicle at once through the engine (calibration's and the evaluations'
+        # path): exactly the one-at-a-time decisions and statistics
+        traces = run_vehicle(Pipeline(predictor, cal), arrays)
+        for tr, c_m, s_m in zip(traces, codes, stats, strict=True):
+            assert tr.state.tolist() == c_m
+            np.testing.assert_array_equal(tr.stats, np.array(s_m).T)
         for r, st, c_m, s_m in zip(motors, per_motor, codes, stats, strict=True):
             d = decide(st, cfg.channels, cal.bias, cal.thresholds, cfg.confirm_samples)
             first_diff = next(
@@ -181,6 +188,9 @@ def test_pipeline_decides_exactly_what_batch_decides(
                 assert (found.kind, found.basis) == (d.diagnosis.kind, d.diagnosis.basis)
                 loss = d.diagnosis.thrust_loss_pct
                 assert found.thrust_loss_pct == pytest.approx(loss, nan_ok=True)
+            tr = traces[r.motor]
+            assert (tr.fault_index, tr.fault_channel) == (d.fault_index, d.fault_channel)
+            assert tr.diagnosis == pipeline.diagnoses()[r.motor] or not d.fault
             seen_states |= set(c_m)
             faults += d.fault
     # the scenarios exercise every state a sample can have, and both verdicts

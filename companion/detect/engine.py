@@ -82,6 +82,7 @@ ASSESSMENT_DTYPE: Final = _dtype(
         "state": "i4",
         "reason": "i4",
         "n_events": "i4",
+        "flags": "u4",
     },
 )
 """What the engine concluded from one reading (``cmp_assessment``)."""
@@ -108,6 +109,16 @@ TICK: Final = _rnn.IN_TICK
 HAS_ERROR_COUNT: Final = _rnn.INF_ERROR_COUNT
 CONFLICT: Final = _rnn.INF_CONFLICT
 NODE_CHANGED_FLAG: Final = _rnn.INF_NODE_CHANGED
+VALID: Final = _rnn.AF_VALID
+"""Assessment flags: what a reading was to the rules (``cmp_engine.h`` ``CMP_AF_*``)."""
+LOST: Final = _rnn.AF_LOST
+IN_ENVELOPE: Final = _rnn.AF_ENVELOPE
+ACTIVE: Final = _rnn.AF_ACTIVE
+HOLD: Final = _rnn.AF_HOLD
+SPINNING: Final = _rnn.AF_SPINNING
+GAP: Final = _rnn.AF_GAP
+ABSTAINED: Final = _rnn.AF_ABSTAINED
+STALLED: Final = _rnn.AF_STALLED
 
 Params = dict[str, object]
 ChannelTuple = tuple[int, int, int, bool, bool, float, float]

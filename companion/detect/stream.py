@@ -61,12 +61,15 @@ class RunResult:
         events: the events entered, in order (each reading's ``n_events`` of them are its).
         event_ends: per input, the number of events entered up to and including it (None
             unless asked for: which input entered which event).
+        deviations: (readings, channels) the signed deviations the statistics are the
+            magnitudes of (None unless asked for; ``cmp_engine_step_ex``).
     """
 
     assessments: NDArray[np.void]
     stats: NDArray[np.float64]
     events: tuple[Event, ...]
     event_ends: NDArray[np.int64] | None = None
+    deviations: NDArray[np.float64] | None = None
 
 
 class Pipeline:
@@ -136,6 +139,14 @@ class Pipeline:
     def reasons(self) -> list[str]:
         """Why each motor is ``not_monitoring`` ("" where it is not)."""
         return [REASONS[r] for _, r in self._engine.states()]
+
+    def fault_detail(self, motor: int) -> tuple[str, int, tuple[float, ...]] | None:
+        """What a motor's fault was confirmed from: the channel (or ``stall``), the side (+1
+        above, -1 below) and per channel the deviation the diagnosis reads; None: no fault."""
+        detail = self._engine.fault_detail(motor) if 0 <= motor < self.n_motors else None
+        if detail is None:
+            return None
+        return self._signal(detail[0]), detail[1], detail[2]
 
     def reading_periods(self) -> list[float]:
         """Each motor's median reading period so far (s; NaN before two readings)."""
@@ -212,7 +223,9 @@ class Pipeline:
 
     # -- a whole flight ----------------------------------------------------------------------
 
-    def run(self, inputs: NDArray[np.void], *, attribute: bool = False) -> RunResult:
+    def run(
+        self, inputs: NDArray[np.void], *, attribute: bool = False, deviations: bool = False
+    ) -> RunResult:
         """Every input of ``inputs`` (``INPUT_DTYPE`` records, in order) through the engine at
         once: the same decisions as pushing them one at a time, without Python per input
         (replay, calibration, the evaluations).
@@ -221,11 +234,13 @@ class Pipeline:
             InputError: an input's kind or motor is not one the engine takes (the record is
                 named; nothing is taken), or the records are not ``INPUT_DTYPE``.
 
-        ``attribute``: also say which input entered each event (``RunResult.event_ends``).
+        ``attribute``: also say which input entered each event (``RunResult.event_ends``);
+        ``deviations``: also keep the signed deviations (``RunResult.deviations``).
         """
-        n = len(inputs)
-        out, stats = np.empty(n, ASSESSMENT_DTYPE), np.empty((n, len(self.channels)))
-        return self._run(inputs, out, stats, np.empty(n, np.int64) if attribute else None)
+        n, c = len(inputs), len(self.channels)
+        out, stats = np.empty(n, ASSESSMENT_DTYPE), np.empty((n, c))
+        ends = np.empty(n, np.int64) if attribute else None
+        return self._run(inputs, out, stats, ends, np.empty((n, c)) if deviations else None)
 
     def step(self, inputs: NDArray[np.void]) -> RunResult:
         """One tick's inputs (the newest readings and set-points of every ESC) through the
@@ -243,13 +258,14 @@ class Pipeline:
         out: NDArray[np.void],
         stats: NDArray[np.float64],
         ends: NDArray[np.int64] | None = None,
+        devs: NDArray[np.float64] | None = None,
     ) -> RunResult:
         if inputs.dtype != INPUT_DTYPE:
             raise InputError(f"run: inputs must be INPUT_DTYPE records, got {inputs.dtype}")
         if not inputs.flags.c_contiguous:
             inputs = np.ascontiguousarray(inputs)
         try:
-            n_read, raw = self._engine.run(inputs, out, stats, ends)
+            n_read, raw = self._engine.run(inputs, out, stats, ends, devs)
         except ValueError as e:
             raise InputError(str(e)) from None
         events: tuple[Event, ...] = ()
@@ -270,7 +286,8 @@ class Pipeline:
                     for r in records
                 ]
             )
-        return RunResult(out[:n_read], stats[:n_read], events, ends)
+        kept = None if devs is None else devs[:n_read]
+        return RunResult(out[:n_read], stats[:n_read], events, ends, kept)
 
     def assessments(
         self, inputs: NDArray[np.void], result: RunResult, which: list[int] | None = None

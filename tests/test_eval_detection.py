@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -222,9 +223,13 @@ def test_the_extra_studies_run_louder_damage_and_the_bench_sweep() -> None:
 
     model = Path(default_model_path())
     shipped = load_calibration(model.with_name(model.stem + ".calibration.json"))
-    # the shipped thresholds for both setups (the benchmark fits the stand's own: plumbing here)
-    cals = {"companion": shipped}
-    fitted = det.Fitted(StaticModel.empty(), 2.0, {"vehicle": cals, "bench": cals})
+    # the shipped thresholds for both setups (the benchmark fits the stand's own: plumbing
+    # here), the stand's said to be a stand's (one motor: the engine refuses a vehicle's
+    # common-mode thresholds on one motor, as the live service does)
+    stand = replace(shipped, config=replace(shipped.config, n_motors=1))
+    fitted = det.Fitted(
+        StaticModel.empty(), 2.0, {"vehicle": {"companion": shipped}, "bench": {"companion": stand}}
+    )
     splan = sensitivity.SensitivityPlan(
         loudness=(4.0,), fault_seeds=1, sweep_seeds=1, conditions=("D2",)
     )

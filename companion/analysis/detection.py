@@ -27,16 +27,22 @@ from companion.analysis.baselines import Px4Check, StaticModel, tuned_c2t
 from companion.analysis.detection_worker import (
     Setup,
     Verdict,
-    batch_stats,
     calibrate_batch,
+    engine_traces,
     evaluate_batch,
     fit_batch,
     init_worker,
     map_jobs,
     setup_of,
 )
-from companion.analysis.scenarios import Loop, Scenario, batches, fault_suite, healthy_suite
-from companion.detect.batch import decide
+from companion.analysis.scenarios import (
+    Loop,
+    Scenario,
+    batches,
+    fault_suite,
+    healthy_suite,
+    simulate_batch,
+)
 from companion.detect.calibration import OBSERVED_CAP_RATIO, Calibration, CalibrationData
 from companion.detect.config import DetectorConfig
 from companion.model.predictor import Predictor
@@ -275,17 +281,9 @@ def examples(
     cal = fitted.calibrations["vehicle"]["companion"]
     out = []
     for sc in EXAMPLES:
-        b = batch_stats([sc], params, {"companion": cal.config}, None)
+        runs = simulate_batch([sc], params, seed=sc.seed)
         motor = sc.faulty_motor if not sc.healthy else 0
-        r, s = b.runs[motor], b.stats["companion"][motor]
-        d = decide(
-            s,
-            cal.config.channels,
-            cal.bias,
-            cal.thresholds,
-            cal.config.confirm_samples,
-            not_monitoring_s=cal.config.not_monitoring_s,
-        )
+        r, d = runs[motor], engine_traces(runs, cal)[motor]
         out.append(
             {
                 "title": f"{sc.kind} {sc.condition} on motor {motor}"

@@ -1,6 +1,11 @@
 """The work of one process of the detection benchmark (:mod:`companion.analysis.detection`):
-simulate a batch of scenarios, predict, compute every detector's statistics, and send back
-only what a phase needs (the static model's sums, calibration data, per-motor verdicts).
+simulate a batch of scenarios, run every detector over them, and send back only what a phase
+needs (the static model's sums, calibration data, per-motor verdicts).
+
+Ours and the thesis' detector decide through the compiled engine, a vehicle's motors at once
+(:func:`companion.detect.flights.run_vehicle`): the decisions the live service would make.
+The static-model baseline swaps the network's free run for a static model's, which the engine
+does not carry: it alone is decided by the array detector (:mod:`companion.detect.batch`).
 
 :func:`map_jobs` spreads the batches over processes (forked, each with its own predictor);
 the batch functions are module-level so the pool can send them by name.
@@ -22,6 +27,7 @@ from companion.analysis.baselines import Px4Check, StaticModel, static_config, t
 from companion.analysis.scenarios import MotorRun, Scenario, simulate_batch
 from companion.detect.batch import (
     STATE_CODE,
+    Decision,
     MotorStats,
     decide,
     motor_stats,
@@ -30,6 +36,8 @@ from companion.detect.batch import (
 )
 from companion.detect.calibration import Calibration, CalibrationData
 from companion.detect.config import DetectorConfig
+from companion.detect.flights import MotorTrace, measuring_pipeline, run_vehicle
+from companion.detect.stream import Pipeline
 from companion.model.predictor import Predictor
 from companion.sim.vehicle_params import VehicleParams
 
@@ -89,7 +97,26 @@ def _vehicles(runs: Sequence[MotorRun]) -> list[list[int]]:
 @dataclass(slots=True)
 class BatchStats:
     runs: list[MotorRun]
-    stats: dict[str, list[MotorStats]]
+    stats: dict[str, list[MotorStats | MotorTrace]]
+
+
+def engine_traces(
+    runs: Sequence[MotorRun], decide_with: DetectorConfig | Calibration
+) -> list[MotorTrace]:
+    """Each scenario's motors through the engine, one vehicle at a time: deciding with a
+    calibration, or measuring (no bias, no threshold) for a config."""
+    pred = worker_predictor()
+    out: list[MotorTrace | None] = [None] * len(runs)
+    for vehicle in _vehicles(runs):
+        if isinstance(decide_with, Calibration):
+            pipe = Pipeline(pred, decide_with, n_motors=max(len(vehicle), 1))
+        else:
+            pipe = measuring_pipeline(pred, replace(decide_with, n_motors=len(vehicle)))
+        for i, tr in zip(
+            vehicle, run_vehicle(pipe, [runs[i].arrays for i in vehicle]), strict=True
+        ):
+            out[i] = tr
+    return [tr for tr in out if tr is not None]
 
 
 def batch_stats(
@@ -98,34 +125,41 @@ def batch_stats(
     configs: Mapping[str, DetectorConfig],
     static: StaticModel | None,
 ) -> BatchStats:
-    """Simulate ``scenarios`` and compute each config's per-motor statistics (the static
-    model's free run in place of the network's for ``static``), common mode removed per
-    vehicle."""
-    pred = worker_predictor()
+    """Simulate ``scenarios`` and measure each config's per-motor statistics, common mode
+    removed per vehicle: through the engine, but for the static baseline (the static model's
+    free run in place of the network's: the array detector)."""
     runs = simulate_batch(scenarios, params, seed=scenarios[0].seed)
-    arrays = [r.arrays for r in runs]
-    base = next(iter(configs.values()))  # the streams' settings: every config shares them
-    preds = predictions(pred, arrays, base)
-    env = pred.model.envelope
-    out: dict[str, list[MotorStats]] = {}
+    out: dict[str, list[MotorStats | MotorTrace]] = {}
     for name, cfg in configs.items():
-        if name == "static" and static is None:
+        if name == "static":
+            if static is not None:
+                out[name] = list(_static_stats(runs, cfg, static))
             continue
-        per = []
-        for a, (p1, pf) in zip(arrays, preds, strict=True):
-            free = static.predict(a) if name == "static" and static is not None else pf
-            per.append(motor_stats(a, p1, free, env, cfg))
-        for vehicle in _vehicles(runs):
-            fixed = remove_common_mode(
-                [arrays[i].t for i in vehicle],
-                [per[i] for i in vehicle],
-                cfg.channels,
-                cfg.telemetry_timeout_s,
-            )
-            for i, s in zip(vehicle, fixed, strict=True):
-                per[i] = s
-        out[name] = per
+        out[name] = list(engine_traces(runs, cfg))
     return BatchStats(runs, out)
+
+
+def _static_stats(
+    runs: Sequence[MotorRun], cfg: DetectorConfig, static: StaticModel
+) -> list[MotorStats]:
+    pred = worker_predictor()
+    arrays = [r.arrays for r in runs]
+    preds = predictions(pred, arrays, cfg)
+    env = pred.model.envelope
+    per = [
+        motor_stats(a, p1, static.predict(a), env, cfg)
+        for a, (p1, _) in zip(arrays, preds, strict=True)
+    ]
+    for vehicle in _vehicles(runs):
+        fixed = remove_common_mode(
+            [arrays[i].t for i in vehicle],
+            [per[i] for i in vehicle],
+            cfg.channels,
+            cfg.telemetry_timeout_s,
+        )
+        for i, st in zip(vehicle, fixed, strict=True):
+            per[i] = st
+    return per
 
 
 def fit_batch(
@@ -222,32 +256,41 @@ def evaluate_batch(
     static: StaticModel | None,
     px4: Mapping[str, Px4Check],
 ) -> list[Verdict]:
-    configs = {name: cal.config for name, cal in calibrations.items()}
-    b = batch_stats(scenarios, params, configs, static)
+    runs = simulate_batch(scenarios, params, seed=scenarios[0].seed)
+    decided: dict[str, list[Decision | MotorTrace]] = {}
+    for name, cal in calibrations.items():
+        if name != "static":
+            decided[name] = list(engine_traces(runs, cal))
+        elif static is not None:
+            decided[name] = [
+                decide(
+                    st,
+                    cal.config.channels,
+                    cal.bias,
+                    cal.thresholds,
+                    cal.config.confirm_samples,
+                    not_monitoring_s=cal.config.not_monitoring_s,
+                )
+                for st in _static_stats(runs, cal.config, static)
+            ]
+    first = next(iter(decided.values()))
     out = []
-    for i, r in enumerate(b.runs):
+    for i, r in enumerate(runs):
         a = r.arrays
         fault_t: dict[str, float | None] = {}
         channel: dict[str, str] = {}
         levels: dict[str, tuple[float | None, float | None]] = {}
         spinning_s = monitored_s = off_s = 0.0
         diagnosis, loss = "", None
-        for k, (name, per) in enumerate(b.stats.items()):
+        for k, (name, per) in enumerate(decided.items()):
             cal = calibrations[name]
-            d = decide(
-                per[i],
-                cal.config.channels,
-                cal.bias,
-                cal.thresholds,
-                cal.config.confirm_samples,
-                not_monitoring_s=cal.config.not_monitoring_s,
-            )
+            d = per[i]
             fault_t[name] = float(a.t[d.fault_index]) if d.fault else None
             channel[name] = d.fault_channel
             if k == 0:
                 onset = r.onset_t if r.faulty else None
                 levels = _levels(a.t, d.stats, [c.name for c in cal.config.channels], onset)
-                spin = per[i].spinning
+                spin = _spinning(d, first[i])
                 spinning_s = float(np.sum(spin)) * a.period_s
                 frac = d.monitored(spin)
                 monitored_s = 0.0 if math.isnan(frac) else spinning_s * frac
@@ -272,7 +315,7 @@ def evaluate_batch(
                 r.onset_t,
                 float(a.t[0]),
                 float(a.t[-1] - a.t[0]),
-                float(np.sum(next(iter(b.stats.values()))[i].active)) * a.period_s,
+                float(np.sum(_active(first[i]))) * a.period_s,
                 fault_t,
                 channel,
                 levels,
@@ -284,6 +327,22 @@ def evaluate_batch(
             )
         )
     return out
+
+
+def _spinning(d: Decision | MotorTrace, first: Decision | MotorTrace) -> NDArray[np.bool_]:
+    """The samples the motor should be watched at (the engine says; the array detector's
+    decision does not carry it, the first detector's trace does)."""
+    if isinstance(d, MotorTrace):
+        return d.spinning
+    if isinstance(first, MotorTrace):
+        return first.spinning
+    raise TypeError("the first detector must decide through the engine")
+
+
+def _active(d: Decision | MotorTrace) -> NDArray[np.bool_]:
+    if isinstance(d, MotorTrace):
+        return d.active
+    raise TypeError("the first detector must decide through the engine")
 
 
 def map_jobs(

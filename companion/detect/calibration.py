@@ -33,12 +33,12 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.batch import MIN_OTHERS, MotorArrays, MotorStats
+from companion.detect.batch import MIN_OTHERS, MotorArrays
 from companion.detect.config import DetectorConfig
 from companion.errors import CompanionError
 from companion.model.format import Model
@@ -310,6 +310,17 @@ def rolling_max(x: F64, n: int) -> F64:
     return -rolling_min(-x, n)
 
 
+class Measured(Protocol):
+    """A motor's healthy statistics as calibration reads them: per channel and sample the
+    smoothed error before any bias (``raw``, (C, N), common mode removed), and the samples
+    that entered the windows (``active``)."""
+
+    @property
+    def raw(self) -> F64: ...
+    @property
+    def active(self) -> NDArray[np.bool_]: ...
+
+
 class CalibrationData:
     """Healthy statistics gathered motor by motor, then fitted (:meth:`fit`).
 
@@ -331,8 +342,10 @@ class CalibrationData:
         self.active_s = 0.0
         self.motors = 0
 
-    def add(self, m: MotorArrays, s: MotorStats, stratum: str = "") -> None:
-        """One healthy motor's statistics (:func:`companion.detect.batch.motor_stats`).
+    def add(self, m: MotorArrays, s: Measured, stratum: str = "") -> None:
+        """One healthy motor's statistics: a measuring engine's trace
+        (:func:`companion.detect.flights.measuring_pipeline`) or the array detector's
+        (:func:`companion.detect.batch.motor_stats`).
 
         Args:
             stratum: the kind of operation it comes from (e.g. ``flight-closed``, ``random``):

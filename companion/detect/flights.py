@@ -81,6 +81,12 @@ class MotorTrace:
         return np.asarray(self.flags & bit != 0, bool)
 
     @property
+    def raw(self) -> F64:
+        """The deviations, as calibration reads them: of a measuring pipeline (no bias) the
+        smoothed errors themselves (:class:`companion.detect.calibration.Measured`)."""
+        return self.deviations
+
+    @property
     def active(self) -> B:
         """Samples that entered the windows (past the spool-up grace, in the envelope)."""
         return self._flag(ACTIVE)

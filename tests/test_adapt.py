@@ -17,7 +17,6 @@ from companion.detect.adapt_check import AdaptMotor, AdaptRefused, healthy_check
 from companion.detect.adapt_kv import measured_kv
 from companion.detect.batch import (
     MotorArrays,
-    decide,
     motor_stats,
     predictions,
     remove_common_mode,
@@ -35,6 +34,8 @@ from companion.detect.calibration import (
     load_calibration,
 )
 from companion.detect.config import DEFAULT_CHANNELS, Channel, DetectorConfig
+from companion.detect.flights import run_vehicle
+from companion.detect.stream import Pipeline
 from companion.io.logs.recording_writer import RecordingWriter
 from companion.model.default import default_model_path
 from companion.model.format import load_model
@@ -484,10 +485,9 @@ def test_stand_check_judged_by_its_own_level(
     assert shift["one_step.power.150"] > 0.05
     assert any("test stand" in w for w in check.warnings)
     # the base thresholds as they are refuse it (the user's 'anomalous' stand)
-    s = check.stats[0]
-    zero = [0.0] * len(base.config.channels)
-    dec = decide(s, base.config.channels, zero, base.thresholds, base.config.confirm_samples)
-    assert dec.fault
+    unbiased = tuple(replace(c, bias=0.0) for c in base.channels)
+    as_is = replace(base, config=replace(base.config, n_motors=1), channels=unbiased)
+    assert run_vehicle(Pipeline(pred, as_is), [healthy])[0].fault
     # a propeller lost at 70 s of the same stand is still refused, after its onset
     lost = _ripple(stand["prop_loss"][0].arrays, 0.3)
     with pytest.raises(AdaptRefused, match="raised by the stand's level") as info:

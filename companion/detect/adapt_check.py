@@ -17,12 +17,12 @@ and air; biases differ between profiles by ~0.03 and must not be compared across
 3. **sanity** (signed channels): the common shift (median over the motors) away from the
    base bias by more than :attr:`AdaptLimits.sanity` means the model does not describe this
    airframe: recalibrating would hide that; it needs retraining (``companion train``);
-4. **confirmed fault**: :func:`companion.detect.batch.decide` on what the detector sees
-   (common-mode channels with the other motors' median removed,
-   :func:`~companion.detect.batch.remove_common_mode`), with the *base* thresholds and the
-   remaining common shift (median over the motors) as the bias; a motor that confirms a
-   fault even so is a problem (on a single-motor recording the thresholds are raised by the
-   stand's level: "Check 4 on a stand" below).
+4. **confirmed fault**: the compiled engine (:func:`companion.detect.flights.run_vehicle`, the
+   live service's decisions) on the recording's motors (common-mode channels with the other
+   motors' median removed), with the *base* thresholds and the remaining common shift (median
+   over the motors) as the bias; a motor that confirms a fault even so is a problem (on a
+   single-motor recording the thresholds are raised by the stand's level: "Check 4 on a stand"
+   below).
 
 A recording of a single motor (a bench run, a test stand) cannot be checked across motors:
 the result carries a warning and only checks 3 and 4 apply, and check 4 is judged as a
@@ -71,23 +71,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.batch import (
-    MotorArrays,
-    MotorStats,
-    decide,
-    motor_stats,
-    predictions,
-    remove_common_mode,
-)
+from companion.detect.batch import MotorArrays
 from companion.detect.calibration import (
     Calibration,
     CalibrationError,
+    ChannelCalibration,
+    Measured,
     block_maxima,
     gev_quantile,
     model_fingerprint,
@@ -95,6 +90,8 @@ from companion.detect.calibration import (
     rolling_min,
 )
 from companion.detect.config import Channel, DetectorConfig
+from companion.detect.flights import MotorTrace, measuring_pipeline, run_vehicle
+from companion.detect.stream import Pipeline
 from companion.errors import CompanionError
 
 STAND_MIN_BLOCKS: Final = 6
@@ -230,7 +227,7 @@ class HealthCheck:
     common: Mapping[str, Mapping[str, float]]
     problems: tuple[str, ...]
     warnings: tuple[str, ...]
-    stats: tuple[MotorStats, ...] = field(repr=False, default=())
+    stats: tuple[MotorTrace, ...] = field(repr=False, default=())
     stand_shift: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
 
     @property
@@ -244,27 +241,24 @@ def _finite(x: float) -> float | None:
 
 def detector_stats(
     predictor: Any, motors: Sequence[AdaptMotor], cfg: DetectorConfig
-) -> list[MotorStats]:
-    """Per motor the raw statistics, then per motor the statistics the detector thresholds:
-    common-mode removed within each recording (a vehicle of three motors or more), as the
-    pipeline does."""
-    env = dict(predictor.model.envelope)
-    preds = predictions(predictor, [m.arrays for m in motors], cfg, env)
-    stats = [
-        motor_stats(m.arrays, one, free, env, cfg)
-        for m, (one, free) in zip(motors, preds, strict=True)
-    ]
-    out = list(stats)
+) -> list[MotorTrace]:
+    """Per motor the raw statistics (each motor's own smoothed errors), then per motor the
+    statistics the detector thresholds (common mode removed within each recording, a vehicle of
+    three motors or more): measured by the compiled engine, one recording at a time."""
+    n = len(motors)
+    plain: list[MotorTrace | None] = [None] * n
+    seen: list[MotorTrace | None] = [None] * n
+    alone = tuple(replace(c, common_mode=False) for c in cfg.channels)
     for idx in by_recording(motors).values():
-        removed = remove_common_mode(
-            [motors[i].arrays.t for i in idx],
-            [stats[i] for i in idx],
-            cfg.channels,
-            cfg.telemetry_timeout_s,
-        )
-        for i, s in zip(idx, removed, strict=True):
-            out[i] = s
-    return [*stats, *out]
+        arrays = [motors[i].arrays for i in idx]
+        own = replace(cfg, n_motors=len(idx), channels=alone)
+        vehicle = replace(cfg, n_motors=len(idx))
+        for into, config in ((plain, own), (seen, vehicle)):
+            for i, tr in zip(
+                idx, run_vehicle(measuring_pipeline(predictor, config), arrays), strict=True
+            ):
+                into[i] = tr
+    return [tr for tr in (*plain, *seen) if tr is not None]
 
 
 def by_recording(motors: Sequence[AdaptMotor]) -> dict[str, list[int]]:
@@ -344,7 +338,7 @@ def healthy_check(
         if len(checked) > 1:
             _cross_motor(motors, checked, levels, cfg, limits, found)
         found.recording_problems += _sanity(rec, found.common[rec], bool(checked), base, limits)
-        _confirmed_faults(rec, motors, idx, checked, detected, base, found)
+        _confirmed_faults(predictor, rec, motors, idx, checked, detected, base, found)
     checks = tuple(
         MotorCheck(
             m.recording,
@@ -370,7 +364,7 @@ def healthy_check(
 
 
 def _levels(
-    motors: Sequence[AdaptMotor], stats: Sequence[MotorStats], cfg: DetectorConfig
+    motors: Sequence[AdaptMotor], stats: Sequence[Measured], cfg: DetectorConfig
 ) -> tuple[list[dict[str, float]], list[float]]:
     """Per motor, each channel's level (the median smoothed error of a signed channel, the mean
     of an absolute one) and the motor's active time (s)."""
@@ -447,11 +441,12 @@ def _sanity(
 
 
 def _confirmed_faults(
+    predictor: Any,
     rec: str,
     motors: Sequence[AdaptMotor],
     idx: Sequence[int],
     checked: Sequence[int],
-    detected: Sequence[MotorStats],
+    detected: Sequence[Measured],
     base: Calibration,
     found: _Findings,
 ) -> None:
@@ -484,17 +479,22 @@ def _confirmed_faults(
                 "with the stand's supply, mount and steps (a supply's current ripple alone "
                 "reads as a torque ripple); the adapted calibration fits them on the stand"
             )
-    decisions = {
-        i: decide(
-            detected[i],
-            cfg.channels,
-            bias,
-            thresholds[i],
-            cfg.confirm_samples,
-            not_monitoring_s=cfg.not_monitoring_s,
+    decisions: dict[int, MotorTrace] = {}
+    if checked:
+        # the recording's motors through the engine at once (the common mode is theirs), with
+        # the shift as the bias and the thresholds (one motor's, raised, on a stand)
+        taus = thresholds[checked[0]]
+        chans = tuple(
+            ChannelCalibration(ch.name, b, tau, 0.0, 1.0, 0.0, 0, tau, 0.0)
+            for ch, b, tau in zip(cfg.channels, bias, taus, strict=True)
         )
-        for i in checked
-    }
+        cal = Calibration(
+            model_fingerprint(predictor.model), replace(cfg, n_motors=len(idx)), chans
+        )
+        traces = run_vehicle(
+            Pipeline(predictor, cal, n_motors=len(idx)), [motors[i].arrays for i in idx]
+        )
+        decisions = {i: traces[k] for k, i in enumerate(idx) if i in checked}
     per_channel: dict[str, int] = {}
     for dec in decisions.values():
         if dec.fault:
@@ -518,7 +518,7 @@ def _confirmed_faults(
 
 
 def _stand_shift(
-    arrays: MotorArrays, s: MotorStats, bias: Sequence[float], base: Calibration
+    arrays: MotorArrays, s: Measured, bias: Sequence[float], base: Calibration
 ) -> tuple[dict[str, float], str]:
     """Per channel, how far the recording's median block maximum of the confirmation
     statistic lies above the base fit's median block maximum (never below 0), and a note."""

@@ -15,8 +15,8 @@ from companion.cli import main
 from companion.detect.adapt import MAX_RATIO, OFF_LEVEL, _bound, adapt, stand_config
 from companion.detect.adapt_check import AdaptMotor, AdaptRefused, healthy_check
 from companion.detect.adapt_kv import measured_kv
+from companion.detect.arrays import MotorArrays
 from companion.detect.batch import (
-    MotorArrays,
     motor_stats,
     predictions,
     remove_common_mode,

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from companion.analysis.scenarios import Scenario, simulate_batch
+from companion.detect.arrays import MotorArrays
 from companion.detect.assessment import Assessment, Event
 from companion.detect.batch import (
     REASON_CODE,
     STATE_CODE,
-    MotorArrays,
     common_cause,
     decide,
     motor_stats,

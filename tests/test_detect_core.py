@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from companion.analysis.scenarios import MotorRun, Scenario, simulate_batch
+from companion.detect.arrays import MotorArrays
 from companion.detect.assessment import Event
 from companion.detect.batch import (
     STATE_CODE,
-    MotorArrays,
     MotorStats,
     decide,
     motor_stats,

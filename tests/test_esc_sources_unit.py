@@ -19,8 +19,8 @@ from test_core_hardening import Fed, batch_decisions
 from companion.analysis.scenarios import Scenario, simulate_batch
 from companion.config import params as cfg
 from companion.core import payloads
+from companion.detect.arrays import MotorArrays
 from companion.detect.assessment import Assessment, Event
-from companion.detect.batch import MotorArrays
 from companion.detect.stream import Pipeline
 from companion.errors import ConfigError
 from companion.io.dronecan import EscStatus, encode_esc_status, frame_to_message

@@ -19,7 +19,7 @@ from companion.analysis.detection_worker import Verdict
 from companion.analysis.scenarios import SWEEP_ONSET, Scenario, bench_sweep_suite, simulate_batch
 from companion.analysis.sensitivity import bench_sweep_score
 from companion.cli import main
-from companion.detect.batch import MotorArrays
+from companion.detect.arrays import MotorArrays
 
 
 def test_poisson_upper_bound_known_values() -> None:

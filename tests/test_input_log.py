@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from companion.analysis.scenarios import Scenario, simulate_batch
+from companion.detect.arrays import MotorArrays
 from companion.detect.assessment import Assessment
-from companion.detect.batch import MotorArrays
 from companion.detect.calibration import model_fingerprint
 from companion.detect.stream import Pipeline
 from companion.io.logs import input_log

@@ -16,7 +16,8 @@ import pytest
 from conftest import REPO
 
 from companion.detect import rules
-from companion.detect.batch import MotorArrays, command_lost_mask
+from companion.detect.arrays import MotorArrays
+from companion.detect.batch import command_lost_mask
 from companion.detect.config import DetectorConfig
 from companion.detect.stream import Pipeline
 from companion.telemetry import MotorSample

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.batch import MotorArrays
+from companion.detect.arrays import MotorArrays
 from companion.detect.config import Channel, DetectorConfig
 
 F64 = NDArray[np.float64]

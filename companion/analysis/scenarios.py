@@ -26,7 +26,7 @@ from typing import Literal
 
 import numpy as np
 
-from companion.detect.batch import MotorArrays
+from companion.detect.arrays import MotorArrays
 from companion.sim.closed_loop import ClosedLoop
 from companion.sim.conditions import HEALTHY
 from companion.sim.flight import flight_profile

@@ -98,7 +98,7 @@ from companion.detect.adapt_check import (
     refusal_message,
 )
 from companion.detect.adapt_kv import measured_kv
-from companion.detect.batch import MIN_OTHERS
+from companion.detect.arrays import MIN_OTHERS
 from companion.detect.calibration import (
     Calibration,
     CalibrationData,

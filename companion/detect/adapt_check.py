@@ -77,7 +77,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.batch import MotorArrays
+from companion.detect.arrays import MotorArrays
 from companion.detect.calibration import (
     Calibration,
     CalibrationError,

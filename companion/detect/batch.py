@@ -53,6 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.detect import rules
+from companion.detect.arrays import FREE_RUN_OUTPUTS, MIN_OTHERS, MotorArrays
 from companion.detect.config import SIGNAL_INDEX, STALL, Channel, DetectorConfig
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis, diagnose
 from companion.detect.load import emf_errors, load_errors
@@ -67,54 +68,6 @@ REASON_CODE: Mapping[str, int] = {name: i for i, name in enumerate(REASONS)}
 DEFAULT_MAX_GAP_S = 0.03
 """The compiled streams' gap limit for a 100 Hz model (3 sample periods): a reading further
 from the previous one restarts the motor's history."""
-FREE_RUN_OUTPUTS = ("rpm", "current")
-"""Outputs the free-running stream feeds back; voltage and temperature stay measured."""
-
-
-@dataclass(frozen=True, slots=True)
-class MotorArrays:
-    """One motor's samples, time-ordered.
-
-    Attributes:
-        t: s (N,), monotonic. throttle: [0, 1] (N,). measured: (N, 4) rpm, V, A, degC.
-        error_count: (N,) the ESC's counter, or None where the source has none.
-        setpoint_age: (N,) s, how old the set-point paired with each reading was (None: every
-            one fresh, as in the simulator, where command and reading are simultaneous).
-        conflict: (N,) the reading's ESC index was claimed by more than one source
-            (``EscReading.source_check``); None: never.
-    """
-
-    t: F64
-    throttle: F64
-    measured: F64
-    error_count: NDArray[np.int64] | None = None
-    setpoint_age: F64 | None = None
-    conflict: B | None = None
-
-    @classmethod
-    def from_columns(cls, cols: Mapping[str, NDArray[Any]]) -> MotorArrays:
-        """From recording columns: t, throttle, rpm, voltage, current, temperature and optionally
-        error_count and setpoint_age."""
-        meas = np.column_stack(
-            [np.asarray(cols[k], np.float64) for k in ("rpm", "voltage", "current", "temperature")]
-        )
-        ec = cols.get("error_count")
-        age = cols.get("setpoint_age")
-        return cls(
-            np.asarray(cols["t"], np.float64),
-            np.asarray(cols["throttle"], np.float64),
-            meas,
-            None if ec is None else np.asarray(ec, np.int64),
-            None if age is None else np.asarray(age, np.float64),
-        )
-
-    def __len__(self) -> int:
-        return len(self.t)
-
-    @property
-    def period_s(self) -> float:
-        """The median sample period (s); 0.01 s with fewer than two samples."""
-        return float(np.median(np.diff(self.t))) if len(self.t) > 1 else 0.01
 
 
 def valid_mask(m: MotorArrays, cfg: DetectorConfig) -> B:
@@ -397,10 +350,6 @@ def motor_stats(
         stall_mask(m, cfg, valid, lost),
         np.zeros(len(m), bool) if m.conflict is None else np.asarray(m.conflict, bool),
     )
-
-
-MIN_OTHERS = 2
-"""Common-mode removal needs the smoothed errors of at least this many other motors."""
 
 
 def remove_common_mode(

@@ -38,7 +38,7 @@ from typing import Any, Final, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.batch import MIN_OTHERS, MotorArrays
+from companion.detect.arrays import MIN_OTHERS, MotorArrays
 from companion.detect.config import DetectorConfig
 from companion.errors import CompanionError
 from companion.model.format import Model

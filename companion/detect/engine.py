@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion import _rnn
-from companion.detect.batch import FREE_RUN_OUTPUTS, MIN_OTHERS
+from companion.detect.arrays import FREE_RUN_OUTPUTS, MIN_OTHERS
 from companion.detect.calibration import Calibration
 from companion.detect.config import SIGNAL_INDEX, SOURCE_CODE
 from companion.detect.load import LoadConstants

@@ -2,7 +2,7 @@
 adaptation and the evaluations decide with, exactly as the live session decides sample by
 sample (the same engine call: :meth:`companion.detect.stream.Pipeline.run`).
 
-A vehicle's recordings (:class:`~companion.detect.batch.MotorArrays`, one per motor) are
+A vehicle's recordings (:class:`~companion.detect.arrays.MotorArrays`, one per motor) are
 interleaved in time order, as the ESCs' readings reach the live service, decided in one call,
 and split back per motor into a :class:`MotorTrace`: per sample the state, its reason, the
 channels' statistics and signed deviations, and what each reading was to the rules (active,
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.batch import MotorArrays
+from companion.detect.arrays import MotorArrays
 from companion.detect.calibration import Calibration, ChannelCalibration, model_fingerprint
 from companion.detect.config import DetectorConfig
 from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis

@@ -44,8 +44,9 @@ from math import isnan
 from statistics import median
 
 from companion.detect import rules
+from companion.detect.arrays import FREE_RUN_OUTPUTS, MIN_OTHERS
 from companion.detect.assessment import Assessment, Event, Quad
-from companion.detect.batch import FREE_RUN_OUTPUTS, MIN_OTHERS, common_cause
+from companion.detect.batch import common_cause
 from companion.detect.calibration import (
     Calibration,
     calibration_path_for,

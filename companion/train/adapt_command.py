@@ -249,7 +249,7 @@ def load_motors(paths: list[Path]) -> list[AdaptMotor]:
 
 def _csv_motors(p: Path) -> list[AdaptMotor]:
     from companion.detect.adapt_check import AdaptMotor  # noqa: PLC0415
-    from companion.detect.batch import MotorArrays  # noqa: PLC0415
+    from companion.detect.arrays import MotorArrays  # noqa: PLC0415
     from companion.io.logs.recording import read_recording  # noqa: PLC0415
 
     rec = read_recording(p)
@@ -262,7 +262,7 @@ def _ulog_motors(p: Path) -> list[AdaptMotor]:
     import numpy as np  # noqa: PLC0415
 
     from companion.detect.adapt_check import AdaptMotor  # noqa: PLC0415
-    from companion.detect.batch import MotorArrays  # noqa: PLC0415
+    from companion.detect.arrays import MotorArrays  # noqa: PLC0415
     from companion.io.logs.ulog import read_ulog  # noqa: PLC0415
 
     log = read_ulog(p)

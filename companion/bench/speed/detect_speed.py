@@ -30,8 +30,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.analysis.scenarios import Scenario, simulate_batch
+from companion.detect.arrays import FREE_RUN_OUTPUTS
 from companion.detect.batch import (
-    FREE_RUN_OUTPUTS,
     decide,
     motor_stats,
     predictions,

@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from companion.analysis.scenarios import Scenario, simulate_batch
-from companion.detect.batch import MotorArrays, decide, motor_stats, predictions, remove_common_mode
+from companion.detect.arrays import MotorArrays
+from companion.detect.batch import decide, motor_stats, predictions, remove_common_mode
 from companion.detect.stream import Pipeline
 from companion.io.logs.detect import ESC, SETPOINT, EscTable, FlightLog, SetpointTable, time_order
 from companion.replay.engine import replay

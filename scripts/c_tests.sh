@@ -70,7 +70,8 @@ fi
 # The flags of setup.py plus -Werror; the library's C files only, never module.c (Python).
 FLAGS=(-O3 -std=c99 -ffp-contract=fast -Wall -Wextra -Werror -Wno-psabi -I"$ROOT/cext")
 SRC=("$ROOT/cext/cmp_model.c" "$ROOT/cext/cmp_kernels.c" "$ROOT/cext/cmp_thesis.c"
-     "$ROOT/cext/cmp_stream.c" "$ROOT/cext/tests/golden_main.c")
+     "$ROOT/cext/cmp_stream.c" "$ROOT/cext/tests/golden_common.c"
+     "$ROOT/cext/tests/golden_main.c")
 
 # Run a test binary (the command in "$@"), show its output, and insist on "N passed, 0 failed".
 run_checks() {
@@ -94,7 +95,7 @@ run_sanitized() {
     local label=$1 compiler=$2
     local exe="$build_dir/golden_$label"
     local cmd=("$compiler" "${FLAGS[@]}" -g -fno-omit-frame-pointer
-               -fsanitize=address,undefined -fno-sanitize-recover=all "${SRC[@]}" -lm -o "$exe")
+               "-fsanitize=address,undefined" -fno-sanitize-recover=all "${SRC[@]}" -lm -o "$exe")
     echo "== building ($label, ASan + UBSan): ${cmd[*]}"
     local t0=$SECONDS
     "${cmd[@]}" || { echo "c_tests: $label build FAILED" >&2; return 1; }

@@ -7,116 +7,20 @@
  * streaming cases. One line per check, then "N passed, N failed"; exit status 1 on any
  * failure. Plain C99 + POSIX, no Python: it runs under qemu-aarch64 as well as natively.
  */
-#define _POSIX_C_SOURCE 200112L /* posix_memalign */
-
 #include <math.h>
-#include <stdarg.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
 #include "cmp_rnn.h"
+#include "golden_common.h"
 
-#define TOL 1e-5                       /* max abs error, standardized output units */
-#define MAX_FILE_BYTES (64L << 20)     /* golden files are a few MB at most */
+#define TOL 1e-5 /* max abs error, standardized output units */
 #define MAX_WINDOWS 4096
 #define MAX_SAMPLES 100000
 #define MAX_STREAMS 8
 #define MAX_MOTORS 64
-#define MAX_FILTER 1000
-
-static int n_passed, n_failed;
-
-static void check(int ok, const char *fmt, ...) __attribute__((format(printf, 2, 3)));
-static void check(int ok, const char *fmt, ...) {
-    va_list ap;
-    va_start(ap, fmt);
-    fputs(ok ? "PASS " : "FAIL ", stdout);
-    vprintf(fmt, ap);
-    fputc('\n', stdout);
-    va_end(ap);
-    if (ok)
-        n_passed++;
-    else
-        n_failed++;
-}
-
-/* 64-byte aligned, as the API wants; never NULL-sized (posix_memalign(0) may return NULL). */
-static void *aligned_alloc64(size_t bytes) {
-    void *p = NULL;
-    if (posix_memalign(&p, CMP_ALIGN_BYTES, bytes ? bytes : CMP_ALIGN_BYTES) != 0) return NULL;
-    return p;
-}
-
-/* ---- reading the file: explicit little-endian decoding, so the host order never matters */
-
-typedef struct {
-    const unsigned char *p;
-    size_t left;
-    int bad; /* set on the first read past the end; later reads return zeros */
-} reader;
-
-static const unsigned char *take(reader *r, size_t n) {
-    if (r->bad || n > r->left) {
-        r->bad = 1;
-        return NULL;
-    }
-    const unsigned char *p = r->p;
-    r->p += n;
-    r->left -= n;
-    return p;
-}
-
-static uint32_t get_u32_at(const unsigned char *b) {
-    return (uint32_t)b[0] | (uint32_t)b[1] << 8 | (uint32_t)b[2] << 16 | (uint32_t)b[3] << 24;
-}
-
-static uint32_t rd_u32(reader *r) {
-    const unsigned char *b = take(r, 4);
-    return b ? get_u32_at(b) : 0;
-}
-
-static float f32_at(const unsigned char *b) {
-    const uint32_t u = get_u32_at(b);
-    float f;
-    memcpy(&f, &u, sizeof f);
-    return f;
-}
-
-static double f64_at(const unsigned char *b) {
-    const uint64_t u = (uint64_t)get_u32_at(b) | (uint64_t)get_u32_at(b + 4) << 32;
-    double d;
-    memcpy(&d, &u, sizeof d);
-    return d;
-}
-
-static double rd_f64(reader *r) {
-    const unsigned char *b = take(r, 8);
-    return b ? f64_at(b) : 0.0;
-}
-
-static float *rd_f32s(reader *r, size_t n) {
-    const unsigned char *b = take(r, 4 * n);
-    float *out = b ? aligned_alloc64(n * sizeof *out) : NULL;
-    if (!out) {
-        r->bad = 1;
-        return NULL;
-    }
-    for (size_t i = 0; i < n; i++) out[i] = f32_at(b + 4 * i);
-    return out;
-}
-
-static double *rd_f64s(reader *r, size_t n) {
-    const unsigned char *b = take(r, 8 * n);
-    double *out = b ? aligned_alloc64(n * sizeof *out) : NULL;
-    if (!out) {
-        r->bad = 1;
-        return NULL;
-    }
-    for (size_t i = 0; i < n; i++) out[i] = f64_at(b + 8 * i);
-    return out;
-}
 
 typedef struct {
     int motor;
@@ -133,10 +37,7 @@ typedef struct {
 } stream_case;
 
 typedef struct {
-    cmp_spec spec;
-    int input_filter;
-    float *W_in[CMP_MAX_LAYERS], *W_rec[CMP_MAX_LAYERS], *b[CMP_MAX_LAYERS];
-    float *out_W, *out_b, *x_mean, *x_std, *y_mean, *y_std;
+    golden_model model;
     size_t n_win;
     float *win, *win_std;       /* n_win x n_hist x 6 */
     double *exp_std, *exp_phys; /* n_win x 4 */
@@ -145,17 +46,7 @@ typedef struct {
 } golden;
 
 static void golden_free(golden *g) {
-    for (int l = 0; l < CMP_MAX_LAYERS; l++) {
-        free(g->W_in[l]);
-        free(g->W_rec[l]);
-        free(g->b[l]);
-    }
-    free(g->out_W);
-    free(g->out_b);
-    free(g->x_mean);
-    free(g->x_std);
-    free(g->y_mean);
-    free(g->y_std);
+    golden_model_free(&g->model);
     free(g->win);
     free(g->win_std);
     free(g->exp_std);
@@ -167,69 +58,15 @@ static void golden_free(golden *g) {
     memset(g, 0, sizeof *g);
 }
 
-static unsigned char *read_file(const char *path, size_t *size) {
-    FILE *f = fopen(path, "rb");
-    if (!f) return NULL;
-    unsigned char *buf = NULL;
-    long len = -1;
-    if (fseek(f, 0, SEEK_END) == 0) len = ftell(f);
-    if (len > 0 && len <= MAX_FILE_BYTES && fseek(f, 0, SEEK_SET) == 0) {
-        buf = malloc((size_t)len);
-        if (buf && fread(buf, 1, (size_t)len, f) != (size_t)len) {
-            free(buf);
-            buf = NULL;
-        }
-    }
-    fclose(f);
-    *size = buf ? (size_t)len : 0;
-    return buf;
-}
-
 /* Parse a golden file into g; returns NULL or what is wrong with it. */
 static const char *parse(golden *g, const unsigned char *data, size_t size) {
     reader r = {data, size, 0};
     const unsigned char *magic = take(&r, 8);
     if (!magic || memcmp(magic, "CMPGOLD", 8) != 0) return "bad magic";
     if (rd_u32(&r) != 1) return "unsupported version";
-    const uint32_t arch = rd_u32(&r), n_hist = rd_u32(&r), n_layers = rd_u32(&r);
-    if (arch > CMP_ARCH_NN) return "bad arch";
-    if (n_hist < 1 || n_hist > CMP_MAX_HIST || n_layers < 1 || n_layers > CMP_MAX_LAYERS)
-        return "bad n_hist or n_layers";
-    cmp_spec *s = &g->spec;
-    s->arch = (cmp_arch)arch;
-    s->n_hist = (int)n_hist;
-    s->n_layers = (int)n_layers;
-    for (uint32_t l = 0; l < n_layers; l++) {
-        const uint32_t n = rd_u32(&r);
-        if (n < 1 || n > CMP_MAX_WIDTH) return "bad layer width";
-        s->hidden[l] = (int)n;
-    }
-    const uint32_t act = rd_u32(&r), out_act = rd_u32(&r), filter = rd_u32(&r);
-    if (act > CMP_ACT_SELU || out_act > CMP_ACT_SELU) return "bad activation";
-    if (filter > MAX_FILTER) return "bad input_filter";
-    s->activation = (cmp_act)act;
-    s->output_activation = (cmp_act)out_act;
-    g->input_filter = (int)filter;
-
-    const size_t G = arch == CMP_ARCH_LSTM ? 4 : 1;
-    size_t n_in = arch == CMP_ARCH_NN ? 1 + (size_t)CMP_N_X * n_hist : CMP_N_IN;
-    for (uint32_t l = 0; l < n_layers; l++) {
-        const size_t n = (size_t)s->hidden[l];
-        g->W_in[l] = rd_f32s(&r, G * n * n_in);
-        if (arch != CMP_ARCH_NN) g->W_rec[l] = rd_f32s(&r, G * n * n);
-        g->b[l] = rd_f32s(&r, G * n);
-        s->W_in[l] = g->W_in[l];
-        s->W_rec[l] = g->W_rec[l];
-        s->b[l] = g->b[l];
-        n_in = n;
-    }
-    s->out_W = g->out_W = rd_f32s(&r, CMP_N_OUT * n_in);
-    s->out_b = g->out_b = rd_f32s(&r, CMP_N_OUT);
-    s->x_mean = g->x_mean = rd_f32s(&r, CMP_N_IN);
-    s->x_std = g->x_std = rd_f32s(&r, CMP_N_IN);
-    s->y_mean = g->y_mean = rd_f32s(&r, CMP_N_OUT);
-    s->y_std = g->y_std = rd_f32s(&r, CMP_N_OUT);
-    if (r.bad) return "truncated in the model";
+    const char *why = golden_read_model(&r, &g->model);
+    if (why) return why;
+    const size_t n_hist = (size_t)g->model.spec.n_hist;
 
     g->n_win = rd_u32(&r);
     if (g->n_win < 1 || g->n_win > MAX_WINDOWS) return "bad window count";
@@ -248,7 +85,7 @@ static const char *parse(golden *g, const unsigned char *data, size_t size) {
         const uint32_t flt = rd_u32(&r), motors = rd_u32(&r);
         c->max_gap_s = rd_f64(&r);
         const uint32_t n = rd_u32(&r);
-        if (flt > MAX_FILTER || motors < 1 || motors > MAX_MOTORS || n > MAX_SAMPLES ||
+        if (flt > GOLDEN_MAX_FILTER || motors < 1 || motors > MAX_MOTORS || n > MAX_SAMPLES ||
             !(c->max_gap_s > 0.0))
             return "bad stream header";
         c->input_filter = (int)flt;
@@ -334,7 +171,7 @@ static cmp_status init_copy(const cmp_spec *s, cmp_isa isa) {
 }
 
 static void check_errors(const char *name, const golden *g) {
-    cmp_spec s = g->spec;
+    cmp_spec s = g->model.spec;
     cmp_status st;
 
     /* a NaN weight in the last layer's input matrix */
@@ -346,12 +183,12 @@ static void check_errors(const char *name, const golden *g) {
         const size_t count = G * (size_t)s.hidden[L] * n_in;
         float *w = aligned_alloc64(count * sizeof *w);
         if (w) {
-            memcpy(w, g->W_in[L], count * sizeof *w);
+            memcpy(w, g->model.W_in[L], count * sizeof *w);
             w[count / 2] = NAN;
             s.W_in[L] = w;
             st = init_copy(&s, CMP_ISA_BASELINE);
             check(st == CMP_E_NONFINITE, "%s error: NaN weight -> %s", name, cmp_status_str(st));
-            s.W_in[L] = g->W_in[L];
+            s.W_in[L] = g->model.W_in[L];
             free(w);
         } else {
             check(0, "%s error: out of memory", name);
@@ -360,12 +197,12 @@ static void check_errors(const char *name, const golden *g) {
     /* a non-positive y_std */
     {
         float y_std[CMP_N_OUT];
-        memcpy(y_std, g->y_std, sizeof y_std);
+        memcpy(y_std, g->model.y_std, sizeof y_std);
         y_std[2] = 0.0f;
         s.y_std = y_std;
         st = init_copy(&s, CMP_ISA_BASELINE);
         check(st == CMP_E_STD, "%s error: y_std 0 -> %s", name, cmp_status_str(st));
-        s.y_std = g->y_std;
+        s.y_std = g->model.y_std;
     }
     /* n_hist out of range, both ends */
     {
@@ -376,7 +213,7 @@ static void check_errors(const char *name, const golden *g) {
             check(st == CMP_E_SHAPE, "%s error: n_hist %d -> %s", name, bad[i],
                   cmp_status_str(st));
         }
-        s.n_hist = g->spec.n_hist;
+        s.n_hist = g->model.spec.n_hist;
     }
     /* arena misaligned by one float, then one float too small */
     {
@@ -553,7 +390,7 @@ static void run_file(const char *path) {
     }
     check_errors(name, &g);
 
-    const cmp_spec *s = &g.spec;
+    const cmp_spec *s = &g.model.spec;
     float *got = aligned_alloc64(g.n_win * CMP_N_OUT * sizeof *got);
     size_t floats = 0;
     float *arena = model_arena(s, &floats);
@@ -594,7 +431,7 @@ static void run_file(const char *path) {
             st = cmp_predict(&m, phys ? g.win : g.win_std, g.n_win, got, work,
                              phys ? 0u : CMP_STANDARDIZED);
             const cmp_result r =
-                compare(got, phys ? g.exp_phys : g.exp_std, g.n_win, phys ? g.y_std : NULL);
+                compare(got, phys ? g.exp_phys : g.exp_std, g.n_win, phys ? g.model.y_std : NULL);
             check(st == CMP_OK && result_ok(r),
                   "%s %s %s: max_err %.2e over %zu windows (%zu NaN rows, %zu mismatches)",
                   name, cmp_isa_name(m.isa), phys ? "physical" : "standardized", r.max_err,
@@ -605,7 +442,7 @@ static void run_file(const char *path) {
                 st = cmp_predict_thesis(&m, phys ? g.win : g.win_std, g.n_win, got, work,
                                         phys ? 0u : CMP_STANDARDIZED);
                 const cmp_result r = compare(got, phys ? g.exp_phys : g.exp_std, g.n_win,
-                                             phys ? g.y_std : NULL);
+                                             phys ? g.model.y_std : NULL);
                 check(st == CMP_OK && result_ok(r),
                       "%s thesis %s: max_err %.2e over %zu windows (%zu NaN rows, %zu "
                       "mismatches)",
@@ -639,6 +476,5 @@ int main(int argc, char **argv) {
     printf("isa: baseline %d, avx2 %d, avx512 %d\n", cmp_isa_available(CMP_ISA_BASELINE),
            cmp_isa_available(CMP_ISA_AVX2), cmp_isa_available(CMP_ISA_AVX512));
     for (int i = 1; i < argc; i++) run_file(argv[i]);
-    printf("%d passed, %d failed\n", n_passed, n_failed);
-    return n_failed ? 1 : 0;
+    return golden_summary();
 }

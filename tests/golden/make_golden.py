@@ -140,6 +140,24 @@ def expected_stream(model: Model, samples: Samples, input_filter: int, max_gap_s
     return out
 
 
+def model_bytes(model: Model) -> bytes:
+    """The model section of the format, from ``arch`` to ``y_std`` (also the engine files')."""
+    parts: list[bytes] = [_u32(ARCH_CODE[model.arch], model.n_hist)]
+    parts.append(_u32(len(model.hidden), *model.hidden))
+    parts.append(
+        _u32(ACT_CODE[model.activation], ACT_CODE[model.output_activation], model.input_filter)
+    )
+    for layer in model.layers:
+        parts.append(_f32(layer.W_in))
+        if model.arch != "nn":
+            assert layer.W_rec is not None
+            parts.append(_f32(layer.W_rec))
+        parts.append(_f32(layer.b))
+    for arr in (model.out_W, model.out_b, model.x_mean, model.x_std, model.y_mean, model.y_std):
+        parts.append(_f32(arr))
+    return b"".join(parts)
+
+
 def write_golden(
     path: str | Path,
     model: Model,
@@ -157,20 +175,7 @@ def write_golden(
     filters = tuple(input_filters) if input_filters is not None else (model.input_filter,)
     n_motors = int(samples["motor"].max()) + 1 if len(samples) else 1
 
-    parts: list[bytes] = [MAGIC, _u32(VERSION, ARCH_CODE[model.arch], model.n_hist)]
-    parts.append(_u32(len(model.hidden), *model.hidden))
-    parts.append(
-        _u32(ACT_CODE[model.activation], ACT_CODE[model.output_activation], model.input_filter)
-    )
-    for layer in model.layers:
-        parts.append(_f32(layer.W_in))
-        if model.arch != "nn":
-            assert layer.W_rec is not None
-            parts.append(_f32(layer.W_rec))
-        parts.append(_f32(layer.b))
-    for arr in (model.out_W, model.out_b, model.x_mean, model.x_std, model.y_mean, model.y_std):
-        parts.append(_f32(arr))
-
+    parts: list[bytes] = [MAGIC, _u32(VERSION), model_bytes(model)]
     win_std, exp_std, exp_phys = expected_outputs(model, windows)
     parts += [_u32(len(windows)), _f32(windows), _f32(win_std), _f64(exp_std), _f64(exp_phys)]
 

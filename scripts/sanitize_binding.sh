@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Runs the Python binding's tests (cext/module.c and the kernels behind companion._rnn) under
-# ASan + UBSan. scripts/c_tests.sh covers the kernels alone; this covers the module: argument
-# parsing, buffers handed over from NumPy, reference counts on the error paths.
+# Runs the Python binding's tests (cext/module.c, cext/engine_module.c and the kernels and the
+# engine behind companion._rnn) under ASan + UBSan. scripts/c_tests.sh covers the kernels and
+# the engine alone; this covers the module: argument parsing, buffers handed over from NumPy,
+# reference counts on the error paths.
 #
 # The package is built with COMPANION_SANITIZE=1 into DIR/lib (never over the developer's
 # in-place module) and run from a scratch interpreter whose site-packages points at PYTHON's
@@ -34,7 +35,7 @@ tests=("$@")
 if [ ${#tests[@]} = 0 ]; then
     tests=("$ROOT/tests/test_predictor_input.py" "$ROOT/tests/test_predictor_parity.py"
            "$ROOT/tests/test_stream_anchor.py" "$ROOT/tests/test_stream_closed_loop.py"
-           "$ROOT/tests/test_model_format.py")
+           "$ROOT/tests/test_model_format.py" "$ROOT/tests/test_engine_binding.py")
 fi
 
 libasan=$("$CC" -print-file-name=libasan.so)
@@ -44,7 +45,7 @@ if [ ! -e "$libasan" ]; then
 fi
 
 echo "== building companion with COMPANION_SANITIZE=1 into $build_dir/lib"
-rm -rf "$build_dir/lib" "$build_dir/tmp"
+rm -rf "${build_dir:?}/lib" "${build_dir:?}/tmp"
 t0=$SECONDS
 (cd "$ROOT" && CC=$CC COMPANION_SANITIZE=1 COMPANION_WERROR=1 "$PYTHON" setup.py -q build \
     --build-base "$build_dir/tmp" --build-lib "$build_dir/lib" >/dev/null)

@@ -2,8 +2,8 @@
  * cmp_engine.c - the detector, written once (cmp_engine.h says what it decides and in which
  * order; companion/detect/oracle.py is the same rules in readable Python, with the reasons).
  *
- * Arithmetic is float64 throughout and in the oracle's order, operation for operation, so that
- * the two agree to the last bit (the tests compare them exactly): the windows' running totals
+ * Arithmetic is float64 throughout and in the oracle's order, operation for operation, never
+ * contracted (below), so that the two agree to the last bit (the tests compare them exactly): the windows' running totals
  * are summed afresh once per window length, oldest first, as the oracle's sum() of its deque;
  * medians sort and take the middle (the mean of the two middle values when even). The
  * predictions are the compiled streams' (float32, cmp_stream.c), as the oracle's are.
@@ -11,6 +11,18 @@
 #include "cmp_engine.h"
 
 #include <math.h>
+
+/* The oracle's arithmetic is Python's: every operation rounded on its own. A fused
+ * multiply-add (the build's -ffp-contract=fast, where the target has FMA: aarch64, or x86 with
+ * COMPANION_NATIVE) rounds once and the model-free channels would differ from the oracle in the
+ * last bits (measured 3.6e-15 on aarch64). So nothing is contracted here: gcc (the Pi's build)
+ * honours its pragma; clang's -ffp-contract=fast overrides its own (clang 14 has no
+ * fast-honor-pragmas), so a clang build for an FMA target is within 1e-14, not exact. */
+#if defined(__clang__)
+#pragma clang fp contract(off)
+#elif defined(__GNUC__)
+#pragma GCC optimize("fp-contract=off")
+#endif
 #include <stdlib.h>
 #include <string.h>
 
@@ -89,6 +101,8 @@ static int config_ok(const cmp_engine_config *c) {
     if (c->torque_smoothing < 1 || c->torque_smoothing > CMP_ENG_MAX_TORQUE_SMOOTHING) return 0;
     if (c->error_history < 1 || c->error_history > (1 << 20)) return 0;
     if (c->n_env < 0 || c->n_env > 2) return 0;
+    for (int k = 0; k < c->n_env; k++) /* -1: the throttle; 0..3: a reading's value */
+        if (c->env_col[k] < -1 || c->env_col[k] > 3) return 0;
     if (c->confirm_samples < 1) return 0;
     if (c->input_filter < 0 || c->input_filter > CMP_ENG_MAX_FILT) return 0;
     if (!(c->max_gap_s > 0.0) || !(c->sample_period_s > 0.0)) return 0;

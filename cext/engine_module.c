@@ -205,10 +205,21 @@ static int read_channels(PyObject *seq, cmp_engine_config *cfg) {
     for (Py_ssize_t k = 0; k < n; k++) {
         cmp_channel *ch = &cfg->chan[k];
         int is_signed = 0, common = 0;
-        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(fast, k), "iiippdd;Engine: a channel is "
-                              "(source, signal, n_filt, signed, common_mode, bias, tau)",
-                              &ch->source, &ch->signal, &ch->n_filt, &is_signed, &common,
-                              &ch->bias, &ch->tau)) {
+        PyObject *item = PySequence_Fast_GET_ITEM(fast, k);
+        PyObject *tuple = PySequence_Check(item) ? PySequence_Tuple(item) : NULL;
+        if (!tuple) {
+            PyErr_Clear();
+            PyErr_Format(PyExc_TypeError, "Engine: channel %zd is not a sequence of (source, "
+                         "signal, n_filt, signed, common_mode, bias, tau)", k);
+            Py_DECREF(fast);
+            return -1;
+        }
+        const int ok = PyArg_ParseTuple(tuple, "iiippdd;Engine: a channel is "
+                                        "(source, signal, n_filt, signed, common_mode, bias, tau)",
+                                        &ch->source, &ch->signal, &ch->n_filt, &is_signed,
+                                        &common, &ch->bias, &ch->tau);
+        Py_DECREF(tuple);
+        if (!ok) {
             Py_DECREF(fast);
             return -1;
         }
@@ -415,13 +426,27 @@ static PyObject *Engine_tick(EngineObject *self, PyObject *arg) {
     return event_list(self->events, n_ev);
 }
 
+/* 1 if a buffer's struct format is the one item code (a byte-order prefix allowed) */
+static int format_is(const Py_buffer *view, const char *codes) {
+    const char *f = view->format ? view->format : "B";
+    if (*f == '<' || *f == '=' || *f == '@') f++;
+    return f[0] && !f[1] && strchr(codes, f[0]) != NULL;
+}
+
+/* records (codes NULL: any layout of that size) or items of one of codes */
 static int get_records(PyObject *obj, const char *name, size_t size, int writable,
-                       Py_buffer *view) {
-    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0)) <
-        0) {
+                       Py_buffer *view, const char *codes) {
+    const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0) {
         PyErr_Clear();
         PyErr_Format(PyExc_TypeError, "run: %s must be a C-contiguous%s buffer", name,
                      writable ? " writable" : "");
+        return -1;
+    }
+    if (codes && (view->itemsize != (Py_ssize_t)size || !format_is(view, codes))) {
+        PyErr_Format(PyExc_TypeError, "run: %s must hold %s, not items of format '%s'", name,
+                     codes[0] == 'd' ? "float64" : "int64", view->format ? view->format : "B");
+        PyBuffer_Release(view);
         return -1;
     }
     if (view->len % (Py_ssize_t)size != 0) {
@@ -445,23 +470,23 @@ static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_
     Py_buffer bi, ba, bs, be, bd;
     const int ends = nargs >= 4 && args[3] != Py_None;
     const int with_devs = nargs == 5 && args[4] != Py_None;
-    if (get_records(args[0], "inputs", sizeof(cmp_input), 0, &bi) < 0) return NULL;
-    if (get_records(args[1], "assessments", sizeof(cmp_assessment), 1, &ba) < 0) {
+    if (get_records(args[0], "inputs", sizeof(cmp_input), 0, &bi, NULL) < 0) return NULL;
+    if (get_records(args[1], "assessments", sizeof(cmp_assessment), 1, &ba, NULL) < 0) {
         PyBuffer_Release(&bi);
         return NULL;
     }
-    if (get_records(args[2], "stats", sizeof(double), 1, &bs) < 0) {
+    if (get_records(args[2], "stats", sizeof(double), 1, &bs, "d") < 0) {
         PyBuffer_Release(&bi);
         PyBuffer_Release(&ba);
         return NULL;
     }
-    if (ends && get_records(args[3], "event_ends", sizeof(int64_t), 1, &be) < 0) {
+    if (ends && get_records(args[3], "event_ends", sizeof(int64_t), 1, &be, "ql") < 0) {
         PyBuffer_Release(&bi);
         PyBuffer_Release(&ba);
         PyBuffer_Release(&bs);
         return NULL;
     }
-    if (with_devs && get_records(args[4], "deviations", sizeof(double), 1, &bd) < 0) {
+    if (with_devs && get_records(args[4], "deviations", sizeof(double), 1, &bd, "d") < 0) {
         PyBuffer_Release(&bi);
         PyBuffer_Release(&ba);
         PyBuffer_Release(&bs);

@@ -159,12 +159,7 @@ def test_params_bad_value(
         _new(predictor, {**params, key: value}, channels)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="cmp_engine.c config_ok does not check env_col: a column outside -1..3 is taken, and "
-    "the first reading then reads past its four values (reported to the engine's owner)",
-)
-@pytest.mark.parametrize("env_col", [(7, 1), (-1, 4)])
+@pytest.mark.parametrize("env_col", [(7, 1), (-1, 4), (-2, 1)])
 def test_params_envelope_column_out_of_range(
     predictor: Predictor, config: tuple[Params, Channels], env_col: tuple[int, int]
 ) -> None:
@@ -196,19 +191,7 @@ def test_params_refused_keep_their_references(
         ([(0, 0, 10, True, False, 0.0, 0.1, 9)], TypeError, "a channel is"),
         ([(0, 0, "10", True, False, 0.0, 0.1)], TypeError, None),
         ([(0, 0, 10, True, False, "0", 0.1)], TypeError, None),
-        pytest.param(
-            [[0, 0, 10, True, False, 0.0, 0.1]],
-            TypeError,
-            "a channel is",
-            marks=pytest.mark.xfail(
-                strict=True,
-                raises=SystemError,
-                reason="engine_module.c read_channels hands a list to PyArg_ParseTuple: "
-                "SystemError ('new style getargs format but argument is not a tuple'), not "
-                "TypeError (reported to the engine's owner)",
-            ),
-            id="channel-a-list",
-        ),
+        ([42], TypeError, "channel 0 is not a sequence"),
         ([(0, 0, 10, True, False, 0.0, 0.1)] * 33, ValueError, "at most 32 channels"),
         ([(4, 0, 10, True, False, 0.0, 0.1)], ValueError, "a count out of range"),
         ([(0, 3, 10, True, False, 0.0, 0.1)], ValueError, "a count out of range"),
@@ -264,7 +247,9 @@ def test_run_refusals_take_nothing(
         (lambda: run(inputs, a, s, ends[:-1]), ValueError, "need 400 event_ends"),
         (lambda: run(inputs, a, s, ends[::2]), TypeError, "event_ends must be a C-contiguous"),
         (lambda: run(inputs, a, s, ends.tobytes()), TypeError, "event_ends must be a C-cont"),
-        (lambda: run(inputs, a, s, np.zeros(3, np.uint8)), ValueError, "not whole records"),
+        (lambda: run(inputs, a, s, ends.astype(np.float64)), TypeError, "must hold int64"),
+        (lambda: run(inputs, a, s.astype(np.int64)), TypeError, "stats must hold float64"),
+        (lambda: run(inputs, a, s, np.zeros(3, np.uint8)), TypeError, "must hold int64"),
         (lambda: run(inputs, a, s, None, devs[:-1]), ValueError, "need 3600 deviations"),
         (lambda: run(inputs, a, s, None, devs.T), TypeError, "deviations must be a C-contig"),
         (lambda: run(inputs, a, s, ends, devs.tobytes()), TypeError, "deviations must be a C-"),
@@ -277,7 +262,7 @@ def test_run_refusals_take_nothing(
         (lambda: engine.run(inputs, a, s[:-1]), ValueError, "need"),
         (lambda: engine.run(inputs, a, s.T), TypeError, "stats must be a C-contiguous writable"),
         (lambda: engine.run(inputs, a, s.astype(np.float32)[:, :1]), TypeError, None),
-        (lambda: engine.run(inputs, a, np.zeros(3, np.uint8)), ValueError, "not whole records"),
+        (lambda: engine.run(inputs, a, np.zeros(3, np.uint8)), TypeError, "must hold float64"),
     ]
     ro_a = a.copy()
     ro_a.flags.writeable = False
@@ -466,3 +451,11 @@ def test_tick_and_queries_refused(engine: _rnn.Engine) -> None:
     assert math.isnan(engine.reading_period(2**40))
     assert engine.tick(math.nan) == []
     assert engine.states() == [(0, 0)] * N_MOTORS
+
+
+def test_a_channel_given_as_a_list_is_taken_as_its_tuple(
+    predictor: Predictor, config: tuple[Params, Channels]
+) -> None:
+    params, channels = config
+    engine = _new(predictor, params, [list(c) for c in channels])
+    assert engine.channels() == [tuple(c) for c in channels]

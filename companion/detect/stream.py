@@ -357,10 +357,10 @@ class Pipeline:
                         thrust_loss_pct=d.thrust_loss_pct,
                     )
                 )
-            elif signal != _rnn.SIG_NONE:
-                out.append(Event(t, motor, state, self._signal(signal), value, threshold))
-            else:
-                out.append(Event(t, motor, state, reason=REASONS[reason]))
+            else:  # a warning's channel, telemetry_lost's silence and timeout, or a reason
+                out.append(
+                    Event(t, motor, state, self._signal(signal), value, threshold, REASONS[reason])
+                )
         return tuple(out)
 
     def _fault_signal(self, motor: int) -> str:

@@ -7,25 +7,62 @@
   what the tests hold equal to the Pipeline decision for decision);
 - batch replay of copies of the tlog fixture with ``--jobs`` 1 and 2 (and Dask workers, with
   ``--dask``), in files per second.
+
+``--e2e``: ``companion replay`` end to end (reading the file, deciding, writing the JSON report)
+on a 20-minute 4-motor 100 Hz flight (``--flight-seconds``) written once as a CSV recording and
+as a ULog (:mod:`companion.bench.speed.replay_files`; ``--data DIR`` keeps and reuses them). Per
+format, best of ``--repeat``: the loading alone (:func:`companion.io.logs.sources.load`, what
+replay calls, and the parser's share of it), the deciding three ways in one run (``replay()`` as
+the engine is now; the old path, every record through the session loop, kept here; the new path,
+the compiled engine's ``Pipeline.run`` over the log's arrays, checked to decide the same states),
+the report, and the whole command as a subprocess (wall, and CPU from the child's resource
+usage). Then ``companion replay DIR --jobs 1`` and ``--jobs 2`` over ``--copies`` copies (and,
+with ``--dask``, ``--scheduler`` on a LocalCluster of 1 and 2 workers).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
+import resource
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from companion.analysis.scenarios import Scenario, simulate_batch
+from companion.bench.speed.replay_files import copies, csv_head, flight_files
+from companion.core.assemble import build_pipeline
+from companion.core.session import Session
+from companion.detect import engine
+from companion.detect.assessment import Assessment, Event
 from companion.detect.batch import MotorArrays, decide, motor_stats, predictions, remove_common_mode
+from companion.detect.engine import INPUT_DTYPE
 from companion.detect.stream import Pipeline
-from companion.io.logs.detect import ESC, SETPOINT, EscTable, FlightLog, SetpointTable, time_order
+from companion.io.logs.detect import (
+    ESC,
+    SAMPLE,
+    SETPOINT,
+    VEHICLE,
+    EscTable,
+    FlightLog,
+    SetpointTable,
+    time_order,
+)
+from companion.io.logs.sources import load
+from companion.kinds import STATES
 from companion.replay.engine import replay
 from companion.replay.run import Options, replay_job
+from companion.respond.stage import Action, Judgement
+from companion.telemetry import EscReading, MotorSample, Setpoint
 
 FIXTURE = Path(__file__).resolve().parents[3] / "tests" / "fixtures" / "sim_flight.tlog"
 
@@ -54,7 +91,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--files", type=int, default=8, help="tlog copies for the batch")
     parser.add_argument("--dask", action="store_true", help="also time a Dask LocalCluster")
+    parser.add_argument("--e2e", action="store_true", help="companion replay end to end")
+    parser.add_argument("--flight-seconds", type=float, default=1200.0, help="--e2e flight (s)")
+    parser.add_argument("--copies", type=int, default=4, help="--e2e: files in the batch")
+    parser.add_argument("--batch-format", choices=("csv", "ulog"), default="csv")
+    parser.add_argument("--data", type=Path, help="--e2e: keep the files here (and reuse)")
     args = parser.parse_args(argv)
+    if args.e2e:
+        return run_e2e(args)
     log, arrays = flight_log(args.seconds)
     n = len(log.esc) if log.esc is not None else 0
     best = min(replay(log, Pipeline.from_files(n_motors=4)).wall_s for _ in range(args.repeat))
@@ -116,6 +160,295 @@ def main(argv: list[str] | None = None) -> int:
                     cluster.close()
                 print(f"Dask {workers} workers: {len(paths) / wall:.2f} files/s ({wall:.1f} s)")
     return 0
+
+
+# -- end to end (--e2e) ---------------------------------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[3]
+REPLAYED = (0, 3, 4)  # companion replay's exits for a replayed log: no fault, fault, nothing judged
+SIGNAL_NAMES = ("rpm", "voltage", "current", "temperature")
+
+
+def _source(log: FlightLog) -> str:
+    """The throttle source a log's set-points reach the session as (as replay gives them)."""
+    return "mavlink" if log.format in ("ulog", "tlog") else "raw_command"
+
+
+def engine_inputs(log: FlightLog) -> NDArray[np.void]:
+    """The log's records, in its order, as the compiled engine's inputs: what the session pushes
+    without a response stage (readings; set-points, from another clock in a ULog or a tlog;
+    paired samples). Vehicle states and ticks reach no detector without a stage: left out."""
+    kinds, rows = log.order
+    keep = np.isin(kinds, (ESC, SETPOINT, SAMPLE))
+    kinds, rows = kinds[keep], rows[keep]
+    out = np.zeros(len(kinds), INPUT_DTYPE)
+    out["node"] = -1
+    esc, sp, smp = log.esc, log.setpoints, log.samples
+    if esc is not None:
+        sel = np.flatnonzero(kinds == ESC)
+        r = rows[sel]
+        out["kind"][sel], out["t"][sel], out["motor"][sel] = engine.READING, esc.t[r], esc.motor[r]
+        out["throttle"][sel] = out["age"][sel] = np.nan
+        for name in SIGNAL_NAMES:
+            out[name][sel] = getattr(esc, name)[r]
+        out["error_count"][sel], out["flags"][sel] = esc.error_count[r], engine.HAS_ERROR_COUNT
+    if sp is not None:
+        sel = np.flatnonzero(kinds == SETPOINT)
+        r = rows[sel]
+        mavlink = _source(log) == "mavlink"
+        out["kind"][sel] = engine.SETPOINT_ELSEWHERE if mavlink else engine.SETPOINT
+        out["t"][sel], out["motor"][sel], out["throttle"][sel] = (
+            sp.t[r],
+            sp.motor[r],
+            sp.throttle[r],
+        )
+    if smp is not None:
+        sel = np.flatnonzero(kinds == SAMPLE)
+        r = rows[sel]
+        out["kind"][sel], out["t"][sel], out["motor"][sel] = engine.SAMPLE, smp.t[r], smp.motor[r]
+        out["throttle"][sel], out["age"][sel] = smp.throttle[r], smp.setpoint_age[r]
+        for name in SIGNAL_NAMES:
+            out[name][sel] = getattr(smp, name)[r]
+        out["error_count"][sel], out["flags"][sel] = smp.error_count[r], engine.HAS_ERROR_COUNT
+    return out
+
+
+class _States:
+    """The old path's observer: each assessment's state, in order (the session's Observer)."""
+
+    def __init__(self) -> None:
+        self.states: list[str] = []
+
+    def assessment(self, a: Assessment) -> None:
+        self.states.append(a.state)
+
+    def event(self, e: Event) -> None:
+        pass
+
+    def decision(self, item: Action | Judgement) -> None:
+        pass
+
+
+def session_loop(log: FlightLog, pipeline: Pipeline) -> list[str]:
+    """The old path, kept here to time beside the new: every record of the log through the
+    session loop, one Python call and one record object each (``companion replay`` before the
+    whole-array rewrite). Returns the assessments' states in order."""
+    obs = _States()
+    source = _source(log)
+    session = Session(pipeline, None, source=source, logger=None, observer=obs)
+
+    def cols(table: Any, names: tuple[str, ...]) -> list[list[Any]]:
+        return [getattr(table, n).tolist() if table is not None else [] for n in names]
+
+    E = cols(log.esc, ("t", "motor", *SIGNAL_NAMES, "error_count", "source_t"))
+    S = cols(log.setpoints, ("t", "motor", "throttle", "source_t"))
+    M = cols(log.samples, ("t", "motor", "throttle", *SIGNAL_NAMES, "setpoint_age", "error_count"))
+    kinds, rows = log.order
+    for kind, row in zip(kinds.tolist(), rows.tolist(), strict=True):
+        if kind == ESC:
+            session.reading(EscReading(E[0][row], E[1][row], E[2][row], E[3][row], E[4][row],
+                                       E[5][row], E[6][row], 0, E[7][row]))  # fmt: skip
+        elif kind == SETPOINT:
+            session.setpoint(Setpoint(S[0][row], S[1][row], S[2][row], S[3][row]), source)
+        elif kind == SAMPLE:
+            session.sample(MotorSample(M[0][row], M[1][row], M[2][row], M[3][row], M[4][row],
+                                       M[5][row], M[6][row], M[7][row]), M[8][row])  # fmt: skip
+        elif kind == VEHICLE:
+            session.vehicle(log.vehicle[row])
+    return obs.states
+
+
+def _cli(*args: str) -> tuple[float, float, int]:
+    """``companion ARGS`` as a subprocess of this tree: wall and CPU (s, the child's resource
+    usage and its own children's: a process pool's workers) and the exit code.
+
+    Raises:
+        RuntimeError: the command failed (its stderr's end is in the message).
+    """
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}  # fmt: skip
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    done = subprocess.run(
+        [sys.executable, "-m", "companion", *args], env=env, check=False,
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+    if done.returncode not in REPLAYED and "--help" not in args:
+        raise RuntimeError(f"companion {' '.join(args)}: exit {done.returncode}: "
+                           f"{done.stderr[-2000:]}")  # fmt: skip
+    return wall, cpu, done.returncode
+
+
+def _best_cli(repeat: int, *args: str) -> tuple[float, float]:
+    """The fastest of ``repeat`` runs: (wall, its CPU)."""
+    runs = [_cli(*args)[:2] for _ in range(repeat)]
+    return min(runs)
+
+
+def _rate(samples: int, seconds: float) -> str:
+    return f"{samples / seconds:,.0f} motor-samples/s" if seconds > 0 else "-"
+
+
+def _time_decide(log: FlightLog, repeat: int) -> dict[str, float]:
+    """Per phase of the deciding, the best of ``repeat`` (s): the Pipeline's build, replay() as
+    it is, the old path, the new path (and whether old and new decide the same states)."""
+    out = {"build": math.inf, "replay": math.inf, "old": math.inf, "new": math.inf}
+    same = True
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        p = build_pipeline(None, None, log.n_motors)
+        t1 = time.perf_counter()
+        replay(log, p)
+        t2 = time.perf_counter()
+        old = session_loop(log, build_pipeline(None, None, log.n_motors))
+        t3 = time.perf_counter()
+        p = build_pipeline(None, None, log.n_motors)
+        t4 = time.perf_counter()
+        run = p.run(engine_inputs(log))
+        t5 = time.perf_counter()
+        new = [STATES[c] for c in run.assessments["state"].tolist()]
+        same = same and new == old
+        for key, dt in (("build", t1 - t0), ("replay", t2 - t1), ("old", t3 - t2),
+                        ("new", t5 - t4)):  # fmt: skip
+            out[key] = min(out[key], dt)
+    out["same"] = float(same)
+    return out
+
+
+def _time_report(log: FlightLog, out: Path, repeat: int) -> float:
+    """The report's best time (s): the JSON dict, the terminal summary, the JSON file."""
+    from companion.replay.report import summary, to_json  # noqa: PLC0415
+
+    result = replay(log, build_pipeline(None, None, log.n_motors))
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        report = to_json(result)
+        summary(result)
+        out.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _time_format(fmt: str, path: Path, tmp: Path, repeat: int) -> None:
+    """Every phase of one format's replay, printed."""
+    from companion.io.logs.recording import read_recording  # noqa: PLC0415
+    from companion.io.logs.ulog import read_ulog  # noqa: PLC0415
+
+    parse_name, parse = (
+        ("pyulog's parse (read_ulog)", read_ulog) if fmt == "ulog"
+        else ("read_recording", read_recording)
+    )  # fmt: skip
+    load_s = parse_s = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        log = load(path)
+        t1 = time.perf_counter()
+        parse(path)
+        parse_s = min(parse_s, time.perf_counter() - t1)
+        load_s = min(load_s, t1 - t0)
+    table = log.samples if log.samples is not None else log.esc
+    n = len(table) if table is not None else 0
+    mb = path.stat().st_size / 1e6
+    print(f"[{fmt}] {path.name}: {mb:.1f} MB, {n:,} motor-samples, {log.n_motors} motors")
+    print(f"[{fmt}] load (sources.load): {load_s:.2f} s ({_rate(n, load_s)}, "
+          f"{mb / load_s:.0f} MB/s); of it {parse_name} {parse_s:.2f} s")  # fmt: skip
+    d = _time_decide(log, repeat)
+    print(f"[{fmt}] pipeline build (model, calibration): {d['build']:.3f} s")
+    print(f"[{fmt}] decide, replay() as the engine is now: {d['replay']:.2f} s "
+          f"({_rate(n, d['replay'])})")  # fmt: skip
+    print(f"[{fmt}] decide, old path (each record through the session loop): {d['old']:.2f} s "
+          f"({_rate(n, d['old'])})")  # fmt: skip
+    print(f"[{fmt}] decide, new path (Pipeline.run over the log's arrays, inputs built "
+          f"included): {d['new']:.2f} s ({_rate(n, d['new'])}); same states as the old path: "
+          f"{'yes' if d['same'] else 'NO'}")  # fmt: skip
+    report_s = _time_report(log, tmp / f"inproc_{fmt}.json", repeat)
+    print(f"[{fmt}] report (to_json, summary, JSON file): {report_s:.3f} s")
+    out = tmp / f"e2e_{fmt}.json"
+    wall, cpu = _best_cli(repeat, "replay", str(path), "--json", str(out))
+    verdicts = [m["verdict"] for m in json.loads(out.read_text())["motors"]]
+    rest = wall - load_s - d["build"] - d["replay"] - report_s
+    print(f"[{fmt}] companion replay FILE --json OUT: wall {wall:.2f} s, CPU {cpu:.2f} s "
+          f"({_rate(n, wall)}); target <= 3 s: {'met' if wall <= 3.0 else 'NOT met'}; "
+          f"verdicts {', '.join(verdicts)}")  # fmt: skip
+    print(f"[{fmt}]   = load {load_s:.2f} + build {d['build']:.2f} + decide {d['replay']:.2f} + "
+          f"report {report_s:.2f} + the rest (start-up, imports) {rest:.2f} s")  # fmt: skip
+
+
+def _time_batch(directory: Path, samples: int, files: int, tmp: Path, repeat: int) -> None:
+    """``companion replay DIR --jobs 1`` and ``--jobs 2``, printed."""
+    walls = {}
+    for jobs in (1, 2):
+        out = str(tmp / f"batch_{jobs}.json")
+        wall, cpu = _best_cli(repeat, "replay", str(directory), "--jobs", str(jobs), "--quiet",
+                              "--json", out)  # fmt: skip
+        walls[jobs] = wall
+        print(f"companion replay DIR --jobs {jobs} ({files} files): wall {wall:.2f} s, CPU "
+              f"{cpu:.2f} s, {files / wall:.2f} files/s ({_rate(samples, wall)})"
+              + (f"; x{walls[1] / wall:.2f} of --jobs 1" if jobs > 1 else ""))  # fmt: skip
+
+
+def _time_dask(directory: Path, warm: Path, samples: int, files: int, tmp: Path) -> None:
+    """``companion replay DIR --scheduler`` on a LocalCluster of 1 and 2 workers, warmed up on a
+    short flight first (a fleet's workers are up before the batch), printed."""
+    import distributed  # noqa: PLC0415
+
+    dist: Any = distributed  # partly typed
+    walls = {}
+    for workers in (1, 2):
+        cluster = dist.LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=True,
+            host="127.0.0.1", dashboard_address=None,
+        )  # fmt: skip
+        try:
+            addr = cluster.scheduler_address
+            for _ in range(workers):
+                _cli("replay", str(warm), "--scheduler", addr, "--quiet")
+            out = str(tmp / f"dask_{workers}.json")
+            wall, _ = _cli("replay", str(directory), "--scheduler", addr, "--quiet", "--json", out)[
+                :2
+            ]
+        finally:
+            cluster.close()
+        walls[workers] = wall
+        print(f"companion replay DIR --scheduler (Dask, {workers} workers, {files} files): wall "
+              f"{wall:.2f} s, {files / wall:.2f} files/s ({_rate(samples, wall)})"
+              + (f"; x{walls[1] / wall:.2f} of 1 worker" if workers > 1 else ""))  # fmt: skip
+
+
+def run_e2e(args: argparse.Namespace) -> int:
+    """``--e2e``: the module docstring's end-to-end measurements, printed."""
+    print(f"load average at start: {_load_avg()} ({os.cpu_count()} cores)")
+    with tempfile.TemporaryDirectory() as name:
+        tmp = Path(name)
+        files = flight_files(args.data or tmp / "data", args.flight_seconds)
+        made = (f"simulated in {files.simulate_s:.1f} s, written in {files.write_s:.1f} s"
+                if files.simulate_s else "found written")  # fmt: skip
+        print(f"flight: {files.seconds:g} s, 4 motors, 100 Hz ({made}, {files.csv.parent})")
+        for fmt, path in (("csv", files.csv), ("ulog", files.ulog)):
+            _time_format(fmt, path, tmp, args.repeat)
+        start, _ = _best_cli(args.repeat, "replay", "--help")
+        print(f"start-up alone (companion replay --help): {start:.2f} s")
+        src = files.csv if args.batch_format == "csv" else files.ulog
+        log = load(src)
+        table = log.samples if log.samples is not None else log.esc
+        samples = args.copies * (len(table) if table is not None else 0)
+        batch = copies(src, tmp / "batch", args.copies)
+        _time_batch(batch, samples, args.copies, tmp, 1)
+        if args.dask:
+            warm = tmp / "warm"
+            warm.mkdir()
+            csv_head(files.csv, warm / "warm.csv", 4 * 3000)
+            _time_dask(batch, warm, samples, args.copies, tmp)
+    print(f"load average at end: {_load_avg()}")
+    return 0
+
+
+def _load_avg() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ with ``--dask``, ``--scheduler`` on a LocalCluster of 1 and 2 workers).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -32,6 +33,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -283,54 +285,68 @@ def _cli(*args: str) -> tuple[float, float, int]:
 
 
 def _best_cli(repeat: int, *args: str) -> tuple[float, float]:
-    """The fastest of ``repeat`` runs: (wall, its CPU)."""
+    """The best of ``repeat`` runs: (the least wall, the least CPU), s."""
     runs = [_cli(*args)[:2] for _ in range(repeat)]
-    return min(runs)
+    return min(w for w, _ in runs), min(c for _, c in runs)
 
 
 def _rate(samples: int, seconds: float) -> str:
     return f"{samples / seconds:,.0f} motor-samples/s" if seconds > 0 else "-"
 
 
-def _time_decide(log: FlightLog, repeat: int) -> dict[str, float]:
-    """Per phase of the deciding, the best of ``repeat`` (s): the Pipeline's build, replay() as
-    it is, the old path, the new path (and whether old and new decide the same states)."""
-    out = {"build": math.inf, "replay": math.inf, "old": math.inf, "new": math.inf}
+class _Clock:
+    """The least wall and the least CPU time (s) of the blocks timed with it: on a loaded
+    machine the CPU time is the one to read (the wall includes waiting for a core)."""
+
+    def __init__(self) -> None:
+        self.wall = self.cpu = math.inf
+
+    @contextlib.contextmanager
+    def __call__(self) -> Iterator[None]:
+        w, c = time.perf_counter(), time.process_time()
+        yield
+        self.wall = min(self.wall, time.perf_counter() - w)
+        self.cpu = min(self.cpu, time.process_time() - c)
+
+    def text(self, samples: int = 0, digits: int = 2) -> str:
+        rate = f" ({_rate(samples, self.cpu)} of CPU)" if samples else ""
+        return f"{self.wall:.{digits}f} s wall, {self.cpu:.{digits}f} s CPU{rate}"
+
+
+def _time_decide(log: FlightLog, repeat: int) -> tuple[dict[str, _Clock], bool]:
+    """The deciding, best of ``repeat``: the Pipeline's build, replay() as it is, the old path,
+    the new path; and whether old and new decided the same states."""
+    clocks = {key: _Clock() for key in ("build", "replay", "old", "new", "inputs")}
     same = True
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        with clocks["build"]():
+            p = build_pipeline(None, None, log.n_motors)
+        with clocks["replay"]():
+            replay(log, p)
         p = build_pipeline(None, None, log.n_motors)
-        t1 = time.perf_counter()
-        replay(log, p)
-        t2 = time.perf_counter()
-        old = session_loop(log, build_pipeline(None, None, log.n_motors))
-        t3 = time.perf_counter()
+        with clocks["old"]():
+            old = session_loop(log, p)
         p = build_pipeline(None, None, log.n_motors)
-        t4 = time.perf_counter()
-        run = p.run(engine_inputs(log))
-        t5 = time.perf_counter()
-        new = [STATES[c] for c in run.assessments["state"].tolist()]
-        same = same and new == old
-        for key, dt in (("build", t1 - t0), ("replay", t2 - t1), ("old", t3 - t2),
-                        ("new", t5 - t4)):  # fmt: skip
-            out[key] = min(out[key], dt)
-    out["same"] = float(same)
-    return out
+        with clocks["new"]():
+            with clocks["inputs"]():
+                inputs = engine_inputs(log)
+            run = p.run(inputs)
+        same = same and [STATES[c] for c in run.assessments["state"].tolist()] == old
+    return clocks, same
 
 
-def _time_report(log: FlightLog, out: Path, repeat: int) -> float:
-    """The report's best time (s): the JSON dict, the terminal summary, the JSON file."""
+def _time_report(log: FlightLog, out: Path, repeat: int) -> _Clock:
+    """The report, best of ``repeat``: the JSON dict, the terminal summary, the JSON file."""
     from companion.replay.report import summary, to_json  # noqa: PLC0415
 
     result = replay(log, build_pipeline(None, None, log.n_motors))
-    best = math.inf
+    clock = _Clock()
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        report = to_json(result)
-        summary(result)
-        out.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
-        best = min(best, time.perf_counter() - t0)
-    return best
+        with clock():
+            report = to_json(result)
+            summary(result)
+            out.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+    return clock
 
 
 def _time_format(fmt: str, path: Path, tmp: Path, repeat: int) -> None:
@@ -342,40 +358,42 @@ def _time_format(fmt: str, path: Path, tmp: Path, repeat: int) -> None:
         ("pyulog's parse (read_ulog)", read_ulog) if fmt == "ulog"
         else ("read_recording", read_recording)
     )  # fmt: skip
-    load_s = parse_s = math.inf
+    loading, parsing = _Clock(), _Clock()
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        log = load(path)
-        t1 = time.perf_counter()
-        parse(path)
-        parse_s = min(parse_s, time.perf_counter() - t1)
-        load_s = min(load_s, t1 - t0)
+        with loading():
+            log = load(path)
+        with parsing():
+            parse(path)
     table = log.samples if log.samples is not None else log.esc
     n = len(table) if table is not None else 0
     mb = path.stat().st_size / 1e6
-    print(f"[{fmt}] {path.name}: {mb:.1f} MB, {n:,} motor-samples, {log.n_motors} motors")
-    print(f"[{fmt}] load (sources.load): {load_s:.2f} s ({_rate(n, load_s)}, "
-          f"{mb / load_s:.0f} MB/s); of it {parse_name} {parse_s:.2f} s")  # fmt: skip
-    d = _time_decide(log, repeat)
-    print(f"[{fmt}] pipeline build (model, calibration): {d['build']:.3f} s")
-    print(f"[{fmt}] decide, replay() as the engine is now: {d['replay']:.2f} s "
-          f"({_rate(n, d['replay'])})")  # fmt: skip
-    print(f"[{fmt}] decide, old path (each record through the session loop): {d['old']:.2f} s "
-          f"({_rate(n, d['old'])})")  # fmt: skip
+    print(f"[{fmt}] {path.name}: {mb:.1f} MB, {n:,} motor-samples, {log.n_motors} motors "
+          f"(load average {_load_avg()})")  # fmt: skip
+    print(f"[{fmt}] load (sources.load): {loading.text(n)}, {mb / loading.cpu:.0f} MB/s; of it "
+          f"{parse_name} {parsing.text()}")  # fmt: skip
+    d, same = _time_decide(log, repeat)
+    print(f"[{fmt}] pipeline build (model, calibration): {d['build'].text(digits=3)}")
+    print(f"[{fmt}] decide, replay() as the engine is now: {d['replay'].text(n)}")
+    print(f"[{fmt}] decide, the old path's floor (each record through the session loop, "
+          f"without replay's accumulator): {d['old'].text(n)}")  # fmt: skip
     print(f"[{fmt}] decide, new path (Pipeline.run over the log's arrays, inputs built "
-          f"included): {d['new']:.2f} s ({_rate(n, d['new'])}); same states as the old path: "
-          f"{'yes' if d['same'] else 'NO'}")  # fmt: skip
-    report_s = _time_report(log, tmp / f"inproc_{fmt}.json", repeat)
-    print(f"[{fmt}] report (to_json, summary, JSON file): {report_s:.3f} s")
+          f"included): {d['new'].text(n)}, of it the inputs {d['inputs'].text()}; same "
+          f"states as the session loop: "
+          f"{'yes' if same else 'NO'}")  # fmt: skip
+    report = _time_report(log, tmp / f"inproc_{fmt}.json", repeat)
+    print(f"[{fmt}] report (to_json, summary, JSON file): {report.text(digits=3)}")
     out = tmp / f"e2e_{fmt}.json"
     wall, cpu = _best_cli(repeat, "replay", str(path), "--json", str(out))
     verdicts = [m["verdict"] for m in json.loads(out.read_text())["motors"]]
-    rest = wall - load_s - d["build"] - d["replay"] - report_s
-    print(f"[{fmt}] companion replay FILE --json OUT: wall {wall:.2f} s, CPU {cpu:.2f} s "
-          f"({_rate(n, wall)}); target <= 3 s: {'met' if wall <= 3.0 else 'NOT met'}; "
-          f"verdicts {', '.join(verdicts)}")  # fmt: skip
-    print(f"[{fmt}]   = load {load_s:.2f} + build {d['build']:.2f} + decide {d['replay']:.2f} + "
-          f"report {report_s:.2f} + the rest (start-up, imports) {rest:.2f} s")  # fmt: skip
+    print(f"[{fmt}] companion replay FILE --json OUT: {wall:.2f} s wall, {cpu:.2f} s CPU "
+          f"({_rate(n, wall)} wall, {_rate(n, cpu)} of CPU); target <= 3 s wall: "
+          f"{'met' if wall <= 3.0 else 'NOT met'}; verdicts {', '.join(verdicts)}")  # fmt: skip
+    parts = (loading, d["build"], d["replay"], report)
+    for what, total, got in (("CPU", cpu, [c.cpu for c in parts]),
+                             ("wall", wall, [c.wall for c in parts])):  # fmt: skip
+        print(f"[{fmt}]   {what} {total:.2f} s = load {got[0]:.2f} + build {got[1]:.2f} + "
+              f"decide {got[2]:.2f} + report {got[3]:.2f} + the rest (start-up, imports, "
+              f"summary) {total - sum(got):.2f}")  # fmt: skip
 
 
 def _time_batch(directory: Path, samples: int, files: int, tmp: Path, repeat: int) -> None:
@@ -430,8 +448,10 @@ def run_e2e(args: argparse.Namespace) -> int:
         print(f"flight: {files.seconds:g} s, 4 motors, 100 Hz ({made}, {files.csv.parent})")
         for fmt, path in (("csv", files.csv), ("ulog", files.ulog)):
             _time_format(fmt, path, tmp, args.repeat)
-        start, _ = _best_cli(args.repeat, "replay", "--help")
-        print(f"start-up alone (companion replay --help): {start:.2f} s")
+        start, start_cpu = _best_cli(args.repeat, "replay", "--help")
+        print(
+            f"start-up alone (companion replay --help): {start:.2f} s wall, {start_cpu:.2f} s CPU"
+        )
         src = files.csv if args.batch_format == "csv" else files.ulog
         log = load(src)
         table = log.samples if log.samples is not None else log.esc

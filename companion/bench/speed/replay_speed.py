@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import math
 import os
@@ -296,17 +297,27 @@ def _rate(samples: int, seconds: float) -> str:
 
 class _Clock:
     """The least wall and the least CPU time (s) of the blocks timed with it: on a loaded
-    machine the CPU time is the one to read (the wall includes waiting for a core)."""
+    machine the CPU time is the one to read (the wall includes waiting for a core).
+
+    The objects alive before a block are frozen out of the garbage collector's sight while it
+    runs, so that a block pays for its own objects only, as in the command's fresh process (the
+    benchmark's process holds both flights and their results; replay's per-record objects make
+    the collector's passes cost in proportion to everything alive)."""
 
     def __init__(self) -> None:
         self.wall = self.cpu = math.inf
 
     @contextlib.contextmanager
     def __call__(self) -> Iterator[None]:
+        gc.collect()
+        gc.freeze()
         w, c = time.perf_counter(), time.process_time()
-        yield
-        self.wall = min(self.wall, time.perf_counter() - w)
-        self.cpu = min(self.cpu, time.process_time() - c)
+        try:
+            yield
+        finally:
+            self.wall = min(self.wall, time.perf_counter() - w)
+            self.cpu = min(self.cpu, time.process_time() - c)
+            gc.unfreeze()
 
     def text(self, samples: int = 0, digits: int = 2) -> str:
         rate = f" ({_rate(samples, self.cpu)} of CPU)" if samples else ""
@@ -316,7 +327,7 @@ class _Clock:
 def _time_decide(log: FlightLog, repeat: int) -> tuple[dict[str, _Clock], bool]:
     """The deciding, best of ``repeat``: the Pipeline's build, replay() as it is, the old path,
     the new path; and whether old and new decided the same states."""
-    clocks = {key: _Clock() for key in ("build", "replay", "old", "new", "inputs")}
+    clocks = {key: _Clock() for key in ("build", "replay", "old", "inputs", "run")}
     same = True
     for _ in range(repeat):
         with clocks["build"]():
@@ -327,11 +338,14 @@ def _time_decide(log: FlightLog, repeat: int) -> tuple[dict[str, _Clock], bool]:
         with clocks["old"]():
             old = session_loop(log, p)
         p = build_pipeline(None, None, log.n_motors)
-        with clocks["new"]():
-            with clocks["inputs"]():
-                inputs = engine_inputs(log)
+        with clocks["inputs"]():
+            inputs = engine_inputs(log)
+        with clocks["run"]():
             run = p.run(inputs)
         same = same and [STATES[c] for c in run.assessments["state"].tolist()] == old
+    clocks["new"] = new = _Clock()
+    new.wall = clocks["inputs"].wall + clocks["run"].wall
+    new.cpu = clocks["inputs"].cpu + clocks["run"].cpu
     return clocks, same
 
 

@@ -78,11 +78,13 @@ def take_block(session: Session, inputs: NDArray[np.void], source: str) -> list[
         session.stats.rejected += n_bad
         pipeline.rejected += n_bad
         take &= ~bad
-    feed = inputs[take]
-    if n_sp:
-        feed["kind"][(feed["kind"] == SETPOINT) | (feed["kind"] == SETPOINT_ELSEWHERE)] = (
-            SETPOINT if raw else SETPOINT_ELSEWHERE
-        )
+    feed = inputs if take.all() else inputs[take]
+    if n_sp:  # the source's clock says whether a set-point judges the timeouts
+        wrong = kind == (SETPOINT_ELSEWHERE if raw else SETPOINT)
+        if wrong.any():
+            feed = inputs[take]  # a copy: the caller's records stay as they were
+            sp = (feed["kind"] == SETPOINT) | (feed["kind"] == SETPOINT_ELSEWHERE)
+            feed["kind"][sp] = SETPOINT if raw else SETPOINT_ELSEWHERE
     one_by_one = (
         session.stage is not None
         or bool(session.peaks)

@@ -38,7 +38,17 @@ from companion.detect.engine import SAMPLE as SAMPLE_IN
 from companion.detect.engine import SETPOINT as SETPOINT_IN
 from companion.detect.rules import command_lost, spinning
 from companion.detect.stream import Pipeline, RunResult
-from companion.io.logs.detect import ESC, SAMPLE, SETPOINT, TICK, VEHICLE, FlightLog
+from companion.io.logs.detect import (
+    ESC,
+    SAMPLE,
+    SETPOINT,
+    TICK,
+    VEHICLE,
+    EscTable,
+    FlightLog,
+    SampleTable,
+    SetpointTable,
+)
 from companion.kinds import DECIDING_STATES, STATES
 from companion.respond.stage import Action, Judgement, ResponseStage
 
@@ -156,25 +166,26 @@ def replay(
     kinds, rows = log.order
     kinds, rows = np.asarray(kinds), np.asarray(rows)
     source = log_source(log)
-    inputs, t_rec = _engine_inputs(log, kinds, rows, source)
+    inputs, pos, t_rec = _engine_inputs(log, kinds, rows, source)
     vehicle = log.vehicle
     ticks = log.ticks.tolist()
     acc = _Accumulator(n_motors, keep_series, on_assessment, pipeline)
     session = Session(pipeline, stage, source=source, logger=None, observer=acc)
     t0 = time.perf_counter()
-    cuts = _cuts(kinds, rows, inputs, t_rec, n_motors, synthesise=stage is not None and not ticks)
+    asked = stage is not None
+    motor = np.zeros(len(kinds), np.int64)  # each record's motor (0 where it has none)
+    motor[pos[1:] > pos[:-1]] = inputs["motor"]
+    cuts = _cuts(kinds, motor, t_rec, n_motors, synthesise=asked and not ticks, vehicles=asked)
 
     def block(lo: int, hi: int) -> None:
-        seg = inputs[lo:hi]
-        if not (seg["kind"] >= 0).all():
-            seg = seg[seg["kind"] >= 0]
-        if len(seg):
-            session.block(seg, source)
+        a, b = int(pos[lo]), int(pos[hi])
+        if b > a:
+            session.block(inputs[a:b], source)
 
     lo = 0
     for k, tick_after in cuts:
         kind = int(kinds[k])
-        if kind in (TICK, VEHICLE):
+        if kind == TICK or (asked and kind == VEHICLE):
             block(lo, k)
             if kind == TICK:
                 session.tick(ticks[rows[k]])
@@ -186,6 +197,9 @@ def replay(
             session.tick(float(t_rec[k]))
             lo = k + 1
     block(lo, len(kinds))
+    if not asked:  # the vehicle states only the stage judges by: the session keeps the newest
+        for r in rows[kinds == VEHICLE].tolist():
+            session.vehicle(vehicle[r])
     stats = session.stats
     wall = time.perf_counter() - t0
     cfg = pipeline.config
@@ -213,78 +227,63 @@ def replay(
 
 def _engine_inputs(
     log: FlightLog, kinds: NDArray[np.integer[Any]], rows: NDArray[np.int64], source: str
-) -> tuple[NDArray[np.void], NDArray[np.float64]]:
-    """One engine input per record of the log's order (a tick's or a vehicle state's is a
-    placeholder the replay cuts at), and every record's time."""
-    n = len(kinds)
-    out = np.zeros(n, INPUT_DTYPE)
+) -> tuple[NDArray[np.void], NDArray[np.int64], NDArray[np.float64]]:
+    """The log's readings, samples and set-points as engine inputs, in the log's order; for
+    every record of the order how many of them come before it (a block of records ``lo:hi``
+    is the inputs ``pos[lo]:pos[hi]``); and every record's time."""
+    tables = ((ESC, log.esc), (SETPOINT, log.setpoints), (SAMPLE, log.samples))
+    taken = np.zeros(len(kinds), bool)
+    for kind, table in tables:
+        if table is not None:
+            taken |= kinds == kind
+    pos = np.zeros(len(kinds) + 1, np.int64)
+    np.cumsum(taken, out=pos[1:])
+    out = np.zeros(int(pos[-1]), INPUT_DTYPE)
     out["node"] = -1
-    out["kind"] = -1  # not an engine input (a tick, a vehicle state, a kind replay skips)
-    t_rec = np.full(n, math.nan)
+    t_rec = np.full(len(kinds), math.nan)
     sp_kind = SETPOINT_IN if source == "raw_command" else SETPOINT_ELSEWHERE
     measured = ("rpm", "voltage", "current", "temperature")
-    if log.esc is not None:
-        at = np.flatnonzero(kinds == ESC)
-        r, e = rows[at], log.esc
-        rec = out[at]
-        rec["kind"], rec["t"], rec["motor"] = READING, e.t[r], e.motor[r]
-        for name in measured:
-            rec[name] = getattr(e, name)[r]
-        rec["error_count"], rec["flags"] = e.error_count[r], HAS_ERROR_COUNT
-        out[at] = rec
-    if log.setpoints is not None:
-        at = np.flatnonzero(kinds == SETPOINT)
-        r, sp = rows[at], log.setpoints
-        rec = out[at]
-        rec["kind"], rec["t"], rec["motor"], rec["throttle"] = (
-            sp_kind,
-            sp.t[r],
-            sp.motor[r],
-            sp.throttle[r],
-        )
-        out[at] = rec
-    if log.samples is not None:
-        at = np.flatnonzero(kinds == SAMPLE)
-        r, m = rows[at], log.samples
-        rec = out[at]
-        rec["kind"], rec["t"], rec["motor"], rec["throttle"] = (
-            SAMPLE_IN,
-            m.t[r],
-            m.motor[r],
-            m.throttle[r],
-        )
-        for name in measured:
-            rec[name] = getattr(m, name)[r]
-        rec["error_count"], rec["flags"] = m.error_count[r], HAS_ERROR_COUNT
-        rec["age"] = m.setpoint_age[r]
-        out[at] = rec
-    engine = out["kind"] >= 0
-    t_rec[engine] = out["t"][engine]
+    for kind, table in tables:
+        if table is None:
+            continue
+        at = np.flatnonzero(kinds == kind)
+        r, k = rows[at], pos[at]
+        t = table.t[r]
+        out["t"][k], out["motor"][k], t_rec[at] = t, table.motor[r], t
+        out["kind"][k] = {ESC: READING, SETPOINT: sp_kind, SAMPLE: SAMPLE_IN}[kind]
+        if isinstance(table, SetpointTable | SampleTable):
+            out["throttle"][k] = table.throttle[r]
+        if isinstance(table, EscTable | SampleTable):
+            for name in measured:
+                out[name][k] = getattr(table, name)[r]
+            out["error_count"][k], out["flags"][k] = table.error_count[r], HAS_ERROR_COUNT
+        if isinstance(table, SampleTable):
+            out["age"][k] = table.setpoint_age[r]
     at = np.flatnonzero(kinds == TICK)
     t_rec[at] = log.ticks[rows[at]]
     at = np.flatnonzero(kinds == VEHICLE)
     if len(at):
         t_rec[at] = [log.vehicle[r].t for r in rows[at].tolist()]
-    return out, t_rec
+    return out, pos, t_rec
 
 
 def _cuts(
     kinds: NDArray[np.integer[Any]],
-    rows: NDArray[np.int64],
-    inputs: NDArray[np.void],
+    motor: NDArray[np.int64],
     t_rec: NDArray[np.float64],
     n_motors: int,
     *,
     synthesise: bool,
+    vehicles: bool,
 ) -> list[tuple[int, bool]]:
-    """Where the replay leaves the engine's blocks: every tick and vehicle state of the log,
+    """Where the replay leaves the engine's blocks: every tick of the log, every vehicle state
+    (``vehicles``: a stage judges by them; without one nothing reads them between records),
     and (``synthesise``: a stage asked of a log without ticks) the records after which the
     periodic tick runs, at the first record past each multiple of :data:`STAGE_TICK_S` that
     was not refused (a motor beyond the model's), as the service's periodic task ticks."""
-    special = (kinds == TICK) | (kinds == VEHICLE)
+    special = (kinds == TICK) | ((kinds == VEHICLE) if vehicles else False)
     if not synthesise:
         return [(int(k), False) for k in np.flatnonzero(special)]
-    motor = inputs["motor"]
     refused = (~special & ((motor < 0) | (motor >= n_motors))).tolist()
     known = np.isin(kinds, (ESC, SETPOINT, SAMPLE, VEHICLE, TICK)).tolist()
     out = []

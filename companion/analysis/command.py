@@ -1,7 +1,8 @@
 """``companion evaluate``: the thesis' accuracy study (``accuracy``), the detection benchmark
-(``detection``) and the fault-injection campaign (``faults``), each a sub-subcommand beside the
-code it drives (the campaign's in :mod:`companion.campaign`, a floor above: named here by its
-module path only, imported when run).
+(``detection``), the fault-injection campaign (``faults``) and the compiled engine against the
+Python oracle (``parity``), each a sub-subcommand beside the code it drives (the campaign's in
+:mod:`companion.campaign`, a floor above: named here by its module path only, imported when
+run).
 
 ``companion --help`` imports this module for its options, so it imports nothing heavy.
 """
@@ -28,6 +29,11 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "companion.campaign.command",
         "the fault-injection campaign: stalls, silent or duplicated ESCs, spoofed vehicle, clock "
         "steps, lost links, full disk, garbage x 5 flight phases x real faults, in virtual time",
+    ),
+    "parity": (
+        "companion.analysis.parity_command",
+        "the compiled engine against the Python oracle: the benchmark's scenarios, the demo's "
+        "flights and failing live streams, every assessment and event compared bit for bit",
     ),
 }
 

@@ -10,14 +10,16 @@ from __future__ import annotations
 
 import functools
 import itertools
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
@@ -25,8 +27,11 @@ from companion import _rnn
 from companion.analysis.parity import (
     COLUMNS,
     Comparison,
+    Difference,
+    FlightResult,
     Limits,
     Trace,
+    check_flight,
     compare,
     feed,
     for_motors,
@@ -500,11 +505,11 @@ ERROR_STEPS = (0,) * 12 + (1, 3, 7, -2, 2**31, -(2**40), 2**62, -(2**62))
 
 @st.composite
 def random_inputs(draw: st.DrawFn) -> list[Input]:
-    """Up to 300 inputs of every kind, on motors 0..3, their values mostly a spinning motor's
+    """Up to 250 inputs of every kind, on motors 0..3, their values mostly a spinning motor's
     (so that the detectors get to decide) and any of them now and then NaN, infinite,
     negative or absurd; error counters that jump, wrap, go negative and reach beyond int64;
     every source check; set-point ages fresh, stale, NaN and negative."""
-    n = draw(st.integers(0, 300))
+    n = draw(st.integers(0, 250))
     t = draw(st.sampled_from((0.0, 100.0, -5.0, 1e9)))
     counts = [0, 0, 0, 0]
     out: list[Input] = []
@@ -553,13 +558,20 @@ def _fuzz(inputs: list[Input], cal: Calibration) -> None:
         assert c.mismatches == 0, f"{path}:\n{_report(c)}"
 
 
-@settings(max_examples=120, deadline=None)
+# no shrinking: a failing stream is described by its first differences, and shrinking one of
+# these takes hypothesis its five minutes (EDGES holds the minimal streams found so far)
+FUZZ = settings(
+    max_examples=200, deadline=None, phases=(Phase.explicit, Phase.reuse, Phase.generate)
+)
+
+
+@FUZZ
 @given(random_inputs())
 def test_random_streams_decide_alike(inputs: list[Input]) -> None:
     _fuzz(inputs, _shipped())
 
 
-@settings(max_examples=120, deadline=None)
+@FUZZ
 @given(random_inputs())
 def test_random_streams_decide_alike_on_short_windows(inputs: list[Input]) -> None:
     # the odd config decides within a few readings: confirmations, faults, common causes
@@ -732,3 +744,74 @@ def test_a_shift_of_two_readings_is_a_mismatch() -> None:
     )
     c = compare(_trace(*REF), _trace(*later), ["ch"], LIMITS)
     assert c.mismatches > 0
+
+
+# -- the command --------------------------------------------------------------------------------
+
+
+def test_the_command_runs_and_reports(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from companion import cli  # noqa: PLC0415
+    from companion.analysis import parity_report  # noqa: PLC0415
+
+    monkeypatch.setattr(parity_report, "LIVE", ("esc_clock", "common_cause"))
+    out = tmp_path / "parity.json"
+    argv = ["evaluate", "parity", "--classes", "live", "--jobs", "1", "--json", str(out)]
+    assert cli.main(argv) == 0
+    text, err = capsys.readouterr()
+    assert "| live | 2 |" in text
+    assert "the engine equals the oracle" in text
+    assert "parity" in err  # the progress line
+    report = json.loads(out.read_text())
+    assert report["classes"]["live"]["flights"] == 2
+    assert report["classes"]["live"]["readings"] > 10_000
+    assert [f["name"] for f in report["flights"]] == ["live_esc_clock", "live_common_cause"]
+    assert report["jobs"] == [{"kind": "live", "names": ["esc_clock", "common_cause"]}]
+
+    # a mismatch anywhere: exit 1, the flight and the difference named
+    def planted(flight: Flight, *args: Any) -> FlightResult:
+        result = check_flight(flight, *args)
+        result.run.mismatch(Difference(7, "planted", "1", "2"))
+        return result
+
+    monkeypatch.setattr(parity_report, "check_flight", planted)
+    assert cli.main([*argv[:-2], "--quiet"]) == 1
+    text, err = capsys.readouterr()
+    assert "live_common_cause, run: 1 mismatches" in text
+    assert "reading 7: planted: 1 against 2" in text
+    assert err == ""
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--seeds", "0"], "--seeds must be at least 1"),
+        (["--classes", "D2,nope"], "unknown ['nope']"),
+        (["--duration", "0.5"], "--duration must be 1..3600 s"),
+        (["--jobs", "0"], "--jobs must be at least 1"),
+    ],
+)
+def test_the_command_refuses_bad_options(
+    option: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from companion import cli  # noqa: PLC0415
+
+    assert cli.main(["evaluate", "parity", *option]) == 1
+    assert message in capsys.readouterr().err
+
+
+def test_the_plan_has_every_class_and_both_seed_ranges() -> None:
+    from companion.analysis.parity_report import CLASSES, plan_jobs  # noqa: PLC0415
+
+    jobs = plan_jobs(1)
+    scenarios = [s for j in jobs for s in j.scenarios]
+    assert {s.condition for s in scenarios} == set(BENCHMARK_CLASSES)
+    faults = [s for s in scenarios if s.condition != "healthy"]
+    # per condition: 3 kinds x 2 onsets x 2 seed ranges, closed loop as the benchmark flies
+    assert len(faults) == 9 * 3 * 2 * 2
+    assert {s.seed // 1_000_000 for s in faults} == {4, 8}
+    assert {s.loop for s in faults if s.kind == "flight"} == {"closed"}
+    assert {j.kind for j in jobs} == {"scenarios", "demo", "live"}
+    assert {"demo", "live"} <= set(CLASSES)
+    assert len([s for j in plan_jobs(2, ("D2",)) for s in j.scenarios]) == 2 * 3 * 2 * 2

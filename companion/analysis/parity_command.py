@@ -125,10 +125,11 @@ def run(args: argparse.Namespace) -> int:
     jobs = rep.plan_jobs(args.seeds, classes, duration_s=args.duration)
     t0 = time.perf_counter()
     with Progress(len(jobs), "parity: oracle against engine", quiet=args.quiet) as bar:
-        results = rep.run_parity(
+        parts = rep.run_parity(
             jobs, model, cal, workers=jobs_n, progress=lambda d, _n: bar.update(d - bar.done)
         )
     wall = time.perf_counter() - t0
+    results = [r for part in parts for r in part]
     print(rep.report_text(results, wall))
     if args.json:
         meta: dict[str, Any] = {
@@ -141,5 +142,5 @@ def run(args: argparse.Namespace) -> int:
             "calibration": str(cal),
             "wall_s": wall,
         }
-        args.json.write_text(json.dumps(rep.report_json(results, meta), indent=1))
+        args.json.write_text(json.dumps(rep.report_json(jobs, parts, meta), indent=1))
     return 1 if any(r.mismatches for r in results) else 0

@@ -8,12 +8,12 @@ ties.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Final, Literal
 
 from companion.analysis.detection_worker import map_jobs, worker_predictor
-from companion.analysis.parity import FlightResult, check_flight
+from companion.analysis.parity import Comparison, FlightResult, check_flight
 from companion.analysis.parity_inputs import (
     BENCHMARK_CLASSES,
     DEMO_FAULTS,
@@ -42,11 +42,15 @@ class Job:
     seed: int = 0
     names: tuple[str, ...] = ()
 
-    @property
-    def label(self) -> str:
+    def to_json(self) -> dict[str, Any]:
+        """What remakes the job's flights: a batch's scenarios in order (one simulation, seeded
+        by the first: :func:`~companion.analysis.parity_inputs.scenario_flights`), a demo
+        flight's fault and seed, the live streams' names."""
         if self.kind == "scenarios":
-            return f"{len(self.scenarios)} scenarios from {self.scenarios[0].name}"
-        return f"demo {self.fault} seed {self.seed}" if self.kind == "demo" else "live streams"
+            return {"kind": self.kind, "scenarios": [asdict(s) for s in self.scenarios]}
+        if self.kind == "demo":
+            return {"kind": self.kind, "fault": self.fault, "seed": self.seed}
+        return {"kind": self.kind, "names": list(self.names)}
 
 
 def plan_jobs(
@@ -101,12 +105,13 @@ def run_parity(
     *,
     workers: int = 1,
     progress: Callable[[int, int], None] | None = None,
-) -> list[FlightResult]:
-    """Every job in ``workers`` processes (forked; this one when 1), results in job order."""
-    parts = map_jobs(
+) -> list[list[FlightResult]]:
+    """Every job in ``workers`` processes (forked; this one when 1): each job's results, in
+    job order."""
+    parts: list[list[FlightResult]] = map_jobs(
         run_job, [(j, str(calibration_path)) for j in jobs], workers, str(model_path), progress
     )
-    return [r for part in parts for r in part]
+    return parts
 
 
 # -- the report ---------------------------------------------------------------------------------
@@ -179,15 +184,23 @@ def report_text(
         lines += ["", f"... and {len(different) - flights} more flights with differences"]
     bad = total.step_mismatches + total.run_mismatches
     verdict = "the engine equals the oracle" if not bad else f"{bad:,} mismatches"
-    lines += ["", f"{verdict}; {total.ties:,} ties; {wall_s:.0f} s"]
+    lines += [
+        "",
+        f"{verdict}; {total.ties:,} ties; {wall_s:.0f} s (every reading compared twice: the "
+        "engine one input at a time and Pipeline.run, each against the oracle)",
+    ]
     return "\n".join(lines)
 
 
-def report_json(results: Sequence[FlightResult], meta: dict[str, Any]) -> dict[str, Any]:
-    """Everything: the run's options, the totals per class and each flight's counts and
-    described differences."""
+def report_json(
+    jobs: Sequence[Job], parts: Sequence[Sequence[FlightResult]], meta: dict[str, Any]
+) -> dict[str, Any]:
+    """Everything: the run's options, the totals per class, each job (what remakes its
+    flights) and each flight's job, counts and described differences."""
+    results = [r for part in parts for r in part]
+    job_of = [k for k, part in enumerate(parts) for _ in part]
 
-    def comparison(c: Any) -> dict[str, Any]:
+    def comparison(c: Comparison) -> dict[str, Any]:
         return {
             "mismatches": c.mismatches,
             "ties": c.ties,
@@ -208,14 +221,16 @@ def report_json(results: Sequence[FlightResult], meta: dict[str, Any]) -> dict[s
             }
             for k, v in by_class(results).items()
         },
+        "jobs": [j.to_json() for j in jobs],
         "flights": [
             {
                 "name": r.name,
                 "class": r.klass,
+                "job": k,
                 "readings": r.readings,
                 "step": comparison(r.step),
                 "run": comparison(r.run),
             }
-            for r in results
+            for r, k in zip(results, job_of, strict=True)
         ],
     }

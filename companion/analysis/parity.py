@@ -196,9 +196,8 @@ def run(pipeline: Pipeline, inputs: Sequence[Input], chunks: Sequence[int] = ())
         )
         ints.append(np.column_stack([a["motor"], a["state"], a["reason"], a["n_events"]]))
         events += res.events
-    f = np.concatenate(floats) if floats else np.empty((0, len(COLUMNS)))
-    i = np.concatenate(ints).astype(np.int64) if ints else np.empty((0, len(INT_COLUMNS)), np.int64)
-    return _finish(pipeline, f, i, events, None)
+    f = np.concatenate(floats)  # parts holds one array at least (an empty one for no inputs)
+    return _finish(pipeline, f, np.concatenate(ints).astype(np.int64), events, None)
 
 
 # -- comparing two traces -----------------------------------------------------------------------

@@ -438,6 +438,7 @@ static double thermal_push(const cmp_engine_config *k, thermal_state *th, double
 
 /* ------------------------------------------------------------------ one reading */
 
+/* has_ec: 1 a counter, 0 none, -1 one beyond int64 (no counter: the reading is invalid) */
 static int valid_reading(cmp_engine *e, motor_mem *m, double t, double u, const double x[4],
                          int has_ec, int64_t ec) {
     const cmp_engine_config *c = &e->cfg;
@@ -450,7 +451,8 @@ static int valid_reading(cmp_engine *e, motor_mem *m, double t, double u, const 
             }
         }
     }
-    if (has_ec) {
+    if (has_ec < 0) ok = 0;
+    if (has_ec > 0) {
         const int H = c->error_history;
         if (m->err_len == H) { /* full: the oldest goes early (counted) */
             m->err_head = (m->err_head + 1) % H;
@@ -466,8 +468,11 @@ static int valid_reading(cmp_engine *e, motor_mem *m, double t, double u, const 
             m->err_len--;
         }
         /* the newest entry is never popped when t is a number: err_len >= 1 (a NaN t pops
-         * nothing: NaN < x is false) */
-        ok = ok && ec - m->err_c[m->err_head] < (int64_t)c->error_jump;
+         * nothing: NaN < x is false); the difference as the oracle's integers take it, without
+         * int64's wrap: a counter below the oldest is no jump, one above it by at least the
+         * jump is */
+        const int64_t oldest = m->err_c[m->err_head];
+        ok = ok && (ec < oldest || (uint64_t)ec - (uint64_t)oldest < (uint64_t)c->error_jump);
     }
     return ok && !m->conflict;
 }
@@ -552,6 +557,7 @@ static void assess(cmp_engine *e, int i, motor_mem *m, double t, double t_in, do
                    size_t *n_ev) {
     const cmp_engine_config *cfg = &e->cfg;
     const int C = cfg->n_chan;
+    memset(a, 0, sizeof *a); /* the record whole, its padding too: the same bytes every run */
     const int valid = valid_reading(e, m, t, u, x, has_ec, ec);
     const int lost = !(isfinite(u) && age <= cfg->setpoint_timeout_s);
     int env = 1;
@@ -871,7 +877,7 @@ static void push_reading(cmp_engine *e, const cmp_input *r, cmp_assessment *a, d
         if (m->n_intervals >= CMP_ENG_RATE_READINGS) check_rate(e, i, m, t_in, ev, n_ev);
     }
     m->last_t = t;
-    const int has_ec = (r->flags & CMP_INF_ERROR_COUNT) != 0;
+    const int has_ec = (r->flags & CMP_INF_BAD_COUNT) ? -1 : (r->flags & CMP_INF_ERROR_COUNT) != 0;
     assess(e, i, m, t, t_in, u, age, x, has_ec, r->error_count, gap, a, stats, devs, ev, n_ev);
 }
 

@@ -100,6 +100,7 @@ enum {
 #define CMP_INF_ERROR_COUNT 1u /* error_count is given */
 #define CMP_INF_CONFLICT 2u    /* more than one source claims the ESC index */
 #define CMP_INF_NODE_CHANGED 4u /* the first reading of a node accepted in place of another */
+#define CMP_INF_BAD_COUNT 8u    /* an error counter beyond int64: no counter, an invalid reading */
 
 typedef struct {
     double t;           /* s, the input's own stamp */

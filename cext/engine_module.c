@@ -367,10 +367,12 @@ static PyObject *Engine_reading(EngineObject *self, PyObject *const *args, Py_ss
         int overflow = 0;
         const long long ec = PyLong_AsLongLongAndOverflow(args[9], &overflow);
         if (ec == -1 && PyErr_Occurred()) return NULL;
-        /* a counter beyond int64 is no counter: the reading is judged without it */
+        /* a counter beyond int64 is no counter: the reading is invalid (the oracle's rule) */
         if (!overflow) {
             in.error_count = ec;
             in.flags |= CMP_INF_ERROR_COUNT;
+        } else {
+            in.flags |= CMP_INF_BAD_COUNT;
         }
     }
     const long node = PyLong_AsLong(args[11]);
@@ -809,6 +811,7 @@ int cmp_engine_module_add(PyObject *m) {
         PyModule_AddIntConstant(m, "INF_ERROR_COUNT", CMP_INF_ERROR_COUNT) < 0 ||
         PyModule_AddIntConstant(m, "INF_CONFLICT", CMP_INF_CONFLICT) < 0 ||
         PyModule_AddIntConstant(m, "INF_NODE_CHANGED", CMP_INF_NODE_CHANGED) < 0 ||
+        PyModule_AddIntConstant(m, "INF_BAD_COUNT", CMP_INF_BAD_COUNT) < 0 ||
         PyModule_AddIntConstant(m, "ENGINE_MAX_MOTORS", CMP_ENG_MAX_MOTORS) < 0 ||
         PyModule_AddIntConstant(m, "AF_VALID", CMP_AF_VALID) < 0 ||
         PyModule_AddIntConstant(m, "AF_LOST", CMP_AF_LOST) < 0 ||

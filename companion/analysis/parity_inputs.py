@@ -33,6 +33,7 @@ from companion.config.params import load_settings
 from companion.core.session import Session
 from companion.detect.assessment import Assessment, Event
 from companion.detect.engine import (
+    BAD_COUNT,
     CONFLICT,
     HAS_ERROR_COUNT,
     INPUT_DTYPE,
@@ -130,8 +131,8 @@ def _fits(x: int, bounds: tuple[int, int]) -> bool:
 def records(inputs: Sequence[Input]) -> NDArray[np.void]:
     """``inputs`` as ``INPUT_DTYPE`` records for ``Pipeline.run``, as ``Pipeline.push``,
     ``push_setpoint`` and ``tick`` hand them to the engine: a source check by its flag (an
-    unknown one: none), an error counter beyond int64 as none (the engine's binding judges
-    such a reading without it), a node beyond int32 as -1."""
+    unknown one: none), an error counter beyond int64 by its flag (no counter: the reading is
+    invalid, as the oracle has it), a node beyond int32 as -1."""
     rows: list[tuple[Any, ...]] = []
     for x in inputs:
         # t, throttle, age, rpm, voltage, current, temperature, error_count, kind, motor, flags,
@@ -154,6 +155,7 @@ def records(inputs: Sequence[Input]) -> NDArray[np.void]:
             if ec is not None and _fits(ec, INT64):
                 flags |= HAS_ERROR_COUNT
             else:
+                flags |= BAD_COUNT if ec is not None else 0
                 ec = 0
             node = node if _fits(node, INT32) else -1
             measured = (s.rpm, s.voltage, s.current, s.temperature)

@@ -32,7 +32,7 @@ from companion.detect.thermal import step_constants
 from companion.errors import InputError
 from companion.model.predictor import Predictor, closed_loop_mask
 
-ERROR_HISTORY_MARGIN: Final = 4.0
+ERROR_HISTORY_MARGIN: Final = 16.0
 """The error-counter entries kept per motor cover ``error_window_s`` at this many times the
 model's reading rate (and 64 more): a faster stream drops its oldest entries early, counted in
 ``counters["error_history_full"]``, and is a ``rate_mismatch`` anyway."""
@@ -109,6 +109,7 @@ TICK: Final = _rnn.IN_TICK
 HAS_ERROR_COUNT: Final = _rnn.INF_ERROR_COUNT
 CONFLICT: Final = _rnn.INF_CONFLICT
 NODE_CHANGED_FLAG: Final = _rnn.INF_NODE_CHANGED
+BAD_COUNT: Final = _rnn.INF_BAD_COUNT
 VALID: Final = _rnn.AF_VALID
 """Assessment flags: what a reading was to the rules (``cmp_engine.h`` ``CMP_AF_*``)."""
 LOST: Final = _rnn.AF_LOST

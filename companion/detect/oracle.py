@@ -5,14 +5,10 @@ engine (``cext/cmp_engine.c``) behind the same interface, and the tests feed bot
 inputs and compare every assessment and event (tests/test_engine_parity.py). A rule changes
 here and in the engine together; this is where its reasons are written.
 
-``OraclePipeline.push(sample) -> Assessment`` (shared/DESIGN.md). Per motor: alignment of ESC
-readings with the newest set-point, the compiled one-step and free-running streams, residuals,
-smoothing, thresholds and the state machine. No I/O and no clock: time comes with the samples.
-:mod:`companion.detect.batch` is the same detector over whole arrays (its docstring has the
-rules); the tests hold the two together, decision for decision, and the rules both ask
-(spinning, command lost, confirmed, the common-cause quorum) are written once, in
-:mod:`companion.detect.rules`. The records it returns are in :mod:`companion.detect.assessment`;
-what it keeps per motor, with the set-point pairing, in :mod:`companion.detect.motor_memory`.
+``OraclePipeline.push(sample) -> Assessment`` (shared/DESIGN.md): per motor the set-point
+pairing, both compiled streams, residuals, smoothing, thresholds and the states; time comes with
+the samples. :mod:`companion.detect.batch` is its array form; the rules both ask are in
+:mod:`companion.detect.rules`, its per-motor state in :mod:`companion.detect.motor_memory`.
 
 Live streams fail in ways clean recordings do not, and none of them may become a fault or a
 silent detector:
@@ -65,6 +61,7 @@ from companion.model.predictor import Predictor
 from companion.telemetry import EscReading, MotorSample, Setpoint
 
 NAN = float("nan")
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1  # an ESC's error counter (DroneCAN's: 32 bits)
 RATE_CHECK_READINGS = 50
 """A motor's reading period is checked once this many intervals have been seen."""
 LOAD_SOURCE = SOURCE_CODE["load"]
@@ -274,7 +271,8 @@ class OraclePipeline:
         events += self._timeouts(t, t_in)
         m.conflict = check == CONFLICTING_SOURCES
         if check == NODE_CHANGED:
-            events.append(Event(t_in, motor, NODE_CHANGED, "", float(node)))
+            named = node if -(2**31) <= node < 2**31 else -1  # 32 bits, as the engine holds it
+            events.append(Event(t_in, motor, NODE_CHANGED, "", float(named)))
         gap = t - m.last_t > self.max_gap_s  # False for the first reading (NaN)
         # two sources' readings interleaved are no reading period of the motor's
         if t - m.last_t > 0 and not m.rate_checked and not m.conflict:
@@ -301,7 +299,9 @@ class OraclePipeline:
                 if not (isfinite(v) and lo <= v <= hi):
                     ok = False
                     break
-        if error_count is not None:
+        if error_count is not None and not INT64_MIN <= error_count <= INT64_MAX:
+            ok = False  # beyond int64 it is no counter: the reading is invalid, the count not kept
+        elif error_count is not None:
             seen = m.errors_seen
             seen.append((t, error_count))
             while seen and seen[0][0] < t - cfg.error_window_s:

@@ -206,6 +206,7 @@ class Pipeline:
             flags,
             node,
         )
+        events = self._events(evs) if evs else ()
         return Assessment(
             float(sample.t),
             motor,
@@ -216,7 +217,7 @@ class Pipeline:
             pf,
             errs,
             stats,
-            self._events(evs) if evs else (),
+            events,
             REASONS[reason],
             age,
         )

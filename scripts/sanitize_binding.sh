@@ -35,7 +35,10 @@ tests=("$@")
 if [ ${#tests[@]} = 0 ]; then
     tests=("$ROOT/tests/test_predictor_input.py" "$ROOT/tests/test_predictor_parity.py"
            "$ROOT/tests/test_stream_anchor.py" "$ROOT/tests/test_stream_closed_loop.py"
-           "$ROOT/tests/test_model_format.py" "$ROOT/tests/test_engine_binding.py")
+           "$ROOT/tests/test_model_format.py" "$ROOT/tests/test_engine_binding.py"
+           "$ROOT/tests/test_engine_parity.py::test_edge_inputs_decide_alike"
+           "$ROOT/tests/test_engine_parity.py::test_live_streams_decide_alike"
+           "$ROOT/tests/test_engine_parity.py::test_run_refuses_a_bad_record_and_takes_nothing")
 fi
 
 libasan=$("$CC" -print-file-name=libasan.so)

@@ -240,6 +240,37 @@ def test_stepping_the_bank_is_simulate() -> None:
         np.testing.assert_array_equal(s.faulted, whole.faulted[k])
 
 
+@pytest.mark.parametrize("control", ["duty", "speed"])
+def test_one_motor_on_floats_is_the_bank_bit_for_bit(control: str) -> None:
+    """A simulated ESC node steps its one motor with MotorBank.step_one (floats, for speed):
+    every condition, out-of-range throttles, a fault striking mid-run, the same bits as step."""
+    params = X500.with_bench_supply(15.2)
+    params = replace(params, esc=replace(params.esc, control=control))
+    rng = np.random.default_rng(5)
+    u = np.concatenate([np.zeros(20), np.linspace(0.0, 1.0, 60), rng.uniform(-0.2, 1.2, 140)])
+    for i, condition in enumerate(CONDITIONS):
+        onset = np.array([[0.5]]) if i % 2 else None
+        arrays = physics.MotorBank(params, [[condition]], onset_s=onset, seed=i)
+        floats = physics.MotorBank(params, [[condition]], onset_s=onset, seed=i)
+        for k, uk in enumerate(u):
+            if k == 150:
+                for bank in (arrays, floats):
+                    bank.set_condition(0, "motor_stop" if i % 3 else "prop_loss", 1.6)
+            a, b = arrays.step(np.array([[uk]])), floats.step_one(float(uk))
+            assert a.t == b.t
+            for name in ("rpm", "voltage", "current", "temperature", "thrust", "faulted", "torque"):
+                x, y = getattr(a, name), getattr(b, name)
+                assert (x.dtype, x.shape, x.tobytes()) == (y.dtype, y.shape, y.tobytes()), (
+                    condition,
+                    k,
+                    name,
+                    x,
+                    y,
+                )
+        for name in ("w", "phase", "temp", "i_m", "_speed_integ"):
+            assert getattr(arrays, name).tobytes() == getattr(floats, name).tobytes(), name
+
+
 def test_sensor_bank_reads_like_sense() -> None:
     from companion.sim.sensors import SensorBank  # noqa: PLC0415 (beside its test)
 

@@ -105,7 +105,9 @@ class MotorBank:
     """V vehicles of M motors, stepped one sample period at a time.
 
     The one implementation of the physics: :func:`simulate` steps it through a whole profile,
-    and simulated ESC nodes step it as commands arrive. Arguments as :func:`simulate`'s.
+    and simulated ESC nodes step it as commands arrive (a node's one motor on its stand with
+    :meth:`step_one`, the same arithmetic on floats, bit for bit: numpy's overhead on
+    one-element arrays was a third of a fault-campaign run). Arguments as :func:`simulate`'s.
     """
 
     def __init__(
@@ -210,6 +212,13 @@ class MotorBank:
         self.rip_k = e["ripple_torque_frac"]
         self.vib_k = VIBRATION_COUPLING_PER_N * e["imbalance_kg_m"]
         self.vib_rpm_k = VIBRATION_RPM_COUPLING_PER_N * e["imbalance_kg_m"]
+        if self.V * self.M == 1:  # step_one's constants, as floats
+            self._one = tuple(
+                float(a[0])
+                for a in (self.enabled, self.ke, self.J, self.q_fric, self.b_visc, self.q_bear_k,
+                          self.r_th, self.ct_k, self.cq_k, self.ke2_r, self.rip_k, self.vib_k,
+                          self.vib_rpm_k)
+            )  # fmt: skip
 
     def step(
         self, throttle: NDArray[np.floating], axial_speed: NDArray[np.floating] | None = None
@@ -298,6 +307,77 @@ class MotorBank:
             thrust=(ct * k_thrust * (w / TWO_PI) ** 2).reshape(shape),
             faulted=on.reshape(shape),
             torque=q_body.reshape(shape),
+        )
+
+    def step_one(self, throttle: float) -> Sample:
+        """:meth:`step` for a bank of one motor on a bench supply, on Python floats: the same
+        operations in the same order, numpy's own functions for tanh, sin and cos, so the
+        same bits (tests/test_sim_physics.py holds it to :meth:`step`). Any other bank (a
+        battery, the ripple in the dynamics) goes through :meth:`step`."""
+        params = self.params
+        m, p, esc = params.motor, params.propeller, params.esc
+        if self.V * self.M != 1 or self.ripple_in_dynamics or params.battery.bench_supply_v is None:
+            return self.step(np.array([[throttle]], np.float64))
+        t_k = self.k / self.rate_hz
+        on = bool(t_k >= self._onset[0])
+        if self._on is None or on != bool(self._on[0]):
+            self._apply_effects(np.array([on]))
+        enabled, ke, J, q_fric, b_visc, q_bear_k, r_th, ct, kq, ke2_r, rip_k, vib_k, vib_rpm_k = (
+            self._one
+        )
+        u = min(max(float(throttle), 0.0), 1.0)
+        w = float(self.w[0])
+        if esc.control == "speed":  # as _speed_loop
+            err = u * esc.max_rpm * TWO_PI / 60.0 - w
+            integ = float(self._speed_integ[0]) + esc.speed_ki * err * (1.0 / self.rate_hz)
+            setpoint = esc.speed_kp * err + integ
+            if not (setpoint > 1.0 or setpoint < 0.0):
+                self._speed_integ = np.array([integ])
+            setpoint = min(max(setpoint, 0.0), 1.0)
+        else:
+            setpoint = u
+        duty = setpoint * enabled
+        D = p.diameter_m
+        k_thrust = params.air.density_kg_m3 * D**4
+        dt = 1.0 / (self.rate_hz * self.substeps)
+        loss_frac = (1.0 - esc.efficiency) / esc.efficiency
+        r_ohm, t_amb, c_th = m.resistance_ohm, self.t_amb, esc.thermal_capacity_j_per_k
+        phase, temp, v_bus = float(self.phase[0]), float(self.temp[0]), float(self.v_bus[0])
+        tanh = np.tanh
+        i_m = q_body = 0.0
+        for _ in range(self.substeps):
+            vm = duty * v_bus
+            i_m = (vm - ke * w) / r_ohm
+            w2 = w * w
+            q_fr = q_fric * float(tanh(w / 5.0)) + b_visc * w + q_bear_k * w2
+            q_net = ke * i_m - q_fr - kq * w2
+            dq_dw = -ke2_r - b_visc - 2.0 * (kq + q_bear_k) * w
+            w = max(w + dt * q_net / (J - dt * dq_dw), 0.0)
+            phase = phase + w * dt
+            i_m = (vm - ke * w) / r_ohm
+            q_body = ke * i_m - q_fr
+            p_loss = loss_frac * abs(vm * i_m)
+            temp = temp + dt * (p_loss - (temp - t_amb) / r_th) / c_th
+        phase %= TWO_PI
+        self.w, self.phase, self.temp = np.array([w]), np.array([phase]), np.array([temp])
+        self.i_m = np.array([i_m])
+        self.k += 1
+        dw = -rip_k * kq * w * w * float(np.cos(phase)) / (J * max(w, 1.0))
+        w_s = w + dw
+        i_m_s = i_m - ke * dw / r_ohm
+        shake = w * w * float(np.sin(phase + float(self._phase_vib[0])))
+        w_s = w_s * (1.0 + vib_rpm_k * shake)
+        i_m_s = i_m_s * (1.0 + vib_k * shake)
+        n = w / TWO_PI
+        return Sample(
+            t=t_k,
+            rpm=np.array([[w_s * 60.0 / TWO_PI]]),
+            voltage=np.array([[v_bus]]),
+            current=np.array([[duty * i_m_s / esc.efficiency]]),
+            temperature=np.array([[temp]]),
+            thrust=np.array([[ct * k_thrust * (n * n)]]),
+            faulted=np.array([[on]]),
+            torque=np.array([[q_body]]),
         )
 
 

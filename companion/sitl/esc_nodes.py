@@ -401,7 +401,7 @@ class SimEscNode:
         now = self.clock.now()
         self.throttle = self._throttle_now(now)
         if self.shared is None:
-            sample = self.motor.step(np.array([[self.throttle]]))
+            sample = self.motor.step_one(self.throttle)
         else:
             sample, self.throttle = self.shared.sample(
                 self.config.esc_index, self.throttle, self._k

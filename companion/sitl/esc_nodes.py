@@ -31,6 +31,7 @@ messages of its bus (:meth:`Clock.attach`):
 from __future__ import annotations
 
 import asyncio
+import collections
 import heapq
 import itertools
 import math
@@ -236,6 +237,72 @@ class NodeHub:
     def attach(self, bus: can.BusABC, handler: Callable[[can.Message], None]) -> None:
         del bus  # the shared end, attached once by the hub
         self.handlers.append(handler)
+
+
+class LocalChannel:
+    """A CAN bus inside one thread on a :class:`VirtualClock`, whose ends (:meth:`end`) do
+    what python-can's virtual bus does with ``preserve_timestamps``: a frame sent on one end
+    reaches every other end's FIFO queue as a copy of its own, with the sender's stamp. Without
+    the virtual bus's locks, deep copies and receive loop, which were a fifth of a
+    fault-campaign run (nothing here waits: :meth:`LocalBus.recv` never blocks). No acceptance
+    filters."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.queues: list[collections.deque[can.Message]] = []
+
+    def end(self, *, receives: bool = True) -> LocalBus:
+        """A new end; ``receives=False``: one that only sends (a flight controller's, so
+        nothing queues up on it unread)."""
+        return LocalBus(self, receives=receives)
+
+
+class LocalBus(can.BusABC):
+    """One end of a :class:`LocalChannel`."""
+
+    def __init__(self, channel: LocalChannel, *, receives: bool = True) -> None:
+        self.local = channel
+        self.channel_info = f"local bus {channel.name}"
+        self.queue: collections.deque[can.Message] = collections.deque()
+        if receives:
+            channel.queues.append(self.queue)
+        self._open = True
+        super().__init__(channel=channel.name)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not self._open:
+            raise can.CanOperationError("Cannot operate on a closed bus")
+        name = self.local.name
+        for q in self.local.queues:
+            if q is not self.queue:
+                q.append(
+                    can.Message(
+                        timestamp=msg.timestamp,
+                        arbitration_id=msg.arbitration_id,
+                        is_extended_id=msg.is_extended_id,
+                        is_remote_frame=msg.is_remote_frame,
+                        is_error_frame=msg.is_error_frame,
+                        channel=name,
+                        dlc=msg.dlc,
+                        data=bytearray(msg.data),
+                        is_fd=msg.is_fd,
+                        bitrate_switch=msg.bitrate_switch,
+                        error_state_indicator=msg.error_state_indicator,
+                    )
+                )
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The oldest frame waiting, or None at once (``timeout`` is not waited)."""
+        if not self._open:
+            raise can.CanOperationError("Cannot operate on a closed bus")
+        return self.queue.popleft() if self.queue else None
+
+    def shutdown(self) -> None:
+        if self._open:
+            self._open = False
+            if any(q is self.queue for q in self.local.queues):
+                self.local.queues = [q for q in self.local.queues if q is not self.queue]
+        super().shutdown()
 
 
 def raw_command_filter() -> can.typechecking.CanFilters:

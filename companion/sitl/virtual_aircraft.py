@@ -42,10 +42,11 @@ from companion.io.dronecan import (
     encode_raw_command,
     frame_to_message,
 )
-from companion.io.dronecan.can_bus import TelemetryDecoder, open_bus
+from companion.io.dronecan.can_bus import TelemetryDecoder
 from companion.respond.stage import Action
 from companion.sitl.esc_nodes import (
     EscNodeConfig,
+    LocalChannel,
     NodeHub,
     SimEscNode,
     VirtualClock,
@@ -139,11 +140,11 @@ class SimAircraft:
         self.clock = VirtualClock()
         self.link = None if link is None else link(self.clock)
         self.ack_timeout_s = ack_timeout_s
-        channel = f"service-sim-{next(_channels)}"
+        channel = LocalChannel(f"service-sim-{next(_channels)}")
         self._buses: list[can.BusABC] = []
 
-        def bus() -> can.BusABC:
-            b = open_bus(f"virtual:{channel}", preserve_timestamps=True)
+        def bus(*, receives: bool = True) -> can.BusABC:
+            b = channel.end(receives=receives)
             self._buses.append(b)
             return b
 
@@ -151,18 +152,18 @@ class SimAircraft:
         configs = [
             EscNodeConfig(20 + i, i, None, *conditions.get(i, ("T", None))) for i in range(n_motors)
         ]
-        # no acceptance filter on the nodes' buses: python-can filters a virtual bus in
-        # recv(), where a filtered message reads as "nothing waiting", so VirtualClock.deliver
-        # would stop draining a node's queue at the first stray frame and the RawCommands
-        # behind it would arrive late (the node's keep-alive then stops its motor). The
-        # nodes decode and ignore what is not a RawCommand, as a real ESC does.
-        # the nodes share one end of the bus (NodeHub: python-can deep-copies a frame per end)
+        # the bus is a LocalChannel (python-can's virtual bus, less its locks and deep
+        # copies). No acceptance filter on the nodes' end: a filtered frame read as "nothing
+        # waiting" would stop VirtualClock.deliver draining it at the first stray frame and
+        # the RawCommands behind it would arrive late (the node's keep-alive then stops its
+        # motor). The nodes decode and ignore what is not a RawCommand, as a real ESC does.
+        # the nodes share one end of the bus (NodeHub: a frame is copied once per end)
         shared = bus()
         self._hub = NodeHub(self.clock, shared)
         self._shared = shared
         self.nodes: list[SimEscNode] = start_nodes(configs, lambda: shared, self._hub, seed=seed)
         self._bus = bus
-        self.fc_bus = bus()
+        self.fc_bus = bus(receives=False)  # the flight controller only sends
         self.companion_bus = bus()
         self.decoder = TelemetryDecoder(
             esc_to_motor={i: i for i in range(n_motors)},

@@ -285,6 +285,35 @@ def test_sensor_bank_reads_like_sense() -> None:
     assert rpm[:, 1].std() > 2 * rpm[:, 0].std()
 
 
+def test_one_esc_read_on_floats_is_the_bank_read(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A simulated ESC node reads its motor with SensorBank.read_one (floats, for speed): the
+    same noise draws, quantizations (rpm below MIN_RPM, float16 saturation) and error counter
+    as read."""
+    from companion.sim import sensors  # noqa: PLC0415
+    from companion.sim.physics import Sample  # noqa: PLC0415
+
+    monkeypatch.setattr(sensors, "ERROR_RATE_PER_SAMPLE", 0.01)  # the counter moves
+    arrays, floats = (
+        sensors.SensorBank(X500, (1, 1), seed=4),
+        sensors.SensorBank(X500, (1, 1), seed=4),
+    )
+    rng = np.random.default_rng(0)
+    for k in range(6_000):
+        values = (rng.uniform(0, 120) if k % 2 else rng.uniform(0, 2e5),
+                  rng.uniform(10, 17) if k % 5 else rng.uniform(0, 7e4),
+                  rng.uniform(-1e5, 1e5) if k % 3 == 0 else rng.uniform(-5, 40),
+                  rng.uniform(-20, 150))  # fmt: skip
+        rpm, volts, amps, temp = (np.array([[v]]) for v in values)
+        s = Sample(0.0, rpm, volts, amps, temp, np.zeros((1, 1)), np.zeros((1, 1), bool))
+        a, b = arrays.read(s), floats.read_one(s)
+        got = tuple(float(x[0, 0]) for x in a[:4])
+        assert np.array(got).tobytes() == np.array(b[:4]).tobytes(), (k, got, b)
+        assert int(a[4][0, 0]) == b[4]
+    assert b[4] > 20
+    with pytest.raises(ValueError, match="one ESC"):
+        sensors.SensorBank(X500, (1, 2)).read_one(s)
+
+
 def test_closed_loop_esc_holds_speed_and_damage_shows_in_current() -> None:
     from dataclasses import replace  # noqa: PLC0415
 

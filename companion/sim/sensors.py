@@ -130,3 +130,32 @@ class SensorBank:
             self.rng, self.esc, sample.rpm, sample.voltage, sample.current, sample.temperature
         )
         return rpm, voltage, current, temp_c, self.error_count.copy()
+
+    def read_one(self, sample: Sample) -> tuple[float, float, float, float, int]:
+        """:meth:`read` for one ESC (a (1, 1) bank) on floats, as a simulated ESC node reads
+        its motor: the same draws in the same order, the same roundings, so the same values
+        (tests/test_sim_physics.py holds it to :meth:`read`); a fifth of read's time."""
+        if self.error_count.shape != (1, 1):
+            raise ValueError(f"read_one reads one ESC, this bank has {self.error_count.shape}")
+        rng, esc = self.rng, self.esc
+        if rng.random() < ERROR_RATE_PER_SAMPLE:
+            self.error_count[0, 0] += 1
+        rpm = float(sample.rpm[0, 0])
+        rpm_m = rpm + rng.normal(0.0, esc.rpm_noise)  # drawn below MIN_RPM too, as _measure
+        if rpm < MIN_RPM:
+            rpm_m = 0.0
+        current_m = float(sample.current[0, 0]) + rng.normal(0.0, esc.current_noise_a)
+        voltage_m = float(sample.voltage[0, 0]) + rng.normal(0.0, esc.voltage_noise_v)
+        temp_k = float(sample.temperature[0, 0]) + KELVIN + rng.normal(0.0, esc.temperature_noise_c)
+        return (
+            min(max(float(np.rint(rpm_m)), -INT18_MAX - 1.0), float(INT18_MAX)),
+            _float16_one(voltage_m),
+            _float16_one(current_m),
+            _float16_one(temp_k) - KELVIN,
+            int(self.error_count[0, 0]),
+        )
+
+
+def _float16_one(x: float) -> float:
+    """:func:`float16` of one value."""
+    return float(np.float16(min(max(x, -65504.0), 65504.0)))

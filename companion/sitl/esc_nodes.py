@@ -473,15 +473,15 @@ class SimEscNode:
             sample, self.throttle = self.shared.sample(
                 self.config.esc_index, self.throttle, self._k
             )
-        rpm, voltage, current, temp_c, errors = self.sensors.read(sample)
+        rpm, voltage, current, temp_c, errors = self.sensors.read_one(sample)
         self.temperature_c = float(sample.temperature[0, 0])
         if self._rng.random() >= self.params.esc.frame_loss:
             status = EscStatus(
-                error_count=int(errors[0, 0]),
-                voltage=float(voltage[0, 0]),
-                current=float(current[0, 0]),
-                temperature_k=float(temp_c[0, 0]) + KELVIN,
-                rpm=int(rpm[0, 0]),
+                error_count=errors,
+                voltage=voltage,
+                current=current,
+                temperature_k=temp_c + KELVIN,
+                rpm=int(rpm),
                 power_rating_pct=round(100.0 * self.throttle),
                 esc_index=self.config.esc_index,
             )

@@ -33,6 +33,7 @@ from companion.sitl.esc_nodes import (
     HEALTH_WARNING,
     MODE_OPERATIONAL,
     EscNodeConfig,
+    LocalChannel,
     SimEscNode,
     VirtualClock,
     WallClock,
@@ -244,6 +245,38 @@ def test_the_same_nodes_run_on_the_wall_clock(channel: str) -> None:
     assert 20 <= len(statuses) <= 40  # about 30 in 0.3 s, give or take a loaded machine
     assert len(beats) == 1
     assert max(m.power_rating_pct for _, _, m in statuses) == 100
+
+
+def test_a_local_channel_is_a_virtual_bus_without_the_copies() -> None:
+    """SimAircraft's bus: a frame reaches every other end's queue in order, a copy with the
+    sender's stamp; never the sender's own end, nor an end that only sends; a closed end
+    refuses."""
+    local = LocalChannel("test")
+    sender, a, b, quiet = local.end(), local.end(), local.end(), local.end(receives=False)
+    frames = [
+        can.Message(timestamp=1.5 + k, arbitration_id=0x100 + k, data=[k, 2]) for k in range(3)
+    ]
+    for f in frames:
+        sender.send(f)
+    quiet.send(can.Message(timestamp=9.0, arbitration_id=0x7, data=b"q"))
+    for end in (a, b):
+        got = [m for _ in range(4) if (m := end.recv(0.0)) is not None]
+        assert [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in got] == [
+            (f.timestamp, f.arbitration_id, bytes(f.data)) for f in frames
+        ] + [(9.0, 0x7, b"q")]
+        assert all(m is not f and m.data is not f.data for m, f in zip(got, frames, strict=False))
+        assert end.recv(0.0) is None  # nothing waits, nothing blocks
+    assert sender.recv(0.0) is not None  # the quiet end's frame
+    assert sender.recv(0.0) is None
+    assert quiet.recv(0.0) is None
+    b.shutdown()
+    sender.send(frames[0])
+    assert a.recv(0.0) is not None
+    with pytest.raises(can.CanOperationError):
+        b.send(frames[0])
+    for end in (sender, a, quiet):
+        end.shutdown()
+    assert local.queues == []
 
 
 def test_node_configs_are_checked() -> None:

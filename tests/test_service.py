@@ -238,17 +238,45 @@ def terminations(mock: MockPx4) -> list[tuple[float, int, tuple[float, ...], int
 def test_a_motor_fault_reaches_termination_and_its_ack(
     tmp_path: Path, mosquitto: Mosquitto, source: str
 ) -> None:
+    """A stopped motor: the termination, its ack, the ground station, the pilot and the
+    recorder told. The raw_command flight has a rogue along (finding 3, end to end): a second
+    MAVLink sender on another UDP port with system id 1, saying "disarmed, on the ground,
+    descending at 15 m/s" from the moment the vehicle is known, blocked the termination
+    (`disarmed`, `landed`). Now the termination goes out, the state the service saw stayed the
+    flight controller's, and the status counts the rogue."""
+    rogue_seen: list[int] = []
+
     async def script(f: Flight) -> None:
-        await wait_for(lambda: bool(terminations(f.mock)), FAULT_AT + 6, "the termination")
-        await wait_for(
-            lambda: f.service.stage.latch is not None and f.service.stage.latch.acknowledged,
-            3,
-            "the acknowledgement",
-        )
-        await asyncio.sleep(1.0)  # the status after the action reaches the ground station
+        with contextlib.ExitStack() as rogue:
+            if source == "raw_command":
+                port = int(f.service.settings.mavlink.url.rpartition(":")[2])
+                link = f.service.link
+                assert link is not None
+                await wait_for(lambda: link.connected, 10, "the vehicle known")
+                rogue.enter_context(Rogue(port, disarmed=True, falling=True, max_s=TEST_TIMEOUT_S))
+            await wait_for(lambda: bool(terminations(f.mock)), FAULT_AT + 8, "the termination")
+            await wait_for(
+                lambda: f.service.stage.latch is not None and f.service.stage.latch.acknowledged,
+                3,
+                "the acknowledgement",
+            )
+            await asyncio.sleep(1.5)  # the status after the action reaches the ground station
+            if source == "raw_command":
+                state = f.service.core.vehicle_state
+                assert state is not None
+                assert state.armed
+                assert state.vertical_speed_m_s > -2.0
+                rogue_seen.extend(
+                    int(p["health"]["mavlink"]["rx_other_source"])
+                    for p in f.heard.of("status")
+                    if p["health"]["mavlink"] and "rx_other_source" in p["health"]["mavlink"]
+                )
 
     f = run_flight(tmp_path, mosquitto, script, conditions={2: ("motor_stop", FAULT_AT)},
                    source=source)  # fmt: skip
+    if source == "raw_command":
+        assert rogue_seen
+        assert max(rogue_seen) > 100
     (cmd,) = terminations(f.mock)
     assert cmd[2][0] == 1.0  # param1: terminate
     assert f.service.core.source == source
@@ -331,41 +359,6 @@ def test_broker_killed_and_restarted_mid_flight(tmp_path: Path, mosquitto: Mosqu
     assert terminations(f.mock) == []
     assert "fault" not in f.service.pipeline.states()
     assert f.service.core.stats.internal_errors == 0
-    check_payloads(f.heard)
-
-
-def test_a_rogue_sender_with_the_vehicles_id_neither_blocks_nor_triggers(
-    tmp_path: Path, mosquitto: Mosquitto
-) -> None:
-    """Finding 3, end to end: a second MAVLink sender on another UDP port with system id 1,
-    saying "disarmed, on the ground, descending at 15 m/s" from take-off on, blocked the
-    termination of a stopped motor (`disarmed`, `landed`). Now the termination goes out, the
-    state the service saw stayed the flight controller's, and the status counts the rogue."""
-    rogue_seen: list[int] = []
-
-    async def script(f: Flight) -> None:
-        port = int(f.service.settings.mavlink.url.rpartition(":")[2])
-        link = f.service.link
-        assert link is not None
-        await wait_for(lambda: link.connected, 10, "the vehicle known")
-        with Rogue(port, disarmed=True, falling=True, max_s=TEST_TIMEOUT_S):
-            await wait_for(lambda: bool(terminations(f.mock)), FAULT_AT + 8, "the termination")
-            await asyncio.sleep(1.5)  # a status after it
-            state = f.service.core.vehicle_state
-            assert state is not None
-            assert state.armed
-            assert state.vertical_speed_m_s > -2.0
-            rogue_seen.extend(
-                int(p["health"]["mavlink"]["rx_other_source"])
-                for p in f.heard.of("status")
-                if p["health"]["mavlink"] and "rx_other_source" in p["health"]["mavlink"]
-            )
-
-    f = run_flight(tmp_path, mosquitto, script, conditions={2: ("motor_stop", FAULT_AT)})
-    (cmd,) = terminations(f.mock)
-    assert cmd[2][0] == 1.0
-    assert rogue_seen
-    assert max(rogue_seen) > 100
     check_payloads(f.heard)
 
 

@@ -240,6 +240,37 @@ def test_stepping_the_bank_is_simulate() -> None:
         np.testing.assert_array_equal(s.faulted, whole.faulted[k])
 
 
+@pytest.mark.parametrize("control", ["duty", "speed"])
+def test_one_motor_on_floats_is_the_bank_bit_for_bit(control: str) -> None:
+    """A simulated ESC node steps its one motor with MotorBank.step_one (floats, for speed):
+    every condition, out-of-range throttles, a fault striking mid-run, the same bits as step."""
+    params = X500.with_bench_supply(15.2)
+    params = replace(params, esc=replace(params.esc, control=control))
+    rng = np.random.default_rng(5)
+    u = np.concatenate([np.zeros(20), np.linspace(0.0, 1.0, 60), rng.uniform(-0.2, 1.2, 140)])
+    for i, condition in enumerate(CONDITIONS):
+        onset = np.array([[0.5]]) if i % 2 else None
+        arrays = physics.MotorBank(params, [[condition]], onset_s=onset, seed=i)
+        floats = physics.MotorBank(params, [[condition]], onset_s=onset, seed=i)
+        for k, uk in enumerate(u):
+            if k == 150:
+                for bank in (arrays, floats):
+                    bank.set_condition(0, "motor_stop" if i % 3 else "prop_loss", 1.6)
+            a, b = arrays.step(np.array([[uk]])), floats.step_one(float(uk))
+            assert a.t == b.t
+            for name in ("rpm", "voltage", "current", "temperature", "thrust", "faulted", "torque"):
+                x, y = getattr(a, name), getattr(b, name)
+                assert (x.dtype, x.shape, x.tobytes()) == (y.dtype, y.shape, y.tobytes()), (
+                    condition,
+                    k,
+                    name,
+                    x,
+                    y,
+                )
+        for name in ("w", "phase", "temp", "i_m", "_speed_integ"):
+            assert getattr(arrays, name).tobytes() == getattr(floats, name).tobytes(), name
+
+
 def test_sensor_bank_reads_like_sense() -> None:
     from companion.sim.sensors import SensorBank  # noqa: PLC0415 (beside its test)
 
@@ -252,6 +283,35 @@ def test_sensor_bank_reads_like_sense() -> None:
     assert np.array_equal(volts, volts.astype(np.float16).astype(np.float64))
     assert rpm[:, 1].mean() > rpm[:, 0].mean()  # D2 turns faster
     assert rpm[:, 1].std() > 2 * rpm[:, 0].std()
+
+
+def test_one_esc_read_on_floats_is_the_bank_read(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A simulated ESC node reads its motor with SensorBank.read_one (floats, for speed): the
+    same noise draws, quantizations (rpm below MIN_RPM, float16 saturation) and error counter
+    as read."""
+    from companion.sim import sensors  # noqa: PLC0415
+    from companion.sim.physics import Sample  # noqa: PLC0415
+
+    monkeypatch.setattr(sensors, "ERROR_RATE_PER_SAMPLE", 0.01)  # the counter moves
+    arrays, floats = (
+        sensors.SensorBank(X500, (1, 1), seed=4),
+        sensors.SensorBank(X500, (1, 1), seed=4),
+    )
+    rng = np.random.default_rng(0)
+    for k in range(6_000):
+        values = (rng.uniform(0, 120) if k % 2 else rng.uniform(0, 2e5),
+                  rng.uniform(10, 17) if k % 5 else rng.uniform(0, 7e4),
+                  rng.uniform(-1e5, 1e5) if k % 3 == 0 else rng.uniform(-5, 40),
+                  rng.uniform(-20, 150))  # fmt: skip
+        rpm, volts, amps, temp = (np.array([[v]]) for v in values)
+        s = Sample(0.0, rpm, volts, amps, temp, np.zeros((1, 1)), np.zeros((1, 1), bool))
+        a, b = arrays.read(s), floats.read_one(s)
+        got = tuple(float(x[0, 0]) for x in a[:4])
+        assert np.array(got).tobytes() == np.array(b[:4]).tobytes(), (k, got, b)
+        assert int(a[4][0, 0]) == b[4]
+    assert b[4] > 20
+    with pytest.raises(ValueError, match="one ESC"):
+        sensors.SensorBank(X500, (1, 2)).read_one(s)
 
 
 def test_closed_loop_esc_holds_speed_and_damage_shows_in_current() -> None:

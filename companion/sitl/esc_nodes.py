@@ -31,6 +31,7 @@ messages of its bus (:meth:`Clock.attach`):
 from __future__ import annotations
 
 import asyncio
+import collections
 import heapq
 import itertools
 import math
@@ -238,6 +239,72 @@ class NodeHub:
         self.handlers.append(handler)
 
 
+class LocalChannel:
+    """A CAN bus inside one thread on a :class:`VirtualClock`, whose ends (:meth:`end`) do
+    what python-can's virtual bus does with ``preserve_timestamps``: a frame sent on one end
+    reaches every other end's FIFO queue as a copy of its own, with the sender's stamp. Without
+    the virtual bus's locks, deep copies and receive loop, which were a fifth of a
+    fault-campaign run (nothing here waits: :meth:`LocalBus.recv` never blocks). No acceptance
+    filters."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.queues: list[collections.deque[can.Message]] = []
+
+    def end(self, *, receives: bool = True) -> LocalBus:
+        """A new end; ``receives=False``: one that only sends (a flight controller's, so
+        nothing queues up on it unread)."""
+        return LocalBus(self, receives=receives)
+
+
+class LocalBus(can.BusABC):
+    """One end of a :class:`LocalChannel`."""
+
+    def __init__(self, channel: LocalChannel, *, receives: bool = True) -> None:
+        self.local = channel
+        self.channel_info = f"local bus {channel.name}"
+        self.queue: collections.deque[can.Message] = collections.deque()
+        if receives:
+            channel.queues.append(self.queue)
+        self._open = True
+        super().__init__(channel=channel.name)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not self._open:
+            raise can.CanOperationError("Cannot operate on a closed bus")
+        name = self.local.name
+        for q in self.local.queues:
+            if q is not self.queue:
+                q.append(
+                    can.Message(
+                        timestamp=msg.timestamp,
+                        arbitration_id=msg.arbitration_id,
+                        is_extended_id=msg.is_extended_id,
+                        is_remote_frame=msg.is_remote_frame,
+                        is_error_frame=msg.is_error_frame,
+                        channel=name,
+                        dlc=msg.dlc,
+                        data=bytearray(msg.data),
+                        is_fd=msg.is_fd,
+                        bitrate_switch=msg.bitrate_switch,
+                        error_state_indicator=msg.error_state_indicator,
+                    )
+                )
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The oldest frame waiting, or None at once (``timeout`` is not waited)."""
+        if not self._open:
+            raise can.CanOperationError("Cannot operate on a closed bus")
+        return self.queue.popleft() if self.queue else None
+
+    def shutdown(self) -> None:
+        if self._open:
+            self._open = False
+            if any(q is self.queue for q in self.local.queues):
+                self.local.queues = [q for q in self.local.queues if q is not self.queue]
+        super().shutdown()
+
+
 def raw_command_filter() -> can.typechecking.CanFilters:
     """Acceptance filter of RawCommand message frames only (what a node's controller needs)."""
     return [{"can_id": RAW_COMMAND_ID << 8, "can_mask": 0xFFFF80, "extended": True}]
@@ -401,20 +468,20 @@ class SimEscNode:
         now = self.clock.now()
         self.throttle = self._throttle_now(now)
         if self.shared is None:
-            sample = self.motor.step(np.array([[self.throttle]]))
+            sample = self.motor.step_one(self.throttle)
         else:
             sample, self.throttle = self.shared.sample(
                 self.config.esc_index, self.throttle, self._k
             )
-        rpm, voltage, current, temp_c, errors = self.sensors.read(sample)
+        rpm, voltage, current, temp_c, errors = self.sensors.read_one(sample)
         self.temperature_c = float(sample.temperature[0, 0])
         if self._rng.random() >= self.params.esc.frame_loss:
             status = EscStatus(
-                error_count=int(errors[0, 0]),
-                voltage=float(voltage[0, 0]),
-                current=float(current[0, 0]),
-                temperature_k=float(temp_c[0, 0]) + KELVIN,
-                rpm=int(rpm[0, 0]),
+                error_count=errors,
+                voltage=voltage,
+                current=current,
+                temperature_k=temp_c + KELVIN,
+                rpm=int(rpm),
                 power_rating_pct=round(100.0 * self.throttle),
                 esc_index=self.config.esc_index,
             )

@@ -20,17 +20,14 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.detect.engine import READING, SAMPLE, SETPOINT, SETPOINT_ELSEWHERE
+from companion.detect.engine import DECIDING, READING, SAMPLE, SETPOINT, SETPOINT_ELSEWHERE
 from companion.detect.rules import command_lost, spinning
 from companion.detect.stream import RunResult
 from companion.errors import InputError
-from companion.kinds import DECIDING_STATES, STATES
 from companion.respond.stage import Action
 
 if TYPE_CHECKING:
     from companion.core.session import Session
-
-_DECIDING = np.array([s in DECIDING_STATES for s in STATES])
 
 
 class BlockObserver(Protocol):
@@ -123,7 +120,7 @@ def _count(session: Session, feed: NDArray[np.void], result: RunResult) -> None:
     motor = a["motor"]
     n = session.n_motors
     spun = np.bincount(motor[spins], minlength=n)
-    decided = np.bincount(motor[spins & _DECIDING[a["state"]]], minlength=n)
+    decided = np.bincount(motor[spins & DECIDING[a["state"]]], minlength=n)
     for m in range(n):
         session.stats.spinning_samples[m] += int(spun[m])
         session.stats.deciding_samples[m] += int(decided[m])

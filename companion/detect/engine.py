@@ -30,6 +30,7 @@ from companion.detect.config import SIGNAL_INDEX, SOURCE_CODE
 from companion.detect.load import LoadConstants
 from companion.detect.thermal import step_constants
 from companion.errors import InputError
+from companion.kinds import DECIDING_STATES, STATES
 from companion.model.predictor import Predictor, closed_loop_mask
 
 ERROR_HISTORY_MARGIN: Final = 16.0
@@ -120,6 +121,9 @@ SPINNING: Final = _rnn.AF_SPINNING
 GAP: Final = _rnn.AF_GAP
 ABSTAINED: Final = _rnn.AF_ABSTAINED
 STALLED: Final = _rnn.AF_STALLED
+
+DECIDING: Final = np.array([s in DECIDING_STATES for s in STATES])
+"""By the engine's state code: a deciding state (:data:`companion.kinds.DECIDING_STATES`)."""
 
 Params = dict[str, object]
 ChannelTuple = tuple[int, int, int, bool, bool, float, float]

@@ -29,6 +29,7 @@ from companion.detect.diagnosis import UNDIAGNOSED, Diagnosis
 from companion.detect.engine import (
     ACTIVE,
     CONFLICT,
+    DECIDING,
     HOLD,
     IN_ENVELOPE,
     LOST,
@@ -38,12 +39,11 @@ from companion.detect.engine import (
     sample_inputs,
 )
 from companion.detect.stream import Pipeline
-from companion.kinds import DECIDING_STATES, STATES
+from companion.kinds import STATES
 from companion.model.predictor import Predictor
 
 F64 = NDArray[np.float64]
 B = NDArray[np.bool_]
-_DECIDING = np.array([s in DECIDING_STATES for s in STATES])
 _FAULT = STATES.index("fault")
 
 
@@ -122,7 +122,7 @@ class MotorTrace:
         n = int(np.sum(spin))
         if not n:
             return math.nan
-        return float(np.sum(_DECIDING[self.state] & spin)) / n
+        return float(np.sum(DECIDING[self.state] & spin)) / n
 
 
 def vehicle_inputs(motors: Sequence[MotorArrays]) -> tuple[NDArray[np.void], NDArray[np.int64]]:

@@ -45,6 +45,10 @@ setup(
                 "cext/cmp_stream.c",
                 "cext/cmp_engine.c",
                 "cext/engine_module.c",
+                "cext/cmp_dronecan.c",
+                "cext/dronecan_module.c",
+                "cext/cmp_canio.c",
+                "cext/canio_module.c",
             ],
             depends=[
                 "cext/cmp_rnn.h",
@@ -53,6 +57,7 @@ setup(
                 "cext/cmp_internal.h",
                 "cext/cmp_engine.h",
                 "cext/module_shared.h",
+                "cext/cmp_can.h",
             ],
             include_dirs=["cext"],
             extra_compile_args=flags,

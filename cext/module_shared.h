@@ -21,5 +21,9 @@ PyObject *cmp_status_error(cmp_status st, const char *what);
 /* engine_module.c: adds Engine and the engine's vocabularies to the module (0, or -1 with an
  * exception set) */
 int cmp_engine_module_add(PyObject *module);
+/* cmp_can.h's bindings: the telemetry decoder (dronecan_module.c), the transports
+ * (canio_module.c) and the live intake (intake_module.c). */
+int cmp_dronecan_module_add(PyObject *module);
+int cmp_canio_module_add(PyObject *module);
 
 #endif

@@ -1,0 +1,149 @@
+/* DroneCAN on the live path, in C: CAN frames, their transports, the DroneCAN decoder and the
+ * telemetry decoder that turns frames into the detector engine's inputs (issue 29: no Python per
+ * CAN frame).
+ *
+ * Three parts, each usable alone, all with caller-owned memory and no allocation:
+ *
+ * - cmp_can_frame: one classic CAN frame as an interface delivered it, with its receive stamp.
+ * - transports (cmp_canio.c): frames from a SocketCAN CAN_RAW socket (recvmmsg, the kernel's
+ *   receive stamps) and from a socketcand TCP stream in rawmode (the text protocol parsed here).
+ * - cmp_telem (cmp_dronecan.c): the DroneCAN decoder (reassembly, toggle, transfer id, CRC and
+ *   payload checks, exactly companion/io/dronecan/decoder.py's, rejection for rejection), the
+ *   three message parsers (esc.Status, esc.RawCommand, NodeStatus), the ESC index -> motor map,
+ *   the flight controller's node check and companion/io/dronecan/esc_sources.py's source
+ *   checks, with companion/io/dronecan/can_bus.py TelemetryDecoder's counts. Its output is the
+ *   engine's own input record (cmp_engine.h cmp_input), ready for cmp_engine_step.
+ *
+ * The Python modules named above stay the reference: tests hold the C path to them on the fuzz
+ * corpus, the golden vectors and random traffic, record for record and count for count. */
+#ifndef CMP_CAN_H
+#define CMP_CAN_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#include "cmp_engine.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* ---- frames ------------------------------------------------------------------------------ */
+
+#define CMP_CF_EXTENDED 1u /* a 29-bit id (DroneCAN uses only those) */
+#define CMP_CF_ERROR 2u    /* the interface reported an error frame */
+#define CMP_CF_REMOTE 4u   /* a remote-transmission-request frame */
+#define CMP_CF_FD 8u       /* a CAN FD frame (refused: DroneCAN over classic CAN only) */
+
+typedef struct {
+    double t;        /* the interface's receive stamp, s (wall clock on SocketCAN, socketcand) */
+    uint32_t can_id; /* the identifier bits only (29 or 11), no flag bits */
+    uint8_t flags;   /* CMP_CF_* */
+    uint8_t dlc;     /* the DLC as the interface reported it (the data length for FD frames) */
+    uint8_t n;       /* data bytes the frame carried (0..64); at most 8 are kept in data */
+    uint8_t pad;
+    uint8_t data[8];
+} cmp_can_frame; /* 24 bytes */
+
+/* ---- transports (cmp_canio.c) ------------------------------------------------------------ */
+
+/* SocketCAN: enable the kernel's receive stamps (SO_TIMESTAMPNS) on a CAN_RAW socket.
+ * 0, or -errno. */
+int cmp_socketcan_setup(int fd);
+/* SocketCAN: up to max frames that are waiting on a CAN_RAW socket (non-blocking, one recvmmsg
+ * call), stamped with the kernel's receive time (CLOCK_REALTIME, s). The number read (0: none
+ * waiting), or -errno (the interface went down, the socket failed). */
+int cmp_socketcan_read(int fd, cmp_can_frame *out, int max);
+
+/* socketcand rawmode: "< frame ID SECONDS.USECONDS DATA >" messages in a TCP byte stream
+ * (python-can's socketcand interface and companion/sitl/socketcand_relay.py speak it). A
+ * message split across reads is kept until its end arrives; one that does not parse is counted
+ * in bad and skipped; other messages ("< ok >", "< error ... >") are counted in other. */
+#define CMP_SCD_BUF 4096
+typedef struct {
+    char buf[CMP_SCD_BUF];
+    size_t len;             /* bytes held of an unfinished message */
+    uint64_t frames, bad, other, overflow; /* overflow: bytes dropped of a message too long */
+} cmp_scd_parser;
+void cmp_scd_init(cmp_scd_parser *p);
+/* Consume n bytes of the stream, writing up to max frames to out; the number written. Bytes
+ * that would make more frames than max are held in the parser: call again with n = 0 to get
+ * them. */
+size_t cmp_scd_feed(cmp_scd_parser *p, const char *data, size_t n, cmp_can_frame *out,
+                    size_t max);
+
+/* ---- the DroneCAN decoder and the telemetry decoder (cmp_dronecan.c) ---------------------- */
+
+/* The decoder's rejection reasons, in this order (the names companion/io/dronecan/decoder.py
+ * counts; CMP_DC_REASON_NAMES gives them as text). */
+enum {
+    CMP_DC_ERROR_FRAME,
+    CMP_DC_REMOTE_FRAME,
+    CMP_DC_STANDARD_ID,
+    CMP_DC_FD_FRAME,
+    CMP_DC_BAD_DLC,
+    CMP_DC_BAD_ID,
+    CMP_DC_SERVICE_FRAME,
+    CMP_DC_ANONYMOUS,
+    CMP_DC_UNKNOWN_TYPE,
+    CMP_DC_WRONG_TOGGLE,
+    CMP_DC_SHORT_FRAME,
+    CMP_DC_DUPLICATE,
+    CMP_DC_STALE,
+    CMP_DC_INCOMPLETE,
+    CMP_DC_MISSING_START,
+    CMP_DC_OUT_OF_ORDER,
+    CMP_DC_ID_MISMATCH,
+    CMP_DC_OVERSIZE,
+    CMP_DC_TIMEOUT,
+    CMP_DC_BAD_CRC,
+    CMP_DC_BAD_PAYLOAD,
+    CMP_DC_NONFINITE,
+    CMP_DC_N_REASONS /* the payload parsers' own reasons are mapped onto bad_payload */
+};
+extern const char *const CMP_DC_REASON_NAMES[CMP_DC_N_REASONS];
+
+#define CMP_TELEM_MAX_ESC 32  /* esc.Status esc_index is uint5; RawCommand has at most 20 */
+#define CMP_TELEM_MAX_OUT 20  /* inputs one frame can complete (a RawCommand's set-points) */
+
+typedef struct {
+    int32_t esc_to_motor[CMP_TELEM_MAX_ESC]; /* ESC index -> motor, -1: not mapped */
+    int32_t expected_node[CMP_TELEM_MAX_ESC]; /* ESC index -> node the params expect, -1 learn */
+    int32_t n_command;        /* RawCommand elements kept (-1: all) */
+    int32_t command_node;     /* the flight controller's node (-1: any) */
+    double node_change_s;     /* EscSources change_after_s */
+    double transfer_timeout_s; /* Decoder transfer_timeout_s */
+    int32_t max_transfer_bytes; /* Decoder max_transfer_bytes */
+} cmp_telem_config;
+
+typedef struct {
+    uint64_t frames, accepted, readings, setpoints, node_status, unmapped, foreign_commands,
+        conflicting_readings, node_changes;
+    uint64_t rejections[CMP_DC_N_REASONS];
+    uint64_t nodes_seen[2];   /* bit n: a NodeStatus from node n arrived */
+    char last_conflict[160];  /* EscSources.last_conflict, the same words ("" if none) */
+    char last_change[160];    /* EscSources.last_change */
+} cmp_telem_counts;
+
+typedef struct cmp_telem cmp_telem;
+size_t cmp_telem_bytes(void);
+/* The decoder in mem (cmp_telem_bytes long, 8-byte aligned), no transfer in progress.
+ * CMP_E_OPTION: a timeout or size out of range (as the Python constructors refuse). */
+cmp_status cmp_telem_init(cmp_telem **out, const cmp_telem_config *cfg, void *mem, size_t bytes);
+/* One frame: f->t is the interface's stamp (kept in *source_t of each record), t the frame's time
+ * on the reader's monotonic clock (the records' t, and the decoder's time). Writes the inputs
+ * it completes (0..CMP_TELEM_MAX_OUT) to out and source_t: a CMP_IN_READING for an esc.Status
+ * of a mapped ESC (rpm, V, A, degC; NaN values if nonfinite; error_count with
+ * CMP_INF_ERROR_COUNT; CMP_INF_CONFLICT / CMP_INF_NODE_CHANGED from the source checks; node),
+ * one CMP_IN_SETPOINT per mapped motor of an esc.RawCommand (throttle cmd/8191 clipped to
+ * [0, 1], NaN if invalid). Returns how many. Never fails. */
+int cmp_telem_feed(cmp_telem *d, const cmp_can_frame *f, double t, cmp_input *out,
+                   double *source_t);
+/* Abandon transfers older than the timeout at t (Decoder.expire). */
+void cmp_telem_expire(cmp_telem *d, double t);
+const cmp_telem_counts *cmp_telem_counts_of(const cmp_telem *d);
+
+#ifdef __cplusplus
+}
+#endif
+#endif

@@ -37,7 +37,7 @@ extern "C" {
 
 typedef struct {
     double t;        /* the interface's receive stamp, s (wall clock on SocketCAN, socketcand) */
-    uint32_t can_id; /* the identifier bits only (29 or 11), no flag bits */
+    uint32_t can_id; /* the identifier (29 or 11 bits; no flag bits; >= 2^29 is bad_id) */
     uint8_t flags;   /* CMP_CF_* */
     uint8_t dlc;     /* the DLC as the interface reported it (the data length for FD frames) */
     uint8_t n;       /* data bytes the frame carried (0..64); at most 8 are kept in data */

@@ -49,7 +49,7 @@ def frames_from_messages(messages: Sequence[can.Message]) -> NDArray[np.void]:
         n = len(data)
         rec = out[k]
         rec["t"] = msg.timestamp
-        rec["can_id"] = msg.arbitration_id & 0x1FFFFFFF
+        rec["can_id"] = msg.arbitration_id & 0xFFFFFFFF  # beyond 29 bits: bad_id
         rec["flags"] = (
             (EXTENDED if msg.is_extended_id else 0)
             | (ERROR if msg.is_error_frame else 0)

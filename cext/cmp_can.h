@@ -132,13 +132,14 @@ size_t cmp_telem_bytes(void);
 cmp_status cmp_telem_init(cmp_telem **out, const cmp_telem_config *cfg, void *mem, size_t bytes);
 /* One frame: f->t is the interface's stamp (kept in *source_t of each record), t the frame's time
  * on the reader's monotonic clock (the records' t, and the decoder's time). Writes the inputs
- * it completes (0..CMP_TELEM_MAX_OUT) to out and source_t: a CMP_IN_READING for an esc.Status
+ * it completes (0..CMP_TELEM_MAX_OUT) to out, source_t and power_pct (esc.Status'
+ * power_rating_pct for a reading, -1 for a set-point; power_pct may be NULL): a CMP_IN_READING for an esc.Status
  * of a mapped ESC (rpm, V, A, degC; NaN values if nonfinite; error_count with
  * CMP_INF_ERROR_COUNT; CMP_INF_CONFLICT / CMP_INF_NODE_CHANGED from the source checks; node),
  * one CMP_IN_SETPOINT per mapped motor of an esc.RawCommand (throttle cmd/8191 clipped to
  * [0, 1], NaN if invalid). Returns how many. Never fails. */
 int cmp_telem_feed(cmp_telem *d, const cmp_can_frame *f, double t, cmp_input *out,
-                   double *source_t);
+                   double *source_t, int32_t *power_pct);
 /* Abandon transfers older than the timeout at t (Decoder.expire). */
 void cmp_telem_expire(cmp_telem *d, double t);
 const cmp_telem_counts *cmp_telem_counts_of(const cmp_telem *d);

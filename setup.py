@@ -49,6 +49,8 @@ setup(
                 "cext/dronecan_module.c",
                 "cext/cmp_canio.c",
                 "cext/canio_module.c",
+                "cext/cmp_intake.c",
+                "cext/intake_module.c",
             ],
             depends=[
                 "cext/cmp_rnn.h",
@@ -58,6 +60,7 @@ setup(
                 "cext/cmp_engine.h",
                 "cext/module_shared.h",
                 "cext/cmp_can.h",
+                "cext/cmp_intake.h",
             ],
             include_dirs=["cext"],
             extra_compile_args=flags,

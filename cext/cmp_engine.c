@@ -60,6 +60,7 @@ typedef struct {
     int in_envelope, asymmetry_reported;
     double intervals[CMP_ENG_RATE_READINGS];
     int n_intervals, rate_checked;
+    int resumed; /* cmp_engine_resume: the next reading starts the windows again */
     int faulted;
     double fault_t;
     int fault_signal, fault_side;
@@ -871,14 +872,27 @@ static void push_reading(cmp_engine *e, const cmp_input *r, cmp_assessment *a, d
     if (r->flags & CMP_INF_NODE_CHANGED)
         emit(ev, n_ev, t_in, i, CMP_EV_NODE_CHANGED, CMP_SIG_NONE, (double)r->node, NAN,
              CMP_RS_NONE, 0);
-    const int gap = t - m->last_t > e->cfg.max_gap_s;
-    if (t - m->last_t > 0 && !m->rate_checked && !m->conflict) {
+    const int gap = t - m->last_t > e->cfg.max_gap_s || m->resumed;
+    if (t - m->last_t > 0 && !m->rate_checked && !m->conflict && !m->resumed) {
         m->intervals[m->n_intervals++] = t - m->last_t;
         if (m->n_intervals >= CMP_ENG_RATE_READINGS) check_rate(e, i, m, t_in, ev, n_ev);
     }
     m->last_t = t;
+    m->resumed = 0;
     const int has_ec = (r->flags & CMP_INF_BAD_COUNT) ? -1 : (r->flags & CMP_INF_ERROR_COUNT) != 0;
     assess(e, i, m, t, t_in, u, age, x, has_ec, r->error_count, gap, a, stats, devs, ev, n_ev);
+}
+
+void cmp_engine_resume(cmp_engine *e, double t_in) {
+    if (!e) return;
+    const double t = t_in + e->offset;
+    if (!isfinite(t)) return;
+    for (int i = 0; i < e->cfg.n_motors; i++) {
+        motor_mem *m = &e->motor[i];
+        if (isnan(m->last_t)) continue;
+        if (t > m->last_t) m->last_t = t;
+        m->resumed = 1;
+    }
 }
 
 cmp_status cmp_engine_step(cmp_engine *e, const cmp_input *in, size_t n, cmp_assessment *out,

@@ -200,6 +200,10 @@ cmp_status cmp_engine_step_ex(cmp_engine *e, const cmp_input *in, size_t n,
                               cmp_event *events, size_t event_capacity, size_t *n_events,
                               size_t *n_done);
 
+/* The stream starts again at t_in (the inputs' clock) after a spell the caller dropped (the live
+ * intake's overload): every motor heard so far counts as heard at t_in for the telemetry
+ * timeouts, and its next reading starts its windows again, as after a gap. */
+void cmp_engine_resume(cmp_engine *e, double t_in);
 /* What a motor's fault was confirmed from: the signal (a channel's index or CMP_SIG_STALL),
  * the side (+1 above, -1 below) and, per channel, the deviation the diagnosis reads (NaN where
  * undefined). 0 if the motor has no fault. */

@@ -24,6 +24,7 @@
 #include "module_shared.h" /* Python.h first */
 
 #include <math.h>
+#include <pthread.h>
 #include <stddef.h>
 #include <stdlib.h>
 #include <string.h>
@@ -131,7 +132,24 @@ typedef struct {
     void *mem;
     cmp_event *events; /* EVENT_CHUNK, for the one-input calls */
     int busy;          /* run() is running without the GIL */
+    /* Held around every use of the engine: the live intake (intake_module.c) steps it from its
+     * own thread, without the GIL, while the service's Python side ticks and queries it. */
+    pthread_mutex_t lock;
+    int lock_ready;
 } EngineObject;
+
+static PyTypeObject EngineType;
+
+int cmp_engine_borrow(PyObject *obj, cmp_engine **engine, pthread_mutex_t **lock) {
+    if (!PyObject_TypeCheck(obj, &EngineType)) {
+        PyErr_SetString(PyExc_TypeError, "expected a companion._rnn.Engine");
+        return -1;
+    }
+    EngineObject *self = (EngineObject *)obj;
+    *engine = self->engine;
+    *lock = &self->lock;
+    return 0;
+}
 
 static int engine_free(EngineObject *self) {
     if (!self->busy) return 0;
@@ -231,6 +249,7 @@ static int read_channels(PyObject *seq, cmp_engine_config *cfg) {
 }
 
 static void Engine_dealloc(EngineObject *self) {
+    if (self->lock_ready) pthread_mutex_destroy(&self->lock);
     free(self->mem);
     free(self->events);
     Py_XDECREF(self->kernel);
@@ -265,6 +284,11 @@ static PyObject *Engine_new(PyTypeObject *type, PyObject *args, PyObject *kwds) 
     }
     Py_INCREF(kernel);
     self->kernel = k;
+    if (pthread_mutex_init(&self->lock, NULL) != 0) {
+        Py_DECREF(self);
+        return PyErr_NoMemory();
+    }
+    self->lock_ready = 1;
     const cmp_status st = cmp_engine_init(&self->engine, &k->model, &cfg, self->mem, bytes);
     if (st != CMP_OK) {
         Py_DECREF(self);
@@ -313,8 +337,10 @@ static PyObject *doubles(const double *v, int n) {
 static int step_one(EngineObject *self, const cmp_input *in, cmp_assessment *a, double *stats,
                     size_t *n_ev) {
     size_t done = 0;
+    pthread_mutex_lock(&self->lock);
     const cmp_status st =
         cmp_engine_step(self->engine, in, 1, a, stats, self->events, EVENT_CHUNK, n_ev, &done);
+    pthread_mutex_unlock(&self->lock);
     if (st == CMP_E_MOTOR) {
         PyErr_Format(PyExc_IndexError, "motor %d out of range 0..%d", (int)in->motor,
                      (int)cmp_engine_config_of(self->engine)->n_motors - 1);
@@ -413,6 +439,16 @@ static PyObject *Engine_setpoint(EngineObject *self, PyObject *const *args, Py_s
     size_t n_ev = 0;
     if (step_one(self, &in, NULL, NULL, &n_ev) < 0) return NULL;
     return event_list(self->events, n_ev);
+}
+
+static PyObject *Engine_resume(EngineObject *self, PyObject *arg) {
+    if (engine_free(self) != 0) return NULL;
+    const double t = PyFloat_AsDouble(arg);
+    if (t == -1.0 && PyErr_Occurred()) return NULL;
+    pthread_mutex_lock(&self->lock);
+    cmp_engine_resume(self->engine, t);
+    pthread_mutex_unlock(&self->lock);
+    Py_RETURN_NONE;
 }
 
 static PyObject *Engine_tick(EngineObject *self, PyObject *arg) {
@@ -543,6 +579,7 @@ static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_
     cmp_status st = CMP_OK;
     self->busy = 1;
     Py_BEGIN_ALLOW_THREADS;
+    pthread_mutex_lock(&self->lock);
     while (pos < n && st == CMP_OK) {
         if (cap - n_ev < (size_t)cfg->n_motors + 6) {
             cmp_event *grown = realloc(ev, 2 * cap * sizeof *ev);
@@ -566,6 +603,7 @@ static PyObject *Engine_run(EngineObject *self, PyObject *const *args, Py_ssize_
         pos += done;
         n_ev += got;
     }
+    pthread_mutex_unlock(&self->lock);
     Py_END_ALLOW_THREADS;
     self->busy = 0;
     if (st == CMP_E_BUFFER) {
@@ -646,9 +684,13 @@ static PyObject *Engine_fault_detail(EngineObject *self, PyObject *arg) {
     if (motor == -1 && PyErr_Occurred()) return NULL;
     int signal = 0, side = 0;
     double devs[CMP_ENG_MAX_CHAN];
-    if (motor < 0 || motor > INT32_MAX ||
-        !cmp_engine_fault_detail(self->engine, (int)motor, &signal, &side, devs))
-        Py_RETURN_NONE;
+    int has = 0;
+    if (motor >= 0 && motor <= INT32_MAX) {
+        pthread_mutex_lock(&self->lock);
+        has = cmp_engine_fault_detail(self->engine, (int)motor, &signal, &side, devs);
+        pthread_mutex_unlock(&self->lock);
+    }
+    if (!has) Py_RETURN_NONE;
     return Py_BuildValue("(iiN)", signal, side,
                          doubles(devs, cmp_engine_config_of(self->engine)->n_chan));
 }
@@ -656,8 +698,13 @@ static PyObject *Engine_fault_detail(EngineObject *self, PyObject *arg) {
 static PyObject *Engine_reading_period(EngineObject *self, PyObject *arg) {
     const long motor = PyLong_AsLong(arg);
     if (motor == -1 && PyErr_Occurred()) return NULL;
-    return PyFloat_FromDouble(
-        motor < 0 || motor > INT32_MAX ? NAN : cmp_engine_reading_period(self->engine, (int)motor));
+    double period = NAN;
+    if (motor >= 0 && motor <= INT32_MAX) {
+        pthread_mutex_lock(&self->lock);
+        period = cmp_engine_reading_period(self->engine, (int)motor);
+        pthread_mutex_unlock(&self->lock);
+    }
+    return PyFloat_FromDouble(period);
 }
 
 static PyObject *Engine_states(EngineObject *self, PyObject *noargs) {
@@ -667,7 +714,9 @@ static PyObject *Engine_states(EngineObject *self, PyObject *noargs) {
     if (!list) return NULL;
     for (int i = 0; i < M; i++) {
         int reason = 0;
+        pthread_mutex_lock(&self->lock);
         const int state = cmp_engine_state(self->engine, i, &reason);
+        pthread_mutex_unlock(&self->lock);
         PyObject *t = Py_BuildValue("(ii)", state, reason);
         if (!t) {
             Py_DECREF(list);
@@ -680,7 +729,9 @@ static PyObject *Engine_states(EngineObject *self, PyObject *noargs) {
 
 static PyObject *Engine_counters(EngineObject *self, PyObject *noargs) {
     (void)noargs;
+    pthread_mutex_lock(&self->lock);
     const cmp_engine_counters c = cmp_engine_counters_of(self->engine);
+    pthread_mutex_unlock(&self->lock);
     return Py_BuildValue("{s:K,s:K,s:K,s:K}", "common_mode_abstained",
                          (unsigned long long)c.common_mode_abstained, "time_steps",
                          (unsigned long long)c.time_steps, "late_setpoints",
@@ -696,6 +747,8 @@ static PyMethodDef Engine_methods[] = {
     {"setpoint", (PyCFunction)(void (*)(void))Engine_setpoint, METH_FASTCALL,
      "setpoint(motor, t, throttle, timeouts) -> events"},
     {"tick", (PyCFunction)Engine_tick, METH_O, "tick(t) -> events"},
+    {"resume", (PyCFunction)Engine_resume, METH_O,
+     "resume(t): the stream starts again at t after a dropped spell (cmp_engine_resume)"},
     {"run", (PyCFunction)(void (*)(void))Engine_run, METH_FASTCALL,
      "run(inputs, assessments, stats, event_ends=None, deviations=None) -> (readings, events)"},
     {"params", (PyCFunction)Engine_params, METH_NOARGS, "the config's scalars, as held"},

@@ -761,7 +761,7 @@ PyMODINIT_FUNC PyInit__rnn(void) {
         PyModule_AddIntConstant(m, "ISA_AVX2", CMP_ISA_AVX2) < 0 ||
         PyModule_AddIntConstant(m, "ISA_AVX512", CMP_ISA_AVX512) < 0 ||
         cmp_engine_module_add(m) < 0 || cmp_dronecan_module_add(m) < 0 ||
-        cmp_canio_module_add(m) < 0) {
+        cmp_canio_module_add(m) < 0 || cmp_intake_module_add(m) < 0) {
         Py_DECREF(m);
         return NULL;
     }

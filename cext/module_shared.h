@@ -25,5 +25,13 @@ int cmp_engine_module_add(PyObject *module);
  * (canio_module.c) and the live intake (intake_module.c). */
 int cmp_dronecan_module_add(PyObject *module);
 int cmp_canio_module_add(PyObject *module);
+int cmp_intake_module_add(PyObject *module);
+
+/* engine_module.c: an Engine object's engine and the lock every use of it holds (0, or -1 with
+ * TypeError set if obj is not an Engine). The intake keeps a reference to the object. */
+#include <pthread.h>
+
+#include "cmp_engine.h"
+int cmp_engine_borrow(PyObject *obj, cmp_engine **engine, pthread_mutex_t **lock);
 
 #endif

@@ -111,6 +111,7 @@ VehicleEvent = Literal[
     "vehicle_source_confirmed",
     "bus_silent",
     "service_stall",
+    "overloaded",
 ]
 """Events about the vehicle or the stream as a whole (motor -1): confirmations on most motors at
 once, judged as one (``common_cause``); an input behind the newest time seen (``time_step``);
@@ -120,7 +121,9 @@ vehicle (``vehicle_source_confirmed``: :mod:`companion.io.mavlink.gate`); every 
 together on a loop that kept time, so the bus, the reader or the ESCs' supply (``bus_silent``: a
 common cause, not monitoring, never a motor fault); the service's own loop late by more than the
 telemetry timeout (``service_stall``: it read nothing meanwhile, so nothing was monitored; never
-a silence, never a motor fault). Neither ever acts."""
+a silence, never a motor fault); the service falling behind the bus (``overloaded``: frames read
+later than ``can.lag_limit_s`` after they arrived, or its loop that late; the stale frames are
+dropped, never decided, and the windows start again on fresh data). None ever acts."""
 EventKind = Literal[AlarmState, HealthEvent, VehicleEvent]
 """What a detector Event reports: the alarm state a motor entered, or the event's name."""
 
@@ -132,7 +135,11 @@ VEHICLE_EVENTS: Final[tuple[VehicleEvent, ...]] = get_args(VehicleEvent)
 """The events about the vehicle or the stream as a whole (motor -1)."""
 TRIGGERS: Final[tuple[EventKind, ...]] = ("fault", "common_cause", "telemetry_lost")
 """Events that can lead to an action: a fault by itself, the other two only with a fall."""
-NOT_MONITORING_EVENTS: Final[tuple[VehicleEvent, ...]] = ("bus_silent", "service_stall")
+NOT_MONITORING_EVENTS: Final[tuple[VehicleEvent, ...]] = (
+    "bus_silent",
+    "service_stall",
+    "overloaded",
+)
 """Vehicle events that say nothing was monitored for a while, for a common reason (the bus or
 the service): never a motor fault, never an action."""
 FALL_TRIGGERS: Final[tuple[EventKind, ...]] = ("common_cause", "telemetry_lost")
@@ -156,6 +163,7 @@ STATUSTEXT_EVENTS: Final[frozenset[EventKind]] = frozenset(
         "vehicle_source_confirmed",
         "node_changed",
         "bus_silent",
+        "overloaded",
     )
 )
 """Events worth a line on the pilot's screen (QGroundControl shows STATUSTEXT); warnings and

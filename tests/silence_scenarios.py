@@ -106,10 +106,12 @@ def run(
     stall_s: float = 0.2,
     command_known: bool = True,
     t_end: float = AT + 3.0,
+    reader: str = "python",
     **response: object,
 ) -> Outcome:
     """One scenario (module docstring) at ``seed``; ``response``: ``[response]`` settings
-    over ``policy = "parachute"``."""
+    over ``policy = "parachute"``; ``reader``: the CAN path (``python`` or ``c``, the live
+    service's C intake: :class:`~companion.sitl.virtual_aircraft.SimAircraft`)."""
     if kind not in KINDS:
         raise ValueError(f"scenario must be one of {', '.join(KINDS)}: {kind!r}")
     out = Outcome()
@@ -119,7 +121,12 @@ def run(
     core = Session(
         pipeline, stage, source="raw_command", auto_wait_s=1.0, observer=_Events(out), logger=None
     )
-    sim = SimAircraft(core, vehicle=vehicle(kind, descent, command_known=command_known), seed=seed)
+    sim = SimAircraft(
+        core,
+        vehicle=vehicle(kind, descent, command_known=command_known),
+        seed=seed,
+        reader=reader,
+    )
     try:
         if kind == "gap":
             sim.gap(1, AT, 0.15)

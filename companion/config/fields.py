@@ -55,6 +55,8 @@ class CanSettings:
     fc_node_id: int = 1
     esc_nodes: tuple[int, ...] = ()
     node_change_s: float = 3.0
+    reader: str = "c"
+    lag_limit_s: float = 0.1
 
     @property
     def esc_map(self) -> dict[int, int]:
@@ -230,6 +232,27 @@ CAN_FIELDS: Final[Mapping[str, Spec]] = bind(
             high=60.0,
             why="DroneCAN's NodeStatus OFFLINE_TIMEOUT_MS (3 s): a node silent that long is "
             "offline by the standard, and an ESC reboots in longer",
+        ),
+        "reader": Spec(
+            "choice",
+            "how frames are read and decided: c = read, decoded and decided in C as they arrive "
+            "(SocketCAN and socketcand in the reader's own thread; other buses in bursts), "
+            "python = python-can and the Python decoder, one frame at a time (the reference, "
+            "kept for comparison)",
+            choices=("c", "python"),
+            why="the C path needs a few percent of a Pi's core where the Python one needs a "
+            "third (docs/performance.md)",
+        ),
+        "lag_limit_s": Spec(
+            "float",
+            "a frame read this long after the interface received it is stale: the service is "
+            "overloaded (not_monitoring, reason overloaded), drops it and everything until "
+            "frames are fresh again, and never decides on it (c reader)",
+            unit="s",
+            low=0.02,
+            high=1.0,
+            why="measured: on a loaded machine a healthy run's frames wait at most a few ms; "
+            "0.1 s is far beyond that and below the telemetry timeout (docs/performance.md)",
         ),
     },
 )

@@ -56,6 +56,7 @@ SEVERITY: Final[Mapping[str, str]] = {
     "vehicle_source_confirmed": "warning",
     "bus_silent": "warning",
     "service_stall": "warning",
+    "overloaded": "warning",
 }
 """How loud a ground station should be about an event kind (``info`` for any other)."""
 
@@ -154,7 +155,8 @@ def status(
             policy and kept on disk (``motors``, ``reason``, ``time``): what a restart must
             not forget (docs/response.md "The advisory record"); [] for none.
         not_monitoring: the whole vehicle's blind spell now, a common cause
-            (:data:`companion.kinds.NOT_MONITORING_EVENTS`: ``bus_silent``, ``service_stall``),
+            (:data:`companion.kinds.NOT_MONITORING_EVENTS`: ``bus_silent``, ``service_stall``,
+            ``overloaded``),
             "" for none: sent as null.
         version: the service's version (default: the installed package's).
         now: the wall clock (default: now).

@@ -28,19 +28,19 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Final, Protocol
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.core.payloads import IntervalPeaks, Watched
 from companion.core.payloads import motor as motor_payload
-from companion.core.session_block import take_block
+from companion.core.session_block import take_block, take_decided
+from companion.core.session_types import CoreStats, Observer, Recorder
 from companion.core.statustext import StatustextLimiter
 from companion.detect.assessment import Assessment, Event
 from companion.detect.rules import command_lost, spinning
-from companion.detect.stream import Pipeline
+from companion.detect.stream import Pipeline, RunResult
 from companion.errors import InputError
 from companion.kinds import DECIDING_STATES, STATUSTEXT_EVENTS, STATUSTEXT_REASONS
 from companion.respond.stage import Action, Judgement, ResponseStage
@@ -50,58 +50,6 @@ from companion.util.looplag import LoopLag
 SOURCES: Final = ("auto", "raw_command", "mavlink")
 
 log = logging.getLogger("companion.service")
-
-
-class Recorder(Protocol):
-    """What the core asks of the flight recorder
-    (:class:`companion.service.recorder.FlightRecorder`)."""
-
-    def reading(self, r: EscReading) -> None: ...
-    def setpoint(self, sp: Setpoint) -> None: ...
-    def vehicle(self, s: VehicleState) -> None: ...
-    def assessment(self, a: Assessment, *, label: str = "") -> None: ...
-    def record(self, kind: str, t: float, /, **fields: str | float | int | bool | None) -> None: ...
-
-
-class Observer(Protocol):
-    """What a driver that keeps the whole record of a run is told (replay's report): every
-    assessment, every event and every decision of the response stage, in order, as they
-    happen. The live service has none (the recorder keeps what it needs)."""
-
-    def assessment(self, a: Assessment) -> None: ...
-    def event(self, e: Event) -> None: ...
-    def decision(self, item: Action | Judgement) -> None: ...
-
-
-class Publisher(Protocol):
-    """What the core asks of the ground-station link
-    (:class:`companion.io.mqtt.publisher.MqttPublisher`)."""
-
-    def publish_event(self, payload: dict[str, Any]) -> None: ...
-
-
-@dataclass
-class CoreStats:
-    """Counts since the start (the status payload's health)."""
-
-    readings: int = 0
-    setpoints: int = 0
-    ignored_setpoints: int = 0
-    rejected: int = 0
-    internal_errors: int = 0
-    last_internal_error: str = ""
-    events: int = 0
-    service_stalls: int = 0
-    bus_silences: int = 0
-    actions: int = 0
-    judgements: int = 0
-    spinning_samples: list[int] = field(default_factory=list)
-    deciding_samples: list[int] = field(default_factory=list)
-
-    def monitored_fraction(self) -> float | None:
-        """Share of the spinning motor-samples in a deciding state (None before any spin)."""
-        spinning = sum(self.spinning_samples)
-        return None if spinning == 0 else sum(self.deciding_samples) / spinning
 
 
 class Session:
@@ -123,6 +71,8 @@ class Session:
         logger: where events, decisions and the source's choice are logged; None: nowhere
             (replay, whose report says it all, and must not fill a terminal with warnings).
         observer: told of every assessment, event and decision (:class:`Observer`), or None.
+        lag_limit_s: the loop's lag beyond which the service is ``overloaded`` (params
+            ``can.lag_limit_s``; inf: never, as in replay, which has no loop to fall behind).
     """
 
     def __init__(
@@ -139,6 +89,7 @@ class Session:
         action_payload: Callable[[Action | Judgement, str, str], dict[str, Any]] | None = None,
         logger: logging.Logger | None = log,
         observer: Observer | None = None,
+        lag_limit_s: float = math.inf,
     ) -> None:
         if source not in SOURCES:
             raise InputError(f"throttle source must be one of {', '.join(SOURCES)}: {source!r}")
@@ -171,6 +122,12 @@ class Session:
         """``bus_silent`` or ``service_stall`` while one lasts, else "" (the events of each
         are published; this is the state for a status payload to carry)."""
         self._silent_since = -math.inf  # the newest bus stamp when bus_silent was reported
+        self.lag_limit_s = float(lag_limit_s)
+        self._intake_overloaded = False  # the live intake's own overload (:meth:`overload`)
+        self.intake_overloads = 0
+        """The live intake's overload episodes told so far (:mod:`companion.core.live`)."""
+        self._loop_overloaded = False  # the loop's lag beyond lag_limit_s at the last tick
+        self._resume_until = -math.inf  # no telemetry timeouts before this bus time
         if stage is not None:
             stage.lag = self.lag
         self.latest: list[Assessment | None] = [None] * self.n_motors
@@ -247,6 +204,52 @@ class Session:
         (:mod:`companion.core.session_block`). Returns the commands to carry out."""
         return take_block(self, inputs, source)
 
+    def decided(
+        self,
+        inputs: NDArray[np.void],
+        result: RunResult,
+        *,
+        ignored_setpoints: int = 0,
+        source_t: NDArray[np.float64] | None = None,
+        power_pct: NDArray[np.int32] | None = None,
+    ) -> list[Action]:
+        """A stretch the live intake has already decided as each input arrived
+        (:func:`companion.core.session_block.take_decided`). Returns the commands to carry
+        out."""
+        return take_decided(
+            self,
+            inputs,
+            result,
+            ignored_setpoints=ignored_setpoints,
+            source_t=source_t,
+            power_pct=power_pct,
+        )
+
+    def source_chosen(self, source: str, t: float, why: str) -> None:
+        """The throttle source another part chose (the live intake takes the first
+        esc.RawCommand under ``auto``): logged and recorded once, as the session's own."""
+        if self.source is None:
+            self._choose(source, t, why)
+
+    def overload(self, t: float, active: bool, lag: float, limit: float, resume_s: float) -> None:
+        """The live intake's overload state changed at ``t`` (bus time): while ``active`` it
+        drops stale frames and decides nothing (an ``overloaded`` event, not monitoring);
+        when it ends the windows start again on fresh data, and for ``resume_s`` no motor's
+        silence is judged (its first fresh reading may be a few ms behind the others)."""
+        if active and not self._intake_overloaded:
+            self._intake_overloaded = True
+            self._event(Event(t, -1, "overloaded", "", float(lag), float(limit)))
+        elif not active and self._intake_overloaded:
+            self._intake_overloaded = False
+            self._resume_until = max(self._resume_until, t + resume_s)
+        self._overload_state()
+
+    def _overload_state(self) -> None:
+        if self._intake_overloaded or self._loop_overloaded:
+            self.not_monitoring = "overloaded"
+        elif self.not_monitoring == "overloaded":
+            self.not_monitoring = ""
+
     def outputs(self, t: float, throttles: Sequence[float]) -> list[Action]:
         """PX4's actuator outputs, already mapped to [0, 1] per motor (NaN: no channel)."""
         actions: list[Action] = []
@@ -284,20 +287,44 @@ class Session:
             self._choose("mavlink", t, f"no esc.RawCommand within {self.auto_wait_s:g} s")
         self.lag.add(t, loop_lag)
         now = max(t, self.t_newest)
-        events = self._silence(t, loop_lag)
+        events = self._loop_overload(t, loop_lag)
+        if self._intake_overloaded or self.t_bus < self._resume_until:
+            # the intake decides nothing while overloaded: no silence is a motor's or the bus'
+            return self._tick_actions(now, self._finish_tick(now, events))
+        events += self._silence(t, loop_lag)
+        self._overload_state()
         judge = self.t_bus if self.t_bus > -math.inf else now
         limit = float(self.pipeline.config.telemetry_timeout_s)
         if self.not_monitoring == "bus_silent" and self.t_bus <= self.t_esc + limit:
             judge = now  # nothing at all on the bus: every motor's silence is real (and common)
         events += self.pipeline.tick(judge)
+        return self._tick_actions(now, self._finish_tick(now, events))
+
+    def _finish_tick(self, now: float, events: list[Event]) -> list[Event]:
         for e in events:
             self._event(e)
         if self._statustext is not None:
             self._statustext.tick(now)
+        return events
+
+    def _tick_actions(self, now: float, events: list[Event]) -> list[Action]:
         if self.stage is None:
             return []
         actions = self._handle(self.stage.events(now, events)) if events else []
         return actions + self._handle(self.stage.tick(now))
+
+    def _loop_overload(self, t: float, loop_lag: float) -> list[Event]:
+        """The loop's own lag beyond ``lag_limit_s`` (and within the telemetry timeout, past
+        which it is a ``service_stall``): the service is behind, ``overloaded``, once per
+        spell."""
+        limit = float(self.pipeline.config.telemetry_timeout_s)
+        late = self.lag_limit_s < loop_lag <= limit
+        out = []
+        if late and not self._loop_overloaded:
+            out.append(Event(t, -1, "overloaded", "", float(loop_lag), self.lag_limit_s))
+        self._loop_overloaded = late
+        self._overload_state()
+        return out
 
     def _silence(self, t: float, loop_lag: float) -> list[Event]:
         """The common-cause blind spells at the tick ``t`` (the loop's clock): the service's

@@ -82,12 +82,61 @@ def take_block(session: Session, inputs: NDArray[np.void], source: str) -> list[
             feed = inputs[take]  # a copy: the caller's records stay as they were
             sp = (feed["kind"] == SETPOINT) | (feed["kind"] == SETPOINT_ELSEWHERE)
             feed["kind"][sp] = SETPOINT if raw else SETPOINT_ELSEWHERE
+    return _decided(session, feed, pipeline.run(feed, attribute=True))
+
+
+def take_decided(
+    session: Session,
+    inputs: NDArray[np.void],
+    result: RunResult,
+    *,
+    ignored_setpoints: int = 0,
+    source_t: NDArray[np.float64] | None = None,
+    power_pct: NDArray[np.int32] | None = None,
+) -> list[Action]:
+    """A stretch the live intake (``cext/cmp_intake.h``) has already decided, input by input
+    as each arrived: ``inputs`` are what the engine took (readings and the chosen source's
+    set-points, in order), ``result`` its assessments and events with ``event_ends``;
+    ``ignored_setpoints`` the set-points of a source not chosen that it counted and dropped.
+    The session's bookkeeping, the recorder (its ``block``, with each input's ``source_t``
+    and ``power_pct``) and the response stage, exactly as :func:`take_block` after the
+    engine's run. Returns the commands to carry out."""
+    session.stats.ignored_setpoints += ignored_setpoints
+    if not len(inputs):
+        return []
+    kind, t = inputs["kind"], inputs["t"]
+    is_read = kind == READING
+    if session.t_start is None:
+        session.t_start = float(t[0])
+    session.t_newest = _newest(session.t_newest, t)
+    session.t_bus = _newest(session.t_bus, t)
+    session.t_esc = _newest(session.t_esc, t[is_read])
+    n_read = int(np.count_nonzero(is_read))
+    session.stats.readings += n_read
+    session.stats.setpoints += len(inputs) - n_read
+    recorder = session.recorder
+    if recorder is not None:
+        block = getattr(recorder, "block", None)
+        if block is None:
+            raise InputError("the live intake's blocks need a recorder that takes blocks")
+        nan = np.full(len(inputs), np.nan)
+        block(
+            inputs,
+            nan if source_t is None else source_t,
+            np.full(len(inputs), -1, np.int32) if power_pct is None else power_pct,
+            result.assessments,
+        )
+    return _decided(session, inputs, result)
+
+
+def _decided(session: Session, feed: NDArray[np.void], result: RunResult) -> list[Action]:
+    """The bookkeeping after the engine: the counts, the observer, the events, the newest
+    assessments; one by one where something must see each assessment as it happens."""
     one_by_one = (
         session.stage is not None
         or bool(session.peaks)
         or (session.observer is not None and not hasattr(session.observer, "block"))
     )
-    result = pipeline.run(feed, attribute=True)
     if one_by_one:
         return _one_by_one(session, feed, result)
     _count(session, feed, result)

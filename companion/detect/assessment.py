@@ -112,6 +112,11 @@ class Event:
                 f"the service stalled {self.value:.2f} s (nothing read meanwhile): "
                 "not monitoring, not a motor fault"
             )
+        if self.kind == "overloaded":
+            return (
+                f"the service is {self.value:.2f} s behind the bus (limit {self.threshold:.2f} s): "
+                "stale frames dropped, not monitoring until they are fresh, not a motor fault"
+            )
         if self.kind == "envelope_asymmetry":
             return f"{who}: out of the model's envelope while the other motors are inside"
         return f"{who}: {self.kind.replace('_', ' ')}"

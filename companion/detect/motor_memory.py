@@ -48,6 +48,9 @@ class MotorMemory:
     """When the windows last took a reading (a hold leaves them, and it, as they were): the
     common-mode vote's freshness, the same for every channel of the motor."""
     last_t: float = NAN
+    resumed: bool = False
+    """The stream started again (:meth:`OraclePipeline.resume`): the next reading is as after a
+    gap."""
     setpoint_t: float = NAN
     throttle: float = NAN
     older: deque[tuple[float, float]] = field(

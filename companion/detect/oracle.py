@@ -5,10 +5,9 @@ engine (``cext/cmp_engine.c``) behind the same interface, and the tests feed bot
 inputs and compare every assessment and event (tests/test_engine_parity.py). A rule changes
 here and in the engine together; this is where its reasons are written.
 
-``OraclePipeline.push(sample) -> Assessment`` (shared/DESIGN.md): per motor the set-point
-pairing, both compiled streams, residuals, smoothing, thresholds and the states; time comes with
-the samples. :mod:`companion.detect.batch` is its array form; the rules both ask are in
-:mod:`companion.detect.rules`, its per-motor state in :mod:`companion.detect.motor_memory`.
+``OraclePipeline.push(sample) -> Assessment`` (shared/DESIGN.md); :mod:`companion.detect.batch`
+is its array form, the rules both ask in :mod:`~companion.detect.rules`, its per-motor state in
+:mod:`~companion.detect.motor_memory`.
 
 Live streams fail in ways clean recordings do not, and none of them may become a fault or a
 silent detector:
@@ -17,19 +16,19 @@ silent detector:
 - a spinning motor that has not decided for ``not_monitoring_s`` is ``not_monitoring`` with
   the reason, and each motor's reading rate is checked against the model's after its first
   :data:`RATE_CHECK_READINGS` readings (``rate_too_low``, ``rate_mismatch`` events);
-- an input more than ``clock_step_s`` behind the newest time seen is a clock step: the
-  pipeline re-anchors its time base so the stream goes on, and reports ``time_step``. (A
-  forward step cannot be told from silence: it is reported as the telemetry loss it looks
-  like, and the live readers restamp on a monotonic clock so that it does not happen.)
+- an input more than ``clock_step_s`` behind the newest time seen is a clock step: the time
+  base is re-anchored and ``time_step`` reported (a forward step looks like silence: the live
+  readers restamp on a monotonic clock so that it does not happen);
 - another motor's smoothed value older than the telemetry timeout never votes in the common
   mode; with too few fresh motors the channel abstains (counted);
 - leaving the envelope holds a motor's windows and counts instead of clearing them, and one
   motor out of the envelope while the others are inside is an ``envelope_asymmetry`` event;
 - confirmations on ceil(n/2) + 1 motors within ``common_cause_window_s`` are one
   ``common_cause`` event: the response stage judges it with the vehicle state;
-- a reading whose ESC index more than one DroneCAN node claims (``EscReading.source_check``
-  ``conflicting_sources``) is ``sensor_invalid`` with that reason, none of its values taken;
-  the first reading of a node accepted in place of a silent one is a ``node_changed`` event.
+- a reading whose ESC index more than one DroneCAN node claims (``conflicting_sources``) is
+  ``sensor_invalid``, none of its values taken; a node accepted in place of a silent one is a
+  ``node_changed`` event; after a spell the live intake dropped (:meth:`~OraclePipeline.resume`)
+  every motor starts again.
 """
 
 from __future__ import annotations
@@ -140,11 +139,7 @@ class OraclePipeline:
         self._common_cause_reported = False
         self.rejected = 0
         """Readings refused before any processing (unknown motor index)."""
-        self.counters: dict[str, int] = {
-            "common_mode_abstained": 0,
-            "time_steps": 0,
-            "late_setpoints": 0,
-        }
+        self.counters = {"common_mode_abstained": 0, "time_steps": 0, "late_setpoints": 0}
         """Abstentions of a common-mode channel (too few fresh motors, per motor-sample),
         clock steps re-anchored, set-points older than the newest one (ignored)."""
 
@@ -218,6 +213,12 @@ class OraclePipeline:
             events += self._timeouts(t, float(sp.t))
         return tuple(events)
 
+    def resume(self, t: float) -> None:
+        """The stream starts again at ``t`` after a dropped spell (``cmp_engine_resume``)."""
+        for m in self._motors:
+            if m.last_t == m.last_t:
+                m.last_t, m.resumed = max(m.last_t, float(t) + self._offset), True
+
     def tick(self, t: float) -> tuple[Event, ...]:
         """Telemetry timeouts at time ``t`` (s): the app calls this with the newest time it
         has seen from any source, so a silent ESC is noticed without a reading of its own."""
@@ -273,13 +274,13 @@ class OraclePipeline:
         if check == NODE_CHANGED:
             named = node if -(2**31) <= node < 2**31 else -1  # 32 bits, as the engine holds it
             events.append(Event(t_in, motor, NODE_CHANGED, "", float(named)))
-        gap = t - m.last_t > self.max_gap_s  # False for the first reading (NaN)
+        gap = t - m.last_t > self.max_gap_s or m.resumed  # False for the first reading (NaN)
         # two sources' readings interleaved are no reading period of the motor's
-        if t - m.last_t > 0 and not m.rate_checked and not m.conflict:
+        if t - m.last_t > 0 and not m.rate_checked and not m.conflict and not m.resumed:
             m.intervals.append(t - m.last_t)
             if len(m.intervals) >= RATE_CHECK_READINGS:
                 self._check_rate(motor, m, t_in, events)
-        m.last_t = t
+        m.last_t, m.resumed = t, False
         return self._assess(motor, m, t, t_in, throttle, age, meas, error_count, gap, events)
 
     def _check_rate(self, i: int, m: MotorMemory, t_in: float, events: list[Event]) -> None:

@@ -169,6 +169,12 @@ class Pipeline:
         self._check_motor(sp.motor, "set-point")
         return self._events(self._engine.setpoint(sp.motor, sp.t, sp.throttle, timeouts))
 
+    def resume(self, t: float) -> None:
+        """The stream starts again at ``t`` after a spell its reader dropped (the live intake's
+        overload, which calls the engine itself): every motor counts as heard at ``t`` and its
+        next reading starts its windows again, as after a gap (``cmp_engine_resume``)."""
+        self._engine.resume(t)
+
     def tick(self, t: float) -> tuple[Event, ...]:
         """Telemetry timeouts at time ``t`` (s): the app calls this with the newest time it
         has seen from any source, so a silent ESC is noticed without a reading of its own."""
@@ -269,24 +275,7 @@ class Pipeline:
             n_read, raw = self._engine.run(inputs, out, stats, ends, devs)
         except ValueError as e:
             raise InputError(str(e)) from None
-        events: tuple[Event, ...] = ()
-        if raw:
-            records = np.frombuffer(raw, EVENT_DTYPE)
-            events = self._events(
-                [
-                    (
-                        float(r["t"]),
-                        int(r["motor"]),
-                        int(r["kind"]),
-                        int(r["signal"]),
-                        float(r["value"]),
-                        float(r["threshold"]),
-                        int(r["reason"]),
-                        int(r["motors"]),
-                    )
-                    for r in records
-                ]
-            )
+        events = self.event_records(np.frombuffer(raw, EVENT_DTYPE)) if raw else ()
         kept = None if devs is None else devs[:n_read]
         return RunResult(out[:n_read], stats[:n_read], events, ends, kept)
 
@@ -327,6 +316,30 @@ class Pipeline:
         return out
 
     # -- events ------------------------------------------------------------------------------
+
+    @property
+    def engine(self) -> _rnn.Engine:
+        """The compiled engine itself: the live intake (``companion.service.intake``) decides
+        each reading with it in its own thread, under the engine's lock."""
+        return self._engine
+
+    def event_records(self, records: NDArray[np.void]) -> tuple[Event, ...]:
+        """The :class:`Event` of each ``EVENT_DTYPE`` record the engine entered (in order)."""
+        return self._events(
+            [
+                (
+                    float(r["t"]),
+                    int(r["motor"]),
+                    int(r["kind"]),
+                    int(r["signal"]),
+                    float(r["value"]),
+                    float(r["threshold"]),
+                    int(r["reason"]),
+                    int(r["motors"]),
+                )
+                for r in records
+            ]
+        )
 
     def _signal(self, code: int) -> str:
         return self._names[code] if code >= 0 else STALL if code == _rnn.SIG_STALL else ""

@@ -39,13 +39,16 @@ from collections.abc import Awaitable, Callable
 from typing import Any, Final
 
 import can
+import numpy as np
 
 from companion.config.params import Settings
 from companion.core import payloads
 from companion.core.assemble import assemble
 from companion.core.latch_store import save_latch
+from companion.core.live import take_drained
 from companion.core.session import Session
 from companion.detect.assessment import Event
+from companion.detect.engine import READING
 from companion.errors import CompanionError, SourceError
 from companion.io.mavlink.commands import PX4_POLICY_PARAMS
 from companion.io.mavlink.gate import GateEvent
@@ -58,6 +61,7 @@ from companion.respond.stage import Action
 from companion.service import sd_notify
 from companion.service.advisory import AdvisoryKeeper
 from companion.service.health import CpuMeter, Latencies
+from companion.service.intake import LiveIntake
 from companion.service.pilot_texts import PilotTexts
 from companion.service.recorder import FlightRecorder
 from companion.service.reports import ServiceReports
@@ -132,6 +136,8 @@ class Service(ServiceReports):
         """The response stage's action to the command handed to MAVSDK."""
         self.loop_lag = Latencies(1000)
         self.can_failures = 0
+        self.intake_status: dict[str, Any] = {}
+        """The C intake's state at its latest drain (``companion._rnn.Intake.status``)."""
         self.px4_warnings: list[str] = []
         self._notices: list[tuple[str, str]] = []
         """STATUSTEXTs held until MAVLink is connected (the recorder's failure at start)."""
@@ -168,6 +174,7 @@ class Service(ServiceReports):
             statustext=self._queue_statustext if s.mavlink.statustext else None,
             event_payload=lambda e: payloads.event(e, vehicle=self.vehicle_id),
             action_payload=self._item_payload,
+            lag_limit_s=s.can.lag_limit_s,
         )
         if self.previous_latch is not None:
             log.warning(
@@ -303,12 +310,7 @@ class Service(ServiceReports):
         backoff = 0.25
         while True:
             try:
-                self.reader = open_source(
-                    self.settings,
-                    clock=self.clock,
-                    sink=self._on_can_record,
-                    connection=self._bus,
-                )
+                self.reader = self._open_reader()
                 backoff = 0.25
                 await self.reader.run()
             except SourceError as exc:
@@ -318,7 +320,10 @@ class Service(ServiceReports):
                     self.recorder.record("can_failure", self.clock(), error=str(exc))
             finally:
                 if self.reader is not None:
+                    self._drain()  # what the intake decided before it stopped
                     self._reader_totals.append(self.reader.stats())
+                    if isinstance(self.reader, LiveIntake):
+                        self.reader.close()
                     self.reader = None
             if self._bus is not None:
                 # an injected bus that failed cannot be reopened here: the timeouts report it
@@ -326,6 +331,42 @@ class Service(ServiceReports):
                 return
             await self.sleep(backoff)
             backoff = min(2 * backoff, CAN_BACKOFF_MAX_S)
+
+    def _open_reader(self) -> TelemetrySource | LiveIntake:
+        """The CAN reader of the params: the C intake (``can.reader = "c"``) or python-can
+        with the Python decoder, one frame at a time (``"python"``, the reference)."""
+        if self.settings.can.reader == "python":
+            return open_source(
+                self.settings, clock=self.clock, sink=self._on_can_record, connection=self._bus
+            )
+        return LiveIntake(
+            self.settings,
+            self.pipeline,
+            source=self.core.source or self.core.requested_source,
+            clock=self.clock,
+            bus=self._bus,
+            on_wake=self._drain,
+        )
+
+    def _drain(self) -> None:
+        """What the C intake decided since the last drain, through the session (at the tick,
+        and when the intake signals an event, an overload or the throttle source's choice)."""
+        reader = self.reader
+        if not isinstance(reader, LiveIntake):
+            return
+        try:
+            d = reader.drain()
+            self.intake_status = d.status
+            cfg = reader.config
+            actions = take_drained(self.core, d, lag_limit_s=cfg.lag_limit_s, resume_s=cfg.resume_s)
+            read = d.inputs["kind"] == READING
+            self.decision_latency.extend(d.decided_mono[read] - d.inputs["t"][read])
+            stamped = read & np.isfinite(d.source_t)
+            self.source_latency.extend(d.decided_wall[stamped] - d.source_t[stamped])
+        except Exception as exc:  # a bug must not end the reader: count, log, go on
+            self.core.internal_error("can", exc)
+            return
+        self._dispatch(actions)
 
     def _on_can_record(self, rec: EscReading | Setpoint) -> None:
         try:
@@ -478,10 +519,13 @@ class Service(ServiceReports):
             self.loop_lag.add(lag)
             if now - due > 1.0:  # a stalled loop or a suspended process: don't catch up
                 due = now
+            self._drain()
             try:
                 # the lag goes into the session: a silence no longer than the loop's own
                 # stall is the service's, never a motor's (companion.util.looplag)
                 self._dispatch(self.core.tick(now, lag))
+                if self.core.source == "mavlink" and isinstance(self.reader, LiveIntake):
+                    self.reader.set_source("mavlink")
             except Exception as exc:
                 self.core.internal_error("tick", exc)
             self._flush_notices()

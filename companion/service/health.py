@@ -16,6 +16,9 @@ from collections import deque
 from collections.abc import Callable
 from typing import Final
 
+import numpy as np
+from numpy.typing import NDArray
+
 _PAGE: Final = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
 
@@ -57,6 +60,14 @@ class Latencies:
         self.samples.append(seconds)
         self.count += 1
         self.max = max(self.max, seconds)
+
+    def extend(self, seconds: NDArray[np.float64]) -> None:
+        """Many samples at once (the live intake's block)."""
+        if not len(seconds):
+            return
+        self.samples.extend(seconds.tolist())
+        self.count += len(seconds)
+        self.max = max(self.max, float(seconds.max()))
 
     def percentile(self, q: float) -> float:
         """The ``q``-th percentile (0..100) of the kept samples (s); NaN when empty."""

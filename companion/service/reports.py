@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from companion.respond.latch import Latch
     from companion.respond.stage import ResponseStage
     from companion.service.advisory import AdvisoryKeeper
+    from companion.service.intake import LiveIntake
     from companion.service.recorder import FlightRecorder
     from companion.telemetry import SourceStats
 
@@ -45,8 +46,9 @@ class ServiceReports:
     recorder: FlightRecorder | None
     publisher: MqttPublisher | None
     link: VehicleLink | None
-    reader: TelemetrySource | None
+    reader: TelemetrySource | LiveIntake | None
     _reader_totals: list[SourceStats]
+    intake_status: dict[str, Any]
     decision_latency: Latencies
     source_latency: Latencies
     command_latency: Latencies
@@ -107,7 +109,15 @@ class ServiceReports:
             "internal_errors": self.core.stats.internal_errors,
             "rss_mb": round(rss_mb(), 1),
             "cpu_s": round(time.process_time(), 3),
+            "monitored_fraction": self.core.stats.monitored_fraction(),
+            "reader": self.settings.can.reader,
         }
+        st = self.intake_status  # the C intake's, at its last drain ({} for the Python reader)
+        for key in ("overloads", "stale_dropped", "hold_dropped", "ring_dropped", "decided"):
+            if key in st:
+                out[f"intake_{key}"] = int(st[key])
+        if "max_lag_s" in st:
+            out["intake_max_lag_ms"] = round(float(st["max_lag_s"]) * 1e3, 3)
         for name, lat in (
             ("decision", self.decision_latency),
             ("source", self.source_latency),

@@ -26,15 +26,19 @@ import dataclasses
 import functools
 import itertools
 import math
+import os
 import random
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import can
 
+from companion.core.live import take_drained
 from companion.core.session import Session
+from companion.detect.intake import Intake, IntakeConfig
 from companion.io.dronecan import (
     CMD_MAX,
+    ESC_STATUS_ID,
     RAW_COMMAND_ID,
     EscStatus,
     RawCommand,
@@ -43,6 +47,9 @@ from companion.io.dronecan import (
     frame_to_message,
 )
 from companion.io.dronecan.can_bus import TelemetryDecoder
+from companion.io.dronecan.esc_sources import DEFAULT_CHANGE_AFTER_S
+from companion.io.dronecan.frame_array import frames_from_messages
+from companion.kinds import STATES
 from companion.respond.stage import Action
 from companion.sitl.esc_nodes import (
     EscNodeConfig,
@@ -119,6 +126,12 @@ class SimAircraft:
             :meth:`make_link`.
         ack_timeout_s: with a link, how long an unanswered command waits (the live link's
             timeout) before its outcome is ``timeout``.
+        reader: ``python``: every frame through the Python TelemetryDecoder into the session,
+            one at a time; ``c``: the live service's C path (:mod:`companion.detect.intake`):
+            frames decoded and decided in C as they arrive, the session told in blocks at the
+            tick and when the intake signals, at most 100 times a second (the gaps and slower
+            streams are then played on the frames, as the bus would lose them).
+        lag_limit_s: the C path's staleness limit (params ``can.lag_limit_s``).
     """
 
     def __init__(
@@ -133,6 +146,8 @@ class SimAircraft:
         decoder: Mapping[str, object] | None = None,
         link: Callable[[VirtualClock], VirtualLink] | None = None,
         ack_timeout_s: float = 0.5,
+        reader: str = "python",
+        lag_limit_s: float = 0.1,
     ) -> None:
         self.core = core
         self.throttle = throttle
@@ -171,6 +186,14 @@ class SimAircraft:
             command_node=FC_NODE_ID,
             **(decoder or {}),  # type: ignore[arg-type]
         )
+        self.intake = (
+            None
+            if reader == "python"
+            else self._intake(core, dict(decoder or {}), lag_limit_s, n_motors)
+        )
+        self._drain_at = -math.inf  # the next drain the rate limit allows
+        self._drain_due = False
+        self._ends: dict[int, int] = {}  # node -> transfers it started (the C path's decimation)
         self.clock.attach(self.companion_bus, self._on_frame)
         self.result = SimResult()
         self.commands_enabled = True
@@ -250,7 +273,11 @@ class SimAircraft:
         if now < self._stall_until:  # the late tick comes at the stall's end (stall())
             self.clock.call_at(now + 0.05, self._tick)
             return
+        if self.intake is not None:  # the service drains before its tick
+            self._drain()
         self._actions(self.core.tick(now))
+        if self.intake is not None and self.core.source == "mavlink":
+            self.intake.set_source("mavlink")
         self.clock.call_at(now + 0.05, self._tick)
 
     # -- the companion's end of the bus ----------------------------------------------------
@@ -270,6 +297,8 @@ class SimAircraft:
 
         def end() -> None:
             self._stall_until = -math.inf
+            if self.intake is not None:
+                self._drain()
             self._actions(self.core.tick(self.clock.now(), duration))
             queued, self._stalled = self._stalled, []
             for msg in queued:
@@ -346,11 +375,91 @@ class SimAircraft:
                 return k % keep_every == 0
         return True
 
+    # -- the C path --------------------------------------------------------------------------
+
+    def _intake(
+        self, core: Session, decoder: dict[str, object], lag_limit_s: float, n_motors: int
+    ) -> Intake:
+        config = IntakeConfig(
+            esc_to_motor={i: i for i in range(n_motors)},
+            esc_nodes=decoder.pop("esc_nodes", {}),  # type: ignore[arg-type]
+            command_node=FC_NODE_ID,
+            node_change_s=float(decoder.pop("node_change_s", DEFAULT_CHANGE_AFTER_S)),  # type: ignore[arg-type]
+            lag_limit_s=lag_limit_s,
+            source=core.requested_source,
+            resume_s=float(core.pipeline.config.telemetry_timeout_s),
+        )
+        if decoder:
+            raise ValueError(f"the C path takes esc_nodes and node_change_s only, not {decoder}")
+        self._wake_fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+        return Intake(core.pipeline, config, self._wake_fd)
+
+    def _c_frame(self, msg: can.Message) -> None:
+        """One frame to the C intake, as the bus delivers it; the session told when the intake
+        signals (at most every 10 ms, as the service drains)."""
+        assert self.intake is not None
+        if self.nan_motors:
+            raise ValueError("nan_motors needs the python reader (it rewrites decoded readings)")
+        if self._lost_on_bus(msg):
+            return
+        self.intake.feed(frames_from_messages([msg]), self.clock.now())
+        try:
+            os.read(self._wake_fd, 8)
+        except BlockingIOError:
+            return
+        now = self.clock.now()
+        if now >= self._drain_at:
+            self._drain()
+        elif not self._drain_due:
+            self._drain_due = True
+            self.clock.call_at(self._drain_at, self._drain)
+
+    def _lost_on_bus(self, msg: can.Message) -> bool:
+        """Whether a gap or a slower stream loses this frame (an esc.Status of a motor's node)."""
+        can_id = msg.arbitration_id
+        if (can_id >> 8) & 0xFFFF != ESC_STATUS_ID or not msg.data:
+            return False
+        node, t = can_id & 0x7F, msg.timestamp
+        motor = node - 20
+        if any(m == motor and a <= t < b for m, a, b in self._gaps):
+            return True
+        if not self._decimate:
+            return False
+        start = msg.data[-1] & 0x80
+        if start:
+            self._ends[node] = self._ends.get(node, 0) + 1
+        k = self._ends.get(node, 0) - 1
+        return any(
+            motor in motors and t >= at and k % keep_every != 0
+            for motors, keep_every, at in self._decimate
+        )
+
+    def _drain(self) -> None:
+        assert self.intake is not None
+        self._drain_due = False
+        self._drain_at = self.clock.now() + 0.01
+        d = self.intake.drain()
+        cfg = self.intake.config
+        self._actions(
+            take_drained(self.core, d, lag_limit_s=cfg.lag_limit_s, resume_s=cfg.resume_s)
+        )
+        a = d.result.assessments
+        for t, m, code in zip(
+            a["t"].tolist(), a["motor"].tolist(), a["state"].tolist(), strict=True
+        ):
+            changes = self.result.states.setdefault(m, [])
+            state = STATES[code]
+            if (changes[-1][1] if changes else "starting") != state:
+                changes.append((t, state))
+
     def _on_frame(self, msg: can.Message) -> None:
         if self.clock.now() < self._stall_until:
             self._stalled.append(msg)
             return
         self.result.frames += 1
+        if self.intake is not None:
+            self._c_frame(msg)
+            return
         reader_t = self._stamped(msg) if self._steps else None
         out = self.decoder.feed(msg, msg.timestamp if reader_t is None else reader_t)
         if out is None:
@@ -397,9 +506,13 @@ class SimAircraft:
 
     def run(self, t_end: float) -> SimResult:
         self.clock.run_until(t_end)
+        if self.intake is not None:  # the session up to date with what the intake decided
+            self._drain()
         return self.result
 
     def close(self) -> None:
+        if self.intake is not None:
+            os.close(self._wake_fd)
         for node in self.nodes:
             node.stop()
         for b in self._buses:

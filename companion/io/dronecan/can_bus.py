@@ -34,10 +34,8 @@ import asyncio
 import contextlib
 import errno
 import importlib.util
-import math
 import os
 import sys
-import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -59,11 +57,15 @@ from companion.io.dronecan import (
     setpoints,
 )
 from companion.io.dronecan.esc_sources import DEFAULT_CHANGE_AFTER_S, EscSources
+from companion.io.dronecan.stamper import MonotonicStamper
 from companion.telemetry import EscReading, Setpoint
 
 ARPHRD_CAN: Final = 280
 """``/sys/class/net/*/type`` of a CAN interface (linux/if_arp.h)."""
 HOW_TO: Final = "see docs/rig.md"
+HANDOFF_FRAMES: Final = 4096
+"""Frames the Python reader's notifier thread may hand the loop ahead of it (about 1 s of a busy
+bus); beyond, the oldest are dropped and counted (``ReaderStats.dropped_frames``)."""
 
 T = TypeVar("T")
 
@@ -189,7 +191,9 @@ class ReaderStats:
         unmapped: ESC readings or commands of an ESC index the mapping does not name.
         rejections: frames and transfers the DroneCAN decoder refused, by reason
             (``error_frame``, ``bad_crc``, ``nonfinite``, ...; see ``companion.io.dronecan``).
-        dropped_readings: readings discarded because the queue was full (oldest first).
+        dropped_readings: readings discarded because the queue was full (oldest first), and
+            frames the Python reader's notifier thread could not hand to a loop that far
+            behind (:data:`HANDOFF_FRAMES`); the C intake's stale and overflowed inputs.
         dropped_setpoints: the same for set-points.
         internal_errors: exceptions the decoder swallowed (``rejections["internal_error"]``):
             bugs, 0 normally; :meth:`health_alarms` reports them.
@@ -370,53 +374,6 @@ class TelemetryDecoder:
 # -- the asyncio reader ---------------------------------------------------------------------
 
 
-class MonotonicStamper:
-    """Maps receive stamps (wall time) onto a monotonic clock, frame by frame.
-
-    Each frame's time is its source stamp plus an offset, so the interface's spacing between
-    frames (kernel time on SocketCAN: microseconds, unlike when a thread got round to it) is
-    kept, also through a backlog. The offset is re-anchored to ``clock() - stamp`` when the
-    mapped time would be in the future (the first frame, a frame delivered faster than any
-    before: the offset tracks the smallest delivery delay, or a forward step of the source
-    clock), and to the previous frame's time when it would go back (a backward step). The
-    result never decreases and never runs ahead of ``clock()``.
-
-    Args:
-        clock: the monotonic clock (``time.monotonic``; a virtual clock in virtual time).
-        step_s: a re-anchoring by more than this (s) is counted as a step in :attr:`steps`.
-
-    Thread-safe: the notifier thread calls it; :attr:`steps` may be read from anywhere.
-    """
-
-    def __init__(self, clock: Callable[[], float] = time.monotonic, *, step_s: float = 0.25):
-        self.clock = clock
-        self.step_s = step_s
-        self.offset = float("nan")
-        self.steps = 0
-        """Re-anchors after the first: steps of the source clock (and long stalls)."""
-        self._last = -float("inf")
-        self._lock = threading.Lock()
-
-    def __call__(self, source_t: float) -> float:
-        with self._lock:
-            now = self.clock()
-            t = source_t + self.offset
-            if not math.isfinite(source_t):  # a driver without stamps: arrival time
-                t = now
-            elif not math.isfinite(t) or t > now:
-                if math.isfinite(t) and t > now + self.step_s:
-                    self.steps += 1  # the source clock stepped forward
-                self.offset = now - source_t
-                t = now
-            if t < self._last:
-                if t < self._last - self.step_s:
-                    self.steps += 1  # the source clock stepped back
-                self.offset += self._last - t
-                t = self._last
-            self._last = t
-            return t
-
-
 class _Stamping(can.Listener):
     """Runs in the notifier's thread: stamps each frame on arrival and hands it to the loop."""
 
@@ -431,15 +388,22 @@ class _Stamping(can.Listener):
         self.queue = queue
         self.error: Exception | None = None
 
+        self.dropped = 0
+        """Frames discarded because the hand-off was full (oldest first): a loop that fell
+        this far behind sees fresh frames, never a backlog."""
+
     def on_message_received(self, msg: can.Message) -> None:
         t = self.stamper(msg.timestamp)
-        self.loop.call_soon_threadsafe(self.queue.put_nowait, (t, msg))
+        self.loop.call_soon_threadsafe(self._put, (t, msg))
+
+    def _put(self, item: tuple[float, can.Message]) -> None:
+        self.dropped += _put_drop_oldest(self.queue, item)
 
     def on_error(self, exc: Exception) -> None:
         # the notifier thread's error would otherwise end the thread silently and leave the
         # reader waiting for ever: wake it
         self.error = exc
-        self.loop.call_soon_threadsafe(self.queue.put_nowait, None)
+        self.loop.call_soon_threadsafe(_put_drop_oldest, self.queue, None)
 
 
 class EscBusReader:
@@ -507,6 +471,7 @@ class EscBusReader:
         self.sink = sink
         self.running = asyncio.Event()
         """Set once the notifier is listening (a test can then start sending)."""
+        self._listener: _Stamping | None = None
 
     @classmethod
     def open(
@@ -533,7 +498,8 @@ class EscBusReader:
 
     def stats(self) -> ReaderStats:
         """Counts so far (safe to call at any time, from the loop's thread)."""
-        return self.decoder.stats(self.dropped_readings, self.dropped_setpoints)
+        handoff = self._listener.dropped if self._listener is not None else 0
+        return self.decoder.stats(self.dropped_readings + handoff, self.dropped_setpoints)
 
     async def run(self) -> None:
         """Receive and decode until cancelled; then stop the notifier (and the bus if owned).
@@ -542,8 +508,9 @@ class EscBusReader:
             CanBusError: the bus failed while reading (adapter unplugged, interface down).
         """
         loop = asyncio.get_running_loop()
-        buffer: asyncio.Queue[tuple[float, can.Message] | None] = asyncio.Queue()
-        listener = _Stamping(loop, self.stamper, buffer)
+        # bounded: the notifier thread never builds a backlog the loop cannot catch up with
+        buffer: asyncio.Queue[tuple[float, can.Message] | None] = asyncio.Queue(HANDOFF_FRAMES)
+        listener = self._listener = _Stamping(loop, self.stamper, buffer)
         try:
             # no loop: the listener runs in the notifier's thread, where each frame arrives
             notifier = can.Notifier(self.bus, [listener], timeout=self.poll_s)

@@ -121,7 +121,8 @@ typedef struct {
         conflicting_readings, node_changes;
     uint64_t rejections[CMP_DC_N_REASONS];
     uint64_t nodes_seen[2];   /* bit n: a NodeStatus from node n arrived */
-    char last_conflict[160];  /* EscSources.last_conflict, the same words ("" if none) */
+    char last_conflict[640];  /* EscSources.last_conflict, the same words ("" if none): room
+                               * for "nodes 1, 2, ..., 127 report ESC 31" */
     char last_change[160];    /* EscSources.last_change */
 } cmp_telem_counts;
 

@@ -165,3 +165,32 @@ AF_GAP: int
 AF_ABSTAINED: int
 AF_STALLED: int
 ENGINE_RATE_READINGS: int
+
+# cmp_can.h's DroneCAN part (cext/dronecan_module.c)
+
+class Telemetry:
+    def __init__(
+        self,
+        esc_to_motor: dict[int, int] | None = None,
+        n_motors: int | None = None,
+        command_node: int | None = None,
+        esc_nodes: dict[int, int] | None = None,
+        node_change_s: float = 3.0,
+        transfer_timeout_s: float = 0.1,
+        max_transfer_bytes: int = 64,
+    ) -> None: ...
+    def feed(
+        self,
+        frames: NDArray[np.void],
+        times: NDArray[np.float64],
+        inputs_out: NDArray[np.void],
+        source_t_out: NDArray[np.float64],
+        power_out: NDArray[np.int32],
+        /,
+    ) -> tuple[int, int]: ...
+    def expire(self, t: float, /) -> None: ...
+    def counts(self) -> dict[str, Any]: ...
+
+DC_REASON_NAMES: tuple[str, ...]
+CAN_FRAME_SIZE: int
+TELEM_MAX_OUT: int

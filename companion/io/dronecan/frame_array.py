@@ -49,14 +49,16 @@ def frames_from_messages(messages: Sequence[can.Message]) -> NDArray[np.void]:
         n = len(data)
         rec = out[k]
         rec["t"] = msg.timestamp
-        rec["can_id"] = msg.arbitration_id & 0xFFFFFFFF  # beyond 29 bits: bad_id
+        can_id = msg.arbitration_id
+        # beyond 29 bits (or negative): bad_id; kept out of range, never wrapped into it
+        rec["can_id"] = can_id if 0 <= can_id <= 0xFFFFFFFF else 0xFFFFFFFF
         rec["flags"] = (
             (EXTENDED if msg.is_extended_id else 0)
             | (ERROR if msg.is_error_frame else 0)
             | (REMOTE if msg.is_remote_frame else 0)
             | (FD if msg.is_fd else 0)
         )
-        rec["dlc"] = min(int(msg.dlc), 255)
+        rec["dlc"] = min(max(int(msg.dlc), 0), 255)  # a negative DLC: bad_dlc, as any other
         rec["n"] = min(n, 255)
         rec["data"][: min(n, 8)] = np.frombuffer(data[:8], np.uint8)
     return out

@@ -8,6 +8,13 @@ four motors (1 frame) at 100 Hz and every node's ``NodeStatus`` at 1 Hz, interle
 frame across nodes. The frames are built first; only :meth:`Decoder.feed` is timed (and,
 separately, the python-can path through :func:`feed_message` on pre-built ``can.Message``
 objects). Requirement: at least 50,000 frames/s in pure Python.
+
+The C rows time the compiled telemetry decoder (:class:`~companion.io.dronecan.c_decoder.
+CTelemetryDecoder`: reassembly, checks, the ESC map, the source checks, engine input records
+out) on the same stream as ``FRAME_DTYPE`` records: the whole stream in one call (the C loop
+alone), and in bursts of ``--burst`` frames (a live intake hands over what one read returned);
+beside it the Python path that does the same work, :class:`TelemetryDecoder` on pre-built
+``can.Message`` objects. Both must give the same counts.
 """
 
 from __future__ import annotations
@@ -19,6 +26,9 @@ import sys
 import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
 
 from companion.io.dronecan import (
     Decoder,
@@ -32,6 +42,9 @@ from companion.io.dronecan import (
     feed_message,
     frame_to_message,
 )
+from companion.io.dronecan.c_decoder import CTelemetryDecoder
+from companion.io.dronecan.can_bus import TelemetryDecoder
+from companion.io.dronecan.frame_array import frames_from_messages
 from companion.util.hostinfo import cpu_model
 
 if TYPE_CHECKING:
@@ -119,6 +132,43 @@ def _time_messages(messages: Sequence[can.Message]) -> float:
     return time.perf_counter() - start
 
 
+def _time_c(records: NDArray[np.void], burst: int) -> tuple[float, CTelemetryDecoder]:
+    decoder = CTelemetryDecoder()
+    times = records["t"].copy()
+    start = time.perf_counter()
+    for lo in range(0, len(records), burst):
+        decoder.feed(records[lo : lo + burst], times[lo : lo + burst])
+    return time.perf_counter() - start, decoder
+
+
+def _c_rows(
+    frames: Sequence[tuple[int, bytes, float]], repeat: int, burst: int, label: str
+) -> tuple[float, float]:
+    """Print the C decoder's rows (and the Python telemetry decoder's beside them); the C
+    rate of the whole stream in one call and in bursts (frames/s, means)."""
+    messages = [frame_to_message(Frame(c, d), timestamp=t) for c, d, t in frames]
+    records = frames_from_messages(messages)
+    one = [_time_c(records, len(records)) for _ in range(repeat)]
+    bursts = [_time_c(records, burst) for _ in range(repeat)]
+    py = TelemetryDecoder()
+    start = time.perf_counter()
+    for msg in messages:
+        py.feed(msg, msg.timestamp)
+    py_s = time.perf_counter() - start
+    same = one[-1][1].stats() == py.stats() == bursts[-1][1].stats()
+    n = len(frames)
+    one_mean = sum(e for e, _ in one) / repeat
+    burst_mean = sum(e for e, _ in bursts) / repeat
+    print(
+        f"{label:<9} {n / one_mean:,.0f} frames/s mean in one call ({1e9 * one_mean / n:.0f} "
+        f"ns/frame); {n / burst_mean:,.0f} in bursts of {burst} ({1e9 * burst_mean / n:.0f} "
+        f"ns/frame); Python TelemetryDecoder {n / py_s:,.0f} frames/s "
+        f"({1e6 * py_s / n:.2f} us/frame): C {py_s / burst_mean:.0f}x; "
+        f"counts {'the same' if same else 'DIFFER'}"
+    )
+    return (n / one_mean, n / burst_mean) if same else (0.0, 0.0)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark and print the table; exit status 1 below the required rate."""
     parser = argparse.ArgumentParser(prog="python -m companion.bench.speed.dronecan_speed")
@@ -126,6 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--escs", type=int, default=8, help="ESC nodes on the bus")
     parser.add_argument("--repeat", type=int, default=5, help="timed repetitions")
     parser.add_argument("--no-python-can", action="store_true", help="skip the can.Message path")
+    parser.add_argument("--burst", type=int, default=32, help="frames per call of the C rows")
     args = parser.parse_args(argv)
 
     frames = build_stream(args.seconds, args.escs)
@@ -172,7 +223,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"frames of the known types ({garbage_decoder.accepted} accepted, "
         f"{sum(garbage_decoder.rejections.values()):,} rejections)"
     )
-    ok = rate_mean >= REQUIRED_FRAMES_PER_S and not decoder.rejections
+    c_one, _ = _c_rows(frames, args.repeat, max(1, args.burst), "C feed")
+    _c_rows(garbage, args.repeat, max(1, args.burst), "C garbage")
+    ok = rate_mean >= REQUIRED_FRAMES_PER_S and not decoder.rejections and c_one > 0
     print(
         f"verdict   {'ok' if ok else 'TOO SLOW or rejections'}: required "
         f"{REQUIRED_FRAMES_PER_S:,} frames/s; {rate_mean / BUS_FRAMES_PER_S:.0f}x a full "

@@ -47,28 +47,62 @@ typedef struct {
 
 /* ---- transports (cmp_canio.c) ------------------------------------------------------------ */
 
-/* SocketCAN: enable the kernel's receive stamps (SO_TIMESTAMPNS) on a CAN_RAW socket.
- * 0, or -errno. */
+/* SocketCAN (Linux; elsewhere both return -ENOSYS). */
+#define CMP_SOCKETCAN_BATCH 64 /* frames one cmp_socketcan_read call takes at most */
+/* The receive buffer asked for (SO_RCVBUFFORCE if the process may, else SO_RCVBUF, which the
+ * kernel caps at net.core.rmem_max; the kernel doubles the value for its bookkeeping). Each
+ * frame is charged its sk_buff's truesize (several hundred bytes up to about 1 KB, not the 16
+ * data bytes), so the default (rmem_default 208 KiB, charged 416 KiB: some 400-600 frames) is
+ * a third of a second of the filtered telemetry of 4 ESCs (about 1,300 frames/s) and 60 ms of a
+ * saturated 1 Mbit/s bus: a longer stall of the reader and the kernel drops frames (counted by
+ * SO_RXQ_OVFL). 512 KiB (1 MiB charged: some 1,000-1,500 frames) covers about a second of
+ * telemetry, the order of the live path's lag limit, and not more: older input is dropped
+ * anyway. deploy/check-vcan.sh measures how many frames fit on the machine at hand. */
+#define CMP_SOCKETCAN_RCVBUF (512 * 1024)
+/* Enable the kernel's receive stamps (SO_TIMESTAMPNS) and its count of frames dropped for a
+ * full receive buffer (SO_RXQ_OVFL), and ask for CMP_SOCKETCAN_RCVBUF on a CAN_RAW socket.
+ * 0, or -errno (SO_TIMESTAMPNS refused: not a socket; the rest is best effort). */
 int cmp_socketcan_setup(int fd);
-/* SocketCAN: up to max frames that are waiting on a CAN_RAW socket (non-blocking, one recvmmsg
- * call), stamped with the kernel's receive time (CLOCK_REALTIME, s). The number read (0: none
- * waiting), or -errno (the interface went down, the socket failed). */
+/* Up to min(max, CMP_SOCKETCAN_BATCH) frames that are waiting on a CAN_RAW socket (one
+ * recvmmsg call, MSG_DONTWAIT), each stamped with the kernel's receive time (CLOCK_REALTIME, s,
+ * as python-can computes it: seconds + nanoseconds * 1e-9). The id without its flag bits
+ * (CAN_EFF_MASK or CAN_SFF_MASK), the flags from CAN_EFF/RTR/ERR_FLAG, a CAN FD frame (if the
+ * socket delivers one) marked CMP_CF_FD with dlc = n = its length. The number read (0: none
+ * waiting), or -errno (ENETDOWN: the interface went down; the socket failed). */
 int cmp_socketcan_read(int fd, cmp_can_frame *out, int max);
+/* The same, and *drops (if not NULL) set to the kernel's count of frames this socket lost to a
+ * full receive buffer (SO_RXQ_OVFL; cumulative since the socket opened) as the newest frame
+ * read carried it; unchanged when no frame was read. */
+int cmp_socketcan_read_drops(int fd, cmp_can_frame *out, int max, uint32_t *drops);
 
 /* socketcand rawmode: "< frame ID SECONDS.USECONDS DATA >" messages in a TCP byte stream
- * (python-can's socketcand interface and companion/sitl/socketcand_relay.py speak it). A
- * message split across reads is kept until its end arrives; one that does not parse is counted
- * in bad and skipped; other messages ("< ok >", "< error ... >") are counted in other. */
+ * (python-can's socketcand interface and companion/sitl/socketcand_relay.py speak it), frames
+ * exactly as python-can's convert_ascii_message_to_can_message makes them: ID hex, 3 digits a
+ * standard id and any other length an extended one; DATA hex pairs (none: an empty field);
+ * "< error ID SECONDS >" an error frame (extended, id & 0x1FFFFFFF, one data byte 0). A message
+ * runs from '<' to the next '>'; a '<' before that '>' starts a new one (the unfinished one is
+ * bad). Split across feeds at any byte, it is kept until its end arrives. One that does not
+ * parse is counted in bad and skipped, as is each run of stray bytes between messages (other
+ * than whitespace); other well-formed messages ("< ok >", "< error TEXT >") are counted in
+ * other; one longer than CMP_SCD_BUF bytes is counted in overflow and dropped up to its end.
+ * Stricter than Python's int() and float() on spellings no server writes (a sign, '_', "0x",
+ * an exponent, "inf"): those are bad. */
 #define CMP_SCD_BUF 4096
+#define CMP_SCD_MIN_MSG 13 /* the shortest message that makes a frame: "< error 1 1 >" */
 typedef struct {
     char buf[CMP_SCD_BUF];
-    size_t len;             /* bytes held of an unfinished message */
-    uint64_t frames, bad, other, overflow; /* overflow: bytes dropped of a message too long */
+    size_t len;   /* bytes held of an unfinished message (buf[0] is its '<') */
+    int state;    /* between messages, in one, or dropping an overlong one */
+    int stray;    /* stray bytes seen since the last message */
+    uint64_t frames, bad, other, overflow; /* overflow: messages longer than CMP_SCD_BUF */
+    uint64_t lost; /* frames parsed beyond max, dropped */
 } cmp_scd_parser;
 void cmp_scd_init(cmp_scd_parser *p);
-/* Consume n bytes of the stream, writing up to max frames to out; the number written. Bytes
- * that would make more frames than max are held in the parser: call again with n = 0 to get
- * them. */
+/* Consume all n bytes of the stream, writing the frames they complete to out, up to max;
+ * frames beyond max are counted in lost and dropped (never held: the parser's memory is
+ * bounded). n bytes complete at most n / CMP_SCD_MIN_MSG + 1 frames: a caller that gives max
+ * that large, or reads at most (max - 1) * CMP_SCD_MIN_MSG bytes at a time, loses none. The
+ * number written. Never fails. */
 size_t cmp_scd_feed(cmp_scd_parser *p, const char *data, size_t n, cmp_can_frame *out,
                     size_t max);
 

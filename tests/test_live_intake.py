@@ -273,11 +273,11 @@ def test_stale_frames_are_never_decided_and_overload_is_a_state(
 def test_a_full_ring_drops_the_oldest_and_counts(pipeline_factory: Callable[[], Pipeline]) -> None:
     config = IntakeConfig({0: 0, 1: 1, 2: 2, 3: 3}, {}, 1, 3.0, 0.1, "raw_command", 0.2)
     x = Intake(pipeline_factory(), config)
-    frames = _frames(10.0, 2500)  # 10,000 decided inputs into 8,192 slots, never drained
+    frames = _frames(10.0, 2500)  # 20,000 decided inputs into 8,192 slots, never drained
     for k in range(0, len(frames), 64):
         x.feed(frames[k : k + 64], float(frames[min(k + 63, len(frames) - 1)]["t"]))
     d = x.drain()
-    assert d.status["ring_dropped"] == 10_000 - len(d.inputs) > 0
+    assert d.status["ring_dropped"] == 20_000 - len(d.inputs) > 0
     assert float(d.inputs["t"].max()) > 34.9  # the newest kept
 
 

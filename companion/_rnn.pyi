@@ -165,3 +165,18 @@ AF_GAP: int
 AF_ABSTAINED: int
 AF_STALLED: int
 ENGINE_RATE_READINGS: int
+
+# CAN transports (cext/canio_module.c; companion/io/dronecan/c_transport.py)
+def socketcan_setup(fd: int, /) -> None: ...
+def socketcan_read(fd: int, frames_out: Any, drops_out: Any = None, /) -> int: ...
+
+class ScdParser:
+    def __init__(self) -> None: ...
+    def feed(self, data: Any, frames_out: Any, /) -> int: ...
+    def counts(self) -> dict[str, int]: ...
+
+SOCKETCAN_BATCH: int
+SOCKETCAN_RCVBUF: int
+SCD_BUF: int
+SCD_MIN_MSG: int
+CAN_FRAME_SIZE: int

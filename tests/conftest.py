@@ -43,6 +43,20 @@ def require(module: str, reason: str) -> ModuleType:
     return found
 
 
+VCAN = Path("/sys/class/net/vcan0")
+"""``needs_vcan`` tests skip without it, under CI=true too: the one exemption, by name, from the
+no-skip rule of :func:`require` (CI machines have no vcan kernel module; deploy/check-vcan.sh
+runs them on the Pi)."""
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if item.get_closest_marker("needs_vcan") is not None and not VCAN.exists():
+        pytest.skip(
+            "needs a vcan0 interface (modprobe vcan; ip link add vcan0 type vcan; ip link set "
+            "vcan0 up; or run deploy/check-vcan.sh): exempt from CI's no-skip rule"
+        )
+
+
 @pytest.fixture
 def shared_dir() -> Path:
     if not SHARED.is_dir():

@@ -6,12 +6,16 @@
 #include <math.h>
 #include <poll.h>
 #include <string.h>
+#include <netinet/in.h>
+#include <netinet/tcp.h>
 #include <sys/socket.h>
 #include <time.h>
 #include <unistd.h>
 
-#define READ_FRAMES 256     /* frames per transport read */
-#define SCD_CHUNK 65536     /* socketcand bytes per recv */
+#define READ_FRAMES 2048    /* frames per transport read */
+/* socketcand bytes per recv: no message that makes a frame is shorter than CMP_SCD_MIN_MSG, so
+ * a chunk this long never makes more frames than READ_FRAMES (cmp_scd_feed drops the excess) */
+#define SCD_CHUNK ((READ_FRAMES - 1) * CMP_SCD_MIN_MSG)
 #define POLL_MS 50          /* how long stopping may wait for the thread */
 #define EV_PER_INPUT(cfg) ((size_t)(cfg)->n_motors + 6) /* cmp_engine_step's need per input */
 
@@ -294,11 +298,12 @@ static void *reader(void *arg) {
                 break;
             }
             x->st.reads++;
-            size_t n = cmp_scd_feed(&x->scd, x->chunk, (size_t)got, x->frames, READ_FRAMES);
-            while (n > 0) {
-                process(x, x->frames, n, now);
-                n = n == READ_FRAMES ? cmp_scd_feed(&x->scd, NULL, 0, x->frames, READ_FRAMES) : 0;
-            }
+            /* as python-can's tcp_tune: acknowledge at once, or the relay's small writes wait
+             * for the delayed ACK (40 ms) */
+            const int one = 1;
+            (void)setsockopt(x->fd, IPPROTO_TCP, TCP_QUICKACK, &one, sizeof one);
+            const size_t n = cmp_scd_feed(&x->scd, x->chunk, (size_t)got, x->frames, READ_FRAMES);
+            if (n > 0) process(x, x->frames, n, now);
         }
     }
     __atomic_store_n(&x->st.running, 0, __ATOMIC_RELEASE);

@@ -209,7 +209,6 @@ SOCKETCAN_BATCH: int
 SOCKETCAN_RCVBUF: int
 SCD_BUF: int
 SCD_MIN_MSG: int
-CAN_FRAME_SIZE: int
 
 # the live intake (cext/intake_module.c; companion/detect/intake.py)
 class Intake:

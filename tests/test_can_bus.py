@@ -34,7 +34,8 @@ from companion.io.dronecan import (
     frame_to_message,
 )
 from companion.io.dronecan import decoder as decoder_module
-from companion.io.dronecan.can_bus import EscBusReader, MonotonicStamper, TelemetryDecoder, open_bus
+from companion.io.dronecan.can_bus import EscBusReader, TelemetryDecoder, open_bus
+from companion.io.dronecan.stamper import MonotonicStamper
 from companion.telemetry import EscReading, Setpoint
 
 _names = itertools.count()

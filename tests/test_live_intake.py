@@ -10,7 +10,6 @@ no silent blindness, overload reported and monitoring back.
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Callable, Iterator, Mapping
 

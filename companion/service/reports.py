@@ -100,9 +100,9 @@ class ServiceReports:
             version=service_version(),
         )
 
-    def summary(self) -> dict[str, float | int | None]:
+    def summary(self) -> dict[str, float | int | str | None]:
         """Counts and latencies of this run (logged and recorded at the stop; benchmarks)."""
-        out: dict[str, float | int | None] = {
+        out: dict[str, float | int | str | None] = {
             "readings": self.core.stats.readings,
             "setpoints": self.core.stats.setpoints,
             "actions": self.core.stats.actions,

@@ -342,3 +342,22 @@ def test_web_addresses_and_the_password_rule() -> None:
     with pytest.raises(MonitorError, match="refuses to start without"):
         WebServer(FleetState(), host="0.0.0.0", port=8080, password=None)
     WebServer(FleetState(), host="0.0.0.0", port=8080, password="pw")  # allowed, not started
+
+
+def test_an_overloaded_service_shows_as_not_monitoring_and_clears() -> None:
+    """Issue 29: the service behind its bus reports ``not_monitoring: overloaded`` in its
+    status; the ground station shows the blind spell on the vehicle, and no longer once the
+    status says it is over."""
+    clock = Clock()
+    state = FleetState(clock=clock)
+    v = SyntheticVehicle("x500-02")
+    feed_vehicle(state, v, clock, 0.0, 1.0)
+    status = {**v.status_payload(1.0), "not_monitoring": "overloaded"}
+    assert state.handle("companion/x500-02/status", body(status))
+    summary = state.snapshot()["vehicles"][0]
+    assert summary["not_monitoring"] == "overloaded"
+    console = Console(record=True, width=200, color_system=None)
+    console.print(render(state.snapshot()))
+    assert "NOT MONITORING: overloaded" in console.export_text()
+    assert state.handle("companion/x500-02/status", body(v.status_payload(1.5)))
+    assert state.snapshot()["vehicles"][0]["not_monitoring"] is None

@@ -100,6 +100,9 @@ def _header(v: Mapping[str, Any]) -> Text:
         t.append(f"  status of {str(v['status_time'])[11:19]} UTC", style="dim")
     if v.get("rejected"):
         t.append(f"  {v['rejected']} bad payloads", style="bold yellow")
+    if v.get("not_monitoring"):
+        spell = str(v["not_monitoring"]).replace("_", " ")
+        t.append(f"  NOT MONITORING: {spell}", style="bold magenta")
     return t
 
 

@@ -265,6 +265,8 @@ class FleetState:
             "version": None if s is None else s["version"],
             "latched_action": None if s is None else s["latched_action"],
             "health": None if s is None else s["health"],
+            # the whole vehicle's blind spell (bus_silent, service_stall, overloaded); None: none
+            "not_monitoring": None if s is None else s.get("not_monitoring"),
             "motors": motors,
             "worst": worst,
             "alarm": worst >= 3 or bool(s and s["latched_action"]),

@@ -60,9 +60,12 @@ function showAlert(lines) {
   a.className = lines.length ? "banner show" : "banner";
 }
 
-// Alarm lines of one vehicle summary: motors in fault, a latched action.
+// Alarm lines of one vehicle summary: motors in fault, a latched action, a blind spell.
 function alarmLines(v) {
   const out = [];
+  if (v.not_monitoring) {
+    out.push(v.vehicle + ": NOT MONITORING (" + v.not_monitoring.replace(/_/g, " ") + ")");
+  }
   const faults = v.motors.filter((m) => m.state === "fault").map((m) => m.motor);
   if (faults.length) out.push(v.vehicle + ": FAULT motor " + faults.join(", "));
   if (v.latched_action) {

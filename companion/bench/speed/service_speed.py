@@ -62,6 +62,7 @@ from companion.io.logs.input_log import OtherRecord, read_input_log
 from companion.sitl.mock_px4 import MockPx4
 from companion.sitl.rt_aircraft import RealTimeAircraft, write_params
 from companion.sitl.socketcand_relay import SocketcandRelay
+from companion.telemetry import EscReading
 from companion.util.hostinfo import cpu_model
 
 # issue 29's targets (docs/performance.md)
@@ -136,14 +137,15 @@ class _Window:
     """What the measured window reads of the service and its surroundings, at one instant."""
 
     def __init__(
-        self, pid: int, cg: QuotaCgroup | None, load: BusyLoad, aircraft: RealTimeAircraft
+        self, pid: int, cg: QuotaCgroup | None, load: BusyLoad, relay: SocketcandRelay
     ) -> None:
         self.t = time.monotonic()
         self.cpu = proc_cpu_s(pid)
         self.rss = proc_status_mb(pid, "VmRSS")
         self.throttling: Throttling | None = cg.stat() if cg is not None else None
         self.load_cpu = load.cpu_s()
-        self.sent = sum(n.statuses_sent for n in aircraft.nodes)
+        # the relay's counts over the window only (it runs on through the service's stop)
+        self.frames, self.unrelated = relay.frames, relay.unrelated_sent
         self.loadavg = _loadavg()
 
 
@@ -172,11 +174,11 @@ async def _run_window(
     proc: subprocess.Popen[bytes],
     cg: QuotaCgroup | None,
     load: BusyLoad,
-    aircraft: RealTimeAircraft,
+    relay: SocketcandRelay,
 ) -> tuple[_Window, _Window, float, float]:
     """Warm-up, then the measured window: its two ends, the peak RSS sampled in it, VmHWM."""
     await asyncio.sleep(args.warmup)
-    w0 = _Window(proc.pid, cg, load, aircraft)
+    w0 = _Window(proc.pid, cg, load, relay)
     rss_max, end = w0.rss, w0.t + args.duration
     while (left := end - time.monotonic()) > 0 and proc.poll() is None:
         await asyncio.sleep(min(_RSS_EVERY_S, left))
@@ -184,7 +186,7 @@ async def _run_window(
             rss_max = max(rss_max, proc_status_mb(proc.pid, "VmRSS"))
     if proc.poll() is not None:
         raise SystemExit(f"the service ended during the measurement (exit {proc.returncode})")
-    w1 = _Window(proc.pid, cg, load, aircraft)
+    w1 = _Window(proc.pid, cg, load, relay)
     return w0, w1, rss_max, proc_status_mb(proc.pid, "VmHWM")
 
 
@@ -228,17 +230,13 @@ async def _measure(args: argparse.Namespace, work: Path, reader: str | None) -> 
                         sent0 = sum(n.statuses_sent for n in aircraft.nodes)
                         nice = os.getpriority(os.PRIO_PROCESS, proc.pid)
                         load_nice = load.niceness()
-                        w0, w1, rss_max, hwm = await _run_window(args, proc, cg, load, aircraft)
+                        w0, w1, rss_max, hwm = await _run_window(args, proc, cg, load, relay)
                     finally:
                         stopped = _stop(proc, args.stop_timeout)
                     # at its end: it decides readings until it stops, so sent counts as long
                     sent1 = sum(n.statuses_sent for n in aircraft.nodes)
-                    frames, sends, unrelated = (
-                        relay.frames,
-                        relay.client_sends,
-                        relay.unrelated_sent,
-                    )
-    summary, events = _read_log(work)
+                    sends = relay.client_sends
+    summary, events, logged = _read_log(work)
     dt = w1.t - w0.t
     out: dict[str, Any] = {
         "machine": f"{cpu_model()}, {os.cpu_count()} CPUs, {platform.python_version()}",
@@ -248,8 +246,8 @@ async def _measure(args: argparse.Namespace, work: Path, reader: str | None) -> 
         "load_processes": f"{args.load} at nice {sorted(set(load_nice))}" if args.load else 0,
         "load_cpu_percent": round(100.0 * (w1.load_cpu - w0.load_cpu) / dt, 1),
         "duration_s": round(dt, 1),
-        "relay_frames_per_s": round(frames / (dt + args.warmup), 0),
-        "unrelated_frames_per_s": round(unrelated / (dt + args.warmup), 0),
+        "relay_frames_per_s": round((w1.frames - w0.frames) / dt, 0),
+        "unrelated_frames_per_s": round((w1.unrelated - w0.unrelated) / dt, 0),
         "service_cpu_percent": round(100.0 * (w1.cpu - w0.cpu) / dt, 1),
         "service_nice": nice,
         **_quota_fields(w0.throttling, w1.throttling),
@@ -260,17 +258,17 @@ async def _measure(args: argparse.Namespace, work: Path, reader: str | None) -> 
         "service_sent_on_can": sends,
         "service_exit": proc.returncode if stopped else f"killed after {args.stop_timeout} s",
         "readings_sent": sent1 - sent0,
-        "readings": summary.get("readings"),
+        "readings_decided": summary.get("readings"),
+        "readings_logged": logged,
         "monitored_fraction": _round(summary.get("monitored_fraction"), 4),
         **{k: v for k, v in summary.items() if "overload" in k or "dropped" in k},
         **{k: v for k, v in summary.items() if k.startswith(("source_", "decision_", "loop_"))},
         "events": events,
     }
-    readings = out["readings"]
+    # the service's own count; the input log's where a killed service left no summary
+    readings = out["readings_decided"] if isinstance(out["readings_decided"], int) else logged
     out["decided_fraction"] = (
-        round(readings / out["readings_sent"], 4)
-        if isinstance(readings, int) and out["readings_sent"]
-        else None
+        round(readings / out["readings_sent"], 4) if out["readings_sent"] else None
     )
     return out
 
@@ -289,20 +287,24 @@ def _quota_fields(a: Throttling | None, b: Throttling | None) -> dict[str, Any]:
     }
 
 
-def _read_log(work: Path) -> tuple[dict[str, Any], dict[str, int]]:
-    """The service's stop summary and its events, from its input log ({} if it has none)."""
+def _read_log(work: Path) -> tuple[dict[str, Any], dict[str, int], int]:
+    """The service's stop summary, its events and the readings it recorded (each one it
+    decided), from its input log (nothing if it has none)."""
     logs = sorted((work / "recordings").glob("*.inputs.jsonl"))
     if not logs:
-        return {}, {}
+        return {}, {}, 0
     summary: dict[str, Any] = {}
     others: list[OtherRecord] = []
+    readings = 0
     with read_input_log(logs[-1]) as records:
         for r in records:
-            if isinstance(r, OtherRecord):
+            if isinstance(r, EscReading):
+                readings += 1
+            elif isinstance(r, OtherRecord):
                 others.append(r)
                 if r.kind == "service_stop":
                     summary = dict(r.fields)
-    return summary, event_counts(others)
+    return summary, event_counts(others), readings
 
 
 def checks(result: dict[str, Any], *, quota: bool, load: bool) -> list[tuple[str, bool]]:

@@ -157,16 +157,18 @@ def _start_service(params: Path, work: Path, cg: QuotaCgroup | None) -> subproce
         return spawn(cg, cmd, **kw) if cg is not None else subprocess.Popen(cmd, **kw)
 
 
-def _stop(proc: subprocess.Popen[bytes], timeout_s: float) -> bool:
-    """SIGTERM, then SIGKILL after ``timeout_s``; True if it stopped by itself."""
+def _stop(proc: subprocess.Popen[bytes], timeout_s: float) -> float | None:
+    """SIGTERM, then SIGKILL after ``timeout_s``: the seconds it took to stop by itself, or
+    None (killed)."""
+    t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     try:
         proc.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
-        return False
-    return True
+        return None
+    return time.monotonic() - t0
 
 
 async def _run_window(
@@ -256,7 +258,8 @@ async def _measure(args: argparse.Namespace, work: Path, reader: str | None) -> 
         "service_rss_sampled_max_mb": round(rss_max, 1),
         "service_rss_peak_mb": round(hwm, 1),
         "service_sent_on_can": sends,
-        "service_exit": proc.returncode if stopped else f"killed after {args.stop_timeout} s",
+        "service_exit": proc.returncode if stopped is not None else "killed",
+        "service_stop_s": round(stopped, 2) if stopped is not None else f"> {args.stop_timeout}",
         "readings_sent": sent1 - sent0,
         "readings_decided": summary.get("readings"),
         "readings_logged": logged,
@@ -374,7 +377,7 @@ def _arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     readers = p.add_mutually_exclusive_group()
     readers.add_argument("--reader", help='the service\'s [can] reader ("c", "python")')
     readers.add_argument("--compare", type=parse_readers, help="readers to measure, e.g. python,c")
-    p.add_argument("--stop-timeout", type=float, default=30.0, help="s for the service to stop")
+    p.add_argument("--stop-timeout", type=float, default=60.0, help="s for the service to stop")
     p.add_argument("--json", type=Path, help="write the result here too")
     args = p.parse_args(argv)
     if not 0 < args.duration <= MAX_DURATION_S or not 0 <= args.warmup <= 600:

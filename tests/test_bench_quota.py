@@ -244,6 +244,8 @@ def test_checks_fail_on_a_missing_figure_and_count_overloads() -> None:
     assert all(ok for _, ok in checks(good, quota=True, load=True))
     bad = {**good, "events": {"not_monitoring:overloaded": 1}}
     assert dict(checks(bad, quota=True, load=False))["no overload reported"] is False
+    counted = {**good, "intake_overloads": 2}  # the C intake's own count
+    assert dict(checks(counted, quota=True, load=False))["no overload reported"] is False
     missing = {"service_sent_on_can": 0}
     loaded = dict(checks(missing, quota=False, load=True))
     assert loaded["every reading decided"] is False

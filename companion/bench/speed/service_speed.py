@@ -264,7 +264,13 @@ async def _measure(args: argparse.Namespace, work: Path, reader: str | None) -> 
         "readings_decided": summary.get("readings"),
         "readings_logged": logged,
         "monitored_fraction": _round(summary.get("monitored_fraction"), 4),
-        **{k: v for k, v in summary.items() if "overload" in k or "dropped" in k},
+        "service_reader": summary.get("reader"),
+        # the C intake's counts (overloads, drops, its own decided count and lag), if any
+        **{
+            k: v
+            for k, v in summary.items()
+            if k.startswith("intake_") or "overload" in k or "dropped" in k
+        },
         **{k: v for k, v in summary.items() if k.startswith(("source_", "decision_", "loop_"))},
         "events": events,
     }
@@ -325,6 +331,7 @@ def checks(result: dict[str, Any], *, quota: bool, load: bool) -> list[tuple[str
         return num(key, float("-inf")) >= limit
 
     overloads = sum(n for k, n in result.get("events", {}).items() if "overload" in k)
+    overloads += int(num("intake_overloads", 0.0))
     out = [
         ("RSS <= 80 MB", at_most("service_rss_peak_mb", TARGET_RSS_MB)),
         ("nothing sent on CAN", result.get("service_sent_on_can") == 0),

@@ -235,6 +235,7 @@ def test_checks_fail_on_a_missing_figure_and_count_overloads() -> None:
     good = {
         "service_rss_peak_mb": 60.0,
         "service_sent_on_can": 0,
+        "service_internal_errors": 0,
         "decided_fraction": 1.0,
         "source_p99_ms": 5.0,
         "source_max_ms": 9.0,
@@ -245,9 +246,13 @@ def test_checks_fail_on_a_missing_figure_and_count_overloads() -> None:
     bad = {**good, "events": {"not_monitoring:overloaded": 1}}
     assert dict(checks(bad, quota=True, load=False))["no overload reported"] is False
     counted = {**good, "intake_overloads": 2}  # the C intake's own count
+    assert dict(checks(counted, quota=True, load=False))["no internal errors"] is True
+    broken = {**good, "service_internal_errors": 222}
+    assert dict(checks(broken, quota=False, load=True))["no internal errors"] is False
     assert dict(checks(counted, quota=True, load=False))["no overload reported"] is False
     missing = {"service_sent_on_can": 0}
     loaded = dict(checks(missing, quota=False, load=True))
+    assert loaded["no internal errors"] is False  # a summary that never came
     assert loaded["every reading decided"] is False
     assert loaded["monitored >= 95 %"] is False
     assert "CPU <= 4 % of one core" not in loaded  # the loaded run's CPU is not the target's

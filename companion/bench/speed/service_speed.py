@@ -258,6 +258,7 @@ async def _measure(args: argparse.Namespace, work: Path, reader: str | None) -> 
         "service_rss_sampled_max_mb": round(rss_max, 1),
         "service_rss_peak_mb": round(hwm, 1),
         "service_sent_on_can": sends,
+        "service_internal_errors": summary.get("internal_errors"),
         "service_exit": proc.returncode if stopped is not None else "killed",
         "service_stop_s": round(stopped, 2) if stopped is not None else f"> {args.stop_timeout}",
         "readings_sent": sent1 - sent0,
@@ -335,6 +336,8 @@ def checks(result: dict[str, Any], *, quota: bool, load: bool) -> list[tuple[str
     out = [
         ("RSS <= 80 MB", at_most("service_rss_peak_mb", TARGET_RSS_MB)),
         ("nothing sent on CAN", result.get("service_sent_on_can") == 0),
+        # a run whose service counted internal errors measured a broken path, not a slow one
+        ("no internal errors", result.get("service_internal_errors") == 0),
         ("every reading decided", at_least("decided_fraction", DECIDED_SLACK)),
     ]
     if quota:
@@ -386,7 +389,10 @@ def _arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     readers.add_argument("--compare", type=parse_readers, help="readers to measure, e.g. python,c")
     p.add_argument("--stop-timeout", type=float, default=60.0, help="s for the service to stop")
     p.add_argument("--json", type=Path, help="write the result here too")
+    p.add_argument("--keep", type=Path, help="keep the service's log and recordings here")
     args = p.parse_args(argv)
+    if args.keep is not None and args.keep.exists() and any(args.keep.iterdir()):
+        p.error(f"--keep {args.keep}: not empty")
     if not 0 < args.duration <= MAX_DURATION_S or not 0 <= args.warmup <= 600:
         p.error(f"--duration in (0, {MAX_DURATION_S:.0f}] s, --warmup in [0, 600] s")
     if args.quota is not None and not 0 < args.quota <= 100 * (os.cpu_count() or 1):
@@ -401,9 +407,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     readers: list[str | None] = list(args.compare) if args.compare else [args.reader]
     results: dict[str, dict[str, Any]] = {}
     for reader in readers:
-        with tempfile.TemporaryDirectory(prefix="companion-service-bench-") as tmp:
+        with contextlib.ExitStack() as stack:
+            if args.keep is not None:
+                # the service's log and recordings stay, one directory per reader
+                work = args.keep / (reader or "service")
+                work.mkdir(parents=True, exist_ok=False)
+            else:
+                tmp = tempfile.TemporaryDirectory(prefix="companion-service-bench-")
+                work = Path(stack.enter_context(tmp))
             try:
-                results[reader or "service"] = asyncio.run(_measure(args, Path(tmp), reader))
+                results[reader or "service"] = asyncio.run(_measure(args, work, reader))
             except (QuotaError, SystemExit, ValueError) as exc:
                 if args.compare is None:
                     print(f"error: {exc}", file=sys.stderr)

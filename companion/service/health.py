@@ -49,33 +49,52 @@ class CpuMeter:
 
 
 class Latencies:
-    """The newest ``size`` samples of one latency (s), and their count."""
+    """One latency (s) over the whole run: a histogram of log-spaced buckets (2.3 % wide, from
+    1 us to 100 s), so a 10-minute or a 10-hour run's percentiles cover all of it in a fixed
+    few kB; the exact maximum beside it. ``size``: the newest samples also kept as they were
+    (``samples``; the loop's lag reads its newest)."""
 
-    def __init__(self, size: int = 10_000) -> None:
+    BUCKETS_PER_DECADE: Final = 100
+    LOW: Final = -6.0  # log10 of the first bucket's lower edge (1 us)
+    N_BUCKETS: Final = 800  # to 100 s
+
+    def __init__(self, size: int = 1000) -> None:
         self.samples: deque[float] = deque(maxlen=size)
         self.count = 0
         self.max = 0.0
+        self._hist = np.zeros(self.N_BUCKETS + 2, np.int64)  # under the first, over the last
+
+    def _bucket(self, seconds: NDArray[np.float64]) -> NDArray[np.int64]:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k = np.floor((np.log10(seconds) - self.LOW) * self.BUCKETS_PER_DECADE)
+        k = np.where(np.isnan(k), 0, k)  # NaN and <= 0: the lowest
+        out: NDArray[np.int64] = np.clip(k + 1, 0, self.N_BUCKETS + 1).astype(np.int64)
+        return out
 
     def add(self, seconds: float) -> None:
         self.samples.append(seconds)
         self.count += 1
         self.max = max(self.max, seconds)
+        self._hist[int(self._bucket(np.array([seconds]))[0])] += 1
 
     def extend(self, seconds: NDArray[np.float64]) -> None:
         """Many samples at once (the live intake's block)."""
         if not len(seconds):
             return
-        self.samples.extend(seconds.tolist())
+        self.samples.extend(seconds[-self.samples.maxlen :].tolist() if self.samples.maxlen else [])
         self.count += len(seconds)
-        self.max = max(self.max, float(seconds.max()))
+        self.max = max(self.max, float(np.nanmax(seconds)) if np.isfinite(seconds).any() else 0.0)
+        self._hist += np.bincount(self._bucket(seconds), minlength=self.N_BUCKETS + 2)
 
     def percentile(self, q: float) -> float:
-        """The ``q``-th percentile (0..100) of the kept samples (s); NaN when empty."""
-        if not self.samples:
+        """The ``q``-th percentile (0..100) of every sample (s, the upper edge of its bucket,
+        within 2.3 %; never above the maximum); NaN when empty."""
+        if not self.count:
             return math.nan
-        ordered = sorted(self.samples)
-        k = min(len(ordered) - 1, max(0, math.ceil(q / 100.0 * len(ordered)) - 1))
-        return ordered[k]
+        rank = min(self.count, max(1, math.ceil(q / 100.0 * self.count)))
+        k = int(np.searchsorted(np.cumsum(self._hist), rank))
+        edge = 10.0 ** (self.LOW + k / self.BUCKETS_PER_DECADE)
+        return min(edge, self.max)
 
     def summary_ms(self) -> dict[str, float | int | None]:
         def ms(x: float) -> float | None:

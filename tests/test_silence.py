@@ -10,10 +10,12 @@ falling at 4.0 m/s``; in virtual time a 150 ms gap on one ESC at -4 m/s did it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable
 
+import numpy as np
 import pytest
 import silence_scenarios as sc
 
@@ -23,9 +25,12 @@ from companion.core import payloads
 from companion.core.assemble import build_stage
 from companion.core.session import Session
 from companion.detect.assessment import Event
+from companion.detect.engine import HAS_ERROR_COUNT, INPUT_DTYPE, READING, SETPOINT
 from companion.detect.stream import Pipeline
 from companion.monitor.validate import Rejection, check
-from companion.telemetry import EscReading, VehicleState
+from companion.respond.stage import Action
+from companion.sitl.virtual_aircraft import SimAircraft
+from companion.telemetry import EscReading, Setpoint, VehicleState
 from companion.util.looplag import LoopLag
 
 
@@ -201,3 +206,110 @@ def test_the_stage_never_acts_on_a_silence_no_longer_than_the_loops_lag() -> Non
     assert not any(getattr(a, "kind", None) == "parachute" for a in out)
     assert any("service_lag" in b for b in blocked), blocked
     assert math.isfinite(stage._fall_since)
+
+
+# -- the records' own clock steps back (replay of a log; issue 27's finding, issue 29's fix) ----
+
+
+def _inputs(records: list[EscReading | Setpoint]) -> np.ndarray:
+    """Readings and set-points as the engine's input records (what a replay hands a block)."""
+    out = np.zeros(len(records), INPUT_DTYPE)
+    for k, r in enumerate(records):
+        x = out[k]
+        x["t"], x["motor"] = r.t, r.motor
+        if isinstance(r, EscReading):
+            x["kind"], x["throttle"], x["age"] = READING, math.nan, math.nan
+            x["rpm"], x["voltage"], x["current"] = r.rpm, r.voltage, r.current
+            x["temperature"], x["error_count"] = r.temperature, r.error_count
+            x["flags"], x["node"] = HAS_ERROR_COUNT, r.node
+        else:
+            x["kind"], x["throttle"], x["node"] = SETPOINT, r.throttle, -1
+    return out
+
+
+class _Capture(Session):
+    """A session that also keeps every reading and set-point it is given, in order."""
+
+    def __init__(self, *args: object, **kw: object) -> None:
+        super().__init__(*args, **kw)  # type: ignore[arg-type]
+        self.records: list[EscReading | Setpoint] = []
+
+    def reading(self, r: EscReading) -> list[Action]:
+        self.records.append(r)
+        return super().reading(r)
+
+    def setpoint(self, sp: Setpoint, source: str) -> list[Action]:
+        self.records.append(sp)
+        return super().setpoint(sp, source)
+
+
+@pytest.mark.parametrize("blocks", [False, True], ids=["one_by_one", "blocks"])
+def test_NoBlindnessAfterRecordsClockStep_in_replay(  # noqa: N802
+    pipeline_factory: Callable[[], Pipeline], blocks: bool
+) -> None:
+    """A log whose stamps jump back 1 s at 12 s (the recorder's wall clock stepped by NTP, say)
+    replayed with a stage, ticked on the log's clock: the engine re-anchors its time and the
+    session's bus clocks follow, so the step is one ``time_step``, never a silence: no
+    ``bus_silent``, no ``telemetry_lost``, monitoring all along, no action."""
+    pipeline = pipeline_factory()
+    stage = build_stage(ResponseSettings(policy="parachute"), X500_V1, pipeline.n_motors)
+    live = _Capture(pipeline, stage, source="raw_command", logger=None)
+    sim = SimAircraft(live, vehicle=sc.vehicle("gap", 0.0, command_known=True), seed=3)
+    try:
+        sim.run(16.0)
+    finally:
+        sim.close()
+    stepped = [dataclasses.replace(r, t=r.t - 1.0) if r.t >= 12.0 else r for r in live.records]
+    fresh = pipeline_factory()
+    events: list[Event] = []
+
+    class Seen:
+        def assessment(self, a: object) -> None:
+            pass
+
+        def event(self, e: Event) -> None:
+            events.append(e)
+
+        def decision(self, item: object) -> None:
+            pass
+
+    core = Session(
+        fresh,
+        build_stage(ResponseSettings(policy="parachute"), X500_V1, fresh.n_motors),
+        source="raw_command",
+        logger=None,
+        observer=Seen(),
+    )
+    core.vehicle(sc.vehicle("gap", 0.0, command_known=True)(10.0))  # type: ignore[arg-type]
+    blind = 0
+    next_tick = 0.05
+    pending: list[EscReading | Setpoint] = []
+
+    def flush() -> None:
+        if blocks and pending:
+            core.block(_inputs(pending), "raw_command")
+        pending.clear()
+
+    actions = []
+    for r in stepped:
+        if isinstance(r, EscReading):
+            if blocks:
+                pending.append(r)
+            else:
+                actions += core.reading(r)
+        elif blocks:
+            pending.append(r)
+        else:
+            actions += core.setpoint(r, "raw_command")
+        if r.t >= next_tick or r.t < next_tick - 0.5:  # the log's clock, as replay ticks it
+            flush()
+            actions += core.tick(r.t)
+            next_tick = r.t + 0.05
+            blind += core.not_monitoring != ""
+    flush()
+    kinds = [e.kind for e in events]
+    assert "time_step" in kinds
+    assert "bus_silent" not in kinds
+    assert "telemetry_lost" not in kinds, [e for e in events if e.kind == "telemetry_lost"]
+    assert blind == 0
+    assert actions == []

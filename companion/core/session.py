@@ -141,6 +141,7 @@ class Session:
         self.idle = float(cfg.idle_throttle)
         self._rpm_floor = float(cfg.rpm_floor)
         self._setpoint_timeout = float(cfg.setpoint_timeout_s)
+        self._clock_step = float(cfg.clock_step_s)
 
     # -- inputs ----------------------------------------------------------------------------
 
@@ -358,13 +359,23 @@ class Session:
         return out
 
     def _esc(self, t: float) -> None:
-        if t > self.t_esc:  # noqa: PLR1730 (on every reading)
+        if t > self.t_esc:
             self.t_esc = t
+        elif t < self.t_esc - self._clock_step:
+            self._stepped_back(t)
 
     def _bus(self, t: float) -> None:
-        if t > self.t_bus:  # noqa: PLR1730 (on every input)
+        if t > self.t_bus:
             self.t_bus = t
+        elif t < self.t_bus - self._clock_step:
+            self._stepped_back(t)
 
+    def _stepped_back(self, t: float) -> None:
+        """The records' own clock stepped back (a log's stamps, in replay; the live readers
+        restamp on a monotonic clock): the bus's clocks follow, as the engine re-anchors its
+        time, so the step is no silence of the bus or of any ESC."""
+        self.t_bus = self.t_esc = self.t_newest = t
+        self._silent_since = -math.inf
     @property
     def statustext_peak(self) -> dict[str, int]:
         """Kind -> the most state STATUSTEXTs of that kind sent within any second (faults and
@@ -435,8 +446,10 @@ class Session:
     def _seen(self, t: float) -> None:
         if self.t_start is None:
             self.t_start = t
-        if t > self.t_newest:  # noqa: PLR1730 (max() without the call: on every input)
+        if t > self.t_newest:
             self.t_newest = t
+        elif t < self.t_newest - self._clock_step:
+            self._stepped_back(t)
 
     def _rejected(self, what: str, exc: InputError) -> None:
         self.stats.rejected += 1

@@ -52,10 +52,8 @@ def take_block(session: Session, inputs: NDArray[np.void], source: str) -> list[
     # _seen, _bus, _esc: the newest stamps (NaN never counts: `t > newest` is false)
     if session.t_start is None:
         session.t_start = float(t[0])
-    session.t_newest = _newest(session.t_newest, t)
     raw = source == "raw_command"
-    session.t_bus = _newest(session.t_bus, t[is_read | is_sp] if raw else t[is_read])
-    session.t_esc = _newest(session.t_esc, t[is_read])
+    _stamps(session, t, is_read, is_read | is_sp if raw else is_read)
     session.stats.readings += int(np.count_nonzero(is_read))
     n_sp = int(np.count_nonzero(is_sp))
     if n_sp and session.source is None and raw:
@@ -108,9 +106,7 @@ def take_decided(
     is_read = kind == READING
     if session.t_start is None:
         session.t_start = float(t[0])
-    session.t_newest = _newest(session.t_newest, t)
-    session.t_bus = _newest(session.t_bus, t)
-    session.t_esc = _newest(session.t_esc, t[is_read])
+    _stamps(session, t, is_read, np.ones(len(t), bool))
     n_read = int(np.count_nonzero(is_read))
     session.stats.readings += n_read
     session.stats.setpoints += len(inputs) - n_read
@@ -147,6 +143,28 @@ def _decided(session: Session, feed: NDArray[np.void], result: RunResult) -> lis
         session._event(e)
     _keep_latest(session, feed, result)
     return []
+
+
+def _stamps(
+    session: Session, t: NDArray[np.float64], esc: NDArray[np.bool_], bus: NDArray[np.bool_]
+) -> None:
+    """The session's newest stamps after ``t`` (``esc``: the readings, ``bus``: the inputs on
+    the bus' clock), as :meth:`Session._seen`, ``_bus`` and ``_esc`` leave them one by one: on
+    arrays, unless the records' clock steps back within the block (a replayed log), where the
+    one-by-one rule (the clocks follow the step) is applied input by input."""
+    step = session._clock_step
+    ahead = np.fmax.accumulate(np.r_[session.t_newest, t])[:-1]
+    if not np.any(t < ahead - step):
+        session.t_newest = _newest(session.t_newest, t)
+        session.t_bus = _newest(session.t_bus, t[bus])
+        session.t_esc = _newest(session.t_esc, t[esc])
+        return
+    for x, on_bus, is_esc in zip(t.tolist(), bus.tolist(), esc.tolist(), strict=True):
+        session._seen(x)
+        if on_bus:
+            session._bus(x)
+        if is_esc:
+            session._esc(x)
 
 
 def _newest(current: float, t: NDArray[np.float64]) -> float:

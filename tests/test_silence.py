@@ -280,7 +280,7 @@ def test_NoBlindnessAfterRecordsClockStep_in_replay(  # noqa: N802
         logger=None,
         observer=Seen(),
     )
-    core.vehicle(sc.vehicle("gap", 0.0, command_known=True)(10.0))  # type: ignore[arg-type]
+    core.vehicle(sc.vehicle("gap", 0.0, command_known=True)(10.0))
     blind = 0
     next_tick = 0.05
     pending: list[EscReading | Setpoint] = []

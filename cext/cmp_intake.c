@@ -143,8 +143,11 @@ static void drop_oldest(cmp_intake *x) {
     x->st.ring_dropped++;
 }
 
-/* the overload state machine for one frame's inputs: 1 if they are to be decided */
-static int fresh(cmp_intake *x, double lag, double now) {
+/* the overload state machine for one frame's inputs: 1 if they are to be decided. cycle: the
+ * frame completes a RawCommand's set-points, or the set-points come from elsewhere: overload
+ * ends only there, so that no motor's first fresh reading is paired with a set-point from
+ * before the overload (command_lost) */
+static int fresh(cmp_intake *x, double lag, double now, int cycle) {
     const cmp_intake_config *c = &x->cfg;
     if (lag > c->lag_limit_s) {
         if (!x->st.overloaded) {
@@ -158,7 +161,9 @@ static int fresh(cmp_intake *x, double lag, double now) {
     }
     if (!x->st.overloaded) return 1;
     if (isnan(x->fresh_since)) x->fresh_since = now;
-    if (now - x->fresh_since < c->hold_s) return 0;
+    /* at a RawCommand, or after twice the hold without one (the commands themselves stopped) */
+    if (now - x->fresh_since < c->hold_s || (!cycle && now - x->fresh_since < 2 * c->hold_s))
+        return 0;
     x->st.overloaded = 0;
     x->st.overload_ended = now;
     x->resume_until = now + c->resume_s;
@@ -219,7 +224,8 @@ static void process(cmp_intake *x, const cmp_can_frame *frames, size_t n, double
         if (t > x->st.t_newest) x->st.t_newest = t;
         const int k = cmp_telem_feed(x->telem, &frames[f], t, ins, src, pwr);
         if (k <= 0) continue;
-        const int take = fresh(x, lag, now);
+        const int cycle = ins[0].kind == CMP_IN_SETPOINT || x->st.source != CMP_SRC_RAW;
+        const int take = fresh(x, lag, now, cycle);
         for (int j = 0; j < k; j++) {
             cmp_input *in = &ins[j];
             if (in->kind == CMP_IN_SETPOINT) {

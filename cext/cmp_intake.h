@@ -14,9 +14,11 @@
  * Overload is a state, not a backlog. A frame read more than lag_limit_s after it was received
  * (its kernel or relay stamp mapped onto the monotonic clock, against the clock when the intake
  * got to it) is stale: nothing it completes is decided, it is counted, and the intake is
- * overloaded. Overload ends once frames have been fresh for hold_s (everything decoded during
- * the hold is dropped too, so each motor's history has a gap longer than the engine's gap limit
- * and its windows start again on fresh data); for resume_s after that, set-points do not judge
+ * overloaded. Overload ends once frames have been fresh for hold_s, at the next RawCommand (or
+ * after twice hold_s without one), so that every motor's first fresh reading pairs with a fresh
+ * set-point; everything decoded during the hold is dropped too, and the engine is told the
+ * stream starts again (cmp_engine_resume: each motor's windows restart on fresh data, no
+ * silence is judged from before the overload); for resume_s after that, set-points do not judge
  * the telemetry timeouts (CMP_IN_SETPOINT_ELSEWHERE), so a motor whose first fresh reading is a
  * few ms behind the first fresh set-point is not taken for a silent one. A full ring drops its
  * oldest slot (counted) rather than block the reader.

@@ -289,3 +289,47 @@ def test_set_points_of_a_source_not_chosen_are_counted_and_dropped(
     d = x.drain()
     assert set(d.inputs["kind"].tolist()) == {0}
     assert d.ignored_setpoints == 40
+
+
+@pytest.mark.parametrize("stall_s", [0.3, 1.0])
+def test_overload_is_reported_within_half_a_second_and_monitoring_is_back_within_one(
+    pipeline_factory: Callable[[], Pipeline], stall_s: float
+) -> None:
+    """The whole service stopped (SIGSTOP, a CPU quota that starves it) for ``stall_s``: the
+    frames it reads afterwards are stale. ``overloaded`` is told at most 0.5 s after the
+    frames went stale (here: at once, when the service runs again), the blind spell is over at
+    most 1 s after relief, and every motor decides again once its restarted windows are full
+    (the detector's own restart after a gap, about 2 s), no action, no motor event."""
+    at = 10.0
+    spells: list[tuple[float, str]] = []
+
+    def watch(sim: SimAircraft) -> None:
+        sim.stall(at, stall_s)
+
+        def look() -> None:
+            now = sim.clock.now()
+            state = sim.core.not_monitoring
+            if not spells or spells[-1][1] != state:
+                spells.append((now, state))
+            if now < at + stall_s + 2.0:
+                sim.clock.call_at(now + 0.01, look)
+
+        sim.clock.call_at(at - 1.0, look)
+
+    sim, seen, core = _fly(pipeline_factory, "c", None, at + stall_s + 3.0, setup=watch)
+    relief = at + stall_s
+    overloaded = [e for e in seen.events if e.kind == "overloaded"]
+    assert len(overloaded) == 1
+    assert overloaded[0].t - relief <= 0.5  # stamped on the intake's clock: the spell's start
+    assert spells[0][1] == ""
+    back = [t for t, s in spells if t > relief and s == ""]
+    assert back, spells
+    assert back[0] - relief <= 1.0, spells
+    assert spells[-1][1] == ""
+    for m, changes in sim.result.states.items():
+        after = [(t, st) for t, st in changes if t > relief]
+        assert [st for _, st in after] == ["starting", "ok"], (m, after)
+        assert after[0][0] - relief <= 0.2  # decided again at once: the windows restart
+        assert after[1][0] - relief <= 2.5  # and full again (the restart after a gap)
+    assert sim.result.actions == []
+    assert not [e for e in seen.events if e.kind in ("telemetry_lost", "fault", "command_lost")]

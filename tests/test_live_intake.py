@@ -316,7 +316,7 @@ def test_overload_is_reported_within_half_a_second_and_monitoring_is_back_within
 
         sim.clock.call_at(at - 1.0, look)
 
-    sim, seen, core = _fly(pipeline_factory, "c", None, at + stall_s + 3.0, setup=watch)
+    sim, seen, _ = _fly(pipeline_factory, "c", None, at + stall_s + 3.0, setup=watch)
     relief = at + stall_s
     overloaded = [e for e in seen.events if e.kind == "overloaded"]
     assert len(overloaded) == 1

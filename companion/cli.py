@@ -36,6 +36,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "the ground station: a live terminal view or a browser dashboard of every vehicle on "
         "an MQTT broker, --once --json for scripts",
     ),
+    "recording": (
+        "companion.io.logs.flight_export:RECORDING",
+        "the flight recorder's files: export a .flight file to the CSV and input log of DESIGN.md",
+    ),
     "replay": (
         "companion.replay.replay_command",
         "a PX4 .ulg, a .tlog, a recording or a directory of them through the live detector: "

@@ -37,13 +37,18 @@ from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Final
+from typing import IO, TYPE_CHECKING, Any, Final
 
 from companion.errors import CompanionError
 from companion.kinds import CONFLICTING_SOURCES, NODE_CHANGED
 from companion.telemetry import EscReading, Setpoint, VehicleState
 
+if TYPE_CHECKING:
+    from companion.io.logs.flight_log import FlightLogReader
+
 FORMAT: Final = "companion-input-log/1"
+FLIGHT_LOG_FORMAT: Final = "companion-input-log/2"
+"""The flight recorder's binary file (:mod:`companion.io.logs.flight_log`)."""
 #: The kinds of the three typed records; :meth:`FlightRecorder.record` may not use them.
 TYPED_KINDS: Final = ("esc", "sp", "veh")
 #: Reserved keys of every record line.
@@ -212,11 +217,12 @@ def _scalar(value: object) -> Scalar:
 # -- reading ------------------------------------------------------------------------------------
 
 
-def read_input_log(path: str | os.PathLike[str]) -> InputLogReader:
+def read_input_log(path: str | os.PathLike[str]) -> InputLogReader | FlightLogReader:
     """Open an input log for reading: iterate it for its records in file order.
 
     Args:
-        path: the ``.inputs.jsonl`` file.
+        path: the ``.inputs.jsonl`` file, or the recorder's ``.flight`` file
+            (``companion-input-log/2``, :mod:`companion.io.logs.flight_log`), read alike.
 
     Returns:
         The reader; its header is read and checked here, before the first record.
@@ -225,7 +231,24 @@ def read_input_log(path: str | os.PathLike[str]) -> InputLogReader:
         InputLogError: the file is missing, unreadable, empty or not an input log. Iterating
             raises it for a malformed line before the last.
     """
-    return InputLogReader(path)
+    p = Path(path)
+    if _format_of(p) == FLIGHT_LOG_FORMAT:  # the recorder's binary file: the same records
+        from companion.io.logs.flight_log import FlightLogReader  # noqa: PLC0415 (a cycle)
+
+        return FlightLogReader(p)
+    return InputLogReader(p)
+
+
+def _format_of(path: Path) -> str | None:
+    """The header's ``format`` if the file starts with one (None: the text reader decides)."""
+    try:
+        with open(path, "rb") as f:
+            first = f.readline(1 << 20)
+        obj = json.loads(first)
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    value = obj.get("format") if isinstance(obj, dict) else None
+    return value if isinstance(value, str) else None
 
 
 class InputLogReader:
@@ -299,39 +322,7 @@ class InputLogReader:
             return self._decode(line)
 
     def _decode(self, line: bytes) -> InputRecord:
-        where = f"{self.path}: line {self.lines}"
-        try:
-            obj = json.loads(line)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise InputLogError(f"{where}: not a JSON record ({exc})") from None
-        if not isinstance(obj, dict):
-            raise InputLogError(f"{where}: not a JSON object")
-        kind = obj.get("k")
-        if not isinstance(kind, str) or not kind:
-            raise InputLogError(f"{where}: no record kind 'k'")
-        g = _Getter(obj, where)
-        if kind == "esc":  # "i" is the motor
-            src = obj.get("src", "")
-            if src not in SOURCE_CHECKS:
-                raise InputLogError(f"{where}: 'src' must be one of {SOURCE_CHECKS[1:]}")
-            return EscReading(
-                g.num("t"), g.integer("i"), g.num("rpm"), g.num("v"), g.num("a"),
-                g.num("degc"), g.integer("err"), g.integer("pwr"), g.num("st"),
-                source_check=src,
-            )  # fmt: skip
-        if kind == "sp":
-            return Setpoint(g.num("t"), g.integer("m"), g.num("u"), g.num("st"))
-        if kind == "veh":
-            return VehicleState(
-                g.num("t"), g.boolean("armed"), g.boolean("air"), g.num("h"), g.num("vz"),
-                g.text("mode"), g.text("hsrc"), g.num("st"),
-                commanded_vertical_speed_m_s=g.num("vzc") if "vzc" in obj else math.nan,
-            )  # fmt: skip
-        fields = {key: value for key, value in obj.items() if key not in RESERVED_KEYS}
-        for key, value in fields.items():
-            if not (isinstance(value, str | float | int | bool) or value is None):
-                raise InputLogError(f"{where}: field {key!r} is not a scalar")
-        return OtherRecord(kind, g.num("t"), fields)
+        return decode_line(line, f"{self.path}: line {self.lines}")
 
     def close(self) -> None:
         """Close the file (idempotent)."""
@@ -347,6 +338,46 @@ class InputLogReader:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def decode_line(line: bytes, where: str) -> InputRecord:
+    """One input-log line's record (``where`` names the file and line in an error).
+
+    Raises:
+        InputLogError: a line that is not a record.
+    """
+    try:
+        obj = json.loads(line)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise InputLogError(f"{where}: not a JSON record ({exc})") from None
+    if not isinstance(obj, dict):
+        raise InputLogError(f"{where}: not a JSON object")
+    kind = obj.get("k")
+    if not isinstance(kind, str) or not kind:
+        raise InputLogError(f"{where}: no record kind 'k'")
+    g = _Getter(obj, where)
+    if kind == "esc":  # "i" is the motor
+        src = obj.get("src", "")
+        if src not in SOURCE_CHECKS:
+            raise InputLogError(f"{where}: 'src' must be one of {SOURCE_CHECKS[1:]}")
+        return EscReading(
+            g.num("t"), g.integer("i"), g.num("rpm"), g.num("v"), g.num("a"),
+            g.num("degc"), g.integer("err"), g.integer("pwr"), g.num("st"),
+            source_check=src,
+        )  # fmt: skip
+    if kind == "sp":
+        return Setpoint(g.num("t"), g.integer("m"), g.num("u"), g.num("st"))
+    if kind == "veh":
+        return VehicleState(
+            g.num("t"), g.boolean("armed"), g.boolean("air"), g.num("h"), g.num("vz"),
+            g.text("mode"), g.text("hsrc"), g.num("st"),
+            commanded_vertical_speed_m_s=g.num("vzc") if "vzc" in obj else math.nan,
+        )  # fmt: skip
+    fields = {key: value for key, value in obj.items() if key not in RESERVED_KEYS}
+    for key, value in fields.items():
+        if not (isinstance(value, str | float | int | bool) or value is None):
+            raise InputLogError(f"{where}: field {key!r} is not a scalar")
+    return OtherRecord(kind, g.num("t"), fields)
 
 
 class _Getter:

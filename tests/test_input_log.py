@@ -17,6 +17,7 @@ from companion.detect.assessment import Assessment
 from companion.detect.calibration import model_fingerprint
 from companion.detect.stream import Pipeline
 from companion.io.logs import input_log
+from companion.io.logs.flight_export import export
 from companion.io.logs.input_log import (
     FORMAT,
     InputLogError,
@@ -34,6 +35,12 @@ NAN, INF = math.nan, math.inf
 
 def wall() -> float:
     return 1_797_000_000.0  # 2026-12-11: a fixed name for the files
+
+
+def text_log(rec: FlightRecorder) -> Path:
+    """The recorder's file exported to the text input log (``companion-input-log/1``), the
+    format these tests hold to; :mod:`tests.test_recorder_block` holds the binary file."""
+    return export(rec.path, rec.path.parent / "text")[1]
 
 
 def records(path: Path) -> list[InputRecord]:
@@ -60,7 +67,7 @@ def test_round_trip_at_full_precision(tmp_path: Path) -> None:
         rec.record("event", 1.25, motor=2, kind="fault", value=0.1 + 0.2, ok=False, why=None)
         numpy_scalars: dict[str, object] = {"f32": np.float32(0.1), "i64": np.int64(7)}
         rec.record("start", 0.0, config="sha256:ab", **numpy_scalars)  # type: ignore[arg-type]
-        log_path = rec.log_path
+        log_path = text_log(rec)
     got = records(log_path)
     assert len(got) == len(written) + 2
     for a, b in zip(written, got, strict=False):
@@ -78,7 +85,7 @@ def test_a_vehicle_line_without_the_commanded_speed_reads_as_unknown(tmp_path: P
     # logs written before the commanded vertical speed was logged ("vzc") still read: NaN
     with FlightRecorder(tmp_path, metadata={"vehicle": "x500"}, clock_wall=wall) as rec:
         rec.vehicle(VehicleState(1.0, True, True, 20.0, -4.0, "POSCTL", "home", 1.0, -4.0))
-        log_path = rec.log_path
+        log_path = text_log(rec)
     text = log_path.read_text()
     assert '"vzc":-4.0' in text
     old = log_path.with_name("old.jsonl")
@@ -97,7 +104,7 @@ def test_header_names_format_versions_and_model(tmp_path: Path) -> None:
         "threshold": 0.25,
     }
     with FlightRecorder(tmp_path, metadata=meta, clock_wall=wall) as rec:
-        path = rec.log_path
+        path = text_log(rec)
     with read_input_log(path) as reader:
         header = reader.header
         assert list(reader) == []
@@ -112,7 +119,7 @@ def write_log(tmp_path: Path, n: int) -> Path:
     with FlightRecorder(tmp_path, metadata={}, clock_wall=wall) as rec:
         for k in range(n):
             rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
-        return rec.log_path
+        return text_log(rec)
 
 
 def test_a_torn_last_line_is_skipped_and_counted(tmp_path: Path) -> None:
@@ -248,14 +255,14 @@ def test_replay_of_the_input_log_reproduces_the_run_exactly(
 ) -> None:
     live_pipe = pipeline_factory()
     meta = {"vehicle": "x500", "model_fingerprint": model_fingerprint(live_pipe.predictor.model)}
-    # small files, so that the flight spans several pairs and replay runs across them
+    # small files, so that the flight spans several files and replay runs across them
     with FlightRecorder(tmp_path, metadata=meta, rotate_mb=0.5, clock_wall=wall) as rec:
         live = list(live_run(live_pipe, flight, rec))
-        pairs = list(rec.files)
-    assert len(pairs) >= 3
+        files = list(rec.files)
+    assert len(files) >= 3
     assert "fault" in {a.state for a in live}
     assert {a.state for a in live} - {"fault", "ok", "starting", "warning"} == set()
-    replayed = list(replay(pipeline_factory(), [lf for _, lf in pairs]))
+    replayed = list(replay(pipeline_factory(), files))
     assert len(replayed) == len(live)
     # every field of every assessment, bit for bit: predictions, errors, statistics, events
     for a, b in zip(live, replayed, strict=True):
@@ -263,8 +270,8 @@ def test_replay_of_the_input_log_reproduces_the_run_exactly(
     # and the states the recorder's CSV holds, at every sample
     csv_states: list[str] = []
     csv_t: list[float] = []
-    for csv, _ in pairs:
-        recording = read_recording(csv)
+    for f in files:
+        recording = read_recording(export(f, tmp_path / "text")[0])
         assert recording.skipped == 0
         csv_states += list(recording["state"])
         csv_t += list(recording["t"])

@@ -1,24 +1,29 @@
-"""The flight recorder: the DESIGN.md CSV with predictions, errors and states, and beside it
-the input log at full precision from which replay reproduces the run (docs/recorder.md has
-the naming, rotation, retention and error rules in full).
+"""The flight recorder: every input of the Pipeline at full precision (from which replay
+reproduces the run) and every assessment (the DESIGN.md CSV's rows: predictions, errors,
+states), in one binary file per stretch of a power-on (:mod:`companion.io.logs.flight_log`,
+``companion-input-log/2``; ``companion recording export`` turns it into the CSV and the text
+input log). docs/recorder.md has the naming, rotation, retention and error rules in full.
 
-One power-on (one service start) is one :class:`FlightRecorder`, writing pairs of files
-``20261217T061500Z-000-5e554a4e.csv`` and ``....inputs.jsonl`` (UTC start, sequence number,
-boot id), a new pair past ``rotate_mb``, the oldest pairs deleted past ``keep_mb``.
+One power-on (one service start) is one :class:`FlightRecorder`, writing files
+``20261217T061500Z-000-5e554a4e.flight`` (UTC start, sequence number, boot id), a new one past
+``rotate_mb``, the oldest deleted past ``keep_mb``.
 
-- Crash safety: every line is written whole and flushed to the OS, so ``kill -9`` loses at
-  most the line being written, and both readers skip a torn last line.
+- The live path hands it a block at a time (:meth:`FlightRecorder.block`: the engine's input
+  and assessment records as they are, one ``writev``); the per-record methods write the same
+  file (a chunk each), so there is one format.
+- Crash safety: every chunk is written whole to the OS before the call returns (no fsync), so
+  ``kill -9`` loses at most the chunk being written, and the reader skips a torn last chunk.
 - Errors: a full disk, a vanished directory or any other I/O error never reaches the caller.
-  Each file counts its errors, logs the first of an episode and its end, drops lines while it
-  fails and tries again at most once per ``retry_s``. A line that failed half-written is cut
-  off before the next one (input log) or completed by the CSV writer's buffer, so a file never
-  holds a torn line anywhere but at its end.
+  The file counts its errors, logs the first of an episode and its end, drops records while it
+  fails and tries again at most once per ``retry_s``. A chunk that failed half-written is cut
+  off before the next one, so a file never holds a torn chunk anywhere but at its end.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import operator
 import os
 import re
 import time
@@ -27,13 +32,24 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Final
 
+import numpy as np
+from numpy.typing import NDArray
+
 from companion.detect.assessment import Assessment
+from companion.detect.engine import (
+    ASSESSMENT_DTYPE,
+    CONFLICT,
+    HAS_ERROR_COUNT,
+    INPUT_DTYPE,
+    NODE_CHANGED_FLAG,
+    READING,
+    SETPOINT,
+    SETPOINT_ELSEWHERE,
+)
 from companion.errors import CompanionError
-from companion.io.logs import input_log
+from companion.io.logs import flight_log, input_log
 from companion.io.logs.input_log import Scalar
-from companion.io.logs.recording import DECIMALS, RecordingError
-from companion.io.logs.recording_writer import RecordingWriter
-from companion.kinds import RecorderState
+from companion.kinds import STATES, RecorderState
 from companion.service.logs import log_fields
 from companion.service.recorder_files import LineFile, WriteGuard
 from companion.telemetry import EscReading, Setpoint, VehicleState
@@ -42,19 +58,28 @@ log = logging.getLogger("companion.recorder")
 
 MB: Final = 1_000_000
 #: The recorder's file names: stamp, sequence number, boot id, extension.
-NAME_PATTERN: Final = re.compile(r"(\d{8}T\d{6}Z)-(\d{3,})-([0-9a-z]+)\.(csv|inputs\.jsonl)\Z")
-CSV_SUFFIX: Final = ".csv"
-LOG_SUFFIX: Final = ".inputs.jsonl"
+#: (.csv and .inputs.jsonl: the pairs earlier versions wrote, which retention still counts)
+NAME_PATTERN: Final = re.compile(
+    r"(\d{8}T\d{6}Z)-(\d{3,})-([0-9a-z]+)\.(flight|csv|inputs\.jsonl)\Z"
+)
+SUFFIX: Final = ".flight"
 #: Metadata keys the recorder writes itself.
 OWN_KEYS: Final = ("format", "seq", "boot_id", "started_utc", "input_log")
 _KEY: Final = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]*\Z")
 _FORBIDDEN_TEXT: Final = re.compile(r"[,\"\r\n\x00]")
-# RecordingWriter refuses |x| >= 1e17 / 10**decimals (its fixed-point bound); a decade below
-# it, a value is written as the infinity of its sign instead (a garbage frame's rpm, say):
-# the CSV keeps its row, the input log the exact value.
-_LIMITS: Final = tuple((name, 1e16 / 10.0**d) for name, d in DECIMALS.items())
-# the CSV's size is looked at every this many rows (rotation may overshoot by as many rows)
-_STAT_EVERY: Final = 32
+CODES: Final = {
+    "reading": READING,
+    "setpoint": SETPOINT,
+    "setpoint_elsewhere": SETPOINT_ELSEWHERE,
+    "conflict": CONFLICT,
+    "node_changed": NODE_CHANGED_FLAG,
+    "error_count": HAS_ERROR_COUNT,
+}
+"""The engine's input kinds and flag bits, written into every file's header."""
+# by input kind: 1 a reading, 0 a set-point, -1 what a block may not hold
+_KIND_CLASS: Final = np.full(max(READING, SETPOINT, SETPOINT_ELSEWHERE) + 2, -1, np.int8)
+_KIND_CLASS[[SETPOINT, SETPOINT_ELSEWHERE]] = 0
+_KIND_CLASS[READING] = 1
 _BOOT_ID: Final = Path("/proc/sys/kernel/random/boot_id")
 
 
@@ -94,20 +119,20 @@ def _text(value: str) -> str:
 
 
 class FlightRecorder:
-    """The CSV and the input log of one power-on (module docstring).
+    """The flight log of one power-on (module docstring).
 
     Args:
         directory: where the files go (created if missing).
-        metadata: ``# key: value`` lines of every CSV and the input log header's
-            ``metadata``: source, vehicle, model, ``model_fingerprint`` (also the header's
-            own field), the configuration's fingerprint. Keys are identifiers; values str, int
-            or float; :data:`OWN_KEYS` are the recorder's.
-        rotate_mb: MB (10^6 bytes) of a CSV and input-log pair before the next pair is started.
-        keep_mb: MB of recorder files kept in ``directory``; the oldest pairs beyond it are
-            deleted (the current pair never is).
+        metadata: the header's ``metadata`` (and so the exported CSV's ``# key: value``
+            lines): source, vehicle, model, ``model_fingerprint`` (also the header's own
+            field), the configuration's fingerprint. Keys are identifiers; values str, int or
+            float; :data:`OWN_KEYS` are the recorder's.
+        rotate_mb: MB (10^6 bytes) of a file before the next one is started.
+        keep_mb: MB of recorder files kept in ``directory``; the oldest beyond it are deleted
+            (the current file never is).
         clock_wall: wall time (s since the epoch) for the file names.
         clock: monotonic time (s) for the retry interval.
-        retry_s: s between attempts while a file fails.
+        retry_s: s between attempts while the file fails.
 
     Raises:
         RecorderError: ``rotate_mb`` not > 0, ``keep_mb`` below ``rotate_mb``, ``retry_s`` not
@@ -141,20 +166,17 @@ class FlightRecorder:
         self.boot_id = boot_id()
         self.started_utc = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock_wall()))
         self.seq = self._first_seq()
-        self.files: list[tuple[Path, Path]] = []
-        """Every pair started, in order (a pair's files exist once written to)."""
+        self.files: list[Path] = []
+        """Every file started, in order (a file exists once written to)."""
         self.on_health: Callable[[bool, str], None] | None = None
         """Called when the recorder starts failing (True, what and why) and when it writes
         again (False, a summary): the service turns each into one STATUSTEXT. Set it with
         :meth:`watch_health`, which also reports a failure of the constructor's own opening."""
         self._failing = False
-        self._csv_guard = WriteGuard("CSV recording", clock, retry_s, self._health_changed)
-        self._log_guard = WriteGuard("input log", clock, retry_s, self._health_changed)
-        self._csv: RecordingWriter | None = None
+        self._guard = WriteGuard("flight log", clock, retry_s, self._health_changed)
         self._log: LineFile | None = None
-        self._csv_size = 0
-        self._csv_tried = self._log_tried = False  # this pair's file was attempted before
-        self._closed_bytes = 0  # bytes of the pairs closed so far
+        self._tried = False  # this file was attempted before
+        self._closed_bytes = 0  # bytes of the files closed so far
         self._error_counts: dict[int, int] = {}
         self.rows = 0
         self.records = 0
@@ -163,9 +185,8 @@ class FlightRecorder:
         self.delete_errors = 0
         self._created = 0
         self._closed = False
-        self._start_pair()
-        self._open_csv()
-        self._open_log()
+        self._start_file()
+        self._open()
         self._retention()
 
     # -- naming ---------------------------------------------------------------------------------
@@ -186,67 +207,89 @@ class FlightRecorder:
         ]
         return max(seqs, default=-1) + 1
 
-    def _start_pair(self) -> None:
-        stem = self._stem(self.seq)
-        self.csv_path = self.directory / (stem + CSV_SUFFIX)
-        self.log_path = self.directory / (stem + LOG_SUFFIX)
-        self.files.append((self.csv_path, self.log_path))
-        self._csv_tried = self._log_tried = False
-        self._csv_size = 0
+    def _start_file(self) -> None:
+        self.path = self.directory / (self._stem(self.seq) + SUFFIX)
+        self.files.append(self.path)
+        self._tried = False
 
-    def _pair_metadata(self) -> dict[str, str | float]:
+    def _file_metadata(self) -> dict[str, str | float]:
         return {
             "source": "live",
             **self.metadata,
             "seq": self.seq,
             "boot_id": self.boot_id,
             "started_utc": self.started_utc,
-            "input_log": self.log_path.name,
         }
 
-    # -- opening --------------------------------------------------------------------------------
-
-    def _open_csv(self) -> bool:
-        """Create this pair's CSV if it is not open; False (counted) if it cannot be."""
-        if self._csv is not None:
-            return True
-        overwrite, self._csv_tried = self._csv_tried, True  # our own earlier, failed attempt
-        try:
-            self.directory.mkdir(parents=True, exist_ok=True)
-            self._csv = RecordingWriter(
-                self.csv_path, self._pair_metadata(), predictions=True, overwrite=overwrite
-            )
-            self._csv_size = self._stat(self.csv_path, 0)
-            self._created += 1
-        except (OSError, RecordingError) as exc:
-            self._csv_guard.failed(self.csv_path, exc)
-            return False
-        return True
-
-    def _open_log(self) -> bool:
+    def _open(self) -> bool:
+        """Create this file if it is not open; False (counted) if it cannot be."""
         if self._log is not None:
             return True
-        overwrite, self._log_tried = self._log_tried, True
-        header = input_log.header_line(
-            self._pair_metadata(), str(self.metadata.get("model_fingerprint", ""))
+        overwrite, self._tried = self._tried, True  # our own earlier, failed attempt
+        header = flight_log.header_line(
+            self._file_metadata(),
+            str(self.metadata.get("model_fingerprint", "")),
+            input_dtype=INPUT_DTYPE,
+            assessment_dtype=ASSESSMENT_DTYPE,
+            codes=CODES,
+            states=STATES,
         )
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            self._log = LineFile(self.log_path, header, overwrite=overwrite)
+            self._log = LineFile(self.path, header, overwrite=overwrite)
             self._created += 1
         except OSError as exc:
-            self._log_guard.failed(self.log_path, exc)
+            self._guard.failed(self.path, exc)
             return False
         return True
 
-    @staticmethod
-    def _stat(path: Path, default: int) -> int:
-        try:
-            return path.stat().st_size
-        except OSError:
-            return default
-
     # -- writing --------------------------------------------------------------------------------
+
+    def block(
+        self,
+        inputs: NDArray[np.void],
+        source_t: NDArray[np.float64],
+        power_pct: NDArray[np.int32],
+        assessments: NDArray[np.void],
+    ) -> None:
+        """A block of the live path, as one chunk (one ``writev``): what :meth:`reading`,
+        :meth:`setpoint` and :meth:`assessment` would have recorded of it, the records as the
+        engine holds them.
+
+        Args:
+            inputs: ``INPUT_DTYPE`` records, readings (``READING``) and set-points
+                (``SETPOINT``, ``SETPOINT_ELSEWHERE``) in arrival order; a reading's flags
+                carry its source check (``CONFLICT``, ``NODE_CHANGED_FLAG``).
+            source_t: s, each input's source stamp (the interface's own).
+            power_pct: each input's power rating (%; -1 for a set-point).
+            assessments: ``ASSESSMENT_DTYPE``, one per reading of ``inputs``, in order.
+
+        Raises:
+            RecorderError: arrays of the wrong dtype or lengths, or an input of another kind
+                (programming errors, raised at once). I/O errors are counted, never raised.
+        """
+        n, m = len(inputs), len(assessments)
+        if inputs.dtype != INPUT_DTYPE or assessments.dtype != ASSESSMENT_DTYPE:
+            raise RecorderError("recorder block: inputs INPUT_DTYPE, assessments ASSESSMENT_DTYPE")
+        st = np.ascontiguousarray(source_t, "<f8")
+        pwr = np.ascontiguousarray(power_pct, "<i4")
+        if st.shape != (n,) or pwr.shape != (n,):
+            raise RecorderError(
+                f"recorder block: {n} inputs, {st.shape} stamps, {pwr.shape} powers"
+            )
+        kind = inputs["kind"]
+        cls = _KIND_CLASS[np.clip(kind, -1, len(_KIND_CLASS) - 1)]
+        n_read = int(np.count_nonzero(cls == 1))
+        if n_read + int(np.count_nonzero(cls == 0)) != n:
+            raise RecorderError("recorder block: readings and set-points only")
+        if m != n_read:
+            raise RecorderError(f"recorder block: {m} assessments for {n_read} readings")
+        if not n or not self._gate(n + m):
+            return
+        parts = [np.ascontiguousarray(inputs), st, pwr, np.ascontiguousarray(assessments)]
+        if self._write(flight_log.chunk(flight_log.BLOCK, n, m, parts), n + m):
+            self.records += n
+            self.rows += m
 
     def assessment(self, a: Assessment, *, label: str = "", error_count: int | None = None) -> None:
         """One CSV row: the reading, its set-point and age, the predictions, errors and state.
@@ -257,7 +300,7 @@ class FlightRecorder:
             error_count: the ESC's error counter; default: that of the newest reading of ESC
                 ``a.motor`` given to :meth:`reading` (0 before any).
         """
-        if not self._gate(self._csv_guard):
+        if not self._gate():
             return
         if error_count is None:
             error_count = self._error_counts.get(a.motor, 0)
@@ -269,7 +312,7 @@ class FlightRecorder:
             "voltage": a.measured[1],
             "current": a.measured[2],
             "temperature": a.measured[3],
-            "error_count": int(error_count),
+            "error_count": error_count,
             "label": _text(label),
             "setpoint_age": a.setpoint_age,
             "rpm_hat": a.predicted[0],
@@ -281,26 +324,17 @@ class FlightRecorder:
             "e_temp": a.errors[2],
             "state": _text(a.state),
         }
-        for name, limit in _LIMITS:
-            v = values[name]
-            if abs(v) >= limit:  # False for NaN
-                values[name] = math.copysign(math.inf, v)
-        if not self._open_csv():
-            return
-        assert self._csv is not None
         try:
-            self._csv.write_row(**values)
-        except OSError as exc:
-            self._csv_guard.failed(self.csv_path, exc)
-            return
-        except RecordingError as exc:  # a value the format cannot hold: this row only
+            for key in flight_log.ROW_FLOATS:
+                values[key] = float(values[key])
+            for key in ("motor", "error_count"):
+                values[key] = operator.index(values[key])
+            parts = flight_log.row_chunk(values)
+        except (TypeError, ValueError) as exc:  # a value of the wrong type: this row only
             self._reject(exc)
             return
-        self._csv_guard.succeeded(self.csv_path)
-        self.rows += 1
-        if self.rows % _STAT_EVERY == 0:
-            self._csv_size = self._stat(self.csv_path, self._csv_size)
-            self._maybe_rotate()
+        if self._write(parts):
+            self.rows += 1
 
     def reading(self, r: EscReading) -> None:
         """An ESC reading to the input log (every field, both stamps, full precision)."""
@@ -333,39 +367,42 @@ class FlightRecorder:
             line = input_log.other_line(kind, t, fields)
         except (input_log.InputLogError, TypeError) as exc:
             raise RecorderError(f"recorder record {kind!r}: {exc}") from None
-        self._write_log(line)
+        if self._gate() and self._write(flight_log.lines_chunk([line])):
+            self.records += 1
 
-    def _gate(self, guard: WriteGuard) -> bool:
-        """Whether to try writing now (a closed recorder or a failing file drops the line)."""
+    def _gate(self, count: int = 1) -> bool:
+        """Whether to try writing now (a closed recorder or a failing file drops it)."""
         if self._closed:
-            guard.drop()
+            self._guard.drop(count)
             return False
-        return guard.allowed()
+        return self._guard.allowed(count)
 
     def _line(self, make: Callable[[Any], bytes], obj: object) -> None:
-        if not self._gate(self._log_guard):
+        if not self._gate():
             return
         try:
             line = make(obj)
         except (TypeError, ValueError) as exc:  # a field of the wrong type: this record only
             self._reject(exc)
             return
-        self._write_log(line, checked=True)
+        if self._write(flight_log.lines_chunk([line])):
+            self.records += 1
 
-    def _write_log(self, line: bytes, *, checked: bool = False) -> None:
-        if not checked and not self._gate(self._log_guard):
-            return
-        if not self._open_log():
-            return
+    def _write(self, parts: list[Any], count: int = 1) -> bool:
+        """One chunk to the file (True), or counted as ``count`` records dropped (False)."""
+        if not self._open():
+            self._guard.drop(count - 1)  # the failed opening counted one
+            return False
         assert self._log is not None
         try:
-            self._log.write(line)
+            self._log.write(parts)
         except OSError as exc:
-            self._log_guard.failed(self.log_path, exc)
-            return
-        self._log_guard.succeeded(self.log_path)
-        self.records += 1
-        self._maybe_rotate()
+            self._guard.failed(self.path, exc, count)
+            return False
+        self._guard.succeeded(self.path)
+        if self._log.size >= self.rotate_bytes:
+            self._rotate()
+        return True
 
     def _reject(self, exc: Exception) -> None:
         self.rejected += 1
@@ -379,35 +416,18 @@ class FlightRecorder:
 
     # -- rotation and retention -----------------------------------------------------------------
 
-    def _pair_bytes(self) -> int:
-        return self._csv_size + (self._log.size if self._log is not None else 0)
+    def _rotate(self) -> None:
+        self._close_file()
+        self.seq += 1
+        self._start_file()
+        self._open()
+        self._retention()
 
-    def _refresh_csv_size(self) -> None:
-        if self._csv is not None:
-            self._csv_size = self._stat(self.csv_path, self._csv_size)
-
-    def _maybe_rotate(self) -> None:
-        if self._pair_bytes() >= self.rotate_bytes:
-            self._close_pair()
-            self.seq += 1
-            self._start_pair()
-            self._open_csv()
-            self._open_log()
-            self._retention()
-
-    def _close_pair(self) -> None:
-        self._refresh_csv_size()
-        self._closed_bytes += self._pair_bytes()
-        if self._csv is not None:
-            csv, self._csv = self._csv, None
-            try:
-                csv.close()
-            except OSError as exc:  # the buffer's last bytes could not be written
-                self._csv_guard.failed(self.csv_path, exc)
+    def _close_file(self) -> None:
         if self._log is not None:
             lf, self._log = self._log, None
+            self._closed_bytes += lf.size
             lf.close()
-        self._csv_size = 0
 
     def _retention(self) -> None:
         """Delete the least recently written pairs beyond ``keep_mb`` (never the current)."""
@@ -427,7 +447,7 @@ class FlightRecorder:
             stem = p.name[: m.end(3)]
             pairs.setdefault(stem, []).append((p, st.st_size, st.st_mtime))
         total = sum(size for files in pairs.values() for _, size, _ in files)
-        current = self.csv_path.name[: -len(CSV_SUFFIX)]
+        current = self.path.name[: -len(SUFFIX)]
         oldest = sorted(
             (max(mtime for _, _, mtime in files), stem)
             for stem, files in pairs.items()
@@ -458,9 +478,9 @@ class FlightRecorder:
     # -- the rest -------------------------------------------------------------------------------
 
     def sync(self) -> None:
-        """fsync the current pair (blocking, never raises): what a power cut could otherwise
-        lose. Safe to call from another thread: it opens the files by name."""
-        for path in (self.csv_path, self.log_path):
+        """fsync the current file (blocking, never raises): what a power cut could otherwise
+        lose. Safe to call from another thread: it opens the file by name."""
+        for path in (self.path,):
             try:
                 fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
             except OSError:
@@ -474,18 +494,17 @@ class FlightRecorder:
 
     @property
     def stats(self) -> dict[str, int]:
-        """Counters: ``rows`` (CSV), ``records`` (input log lines), ``bytes`` (written, the
-        files' headers included), ``files`` (created), ``write_errors``, ``dropped`` (lines
-        lost to errors), ``rejected`` (records the format could not hold), ``deleted``
+        """Counters: ``rows`` (assessments: the CSV's rows), ``records`` (inputs and other
+        records), ``bytes`` (written, the files' headers included), ``files`` (created),
+        ``write_errors``, ``dropped`` (records and rows lost to errors), ``rejected`` (records the format could not hold), ``deleted``
         (files removed by retention), ``delete_errors``."""
-        self._refresh_csv_size()
         return {
             "rows": self.rows,
             "records": self.records,
-            "bytes": self._closed_bytes + self._pair_bytes(),
+            "bytes": self._closed_bytes + (0 if self._log is None else self._log.size),
             "files": self._created,
-            "write_errors": self._csv_guard.errors + self._log_guard.errors,
-            "dropped": self._csv_guard.dropped + self._log_guard.dropped,
+            "write_errors": self._guard.errors,
+            "dropped": self._guard.dropped,
             "rejected": self.rejected,
             "deleted": self.deleted,
             "delete_errors": self.delete_errors,
@@ -515,7 +534,7 @@ class FlightRecorder:
         }
 
     def _failing_guard(self) -> WriteGuard | None:
-        return next((g for g in (self._csv_guard, self._log_guard) if g.failing), None)
+        return self._guard if self._guard.failing else None
 
     def watch_health(self, callback: Callable[[bool, str], None]) -> None:
         """Set :attr:`on_health`; if the recorder is failing already (the card was not
@@ -556,7 +575,7 @@ class FlightRecorder:
         """Close the current pair (idempotent); lines given afterwards are dropped and
         counted."""
         if not self._closed:
-            self._close_pair()
+            self._close_file()
             self._closed = True
 
     def __enter__(self) -> FlightRecorder:

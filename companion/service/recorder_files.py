@@ -1,7 +1,7 @@
-"""The recorder's two files' disk writes, which may fail at any time (a full disk, a vanished
+"""The recorder's disk writes, which may fail at any time (a full disk, a vanished
 directory): :class:`WriteGuard` counts a file's errors, logs the first of an episode and its
-end and holds off retrying for ``retry_s``; :class:`LineFile` appends whole lines and cuts off
-one that failed half-written, so a file never holds a torn line anywhere but at its end
+end and holds off retrying for ``retry_s``; :class:`LineFile` appends whole lines (or chunks)
+and cuts off one that failed half-written, so a file never holds a torn record anywhere but at its end
 (docs/recorder.md, "Errors")."""
 
 from __future__ import annotations
@@ -10,10 +10,14 @@ import contextlib
 import logging
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from companion.service.logs import log_fields
+
+Buffer = Any
+"""bytes or any contiguous buffer (a NumPy array)."""
 
 log = logging.getLogger("companion.recorder")  # the recorder's logger: its messages are its own
 
@@ -43,20 +47,22 @@ class WriteGuard:
         self._episode_errors = 0
         self._episode_dropped = 0
 
-    def allowed(self) -> bool:
+    def allowed(self, count: int = 1) -> bool:
+        """Whether to try now; if not, ``count`` records are dropped."""
         if self.failing and self.clock() < self.retry_at:
-            self.drop()
+            self.drop(count)
             return False
         return True
 
-    def drop(self) -> None:
-        self.dropped += 1
-        self._episode_dropped += 1
+    def drop(self, count: int = 1) -> None:
+        self.dropped += count
+        self._episode_dropped += count
 
-    def failed(self, path: Path, exc: BaseException) -> None:
+    def failed(self, path: Path, exc: BaseException, count: int = 1) -> None:
+        """A write of ``count`` records failed (they are dropped)."""
         self.errors += 1
         self._episode_errors += 1
-        self.drop()
+        self.drop(count)
         self.retry_at = self.clock() + self.retry_s
         if not self.failing:
             self.failing = True
@@ -110,21 +116,27 @@ class LineFile:
             self._fd = -1
             raise
 
-    def write(self, data: bytes) -> None:
-        """Write ``data`` (whole lines) or raise OSError having written none of it."""
+    def write(self, data: bytes | Sequence[Buffer]) -> None:
+        """Write ``data`` (whole lines or chunks: bytes, or buffers written as one ``writev``)
+        or raise OSError having written none of it."""
         if self._fd < 0:
             raise OSError(f"{self.path}: closed")
         if self._dirty:
             os.ftruncate(self._fd, self.size)
             self._dirty = False
-        view, done = memoryview(data), 0
+        parts: Sequence[Buffer] = (data,) if isinstance(data, bytes) else data
+        total = sum(memoryview(p).nbytes for p in parts)
+        done = 0
         try:
-            while done < len(data):
-                done += os.write(self._fd, view[done:])
+            done = os.writev(self._fd, parts)
+            if done < total:  # a short write (a signal, a nearly full disk): the rest in turn
+                rest = memoryview(b"".join(memoryview(p).cast("B") for p in parts))
+                while done < total:
+                    done += os.write(self._fd, rest[done:])
         except OSError:
             self._dirty = done > 0
             raise
-        self.size += len(data)
+        self.size += total
 
     def close(self) -> None:
         if self._fd >= 0:

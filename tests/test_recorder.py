@@ -1,5 +1,6 @@
-"""The flight recorder: naming, CSV rows readable by the recording reader, every line flushed,
-rotation and retention, kill -9, and I/O errors that never stop the caller."""
+"""The flight recorder: naming, CSV rows (exported) readable by the recording reader, every
+record handed to the OS as it is given, rotation and retention, kill -9, and I/O errors that
+never stop the caller. The block path's own tests: tests/test_recorder_block.py."""
 
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ import numpy as np
 import pytest
 
 from companion.detect.assessment import Assessment, Event
+from companion.io.logs.flight_export import export
+from companion.io.logs.flight_log import FlightLogReader
 from companion.io.logs.input_log import read_input_log
 from companion.io.logs.recording import read_recording
 from companion.service.recorder import NAME_PATTERN, FlightRecorder, RecorderError
@@ -59,23 +62,27 @@ def assessment(k: int, motor: int = 0, state: str = "ok") -> Assessment:
     )
 
 
-def data_lines(path: Path) -> list[bytes]:
-    """Complete lines after the header (CSV) or the header line (input log)."""
-    lines = path.read_bytes().split(b"\n")[:-1]
-    if path.suffix == ".csv":
-        header = next(i for i, line in enumerate(lines) if line.startswith(b"t,"))
-        return lines[header + 1 :]
-    return lines[1:]
+def rows_of(path: Path) -> dict[str, np.ndarray]:
+    """The CSV rows a flight log holds, as columns (the values exact: no CSV rounding)."""
+    with FlightLogReader(path) as reader:
+        parts = list(reader.rows())
+    if not parts:
+        return {"t": np.zeros(0)}
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def records_of(path: Path) -> list[object]:
+    with read_input_log(path) as reader:
+        return list(reader)
 
 
 def test_files_are_named_per_power_on_and_rows_read_back(tmp_path: Path) -> None:
     meta = {"vehicle": "x500", "model": "x500_v1", "model_fingerprint": "ab" * 32}
     with FlightRecorder(tmp_path / "rec", metadata=meta, clock_wall=wall) as rec:
-        csv, log = rec.csv_path, rec.log_path
-        assert re.fullmatch("20261211T144000Z-000-[0-9a-z]{8}\\.csv", csv.name)
-        assert log.name == csv.name.removesuffix(".csv") + ".inputs.jsonl"
-        assert NAME_PATTERN.match(csv.name)
-        assert NAME_PATTERN.match(log.name)
+        path = rec.path
+        assert re.fullmatch("20261211T144000Z-000-[0-9a-z]{8}\\.flight", path.name)
+        assert NAME_PATTERN.match(path.name)
+        assert rec.files == [path]
         rec.reading(EscReading(0.0, 1, 6000.0, 16.0, 4.2, 31.5, 7, 50))
         for k in range(10):
             rec.assessment(assessment(k, k % 2), label="T")
@@ -86,9 +93,15 @@ def test_files_are_named_per_power_on_and_rows_read_back(tmp_path: Path) -> None
         rec.assessment(garbage, label="a,b")
         stats = rec.stats
     assert stats["rows"] == 11
-    assert stats["files"] == 2
-    assert stats["bytes"] == csv.stat().st_size + log.stat().st_size
+    assert stats["files"] == 1
+    assert stats["bytes"] == path.stat().st_size
     assert stats["write_errors"] == stats["dropped"] == 0
+    csv, log, skipped = export(path, tmp_path / "out")
+    assert (csv.name, log.name, skipped) == (
+        path.name.replace(".flight", ".csv"),
+        path.name.replace(".flight", ".inputs.jsonl"),
+        0,
+    )
     r = read_recording(csv)
     assert len(r) == 11
     assert r.has_predictions
@@ -112,21 +125,23 @@ def test_files_are_named_per_power_on_and_rows_read_back(tmp_path: Path) -> None
     assert r["label"][10] == "a_b"
 
 
-def test_every_line_is_flushed_as_it_is_written(tmp_path: Path) -> None:
+def test_every_record_is_written_as_it_is_given(tmp_path: Path) -> None:
     with FlightRecorder(tmp_path, metadata={}, clock_wall=wall) as rec:
         for k in range(50):
             rec.assessment(assessment(k))
             rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
             rec.record("event", k * 0.01, motor=0, kind="warning")
-            # read while the recorder holds the files open: everything is there already
-            assert len(data_lines(rec.csv_path)) == k + 1
-            assert len(data_lines(rec.log_path)) == 2 * (k + 1)
-        assert len(read_recording(rec.csv_path)) == 50
-        with read_input_log(rec.log_path) as reader:
+            # read while the recorder holds the file open: everything is there already
+            assert len(rows_of(rec.path)["t"]) == k + 1
+            assert len(records_of(rec.path)) == 2 * (k + 1)
+        with FlightLogReader(rec.path) as reader:
             assert len(list(reader)) == 100
+            assert reader.skipped == 0
+            assert reader.chunks == 150  # one chunk per call: nothing held back
+        assert len(read_recording(export(rec.path, tmp_path / "out")[0])) == 50
 
 
-def test_rotation_starts_numbered_pairs_with_the_metadata_repeated(tmp_path: Path) -> None:
+def test_rotation_starts_numbered_files_with_the_metadata_repeated(tmp_path: Path) -> None:
     n = 3000
     with FlightRecorder(
         tmp_path, metadata={"vehicle": "x500"}, rotate_mb=0.1, clock_wall=wall
@@ -134,60 +149,68 @@ def test_rotation_starts_numbered_pairs_with_the_metadata_repeated(tmp_path: Pat
         for k in range(n):
             rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
             rec.assessment(assessment(k))
-        pairs = list(rec.files)
+        files = list(rec.files)
         stats = rec.stats
-    assert len(pairs) >= 4
+    assert len(files) >= 4
     total_rows, total_records = 0, 0
-    for seq, (csv, log) in enumerate(pairs):
-        assert f"-{seq:03d}-" in csv.name
-        # a pair ends at the first check past 0.1 MB: the CSV is looked at every 32 rows
-        assert csv.stat().st_size + log.stat().st_size < 0.1e6 + 32 * 200
-        r = read_recording(csv)
+    for seq, path in enumerate(files):
+        assert f"-{seq:03d}-" in path.name
+        # a file ends at the first chunk past 0.1 MB (the size is looked at after each one)
+        assert path.stat().st_size < 0.1e6 + 256
+        r = read_recording(export(path, tmp_path / "out")[0])
         assert r.metadata["seq"] == seq
         assert r.metadata["vehicle"] == "x500"
         total_rows += len(r)
-        with read_input_log(log) as reader:
+        with read_input_log(path) as reader:
             assert reader.header["metadata"]["seq"] == seq
             assert reader.header["metadata"]["vehicle"] == "x500"
             total_records += sum(1 for _ in reader)
     assert total_rows == total_records == n
-    assert stats["files"] == 2 * len(pairs)
-    assert stats["bytes"] == sum(p.stat().st_size for pair in pairs for p in pair)
+    assert stats["files"] == len(files)
+    assert stats["bytes"] == sum(p.stat().st_size for p in files)
 
 
-def fake_pair(directory: Path, stamp: str, size: int, mtime: float) -> list[Path]:
-    paths = [directory / f"{stamp}-000-0badb00t{suffix}" for suffix in (".csv", ".inputs.jsonl")]
+def fake_recording(directory: Path, stamp: str, mtime: float, *, pair: bool) -> list[Path]:
+    """0.4 MB of an old power-on: a CSV and input-log pair (what the recorder wrote before
+    its files went binary) or a .flight file."""
+    suffixes = (".csv", ".inputs.jsonl") if pair else (".flight",)
+    paths = [directory / f"{stamp}-000-0badb00t{suffix}" for suffix in suffixes]
     for p in paths:
-        p.write_bytes(b"x" * size)
+        p.write_bytes(b"x" * (400_000 // len(paths)))
         os.utime(p, (mtime, mtime))
     return paths
 
 
-def test_retention_deletes_the_oldest_pairs_never_the_current(tmp_path: Path) -> None:
+def test_retention_deletes_the_oldest_files_never_the_current(tmp_path: Path) -> None:
     old = [
-        fake_pair(tmp_path, f"2026010{d}T000000Z", 200_000, WALL - 86_400 * (10 - d))
+        fake_recording(
+            tmp_path, f"2026010{d}T000000Z", WALL - 86_400 * (10 - d), pair=d in (1, 3, 4)
+        )
         for d in range(1, 6)
     ]  # five old power-ons, 0.4 MB each, the first the least recently written
     unrelated = tmp_path / "notes.txt"
     unrelated.write_bytes(b"y" * 3_000_000)
     with FlightRecorder(tmp_path, metadata={}, keep_mb=1.0, rotate_mb=0.2, clock_wall=wall) as rec:
-        # at start: 2 MB of old pairs and a new pair, 1 MB kept: the three oldest go
-        assert [all(p.exists() for p in pair) for pair in old] == [False] * 3 + [True] * 2
-        for k in range(10_000):  # about 1.7 MB
+        # at start: 2 MB of old recordings and a new file, 1 MB kept: the three oldest go,
+        # a pair as a whole
+        assert [all(p.exists() for p in rec_) for rec_ in old] == [False] * 3 + [True] * 2
+        assert not any(p.exists() for rec_ in old[:3] for p in rec_)
+        for k in range(10_000):  # about 2.7 MB
             rec.assessment(assessment(k))
             rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
-        current = [rec.csv_path, rec.log_path]
+        current = rec.path
         stats = rec.stats
-    assert all(p.exists() for p in current)
+    assert current.exists()
     assert unrelated.exists()  # not the recorder's: never touched
     kept = [p for p in tmp_path.iterdir() if NAME_PATTERN.match(p.name)]
-    assert sum(p.stat().st_size for p in kept) <= 1_000_000 + 200_000  # + the pair filling up
-    assert not any(p.exists() for pair in old for p in pair)
+    assert sum(p.stat().st_size for p in kept) <= 1_000_000 + 200_000  # + the file filling up
+    assert not any(p.exists() for rec_ in old for p in rec_)
     assert stats["deleted"] >= 10
-    # the newest of this power-on's pairs survive, in order
+    # the newest of this power-on's files survive, in order
     seqs = sorted({int(NAME_PATTERN.match(p.name).group(2)) for p in kept})  # type: ignore[union-attr]
     assert seqs == list(range(seqs[0], len(rec.files)))
-    assert seqs[0] > 0  # this power-on's own first pairs went too
+    assert seqs[0] > 0  # this power-on's own first files went too
+    assert all(p.suffix == ".flight" for p in kept)
 
 
 def test_a_restart_in_the_same_second_continues_the_numbering(tmp_path: Path) -> None:
@@ -195,9 +218,9 @@ def test_a_restart_in_the_same_second_continues_the_numbering(tmp_path: Path) ->
         first.assessment(assessment(0))
     with FlightRecorder(tmp_path, metadata={}, clock_wall=wall) as second:
         second.assessment(assessment(1))
-        assert second.csv_path != first.csv_path
-        assert "-001-" in second.csv_path.name
-    assert len(read_recording(first.csv_path)) == len(read_recording(second.csv_path)) == 1
+        assert second.path != first.path
+        assert "-001-" in second.path.name
+    assert len(rows_of(first.path)["t"]) == len(rows_of(second.path)["t"]) == 1
 
 
 def test_bad_arguments_are_refused(tmp_path: Path) -> None:
@@ -242,14 +265,14 @@ def test_an_unusable_directory_is_counted_retried_and_recovered(
         rec.assessment(assessment(k))
         rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
     stats = rec.stats
-    assert stats["write_errors"] == 2  # the CSV and the input log, once each
-    assert stats["dropped"] == 2 + 200
+    assert stats["write_errors"] == 1  # the file's opening, once
+    assert stats["dropped"] == 1 + 200  # (the opening counts the record it was for)
     assert stats["rows"] == stats["records"] == 0
     errors = [r for r in caplog.records if "cannot write" in r.getMessage()]
-    assert len(errors) == 2  # logged once per file, not per line
+    assert len(errors) == 1  # logged once, not per record
     clock.t = 1.5  # a retry is due, and still fails
     rec.assessment(assessment(150))
-    assert rec.stats["write_errors"] == 3
+    assert rec.stats["write_errors"] == 2
     blocker.unlink()  # the card is back
     clock.t = 2.6
     for k in range(260, 270):
@@ -257,9 +280,10 @@ def test_an_unusable_directory_is_counted_retried_and_recovered(
         rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
     rec.close()
     assert rec.stats["rows"] == rec.stats["records"] == 10
-    assert len(read_recording(rec.csv_path)) == 10
+    assert len(read_recording(export(rec.path, tmp_path / "out")[0])) == 10
+    assert len(records_of(rec.path)) == 10
     recovered = [r for r in caplog.records if "again after" in r.getMessage()]
-    assert len(recovered) == 2
+    assert len(recovered) == 1
 
 
 CHILD = textwrap.dedent(
@@ -300,7 +324,7 @@ def run_child(directory: Path, limit: int, n_max: int, ack: int = 0) -> subproce
     )
 
 
-def test_kill_9_loses_at_most_the_last_line(tmp_path: Path) -> None:
+def test_kill_9_loses_at_most_the_last_record(tmp_path: Path) -> None:
     read_fd, write_fd = os.pipe()
     child = run_child(tmp_path, 0, 2_000_000, write_fd)
     os.close(write_fd)
@@ -322,17 +346,16 @@ def test_kill_9_loses_at_most_the_last_line(tmp_path: Path) -> None:
         child.communicate()
     assert child.returncode == -signal.SIGKILL
     last = int.from_bytes(acked[len(acked) // 4 * 4 - 4 : len(acked) // 4 * 4], "little")
-    (csv,) = tmp_path.glob("*.csv")
-    (log,) = tmp_path.glob("*.inputs.jsonl")
-    r = read_recording(csv)
+    (path,) = tmp_path.glob("*.flight")
+    t = rows_of(path)["t"]
     # every row acknowledged is on disk, and at most the one being written beyond it
-    assert len(r) in (last + 1, last + 2)
-    assert np.array_equal(r["t"], np.round(np.arange(len(r)) * 0.01, 6))
-    with read_input_log(log) as reader:
+    assert len(t) in (last + 1, last + 2)
+    assert np.array_equal(t, np.arange(len(t)) * 0.01)  # exact: the doubles themselves
+    with read_input_log(path) as reader:
         sp = list(reader)
         assert reader.skipped in (0, 1)
     assert len(sp) in (last + 1, last + 2)
-    assert [round(s.t, 9) for s in sp] == [round(k * 0.01, 9) for k in range(len(sp))]
+    assert [s.t for s in sp] == [k * 0.01 for k in range(len(sp))]
 
 
 def test_a_full_disk_is_counted_logged_once_and_never_stops_the_writer(tmp_path: Path) -> None:
@@ -345,18 +368,31 @@ def test_a_full_disk_is_counted_logged_once_and_never_stops_the_writer(tmp_path:
     assert stats["dropped"] > 0
     assert stats["rows"] + stats["records"] + stats["dropped"] >= 2 * 3000
     errors = [json.loads(line) for line in err.decode().splitlines()]
-    assert [e["event"] for e in errors] == ["recorder_error", "recorder_error"]  # once per file
-    assert all(e["level"] == "error" for e in errors)
-    (csv,) = tmp_path.glob("*.csv")
-    (log,) = tmp_path.glob("*.inputs.jsonl")
-    # both files stop at the limit, whole lines up to a torn last one at most
-    r = read_recording(csv)
-    assert 0 < len(r) <= stats["rows"] + 1
-    assert np.array_equal(r["t"], np.round(np.arange(len(r)) * 0.01, 6))
-    with read_input_log(log) as reader:
+    # logged once per episode, not once per record: the first failure, and at most one
+    # recovery and failure more (a set-point's chunk, smaller than a row's, may still fit in
+    # what a row's cut-off left; then nothing fits)
+    events = [e["event"] for e in errors]
+    assert events in (
+        ["recorder_error"],
+        ["recorder_error", "recorder_recovered", "recorder_error"],
+    ), events
+    assert all(e["level"] == "error" for e in errors if e["event"] == "recorder_error")
+    (path,) = tmp_path.glob("*.flight")
+    assert path.stat().st_size <= 40_000
+    # the file stops at the limit, whole chunks only: a chunk that failed half-written was cut
+    # off before the next attempt (and at close), so the reader finds no torn tail
+    with FlightLogReader(path) as reader:
         sp = list(reader)
+        assert reader.skipped == 0
+    t = rows_of(path)["t"]
+    assert 0 < len(t) <= stats["rows"]
+    assert np.array_equal(t, np.arange(len(t)) * 0.01)
     assert 0 < len(sp) <= stats["records"]
-    assert [round(s.t, 9) for s in sp] == [round(k * 0.01, 9) for k in range(len(sp))]
+    # in order, each whole; the last may be the set-point that fitted after a row's failure
+    ks = [round(s.t / 0.01) for s in sp]
+    assert [s.t for s in sp] == [k * 0.01 for k in ks]
+    assert ks[:-1] == list(range(len(sp) - 1))
+    assert ks[-1] >= len(sp) - 1
 
 
 def test_events_and_actions_go_to_the_input_log(tmp_path: Path) -> None:
@@ -366,7 +402,7 @@ def test_events_and_actions_go_to_the_input_log(tmp_path: Path) -> None:
         rec.record("event", e.t, motor=e.motor, kind=e.kind, signal=e.signal, value=e.value)
         rec.record("command", 3.01, action="parachute", attempt=1, component=161)
         rec.record("ack", 3.05, action="parachute", result="accepted", attempt=1)
-        path = rec.log_path
+        path = rec.path
     with read_input_log(path) as reader:
         kinds = [(r.kind, r.fields.get("attempt")) for r in reader]  # type: ignore[union-attr]
     assert kinds == [("start", None), ("event", None), ("command", 1), ("ack", 1)]
@@ -384,15 +420,15 @@ def test_the_recorders_health_says_failing_why_and_tells_once_each_way(tmp_path:
     rec = FlightRecorder(blocker / "rec", metadata={}, clock=clock, retry_s=1.0, clock_wall=wall)
     heard: list[tuple[bool, str]] = []
     rec.watch_health(lambda failing, text: heard.append((failing, text)))
-    assert heard == [(True, "recorder failing: cannot write the CSV recording: Not a directory")]
+    assert heard == [(True, "recorder failing: cannot write the flight log: Not a directory")]
     for k in range(300):  # 3 s of failing lines, retried every second
         clock.t = k * 0.01
         rec.assessment(assessment(k))
         rec.setpoint(Setpoint(k * 0.01, 0, 0.5))
     health = rec.health
     assert health["state"] == "failing"
-    assert health["reason"] == "cannot write the CSV recording: Not a directory"
-    assert health["file"] == str(rec.csv_path)
+    assert health["reason"] == "cannot write the flight log: Not a directory"
+    assert health["file"] == str(rec.path)
     assert health["bytes"] == 0
     assert isinstance(health["dropped"], int)
     assert health["dropped"] >= 600

@@ -86,9 +86,11 @@ def as_objects(
     out: list[InputRecord] = []
     for r, s, p in zip(x, st.tolist(), pwr.tolist(), strict=True):
         if r["kind"] == READING:
-            out.append(EscReading(float(r["t"]), int(r["motor"]), float(r["rpm"]), float(r["voltage"]),
-                                  float(r["current"]), float(r["temperature"]), int(r["error_count"]),
-                                  p, s, node=int(r["node"])))  # fmt: skip
+            out.append(EscReading(
+                float(r["t"]), int(r["motor"]), float(r["rpm"]), float(r["voltage"]),
+                float(r["current"]), float(r["temperature"]), int(r["error_count"]), p, s,
+                node=int(r["node"]),
+            ))  # fmt: skip
         else:
             out.append(Setpoint(float(r["t"]), int(r["motor"]), float(r["throttle"]), s))
     return out
@@ -140,7 +142,8 @@ def test_a_block_recorded_run_replays_and_exports_as_the_per_record_one(
     objs = as_objects(flight, *stamps(flight))
     per, live = record_per_record(tmp_path / "per", pipeline_factory(), objs)
     blk = record_blocks(tmp_path / "blk", pipeline_factory(), flight, 10)
-    assert len(per.files) >= 2 and len(blk.files) >= 2  # replay runs across rotated files
+    assert len(per.files) >= 2
+    assert len(blk.files) >= 2
     assert blk.stats["rows"] == per.stats["rows"] == len(live)
     assert blk.stats["records"] == per.stats["records"] == len(objs)
     assert "fault" in {a.state for a in live}
@@ -184,7 +187,9 @@ def test_a_block_keeps_every_field_exactly(tmp_path: Path) -> None:
         rec.block(x, np.array([NAN, 1.0, 2.0, 3.0]), np.array([-1, 127, 0, 50], np.int32), a)
     sp, r1, r2, r3 = list(read_input_log(rec.path))
     assert repr(sp) == repr(Setpoint(0.1 + 0.2, 0, NAN, NAN))
-    assert isinstance(r1, EscReading) and isinstance(r2, EscReading) and isinstance(r3, EscReading)
+    assert isinstance(r1, EscReading)
+    assert isinstance(r2, EscReading)
+    assert isinstance(r3, EscReading)
     assert (r1.rpm, repr(r1.voltage), r1.error_count, r1.power_rating_pct) == (
         INF,
         "nan",
@@ -251,14 +256,17 @@ def test_io_errors_of_a_block_are_counted_never_raised(tmp_path: Path) -> None:
     rec.seq += 1
     rec._start_file()
     rec.block(x, st, pwr, a)
-    assert rec.stats["write_errors"] == 1 and rec.stats["dropped"] == 3
+    assert rec.stats["write_errors"] == 1
+    assert rec.stats["dropped"] == 3
     assert rec.health["state"] == "failing"
     rec.block(x, st, pwr, a)  # within retry_s: dropped without a try
-    assert rec.stats["write_errors"] == 1 and rec.stats["dropped"] == 6
+    assert rec.stats["write_errors"] == 1
+    assert rec.stats["dropped"] == 6
     (tmp_path / "rec").unlink()
     clock[0] = 2.0
     rec.block(x, st, pwr, a)
-    assert rec.health["state"] == "ok" and rec.stats["rows"] == 1
+    assert rec.health["state"] == "ok"
+    assert rec.stats["rows"] == 1
     rec.close()
 
 

@@ -10,7 +10,8 @@ One power-on (one service start) is one :class:`FlightRecorder`, writing files
 
 - The live path hands it a block at a time (:meth:`FlightRecorder.block`: the engine's input
   and assessment records as they are, one ``writev``); the per-record methods write the same
-  file (a chunk each), so there is one format.
+  file (a chunk each, packed by hand: :mod:`companion.service.recorder_chunks`), so there is
+  one format.
 - Crash safety: every chunk is written whole to the OS before the call returns (no fsync), so
   ``kill -9`` loses at most the chunk being written, and the reader skips a torn last chunk.
 - Errors: a full disk, a vanished directory or any other I/O error never reaches the caller.
@@ -23,9 +24,9 @@ from __future__ import annotations
 
 import logging
 import math
-import operator
 import os
 import re
+import struct
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -36,21 +37,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.detect.assessment import Assessment
-from companion.detect.engine import (
-    ASSESSMENT_DTYPE,
-    CONFLICT,
-    HAS_ERROR_COUNT,
-    INPUT_DTYPE,
-    NODE_CHANGED_FLAG,
-    READING,
-    SETPOINT,
-    SETPOINT_ELSEWHERE,
-)
-from companion.errors import CompanionError
+from companion.detect.engine import ASSESSMENT_DTYPE, INPUT_DTYPE
 from companion.io.logs import flight_log, input_log
 from companion.io.logs.input_log import Scalar
 from companion.kinds import STATES, RecorderState
+from companion.service import recorder_chunks
 from companion.service.logs import log_fields
+from companion.service.recorder_chunks import CODES, RecorderError
 from companion.service.recorder_files import LineFile, WriteGuard
 from companion.telemetry import EscReading, Setpoint, VehicleState
 
@@ -66,26 +59,8 @@ SUFFIX: Final = ".flight"
 #: Metadata keys the recorder writes itself.
 OWN_KEYS: Final = ("format", "seq", "boot_id", "started_utc", "input_log")
 _KEY: Final = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]*\Z")
-_FORBIDDEN_TEXT: Final = re.compile(r"[,\"\r\n\x00]")
-CODES: Final = {
-    "reading": READING,
-    "setpoint": SETPOINT,
-    "setpoint_elsewhere": SETPOINT_ELSEWHERE,
-    "conflict": CONFLICT,
-    "node_changed": NODE_CHANGED_FLAG,
-    "error_count": HAS_ERROR_COUNT,
-}
-"""The engine's input kinds and flag bits, written into every file's header."""
-# by input kind: 1 a reading, 0 a set-point, -1 what a block may not hold
-_KIND_CLASS: Final = np.full(max(READING, SETPOINT, SETPOINT_ELSEWHERE) + 2, -1, np.int8)
-_KIND_CLASS[[SETPOINT, SETPOINT_ELSEWHERE]] = 0
-_KIND_CLASS[READING] = 1
+__all__ = ["CODES", "NAME_PATTERN", "SUFFIX", "FlightRecorder", "RecorderError", "boot_id"]
 _BOOT_ID: Final = Path("/proc/sys/kernel/random/boot_id")
-
-
-class RecorderError(CompanionError, ValueError):
-    """Recorder arguments that cannot work: a size out of range, metadata the files cannot
-    hold (the message names the key). I/O errors are never raised: they are counted."""
 
 
 def boot_id() -> str:
@@ -111,11 +86,6 @@ def _check_metadata(metadata: Mapping[str, str | float]) -> dict[str, str | floa
             raise RecorderError(f"recorder metadata {key!r}: the value has a line break or NUL")
         out[key] = value
     return out
-
-
-def _text(value: str) -> str:
-    """Text the CSV can hold (no comma, quote, line break or NUL: they become ``_``)."""
-    return _FORBIDDEN_TEXT.sub("_", value)
 
 
 class FlightRecorder:
@@ -268,26 +238,8 @@ class FlightRecorder:
             RecorderError: arrays of the wrong dtype or lengths, or an input of another kind
                 (programming errors, raised at once). I/O errors are counted, never raised.
         """
-        n, m = len(inputs), len(assessments)
-        if inputs.dtype != INPUT_DTYPE or assessments.dtype != ASSESSMENT_DTYPE:
-            raise RecorderError("recorder block: inputs INPUT_DTYPE, assessments ASSESSMENT_DTYPE")
-        st = np.ascontiguousarray(source_t, "<f8")
-        pwr = np.ascontiguousarray(power_pct, "<i4")
-        if st.shape != (n,) or pwr.shape != (n,):
-            raise RecorderError(
-                f"recorder block: {n} inputs, {st.shape} stamps, {pwr.shape} powers"
-            )
-        kind = inputs["kind"]
-        cls = _KIND_CLASS[np.clip(kind, -1, len(_KIND_CLASS) - 1)]
-        n_read = int(np.count_nonzero(cls == 1))
-        if n_read + int(np.count_nonzero(cls == 0)) != n:
-            raise RecorderError("recorder block: readings and set-points only")
-        if m != n_read:
-            raise RecorderError(f"recorder block: {m} assessments for {n_read} readings")
-        if not n or not self._gate(n + m):
-            return
-        parts = [np.ascontiguousarray(inputs), st, pwr, np.ascontiguousarray(assessments)]
-        if self._write(flight_log.chunk(flight_log.BLOCK, n, m, parts), n + m):
+        parts, n, m = recorder_chunks.block_parts(inputs, source_t, power_pct, assessments)
+        if n and self._gate(n + m) and self._write(parts, n + m):
             self.records += n
             self.rows += m
 
@@ -304,55 +256,31 @@ class FlightRecorder:
             return
         if error_count is None:
             error_count = self._error_counts.get(a.motor, 0)
-        values: dict[str, Any] = {
-            "t": a.t,
-            "motor": a.motor,
-            "throttle": a.throttle,
-            "rpm": a.measured[0],
-            "voltage": a.measured[1],
-            "current": a.measured[2],
-            "temperature": a.measured[3],
-            "error_count": error_count,
-            "label": _text(label),
-            "setpoint_age": a.setpoint_age,
-            "rpm_hat": a.predicted[0],
-            "voltage_hat": a.predicted[1],
-            "current_hat": a.predicted[2],
-            "temperature_hat": a.predicted[3],
-            "e_rpm": a.errors[0],
-            "e_power": a.errors[1],
-            "e_temp": a.errors[2],
-            "state": _text(a.state),
-        }
         try:
-            for key in flight_log.ROW_FLOATS:
-                values[key] = float(values[key])
-            for key in ("motor", "error_count"):
-                values[key] = operator.index(values[key])
-            parts = flight_log.row_chunk(values)
-        except (TypeError, ValueError) as exc:  # a value of the wrong type: this row only
+            data = recorder_chunks.row(a, label, error_count)
+        except (TypeError, ValueError, struct.error) as exc:  # this row only
             self._reject(exc)
             return
-        if self._write(parts):
+        if self._write(data):
             self.rows += 1
 
     def reading(self, r: EscReading) -> None:
-        """An ESC reading to the input log (every field, both stamps, full precision)."""
+        """An ESC reading (every field, both stamps, full precision)."""
         self._error_counts[r.motor] = int(r.error_count)
-        self._line(input_log.reading_line, r)
+        self._one(recorder_chunks.reading, r)
 
     def setpoint(self, sp: Setpoint) -> None:
-        """A set-point to the input log."""
-        self._line(input_log.setpoint_line, sp)
+        """A set-point."""
+        self._one(recorder_chunks.setpoint, sp)
 
     def vehicle(self, s: VehicleState) -> None:
-        """A vehicle state to the input log."""
-        self._line(input_log.vehicle_line, s)
+        """A vehicle state (an input-log line of its own chunk)."""
+        self._one(lambda v: recorder_chunks.lines(input_log.vehicle_line(v)), s)
 
     def record(self, kind: str, t: float, /, **fields: Scalar) -> None:
-        """Anything else to the input log: events, actions, judgements, command attempts and
-        acks, the service's start (configuration fingerprint, model, versions), the throttle
-        source chosen.
+        """Anything else (an input-log line of its own chunk): events, actions, judgements,
+        command attempts and acks, the service's start (configuration fingerprint, model,
+        versions), the throttle source chosen.
 
         Args:
             kind: what it is; not ``esc``, ``sp``, ``veh`` (the typed records).
@@ -367,40 +295,46 @@ class FlightRecorder:
             line = input_log.other_line(kind, t, fields)
         except (input_log.InputLogError, TypeError) as exc:
             raise RecorderError(f"recorder record {kind!r}: {exc}") from None
-        if self._gate() and self._write(flight_log.lines_chunk([line])):
+        if self._gate() and self._write(recorder_chunks.lines(line)):
             self.records += 1
 
     def _gate(self, count: int = 1) -> bool:
         """Whether to try writing now (a closed recorder or a failing file drops it)."""
+        if not (self._closed or self._guard.failing):
+            return True  # the common case, first: this runs three times per reading
         if self._closed:
             self._guard.drop(count)
             return False
         return self._guard.allowed(count)
 
-    def _line(self, make: Callable[[Any], bytes], obj: object) -> None:
+    def _one(self, make: Callable[[Any], bytes], obj: object) -> None:
         if not self._gate():
             return
         try:
-            line = make(obj)
-        except (TypeError, ValueError) as exc:  # a field of the wrong type: this record only
+            data = make(obj)
+        except (TypeError, ValueError, OverflowError, struct.error) as exc:  # this record only
             self._reject(exc)
             return
-        if self._write(flight_log.lines_chunk([line])):
+        if self._write(data):
             self.records += 1
 
-    def _write(self, parts: list[Any], count: int = 1) -> bool:
+    def _write(self, data: bytes | list[Any], count: int = 1) -> bool:
         """One chunk to the file (True), or counted as ``count`` records dropped (False)."""
-        if not self._open():
-            self._guard.drop(count - 1)  # the failed opening counted one
-            return False
-        assert self._log is not None
+        f = self._log
+        if f is None:
+            if not self._open():
+                self._guard.drop(count - 1)  # the failed opening counted one
+                return False
+            f = self._log
+            assert f is not None
         try:
-            self._log.write(parts)
+            f.write(data)
         except OSError as exc:
             self._guard.failed(self.path, exc, count)
             return False
-        self._guard.succeeded(self.path)
-        if self._log.size >= self.rotate_bytes:
+        if self._guard.failing:
+            self._guard.succeeded(self.path)
+        if f.size >= self.rotate_bytes:
             self._rotate()
         return True
 
@@ -496,8 +430,9 @@ class FlightRecorder:
     def stats(self) -> dict[str, int]:
         """Counters: ``rows`` (assessments: the CSV's rows), ``records`` (inputs and other
         records), ``bytes`` (written, the files' headers included), ``files`` (created),
-        ``write_errors``, ``dropped`` (records and rows lost to errors), ``rejected`` (records the format could not hold), ``deleted``
-        (files removed by retention), ``delete_errors``."""
+        ``write_errors``, ``dropped`` (records and rows lost to errors), ``rejected`` (records
+        the format could not hold), ``deleted`` (files removed by retention),
+        ``delete_errors``."""
         return {
             "rows": self.rows,
             "records": self.records,

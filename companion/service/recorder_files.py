@@ -1,8 +1,8 @@
 """The recorder's disk writes, which may fail at any time (a full disk, a vanished
 directory): :class:`WriteGuard` counts a file's errors, logs the first of an episode and its
-end and holds off retrying for ``retry_s``; :class:`LineFile` appends whole lines (or chunks)
-and cuts off one that failed half-written, so a file never holds a torn record anywhere but at its end
-(docs/recorder.md, "Errors")."""
+end and holds off retrying for ``retry_s``; :class:`LineFile` appends whole lines or chunks
+and cuts off one that failed half-written, so a file never holds a torn record anywhere but
+at its end (docs/recorder.md, "Errors")."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from typing import Any
 from companion.service.logs import log_fields
 
 Buffer = Any
-"""bytes or any contiguous buffer (a NumPy array)."""
+"""bytes or a contiguous NumPy array (its ``nbytes`` is its length)."""
 
 log = logging.getLogger("companion.recorder")  # the recorder's logger: its messages are its own
 
@@ -124,13 +124,19 @@ class LineFile:
         if self._dirty:
             os.ftruncate(self._fd, self.size)
             self._dirty = False
-        parts: Sequence[Buffer] = (data,) if isinstance(data, bytes) else data
-        total = sum(memoryview(p).nbytes for p in parts)
         done = 0
         try:
-            done = os.writev(self._fd, parts)
+            if isinstance(data, bytes):  # one record's chunk (the per-record path): one write
+                whole = data
+                total = len(data)
+                done = os.write(self._fd, data)
+            else:
+                parts: list[Buffer] = list(data)
+                whole = None
+                total = sum(len(p) if isinstance(p, bytes) else p.nbytes for p in parts)
+                done = os.writev(self._fd, parts)
             if done < total:  # a short write (a signal, a nearly full disk): the rest in turn
-                rest = memoryview(b"".join(memoryview(p).cast("B") for p in parts))
+                rest = memoryview(whole if whole is not None else _joined(parts))
                 while done < total:
                     done += os.write(self._fd, rest[done:])
         except OSError:
@@ -145,3 +151,7 @@ class LineFile:
                 with contextlib.suppress(OSError):
                     os.ftruncate(fd, self.size)
             os.close(fd)
+
+
+def _joined(parts: Sequence[Buffer]) -> bytes:
+    return b"".join(memoryview(p).cast("B") for p in parts)

@@ -18,6 +18,7 @@ Prints us per reading (median of ``--repeat`` runs). Target (issue 29): the bloc
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import statistics
@@ -69,13 +70,18 @@ def _objects(
     for j in range(len(a)):
         s, r, e = x[2 * j], x[2 * j + 1], a[j]
         sp = Setpoint(float(s["t"]), int(s["motor"]), float(s["throttle"]), float(s["t"]) + 1e3)
-        rd = EscReading(float(r["t"]), int(r["motor"]), float(r["rpm"]), float(r["voltage"]),
-                        float(r["current"]), float(r["temperature"]), 0, 50, float(r["t"]) + 1e3)  # fmt: skip
+        rd = EscReading(
+            float(r["t"]), int(r["motor"]), float(r["rpm"]), float(r["voltage"]),
+            float(r["current"]), float(r["temperature"]), 0, 50, float(r["t"]) + 1e3,
+        )  # fmt: skip
         m = (rd.rpm, rd.voltage, rd.current, rd.temperature)
         p = tuple(float(v) for v in e["predicted"])
         er = tuple(float(v) for v in e["errors"])
-        out.append((sp, rd, Assessment(float(e["t"]), int(e["motor"]), STATES[int(e["state"])],
-                    float(e["throttle"]), m, p, p, er, (), (), "", float(e["age"]))))  # type: ignore[arg-type]  # fmt: skip
+        state = STATES[int(e["state"])]
+        out.append((sp, rd, Assessment(
+            float(e["t"]), int(e["motor"]), state, float(e["throttle"]), m, p, p, er,  # type: ignore[arg-type]
+            (), (), "", float(e["age"]),
+        )))  # fmt: skip
     return out
 
 
@@ -85,12 +91,14 @@ def text_per_record(d: Path, objs: list[tuple[Setpoint, EscReading, Assessment]]
         for sp, r, a in objs:
             os.write(fd, input_log.setpoint_line(sp))
             os.write(fd, input_log.reading_line(r))
-            w.write_row(t=a.t, motor=a.motor, throttle=a.throttle, rpm=a.measured[0],
-                        voltage=a.measured[1], current=a.measured[2], temperature=a.measured[3],
-                        error_count=0, label="", setpoint_age=a.setpoint_age,
-                        rpm_hat=a.predicted[0], voltage_hat=a.predicted[1],
-                        current_hat=a.predicted[2], temperature_hat=a.predicted[3],
-                        e_rpm=a.errors[0], e_power=a.errors[1], e_temp=a.errors[2], state=a.state)  # fmt: skip
+            w.write_row(
+                t=a.t, motor=a.motor, throttle=a.throttle, rpm=a.measured[0],
+                voltage=a.measured[1], current=a.measured[2], temperature=a.measured[3],
+                error_count=0, label="", setpoint_age=a.setpoint_age,
+                rpm_hat=a.predicted[0], voltage_hat=a.predicted[1],
+                current_hat=a.predicted[2], temperature_hat=a.predicted[3],
+                e_rpm=a.errors[0], e_power=a.errors[1], e_temp=a.errors[2], state=a.state,
+            )  # fmt: skip
     os.close(fd)
 
 
@@ -111,14 +119,17 @@ def block(d: Path, x: NDArray[np.void], a: NDArray[np.void], size: int) -> None:
                       pwr[2 * j : 2 * (j + size)], a[j : j + size])  # fmt: skip
 
 
-def timed(run: Callable[[Path], None], repeat: int) -> float:
-    times = []
+def timed(runs: Sequence[Callable[[Path], None]], repeat: int) -> list[float]:
+    """The median time of each run; the runs take turns (one of each per round), so a load
+    that comes and goes on a shared machine weighs on all of them alike."""
+    times: list[list[float]] = [[] for _ in runs]
     for _ in range(repeat):
-        with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            run(Path(tmp))
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for k, run in enumerate(runs):
+            with tempfile.TemporaryDirectory() as tmp:
+                t0 = time.perf_counter()
+                run(Path(tmp))
+                times[k].append(time.perf_counter() - t0)
+    return [statistics.median(t) for t in times]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -136,25 +147,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"machine: {platform.machine()}, {cpu_model()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}")  # fmt: skip
     print(f"{n} readings (and {n} set-points, {n} assessments), median of {args.repeat} runs")
-    rows = [
-        (
-            "text per record (before issue 29)",
-            timed(lambda d: text_per_record(d, objs), args.repeat),
-        ),
-        ("per record (flight log)", timed(lambda d: per_record(d, objs), args.repeat)),
+    runs: list[tuple[str, Callable[[Path], None]]] = [
+        ("text per record (before issue 29)", functools.partial(text_per_record, objs=objs)),
+        ("per record (flight log)", functools.partial(per_record, objs=objs)),
     ]
-    rows += [
-        (f"block of {b} readings", timed(lambda d, b=b: block(d, x, a, b), args.repeat))
-        for b in args.block
+    runs += [
+        (f"block of {b} readings", functools.partial(block, x=x, a=a, size=b)) for b in args.block
     ]
+    rows = list(zip([r[0] for r in runs], timed([r[1] for r in runs], args.repeat), strict=True))
     worst = 0.0
     for name, s in rows:
         print(f"  {name:36s} {s / n * 1e6:8.2f} us/reading")
         if name.startswith("block"):
             worst = max(worst, s / n * 1e6)
-    print(
-        f"block path: {'PASS' if worst <= TARGET_US else 'FAIL'} (target <= {TARGET_US:g} us/reading)"
-    )
+    verdict = "PASS" if worst <= TARGET_US else "FAIL"
+    print(f"block path: {verdict} (target <= {TARGET_US:g} us/reading)")
     return 0 if worst <= TARGET_US else 1
 
 

@@ -17,8 +17,12 @@ of the payload) and its payload:
   the block, in order;
 - ``LINES`` (2): ``n`` input-log lines of :mod:`companion.io.logs.input_log` (the records given
   one at a time: vehicle states, events, a reading or set-point given alone);
-- ``ROW`` (3): one CSV row given alone (:meth:`FlightRecorder.assessment`), a JSON object of the
-  row's columns at full precision.
+- ``ROW`` (3): one CSV row given alone (:meth:`FlightRecorder.assessment`): :data:`ROW_HEAD`
+  (the :data:`ROW_FLOATS` as doubles, ``motor`` and ``error_count`` as ``<i8``, the byte
+  lengths of the label and the state) and the label and state in UTF-8.
+
+A reading or set-point given alone (:meth:`FlightRecorder.reading`, ``setpoint``) is a
+``BLOCK`` of one input and no assessment, packed by hand (``struct``), not a text line.
 
 The header carries the layouts, the kind and flag codes and the state names, so this reader
 needs nothing of the engine and an older file reads after the engine's records change.
@@ -60,6 +64,11 @@ ROW_FLOATS: Final = (
     "rpm_hat", "voltage_hat", "current_hat", "temperature_hat", "e_rpm", "e_power", "e_temp",
 )  # fmt: skip
 ROW_KEYS: Final = (*ROW_FLOATS, "motor", "error_count", "label", "state")
+ROW_HEAD: Final = struct.Struct(f"<{len(ROW_FLOATS)}dqqHH")
+"""A ROW chunk's payload before its label and state: the floats, motor, error_count, the
+label's and the state's byte lengths."""
+# rows of consecutive ROW chunks given to the exporter at once
+_ROWS_AT_ONCE: Final = 4096
 
 
 # -- writing --------------------------------------------------------------------------------------
@@ -135,9 +144,9 @@ def lines_chunk(lines: Sequence[bytes]) -> list[Any]:
     return chunk(LINES, len(lines), 0, [b"".join(lines)])
 
 
-def row_chunk(values: Mapping[str, Any]) -> list[Any]:
-    """One CSV row (its columns' values, every float exact) as a ``ROW`` chunk."""
-    return chunk(ROW, 1, 0, [input_log.encode_line(values)])
+def chunk_bytes(kind: int, n: int, m: int, payload: bytes) -> bytes:
+    """A chunk of one payload as one bytes object (one ``write``): the per-record path."""
+    return CHUNK.pack(MAGIC, kind, 0, n, m, len(payload), zlib.crc32(payload)) + payload
 
 
 # -- reading --------------------------------------------------------------------------------------
@@ -264,18 +273,23 @@ class FlightLogReader:
     def _block_records(
         self, inputs: NDArray[np.void], source_t: NDArray[Any], power: NDArray[Any], _: Any
     ) -> Iterator[InputRecord]:
-        cols = {name: inputs[name].tolist() for name in inputs.dtype.names or ()}
-        st, pwr = source_t.tolist(), power.tolist()
-        for i, kind in enumerate(cols["kind"]):
+        # one tolist() of the records (tuples in the layout's field order): a block of one
+        # input, the per-record path's, costs a few us, not a dozen column conversions
+        names = inputs.dtype.names or ()
+        t, mo, th, rp, vo, cu, te, ec, ki, fl, no = (
+            names.index(k)
+            for k in ("t", "motor", "throttle", "rpm", "voltage", "current", "temperature",
+                      "error_count", "kind", "flags", "node")
+        )  # fmt: skip
+        for r, st, pwr in zip(inputs.tolist(), source_t.tolist(), power.tolist(), strict=True):
+            kind = r[ki]
             if kind == self._reading:
                 yield EscReading(
-                    cols["t"][i], cols["motor"][i], cols["rpm"][i], cols["voltage"][i],
-                    cols["current"][i], cols["temperature"][i], cols["error_count"][i],
-                    pwr[i], st[i], node=cols["node"][i],
-                    source_check=self._source_check(cols["flags"][i]),
+                    r[t], r[mo], r[rp], r[vo], r[cu], r[te], r[ec], pwr, st, node=r[no],
+                    source_check=self._source_check(r[fl]),
                 )  # fmt: skip
             elif kind in self._setpoints:
-                yield Setpoint(cols["t"][i], cols["motor"][i], cols["throttle"][i], st[i])
+                yield Setpoint(r[t], r[mo], r[th], st)
             else:
                 raise InputLogError(f"{self.path}: an input of kind {kind} in a block")
 
@@ -290,13 +304,36 @@ class FlightLogReader:
     def rows(self) -> Iterator[dict[str, NDArray[Any]]]:
         """The CSV rows, a chunk's at a time, as columns (``label`` and ``state`` text); the
         values as recorded (the CSV's clamping of huge values is the exporter's)."""
+        rows: list[tuple[Any, ...]] = []  # consecutive ROW chunks', given together
         for kind, n, m, payload, offset in self._chunks():
             if kind == BLOCK and m:
+                if rows:
+                    yield _columns(rows)
+                    rows = []
                 inputs, _, _, a = self._block(n, m, payload, offset)
                 yield self._block_rows(inputs[inputs["kind"] == self._reading], a)
             elif kind == ROW:
-                obj = json.loads(payload)
-                yield {k: np.asarray([obj[k]]) for k in ROW_KEYS}
+                rows.append(self._row(payload, offset))
+                if len(rows) >= _ROWS_AT_ONCE:
+                    yield _columns(rows)
+                    rows = []
+        if rows:
+            yield _columns(rows)
+
+    def _row(self, payload: bytes, offset: int) -> tuple[Any, ...]:
+        """A ROW chunk's values in :data:`ROW_KEYS` order."""
+        k = ROW_HEAD.size
+        if len(payload) < k:
+            raise InputLogError(f"{self.path}: byte {offset}: a row of the wrong size")
+        *values, n_label, n_state = ROW_HEAD.unpack_from(payload)
+        if len(payload) != k + n_label + n_state:
+            raise InputLogError(f"{self.path}: byte {offset}: a row of the wrong size")
+        try:
+            label = payload[k : k + n_label].decode()
+            state = payload[k + n_label :].decode()
+        except UnicodeDecodeError:
+            raise InputLogError(f"{self.path}: byte {offset}: a row's text is not UTF-8") from None
+        return (*values, label, state)
 
     def _block_rows(self, reads: NDArray[np.void], a: NDArray[np.void]) -> dict[str, NDArray[Any]]:
         pred, err = a["predicted"], a["errors"]
@@ -326,3 +363,17 @@ class FlightLogReader:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def _columns(rows: list[tuple[Any, ...]]) -> dict[str, NDArray[Any]]:
+    """ROW chunks' values as the columns :meth:`FlightLogReader.rows` gives."""
+    cols = list(zip(*rows, strict=True))
+    out: dict[str, NDArray[Any]] = {}
+    for k, name in enumerate(ROW_KEYS):
+        if name in ("motor", "error_count"):
+            out[name] = np.asarray(cols[k], np.int64)
+        elif name in ("label", "state"):
+            out[name] = np.asarray(cols[k], str)
+        else:
+            out[name] = np.asarray(cols[k], np.float64)
+    return out

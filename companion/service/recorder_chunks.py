@@ -42,7 +42,11 @@ CODES: Final = {
 }
 """The engine's input kinds and flag bits, written into every file's header."""
 _FORBIDDEN_TEXT: Final = re.compile(r"[,\"\r\n\x00]")
-_SOURCE_FLAGS: Final[dict[str, int]] = {"": 0, CONFLICTING_SOURCES: CONFLICT, NODE_CHANGED: NODE_CHANGED_FLAG}
+_SOURCE_FLAGS: Final[dict[str, int]] = {
+    "": 0,
+    CONFLICTING_SOURCES: CONFLICT,
+    NODE_CHANGED: NODE_CHANGED_FLAG,
+}
 
 # One input of INPUT_DTYPE, its source stamp and its power rating: a block's payload of n = 1.
 # The fields in the engine's order (checked against the dtype below; a test holds the bytes

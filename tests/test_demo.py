@@ -179,7 +179,7 @@ def test_replaying_the_demo_recording_reproduces_its_events(
     parachute_demo: tuple[dict[str, Any], Heard, DemoRun, LiveView, io.StringIO],
 ) -> None:
     summary, _, run, _, _ = parachute_demo
-    (log,) = Path(summary["recording"]).glob("*.inputs.jsonl")
+    (log,) = Path(summary["recording"]).glob("*.flight")
     result = replay(load(log), Pipeline.from_files(n_motors=4))
     live = [
         (round(p["t"], 6), p["motor"], p["kind"])

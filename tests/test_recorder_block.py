@@ -343,3 +343,35 @@ def test_kill_9_loses_at_most_the_block_in_flight(tmp_path: Path) -> None:
     # every acknowledged block is there, whole; at most the one in flight beyond it
     assert ts[: acked + 1] == list(map(float, range(acked + 1)))
     assert len(ts) in (acked + 1, acked + 2)
+
+
+def test_a_record_given_alone_is_a_block_of_one(tmp_path: Path) -> None:
+    """The per-record methods' chunks, packed by hand, hold the bytes NumPy gives the same
+    input, so the two paths write one format; what the layout cannot hold is refused and
+    counted, never raised."""
+    r = EscReading(1 / 3, 2, -INF, NAN, 5e-324, 31.5, 2**40, 127, 0.1 + 0.2, node=42,
+                   source_check="node_changed")  # fmt: skip
+    sp = Setpoint(0.25, 3, NAN, -0.0)
+    with FlightRecorder(tmp_path, metadata={}, clock_wall=wall) as rec:
+        rec.reading(r)
+        rec.setpoint(sp)
+        rec.reading(EscReading(0.0, 1, 0.0, 0.0, 0.0, 0.0, 2**63, 0))  # beyond <i8: refused
+        rec.reading(EscReading(0.0, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, source_check="what"))
+        rec.setpoint(Setpoint(0.0, 1, "half"))  # type: ignore[arg-type]
+        stats = rec.stats
+    assert (stats["records"], stats["rejected"], stats["dropped"]) == (2, 3, 0)
+    x = np.zeros(2, INPUT_DTYPE)
+    x["kind"], x["t"], x["motor"] = [READING, SETPOINT], [r.t, sp.t], [r.motor, sp.motor]
+    x["rpm"][0], x["voltage"][0], x["current"][0], x["temperature"][0] = -INF, NAN, 5e-324, 31.5
+    x["error_count"][0], x["flags"][0] = 2**40, NODE_CHANGED_FLAG | HAS_ERROR_COUNT
+    x["node"], x["throttle"][1] = [42, -1], NAN
+    expected = [
+        np.concatenate([x[k : k + 1].view(np.uint8), np.array([s], "<f8").view(np.uint8),
+                        np.array([p], "<i4").view(np.uint8)]).tobytes()
+        for k, s, p in ((0, 0.1 + 0.2, 127), (1, -0.0, -1))
+    ]  # fmt: skip
+    data = rec.path.read_bytes()
+    body = data[data.index(b"\n") + 1 :]
+    assert [body[24:116], body[140:232]] == expected
+    back = list(read_input_log(rec.path))
+    assert [repr(b) for b in back] == [repr(r), repr(sp)]

@@ -184,6 +184,73 @@ def test_input_log_replay_reproduces_the_live_run(tmp_path: Path) -> None:
     assert live_faults == [0], "the stopped motor is found on replay as it was live"
 
 
+def test_a_flight_recording_replays_as_its_text_input_log(tmp_path: Path) -> None:
+    """The recorder's binary file (``.flight``, ``companion-input-log/2``) is found and read by
+    content as the text input log is, and replays to exactly the same run."""
+    from companion.io.logs.flight_export import export  # noqa: PLC0415
+    from companion.io.logs.input_log import read_input_log  # noqa: PLC0415
+    from companion.service.recorder import FlightRecorder  # noqa: PLC0415
+
+    path, live = _live_run(tmp_path)
+    with (
+        FlightRecorder(tmp_path / "rec", metadata={"source": "test"}) as rec,
+        read_input_log(path) as reader,
+    ):
+        for r in reader:
+            if isinstance(r, EscReading):
+                rec.reading(r)
+            elif isinstance(r, Setpoint):
+                rec.setpoint(r)
+            else:
+                assert isinstance(r, VehicleState)
+                rec.vehicle(r)
+    assert detect_format(rec.path) == "input_log"
+    by_flight: list[Assessment] = []
+    result = replay(load(rec.path), Pipeline.from_files(), on_assessment=by_flight.append)
+    assert [repr(a) for a in by_flight] == [repr(a) for a in live]
+    assert [m.motor for m in result.motors if m.verdict == "fault"] == [0]
+    # and its export is the text input log again, replaying alike
+    by_text: list[Assessment] = []
+    replay(load(export(rec.path)[1]), Pipeline.from_files(), on_assessment=by_text.append)
+    assert [repr(a) for a in by_text] == [repr(a) for a in live]
+
+
+def test_a_batch_names_an_empty_or_damaged_flight_recording(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A ``.flight`` is named as a log (:data:`LOG_SUFFIXES`): empty, cut inside its header or
+    damaged mid-file, it is a FAILED row naming the file and why, and the batch exits 1."""
+    from companion.service.recorder import FlightRecorder  # noqa: PLC0415
+
+    d = tmp_path / "logs"
+    d.mkdir()
+    with FlightRecorder(tmp_path / "rec", metadata={}) as rec:
+        for k in range(200):
+            rec.setpoint(Setpoint(k * 0.01, k % 4, 0.5))
+    data = rec.path.read_bytes()
+    body = data.index(b"\n") + 1
+    (d / "good.flight").write_bytes(data)
+    (d / "empty.flight").write_bytes(b"")
+    (d / "cut.flight").write_bytes(data[: body - 9])  # not even its header line whole
+    cut = body + 4 * (len(data) - body) // 200  # after the 4th of 200 equal chunks
+    (d / "damaged.flight").write_bytes(data[:cut] + b"garbage!" * 8 + data[cut:])
+    code = main(["replay", str(d), "--quiet"])
+    captured = capsys.readouterr()
+    assert code == 1
+    for name, why in (
+        ("empty.flight", "empty file"),
+        ("cut.flight", "the header line is torn"),
+        ("damaged.flight", "not a chunk"),
+    ):
+        row = next(line for line in captured.out.splitlines() if line.startswith(name))
+        assert "FAILED" in row, row
+        assert why in row, row
+        assert f"{d / name}:" in captured.err
+    good = next(line for line in captured.out.splitlines() if line.startswith("good.flight"))
+    assert "FAILED" not in good
+    assert "4 files, 3 failed" in captured.out
+
+
 # -- batch ----------------------------------------------------------------------------------
 
 

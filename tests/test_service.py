@@ -28,6 +28,7 @@ from pymavlink.dialects.v20 import common as mav2
 from test_mavlink_source import Rogue
 
 from companion.config.params import load_settings
+from companion.io.logs.flight_export import export
 from companion.io.logs.input_log import read_input_log
 from companion.io.logs.recording import read_recording
 from companion.service.app import Service
@@ -297,11 +298,10 @@ def test_a_motor_fault_reaches_termination_and_its_ack(
     assert "accepted" in results
     # STATUSTEXT told the pilot
     assert any("TERMINATE" in text or "fault" in text for _, text in f.mock.statustexts)
-    # the recorder has it all: the CSV with the fault, the input log with the command
-    (csv,) = sorted((tmp_path / "recordings").glob("*.csv"))
-    rec = read_recording(csv)
+    # the recorder has it all: the CSV (exported) with the fault, the inputs with the command
+    (log,) = sorted((tmp_path / "recordings").glob("*.flight"))
+    rec = read_recording(export(log, tmp_path / "exported")[0])
     assert "fault" in set(rec["state"][rec["motor"] == 2].tolist())
-    (log,) = sorted((tmp_path / "recordings").glob("*.inputs.jsonl"))
     with read_input_log(log) as records:
         kinds = [getattr(r, "kind", type(r).__name__) for r in records]
     assert "command_result" in kinds

@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mav2
 
+from companion.io.logs.flight_export import export
 from companion.io.logs.input_log import read_input_log
 from companion.io.logs.recording import read_recording
 from companion.sitl.mock_px4 import MockPx4
@@ -124,12 +125,13 @@ def test_kill_9_loses_at_most_a_line_and_the_restart_does_not_resend(tmp_path: P
     text = log.read_text()
     assert "Traceback" not in text
     assert "latched" in text  # the restart said why it will not act
-    files = sorted((tmp_path / "recordings").glob("*.csv"))
-    assert len(files) == 2  # one per power-on
-    killed = read_recording(files[0])  # a torn last line is skipped, never an error
+    logs = sorted((tmp_path / "recordings").glob("*.flight"))
+    assert len(logs) == 2  # one per power-on
+    csv, _, torn = export(logs[0], tmp_path / "exported")  # a torn tail is skipped, no error
+    assert torn <= 1
+    killed = read_recording(csv)
     assert len(killed) > 1000
     assert "fault" in set(killed["state"][killed["motor"] == 2].tolist())
-    logs = sorted((tmp_path / "recordings").glob("*.inputs.jsonl"))
     with read_input_log(logs[0]) as records:
         n = sum(1 for _ in records)
         assert records.skipped <= 1

@@ -90,10 +90,11 @@ def replay_job(path: str, opts: Options) -> dict[str, Any]:
     return {"source": str(path), "error": text if str(path) in text else f"{path}: {text}"}
 
 
-LOG_SUFFIXES: Final = (".ulg", ".tlog", ".csv", ".jsonl")
+LOG_SUFFIXES: Final = (".ulg", ".tlog", ".csv", ".jsonl", ".flight")
 """Names that say a file is a flight log (a PX4 log, a tlog, a companion recording or input
-log): such a file is replayed whatever its content, so an empty or corrupt one is a named
-failure of the batch, never a silently counted "other file" (issue 27, finding 8)."""
+log, the flight recorder's ``.flight`` file): such a file is replayed whatever its content, so
+an empty or corrupt one is a named failure of the batch, never a silently counted "other
+file" (issue 27, finding 8)."""
 
 
 def find_logs(directory: Path) -> tuple[list[Path], list[Path]]:

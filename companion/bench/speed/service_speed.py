@@ -124,7 +124,7 @@ async def _measure(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                     relay.client_sends,
                     relay.unrelated_sent,
                 )
-    (log,) = sorted((work / "recordings").glob("*.inputs.jsonl"))[-1:]
+    (log,) = sorted((work / "recordings").glob("*.flight"))[-1:]
     summary: dict[str, Any] = {}
     with read_input_log(log) as records:
         for r in records:

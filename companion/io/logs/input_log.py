@@ -244,8 +244,13 @@ def _format_of(path: Path) -> str | None:
     try:
         with open(path, "rb") as f:
             first = f.readline(1 << 20)
+    except OSError:
+        return None
+    if not first.endswith(b"\n") and f'"format":"{FLIGHT_LOG_FORMAT}"'.encode() in first:
+        return FLIGHT_LOG_FORMAT  # a flight log cut inside its header: its reader says so
+    try:
         obj = json.loads(first)
-    except (OSError, ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError):
         return None
     value = obj.get("format") if isinstance(obj, dict) else None
     return value if isinstance(value, str) else None

@@ -290,7 +290,7 @@ def _from_input_log(p: Path) -> FlightLog:
     ]
     warnings = usage_warnings(setpoints, esc, None)
     if skipped:
-        warnings.append("a torn last line was dropped (the service stopped while writing)")
+        warnings.append("a torn last line or chunk was dropped (the service stopped while writing)")
     times = [x.t for x in (esc, setpoints) if x is not None]
     duration = (
         max(float(t.max()) for t in times) - min(float(t.min()) for t in times) if times else 0.0

@@ -300,20 +300,21 @@ def _quota_fields(a: Throttling | None, b: Throttling | None) -> dict[str, Any]:
 def _read_log(work: Path) -> tuple[dict[str, Any], dict[str, int], int]:
     """The service's stop summary, its events and the readings it recorded (each one it
     decided), from its input log (nothing if it has none)."""
-    logs = sorted((work / "recordings").glob("*.inputs.jsonl"))
+    logs = sorted((work / "recordings").glob("*.flight"))
     if not logs:
         return {}, {}, 0
     summary: dict[str, Any] = {}
     others: list[OtherRecord] = []
     readings = 0
-    with read_input_log(logs[-1]) as records:
-        for r in records:
-            if isinstance(r, EscReading):
-                readings += 1
-            elif isinstance(r, OtherRecord):
-                others.append(r)
-                if r.kind == "service_stop":
-                    summary = dict(r.fields)
+    for log in logs:  # one power-on, rotated: its files in sequence order
+        with read_input_log(log) as records:
+            for r in records:
+                if isinstance(r, EscReading):
+                    readings += 1
+                elif isinstance(r, OtherRecord):
+                    others.append(r)
+                    if r.kind == "service_stop":
+                        summary = dict(r.fields)
     return summary, event_counts(others), readings
 
 

@@ -112,11 +112,8 @@ def take_decided(
     session.stats.setpoints += len(inputs) - n_read
     recorder = session.recorder
     if recorder is not None:
-        block = getattr(recorder, "block", None)
-        if block is None:
-            raise InputError("the live intake's blocks need a recorder that takes blocks")
         nan = np.full(len(inputs), np.nan)
-        block(
+        recorder.block(
             inputs,
             nan if source_t is None else source_t,
             np.full(len(inputs), -1, np.int32) if power_pct is None else power_pct,

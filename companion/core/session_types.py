@@ -6,6 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import numpy as np
+from numpy.typing import NDArray
+
 from companion.detect.assessment import Assessment, Event
 from companion.respond.stage import Action, Judgement
 from companion.telemetry import EscReading, Setpoint, VehicleState
@@ -20,6 +23,16 @@ class Recorder(Protocol):
     def vehicle(self, s: VehicleState) -> None: ...
     def assessment(self, a: Assessment, *, label: str = "") -> None: ...
     def record(self, kind: str, t: float, /, **fields: str | float | int | bool | None) -> None: ...
+    def block(
+        self,
+        inputs: NDArray[np.void],
+        source_t: NDArray[np.float64],
+        power_pct: NDArray[np.int32],
+        assessments: NDArray[np.void],
+    ) -> None:
+        """The live intake's block: its inputs, their stamps and power ratings, the readings'
+        assessments (one chunk; docs/recorder.md)."""
+        ...
 
 
 class Observer(Protocol):

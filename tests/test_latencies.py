@@ -28,7 +28,7 @@ def test_percentiles_cover_every_sample_within_a_bucket() -> None:
 
 
 def test_one_at_a_time_is_the_same_as_many_and_empty_is_nan() -> None:
-    values = [0.0002, 0.003, 0.0011, 0.0, 2.5e-7, 150.0]
+    values = [0.0002, 0.003, 0.0011, 0.0, 2.5e-7, 150.0, math.inf, math.nan]
     one, many = Latencies(), Latencies()
     for v in values:
         one.add(v)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,8 +27,12 @@ from companion.detect.intake import Intake, IntakeConfig
 from companion.detect.stream import Pipeline
 from companion.io.dronecan import EscStatus, RawCommand, encode_esc_status, encode_raw_command
 from companion.io.dronecan.frame_array import FRAME_DTYPE
+from companion.io.logs.flight_export import export
+from companion.io.logs.input_log import read_input_log
 from companion.respond.stage import Action, Judgement
+from companion.service.recorder import FlightRecorder
 from companion.sitl.virtual_aircraft import SimAircraft
+from companion.telemetry import EscReading, Setpoint
 
 FAULT_AT = 8.0
 
@@ -333,3 +338,33 @@ def test_overload_is_reported_within_half_a_second_and_monitoring_is_back_within
         assert after[1][0] - relief <= 2.5  # and full again (the restart after a gap)
     assert sim.result.actions == []
     assert not [e for e in seen.events if e.kind in ("telemetry_lost", "fault", "command_lost")]
+
+
+def test_the_c_path_records_each_input_and_assessment_once(
+    pipeline_factory: Callable[[], Pipeline], tmp_path: Path
+) -> None:
+    """With the flight recorder on, the intake's blocks are recorded whole (one chunk each):
+    every reading, set-point and assessment once, and the file replays to the same states."""
+    pipeline = pipeline_factory()
+    stage = build_stage(ResponseSettings(policy="terminate"), X500_V1, pipeline.n_motors)
+    with FlightRecorder(tmp_path / "rec", metadata={"source": "test"}) as rec:
+        core = Session(pipeline, stage, source="raw_command", recorder=rec, logger=None)
+        sim = SimAircraft(core, conditions={2: ("motor_stop", FAULT_AT)}, reader="c")
+        try:
+            sim.run(FAULT_AT + 2.0)
+        finally:
+            sim.close()
+        files = list(rec.files)
+    readings = setpoints = 0
+    for path in files:
+        with read_input_log(path) as records:
+            for r in records:
+                readings += isinstance(r, EscReading)
+                setpoints += isinstance(r, Setpoint)
+    assert readings == core.stats.readings
+    assert setpoints == core.stats.setpoints
+    rows = 0
+    for path in files:
+        csv_path, _, _ = export(path, tmp_path / "csv")
+        rows += sum(1 for line in csv_path.read_text().splitlines() if line[:1].isdigit())
+    assert rows == core.stats.readings

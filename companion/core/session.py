@@ -456,11 +456,11 @@ class Session:
         if self._log is not None:
             self._log.debug("%s rejected: %s", what, exc)
 
-    def _assessed(self, a: Assessment) -> list[Action]:
+    def _assessed(self, a: Assessment, *, recorded: bool = False) -> list[Action]:
         """An assessment counted (the status' monitored fraction, by the detector's own rule
         of a motor to be watched: its throttle at or above idle or, without a set-point
         within the calibration's timeout, its rpm at least the calibration's floor), kept,
-        recorded and told; its events; then the stage."""
+        recorded (unless its block was: ``recorded``) and told; its events; then the stage."""
         u, m = a.throttle, a.motor
         lost = command_lost(u, a.setpoint_age, self._setpoint_timeout)
         if spinning(u, a.measured[0], lost, self.idle, self._rpm_floor):
@@ -470,7 +470,7 @@ class Session:
         self.latest[m] = a
         for peaks in self.peaks.values():  # usually one
             peaks.add(a)
-        if self.recorder is not None:
+        if self.recorder is not None and not recorded:
             self.recorder.assessment(a)
         if self.observer is not None:
             self.observer.assessment(a)

@@ -209,7 +209,8 @@ def _one_by_one(session: Session, feed: NDArray[np.void], result: RunResult) -> 
     for k, kind in enumerate(feed["kind"].tolist()):
         hi = int(ends[k])
         if kind in (READING, SAMPLE):
-            actions += session._assessed(next(assessments))
+            # a block with a recorder is the live intake's, recorded whole (take_decided)
+            actions += session._assessed(next(assessments), recorded=True)
         elif hi > lo:  # a set-point's events (the telemetry timeouts at its time)
             mine = events[lo:hi]
             for e in mine:

@@ -75,7 +75,12 @@ class Latencies:
         self.samples.append(seconds)
         self.count += 1
         self.max = max(self.max, seconds)
-        self._hist[int(self._bucket(np.array([seconds]))[0])] += 1
+        k = 0  # NaN and <= 0: the lowest, as _bucket
+        if seconds == math.inf:
+            k = self.N_BUCKETS
+        elif seconds > 0:
+            k = math.floor((math.log10(seconds) - self.LOW) * self.BUCKETS_PER_DECADE)
+        self._hist[min(max(k + 1, 0), self.N_BUCKETS + 1)] += 1
 
     def extend(self, seconds: NDArray[np.float64]) -> None:
         """Many samples at once (the live intake's block)."""

@@ -174,3 +174,36 @@ def test_a_record_of_a_motor_beyond_the_model_is_refused_alike(motor: int) -> No
     log.esc.motor[100:110] = motor  # the set-points share the array: 10 of each refused
     got = check(log)
     assert got.ignored == 20
+
+
+def test_interval_peaks_of_a_block_are_those_of_its_assessments_one_by_one() -> None:
+    """IntervalPeaks.add_block (the quiet block's path) against add() of each assessment in
+    turn: the same statistics' maxima and the same signed largest errors, NaN as missing."""
+    from companion.core.payloads import IntervalPeaks  # noqa: PLC0415
+    from companion.detect.assessment import Assessment  # noqa: PLC0415
+    from companion.detect.engine import ASSESSMENT_DTYPE  # noqa: PLC0415
+
+    rng = np.random.default_rng(5)
+    n, c = 400, 5
+    recs = np.zeros(n, ASSESSMENT_DTYPE)
+    recs["motor"] = rng.integers(0, 4, n)
+    errors = rng.normal(0, 1, (n, 3))
+    errors[rng.random((n, 3)) < 0.2] = np.nan
+    errors[:7, 1] = np.nan  # a column NaN at first
+    recs["errors"] = errors
+    stats = rng.normal(0, 1, (n, c))
+    stats[rng.random((n, c)) < 0.3] = np.nan
+    one, block = IntervalPeaks(4), IntervalPeaks(4)
+    for k in range(n):
+        a = Assessment(0.0, int(recs["motor"][k]), "ok", 0.5, (0.0,) * 4, (0.0,) * 4,
+                       (0.0,) * 4, tuple(errors[k]), tuple(stats[k]))  # fmt: skip
+        one.add(a)
+    block.add_block(recs[:150], stats[:150])
+    block.add_block(recs[150:], stats[150:])
+    for m in range(4):
+        p, q = one.take(m), block.take(m)
+        assert p is not None
+        assert q is not None
+        assert p.samples == q.samples
+        np.testing.assert_array_equal(p.stats, q.stats)
+        np.testing.assert_array_equal(p.errors, q.errors)

@@ -22,6 +22,9 @@ from functools import cache
 from importlib import metadata
 from typing import TYPE_CHECKING, Any, Final
 
+import numpy as np
+from numpy.typing import NDArray
+
 if TYPE_CHECKING:  # types only: building a payload needs none of these modules loaded
     from companion.detect.assessment import Assessment, Event
     from companion.detect.calibration import Calibration
@@ -318,6 +321,35 @@ class IntervalPeaks:
             if abs(v) > abs(err[k]) or math.isnan(err[k]):
                 err[k] = v
         self._samples[m] += 1
+
+    def add_block(self, assessments: NDArray[np.void], stats: NDArray[np.float64]) -> None:
+        """Many assessments at once (``ASSESSMENT_DTYPE`` records and their statistics, a
+        block's): the same interval peaks as :meth:`add` of each in turn."""
+        motor = assessments["motor"]
+        for m in np.unique(motor).tolist():
+            if not 0 <= m < len(self._samples):
+                continue
+            rows = motor == m
+            s, e = stats[rows], assessments["errors"][rows]
+            peak = self._stats[m]
+            if peak is None or len(peak) != s.shape[1]:
+                peak = [math.nan] * s.shape[1]
+            if s.shape[1]:
+                self._stats[m] = np.fmax(np.asarray(peak), np.fmax.reduce(s, axis=0)).tolist()
+            else:
+                self._stats[m] = peak
+            err = self._errors[m]
+            size = np.abs(e)
+            for k in range(e.shape[1]):
+                col = size[:, k]
+                if np.isnan(col).all():  # add() ends on the last value: NaN
+                    if math.isnan(err[k]):
+                        err[k] = float(e[-1, k])
+                    continue
+                top = float(e[int(np.nanargmax(col)), k])  # the first of the largest
+                if abs(top) > abs(err[k]) or math.isnan(err[k]):
+                    err[k] = top
+            self._samples[m] += int(np.count_nonzero(rows))
 
     def take(self, motor: int) -> Peaks | None:
         """Motor ``motor``'s peaks since the last take, and a new interval (None: nothing)."""

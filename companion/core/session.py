@@ -376,6 +376,7 @@ class Session:
         time, so the step is no silence of the bus or of any ESC."""
         self.t_bus = self.t_esc = self.t_newest = t
         self._silent_since = -math.inf
+
     @property
     def statustext_peak(self) -> dict[str, int]:
         """Kind -> the most state STATUSTEXTs of that kind sent within any second (faults and

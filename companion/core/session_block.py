@@ -130,16 +130,26 @@ def _decided(session: Session, feed: NDArray[np.void], result: RunResult) -> lis
         or bool(session.peaks)
         or (session.observer is not None and not hasattr(session.observer, "block"))
     )
-    if one_by_one:
+    quiet = (
+        not result.events
+        and (session.stage is None or not session.stage.pending())
+        and (session.observer is None or hasattr(session.observer, "block"))
+    )
+    if one_by_one and not quiet:
         return _one_by_one(session, feed, result)
     _count(session, feed, result)
+    if quiet:
+        # no event and nothing pending: each assessment only sets its motor's state in the
+        # stage and its interval's peaks, so the newest of each motor and the peaks on arrays
+        # leave both exactly as one by one (tests/test_session_block.py)
+        for peaks in session.peaks.values():
+            peaks.add_block(result.assessments, result.stats)
     observer = session.observer
     if observer is not None:
         observer.block(feed, result)  # type: ignore[attr-defined]
     for e in result.events:
         session._event(e)
-    _keep_latest(session, feed, result)
-    return []
+    return _keep_latest(session, feed, result)
 
 
 def _stamps(
@@ -190,11 +200,16 @@ def _count(session: Session, feed: NDArray[np.void], result: RunResult) -> None:
         session.stats.deciding_samples[m] += int(decided[m])
 
 
-def _keep_latest(session: Session, feed: NDArray[np.void], result: RunResult) -> None:
-    """Each motor's newest assessment, as :meth:`Session._assessed` keeps it."""
+def _keep_latest(session: Session, feed: NDArray[np.void], result: RunResult) -> list[Action]:
+    """Each motor's newest assessment, as :meth:`Session._assessed` keeps it, and told to the
+    stage (a block with no event: :func:`_decided`). The commands to carry out (none)."""
     last = {int(m): k for k, m in enumerate(result.assessments["motor"].tolist())}
+    actions: list[Action] = []
     for a in session.pipeline.assessments(feed, result, sorted(last.values())):
         session.latest[a.motor] = a
+        if session.stage is not None:
+            actions += session._handle(session.stage.assess(a))
+    return actions
 
 
 def _one_by_one(session: Session, feed: NDArray[np.void], result: RunResult) -> list[Action]:

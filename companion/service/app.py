@@ -136,6 +136,10 @@ class Service(ServiceReports):
         """The response stage's action to the command handed to MAVSDK."""
         self.loop_lag = Latencies(1000)
         self.can_failures = 0
+        self.drains = 0
+        """Times Python took the C intake's decided inputs (at the tick, and on its wake)."""
+        self.drain_cpu_s = 0.0
+        """The process' CPU time spent in those drains (s; its other threads' too)."""
         self.intake_status: dict[str, Any] = {}
         """The C intake's state at its latest drain (``companion._rnn.Intake.status``)."""
         self.px4_warnings: list[str] = []
@@ -354,6 +358,8 @@ class Service(ServiceReports):
         reader = self.reader
         if not isinstance(reader, LiveIntake):
             return
+        t0 = time.process_time()
+        self.drains += 1
         try:
             d = reader.drain()
             self.intake_status = d.status
@@ -366,6 +372,8 @@ class Service(ServiceReports):
         except Exception as exc:  # a bug must not end the reader: count, log, go on
             self.core.internal_error("can", exc)
             return
+        finally:
+            self.drain_cpu_s += time.process_time() - t0
         self._dispatch(actions)
 
     def _on_can_record(self, rec: EscReading | Setpoint) -> None:

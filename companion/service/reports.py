@@ -49,6 +49,8 @@ class ServiceReports:
     reader: TelemetrySource | LiveIntake | None
     _reader_totals: list[SourceStats]
     intake_status: dict[str, Any]
+    drains: int
+    drain_cpu_s: float
     decision_latency: Latencies
     source_latency: Latencies
     command_latency: Latencies
@@ -112,6 +114,9 @@ class ServiceReports:
             "monitored_fraction": self.core.stats.monitored_fraction(),
             "reader": self.settings.can.reader,
         }
+        if self.drains:
+            out["drains"] = self.drains
+            out["drain_cpu_s"] = round(self.drain_cpu_s, 3)
         st = self.intake_status  # the C intake's, at its last drain ({} for the Python reader)
         for key in ("overloads", "stale_dropped", "hold_dropped", "ring_dropped", "decided"):
             if key in st:

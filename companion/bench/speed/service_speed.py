@@ -270,7 +270,7 @@ async def _measure(args: argparse.Namespace, work: Path, reader: str | None) -> 
         **{
             k: v
             for k, v in summary.items()
-            if k.startswith("intake_") or "overload" in k or "dropped" in k
+            if k.startswith(("intake_", "drain")) or "overload" in k or "dropped" in k
         },
         **{k: v for k, v in summary.items() if k.startswith(("source_", "decision_", "loop_"))},
         "events": events,

@@ -267,6 +267,7 @@ static void fail(cmp_intake *x, int err) {
 
 static void *reader(void *arg) {
     cmp_intake *x = arg;
+    (void)pthread_setname_np(pthread_self(), "can-intake"); /* top -H, /proc/PID/task: ours */
     struct pollfd pfd = {.fd = x->fd, .events = POLLIN};
     while (!__atomic_load_n(&x->stop, __ATOMIC_ACQUIRE)) {
         const int r = poll(&pfd, 1, POLL_MS);

@@ -12,6 +12,7 @@ import asyncio
 import io
 import json
 import socket
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -35,6 +36,8 @@ from companion.demo.scenario import (
 from companion.demo.timeline import ORDER
 from companion.demo.virtual import fly_virtual, virtual_settings
 from companion.detect.stream import Pipeline
+from companion.io.logs.flight_export import export
+from companion.io.logs.recording import read_recording
 from companion.io.logs.sources import load
 from companion.replay.engine import replay
 from companion.respond.safety import SKULL_FRACTURE_J
@@ -159,9 +162,15 @@ def test_demo_d2_parachute_end_to_end(
     assert peaks, "no motor payload of the faulty motor carried its interval's max"
     assert max(peaks) > fault["threshold"], (max(peaks), fault)
     assert "accepted" in [p["result"] for p in heard.of("action")]
-    # the recording: a CSV and an input log
+    # the recording: the flight recorder's file (its CSV and input log by export)
     rec = Path(summary["recording"])
-    assert sorted(p.suffix for p in rec.iterdir()) == [".csv", ".jsonl"]
+    assert sorted(p.suffix for p in rec.iterdir()) == [".flight"]
+    with tempfile.TemporaryDirectory() as out:
+        (flight,) = rec.iterdir()
+        csv, _, torn = export(flight, out)
+        rows = read_recording(csv)
+        assert torn == 0
+        assert "fault" in set(rows["state"][rows["motor"] == 1].tolist())
 
 
 def test_live_view_renders_the_monitor_view_from_valid_payloads(

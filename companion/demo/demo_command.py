@@ -75,7 +75,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--record",
         type=Path,
-        help="keep the service's recording (CSV, input log) and timeline.json here",
+        help="keep the service's recording (.flight) and timeline.json here",
     )
     p.add_argument(
         "--broker", help="also publish the status to this MQTT broker (mqtt://HOST:PORT)"

@@ -364,7 +364,9 @@ class FlightRecorder:
             lf.close()
 
     def _retention(self) -> None:
-        """Delete the least recently written pairs beyond ``keep_mb`` (never the current)."""
+        """Delete the least recently written recordings beyond ``keep_mb`` (never the current
+        file): a stem's files together (an old CSV and input-log pair, an export beside its
+        file)."""
         try:
             entries = list(self.directory.iterdir())
         except OSError:
@@ -449,7 +451,7 @@ class FlightRecorder:
     def health(self) -> dict[str, str | int | None]:
         """What the ground station is told (the MQTT status' ``health.recorder``): ``state``
         ``ok``, ``failing`` (a file cannot be written: ``reason`` and ``file`` say which and
-        why) or ``closed``; ``bytes`` written, ``dropped`` lines, ``write_errors``,
+        why) or ``closed``; ``bytes`` written, ``dropped`` records, ``write_errors``,
         ``rejected`` records, ``rows`` and ``records`` written (issue 27, finding 5)."""
         guard = self._failing_guard()
         stats = self.stats
@@ -484,8 +486,7 @@ class FlightRecorder:
         return f"recorder failing: cannot write the {guard.what}: {guard.reason}"
 
     def _health_changed(self) -> None:
-        """One call of :attr:`on_health` per change of the whole recorder's health (either
-        file failing is failing; both writing again is ok)."""
+        """One call of :attr:`on_health` per change of the recorder's health."""
         guard = self._failing_guard()
         failing = guard is not None
         if failing == self._failing:
@@ -499,7 +500,7 @@ class FlightRecorder:
             s = self.stats
             self.on_health(
                 False,
-                f"recorder writing again ({s['dropped']} lines lost, {s['write_errors']} errors)",
+                f"recorder writing again ({s['dropped']} records lost, {s['write_errors']} errors)",
             )
 
     @property
@@ -507,7 +508,7 @@ class FlightRecorder:
         return self._closed
 
     def close(self) -> None:
-        """Close the current pair (idempotent); lines given afterwards are dropped and
+        """Close the current file (idempotent); records given afterwards are dropped and
         counted."""
         if not self._closed:
             self._close_file()

@@ -71,7 +71,7 @@ class WriteGuard:
             log_fields(
                 log,
                 logging.ERROR,
-                f"recorder: cannot write the {self.what} ({reason}); dropping lines, "
+                f"recorder: cannot write the {self.what} ({reason}); dropping records, "
                 f"retrying every {self.retry_s:g} s",
                 event="recorder_error",
                 file=str(path),
@@ -87,7 +87,7 @@ class WriteGuard:
                 log,
                 logging.WARNING,
                 f"recorder: writing the {self.what} again after {self._episode_errors} "
-                f"error(s), {self._episode_dropped} line(s) lost",
+                f"error(s), {self._episode_dropped} record(s) lost",
                 event="recorder_recovered",
                 file=str(path),
                 errors=self._episode_errors,

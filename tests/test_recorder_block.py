@@ -375,3 +375,13 @@ def test_a_record_given_alone_is_a_block_of_one(tmp_path: Path) -> None:
     assert [body[24:116], body[140:232]] == expected
     back = list(read_input_log(rec.path))
     assert [repr(b) for b in back] == [repr(r), repr(sp)]
+
+
+def test_a_header_whose_layout_lacks_a_field_is_named(tmp_path: Path) -> None:
+    with FlightRecorder(tmp_path / "r", metadata={}, clock_wall=wall) as rec:
+        rec.setpoint(Setpoint(0.0, 0, 0.5))
+    data = rec.path.read_bytes()
+    bad = tmp_path / "bad.flight"
+    bad.write_bytes(data.replace(b'["node","<i4"', b'["nodf","<i4"', 1))
+    with pytest.raises(InputLogError, match="a damaged flight-log header"):
+        read_input_log(bad)

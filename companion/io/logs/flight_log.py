@@ -64,6 +64,11 @@ ROW_FLOATS: Final = (
     "rpm_hat", "voltage_hat", "current_hat", "temperature_hat", "e_rpm", "e_power", "e_temp",
 )  # fmt: skip
 ROW_KEYS: Final = (*ROW_FLOATS, "motor", "error_count", "label", "state")
+# the input fields a reader reads, in the order _block_records unpacks them
+_INPUT_FIELDS: Final = (
+    "t", "motor", "throttle", "rpm", "voltage", "current", "temperature", "error_count", "kind",
+    "flags", "node",
+)  # fmt: skip
 ROW_HEAD: Final = struct.Struct(f"<{len(ROW_FLOATS)}dqqHH")
 """A ROW chunk's payload before its label and state: the floats, motor, error_count, the
 label's and the state's byte lengths."""
@@ -186,6 +191,8 @@ class FlightLogReader:
             if obj["format"] != FORMAT:
                 raise InputLogError(f"{self.path}: format {obj['format']!r}, not {FORMAT!r}")
             self._in = layout_dtype(obj["layout"]["input"])
+            names = self._in.names or ()
+            self._fields = tuple(names.index(k) for k in _INPUT_FIELDS)  # ValueError: one lacks
             self._as = layout_dtype(obj["layout"]["assessment"])
             codes = {str(k): int(v) for k, v in obj["codes"].items()}
             self._states = [str(s) for s in obj["states"]]
@@ -275,12 +282,7 @@ class FlightLogReader:
     ) -> Iterator[InputRecord]:
         # one tolist() of the records (tuples in the layout's field order): a block of one
         # input, the per-record path's, costs a few us, not a dozen column conversions
-        names = inputs.dtype.names or ()
-        t, mo, th, rp, vo, cu, te, ec, ki, fl, no = (
-            names.index(k)
-            for k in ("t", "motor", "throttle", "rpm", "voltage", "current", "temperature",
-                      "error_count", "kind", "flags", "node")
-        )  # fmt: skip
+        t, mo, th, rp, vo, cu, te, ec, ki, fl, no = self._fields
         for r, st, pwr in zip(inputs.tolist(), source_t.tolist(), power.tolist(), strict=True):
             kind = r[ki]
             if kind == self._reading:

@@ -53,7 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--speed",
         type=float,
         default=1.0,
-        help="simulated seconds per second (default 1: real time; up to 20)",
+        help="simulated seconds per second (default 1: real time). Whether this machine "
+        "holds it is measured at the start (the simulator's lag behind its clock); a speed it "
+        "does not hold is lowered to what it measured, saying so, or refused",
     )
     p.add_argument(
         "--altitude",
@@ -135,9 +137,15 @@ def run(args: argparse.Namespace) -> int:
 
         view = LiveView()
 
+    def on_speed(decision: Any) -> None:
+        # at once, on stderr (the live view keeps it above the display): the run starts over
+        print(f"companion demo: {decision.message}", file=sys.stderr, flush=True)
+
     async def main() -> dict[str, Any]:
         async with _embedded_broker(args.embedded_broker):
-            return await run_demo(options, on_tick=view.update if view is not None else None)
+            return await run_demo(
+                options, on_tick=view.update if view is not None else None, on_speed=on_speed
+            )
 
     try:
         summary = asyncio.run(main())

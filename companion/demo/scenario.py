@@ -15,14 +15,18 @@
 
 Time: real time by default; ``speed`` > 1 runs the nodes, the commander and the service's
 injected clock faster (:class:`~companion.sitl.mock_vehicle.ScaledWallClock`); MAVLink and
-MAVSDK stay in real time.
+MAVSDK stay in real time. Whether this machine holds the speed is measured at the start of
+each run (:mod:`companion.demo.speed_check`: the simulator's own lag behind its clock); a speed
+it does not hold is lowered, from the measurement and saying so, or refused.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import logging
+import math
 import socket
 import tempfile
 from collections.abc import Callable
@@ -33,6 +37,8 @@ from urllib.parse import urlsplit
 
 from companion.config.airframe import shipped_params_path
 from companion.config.params import Settings, load_settings
+from companion.demo import speed_check
+from companion.demo.speed_check import LagProbe, SpeedDecision
 from companion.demo.timeline import Timeline
 from companion.errors import CompanionError
 from companion.kinds import ACTION_COMMANDS, FALLBACKS, MAV_RESULT_DENIED, POLICIES
@@ -59,7 +65,6 @@ SLOW_FAULT_S: Final = {"hot_esc": 40.0}
 """:data:`NO_ACTION_S` of a fault that shows only over tens of seconds: a hot ESC warms for
 13-20 s before the thermal channel confirms it (docs/evaluation.md: 20.6 s the slowest mission
 in the benchmark), so 12 s would end every such run before the detector could answer."""
-MAX_SPEED: Final = 20.0
 
 
 class DemoError(CompanionError):
@@ -129,8 +134,9 @@ def check_options(o: DemoOptions, n_motors: int = 4) -> None:
         raise DemoError(f"--fallback {o.fallback!r}: one of {', '.join(FALLBACKS)}")
     if o.deny is not None and o.deny not in ACTION_COMMANDS:
         raise DemoError(f"--deny {o.deny!r}: one of {', '.join(ACTION_COMMANDS)}")
-    if not 0.0 < o.speed <= MAX_SPEED:
-        raise DemoError(f"--speed {o.speed:g}: must be above 0 and at most {MAX_SPEED:g}")
+    if not (math.isfinite(o.speed) and o.speed > 0.0):
+        # no upper limit: whether this machine holds a speed is measured (speed_check.py)
+        raise DemoError(f"--speed {o.speed:g}: must be a number above 0")
     if not 5.0 <= o.altitude_m <= 120.0:
         raise DemoError(f"--altitude {o.altitude_m:g}: 5..120 m")
     if o.faulty and not 0.0 <= o.at_s < o.end_s:
@@ -220,6 +226,11 @@ class DemoRun:
     summary: dict[str, Any] = field(default_factory=dict)
     link_seen: bool = False
     """MAVSDK was connected to the mock PX4 at some point of the run."""
+    probe: LagProbe | None = None
+    """The speed check's measurement (None until the simulator reached its end)."""
+    decision: SpeedDecision | None = None
+    aborted: bool = False
+    """The run was stopped at its probe: this machine did not hold its speed."""
     lag_max_s: float = 0.0
     """The most the simulated vehicle fell behind the clock (s): a machine too slow for the
     chosen speed steps it late, and the timeline then mixes the vehicle's time (the fault,
@@ -278,22 +289,71 @@ def _onset(o: DemoOptions, n: int) -> tuple[list[str], list[float | None]]:
     return conditions, onset
 
 
+SpeedCheck = Callable[[float, LagProbe, int], SpeedDecision]
+"""(the speed asked, a probe, the probe's number) -> the decision (:func:`.speed_check.decide`;
+a test injects its own)."""
+
+
+def _decide(asked: float, probe: LagProbe, attempt: int) -> SpeedDecision:
+    return speed_check.decide(asked, probe, attempt=attempt)
+
+
 async def run_demo(
     o: DemoOptions,
     *,
     on_start: Callable[[DemoRun], None] | None = None,
     on_tick: Callable[[DemoRun], None] | None = None,
+    on_speed: Callable[[SpeedDecision], None] | None = None,
+    check_speed: SpeedCheck = _decide,
     tick_s: float = 0.25,
 ) -> dict[str, Any]:
     """Fly one demo run to its end and return its timeline summary (:mod:`.timeline`).
 
-    ``on_start`` is called once everything runs, ``on_tick`` every ``tick_s`` wall seconds
-    (the live view).
+    The run first measures whether this machine holds ``o.speed``
+    (:mod:`.speed_check`): if not, it is flown again from the start at the speed measured
+    (``on_speed`` hears each such decision, to tell the user), or refused.
+
+    ``on_start`` is called once everything runs (once per attempt), ``on_tick`` every
+    ``tick_s`` wall seconds (the live view).
 
     Raises:
-        DemoError: a bad option; the service did not start.
+        DemoError: a bad option; the service did not start; the machine could not hold any
+            speed measured (the message says what was asked and measured).
     """
     check_options(o)
+    checks: list[dict[str, Any]] = []
+    speed = o.speed
+    for attempt in itertools.count(1):
+
+        def decide(probe: LagProbe, attempt: int = attempt) -> SpeedDecision:
+            return check_speed(o.speed, probe, attempt)
+
+        run = await _fly(replace(o, speed=speed), decide, on_start, on_tick, tick_s)
+        decision = run.decision
+        if run.probe is None or decision is None:  # the run ended before its probe did
+            break
+        checks.append({**run.probe.to_json(), "held": decision.held, "message": decision.message})
+        if decision.held:
+            break
+        if on_speed is not None:
+            on_speed(decision)
+        if decision.speed is None:
+            raise DemoError(decision.message)
+        speed = decision.speed
+    assert run.summary
+    run.summary["speed"] = speed_check.summary(o.speed, speed, checks)
+    return run.summary
+
+
+async def _fly(
+    o: DemoOptions,
+    decide: Callable[[LagProbe], SpeedDecision],
+    on_start: Callable[[DemoRun], None] | None,
+    on_tick: Callable[[DemoRun], None] | None,
+    tick_s: float,
+) -> DemoRun:
+    """One attempt at ``o.speed``: the whole run, or until its speed probe failed (the run's
+    ``aborted`` is then set and its summary is that of the flight so far)."""
     port = o.mavlink_port or free_udp_port()
     with contextlib.ExitStack() as stack:
         state = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="companion-demo-")))
@@ -310,9 +370,13 @@ async def run_demo(
             seed=o.seed,
             duration_s=o.end_s + 30.0,
         )
-        # faster than real time the frames keep the scaled clock's stamps (python-can would
-        # stamp them with time.time(), which the reader would take for a clock step)
-        bus = VehicleBus(vehicle, clock, seed=o.seed, preserve_timestamps=o.speed != 1.0)
+        # the frames keep their senders' stamps, the instant each simulated ESC or the flight
+        # controller was due to send it (companion/sitl/esc_nodes.py): python-can would stamp
+        # them with time.time() when the callback ran, so a stall of this process (a garbage
+        # collection, another job on the CPU) made a hole in the telemetry that a real bus,
+        # whose ESCs do not stall with the companion, never has; and faster than real time
+        # its time.time() would read as a clock step
+        bus = VehicleBus(vehicle, clock, seed=o.seed, preserve_timestamps=True)
         # LIFO: the notifiers stop (clock.close) before their buses are shut down
         stack.callback(bus.close)
         stack.callback(clock.close)
@@ -347,27 +411,47 @@ async def run_demo(
                 raise DemoError("the service did not start within 20 s") from None
             if on_start is not None:
                 on_start(run)
-            deadline = loop.time() + o.end_s / o.speed + 60.0
-            while not run.finished():
-                if task.done():
-                    break
-                if loop.time() > deadline:
-                    log.error("the demo ran out of wall time")
-                    break
-                run.lag_max_s = max(run.lag_max_s, run.vehicle_time() - vehicle.t)
-                run.link_seen |= bool(service.link is not None and service.link.connected)
-                if on_tick is not None:
-                    on_tick(run)
-                await asyncio.sleep(tick_s)
+            await _watch(run, task, decide, on_tick, tick_s)
         finally:
             service.stop()
             done, _ = await asyncio.wait([task], timeout=15.0)
             if done and not task.cancelled() and task.exception() is not None:
                 raise DemoError(f"the service failed: {task.exception()}")
         run.summary = run.result()
+        if on_tick is not None and not run.aborted:
+            on_tick(run)
+        return run
+
+
+async def _watch(
+    run: DemoRun,
+    task: asyncio.Task[Any],
+    decide: Callable[[LagProbe], SpeedDecision],
+    on_tick: Callable[[DemoRun], None] | None,
+    tick_s: float,
+) -> None:
+    """Until the run is over: the simulator's lag, the speed probe, the live view."""
+    o, vehicle, service = run.options, run.vehicle, run.service
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + o.end_s / o.speed + 60.0
+    probing = True
+    while not run.finished():
+        if task.done():
+            break
+        if loop.time() > deadline:
+            log.error("the demo ran out of wall time")
+            break
+        run.lag_max_s = max(run.lag_max_s, run.vehicle_time() - vehicle.t)
+        run.link_seen |= bool(service.link is not None and service.link.connected)
+        if probing and (probe := speed_check.measure(run.bus.lags, o.speed)) is not None:
+            probing = False
+            run.probe, run.decision = probe, decide(probe)
+            if not run.decision.held:
+                run.aborted = True  # run_demo flies it again slower, or refuses
+                return
         if on_tick is not None:
             on_tick(run)
-        return run.summary
+        await asyncio.sleep(tick_s)
 
 
 __all__ = [

@@ -196,6 +196,10 @@ def text(summary: Mapping[str, Any]) -> str:
         )
     o = summary["outcome"]
     lines.append(f"outcome: {o['kind']}; {o['verdict']}")
+    speed = summary.get("speed") or {}
+    for check in speed.get("checks", []):
+        if not check["held"]:
+            lines.append(f"speed: {check['message']}")
     lag = summary.get("vehicle_lag_max_s", 0.0)
     if lag > LAG_WARN_S:
         lines.append(

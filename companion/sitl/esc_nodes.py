@@ -13,7 +13,15 @@ A node behaves as a Myxa-like ESC does:
   simulator's physics one sample period at a time (:class:`~companion.sim.physics.MotorBank`)
   and its sensors (:class:`~companion.sim.sensors.SensorBank`), on its own clock: a random
   phase in the period plus timing jitter, and lost frames, as ``EscParams`` says;
-- transfer ids count modulo 32 per message type.
+- transfer ids count modulo 32 per message type;
+- every frame is stamped with the instant the node was due to send it (its own hardware
+  clock), not with the instant the callback got round to it: a real ESC keeps sending while the
+  companion's process stalls, and the kernel stamps its frames on arrival, so a stall delays
+  their reading, never their stamps. A simulated node shares the process (and its garbage
+  collector's pauses) with the service; stamped late, a 0.15 s stall put a 0.15 s hole in the
+  telemetry and aged every set-point the next readings paired with, which the service rightly
+  took for ``telemetry_lost`` and ``command_lost`` (docs/performance.md, "SITL demo"). The bus
+  end must then keep the senders' stamps (``preserve_timestamps``).
 
 Two clocks run the same node code. A node only ever asks its clock for the time
 (:meth:`Clock.now`), for a callback at a time (:meth:`Clock.call_at`), and to be handed the
@@ -402,6 +410,7 @@ class SimEscNode:
         self.decoder = Decoder()
         self._tid: dict[str, int] = {"status": 0, "node_status": 0}
         self.boot_t = math.nan
+        self._due = math.nan  # when the pending esc.Status is due (the node's own clock)
         self._phase = float(self._rng.uniform(0.0, 1.0 / self.rate_hz))  # within the period
         self._k = 0  # status messages due so far
         self.command: int | None = None
@@ -427,7 +436,8 @@ class SimEscNode:
         self._running = True
         clock.attach(self.bus, self.on_message)
         self._node_status()
-        clock.call_at(self._status_time(0), self._status)
+        self._due = max(self._status_time(0), self.boot_t)  # not before it boots
+        clock.call_at(self._due, self._status)
 
     def stop(self) -> None:
         """Stop sending (pending callbacks return without doing anything)."""
@@ -465,8 +475,8 @@ class SimEscNode:
     def _status(self) -> None:
         if not self._running:
             return
-        now = self.clock.now()
-        self.throttle = self._throttle_now(now)
+        due = self._due  # the frame's stamp: when this ESC sends it (module docstring)
+        self.throttle = self._throttle_now(self.clock.now())
         if self.shared is None:
             sample = self.motor.step_one(self.throttle)
         else:
@@ -489,16 +499,18 @@ class SimEscNode:
             self._send(
                 encode_esc_status(
                     status, node_id=self.node_id, transfer_id=tid, priority=self.priority
-                )
+                ),
+                due,
             )
             self.statuses_sent += 1
         self._k += 1
-        self.clock.call_at(self._status_time(self._k), self._status)
+        self._due = self._status_time(self._k)
+        self.clock.call_at(self._due, self._status)
 
     def _node_status(self) -> None:
         if not self._running:
             return
-        now = self.clock.now()
+        now = self.boot_t + self.node_statuses_sent  # due: boot, then whole seconds after it
         hot = self.temperature_c > self.warn_temperature_c
         msg = NodeStatus(
             uptime_sec=int(now - self.boot_t),
@@ -506,7 +518,10 @@ class SimEscNode:
             mode=MODE_OPERATIONAL,
         )
         self._send(
-            encode_node_status(msg, node_id=self.node_id, transfer_id=self._next_tid("node_status"))
+            encode_node_status(
+                msg, node_id=self.node_id, transfer_id=self._next_tid("node_status")
+            ),
+            now,
         )
         self.node_statuses_sent += 1
         # whole seconds after boot, as an uptime counter ticks
@@ -517,11 +532,10 @@ class SimEscNode:
         self._tid[kind] = (tid + 1) % 32
         return tid
 
-    def _send(self, frames: Sequence[Frame]) -> None:
-        now = self.clock.now()
+    def _send(self, frames: Sequence[Frame], stamp: float) -> None:
         try:
             for frame in frames:
-                self.bus.send(frame_to_message(frame, timestamp=now))
+                self.bus.send(frame_to_message(frame, timestamp=stamp))
         except (can.CanError, DroneCanError):  # a bus-off controller drops the transfer
             self.send_errors += 1
 

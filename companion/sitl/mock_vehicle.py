@@ -30,6 +30,7 @@ Three parts, each usable alone:
 from __future__ import annotations
 
 import asyncio
+import collections
 import itertools
 import math
 import threading
@@ -407,10 +408,17 @@ class VehicleBus:
             configs, lambda: shared, self._hub, seed=seed, motors=vehicle
         )
         self.t0 = self.nodes[0].boot_t
-        self._fc = self.bus()
+        # the flight controller sends on the nodes' end, which does not hear its own frames:
+        # the nodes report the loop's motors, which its allocation drives directly, so they
+        # had nothing to do with RawCommand but decode it four times over; and an end of its
+        # own, never read, queued a copy of every frame of the bus (1,200 a second) for ever
+        self._fc = shared
         self._tid = 0
         self._k = 0
         self.commands_enabled = True
+        self.lags: collections.deque[tuple[float, float]] = collections.deque(maxlen=1000)
+        """(vehicle time, s late) of the newest control periods: how far behind its clock the
+        simulator runs (companion/demo/speed_check.py; always 0 on a virtual clock)."""
         self._running = True
         clock.call_at(self.t0, self._command)
 
@@ -427,7 +435,10 @@ class VehicleBus:
     def _command(self) -> None:
         if not self._running:
             return
-        now = self.clock.now()
+        # stamped when the flight controller sends it, on its own clock, whenever this
+        # callback runs (a stalled process delays the frame, not its stamp: esc_nodes.py)
+        due = self.t0 + self._k * self.vehicle.dt
+        self.lags.append((due - self.t0, self.clock.now() - due))
         # the flight controller computes period k's command at the period's start and sends
         # it; the ESCs' readings of period k follow within the period (each node's phase), so
         # a reading pairs with the command it ran on, as on the aircraft
@@ -438,7 +449,7 @@ class VehicleBus:
             for frame in encode_raw_command(
                 RawCommand(cmd), node_id=FC_NODE_ID, transfer_id=self._tid
             ):
-                self._fc.send(frame_to_message(frame, timestamp=now))
+                self._fc.send(frame_to_message(frame, timestamp=due))
             self._tid = (self._tid + 1) % 32
         self.clock.call_at(self.t0 + self._k * self.vehicle.dt, self._command)
 

@@ -126,14 +126,30 @@ def table(summary: dict[str, Any]) -> str:
 
 REALTIME_CRUISE_S = (15.0, 25.0)
 """Onsets of the real-time runs (s after power-on): the demo's mission cruises from about 12 s."""
+REALTIME_ALTITUDE_M = 30.0
+"""``companion demo``'s default cruise height, which the real-time runs fly."""
+REALTIME_TOLERANCE_S = 0.1
+"""Target (issue 29): a real-time run's onset to command within this of the same flight (seed,
+motor, onset, height) in virtual time."""
+
+
+def virtual_twin(fault: str, seed: int, motor: int, at: float) -> float | None:
+    """Onset to the command received by the vehicle, in virtual time, of the flight
+    :func:`realtime` flies (None: no command)."""
+    logging.disable(logging.CRITICAL)
+    conditions, onset = ["T"] * 4, [None] * 4
+    conditions[motor], onset[motor] = fault, at
+    r = fly_virtual(conditions, onset, end_s=at + 12.0, altitude_m=REALTIME_ALTITUDE_M, seed=seed)
+    return r.received[0][0] - at if r.received else None
 
 
 def realtime(fault: str, seed: int) -> dict[str, Any]:
     """One full-stack real-time ``companion demo --json`` (a process of its own)."""
     rng = np.random.default_rng([seed, CLASSES.index(fault), 77])
-    motor, at = int(rng.integers(0, 4)), float(rng.uniform(*REALTIME_CRUISE_S))
+    motor, at = int(rng.integers(0, 4)), round(float(rng.uniform(*REALTIME_CRUISE_S)), 2)
     cmd = [sys.executable, "-m", "companion", "demo", "--json", "--fault", fault]
     cmd += ["--motor", str(motor), "--at", f"{at:.2f}", "--seed", str(seed)]
+    cmd += ["--altitude", f"{REALTIME_ALTITUDE_M:g}"]
     t = time.monotonic()
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
     row: dict[str, Any] = {"fault": fault, "seed": seed, "motor": motor, "at": at}
@@ -152,28 +168,40 @@ def realtime(fault: str, seed: int) -> dict[str, Any]:
         outcome=summary["outcome"]["kind"],
         energy=summary["outcome"].get("impact_energy_j"),
         in_order=summary["in_order"],
+        vehicle_lag_max_s=summary.get("vehicle_lag_max_s"),
+        speed=summary.get("speed"),
         timeline=summary,  # the whole run, to read a slow one afterwards
     )
+    row["virtual"] = virtual_twin(fault, seed, motor, at)
     return row
 
 
 def realtime_table(rows: Sequence[dict[str, Any]]) -> str:
     lines = [
-        "| class | runs | confirmed | commanded | onset to command received, each (s) | outcomes |",
-        "|---|---|---|---|---|---|",
+        "| class | runs | confirmed | commanded | onset to command received, each (s) | "
+        "the same flights in virtual time (s) | within 0.1 s | outcomes |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for fault in CLASSES:
         rs = [r for r in rows if r["fault"] == fault]
         if not rs:
             continue
         delays = ", ".join("-" if r.get("delay") is None else f"{r['delay']:.2f}" for r in rs)
+        twins = ", ".join("-" if r.get("virtual") is None else f"{r['virtual']:.2f}" for r in rs)
+        within = sum(
+            r.get("delay") is not None
+            and r.get("virtual") is not None
+            and abs(r["delay"] - r["virtual"]) <= REALTIME_TOLERANCE_S
+            for r in rs
+        )
         outcomes: dict[str, int] = {}
         for r in rs:
             k = str(r.get("outcome", "error"))
             outcomes[k] = outcomes.get(k, 0) + 1
         lines.append(
             f"| {fault} | {len(rs)} | {sum(r['detected'] for r in rs)} | "
-            f"{sum(r['commands'] > 0 for r in rs)} | {delays} | "
+            f"{sum(r['commands'] > 0 for r in rs)} | {delays} | {twins} | "
+            f"{within} of {len(rs)} | "
             + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items()))
             + " |"
         )
@@ -209,7 +237,12 @@ def main(argv: list[str] | None = None) -> int:
         for s in range(args.realtime):
             live.append(realtime(c, s))
             r = live[-1]
-            print(f"real time {c} {s}: {r.get('delay')} s, {r.get('outcome')}", file=sys.stderr)
+            print(
+                f"real time {c} {s}: {r.get('delay')} s (virtual {r.get('virtual')}), "
+                f"{r.get('outcome')}, simulator lag max {r.get('vehicle_lag_max_s')} s, "
+                f"load {os.getloadavg()[0]:.2f}",
+                file=sys.stderr,
+            )
     if live:
         print(realtime_table(live))
     if args.json:

@@ -290,7 +290,9 @@ def test_the_cli_demo_at_twice_real_time_gives_the_json_timeline(
     assert main(args) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary == json.loads((tmp_path / "rec" / "timeline.json").read_text())
-    assert summary["scenario"]["speed"] == 2.0
+    # asked 2x; a loaded machine that does not hold it flies what it measured (speed_check)
+    assert summary["speed"]["asked"] == 2.0
+    assert summary["scenario"]["speed"] == summary["speed"]["used"] <= 2.0
     # the command reached the vehicle and it obeyed; the milestones' order is checked in real
     # time only: on a loaded machine the vehicle falls behind a faster clock (reported)
     assert [c["kind"] for c in summary["vehicle_commands"]] == ["terminate"]

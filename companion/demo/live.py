@@ -37,6 +37,16 @@ class LiveView:
     def __init__(self, console: Console | None = None) -> None:
         self.console = console or Console()
         self.fleet = FleetState()
+        self._seen = 0
+        self._run: DemoRun | None = None
+        self._reset()
+        self._live: Live | None = None
+        self.rejected = 0
+
+    def _reset(self) -> None:
+        """A fresh view: the first run, or one flown again at a lower speed (its payloads
+        start over; the run before was discarded)."""
+        self.fleet = FleetState()
         self.fleet.broker = {
             "url": "in-process (the demo's service)",
             "connected": True,
@@ -44,8 +54,6 @@ class LiveView:
             "since": 0.0,
         }
         self._seen = 0
-        self._live: Live | None = None
-        self.rejected = 0
 
     def _feed(self, topic: str, payload: Mapping[str, Any]) -> None:
         if not self.fleet.handle(topic, json.dumps(payload, allow_nan=False).encode()):
@@ -53,6 +61,9 @@ class LiveView:
 
     def update(self, run: DemoRun) -> None:
         """Take the run's newest payloads and redraw."""
+        if run is not self._run:
+            self._run = run
+            self._reset()
         service = run.service
         vid = service.vehicle_id
         prefix = f"companion/{vid}"

@@ -21,7 +21,10 @@ healthy: zero commands. Nothing here lowers a target: a miss is printed as a mis
 full-stack real-time demos per class, one at a time: ``companion demo --json`` in a process of
 its own (the onboard service, MAVSDK over loopback UDP to the mock PX4, the ESC nodes on a
 python-can bus), the fault on a random motor at a random time of the cruise; their delay is
-the timeline's fault onset to the command received by the vehicle.
+the timeline's fault onset to the command received by the vehicle, beside the same flight
+(seed, motor, onset, 30 m) in virtual time, held against issue 29's target: within 0.1 s of
+it, every run. Each row keeps the run's speed check (``speed``: a machine too busy for real
+time lowers it and says so, companion/demo/speed_check.py) and ``vehicle_lag_max_s``.
 """
 
 from __future__ import annotations
@@ -137,7 +140,8 @@ def virtual_twin(fault: str, seed: int, motor: int, at: float) -> float | None:
     """Onset to the command received by the vehicle, in virtual time, of the flight
     :func:`realtime` flies (None: no command)."""
     logging.disable(logging.CRITICAL)
-    conditions, onset = ["T"] * 4, [None] * 4
+    conditions = ["T"] * 4
+    onset: list[float | None] = [None] * 4
     conditions[motor], onset[motor] = fault, at
     r = fly_virtual(conditions, onset, end_s=at + 12.0, altitude_m=REALTIME_ALTITUDE_M, seed=seed)
     return r.received[0][0] - at if r.received else None

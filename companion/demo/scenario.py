@@ -61,6 +61,10 @@ AFTER_IMPACT_S: Final = 1.5
 """s of vehicle time the run goes on after the impact (the status after it reaches the view)."""
 NO_ACTION_S: Final = 12.0
 """s after the onset a run without a command ends (advisory, blocked, or a missed fault)."""
+WIND_AFTER_END_S: Final = 30.0
+"""s of vehicle time the wind is drawn for beyond the run's end (the fall after a late
+command). The wind's draw depends on its length: a flight in virtual time is the same flight
+only with the same (:func:`companion.demo.virtual.fly_virtual`'s ``vehicle_duration_s``)."""
 SLOW_FAULT_S: Final = {"hot_esc": 40.0}
 """:data:`NO_ACTION_S` of a fault that shows only over tens of seconds: a hot ESC warms for
 13-20 s before the thermal channel confirms it (docs/evaluation.md: 20.6 s the slowest mission
@@ -368,7 +372,7 @@ async def _fly(
             conditions,
             onset_s=onset,
             seed=o.seed,
-            duration_s=o.end_s + 30.0,
+            duration_s=o.end_s + WIND_AFTER_END_S,
         )
         # the frames keep their senders' stamps, the instant each simulated ESC or the flight
         # controller was due to send it (companion/sitl/esc_nodes.py): python-can would stamp

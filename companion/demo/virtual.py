@@ -74,6 +74,7 @@ def fly_virtual(
     seed: int = 0,
     deny: str | None = None,
     pipeline: Pipeline | None = None,
+    vehicle_duration_s: float | None = None,
 ) -> VirtualRun:
     """Fly one demo scenario in virtual time to vehicle time ``end_s`` (or the impact + 1 s).
 
@@ -84,6 +85,9 @@ def fly_virtual(
             honoured: nothing is sent again).
         deny: a command kind the vehicle denies.
         pipeline: a fresh Pipeline to use (default: the settings' model and calibration).
+        vehicle_duration_s: the vehicle's longest flight, which its wind is drawn for
+            (default ``end_s + 20``); the wind depends on it, so the twin of a real-time demo
+            run passes the demo's (``DemoOptions.end_s + WIND_AFTER_END_S``).
 
     Raises:
         ConfigError: the settings disagree with their model or calibration.
@@ -98,7 +102,7 @@ def fly_virtual(
         conditions,
         onset_s=onset_s,
         airframe=s.safety,
-        duration_s=end_s + 20.0,
+        duration_s=end_s + 20.0 if vehicle_duration_s is None else vehicle_duration_s,
         seed=seed,
     )
     bus = VehicleBus(vehicle, clock, seed=seed, preserve_timestamps=True)

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.demo.scenario import NO_ACTION_S, WIND_AFTER_END_S
 from companion.demo.virtual import fly_virtual, onset_to_action
 
 CLASSES = ("D2", "D3", "D4", "prop_loss", "motor_stop", "magnet_weakening")
@@ -143,7 +144,15 @@ def virtual_twin(fault: str, seed: int, motor: int, at: float) -> float | None:
     conditions = ["T"] * 4
     onset: list[float | None] = [None] * 4
     conditions[motor], onset[motor] = fault, at
-    r = fly_virtual(conditions, onset, end_s=at + 12.0, altitude_m=REALTIME_ALTITUDE_M, seed=seed)
+    end_s = at + NO_ACTION_S  # the demo's run, and its wind (the same flight)
+    r = fly_virtual(
+        conditions,
+        onset,
+        end_s=end_s,
+        altitude_m=REALTIME_ALTITUDE_M,
+        seed=seed,
+        vehicle_duration_s=end_s + WIND_AFTER_END_S,
+    )
     return r.received[0][0] - at if r.received else None
 
 

@@ -134,20 +134,22 @@ def test_no_fixed_speed_limit_in_the_options() -> None:
 
 
 def test_a_stalled_process_delays_the_frames_not_their_stamps() -> None:
-    """The simulated aircraft on the wall clock, the whole process blocked for 0.15 s: the
-    ESCs' frames keep their 10 ms spacing and every reading pairs with a set-point less than
-    the detector's 0.05 s old, as a real bus's would (stamped as they were sent, the stall
-    made a 0.15 s hole: telemetry_lost and command_lost on every motor)."""
+    """The simulated aircraft on the wall clock, the whole process blocked for 0.2 s over
+    the nodes' NodeStatus (due 1 s after boot): the ESCs' frames keep their 10 ms spacing,
+    every reading pairs with a set-point less than the detector's 0.05 s old, and the bus
+    carries every frame in its stamps' order, as a real bus does (stamped as they were sent,
+    the stall made a 0.2 s hole: telemetry_lost and command_lost on every motor; with a loop
+    timer per event, the NodeStatus overtook the esc.Status frames due before it)."""
 
-    async def main() -> tuple[dict[int, list[float]], list[float], float]:
+    async def main() -> tuple[dict[int, list[float]], list[float], float, list[float]]:
         clock = WallClock(poll_s=0.01)
         vehicle = MockVehicle(demo_mission(10.0), ["T"] * 4, seed=1, duration_s=5.0)
         bus = VehicleBus(vehicle, clock, seed=1, preserve_timestamps=True)
         end = bus.bus()
         try:
-            await clock.sleep_until(bus.t0 + 0.3)
-            time.sleep(0.15)  # the loop blocked: nothing is sent meanwhile
-            await clock.sleep_until(bus.t0 + 0.7)
+            await clock.sleep_until(bus.t0 + 0.9)
+            time.sleep(0.2)  # the loop blocked: nothing is sent meanwhile
+            await clock.sleep_until(bus.t0 + 1.4)
         finally:
             clock.close()
             messages: list[can.Message] = []
@@ -165,19 +167,20 @@ def test_a_stalled_process_delays_the_frames_not_their_stamps() -> None:
                 readings[tr.message.esc_index].append(tr.t)
             elif isinstance(tr.message, RawCommand):
                 commands.append(tr.t)
-        return readings, commands, bus.t0
+        return readings, commands, bus.t0, [m.timestamp for m in messages]
 
-    readings, commands, t0 = asyncio.run(asyncio.wait_for(main(), 10.0))
-    assert len(commands) >= 60
+    readings, commands, t0, stamps_in_order = asyncio.run(asyncio.wait_for(main(), 10.0))
+    assert stamps_in_order == sorted(stamps_in_order)
+    assert len(commands) >= 120
     for stamps in readings.values():
-        assert len(stamps) >= 60
+        assert len(stamps) >= 120
         gaps = [b - a for a, b in itertools.pairwise(stamps)]
         assert max(gaps) < 0.03  # 10 ms +- the nodes' jitter, a lost frame at most
         for t in stamps:
             before = [c for c in commands if c <= t]
             assert before
             assert t - before[-1] < 0.05
-    assert max(commands) > t0 + 0.45  # the run went on past the stall
+    assert max(commands) > t0 + 1.2  # the run went on past the stall
 
 
 # -- the retry -------------------------------------------------------------------------------

@@ -554,15 +554,8 @@ class ScaledWallClock(WallClock):
     def now(self) -> float:
         return self._origin + (self.loop.time() - self._base) * self.speed
 
-    def call_at(self, when: float, callback: Callable[[], None]) -> None:
-        handle: asyncio.TimerHandle
-
-        def run() -> None:
-            self._handles.discard(handle)
-            callback()
-
-        handle = self.loop.call_at(self._base + (when - self._origin) / self.speed, run)
-        self._handles.add(handle)
+    def _loop_time(self, when: float) -> float:
+        return self._base + (when - self._origin) / self.speed
 
     async def sleep_until(self, when: float) -> None:
         await asyncio.sleep(max(0.0, (when - self.now()) / self.speed))

@@ -61,6 +61,9 @@ AFTER_IMPACT_S: Final = 1.5
 """s of vehicle time the run goes on after the impact (the status after it reaches the view)."""
 NO_ACTION_S: Final = 12.0
 """s after the onset a run without a command ends (advisory, blocked, or a missed fault)."""
+ONSET_WINDOW_S: Final = 2.0
+"""s after the onset whose simulator lag the timeline reports (a lost blade is acted on in
+tenths, a cut one within a second and a half)."""
 WIND_AFTER_END_S: Final = 30.0
 """s of vehicle time the wind is drawn for beyond the run's end (the fall after a late
 command). The wind's draw depends on its length: a flight in virtual time is the same flight
@@ -235,6 +238,11 @@ class DemoRun:
     decision: SpeedDecision | None = None
     aborted: bool = False
     """The run was stopped at its probe: this machine did not hold its speed."""
+    onset_lag_max_s: float = 0.0
+    """The most the simulator ran behind its clock in the :data:`ONSET_WINDOW_S` after the
+    fault's onset (s), when the fault is found and acted on: beyond
+    :data:`~companion.demo.speed_check.LAG_BOUND_S` the run's delays include the
+    simulator's lag, not only the service's."""
     lag_max_s: float = 0.0
     """The most the simulated vehicle fell behind the clock (s): a machine too slow for the
     chosen speed steps it late, and the timeline then mixes the vehicle's time (the fault,
@@ -280,6 +288,9 @@ class DemoRun:
             for t, k, r in self.px4.received
         ]
         s["vehicle_lag_max_s"] = round(self.lag_max_s, 3)
+        s["simulator_lag_after_onset_s"] = (
+            round(self.onset_lag_max_s, 4) if self.options.faulty else None
+        )
         s["recording"] = None if self.options.record is None else str(self.record_dir)
         return s
 
@@ -446,6 +457,10 @@ async def _watch(
             log.error("the demo ran out of wall time")
             break
         run.lag_max_s = max(run.lag_max_s, run.vehicle_time() - vehicle.t)
+        if o.faulty:
+            a, b = o.at_s, o.at_s + ONSET_WINDOW_S
+            late = (lag for t, lag in run.bus.lags if a <= t <= b)
+            run.onset_lag_max_s = max(run.onset_lag_max_s, *late, 0.0)
         run.link_seen |= bool(service.link is not None and service.link.connected)
         if probing and (probe := speed_check.measure(run.bus.lags, o.speed)) is not None:
             probing = False

@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
+from companion.demo.speed_check import LAG_BOUND_S
 from companion.kinds import RESULTS
 from companion.respond.safety import FATAL_J, SKULL_FRACTURE_J
 from companion.sitl.mock_vehicle import Outcome
@@ -200,6 +201,12 @@ def text(summary: Mapping[str, Any]) -> str:
     for check in speed.get("checks", []):
         if not check["held"]:
             lines.append(f"speed: {check['message']}")
+    onset_lag = summary.get("simulator_lag_after_onset_s") or 0.0
+    if onset_lag > LAG_BOUND_S:
+        lines.append(
+            f"warning: after the fault's onset the simulated aircraft ran up to {onset_lag:.2f} s "
+            "behind the clock (another job took the CPU?): the delays above include it"
+        )
     lag = summary.get("vehicle_lag_max_s", 0.0)
     if lag > LAG_WARN_S:
         lines.append(

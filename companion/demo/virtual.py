@@ -85,9 +85,8 @@ def fly_virtual(
             honoured: nothing is sent again).
         deny: a command kind the vehicle denies.
         pipeline: a fresh Pipeline to use (default: the settings' model and calibration).
-        vehicle_duration_s: the vehicle's longest flight, which its wind is drawn for
-            (default ``end_s + 20``); the wind depends on it, so the twin of a real-time demo
-            run passes the demo's (``DemoOptions.end_s + WIND_AFTER_END_S``).
+        vehicle_duration_s: the length the wind is drawn for (default ``end_s + 20``): a
+            real-time run's twin passes the demo's (``end_s + WIND_AFTER_END_S``).
 
     Raises:
         ConfigError: the settings disagree with their model or calibration.
@@ -97,13 +96,10 @@ def fly_virtual(
     parts = assemble(s, pipeline=pipeline)
     result = VirtualRun()
     clock = VirtualClock()
+    wind_s = end_s + 20.0 if vehicle_duration_s is None else vehicle_duration_s
+    mission = demo_mission(altitude_m)
     vehicle = MockVehicle(
-        demo_mission(altitude_m),
-        conditions,
-        onset_s=onset_s,
-        airframe=s.safety,
-        duration_s=end_s + 20.0 if vehicle_duration_s is None else vehicle_duration_s,
-        seed=seed,
+        mission, conditions, onset_s=onset_s, airframe=s.safety, duration_s=wind_s, seed=seed
     )
     bus = VehicleBus(vehicle, clock, seed=seed, preserve_timestamps=True)
     t0 = bus.t0

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from companion.demo.scenario import NO_ACTION_S, WIND_AFTER_END_S
+from companion.demo.speed_check import LAG_BOUND_S
 from companion.demo.virtual import fly_virtual, onset_to_action
 
 CLASSES = ("D2", "D3", "D4", "prop_loss", "motor_stop", "magnet_weakening")
@@ -182,11 +183,21 @@ def realtime(fault: str, seed: int) -> dict[str, Any]:
         energy=summary["outcome"].get("impact_energy_j"),
         in_order=summary["in_order"],
         vehicle_lag_max_s=summary.get("vehicle_lag_max_s"),
+        onset_lag_s=summary.get("simulator_lag_after_onset_s"),
         speed=summary.get("speed"),
         timeline=summary,  # the whole run, to read a slow one afterwards
     )
     row["virtual"] = virtual_twin(fault, seed, motor, at)
     return row
+
+
+def _delay(r: dict[str, Any]) -> str:
+    """A run's delay; starred when the simulator ran more than the speed check's bound
+    behind its clock after the onset (the delay then includes the simulator's lag)."""
+    if r.get("delay") is None:
+        return "-"
+    late = (r.get("onset_lag_s") or 0.0) > LAG_BOUND_S
+    return f"{r['delay']:.2f}" + ("*" if late else "")
 
 
 def realtime_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -199,7 +210,7 @@ def realtime_table(rows: Sequence[dict[str, Any]]) -> str:
         rs = [r for r in rows if r["fault"] == fault]
         if not rs:
             continue
-        delays = ", ".join("-" if r.get("delay") is None else f"{r['delay']:.2f}" for r in rs)
+        delays = ", ".join(_delay(r) for r in rs)
         twins = ", ".join("-" if r.get("virtual") is None else f"{r['virtual']:.2f}" for r in rs)
         within = sum(
             r.get("delay") is not None

@@ -149,7 +149,10 @@ def test_a_stalled_process_delays_the_frames_not_their_stamps() -> None:
         try:
             await clock.sleep_until(bus.t0 + 0.9)
             time.sleep(0.2)  # the loop blocked: nothing is sent meanwhile
-            await clock.sleep_until(bus.t0 + 1.4)
+            # until the simulator has flown 1.4 s (a loaded machine takes longer: bounded)
+            deadline = time.monotonic() + 8.0
+            while bus.lags[-1][0] < 1.4 and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
         finally:
             clock.close()
             messages: list[can.Message] = []
@@ -171,16 +174,17 @@ def test_a_stalled_process_delays_the_frames_not_their_stamps() -> None:
 
     readings, commands, t0, stamps_in_order = asyncio.run(asyncio.wait_for(main(), 10.0))
     assert stamps_in_order == sorted(stamps_in_order)
-    assert len(commands) >= 120
+    # every control period's command, stamped when it was due, whenever it was sent
+    sent = [c - t0 for c in commands if c - t0 <= 1.3 + 1e-6]
+    assert sent == pytest.approx([k * 0.01 for k in range(131)], abs=1e-6)
     for stamps in readings.values():
-        assert len(stamps) >= 120
+        assert len([t for t in stamps if t - t0 <= 1.3]) >= 120  # 130, but for lost frames
         gaps = [b - a for a, b in itertools.pairwise(stamps)]
         assert max(gaps) < 0.03  # 10 ms +- the nodes' jitter, a lost frame at most
         for t in stamps:
             before = [c for c in commands if c <= t]
             assert before
             assert t - before[-1] < 0.05
-    assert max(commands) > t0 + 1.2  # the run went on past the stall
 
 
 # -- the retry -------------------------------------------------------------------------------

@@ -13,7 +13,15 @@ A node behaves as a Myxa-like ESC does:
   simulator's physics one sample period at a time (:class:`~companion.sim.physics.MotorBank`)
   and its sensors (:class:`~companion.sim.sensors.SensorBank`), on its own clock: a random
   phase in the period plus timing jitter, and lost frames, as ``EscParams`` says;
-- transfer ids count modulo 32 per message type.
+- transfer ids count modulo 32 per message type;
+- every frame is stamped with the instant the node was due to send it (its own hardware
+  clock), not with the instant the callback got round to it: a real ESC keeps sending while the
+  companion's process stalls, and the kernel stamps its frames on arrival, so a stall delays
+  their reading, never their stamps. A simulated node shares the process (and its garbage
+  collector's pauses) with the service; stamped late, a 0.15 s stall put a 0.15 s hole in the
+  telemetry and aged every set-point the next readings paired with, which the service rightly
+  took for ``telemetry_lost`` and ``command_lost`` (docs/performance.md, "SITL demo"). The bus
+  end must then keep the senders' stamps (``preserve_timestamps``).
 
 Two clocks run the same node code. A node only ever asks its clock for the time
 (:meth:`Clock.now`), for a callback at a time (:meth:`Clock.call_at`), and to be handed the
@@ -30,12 +38,10 @@ messages of its bus (:meth:`Clock.attach`):
 
 from __future__ import annotations
 
-import asyncio
 import collections
 import heapq
 import itertools
 import math
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Final, Protocol
@@ -62,6 +68,7 @@ from companion.sim.scenario import BENCH_SUPPLY_V
 from companion.sim.sensors import KELVIN, SensorBank
 from companion.sim.vehicle_motors import MotorSource
 from companion.sim.vehicle_params import X500, VehicleParams
+from companion.sitl.wall_clock import WallClock
 
 DEFAULT_NODE_IDS: Final = (20, 21, 22, 23)
 HEALTH_OK: Final = 0
@@ -163,53 +170,6 @@ class VirtualClock:
             if not moved:
                 return
         raise RuntimeError("messages still flowing after 100 delivery rounds at one instant")
-
-
-class WallClock:
-    """Real time on the running asyncio loop: ``loop.call_at`` and python-can notifiers.
-
-    :meth:`now` is the loop's monotonic clock moved to the Unix epoch at construction, so it
-    agrees with the receive timestamps python-can puts on messages (``time.time()``, or the
-    kernel's on SocketCAN) while never jumping with the system clock. Construct it inside the
-    loop; :meth:`close` stops the notifiers and pending callbacks.
-    """
-
-    def __init__(self, *, poll_s: float = 0.05) -> None:
-        self.loop = asyncio.get_running_loop()
-        self.offset = time.time() - self.loop.time()
-        self.poll_s = poll_s
-        self._notifiers: list[can.Notifier] = []
-        self._handles: set[asyncio.TimerHandle] = set()
-
-    def now(self) -> float:
-        return self.loop.time() + self.offset
-
-    def call_at(self, when: float, callback: Callable[[], None]) -> None:
-        handle: asyncio.TimerHandle
-
-        def run() -> None:
-            self._handles.discard(handle)
-            callback()
-
-        handle = self.loop.call_at(when - self.offset, run)
-        self._handles.add(handle)
-
-    def attach(self, bus: can.BusABC, handler: Handler) -> None:
-        # handlers run on the loop: the notifier hands messages over with call_soon_threadsafe
-        self._notifiers.append(can.Notifier(bus, [handler], timeout=self.poll_s, loop=self.loop))
-
-    async def sleep_until(self, when: float) -> None:
-        """Sleep until :meth:`now` reads ``when``."""
-        await asyncio.sleep(max(0.0, when - self.now()))
-
-    def close(self) -> None:
-        """Stop every notifier and cancel the callbacks not yet run (idempotent)."""
-        for notifier in self._notifiers:
-            notifier.stop(timeout=self.poll_s * 4)
-        self._notifiers.clear()
-        for handle in self._handles:
-            handle.cancel()
-        self._handles.clear()
 
 
 class NodeHub:
@@ -402,6 +362,7 @@ class SimEscNode:
         self.decoder = Decoder()
         self._tid: dict[str, int] = {"status": 0, "node_status": 0}
         self.boot_t = math.nan
+        self._due = math.nan  # when the pending esc.Status is due (the node's own clock)
         self._phase = float(self._rng.uniform(0.0, 1.0 / self.rate_hz))  # within the period
         self._k = 0  # status messages due so far
         self.command: int | None = None
@@ -427,7 +388,8 @@ class SimEscNode:
         self._running = True
         clock.attach(self.bus, self.on_message)
         self._node_status()
-        clock.call_at(self._status_time(0), self._status)
+        self._due = max(self._status_time(0), self.boot_t)  # not before it boots
+        clock.call_at(self._due, self._status)
 
     def stop(self) -> None:
         """Stop sending (pending callbacks return without doing anything)."""
@@ -465,8 +427,8 @@ class SimEscNode:
     def _status(self) -> None:
         if not self._running:
             return
-        now = self.clock.now()
-        self.throttle = self._throttle_now(now)
+        due = self._due  # the frame's stamp: when this ESC sends it (module docstring)
+        self.throttle = self._throttle_now(self.clock.now())
         if self.shared is None:
             sample = self.motor.step_one(self.throttle)
         else:
@@ -489,16 +451,18 @@ class SimEscNode:
             self._send(
                 encode_esc_status(
                     status, node_id=self.node_id, transfer_id=tid, priority=self.priority
-                )
+                ),
+                due,
             )
             self.statuses_sent += 1
         self._k += 1
-        self.clock.call_at(self._status_time(self._k), self._status)
+        self._due = self._status_time(self._k)
+        self.clock.call_at(self._due, self._status)
 
     def _node_status(self) -> None:
         if not self._running:
             return
-        now = self.clock.now()
+        now = self.boot_t + self.node_statuses_sent  # due: boot, then whole seconds after it
         hot = self.temperature_c > self.warn_temperature_c
         msg = NodeStatus(
             uptime_sec=int(now - self.boot_t),
@@ -506,7 +470,10 @@ class SimEscNode:
             mode=MODE_OPERATIONAL,
         )
         self._send(
-            encode_node_status(msg, node_id=self.node_id, transfer_id=self._next_tid("node_status"))
+            encode_node_status(
+                msg, node_id=self.node_id, transfer_id=self._next_tid("node_status")
+            ),
+            now,
         )
         self.node_statuses_sent += 1
         # whole seconds after boot, as an uptime counter ticks
@@ -517,11 +484,10 @@ class SimEscNode:
         self._tid[kind] = (tid + 1) % 32
         return tid
 
-    def _send(self, frames: Sequence[Frame]) -> None:
-        now = self.clock.now()
+    def _send(self, frames: Sequence[Frame], stamp: float) -> None:
         try:
             for frame in frames:
-                self.bus.send(frame_to_message(frame, timestamp=now))
+                self.bus.send(frame_to_message(frame, timestamp=stamp))
         except (can.CanError, DroneCanError):  # a bus-off controller drops the transfer
             self.send_errors += 1
 
@@ -570,3 +536,18 @@ def start_nodes(
     for node in nodes:
         node.start()
     return nodes
+
+
+__all__ = [  # WallClock is re-exported: its home was here (companion/sitl/wall_clock.py)
+    "Clock",
+    "EscNodeConfig",
+    "LocalBus",
+    "LocalChannel",
+    "NodeHub",
+    "SimEscNode",
+    "VirtualClock",
+    "WallClock",
+    "bench_params",
+    "raw_command_filter",
+    "start_nodes",
+]

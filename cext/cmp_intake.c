@@ -114,8 +114,10 @@ static double stamp(cmp_intake *x, double source_t, double now) {
         t = now;
     }
     if (t < x->last) {
-        if (t < x->last - step) x->st.clock_steps++;
-        x->offset += x->last - t;
+        if (t < x->last - step) { /* the source clock stepped back: re-anchor after it */
+            x->st.clock_steps++;
+            x->offset += x->last - t;
+        } /* else a frame a little out of order: kept in order, the offset left alone */
         t = x->last;
     }
     x->last = t;

@@ -426,3 +426,18 @@ def test_NoBlindnessAfterClockStep_at_the_reader(channel: str) -> None:  # noqa:
         run_with_reader(reader, body)
     finally:
         sender.shutdown()
+
+
+def test_a_frame_a_little_out_of_order_does_not_shift_the_stamps_after_it() -> None:
+    """Issue 29 (found by the demo's stamps): one frame 5 ms older than the one before it takes
+    that frame's time, and the frames after it keep their own spacing (before, the offset grew
+    by the 5 ms for good and every later frame was stamped on arrival)."""
+    now = [100.0]
+    stamper = MonotonicStamper(lambda: now[0])
+    assert stamper(50.0) == 100.0  # anchored: offset 50
+    now[0] = 100.02
+    assert stamper(50.010) == pytest.approx(100.010)
+    assert stamper(50.005) == pytest.approx(100.010)  # out of order: the previous time
+    now[0] = 100.03
+    assert stamper(50.020) == pytest.approx(100.020)  # the spacing kept, not 100.025 or now
+    assert stamper.steps == 0

@@ -368,3 +368,24 @@ def test_the_c_path_records_each_input_and_assessment_once(
         csv_path, _, _ = export(path, tmp_path / "csv")
         rows += sum(1 for line in csv_path.read_text().splitlines() if line[:1].isdigit())
     assert rows == core.stats.readings
+
+
+def test_the_intake_stamps_as_the_python_stamper_a_frame_out_of_order_too(
+    intake: tuple[Intake, int],
+) -> None:
+    """The C stamper is MonotonicStamper's rule: the first frame anchors the offset, the
+    spacing is kept, a frame a little out of order takes the previous time and leaves the
+    offset alone (the readings after it keep their own spacing)."""
+    x, _ = intake
+    frames = _frames(50.0, 3)  # each tick: RawCommand at 50.0k0, motor m's at 50.0k(m+1)
+    m1 = np.isclose(frames["t"], 50.012)  # motor 1's reading of the second tick..
+    frames["t"][m1] = 50.0105  # ..stamped before motor 0's (50.011), delivered after it
+    x.feed(frames[:1], 100.0)  # the first frame anchors: offset 50.0
+    x.feed(frames[1:], 100.05)
+    d = x.drain()
+    read = d.inputs[d.inputs["kind"] == 0]
+    assert np.all(np.diff(read["t"]) >= 0)  # never back
+    assert float(read["t"][5]) == pytest.approx(100.011)  # motor 1's: the previous time
+    # the spacing kept after it (before: every later stamp 0.5 ms late, for good)
+    assert float(read["t"][6]) == pytest.approx(100.013)
+    assert float(read["t"].max()) == pytest.approx(100.024)

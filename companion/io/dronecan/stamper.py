@@ -20,8 +20,10 @@ class MonotonicStamper:
     kept, also through a backlog. The offset is re-anchored to ``clock() - stamp`` when the
     mapped time would be in the future (the first frame, a frame delivered faster than any
     before: the offset tracks the smallest delivery delay, or a forward step of the source
-    clock), and to the previous frame's time when it would go back (a backward step). The
-    result never decreases and never runs ahead of ``clock()``.
+    clock), and to the previous frame's time when it would go back by more than ``step_s`` (a
+    backward step of the source clock). A frame only a little older than the one before it
+    (out of order through two interfaces or a gateway) takes that frame's time and leaves the
+    offset alone. The result never decreases and never runs ahead of ``clock()``.
 
     Args:
         clock: the monotonic clock (``time.monotonic``; a virtual clock in virtual time).
@@ -52,8 +54,10 @@ class MonotonicStamper:
                 t = now
             if t < self._last:
                 if t < self._last - self.step_s:
-                    self.steps += 1  # the source clock stepped back
-                self.offset += self._last - t
+                    self.steps += 1  # the source clock stepped back: re-anchor after it
+                    self.offset += self._last - t
+                # else a frame a little out of order (two interfaces, a gateway): kept in
+                # order, the offset left alone, or every frame after it would be stamped late
                 t = self._last
             self._last = t
             return t

@@ -94,6 +94,7 @@ cmp_status cmp_intake_init(cmp_intake **out, const cmp_intake_config *cfg, cmp_e
     x->fresh_since = NAN;
     x->resume_until = -INFINITY;
     x->st.overload_since = x->st.overload_ended = x->st.source_chosen_t = NAN;
+    x->st.overload_lag_s = NAN;
     x->st.t_newest = -INFINITY;
     x->st.source = cfg->source;
     x->fd = -1;
@@ -156,6 +157,7 @@ static int fresh(cmp_intake *x, double lag, double now, int cycle) {
             x->st.overloaded = 1;
             x->st.overloads++;
             x->st.overload_since = now;
+            x->st.overload_lag_s = lag;
             wake(x);
         }
         x->fresh_since = NAN;

@@ -76,6 +76,7 @@ typedef struct {
     uint64_t rejected;           /* inputs of a motor the engine does not have (the map's) */
     double max_lag_s;            /* the largest frame lag seen (s) */
     double lag_s;                /* the newest frame's lag */
+    double overload_lag_s;       /* the lag of the frame that began the current or last episode */
     double overload_since;       /* monotonic time of the current episode's start (NaN: none) */
     double overload_ended;       /* monotonic time the latest episode ended (NaN: none) */
     double t_newest;             /* the newest frame's mapped time, decided or not */

@@ -255,7 +255,7 @@ static PyObject *Intake_status(IntakeObject *self, PyObject *noargs) {
     s = cmp_intake_status_of(self->intake);
     Py_END_ALLOW_THREADS;
     return Py_BuildValue(
-        "{s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:d,s:d,s:d,s:d,s:d,s:d,s:O,s:i,s:i,s:O}",
+        "{s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:K,s:d,s:d,s:d,s:d,s:d,s:d,s:d,s:O,s:i,s:i,s:O}",
         "frames_read", (unsigned long long)s.frames_read, "decided",
         (unsigned long long)s.decided, "stale_dropped", (unsigned long long)s.stale_dropped,
         "hold_dropped", (unsigned long long)s.hold_dropped, "ring_dropped",
@@ -263,7 +263,8 @@ static PyObject *Intake_status(IntakeObject *self, PyObject *noargs) {
         (unsigned long long)s.ignored_setpoints, "overloads", (unsigned long long)s.overloads,
         "clock_steps", (unsigned long long)s.clock_steps, "wakes", (unsigned long long)s.wakes,
         "reads", (unsigned long long)s.reads, "rejected", (unsigned long long)s.rejected,
-        "max_lag_s", s.max_lag_s, "lag_s", s.lag_s, "overload_since", s.overload_since,
+        "max_lag_s", s.max_lag_s, "lag_s", s.lag_s, "overload_lag_s", s.overload_lag_s,
+        "overload_since", s.overload_since,
         "overload_ended", s.overload_ended, "t_newest", s.t_newest, "source_chosen_t",
         s.source_chosen_t, "overloaded", s.overloaded ? Py_True : Py_False, "source",
         (int)s.source, "error", (int)s.error, "running", s.running ? Py_True : Py_False);

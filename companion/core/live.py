@@ -37,7 +37,7 @@ def take_drained(
         session.intake_overloads = overloads
         since = float(st["overload_since"])
         session.overload(since if math.isfinite(since) else session.t_bus, True,
-                         float(st["lag_s"]), lag_limit_s, resume_s)  # fmt: skip
+                         float(st["overload_lag_s"]), lag_limit_s, resume_s)  # fmt: skip
     actions = session.decided(
         d.inputs,
         d.result,

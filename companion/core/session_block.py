@@ -119,19 +119,25 @@ def take_decided(
             np.full(len(inputs), -1, np.int32) if power_pct is None else power_pct,
             result.assessments,
         )
-    return _decided(session, inputs, result)
+    return _decided(session, inputs, result, live=True)
 
 
-def _decided(session: Session, feed: NDArray[np.void], result: RunResult) -> list[Action]:
+def _decided(
+    session: Session, feed: NDArray[np.void], result: RunResult, *, live: bool = False
+) -> list[Action]:
     """The bookkeeping after the engine: the counts, the observer, the events, the newest
-    assessments; one by one where something must see each assessment as it happens."""
+    assessments; one by one where something must see each assessment as it happens. ``live``
+    (the intake's blocks, up to 100 a second on a Pi): a block with no event and nothing
+    pending in the stage tells the stage only each motor's newest assessment, the same
+    outcome in fewer calls (replay keeps the live loop's very calls: tests/test_session.py)."""
     one_by_one = (
         session.stage is not None
         or bool(session.peaks)
         or (session.observer is not None and not hasattr(session.observer, "block"))
     )
     quiet = (
-        not result.events
+        live
+        and not result.events
         and (session.stage is None or not session.stage.pending())
         and (session.observer is None or hasattr(session.observer, "block"))
     )

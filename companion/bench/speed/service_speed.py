@@ -157,6 +157,18 @@ def _start_service(params: Path, work: Path, cg: QuotaCgroup | None) -> subproce
         return spawn(cg, cmd, **kw) if cg is not None else subprocess.Popen(cmd, **kw)
 
 
+def _outrank(nice: int) -> int | None:
+    """This process' threads (the simulated ESCs, the relay, the mock PX4: the stand-ins for
+    hardware, which no load on the companion's cores can delay) at ``nice``, after the service
+    has been started at its own; the niceness set, or None where it cannot be (not root)."""
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+    except (OSError, ValueError):
+        return None
+    return nice
+
+
 def _stop(proc: subprocess.Popen[bytes], timeout_s: float) -> float | None:
     """SIGTERM, then SIGKILL after ``timeout_s``: the seconds it took to stop by itself, or
     None (killed)."""
@@ -217,7 +229,9 @@ async def _measure(args: argparse.Namespace, work: Path, reader: str | None) -> 
                         relative_alt_m=20.0,
                         mode="POSCTL",
                     )
+                    _outrank(0)  # the service starts at the normal priority (a second reader too)
                     proc = _start_service(params, work, cg)
+                    driver_nice = _outrank(args.driver_nice)
                     try:
                         deadline = time.monotonic() + 30
                         while relay.clients == 0:
@@ -252,6 +266,7 @@ async def _measure(args: argparse.Namespace, work: Path, reader: str | None) -> 
         "unrelated_frames_per_s": round((w1.unrelated - w0.unrelated) / dt, 0),
         "service_cpu_percent": round(100.0 * (w1.cpu - w0.cpu) / dt, 1),
         "service_nice": nice,
+        "driver_nice": driver_nice,
         **_quota_fields(w0.throttling, w1.throttling),
         "service_rss_start_end_mb": f"{w0.rss:.1f} / {w1.rss:.1f}",
         "service_rss_growth_mb": round(w1.rss - w0.rss, 1),
@@ -385,6 +400,15 @@ def _arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--unrelated", type=int, default=5000, help="other frames/s (5000)")
     p.add_argument("--quota", type=float, help="hold the service to PCT %% of one core (root)")
     p.add_argument("--load", type=int, default=0, help="N busy processes at nice 0 (0)")
+    p.add_argument(
+        "--driver-nice",
+        type=int,
+        default=-10,
+        help="the benchmark's own niceness once the service runs (-10, root): the simulated "
+        "ESCs and flight controller stand for hardware, which a load on the companion's "
+        "cores cannot delay (at 0 they share the load's starvation, and their late frames "
+        "read as the service's gaps)",
+    )
     readers = p.add_mutually_exclusive_group()
     readers.add_argument("--reader", help='the service\'s [can] reader ("c", "python")')
     readers.add_argument("--compare", type=parse_readers, help="readers to measure, e.g. python,c")

@@ -223,11 +223,12 @@ static void process(cmp_intake *x, const cmp_can_frame *frames, size_t n, double
     for (size_t f = 0; f < n; f++) {
         const double t = stamp(x, frames[f].t, now);
         const double lag = now - t;
-        x->st.lag_s = lag;
-        if (lag > x->st.max_lag_s) x->st.max_lag_s = lag;
         if (t > x->st.t_newest) x->st.t_newest = t;
         const int k = cmp_telem_feed(x->telem, &frames[f], t, ins, src, pwr);
         if (k <= 0) continue;
+        /* the lag of the frames that complete inputs: the telemetry's, not a stray frame's */
+        x->st.lag_s = lag;
+        if (lag > x->st.max_lag_s) x->st.max_lag_s = lag;
         const int cycle = ins[0].kind == CMP_IN_SETPOINT || x->st.source != CMP_SRC_RAW;
         const int take = fresh(x, lag, now, cycle);
         for (int j = 0; j < k; j++) {

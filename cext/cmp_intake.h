@@ -74,8 +74,8 @@ typedef struct {
     uint64_t wakes;              /* times the wake fd was signalled */
     uint64_t reads;              /* transport reads that returned frames */
     uint64_t rejected;           /* inputs of a motor the engine does not have (the map's) */
-    double max_lag_s;            /* the largest frame lag seen (s) */
-    double lag_s;                /* the newest frame's lag */
+    double max_lag_s;            /* the largest lag of a frame that completed inputs (s) */
+    double lag_s;                /* the newest such frame's lag */
     double overload_lag_s;       /* the lag of the frame that began the current or last episode */
     double overload_since;       /* monotonic time of the current episode's start (NaN: none) */
     double overload_ended;       /* monotonic time the latest episode ended (NaN: none) */

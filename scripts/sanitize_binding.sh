@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Runs the Python binding's tests (cext/module.c, cext/engine_module.c and the kernels and the
-# engine behind companion._rnn) under ASan + UBSan. scripts/c_tests.sh covers the kernels and
+# engine behind companion._rnn; the live path's decoder, transports and intake, whose thread
+# decides with the engine) under ASan + UBSan. scripts/c_tests.sh covers the kernels and
 # the engine alone; this covers the module: argument parsing, buffers handed over from NumPy,
 # reference counts on the error paths.
 #
@@ -38,7 +39,9 @@ if [ ${#tests[@]} = 0 ]; then
            "$ROOT/tests/test_model_format.py" "$ROOT/tests/test_engine_binding.py"
            "$ROOT/tests/test_engine_parity.py::test_edge_inputs_decide_alike"
            "$ROOT/tests/test_engine_parity.py::test_live_streams_decide_alike"
-           "$ROOT/tests/test_engine_parity.py::test_run_refuses_a_bad_record_and_takes_nothing")
+           "$ROOT/tests/test_engine_parity.py::test_run_refuses_a_bad_record_and_takes_nothing"
+           "$ROOT/tests/test_c_dronecan.py" "$ROOT/tests/test_c_transport.py"
+           "$ROOT/tests/test_live_intake.py")
 fi
 
 libasan=$("$CC" -print-file-name=libasan.so)
